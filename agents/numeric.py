@@ -1,0 +1,75 @@
+"""Elementwise helpers that work on plain floats *and* numpy arrays.
+
+Kernels (plant, laws, metrics) are written once with these, so the same function runs a single
+experiment at plain-float speed (``math``, no numpy per-call overhead) and a batch of variants on
+arrays. Each helper takes the fast path when its first argument is a Python float (or int).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+_SCALARS = (float, int)
+
+
+def sqrt_floor(x, floor: float = 0.0):
+    """√max(x, floor): a square root that never sees a negative level (floor in the unit of x)."""
+    if type(x) in _SCALARS:
+        return math.sqrt(x if x > floor else floor)
+    return np.sqrt(np.maximum(x, floor))
+
+
+def clip(x, lo: float, hi: float):
+    """x clipped to [lo, hi] (lo, hi scalars)."""
+    if type(x) in _SCALARS:
+        return lo if x < lo else (hi if x > hi else x)
+    return np.clip(x, lo, hi)
+
+
+def maximum(x, lo: float):
+    """max(x, lo), elementwise."""
+    if type(x) in _SCALARS:
+        return x if x > lo else lo
+    return np.maximum(x, lo)
+
+
+def minimum(x, hi: float):
+    """min(x, hi), elementwise."""
+    if type(x) in _SCALARS:
+        return x if x < hi else hi
+    return np.minimum(x, hi)
+
+
+def sign(x):
+    """sign(x) ∈ {-1, 0, 1}, elementwise."""
+    if type(x) in _SCALARS:
+        return (x > 0) - (x < 0) + 0.0
+    return np.sign(x)
+
+
+def spow(x, a: float):
+    """Signed power sign(x)·|x|^a (real for negative x; the paper's odd-ratio powers p/q)."""
+    if type(x) in _SCALARS:
+        return math.copysign(abs(x) ** a, x) if x != 0.0 else 0.0
+    return np.sign(x) * np.abs(x) ** a
+
+
+def sat(x):
+    """Saturation: x clipped to [-1, 1] (the boundary-layer replacement of sign)."""
+    return clip(x, -1.0, 1.0)
+
+
+def where(cond, a, b):
+    """a where cond else b, elementwise (cond a bool for scalars)."""
+    if type(cond) is bool:
+        return a if cond else b
+    return np.where(cond, a, b)
+
+
+def isfinite(x):
+    """True where x is finite (neither NaN nor ±inf)."""
+    if type(x) in _SCALARS:
+        return math.isfinite(x)
+    return np.isfinite(x)

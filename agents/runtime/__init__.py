@@ -1,0 +1,1 @@
+"""What every agent shares: typed config loading, the Zenoh session, liveliness, params, shutdown."""

@@ -1,0 +1,153 @@
+"""Scenario files (``deploy/scenarios/*.toml``): what an experiment is, as typed structs.
+
+A scenario names the plant (a preset plus overrides), the controller's model of it (which may
+differ: the real rig never matches its model), the sample period, duration, initial levels, the
+reference profile and the disturbance events. Decoded by :mod:`agents.runtime.config`, so a
+misspelled or missing field is an error naming the field and the file.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+from msgspec import Meta
+
+from agents.plant.model import PlantParams, preset
+from agents.runtime.config import ConfigError, decode, load
+
+_Cfg = dict(frozen=True, forbid_unknown_fields=True)
+
+
+def _spec_fields():
+    fields = [("preset", str, "paper-fit")]
+    for name in PlantParams.__struct_fields__:
+        fields.append((name, float | None, None))
+    return fields
+
+
+#: A plant in a scenario: ``preset`` ("table1" or "paper-fit") and any PlantParams field to override.
+PlantSpec = msgspec.defstruct("PlantSpec", _spec_fields(), module=__name__, **_Cfg)
+
+
+def resolve_plant(spec) -> PlantParams:
+    """The PlantParams of a PlantSpec: the preset with the given fields replaced (validated)."""
+    base = preset(spec.preset)
+    changes = {f: getattr(spec, f) for f in PlantParams.__struct_fields__ if getattr(spec, f) is not None}
+    return msgspec.structs.replace(base, **changes)
+
+
+class Initial(msgspec.Struct, **_Cfg):
+    """Initial levels, cm (the paper starts both tanks at 4 cm)."""
+
+    h1_cm: Annotated[float, Meta(ge=0.0, le=30.0)] = 4.0
+    h2_cm: Annotated[float, Meta(ge=0.0, le=30.0)] = 4.0
+
+
+class ReferenceProfile(msgspec.Struct, **_Cfg):
+    """Piecewise-linear reference for h1: ``points`` = [[t_s, r_cm], ...], t increasing.
+
+    Before the first point r holds the first level, after the last point the last level. r̈ is 0
+    between corners (the corners' impulses are not fed to the laws).
+    """
+
+    points: list[tuple[float, Annotated[float, Meta(ge=0.0, le=30.0)]]]
+
+    def __post_init__(self):
+        if len(self.points) < 1:
+            raise ValueError("reference.points needs at least one [t_s, r_cm] point")
+        ts = [p[0] for p in self.points]
+        if any(not math.isfinite(t) for t in ts) or any(b <= a for a, b in zip(ts, ts[1:])):
+            raise ValueError(f"reference.points times must be finite and strictly increasing, got {ts}")
+
+
+class Inflow(msgspec.Struct, tag="inflow", tag_field="kind", **_Cfg):
+    """Water poured into tank 2 at ``q_cm3_s`` cm³/s over [t_start_s, t_end_s)."""
+
+    t_start_s: Annotated[float, Meta(ge=0.0)]
+    t_end_s: Annotated[float, Meta(ge=0.0)]
+    q_cm3_s: Annotated[float, Meta(ge=-1000.0, le=1000.0)]
+
+    def __post_init__(self):
+        _check_interval(self)
+
+
+class Outlet(msgspec.Struct, tag="outlet", tag_field="kind", **_Cfg):
+    """Tank 1's outlet area scaled by ``scale`` (0: closed) over [t_start_s, t_end_s)."""
+
+    t_start_s: Annotated[float, Meta(ge=0.0)]
+    t_end_s: Annotated[float, Meta(ge=0.0)]
+    scale: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.0
+
+    def __post_init__(self):
+        _check_interval(self)
+
+
+def _check_interval(ev):
+    if not ev.t_end_s > ev.t_start_s:
+        raise ValueError(f"disturbance {ev.__struct_config__.tag!r}: t_end_s ({ev.t_end_s}) must be after t_start_s ({ev.t_start_s})")
+
+
+DisturbanceEvent = Inflow | Outlet
+
+
+class Scenario(msgspec.Struct, **_Cfg):
+    """One experiment. Times in s, levels in cm. ``model`` None: the controller's model is the
+    plant's preset without the scenario's overrides (so plant overrides are model mismatch)."""
+
+    name: str
+    reference: ReferenceProfile
+    description: str = ""
+    duration_s: Annotated[float, Meta(gt=0.0, le=1e7)] = 1000.0
+    ts_s: Annotated[float, Meta(gt=0.0, le=10.0)] = 0.1
+    substeps: Annotated[int, Meta(ge=1, le=1000)] = 1
+    initial: Initial = Initial()
+    plant: PlantSpec = PlantSpec()  # type: ignore[valid-type]
+    model: PlantSpec | None = None  # type: ignore[valid-type]
+    disturbances: list[DisturbanceEvent] = []
+
+    def __post_init__(self):
+        resolve_plant(self.plant)  # fail at load time on a bad preset or value
+        if self.model is not None:
+            resolve_plant(self.model)
+
+    @property
+    def n_samples(self) -> int:
+        """Number of control periods in the run (samples 0..n-1; the plant reports sample n last)."""
+        return int(round(self.duration_s / self.ts_s))
+
+    def plant_params(self) -> PlantParams:
+        """The true plant."""
+        return resolve_plant(self.plant)
+
+    def model_params(self) -> PlantParams:
+        """The controller's model of the plant."""
+        if self.model is not None:
+            return resolve_plant(self.model)
+        return preset(self.plant.preset)
+
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
+
+
+def find(name_or_path: str | Path) -> Path:
+    """A scenario file: a path, or the name of one under deploy/scenarios (``paper-nominal``)."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    q = SCENARIO_DIR / f"{name_or_path}.toml"
+    if q.exists():
+        return q
+    known = ", ".join(sorted(f.stem for f in SCENARIO_DIR.glob("*.toml")))
+    raise ConfigError(f"no scenario {str(name_or_path)!r}: give a path or one of: {known}")
+
+
+def load_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    """Load a scenario by path or name, with ``--set`` overrides."""
+    return load(find(name_or_path), Scenario, overrides)
+
+
+__all__ = ["ConfigError", "DisturbanceEvent", "Inflow", "Initial", "Outlet", "PlantSpec",
+           "ReferenceProfile", "Scenario", "decode", "find", "load_scenario", "resolve_plant"]

@@ -1,0 +1,1 @@
+"""The scheduler: the scenario's reference trajectory and disturbance events over time."""

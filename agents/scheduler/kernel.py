@@ -1,0 +1,93 @@
+"""Scenario kernel: reference r(t), ṙ(t), r̈(t) and the disturbances in force at time t.
+
+Pure functions of time (s) and the scenario structs; no I/O.
+"""
+
+from __future__ import annotations
+
+import bisect
+from typing import NamedTuple
+
+from agents.scenario import Inflow, Outlet, ReferenceProfile
+
+
+class Ref(NamedTuple):
+    """Reference at one instant: r (cm), r_dot (cm/s), r_ddot (cm/s²)."""
+
+    r: float
+    r_dot: float
+    r_ddot: float
+
+
+class Dist(NamedTuple):
+    """Disturbances over one sample interval: q_in (cm³/s into tank 2), outlet1_scale (factor)."""
+
+    q_in: float
+    outlet1_scale: float
+
+
+class Plateau(NamedTuple):
+    """A constant segment of the reference: level r_cm held over [t_start_s, t_end_s), reached by
+    the ramp that began at t_ramp_s from level r_prev_cm."""
+
+    r_cm: float
+    r_prev_cm: float
+    t_ramp_s: float
+    t_start_s: float
+    t_end_s: float
+
+
+class ProfileTable(NamedTuple):
+    ts: tuple[float, ...]
+    rs: tuple[float, ...]
+
+
+def table(profile: ReferenceProfile) -> ProfileTable:
+    """The profile's corner points as tuples (what :func:`reference` reads)."""
+    return ProfileTable(tuple(p[0] for p in profile.points), tuple(p[1] for p in profile.points))
+
+
+def reference(t: float, tab: ProfileTable) -> Ref:
+    """r, ṙ, r̈ of the piecewise-linear profile at time t (s). On a corner, the segment that starts
+    there (ṙ is right-continuous)."""
+    ts, rs = tab.ts, tab.rs
+    i = bisect.bisect_right(ts, t)
+    if i == 0:
+        return Ref(rs[0], 0.0, 0.0)
+    if i >= len(ts):
+        return Ref(rs[-1], 0.0, 0.0)
+    t0, t1, r0, r1 = ts[i - 1], ts[i], rs[i - 1], rs[i]
+    slope = (r1 - r0) / (t1 - t0)
+    return Ref(r0 + slope * (t - t0), slope, 0.0)
+
+
+def disturbance(t: float, events) -> Dist:
+    """Sum of the inflows and product of the outlet scales of the events active at t: [start, end)."""
+    q, scale = 0.0, 1.0
+    for ev in events:
+        if ev.t_start_s <= t < ev.t_end_s:
+            if type(ev) is Inflow:
+                q += ev.q_cm3_s
+            elif type(ev) is Outlet:
+                scale *= ev.scale
+    return Dist(q, scale)
+
+
+def plateaus(profile: ReferenceProfile, duration_s: float) -> list[Plateau]:
+    """The constant segments of the profile that begin within the run, the hold after the last
+    point included. A plateau with no ramp before it has r_prev_cm = r_cm and t_ramp_s = t_start_s."""
+    pts = list(profile.points)
+    if pts[-1][0] < duration_s:
+        pts.append((duration_s, pts[-1][1]))
+    out: list[Plateau] = []
+    prev_r, ramp_t = pts[0][1], pts[0][0]
+    for (t0, r0), (t1, r1) in zip(pts, pts[1:]):
+        if t0 >= duration_s:
+            break
+        if r1 != r0:
+            prev_r, ramp_t = r0, t0
+        elif out and out[-1].r_cm == r0 and out[-1].t_end_s == t0:
+            out[-1] = out[-1]._replace(t_end_s=min(t1, duration_s))
+        else:
+            out.append(Plateau(r0, prev_r, ramp_t, t0, min(t1, duration_s)))
+    return out

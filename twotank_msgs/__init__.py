@@ -1,0 +1,29 @@
+"""twotank_msgs — the wire contract between the agents of twotank-lab.
+
+Messages (:mod:`.messages`), key expressions (:mod:`.keys`) and the codec (:mod:`.codec`).
+This package imports nothing of ``agents``. ``python -m twotank_msgs schema`` prints the JSON schema.
+"""
+
+from . import keys
+from .codec import SCHEMA_VERSION, STREAM_TYPES, BadMessage, Decoder, decoder, encode
+from .keys import Stream
+from .messages import (
+    ALL_MESSAGES,
+    AnyMessage,
+    Controller,
+    Disturbance,
+    DisturbanceMetrics,
+    Event,
+    Levels,
+    Message,
+    Metrics,
+    PlateauMetrics,
+    Pump,
+    Reference,
+)
+
+__all__ = [
+    "ALL_MESSAGES", "AnyMessage", "BadMessage", "Controller", "Decoder", "Disturbance",
+    "DisturbanceMetrics", "Event", "Levels", "Message", "Metrics", "PlateauMetrics", "Pump",
+    "Reference", "SCHEMA_VERSION", "STREAM_TYPES", "Stream", "decoder", "encode", "keys",
+]
