@@ -1,0 +1,69 @@
+"""``twotank``: the lab's command line. Each verb lives in its own module, imported only when used
+(agents start fast, and a verb's dependencies are not everyone's)."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+#: verb -> ("module:function", one-line help). The function takes argv (after the verb), returns the exit code.
+VERBS: dict[str, tuple[str, str]] = {
+    "demo": ("agents.demo:cli", "run the paper's comparison (NTSMC, BC, IBC) on the embedded default"),
+    "simulate": ("agents.simulate:cli", "run a scenario's closed loop in one process, print the comparison"),
+    "run": ("agents.launcher:cli", "start a router and every agent of a deploy file, run it to the end"),
+    "agent": ("agents.runtime.agentcli:cli", "run one agent: twotank agent KIND --config DEPLOY.toml --name NAME"),
+    "router": ("agents.runtime.router:cli", "run a Zenoh router alone (for a lab host)"),
+    "param": ("agents.runtime.paramcli:cli", "read or change an agent's parameters at run time"),
+    "emulate-rig": ("agents.rig.emulator:cli", "emulate the Arduino rig on a pseudo-terminal"),
+    "calibrate": ("agents.rig.calibrate:cli", "record raw sensor readings at known levels, write the calibration"),
+    "replay": ("agents.recorder.replay:cli", "republish an MCAP archive on Zenoh"),
+    "export": ("agents.recorder.export:cli", "rebuild a Rerun .rrd from an MCAP archive"),
+    "report": ("agents.recorder.report:cli", "turn run directories into a Markdown report with figures"),
+    "monitor": ("agents.monitor:cli", "read-only terminal dashboard of a running lab"),
+    "secrets": ("agents.runtime.secrets:cli", "write per-role credentials for the lab router"),
+}
+
+#: agent kind -> "module:function" taking argv; what ``twotank agent KIND`` runs.
+AGENT_KINDS: dict[str, str] = {
+    "plant": "agents.plant.agent:main",
+    "controller": "agents.controller.agent:main",
+    "scheduler": "agents.scheduler.agent:main",
+    "metrics": "agents.metrics.agent:main",
+    "recorder": "agents.recorder.agent:main",
+    "rig": "agents.rig.agent:main",
+}
+
+
+def resolve(target: str):
+    """The function named by "module:function"."""
+    mod, _, fn = target.partition(":")
+    return getattr(importlib.import_module(mod), fn)
+
+
+def _usage() -> str:
+    w = max(len(v) for v in VERBS)
+    lines = ["usage: twotank VERB [ARGS...]   (twotank VERB --help for a verb's options)", "", "verbs:"]
+    for verb, (target, help_) in VERBS.items():
+        lines.append(f"  {verb:<{w}}  {help_}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0 if argv else 2
+    verb, rest = argv[0], argv[1:]
+    if verb not in VERBS:
+        print(f"twotank: unknown verb {verb!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    try:
+        fn = resolve(VERBS[verb][0])
+    except ModuleNotFoundError as e:
+        print(f"twotank {verb}: not available in this build ({e})", file=sys.stderr)
+        return 2
+    return int(fn(rest) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
