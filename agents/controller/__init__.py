@@ -1,0 +1,68 @@
+"""The control laws: a registry of pure kernels, each u = law(sample, reference, state, params).
+
+Every law is a :class:`LawSpec`:
+
+- ``gains``: its config, a frozen msgspec Struct tagged by ``law`` (``[controller] law = "bc"``),
+  every field defaulted to the paper's value, unknown fields rejected; checked on construction.
+- ``prepare(gains, model, ts_s) -> P``: precomputed constants (a NamedTuple of floats) from the
+  gains, the controller's model coefficients (``agents.plant.model.Coeffs``, possibly mismatched
+  with the plant) and the sample period ts_s (s). Pure; ValueError naming a bad gain and its value.
+- ``init(P, sample) -> state``: the law's initial state, a tuple (``()`` if stateless).
+- ``step(sample, reference, state, P) -> (u, new_state, internals)``: ``sample`` has ``.h1``,
+  ``.h2`` (cm), ``reference`` has ``.r`` (cm), ``.r_dot`` (cm/s), ``.r_ddot`` (cm/s²); ``u`` is
+  the pump voltage (V), clamped to [u_min_v, u_max_v]; ``internals`` maps the names in
+  ``internals`` to floats.
+
+Each step runs on plain floats (the single-run fast path, no numpy per call) or on numpy arrays
+of shape (n,) (a batch of variants), elementwise identical. The derivations are in each module's
+docstring and in docs/laws.md.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+from agents.controller import backstepping, constant, ntsmc, pid
+
+
+class LawSpec(NamedTuple):
+    name: str                    # "ntsmc", "ntsmc-smooth", "bc", "ibc", "pid", "constant"
+    gains: type                  # the msgspec.Struct config of the law (tag = name, tag_field = "law")
+    prepare: Callable            # prepare(gains, model: Coeffs, ts_s: float) -> P
+    init: Callable               # init(P, sample) -> state
+    step: Callable               # step(sample, reference, state, P) -> (u, new_state, internals)
+    internals: tuple[str, ...]   # the keys of the internals dict
+
+
+LAWS: dict[str, LawSpec] = {
+    "ntsmc": LawSpec("ntsmc", ntsmc.NTSMCGains, ntsmc.prepare, ntsmc.init, ntsmc.step, ntsmc.INTERNALS),
+    "ntsmc-smooth": LawSpec("ntsmc-smooth", ntsmc.NTSMCSmoothGains, ntsmc.prepare, ntsmc.init,
+                            ntsmc.step, ntsmc.INTERNALS),
+    "bc": LawSpec("bc", backstepping.BCGains, backstepping.prepare_bc, backstepping.init_bc,
+                  backstepping.step_bc, backstepping.BC_INTERNALS),
+    "ibc": LawSpec("ibc", backstepping.IBCGains, backstepping.prepare_ibc, backstepping.init_ibc,
+                   backstepping.step_ibc, backstepping.IBC_INTERNALS),
+    "pid": LawSpec("pid", pid.PIDGains, pid.prepare, pid.init, pid.step, pid.INTERNALS),
+    "constant": LawSpec("constant", constant.ConstantGains, constant.prepare, constant.init,
+                        constant.step, constant.INTERNALS),
+}
+
+#: The config of any law, tagged by its ``law`` field: decodes ``{"law": "bc", "k1_per_s": 0.032}``.
+LawConfig = (ntsmc.NTSMCGains | ntsmc.NTSMCSmoothGains | backstepping.BCGains
+             | backstepping.IBCGains | pid.PIDGains | constant.ConstantGains)
+
+
+def get(name: str) -> LawSpec:
+    """The law called ``name``; ValueError listing the known names."""
+    try:
+        return LAWS[name]
+    except KeyError:
+        raise ValueError(f"unknown control law {name!r}; known: {', '.join(LAWS)}") from None
+
+
+def spec_of(gains) -> LawSpec:
+    """The law a gains struct configures (by its tag)."""
+    return get(type(gains).__struct_config__.tag)
+
+
+__all__ = ["LAWS", "LawConfig", "LawSpec", "get", "spec_of"]
