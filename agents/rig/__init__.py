@@ -1,0 +1,3 @@
+"""The real rig: serial protocol (:mod:`.protocol`) and calibration (:mod:`.calibration`) kernels,
+the Arduino emulator on a pseudo-terminal (:mod:`.emulator`), the rig-bridge agent (:mod:`.agent`)
+and ``twotank calibrate`` (:mod:`.calibrate`)."""

@@ -1,0 +1,161 @@
+"""The serial protocol and calibration kernels: round trips, the parser's drops and counters, the fit."""
+
+import math
+import random
+
+import pytest
+
+from agents.rig import calibration as cal
+from agents.rig import protocol as p
+
+FRAMES = [
+    p.Hello(0, 1, 10000, 100, 500, 1023, 5000, 12000),
+    p.Sample(7, 1023, 0, 12000, 41, 3, p.WATCHDOG | p.ADC1_RAIL),
+    p.PumpCmd(2**32 - 1, 7100),
+    p.SetWatchdog(3, 500),
+    p.SetPeriod(4, 10),
+    p.VersionReq(5),
+]
+
+
+def test_crc_check_value():
+    assert p.crc16(b"123456789") == 0x29B1
+
+
+@pytest.mark.parametrize("frame", FRAMES, ids=lambda f: type(f).__name__)
+def test_encode_decode_round_trip(frame):
+    line = p.encode(frame)
+    assert line.startswith(b"$") and line.endswith(b"\n") and len(line) <= p.MAX_FRAME
+    assert p.decode(line[:-1]) == frame
+    assert p.decode(line[:-1] + b"\r") == frame  # CRLF tolerated
+
+
+def test_encode_rejects_bad_fields():
+    with pytest.raises(ValueError, match="PumpCmd.mv"):
+        p.encode(p.PumpCmd(1, -5))
+    with pytest.raises(ValueError, match="Sample.seq"):
+        p.encode(p.Sample(2**32, 0, 0, 0, 0, 0, 0))
+
+
+@pytest.mark.parametrize("line,why", [
+    (b"S,1,2*0000", "start with"),
+    (b"$S,1,2", "CRC"),
+    (b"$P,1,7100*93E4", "CRC mismatch"),
+    (b"$P,1,7100*ZZZZ", "not hex"),
+])
+def test_decode_errors_say_why(line, why):
+    with pytest.raises(p.ProtocolError, match=why):
+        p.decode(line)
+
+
+def _line(body: bytes) -> bytes:
+    return b"$%s*%04X" % (body, p.crc16(body))
+
+
+@pytest.mark.parametrize("body,why", [
+    (b"X,1,2", "unknown frame type"),
+    (b"P,1", "needs 2 fields"),
+    (b"P,1,-3", "not an unsigned"),
+    (b"P,1,99999999999", "not an unsigned"),
+    (b"W,1,5", "watchdog"),
+    (b"T,1,5000", "period"),
+])
+def test_decode_rejects_valid_crc_bad_content(body, why):
+    with pytest.raises(p.ProtocolError, match=why):
+        p.decode(_line(body))
+
+
+def test_parser_byte_by_byte_and_in_chunks():
+    frames = [p.Sample(i, i, 2 * i, 0, 0, 0, 0) for i in range(50)]
+    data = b"".join(p.encode(f) for f in frames)
+    par = p.Parser()
+    got = [f for b in data for f in par.feed(bytes([b]))]
+    assert got == frames
+    rnd = random.Random(1)
+    par2, got2, i = p.Parser(), [], 0
+    while i < len(data):
+        n = rnd.randint(1, 40)
+        got2 += par2.feed(data[i:i + n])
+        i += n
+    assert got2 == frames and par2.counters().frames == 50
+
+
+def test_parser_drops_and_counts_garbage_corruption_truncation_order():
+    s = [p.encode(p.Sample(i, 100, 200, 0, 0, 0, 0)) for i in range(10)]
+    corrupt = s[3].replace(b",100,", b",101,")          # payload changed, CRC left
+    data = (b"\x00\xffnoise" + s[0] + s[1][:12] + s[2] + corrupt + s[4] + s[4] + s[2] + s[6]
+            + b"$" + b"9" * 100 + b"\n" + s[7])
+    par = p.Parser()
+    got = par.feed(data)
+    assert [f.seq for f in got] == [0, 2, 4, 6, 7]
+    c = par.counters()
+    assert c.corrupted == 1
+    assert c.truncated == 2            # s[1] cut by s[2]'s '$', and the over-long line
+    assert c.out_of_order == 2         # the duplicate s[4] and the late s[2]
+    assert c.lost == 1 + 1 + 1         # seq 1, 3, 5 never accepted
+    assert c.garbage_bytes >= 7
+
+
+def test_parser_never_raises_on_random_bytes():
+    rnd = random.Random(7)
+    par = p.Parser(p.HOST_FRAMES)
+    for _ in range(200):
+        par.feed(bytes(rnd.getrandbits(8) for _ in range(rnd.randint(0, 64))))
+    good = p.encode(p.PumpCmd(10, 5000))
+    assert par.feed(b"\n" + good) == [p.PumpCmd(10, 5000)]
+
+
+def test_parser_direction_and_reset_frames():
+    host = p.Parser(p.BOARD_FRAMES)
+    assert host.feed(p.encode(p.PumpCmd(1, 2))) == []
+    assert host.counters().corrupted == 1
+    # a hello re-anchors the sequence (board rebooted: samples start again at 0)
+    data = p.encode(p.Sample(500, 0, 0, 0, 0, 0, 0)) + p.encode(p.Hello(0, 1, 1, 100, 500, 1023, 5000, 12000)) \
+        + p.encode(p.Sample(0, 0, 0, 0, 0, 0, 0))
+    assert [type(f).__name__ for f in host.feed(data)] == ["Sample", "Hello", "Sample"]
+    assert host.counters().out_of_order == 0
+    board = p.Parser(p.HOST_FRAMES)
+    got = board.feed(p.encode(p.PumpCmd(9, 1)) + p.encode(p.VersionReq(3)) + p.encode(p.PumpCmd(3, 1))
+                     + p.encode(p.PumpCmd(4, 1)))
+    assert got == [p.PumpCmd(9, 1), p.VersionReq(3), p.PumpCmd(4, 1)]  # V consumes its number
+    assert board.counters().out_of_order == 1
+
+
+def test_sequence_wraps_modulo_2_32():
+    par = p.Parser()
+    got = par.feed(p.encode(p.Sample(2**32 - 1, 0, 0, 0, 0, 0, 0)) + p.encode(p.Sample(0, 0, 0, 0, 0, 0, 0)))
+    assert len(got) == 2 and par.counters().out_of_order == 0 and par.counters().lost == 0
+
+
+def test_volts_to_mv_clamps():
+    assert p.volts_to_mv(7.1, 12000) == 7100
+    assert p.volts_to_mv(-1.0, 12000) == 0
+    assert p.volts_to_mv(13.0, 12000) == 12000
+
+
+def test_calibration_defaults_and_inverse():
+    c = cal.Calibration()
+    assert c.h1.gain_cm_per_v == 9.3458 and c.h2.gain_cm_per_v == 8.5106
+    assert cal.level_cm(1023, c.h1) == pytest.approx(5 * 9.3458)
+    for h in (4.0, 10.0, 29.5):
+        assert cal.level_cm(cal.adc_of_level(h, c.h2), c.h2) == pytest.approx(h)
+
+
+def test_calibration_fit_recovers_line():
+    true = cal.SensorCal(gain_cm_per_v=9.0, offset_cm=-0.8)
+    pts = [(cal.adc_of_level(h, true), h) for h in (4.0, 10.0, 16.0, 25.0)]
+    f = cal.fit(pts)
+    assert f.cal.gain_cm_per_v == pytest.approx(9.0) and f.cal.offset_cm == pytest.approx(-0.8)
+    assert f.rms_cm < 1e-9 and f.n == 4
+    one = cal.fit([(cal.adc_of_level(10.0, cal.SensorCal(9.3458)), 10.0)])
+    assert one.cal.gain_cm_per_v == pytest.approx(9.3458) and one.cal.offset_cm == 0.0
+
+
+@pytest.mark.parametrize("pts,why", [
+    ([], "at least one"),
+    ([(100, math.nan)], "not finite"),
+    ([(100, 20.0), (200, 10.0)], "not > 0"),
+])
+def test_calibration_fit_errors(pts, why):
+    with pytest.raises(ValueError, match=why):
+        cal.fit(pts)
