@@ -95,6 +95,9 @@ class PlateauMetrics(msgspec.Struct, kw_only=True, frozen=True):
     ramp_end_error_pct: float | None = None
     u_steady_v: float | None = None
     settling_time_s: float | None = None
+    # Added after schema v1 (optional, defaults: old receivers ignore them).
+    t_ramp_s: float | None = None  #: start of the ramp that leads to this plateau, s
+    y_final_cm: float | None = None  #: y_∞ of eq. 48: mean h1 over the plateau's last 20 s, cm
 
 
 class DisturbanceMetrics(msgspec.Struct, kw_only=True, frozen=True):
@@ -105,6 +108,9 @@ class DisturbanceMetrics(msgspec.Struct, kw_only=True, frozen=True):
     t_end_s: float
     peak_dev_cm: float | None = None
     rejection_time_s: float | None = None
+    # Added after schema v1 (optional, defaults: old receivers ignore them).
+    t_peak_s: float | None = None  #: time of the peak deviation, s
+    band_cm: float | None = None  #: |h1 - r| band that counts as rejected, cm
 
 
 class Metrics(Message):
@@ -122,6 +128,8 @@ class Metrics(Message):
     error_pct: float | None = None
     plateaus: list[PlateauMetrics] = []
     disturbances: list[DisturbanceMetrics] = []
+    # Added after schema v1 (optional, default: old receivers ignore it).
+    n_samples: int = 0  #: samples the figures are computed over
 
 
 Severity = Literal["info", "warning", "error"]
