@@ -93,6 +93,22 @@ def _check_interval(ev):
 DisturbanceEvent = Inflow | Outlet
 
 
+def _controllers_struct():
+    """``[controllers.<law>]`` tables: one optional gains table per law of the registry, decoded
+    into that law's gains struct (the ``law`` tag is implied by the table's name)."""
+    from agents.controller import LAWS  # the registry's gains structs validate each table
+
+    ident = {name: name.replace("-", "_") for name in LAWS}
+    fields = [(ident[name], spec.gains | None, None) for name, spec in LAWS.items()]
+    return msgspec.defstruct("Controllers", fields, rename={v: k for k, v in ident.items()},
+                             module=__name__, **_Cfg)
+
+
+#: Per-law gains of a scenario, e.g. ``[controllers.ntsmc] phi_boundary = 0.05``; a law without a
+#: table runs with its defaults (the paper's gains).
+Controllers = _controllers_struct()
+
+
 class Scenario(msgspec.Struct, **_Cfg):
     """One experiment. Times in s, levels in cm. ``model`` None: the controller's model is the
     plant's preset without the scenario's overrides (so plant overrides are model mismatch)."""
@@ -107,6 +123,7 @@ class Scenario(msgspec.Struct, **_Cfg):
     plant: PlantSpec = PlantSpec()  # type: ignore[valid-type]
     model: PlantSpec | None = None  # type: ignore[valid-type]
     disturbances: list[DisturbanceEvent] = []
+    controllers: Controllers = Controllers()  # type: ignore[valid-type]
 
     def __post_init__(self):
         resolve_plant(self.plant)  # fail at load time on a bad preset or value
@@ -121,6 +138,15 @@ class Scenario(msgspec.Struct, **_Cfg):
     def plant_params(self) -> PlantParams:
         """The true plant."""
         return resolve_plant(self.plant)
+
+    def gains(self, law: str):
+        """The gains struct of control law ``law`` (a registry name): the scenario's
+        ``[controllers.<law>]`` table, else the law's defaults. ValueError on an unknown law."""
+        from agents.controller import get
+
+        spec = get(law)
+        table = getattr(self.controllers, law.replace("-", "_"))
+        return table if table is not None else spec.gains()
 
     def model_params(self) -> PlantParams:
         """The controller's model of the plant."""
@@ -149,5 +175,5 @@ def load_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ..
     return load(find(name_or_path), Scenario, overrides)
 
 
-__all__ = ["ConfigError", "DisturbanceEvent", "Inflow", "Initial", "Outlet", "PlantSpec",
+__all__ = ["ConfigError", "Controllers", "DisturbanceEvent", "Inflow", "Initial", "Outlet", "PlantSpec",
            "ReferenceProfile", "Scenario", "decode", "find", "load_scenario", "resolve_plant"]

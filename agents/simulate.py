@@ -1,0 +1,575 @@
+"""The in-process closed loop: plant, scheduler, one control law and the metrics kernel in one
+process, with the exact step order the distributed agents reproduce bit for bit.
+
+Step order (``N = scenario.n_samples``, ``Ts = scenario.ts_s``; the distributed agents of the lab
+follow it exactly, so a lockstep run over Zenoh gives the same trace as this one, bit for bit)::
+
+    h1, h2 = scenario.initial                       # cm
+    P      = law.prepare(gains, coefficients(scenario.model_params()), Ts)   # the controller's MODEL
+    state  = law.init(P, levels_0)
+    for k in 0 .. N-1:
+        t_k      = k * Ts                           # a product, never an accumulated sum
+        levels_k = (t_k, h1, h2)                    # what the plant publishes
+        ref_k    = reference(t_k, table)            # agents.scheduler.kernel
+        dist_k   = disturbance(t_k, events)         # held over [t_k, t_k+1)
+        u_k, state, internals_k = law.step(levels_k, ref_k, state, P)
+        u_applied = clamp(u_k, 0, 12)               # the plant side's safety (a no-op for a good law)
+        h1, h2 = plant.step(h1, h2, u_applied, dist_k.q_in, dist_k.outlet1_scale,
+                            coefficients(scenario.plant_params()), Ts, scenario.substeps)  # the TRUE plant
+    # the plant publishes its last sample N at t_N = N * Ts
+
+The metrics kernel sees ``(t_k, h1_k, h2_k, r_k, u_k)`` for k = 0..N-1 (fed once, after the loop, as
+array chunks: the kernel is chunk-invariant, so this equals feeding it sample by sample).
+
+Speed. :func:`simulate` runs one experiment on plain Python floats: r, ṙ, r̈, q_in and the outlet
+scale are precomputed for every sample with numpy (the same IEEE operations as the scalar kernels,
+hence the same bits, see tests/test_simulate.py), the loop binds everything to locals, hands the law
+two small reusable objects (the law only reads their attributes) and writes the trace into
+preallocated lists. :func:`simulate_batch` runs B variants (plant parameters, controller-model
+parameters, gains, initial levels) at once on numpy arrays along the batch axis; laws and plant are
+the same functions, so variant i of a batch equals the single run of that variant, bit for bit, for
+every law built from + - * / and √ (IEEE-exact in both numpy and ``math``).
+
+CLI: ``twotank simulate SCENARIO [--controller NAME]... [--set KEY=VALUE]... [--out DIR]``
+(see :func:`cli` and ``twotank simulate --help``). Outputs: ``DIR/summary.json``
+(:mod:`agents.summary`) and one trace per run, ``DIR/<rig>.npz`` (:func:`save_trace`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import msgspec
+import numpy as np
+
+from agents.plant import model as plant_model
+from agents.runtime.config import ConfigError
+from agents.scenario import Inflow, Outlet, Scenario, find, load_scenario
+from agents.scheduler import kernel as sched
+
+#: Pump limits the plant side enforces whatever the law commands, V.
+U_MIN_V, U_MAX_V = 0.0, 12.0
+
+#: The paper's comparison: what ``twotank simulate`` runs when no --controller is given.
+DEFAULT_LAWS = ("ntsmc", "bc", "ibc")
+
+
+# ---------------------------------------------------------------------------------------------
+# What the law reads: small reusable objects with the attributes of the bus messages.
+
+
+class LevelsSample:
+    """A plant sample as the law sees it (the fields of ``twotank_msgs.Levels`` it may read):
+    t (s), seq, h1, h2 (cm; floats, or arrays of shape (B,) in a batch)."""
+
+    __slots__ = ("t", "seq", "h1", "h2")
+
+    def __init__(self, t=0.0, seq=0, h1=0.0, h2=0.0):
+        self.t, self.seq, self.h1, self.h2 = t, seq, h1, h2
+
+
+class ReferenceSample:
+    """The reference as the law sees it (fields of ``twotank_msgs.Reference``): t (s), seq,
+    r (cm), r_dot (cm/s), r_ddot (cm/s²)."""
+
+    __slots__ = ("t", "seq", "r", "r_dot", "r_ddot")
+
+    def __init__(self, t=0.0, seq=0, r=0.0, r_dot=0.0, r_ddot=0.0):
+        self.t, self.seq, self.r, self.r_dot, self.r_ddot = t, seq, r, r_dot, r_ddot
+
+
+# ---------------------------------------------------------------------------------------------
+# Schedules: the scheduler kernel evaluated at every sample time, vectorised.
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Per-sample inputs of a run (arrays of N+1 samples, k = 0..N): t_k = k·Ts (s), r, ṙ, r̈
+    (cm, cm/s, cm/s²), q_in (cm³/s into tank 2), outlet1 (factor on tank 1's outlet)."""
+
+    t: np.ndarray
+    r: np.ndarray
+    r_dot: np.ndarray
+    r_ddot: np.ndarray
+    q_in: np.ndarray
+    outlet1: np.ndarray
+
+
+def sample_times(n_samples: int, ts_s: float) -> np.ndarray:
+    """t_k = k·Ts for k = 0..n (s): each a product k·Ts, exactly what the plant stamps (seq·Ts)."""
+    return np.arange(n_samples + 1, dtype=np.float64) * ts_s
+
+
+def reference_arrays(t: np.ndarray, tab: sched.ProfileTable):
+    """(r, ṙ, r̈) of :func:`agents.scheduler.kernel.reference` at every time of ``t``, with the same
+    floating-point operations (so the same bits): bisect_right ↔ searchsorted(side="right")."""
+    ts = np.asarray(tab.ts, dtype=np.float64)
+    rs = np.asarray(tab.rs, dtype=np.float64)
+    i = np.searchsorted(ts, t, side="right")
+    r = np.where(i == 0, rs[0], rs[-1])
+    r_dot = np.zeros_like(t)
+    mid = (i > 0) & (i < len(ts))
+    if mid.any():
+        j = i[mid]
+        t0, t1, r0, r1 = ts[j - 1], ts[j], rs[j - 1], rs[j]
+        slope = (r1 - r0) / (t1 - t0)
+        r[mid] = r0 + slope * (t[mid] - t0)
+        r_dot[mid] = slope
+    return r, r_dot, np.zeros_like(t)
+
+
+def disturbance_arrays(t: np.ndarray, events) -> tuple[np.ndarray, np.ndarray]:
+    """(q_in, outlet1_scale) of :func:`agents.scheduler.kernel.disturbance` at every time of ``t``:
+    inflows summed and outlet scales multiplied in event order, active over [start, end)."""
+    q = np.zeros_like(t)
+    scale = np.ones_like(t)
+    for ev in events:
+        active = (ev.t_start_s <= t) & (t < ev.t_end_s)
+        if type(ev) is Inflow:
+            q = np.where(active, q + ev.q_cm3_s, q)
+        elif type(ev) is Outlet:
+            scale = np.where(active, scale * ev.scale, scale)
+    return q, scale
+
+
+def schedule(scenario: Scenario) -> Schedule:
+    """The scenario's per-sample inputs for k = 0..N."""
+    t = sample_times(scenario.n_samples, scenario.ts_s)
+    r, r_dot, r_ddot = reference_arrays(t, sched.table(scenario.reference))
+    q, o = disturbance_arrays(t, scenario.disturbances)
+    return Schedule(t, r, r_dot, r_ddot, q, o)
+
+
+# ---------------------------------------------------------------------------------------------
+# Laws and metrics: thin adapters over the registry and the metrics kernel.
+
+
+def _registry():
+    import agents.controller as registry  # imported on use: `twotank simulate --help` stays fast
+
+    return registry
+
+
+def law_spec(law_cfg):
+    """The registry's LawSpec of a gains struct (its ``law`` tag names the law)."""
+    return _registry().spec_of(law_cfg)
+
+
+def _metrics_kernel(scenario: Scenario):
+    from agents.metrics.kernel import MetricsKernel
+
+    return MetricsKernel.from_scenario(scenario)
+
+
+def compute_metrics(scenario: Scenario, t, h1, h2, r, u):
+    """The run's ``twotank_msgs.Metrics`` from samples k = 0..N-1 (1-D arrays, lab units)."""
+    kern = _metrics_kernel(scenario)
+    kern.update(t, h1, h2, r, u)
+    return kern.snapshot(t=float(t[-1]) if len(t) else 0.0, seq=max(len(t) - 1, 0), final=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# One run on plain floats.
+
+
+@dataclass
+class RunResult:
+    """One closed-loop run. Arrays over samples k = 0..N (t, h1, h2, r: N+1 values) or k = 0..N-1
+    (u and every internal: N values, u_k held over [t_k, t_k+1)). Units: s, cm, V."""
+
+    scenario: str
+    law: str
+    t: np.ndarray
+    h1: np.ndarray
+    h2: np.ndarray
+    r: np.ndarray
+    u: np.ndarray
+    internals: dict[str, np.ndarray]
+    metrics: Any = None  # twotank_msgs.Metrics, or None when not computed
+    wall_s: float = 0.0
+
+    @property
+    def final_h1(self) -> float:
+        return float(self.h1[-1])
+
+    @property
+    def final_h2(self) -> float:
+        return float(self.h2[-1])
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated seconds per wall-clock second of the loop."""
+        return float(self.t[-1]) / self.wall_s if self.wall_s > 0 else math.inf
+
+
+def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True) -> RunResult:
+    """Run ``scenario`` in closed loop with the law of gains struct ``law_cfg`` (one of the
+    registry's LawConfig structs), on plain floats, in the documented step order."""
+    spec = law_spec(law_cfg)
+    sch = schedule(scenario)
+    n, ts, sub = scenario.n_samples, float(scenario.ts_s), int(scenario.substeps)
+    P = spec.prepare(law_cfg, plant_model.coefficients(scenario.model_params()), ts)
+    k_true = plant_model.coefficients(scenario.plant_params())
+
+    h1, h2 = float(scenario.initial.h1_cm), float(scenario.initial.h2_cm)
+    smp, ref = LevelsSample(0.0, 0, h1, h2), ReferenceSample()
+    T, R, RD, RDD = sch.t.tolist(), sch.r.tolist(), sch.r_dot.tolist(), sch.r_ddot.tolist()
+    Q, O = sch.q_in.tolist(), sch.outlet1.tolist()
+    H1, H2 = [h1] * (n + 1), [h2] * (n + 1)
+    U: list[float] = [0.0] * n
+    I: list[Any] = [None] * n
+
+    # The loop: every name it uses is a local (no global or attribute lookups but the slots).
+    law_step, plant_step = spec.step, plant_model.step
+    lo, hi = U_MIN_V, U_MAX_V
+    t0 = time.perf_counter()
+    state = spec.init(P, smp)
+    for k in range(n):
+        tk = T[k]
+        smp.t = tk
+        smp.seq = k
+        smp.h1 = h1
+        smp.h2 = h2
+        ref.t = tk
+        ref.seq = k
+        ref.r = R[k]
+        ref.r_dot = RD[k]
+        ref.r_ddot = RDD[k]
+        u, state, I[k] = law_step(smp, ref, state, P)
+        U[k] = u
+        h1, h2 = plant_step(h1, h2, lo if u < lo else (hi if u > hi else u), Q[k], O[k], k_true, ts, sub)
+        H1[k + 1] = h1
+        H2[k + 1] = h2
+    wall = time.perf_counter() - t0
+
+    res = RunResult(
+        scenario=scenario.name, law=spec.name, t=sch.t, h1=np.array(H1), h2=np.array(H2),
+        r=sch.r, u=np.array(U, dtype=np.float64), internals=_stack_internals(I), wall_s=wall)
+    if metrics:
+        res.metrics = compute_metrics(scenario, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u)
+    return res
+
+
+def _stack_internals(records: list) -> dict[str, np.ndarray]:
+    """Per-step internals mappings (each a fresh dict from the law) → one array per name."""
+    if not records:
+        return {}
+    names = list(records[0])
+    return {name: np.array([d[name] for d in records], dtype=np.float64) for name in names}
+
+
+# ---------------------------------------------------------------------------------------------
+# A batch of variants on numpy arrays.
+
+
+@dataclass
+class BatchResult:
+    """B variants of one run. final_h1, final_h2: levels at t_N (cm), shape (B,). With
+    ``trace=True``: h1, h2 of shape (N+1, B), u of shape (N, B) and internals (N, B) per name."""
+
+    scenario: str
+    law: str
+    n_variants: int
+    final_h1: np.ndarray
+    final_h2: np.ndarray
+    t: np.ndarray
+    r: np.ndarray
+    h1: np.ndarray | None = None
+    h2: np.ndarray | None = None
+    u: np.ndarray | None = None
+    internals: dict[str, np.ndarray] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+    def run(self, i: int) -> RunResult:
+        """Variant i as a RunResult (needs trace=True; no metrics)."""
+        if self.h1 is None:
+            raise ValueError("BatchResult.run needs a batch simulated with trace=True")
+        return RunResult(self.scenario, self.law, self.t, self.h1[:, i].copy(), self.h2[:, i].copy(),
+                         self.r, self.u[:, i].copy(), {k: v[:, i].copy() for k, v in self.internals.items()})
+
+
+def _batch_size(groups: Mapping[str, Mapping[str, Any] | None], extra: Mapping[str, Any]) -> int:
+    sizes = {}
+    for gname, group in groups.items():
+        for f, v in (group or {}).items():
+            sizes[f"{gname}.{f}"] = len(v)
+    for f, v in extra.items():
+        if v is not None and np.ndim(v) > 0:
+            sizes[f] = len(v)
+    if not sizes:
+        raise ValueError("simulate_batch: give at least one per-variant sequence (plant=, model=, gains=, h1_cm=, h2_cm=)")
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"simulate_batch: per-variant sequences differ in length: {sizes}")
+    return next(iter(sizes.values()))
+
+
+def _stack(items: list, what: str):
+    """A list of equal NamedTuples → one NamedTuple of arrays along the batch axis (fields equal
+    across the variants and not floats are kept as they are)."""
+    first = items[0]
+    if not hasattr(first, "_fields"):
+        raise TypeError(f"simulate_batch: {what} must be a NamedTuple to stack per-variant values, got {type(first).__name__}")
+    out = []
+    for name in first._fields:
+        vals = [getattr(it, name) for it in items]
+        v0 = vals[0]
+        if type(v0) in (float, int) and not isinstance(v0, bool):
+            out.append(np.array(vals, dtype=np.float64))
+        elif all(v == v0 for v in vals):
+            out.append(v0)
+        else:
+            raise TypeError(f"simulate_batch: {what}.{name} varies across variants but is not a number")
+    return type(first)(*out)
+
+
+def _variant_params(base, overrides: Mapping[str, Any] | None, b: int):
+    """B PlantParams: ``base`` with each overridden field taking its i-th value (validated)."""
+    if not overrides:
+        return None
+    cols = {f: list(np.broadcast_to(np.asarray(v, dtype=np.float64), (b,))) for f, v in overrides.items()}
+    for f in cols:
+        if f not in type(base).__struct_fields__:
+            raise ValueError(f"simulate_batch: {type(base).__name__} has no field {f!r}")
+    return [msgspec.structs.replace(base, **{f: float(c[i]) for f, c in cols.items()}) for i in range(b)]
+
+
+def simulate_batch(scenario: Scenario, law_cfg, *, plant: Mapping[str, Sequence[float]] | None = None,
+                   model: Mapping[str, Sequence[float]] | None = None,
+                   gains: Mapping[str, Sequence[float]] | None = None,
+                   h1_cm: Sequence[float] | None = None, h2_cm: Sequence[float] | None = None,
+                   trace: bool = False) -> BatchResult:
+    """Run B variants of ``scenario`` under one law, in the documented step order, numpy along B.
+
+    plant / model: PlantParams field → B values for the true plant / the controller's model
+    (replacing the scenario's, e.g. ``plant={"Kp_scale": np.linspace(0.8, 1.2, B)}``); gains: gains
+    field → B values; h1_cm, h2_cm: B initial levels. Each variant's plant coefficients and law
+    parameters are computed exactly as a single run computes them, then stacked; variant i therefore
+    equals ``simulate`` of that variant elementwise. ``trace=True`` keeps the full (N+1, B) traces
+    (8·(3N+…)·B bytes: mind the memory for large B); otherwise only the final levels.
+    """
+    b = _batch_size({"plant": plant, "model": model, "gains": gains}, {"h1_cm": h1_cm, "h2_cm": h2_cm})
+    spec = law_spec(law_cfg)
+    sch = schedule(scenario)
+    n, ts, sub = scenario.n_samples, float(scenario.ts_s), int(scenario.substeps)
+
+    plants = _variant_params(scenario.plant_params(), plant, b)
+    k_true = (_stack([plant_model.coefficients(p) for p in plants], "Coeffs") if plants
+              else plant_model.coefficients(scenario.plant_params()))
+    models = _variant_params(scenario.model_params(), model, b)
+    if gains:
+        for f in gains:
+            if f not in type(law_cfg).__struct_fields__:
+                raise ValueError(f"simulate_batch: {spec.name} gains have no field {f!r} "
+                                 f"(fields: {', '.join(type(law_cfg).__struct_fields__)})")
+        gcols = {f: np.broadcast_to(np.asarray(v, dtype=np.float64), (b,)) for f, v in gains.items()}
+        cfgs = [msgspec.structs.replace(law_cfg, **{f: float(c[i]) for f, c in gcols.items()}) for i in range(b)]
+    else:
+        cfgs = None
+    if models or cfgs:
+        mods = models or [scenario.model_params()] * b
+        cfgs = cfgs or [law_cfg] * b
+        P = _stack([spec.prepare(c, plant_model.coefficients(m), ts) for c, m in zip(cfgs, mods)], "prepared law params")
+    else:
+        P = spec.prepare(law_cfg, plant_model.coefficients(scenario.model_params()), ts)
+
+    def initial(v, default):
+        return np.array(np.broadcast_to(np.asarray(default if v is None else v, dtype=np.float64), (b,)))
+
+    h1, h2 = initial(h1_cm, scenario.initial.h1_cm), initial(h2_cm, scenario.initial.h2_cm)
+    smp, ref = LevelsSample(0.0, 0, h1, h2), ReferenceSample()
+    T, R, RD, RDD = sch.t.tolist(), sch.r.tolist(), sch.r_dot.tolist(), sch.r_ddot.tolist()
+    Q, O = sch.q_in.tolist(), sch.outlet1.tolist()
+    if trace:
+        H1, H2, U = np.empty((n + 1, b)), np.empty((n + 1, b)), np.empty((n, b))
+        H1[0], H2[0] = h1, h2
+        I: list[Any] = [None] * n
+    law_step, plant_step, clip = spec.step, plant_model.step, np.clip
+    t0 = time.perf_counter()
+    state = spec.init(P, smp)
+    for k in range(n):
+        smp.t = ref.t = T[k]
+        smp.seq = ref.seq = k
+        smp.h1, smp.h2 = h1, h2
+        ref.r, ref.r_dot, ref.r_ddot = R[k], RD[k], RDD[k]
+        u, state, internals = law_step(smp, ref, state, P)
+        h1, h2 = plant_step(h1, h2, clip(u, U_MIN_V, U_MAX_V), Q[k], O[k], k_true, ts, sub)
+        if trace:
+            U[k], H1[k + 1], H2[k + 1], I[k] = u, h1, h2, internals
+    wall = time.perf_counter() - t0
+    res = BatchResult(scenario.name, spec.name, b, np.asarray(h1, dtype=np.float64),
+                      np.asarray(h2, dtype=np.float64), sch.t, sch.r, wall_s=wall)
+    if trace:
+        res.h1, res.h2, res.u = H1, H2, U
+        if I and I[0] is not None:
+            res.internals = {name: np.stack([np.broadcast_to(d[name], (b,)) for d in I]) for name in I[0]}
+    return res
+
+
+# ---------------------------------------------------------------------------------------------
+# Files.
+
+
+def save_trace(path: str | Path, res: RunResult) -> Path:
+    """Write a run's trace as a compressed .npz: t, h1, h2, r (N+1 samples, s / cm), u (N, V: u[k]
+    held over [t_k, t_k+1)), one array per law internal named ``internal.<name>`` (N), and the
+    scalars ``scenario``, ``law``."""
+    p = Path(path)
+    arrays = {"t": res.t, "h1": res.h1, "h2": res.h2, "r": res.r, "u": res.u,
+              "scenario": np.array(res.scenario), "law": np.array(res.law)}
+    arrays.update({f"internal.{k}": v for k, v in res.internals.items()})
+    np.savez_compressed(p, **arrays)
+    return p
+
+
+def load_trace(path: str | Path) -> dict[str, np.ndarray]:
+    """A trace written by :func:`save_trace`, as a dict of arrays."""
+    with np.load(Path(path)) as z:
+        return {k: z[k] for k in z.files}
+
+
+# ---------------------------------------------------------------------------------------------
+# `twotank simulate`.
+
+_SET_HELP = """\
+--set KEY=VALUE (repeatable) overrides a field of the scenario file by its dotted name, before the
+file is decoded, so a misspelled or badly typed field fails naming it:
+  --set duration_s=5000             --set ts_s=0.05          --set initial.h1_cm=6
+  --set plant.Kp_scale=0.9          --set model.s1_scale=1.1  --set disturbances.0.q_cm3_s=20
+  --set controllers.bc.k1_per_s=0.05  (one law's gains: the scenario's [controllers.bc] table)
+  --set controller.FIELD=VALUE      (shorthand: FIELD of every selected law that has it, e.g.
+                                     --set controller.u_v=6 with --controller constant; an error
+                                     if no selected law has FIELD)
+VALUE is a TOML literal (5, 0.1, true, "text", [1, 2]); bare text is taken as a string."""
+
+
+def _epilog() -> str:
+    from agents.scenario import SCENARIO_DIR
+
+    reg = _registry()
+    scen = ", ".join(sorted(f.stem for f in SCENARIO_DIR.glob("*.toml"))) or "(none)"
+    laws = []
+    for name, spec in reg.LAWS.items():
+        g = spec.gains()
+        fields = ", ".join(f"{f}={getattr(g, f)!r}" for f in spec.gains.__struct_fields__)
+        laws.append(f"  {name}: {fields}")
+    return "\n".join([
+        f"scenarios (deploy/scenarios/, or give a path to a .toml): {scen}",
+        "",
+        f"laws (--controller, repeatable; default: {' '.join(DEFAULT_LAWS)}, the paper's comparison),",
+        "with their gains and defaults:",
+        *laws,
+        "",
+        _SET_HELP,
+        "",
+        "outputs, in --out DIR (default runs/<scenario>-<YYYYmmdd-HHMMSS>/):",
+        "  summary.json   the figures of every run (agents/summary.py documents the shape)",
+        "  <rig>.npz      one trace per run (rig = the law's name): t, h1, h2, r (N+1 samples),",
+        "                 u (N: u[k] held over [t_k, t_k+1)), internal.<name> (N) for each law internal",
+        "The comparison table (criteria x laws, the shape of the paper's Table 2) goes to stdout.",
+    ])
+
+
+def route_overrides(items: Sequence[str], laws: Sequence[str]) -> list[str]:
+    """Scenario overrides from ``--set`` items: ``controller.FIELD=V`` becomes
+    ``controllers.<law>.FIELD=V`` for each selected law whose gains have FIELD (ConfigError naming
+    FIELD and the laws' fields if none has it); every other item is kept as it is."""
+    reg = _registry()
+    out: list[str] = []
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not key.startswith("controller."):
+            out.append(item)
+            continue
+        fld = key[len("controller."):]
+        if not sep or not fld or "." in fld:
+            raise ConfigError(f"--set {item!r}: expected controller.FIELD=VALUE")
+        targets = [law for law in laws if fld in reg.get(law).gains.__struct_fields__]
+        if not targets:
+            have = "; ".join(f"{law}: {', '.join(reg.get(law).gains.__struct_fields__)}" for law in laws)
+            raise ConfigError(f"--set {item!r}: no selected law has a field {fld!r} (fields: {have})")
+        out.extend(f"controllers.{law}.{fld}={value}" for law in targets)
+    return out
+
+
+def _default_out(scenario_name: str) -> Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path("runs") / f"{scenario_name}-{stamp}"
+    out, i = base, 1
+    while out.exists():
+        i += 1
+        out = base.with_name(f"{base.name}-{i}")
+    return out
+
+
+def run_comparison(scenario: Scenario, laws: Sequence[str], out_dir: str | Path | None,
+                   *, log=print) -> tuple[Path | None, dict[str, Any], list[RunResult]]:
+    """Simulate ``scenario`` under each law (its scenario gains), write DIR/summary.json and one
+    DIR/<rig>.npz per run (when ``out_dir`` is not None); return (dir, summary document, results)."""
+    from agents.summary import build_run_entry, write_summary
+
+    results, entries = [], []
+    for law in laws:
+        t0 = time.perf_counter()
+        res = simulate(scenario, scenario.gains(law))
+        wall = time.perf_counter() - t0
+        results.append(res)
+        entries.append(build_run_entry(law, law, res.final_h1, res.final_h2, res.metrics,
+                                       wall_s=wall, loop_real_time_factor=res.real_time_factor))
+    summary = {"scenario": scenario.name, "runs": entries}
+    out = None
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        for res in results:
+            save_trace(out / f"{res.law}.npz", res)
+        write_summary(out, scenario.name, entries, duration_s=scenario.duration_s, ts_s=scenario.ts_s,
+                      substeps=scenario.substeps, source="twotank simulate")
+    return out, summary, results
+
+
+def cli(argv: list[str]) -> int:
+    """``twotank simulate``: see ``twotank simulate --help``."""
+    ap = argparse.ArgumentParser(
+        prog="twotank simulate", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run a scenario's closed loop in one process for each selected control law "
+                    "(controller sampled every ts_s, zero-order hold, plant by RK4), print the "
+                    "comparison table and write summary.json plus one .npz trace per law.",
+        epilog=_epilog())
+    ap.add_argument("scenario", metavar="SCENARIO", help="a scenario name (deploy/scenarios/NAME.toml) or a path to a .toml")
+    ap.add_argument("--controller", "-c", action="append", metavar="NAME", dest="laws",
+                    help=f"a control law to run (repeatable; default: {' '.join(DEFAULT_LAWS)})")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                    help="override a scenario or controller field by its dotted name (repeatable; see below)")
+    ap.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario>-<timestamp>/)")
+    args = ap.parse_args(argv)
+
+    laws = list(args.laws or DEFAULT_LAWS)
+    try:
+        for law in laws:
+            _registry().get(law)
+        dup = sorted({law for law in laws if laws.count(law) > 1})
+        if dup:
+            raise ConfigError(f"--controller {dup[0]!r} given more than once")
+        scenario = load_scenario(args.scenario, route_overrides(args.overrides, laws))
+        out = Path(args.out) if args.out else _default_out(scenario.name)
+        out, summary, results = run_comparison(scenario, laws, out)
+    except (ConfigError, ValueError) as e:
+        print(f"twotank simulate: error: {e}", file=sys.stderr)
+        return 2
+    from agents.summary import format_table
+
+    print(format_table(summary))
+    print()
+    for res in results:
+        print(f"{res.law}: {res.t[-1]:g} s simulated, loop {res.wall_s * 1e3:.1f} ms "
+              f"({res.real_time_factor:,.0f}x real time)")
+    print(f"wrote {out / 'summary.json'} and {', '.join(f'{r.law}.npz' for r in results)} in {out}")
+    return 0
