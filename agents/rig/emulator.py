@@ -1,0 +1,375 @@
+"""``twotank emulate-rig``: the Arduino rig on a pseudo-terminal, with the plant model behind it.
+
+The emulated board speaks deploy/arduino/PROTOCOL.md exactly as the firmware does (hello at boot
+and on ``V``, a sample every period, pump commands, the command watchdog), and the emulated rig
+has the imperfections of the real one, each in :class:`EmulatorConfig`: 10-bit ADC quantisation
+on a 5 V reference, sensor noise (seeded), a sensor offset, a pump dead zone, and optionally a
+model mismatch (plant overrides on top of the scenario's plant). The scenario's disturbances act on
+the emulated tanks; their clock starts at the first valid pump command (when the experiment starts).
+
+Unplugging: SIGUSR1 toggles the cable. Unplugged, the pty is closed and the ``--link`` symlink
+removed (the host sees the device vanish) while the board keeps running, so its watchdog stops the
+pump; plugged back, a new pty is opened and linked at the same path (its path printed again).
+SIGTERM / SIGINT close the pty, remove the link and exit 0.
+
+stdout carries one line per (re)plug: the pty's path. Everything else goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import random
+import select
+import signal
+import sys
+import time
+import tty
+from pathlib import Path
+from typing import Annotated
+
+import msgspec
+from msgspec import Meta
+
+from agents.plant.model import PlantParams, coefficients, step
+from agents.rig import protocol as proto
+from agents.rig.calibration import A1_CM_PER_V, A2_CM_PER_V
+from agents.runtime.config import ConfigError, apply_overrides, decode, read_toml
+from agents.scenario import Scenario, load_scenario
+from agents.scheduler.kernel import disturbance
+
+_Cfg = dict(frozen=True, forbid_unknown_fields=True)
+
+
+class SensorSim(msgspec.Struct, **_Cfg):
+    """One emulated sensor: V = h / gain_cm_per_v + offset_v + N(0, noise_v²), then the ADC."""
+
+    gain_cm_per_v: Annotated[float, Meta(gt=0.0, le=1000.0)]
+    offset_v: Annotated[float, Meta(ge=-5.0, le=5.0)] = 0.0
+    noise_v: Annotated[float, Meta(ge=0.0, le=5.0)] = 0.002
+
+
+class EmulatorConfig(msgspec.Struct, **_Cfg):
+    """The emulated rig.
+
+    period_ms, watchdog_ms: the board's settings at boot (the host may change them by frames).
+    adc_bits: ADC resolution (10 on a Mega; 24 makes quantisation negligible); vref_v its reference.
+    h1, h2: the two sensors (true gain, offset, noise). seed: of the noise.
+    pump_dead_zone_v: below this voltage the pump does not move water.
+    pump_max_v: the pump voltage at 100 % duty.
+    plant: PlantParams fields overriding the scenario's plant (model mismatch: the real rig is not
+      its model), e.g. ``{Kp_scale = 0.9, s1_scale = 1.05}``.
+    reset_on_replug: the board reboots when plugged back (a Mega with auto-reset: seq restarts at 0).
+    fw: firmware version reported in the hello (major*10000 + minor*100 + patch).
+    """
+
+    period_ms: Annotated[int, Meta(ge=proto.PERIOD_MS[0], le=proto.PERIOD_MS[1])] = 100
+    watchdog_ms: Annotated[int, Meta(ge=proto.WATCHDOG_MS[0], le=proto.WATCHDOG_MS[1])] = 500
+    adc_bits: Annotated[int, Meta(ge=8, le=24)] = 10
+    vref_v: Annotated[float, Meta(gt=0.0, le=10.0)] = 5.0
+    h1: SensorSim = SensorSim(A1_CM_PER_V)
+    h2: SensorSim = SensorSim(A2_CM_PER_V)
+    seed: int = 0
+    pump_dead_zone_v: Annotated[float, Meta(ge=0.0, le=12.0)] = 0.5
+    pump_max_v: Annotated[float, Meta(gt=0.0, le=48.0)] = 12.0
+    plant: dict[str, float] = {}
+    reset_on_replug: bool = False
+    fw: Annotated[int, Meta(ge=0, le=999999)] = 10000
+
+    def __post_init__(self):
+        unknown = set(self.plant) - set(PlantParams.__struct_fields__)
+        if unknown:
+            raise ValueError(f"plant: unknown field(s) {sorted(unknown)}; known: {', '.join(PlantParams.__struct_fields__)}")
+        if self.plant:
+            msgspec.structs.replace(PlantParams(), **self.plant)  # a bad value fails here, named
+
+
+def plant_of(cfg: EmulatorConfig, scenario: Scenario) -> PlantParams:
+    """The emulated tanks' PlantParams: the scenario's plant with the emulator's ``plant`` overrides."""
+    return msgspec.structs.replace(scenario.plant_params(), **cfg.plant) if cfg.plant else scenario.plant_params()
+
+
+class Board:
+    """The emulated board and tanks. Time ``now`` is a monotonic clock in s, passed in by the caller.
+
+    ``receive(data, now)`` feeds host bytes and returns the bytes to answer (hellos);
+    ``tick(now, late)`` takes a sample and returns its frame. Both first advance the tanks to ``now``.
+    """
+
+    def __init__(self, cfg: EmulatorConfig, scenario: Scenario, now: float):
+        self.cfg, self.scenario = cfg, scenario
+        self.k = coefficients(plant_of(cfg, scenario))
+        self.h_step_s = scenario.ts_s / scenario.substeps  # the integration step the sim plant uses
+        self.h1, self.h2 = scenario.initial.h1_cm, scenario.initial.h2_cm
+        self.t_plant = now
+        self.t_exp0: float | None = None  # wall time of the first valid pump command
+        self.rng = random.Random(cfg.seed)
+        self.adc_max = (1 << cfg.adc_bits) - 1
+        self.pump_max_mv = int(round(cfg.pump_max_v * 1000))
+        self.boot(now)
+
+    def boot(self, now: float) -> None:
+        """Power-on state: pump off and tripped, seq 0, boot settings."""
+        self.seq = 0
+        self.period_ms, self.watchdog_ms = self.cfg.period_ms, self.cfg.watchdog_ms
+        self.pump_mv = 0
+        self.tripped = True
+        self.t_cmd = now
+        self.cmd_seq = 0
+        self.rx_bad = 0
+        self.rx_error = False
+        self.parser = proto.Parser(proto.HOST_FRAMES)
+        self.watchdog_trips = 0
+
+    # -- the tanks ---------------------------------------------------------------------------
+    def advance(self, now: float) -> None:
+        """Integrate the tanks from ``t_plant`` to ``now`` under the pump voltage in force."""
+        dt = now - self.t_plant
+        if dt <= 0:
+            return
+        u = self.pump_mv / 1000.0
+        if u < self.cfg.pump_dead_zone_v:
+            u = 0.0
+        q, outlet = (0.0, 1.0)
+        if self.t_exp0 is not None:
+            q, outlet = disturbance(self.t_plant - self.t_exp0, self.scenario.disturbances)
+        n = max(1, math.ceil(dt / self.h_step_s - 1e-9))
+        self.h1, self.h2 = step(self.h1, self.h2, u, q, outlet, self.k, dt, n)
+        self.t_plant = now
+
+    def _watchdog(self, now: float) -> None:
+        t_trip = self.t_cmd + self.watchdog_ms / 1000.0
+        if not self.tripped and now > t_trip:
+            self.advance(t_trip)  # the pump stopped at the trip time, not at the next wake-up
+            self.pump_mv = 0
+            self.tripped = True
+            self.watchdog_trips += 1
+
+    def _adc(self, h_cm: float, s: SensorSim) -> int:
+        v = h_cm / s.gain_cm_per_v + s.offset_v
+        if s.noise_v > 0:
+            v += self.rng.gauss(0.0, s.noise_v)
+        a = int(round(v / self.cfg.vref_v * self.adc_max))
+        return 0 if a < 0 else (self.adc_max if a > self.adc_max else a)
+
+    # -- the protocol ------------------------------------------------------------------------
+    def hello(self) -> bytes:
+        return proto.encode(proto.Hello(self.seq, proto.PROTO_VERSION, self.cfg.fw, self.period_ms,
+                                        self.watchdog_ms, self.adc_max, int(round(self.cfg.vref_v * 1000)),
+                                        self.pump_max_mv))
+
+    def receive(self, data: bytes, now: float) -> bytes:
+        self._watchdog(now)
+        self.advance(now)
+        before = self._bad()
+        out = b""
+        for f in self.parser.feed(data):
+            typ = type(f)
+            self.cmd_seq = f.seq
+            if typ is proto.PumpCmd:
+                self.pump_mv = min(f.mv, self.pump_max_mv)
+                self.tripped = False
+                self.t_cmd = now
+                if self.t_exp0 is None:
+                    self.t_exp0 = now
+            elif typ is proto.SetWatchdog:
+                self.watchdog_ms = f.ms
+            elif typ is proto.SetPeriod:
+                self.period_ms = f.ms
+            elif typ is proto.VersionReq:
+                self.pump_mv, self.tripped = 0, True
+                out += self.hello()
+        bad = self._bad() - before
+        if bad:
+            self.rx_bad = (self.rx_bad + bad) % proto.U32
+            self.rx_error = True
+        return out
+
+    def _bad(self) -> int:
+        c = self.parser.counters()
+        return c.corrupted + c.truncated + c.out_of_order
+
+    def tick(self, now: float, late: bool = False) -> bytes:
+        self._watchdog(now)
+        self.advance(now)
+        a1, a2 = self._adc(self.h1, self.cfg.h1), self._adc(self.h2, self.cfg.h2)
+        st = (proto.WATCHDOG if self.tripped else 0) | (proto.PUMP_ON if self.pump_mv > 0 else 0)
+        st |= proto.ADC1_RAIL if a1 in (0, self.adc_max) else 0
+        st |= proto.ADC2_RAIL if a2 in (0, self.adc_max) else 0
+        st |= (proto.RX_ERROR if self.rx_error else 0) | (proto.LATE if late else 0)
+        self.rx_error = False
+        frame = proto.encode(proto.Sample(self.seq, a1, a2, self.pump_mv, self.cmd_seq, self.rx_bad, st))
+        self.seq = (self.seq + 1) % proto.U32
+        return frame
+
+
+class Pty:
+    """The emulator's end of a pseudo-terminal, optionally linked at ``link`` (a symlink)."""
+
+    def __init__(self, link: str | None):
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)  # no echo, no line editing before the host configures the port
+        os.set_blocking(self.master, False)
+        self.path = os.ttyname(self.slave)
+        self.link = link
+        self.dropped_bytes = 0
+        if link:
+            tmp = f"{link}.tmp{os.getpid()}"
+            Path(tmp).unlink(missing_ok=True)
+            os.symlink(self.path, tmp)
+            os.replace(tmp, link)  # atomic: the host never sees a half-made link
+
+    def write(self, data: bytes) -> None:
+        """Write what fits; a full buffer (nobody reading) drops the rest, as a UART would."""
+        try:
+            n = os.write(self.master, data)
+            self.dropped_bytes += len(data) - n
+        except (BlockingIOError, OSError):
+            self.dropped_bytes += len(data)
+
+    def read(self) -> bytes:
+        try:
+            return os.read(self.master, 4096)
+        except (BlockingIOError, OSError):
+            return b""
+
+    def close(self) -> None:
+        if self.link and os.path.islink(self.link) and os.readlink(self.link) == self.path:
+            os.unlink(self.link)
+        for fd in (self.master, self.slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+def split_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
+    """(emulator overrides, scenario overrides): by whether the key's head is an EmulatorConfig field."""
+    emu, scen = [], []
+    for item in overrides:
+        head = item.partition("=")[0].strip().split(".")[0]
+        (emu if head in EmulatorConfig.__struct_fields__ else scen).append(item)
+    return emu, scen
+
+
+def load_config(path: str | None, overrides: list[str]) -> tuple[EmulatorConfig, str | None]:
+    """The EmulatorConfig from a rig file's ``[emulator]`` table (or defaults), with overrides; and
+    the rig file's ``port`` (the default link path)."""
+    doc, port, source = {}, None, "emulator config"
+    if path:
+        raw = read_toml(path)
+        doc = raw.get("emulator", {})
+        port = raw.get("port")
+        source = f"{path} [emulator]"
+    apply_overrides(doc, overrides)
+    return decode(doc, EmulatorConfig, source), port
+
+
+def serve(cfg: EmulatorConfig, scenario: Scenario, link: str | None, log=print) -> int:
+    """Run the emulated board until SIGTERM/SIGINT (the deadline loop ``next += period``)."""
+    stop = {"stop": False, "toggle": 0}
+    rfd, wfd = os.pipe()
+    os.set_blocking(rfd, False)
+    os.set_blocking(wfd, False)
+    old_wakeup = signal.set_wakeup_fd(wfd)
+
+    def on_stop(signum, _frame):
+        stop["stop"] = True
+
+    def on_usr1(signum, _frame):
+        stop["toggle"] += 1
+
+    prev = {s: signal.signal(s, h) for s, h in ((signal.SIGTERM, on_stop), (signal.SIGINT, on_stop),
+                                                   (signal.SIGUSR1, on_usr1))}
+    now = time.monotonic()
+    board = Board(cfg, scenario, now)
+    pty: Pty | None = Pty(link)
+    print(pty.path, flush=True)
+    log(f"emulate-rig: board on {pty.path}{f' (linked at {link})' if link else ''}, period {board.period_ms} ms")
+    pty.write(board.hello())
+    nxt = now + board.period_ms / 1000.0
+    late_ticks = 0
+    try:
+        while not stop["stop"]:
+            if stop["toggle"]:
+                stop["toggle"] -= 1
+                if pty is not None:
+                    pty.close()
+                    pty = None
+                    log("emulate-rig: unplugged (pty closed)")
+                else:
+                    now = time.monotonic()
+                    if cfg.reset_on_replug:
+                        board.advance(now)
+                        board.boot(now)
+                    pty = Pty(link)
+                    print(pty.path, flush=True)
+                    log(f"emulate-rig: plugged in again on {pty.path}")
+                    if cfg.reset_on_replug:
+                        pty.write(board.hello())
+                continue
+            timeout = max(0.0, nxt - time.monotonic())
+            fds = [rfd] + ([pty.master] if pty is not None else [])
+            r, _, _ = select.select(fds, [], [], timeout)
+            if rfd in r:
+                try:
+                    os.read(rfd, 64)
+                except OSError:
+                    pass
+            now = time.monotonic()
+            if pty is not None and pty.master in r:
+                data = pty.read()
+                if data:
+                    reply = board.receive(data, now)
+                    if reply:
+                        pty.write(reply)
+            if now >= nxt:
+                late = now - nxt >= board.period_ms / 1000.0
+                if late:  # missed ticks are skipped (as the firmware does), not sent in a burst
+                    late_ticks += 1
+                    nxt = now
+                frame = board.tick(nxt, late)
+                nxt += board.period_ms / 1000.0
+                if pty is not None:
+                    pty.write(frame)
+            else:
+                board._watchdog(now)
+    finally:
+        if pty is not None:
+            pty.close()
+        signal.set_wakeup_fd(old_wakeup)
+        for s, h in prev.items():
+            signal.signal(s, h)
+        os.close(rfd)
+        os.close(wfd)
+        log(f"emulate-rig: stopped after {board.seq} samples ({late_ticks} late, "
+            f"{board.watchdog_trips} watchdog trips, {board.rx_bad} bad host frames)")
+    return 0
+
+
+def cli(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="twotank emulate-rig", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--link", default=None, metavar="PATH",
+                    help="also make PATH a symlink to the pty (default: the rig file's port, if --config)")
+    ap.add_argument("--config", default=None, metavar="RIG.toml",
+                    help="a rig file (deploy/rig/*.toml): its [emulator] table and its port")
+    ap.add_argument("--scenario", default="paper-nominal", metavar="NAME",
+                    help="scenario (name under deploy/scenarios or a path): plant, initial levels, disturbances")
+    ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
+                    help="override an emulator field (adc_bits=24, h1.noise_v=0, plant.Kp_scale=0.9, ...) "
+                         "or a scenario field (initial.h1_cm=10)")
+    args = ap.parse_args(argv)
+    emu_over, scen_over = split_overrides(args.overrides)
+    try:
+        cfg, port = load_config(args.config, emu_over)
+        scenario = load_scenario(args.scenario, scen_over)
+    except ConfigError as e:
+        print(f"twotank emulate-rig: {e}", file=sys.stderr)
+        return 2
+    link = args.link or port
+    return serve(cfg, scenario, link, log=lambda m: print(m, file=sys.stderr, flush=True))
+
+
+if __name__ == "__main__":
+    raise SystemExit(cli(sys.argv[1:]))
