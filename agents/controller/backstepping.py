@@ -43,10 +43,12 @@ and Routh–Hurwitz (all coefficients > 0 and a2·a1 > a0) gives
     0 < ki < (α + k1)·(α + k2)
 
 α > 0 shrinks as r grows, so ki < k1·k2 (0.00352 1/s² with the paper's gains) is stable at every
-level. The default ki = 0.001 1/s² (≈ 0.28·k1·k2) settles the mismatch offset in ~2-3 minutes
-without much extra overshoot. Anti-windup: conditional integration — ξ is held while the
-unclamped u is beyond a pump limit and the error pushes further into it (u > u_max with h1 < r,
-or u < u_min with h1 > r). Discrete: ξ[k+1] = ξ[k] + Ts·(h1 - r) (forward Euler).
+level. The default ki = 0.001 1/s² (≈ 0.28·k1·k2; closed-loop poles at 10 cm: -0.080 and
+-0.019 ± 0.032j 1/s) settles the mismatch offset in a few minutes without much extra overshoot.
+Anti-windup: conditional integration — ξ is held while the unclamped u is beyond a pump limit and
+the error pushes further into it (u > u_max with h1 < r, or u < u_min with h1 > r), and while
+|h1 - r| >= int_band_cm (1 cm): BC's ramp lag (3-5 cm on the paper's ramps) is not a static error,
+and integrating it would only wind ξ up. Discrete: ξ[k+1] = ξ[k] + Ts·(h1 - r) (forward Euler).
 
 √h2 and √r are floored at h_floor_cm, so an empty tank 2 gives u > 0 whenever h1 < r and the
 pump restarts. Pure kernels: floats (fast path, agents.numeric) or numpy arrays (a batch).
@@ -72,7 +74,8 @@ class BCGains(LawGains, tag="bc", tag_field="law"):
 
 
 class IBCGains(LawGains, tag="ibc", tag_field="law"):
-    """Integral backstepping gains: BC's k1_per_s, k2_per_s and ki_per_s2, the integral gain (1/s²).
+    """Integral backstepping gains: BC's k1_per_s, k2_per_s and ki_per_s2, the integral gain (1/s²);
+    int_band_cm: the error is integrated only while |h1 - r| < int_band_cm (cm; 1e9 = always).
 
     Stable about every set point for 0 <= ki_per_s2 < k1_per_s·k2_per_s (see the module docstring).
     """
@@ -80,10 +83,11 @@ class IBCGains(LawGains, tag="ibc", tag_field="law"):
     k1_per_s: float = 0.032
     k2_per_s: float = 0.11
     ki_per_s2: float = 0.001
+    int_band_cm: float = 1.0
 
     def check(self) -> None:
         super().check()
-        positive(self, "k1_per_s", "k2_per_s")
+        positive(self, "k1_per_s", "k2_per_s", "int_band_cm")
         nonnegative(self, "ki_per_s2")
 
 
@@ -97,6 +101,7 @@ class BCP(NamedTuple):
     k1: float
     k2: float
     ki: float          # 0 for bc
+    band: float        # integrate only while |h1 - r| < band, cm
     ts: float
     u_min: float
     u_max: float
@@ -120,23 +125,23 @@ def char_poly(k1_per_s: float, k2_per_s: float, ki_per_s2: float, c2: float, r_c
     return [1.0, alpha + k2_per_s, k2_per_s * (alpha + k1_per_s), k2_per_s * ki_per_s2]
 
 
-def _prepare(gains, model, ts_s: float, ki: float) -> BCP:
+def _prepare(gains, model, ts_s: float, ki: float, band: float) -> BCP:
     gains.check()
     check_context(model, ts_s)
     return BCP(c2=model.c2, a=model.a, ac_half=0.5 * model.a * model.c,
                two_over_ac1=2.0 / (model.a * model.c1), k1=gains.k1_per_s, k2=gains.k2_per_s,
-               ki=ki, ts=float(ts_s), u_min=gains.u_min_v, u_max=gains.u_max_v,
+               ki=ki, band=band, ts=float(ts_s), u_min=gains.u_min_v, u_max=gains.u_max_v,
                h_floor=gains.h_floor_cm)
 
 
 def prepare_bc(gains: BCGains, model, ts_s: float) -> BCP:
     """Constants of bc from its gains and the controller's model Coeffs."""
-    return _prepare(gains, model, ts_s, 0.0)
+    return _prepare(gains, model, ts_s, 0.0, 0.0)
 
 
 def prepare_ibc(gains: IBCGains, model, ts_s: float) -> BCP:
     """Constants of ibc from its gains and the controller's model Coeffs."""
-    return _prepare(gains, model, ts_s, gains.ki_per_s2)
+    return _prepare(gains, model, ts_s, gains.ki_per_s2, gains.int_band_cm)
 
 
 def init_bc(P: BCP, sample) -> tuple:
@@ -174,6 +179,6 @@ def step_ibc(sample, reference, state, P: BCP):
     u_raw = P.two_over_ac1 * r2 * (v + P.ac_half)
     u = clip(u_raw, P.u_min, P.u_max)
     # Conditional integration: hold ξ while saturated and the error would drive u further out.
-    hold = ((u_raw > P.u_max) & (e1 < 0.0)) | ((u_raw < P.u_min) & (e1 > 0.0))
+    hold = ((u_raw > P.u_max) & (e1 < 0.0)) | ((u_raw < P.u_min) & (e1 > 0.0)) | (abs(e1) >= P.band)
     xi_new = xi + where(hold, 0.0, P.ts * e1)
     return u, (xi_new,), {"e1": e1, "eta": eta, "v": v, "xi": xi, "u_raw": u_raw}

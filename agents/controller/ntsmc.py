@@ -40,9 +40,9 @@ two things: (1) e2^(2-p/q) becomes a smoothed signed power, linear with slope ε
 |e2| < ε (``eps_e2``), so the gain at e2 = 0 is finite; (2) its default gains are sized to the
 pump's authority (g·12 V ≈ 3·10⁻³ cm/s²) and evaluated in cm. Near the reference the loop is then
 the feedback-linearised ë1 = -K2·ė1 - K1·e1 with K2 = β(q/p)·ε^(1-p/q) and K1 = (L+μ)/φ; the
-defaults (β = 0.05, ε = 0.085 cm/s, L + μ = 0.003 cm/s², φ = 0.5 cm) give K2 ≈ 0.155 1/s and
-K1 = 0.006 1/s², a critically damped pair at ω ≈ 0.077 rad/s; away from it, the terminal surface
-and the saturated reaching term act as in the paper's law.
+defaults (β = 0.05, ε = 0.02 cm/s, L = μ = 0.01 cm/s², φ = 0.5 cm) give K2 = 0.41 1/s and
+K1 = 0.04 1/s², a critically damped pair (ζ ≈ 1.0) at ω = 0.2 rad/s; away from it, the terminal
+surface and the saturated reaching term act as in the paper's law.
 
 √h1, √h2 are floored at h_floor_cm (g stays finite with tank 2 empty, and u > 0 restarts the
 pump). Pure kernel; floats (fast path) or numpy arrays (a batch), elementwise identical.
@@ -93,11 +93,11 @@ class NTSMCSmoothGains(NTSMCGains, tag="ntsmc-smooth", tag_field="law"):
     """NOT the paper's law: NTSMC with a linear region |e2| < eps_e2 (length/s) in e2^(2-p/q) and
     gains sized to the pump (see the module docstring), evaluated in cm by default."""
 
-    L: float = 0.002
-    mu: float = 0.001
+    L: float = 0.01
+    mu: float = 0.01
     beta: float = 0.05
     phi_boundary: float = 0.5
-    eps_e2: float = 0.085
+    eps_e2: float = 0.02
     length_unit: Literal["m", "cm"] = "cm"
 
     def check(self) -> None:

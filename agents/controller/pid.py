@@ -28,9 +28,9 @@ class PIDGains(LawGains, tag="pid", tag_field="law"):
     """kp_v_per_cm, ki_v_per_cm_s, kd_v_s_per_cm: the P, I, D gains; td_filter_s: the derivative's
     low-pass time constant (s); feedforward: add the model's steady voltage at r."""
 
-    kp_v_per_cm: float = 2.0
-    ki_v_per_cm_s: float = 0.02
-    kd_v_s_per_cm: float = 20.0
+    kp_v_per_cm: float = 4.0
+    ki_v_per_cm_s: float = 0.03
+    kd_v_s_per_cm: float = 60.0
     td_filter_s: float = 2.0
     feedforward: bool = True
 
