@@ -126,9 +126,18 @@ class Scenario(msgspec.Struct, **_Cfg):
     controllers: Controllers = Controllers()  # type: ignore[valid-type]
 
     def __post_init__(self):
-        resolve_plant(self.plant)  # fail at load time on a bad preset or value
-        if self.model is not None:
-            resolve_plant(self.model)
+        # fail at load time on a bad preset or value, naming the section it is in
+        for where, spec in (("plant", self.plant), ("model", self.model)):
+            if spec is None:
+                continue
+            try:
+                preset(spec.preset)
+            except ValueError as e:
+                raise ValueError(f"{where}.preset: {e}") from None
+            try:
+                resolve_plant(spec)
+            except ValueError as e:
+                raise ValueError(f"{where}: {e}") from None
 
     @property
     def n_samples(self) -> int:
