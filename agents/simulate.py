@@ -43,6 +43,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
+from operator import itemgetter
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -261,8 +262,8 @@ def _stack_internals(records: list) -> dict[str, np.ndarray]:
     """Per-step internals mappings (each a fresh dict from the law) → one array per name."""
     if not records:
         return {}
-    names = list(records[0])
-    return {name: np.array([d[name] for d in records], dtype=np.float64) for name in names}
+    n = len(records)
+    return {name: np.fromiter(map(itemgetter(name), records), dtype=np.float64, count=n) for name in records[0]}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -271,8 +272,9 @@ def _stack_internals(records: list) -> dict[str, np.ndarray]:
 
 @dataclass
 class BatchResult:
-    """B variants of one run. final_h1, final_h2: levels at t_N (cm), shape (B,). With
-    ``trace=True``: h1, h2 of shape (N+1, B), u of shape (N, B) and internals (N, B) per name."""
+    """B variants of one run. final_h1, final_h2: levels at t_N (cm), shape (B,); t, r: (N+1,).
+    With ``trace=True``: h1, h2 of shape (N+1, B), u of shape (N, B) and internals (N, B) per name.
+    wall_s: the whole call (worker start-up included)."""
 
     scenario: str
     law: str
@@ -295,24 +297,31 @@ class BatchResult:
                          self.r, self.u[:, i].copy(), {k: v[:, i].copy() for k, v in self.internals.items()})
 
 
-def _batch_size(groups: Mapping[str, Mapping[str, Any] | None], extra: Mapping[str, Any]) -> int:
+def _columns(b_hint: int | None, groups: Mapping[str, Mapping[str, Any] | None],
+             singles: Mapping[str, Any]) -> tuple[int, dict[str, dict[str, np.ndarray]]]:
+    """(B, {group: {field: float64 array (B,)}}) from the per-variant arguments of simulate_batch
+    (scalars broadcast; every sequence must have the same length B)."""
     sizes = {}
-    for gname, group in groups.items():
+    for gname, group in {**groups, "initial": singles}.items():
         for f, v in (group or {}).items():
-            sizes[f"{gname}.{f}"] = len(v)
-    for f, v in extra.items():
-        if v is not None and np.ndim(v) > 0:
-            sizes[f] = len(v)
-    if not sizes:
-        raise ValueError("simulate_batch: give at least one per-variant sequence (plant=, model=, gains=, h1_cm=, h2_cm=)")
-    if len(set(sizes.values())) != 1:
+            if v is not None and np.ndim(v) > 0:
+                sizes[f"{gname}.{f}"] = len(v)
+    if len(set(sizes.values())) > 1:
         raise ValueError(f"simulate_batch: per-variant sequences differ in length: {sizes}")
-    return next(iter(sizes.values()))
+    b = next(iter(sizes.values())) if sizes else b_hint
+    if b is None or b < 1:
+        raise ValueError("simulate_batch: give n_variants or at least one per-variant sequence "
+                         "(plant=, model=, gains=, h1_cm=, h2_cm=)")
+    cols: dict[str, dict[str, np.ndarray]] = {}
+    for gname, group in {**groups, "initial": singles}.items():
+        cols[gname] = {f: np.array(np.broadcast_to(np.asarray(v, dtype=np.float64), (b,)))
+                       for f, v in (group or {}).items() if v is not None}
+    return b, cols
 
 
 def _stack(items: list, what: str):
-    """A list of equal NamedTuples → one NamedTuple of arrays along the batch axis (fields equal
-    across the variants and not floats are kept as they are)."""
+    """A list of NamedTuples (one per variant) → one NamedTuple whose fields that differ across the
+    variants are float64 arrays along the batch axis; fields equal in every variant stay scalars."""
     first = items[0]
     if not hasattr(first, "_fields"):
         raise TypeError(f"simulate_batch: {what} must be a NamedTuple to stack per-variant values, got {type(first).__name__}")
@@ -320,69 +329,49 @@ def _stack(items: list, what: str):
     for name in first._fields:
         vals = [getattr(it, name) for it in items]
         v0 = vals[0]
-        if type(v0) in (float, int) and not isinstance(v0, bool):
+        if all(v == v0 and type(v) is type(v0) for v in vals):
+            out.append(v0)  # the same for every variant: kept a scalar (broadcasts, and is cheaper)
+        elif all(type(v) in (float, int) for v in vals):
             out.append(np.array(vals, dtype=np.float64))
-        elif all(v == v0 for v in vals):
-            out.append(v0)
         else:
             raise TypeError(f"simulate_batch: {what}.{name} varies across variants but is not a number")
     return type(first)(*out)
 
 
-def _variant_params(base, overrides: Mapping[str, Any] | None, b: int):
-    """B PlantParams: ``base`` with each overridden field taking its i-th value (validated)."""
-    if not overrides:
-        return None
-    cols = {f: list(np.broadcast_to(np.asarray(v, dtype=np.float64), (b,))) for f, v in overrides.items()}
+def _replaced(base, cols: Mapping[str, np.ndarray], i: int):
+    """``base`` (a msgspec Struct) with each field of ``cols`` set to its i-th value (validated)."""
+    return msgspec.structs.replace(base, **{f: float(c[i]) for f, c in cols.items()})
+
+
+def _check_fields(struct_type, cols: Mapping[str, Any], what: str):
     for f in cols:
-        if f not in type(base).__struct_fields__:
-            raise ValueError(f"simulate_batch: {type(base).__name__} has no field {f!r}")
-    return [msgspec.structs.replace(base, **{f: float(c[i]) for f, c in cols.items()}) for i in range(b)]
+        if f not in struct_type.__struct_fields__:
+            raise ValueError(f"simulate_batch: {what} has no field {f!r} (fields: {', '.join(struct_type.__struct_fields__)})")
 
 
-def simulate_batch(scenario: Scenario, law_cfg, *, plant: Mapping[str, Sequence[float]] | None = None,
-                   model: Mapping[str, Sequence[float]] | None = None,
-                   gains: Mapping[str, Sequence[float]] | None = None,
-                   h1_cm: Sequence[float] | None = None, h2_cm: Sequence[float] | None = None,
-                   trace: bool = False) -> BatchResult:
-    """Run B variants of ``scenario`` under one law, in the documented step order, numpy along B.
-
-    plant / model: PlantParams field → B values for the true plant / the controller's model
-    (replacing the scenario's, e.g. ``plant={"Kp_scale": np.linspace(0.8, 1.2, B)}``); gains: gains
-    field → B values; h1_cm, h2_cm: B initial levels. Each variant's plant coefficients and law
-    parameters are computed exactly as a single run computes them, then stacked; variant i therefore
-    equals ``simulate`` of that variant elementwise. ``trace=True`` keeps the full (N+1, B) traces
-    (8·(3N+…)·B bytes: mind the memory for large B); otherwise only the final levels.
-    """
-    b = _batch_size({"plant": plant, "model": model, "gains": gains}, {"h1_cm": h1_cm, "h2_cm": h2_cm})
+def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarray]], b: int,
+                 trace: bool) -> dict[str, Any]:
+    """The closed loop of B variants in the documented step order (one block, numpy along B)."""
     spec = law_spec(law_cfg)
     sch = schedule(scenario)
     n, ts, sub = scenario.n_samples, float(scenario.ts_s), int(scenario.substeps)
-
-    plants = _variant_params(scenario.plant_params(), plant, b)
-    k_true = (_stack([plant_model.coefficients(p) for p in plants], "Coeffs") if plants
-              else plant_model.coefficients(scenario.plant_params()))
-    models = _variant_params(scenario.model_params(), model, b)
-    if gains:
-        for f in gains:
-            if f not in type(law_cfg).__struct_fields__:
-                raise ValueError(f"simulate_batch: {spec.name} gains have no field {f!r} "
-                                 f"(fields: {', '.join(type(law_cfg).__struct_fields__)})")
-        gcols = {f: np.broadcast_to(np.asarray(v, dtype=np.float64), (b,)) for f, v in gains.items()}
-        cfgs = [msgspec.structs.replace(law_cfg, **{f: float(c[i]) for f, c in gcols.items()}) for i in range(b)]
+    # Each variant's plant coefficients and law parameters are computed exactly as a single run
+    # computes them (scalar code), then stacked along B: the same bits as the single runs.
+    base_plant, base_model = scenario.plant_params(), scenario.model_params()
+    if cols["plant"]:
+        k_true = _stack([plant_model.coefficients(_replaced(base_plant, cols["plant"], i)) for i in range(b)], "Coeffs")
     else:
-        cfgs = None
-    if models or cfgs:
-        mods = models or [scenario.model_params()] * b
-        cfgs = cfgs or [law_cfg] * b
-        P = _stack([spec.prepare(c, plant_model.coefficients(m), ts) for c, m in zip(cfgs, mods)], "prepared law params")
+        k_true = plant_model.coefficients(base_plant)
+    if cols["model"] or cols["gains"]:
+        P = _stack([spec.prepare(_replaced(law_cfg, cols["gains"], i),
+                                 plant_model.coefficients(_replaced(base_model, cols["model"], i)), ts)
+                    for i in range(b)], "prepared law params")
     else:
-        P = spec.prepare(law_cfg, plant_model.coefficients(scenario.model_params()), ts)
+        P = spec.prepare(law_cfg, plant_model.coefficients(base_model), ts)
+    init = cols["initial"]
+    h1 = init["h1_cm"] if "h1_cm" in init else np.full(b, float(scenario.initial.h1_cm))
+    h2 = init["h2_cm"] if "h2_cm" in init else np.full(b, float(scenario.initial.h2_cm))
 
-    def initial(v, default):
-        return np.array(np.broadcast_to(np.asarray(default if v is None else v, dtype=np.float64), (b,)))
-
-    h1, h2 = initial(h1_cm, scenario.initial.h1_cm), initial(h2_cm, scenario.initial.h2_cm)
     smp, ref = LevelsSample(0.0, 0, h1, h2), ReferenceSample()
     T, R, RD, RDD = sch.t.tolist(), sch.r.tolist(), sch.r_dot.tolist(), sch.r_ddot.tolist()
     Q, O = sch.q_in.tolist(), sch.outlet1.tolist()
@@ -402,13 +391,90 @@ def simulate_batch(scenario: Scenario, law_cfg, *, plant: Mapping[str, Sequence[
         h1, h2 = plant_step(h1, h2, clip(u, U_MIN_V, U_MAX_V), Q[k], O[k], k_true, ts, sub)
         if trace:
             U[k], H1[k + 1], H2[k + 1], I[k] = u, h1, h2, internals
-    wall = time.perf_counter() - t0
-    res = BatchResult(scenario.name, spec.name, b, np.asarray(h1, dtype=np.float64),
-                      np.asarray(h2, dtype=np.float64), sch.t, sch.r, wall_s=wall)
+    out = {"final_h1": np.asarray(h1, dtype=np.float64), "final_h2": np.asarray(h2, dtype=np.float64),
+           "wall_s": time.perf_counter() - t0, "law": spec.name}
     if trace:
-        res.h1, res.h2, res.u = H1, H2, U
-        if I and I[0] is not None:
-            res.internals = {name: np.stack([np.broadcast_to(d[name], (b,)) for d in I]) for name in I[0]}
+        out.update(h1=H1, h2=H2, u=U, internals={
+            name: np.stack([np.broadcast_to(d[name], (b,)) for d in I]) for name in (I[0] if I else ())})
+    return out
+
+
+def _slice_cols(cols, lo: int, hi: int):
+    return {g: {f: c[lo:hi] for f, c in group.items()} for g, group in cols.items()}
+
+
+def _run_blocks(scenario: Scenario, law_cfg, cols, b: int, trace: bool, block: int) -> dict[str, Any]:
+    """_batch_block over consecutive blocks of at most ``block`` variants, results concatenated."""
+    parts = [_batch_block(scenario, law_cfg, _slice_cols(cols, lo, min(lo + block, b)), min(lo + block, b) - lo, trace)
+             for lo in range(0, b, block)]
+    return _concat(parts)
+
+
+def _concat(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    out = {"final_h1": np.concatenate([p["final_h1"] for p in parts]),
+           "final_h2": np.concatenate([p["final_h2"] for p in parts]),
+           "wall_s": sum(p["wall_s"] for p in parts), "law": parts[0]["law"]}
+    if "h1" in parts[0]:
+        for key in ("h1", "h2", "u"):
+            out[key] = np.concatenate([p[key] for p in parts], axis=1)
+        out["internals"] = {name: np.concatenate([p["internals"][name] for p in parts], axis=1)
+                            for name in parts[0]["internals"]}
+    return out
+
+
+def _worker(args):
+    """One worker process of simulate_batch (spawned): its share of the variants, in blocks."""
+    scenario, law_cfg, cols, b, trace, block = args
+    return _run_blocks(scenario, law_cfg, cols, b, trace, block)
+
+
+def simulate_batch(scenario: Scenario, law_cfg, *, plant: Mapping[str, Sequence[float]] | None = None,
+                   model: Mapping[str, Sequence[float]] | None = None,
+                   gains: Mapping[str, Sequence[float]] | None = None,
+                   h1_cm: Sequence[float] | None = None, h2_cm: Sequence[float] | None = None,
+                   n_variants: int | None = None, trace: bool = False, block: int = 2048,
+                   workers: int = 1) -> BatchResult:
+    """Run B variants of ``scenario`` under one law, in the documented step order, numpy along B.
+
+    plant / model: PlantParams field → B values for the true plant / the controller's model
+    (replacing the scenario's, e.g. ``plant={"Kp_scale": np.linspace(0.8, 1.2, B)}``); gains: a
+    field of ``law_cfg`` → B values; h1_cm, h2_cm: B initial levels (cm); scalars broadcast;
+    ``n_variants``: B when nothing varies. Each variant's plant coefficients and law parameters are
+    computed exactly as a single run computes them, then stacked, so variant i equals ``simulate``
+    of that variant elementwise, bit for bit.
+
+    block: variants per numpy pass (≈2k keeps the arrays in cache; the result does not depend on
+    it). workers: processes (spawned) sharing the blocks; 1 runs in this process.
+    trace=True keeps the full traces, (N+1, B) for h1, h2 and (N, B) for u and each internal:
+    8·B·N·(3 + internals) bytes — 10,000 variants of a 1000 s run at 0.1 s need ~8 GB, so keep
+    it for small batches; otherwise only the final levels are returned.
+    """
+    _check_fields(plant_model.PlantParams, plant or {}, "PlantParams (plant=)")
+    _check_fields(plant_model.PlantParams, model or {}, "PlantParams (model=)")
+    _check_fields(type(law_cfg), gains or {}, f"{type(law_cfg).__name__} (gains=)")
+    b, cols = _columns(n_variants, {"plant": plant, "model": model, "gains": gains},
+                       {"h1_cm": h1_cm, "h2_cm": h2_cm})
+    if block < 1 or workers < 1:
+        raise ValueError(f"simulate_batch: block and workers must be >= 1, got block={block}, workers={workers}")
+    t0 = time.perf_counter()
+    workers = min(workers, b)
+    if workers == 1:
+        out = _run_blocks(scenario, law_cfg, cols, b, trace, block)
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        bounds = np.linspace(0, b, workers + 1).astype(int)
+        jobs = [(scenario, law_cfg, _slice_cols(cols, lo, hi), int(hi - lo), trace, block)
+                for lo, hi in zip(bounds[:-1], bounds[1:])]
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+            out = _concat(list(ex.map(_worker, jobs)))
+    sch_t = sample_times(scenario.n_samples, scenario.ts_s)
+    r = reference_arrays(sch_t, sched.table(scenario.reference))[0]
+    res = BatchResult(scenario.name, out["law"], b, out["final_h1"], out["final_h2"], sch_t, r,
+                      wall_s=time.perf_counter() - t0)
+    if trace:
+        res.h1, res.h2, res.u, res.internals = out["h1"], out["h2"], out["u"], out["internals"]
     return res
 
 
