@@ -1,0 +1,485 @@
+"""``twotank run DEPLOY.toml [--out DIR] [--set KEY=VALUE]...``: a whole lab on this host.
+
+1. Loads and checks the deploy file (every agent table, every scenario): a bad field is an error
+   naming it, before anything starts (exit 2).
+2. Starts a router (``twotank router``, a Python process in router mode) on 127.0.0.1 on a free
+   port, unless the deploy file says otherwise (``[router]``), or, in ``zenoh.mode = "peer"``,
+   no router: each agent gets a listen port and the endpoints of all the others.
+3. Opens its own session, subscribes to every rig's streams (the trace), declares the token
+   ``twotank/<rig>/alive/launcher`` of each rig (the plants wait for it: nothing is missed), and
+   starts every agent as its own OS process: ``python -m agents.cli agent KIND --config DEPLOY
+   --rig RIG --name NAME --connect ENDPOINT [--set ...]`` (its log in ``DIR/logs/``).
+4. Waits until every agent's liveliness token is up, runs to the end (every plant has published
+   its last sample, every metrics agent its final metrics) with a progress bar on stderr (sim
+   time, × real time, ETA; plain lines when stderr is not a tty).
+5. Stops everything (SIGTERM, wait, SIGKILL as a last resort, by pid), writes ``DIR/summary.json``
+   (:mod:`agents.summary`, the file ``twotank simulate`` writes), ``DIR/<rig>.npz`` (the trace, in
+   :func:`agents.simulate.save_trace`'s format) and ``DIR/events.jsonl``; exits 0.
+
+An agent that dies or never comes up: a message naming it, everything else stopped, exit 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from agents.runtime.config import ConfigError
+from agents.runtime.deploy import Loaded, load_deploy
+
+ROOT = Path(__file__).resolve().parent.parent
+LAUNCHER = "launcher"
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now (bind to 0, read it, close)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def resolve_endpoint(ep: str) -> str:
+    """``tcp/HOST:0`` → ``tcp/HOST:<free port>``; other endpoints unchanged."""
+    proto, _, addr = ep.partition("/")
+    host, _, port = addr.rpartition(":")
+    if port == "0":
+        return f"{proto}/{host}:{free_port()}"
+    return ep
+
+
+def connectable(ep: str) -> str:
+    """The endpoint a local client connects to for a listen endpoint (0.0.0.0 / [::] → 127.0.0.1)."""
+    proto, _, addr = ep.partition("/")
+    host, _, port = addr.rpartition(":")
+    if host in ("0.0.0.0", "[::]", "::"):
+        host = "127.0.0.1"
+    return f"{proto}/{host}:{port}"
+
+
+class Proc:
+    """A child process of the launcher: what it is, its Popen, its log file."""
+
+    def __init__(self, label: str, argv: list[str], log_path: Path, env: dict):
+        self.label = label
+        self.log_path = log_path
+        self._log = open(log_path, "wb")
+        self.popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
+                                      env=env, cwd=str(ROOT))
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def poll(self):
+        return self.popen.poll()
+
+    def tail(self, n: int = 8) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join("    " + ln for ln in lines[-n:])
+
+    def close_log(self):
+        try:
+            self._log.close()
+        except Exception:
+            pass
+
+
+def stop_all(procs: list[Proc], grace_s: float = 5.0) -> None:
+    """SIGTERM every live process, wait up to ``grace_s``, SIGKILL what is left (by pid), reap all."""
+    for p in procs:
+        if p.poll() is None:
+            try:
+                p.popen.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        try:
+            p.popen.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            print(f"twotank run: {p.label} (pid {p.pid}) ignored SIGTERM: killing it", file=sys.stderr)
+            p.popen.kill()
+            p.popen.wait()
+        p.close_log()
+
+
+class Collector:
+    """Raw samples of every rig's streams, kept as bytes by the Zenoh callbacks (decoded at the end,
+    so the callbacks only append), plus liveliness and the plants' progress."""
+
+    def __init__(self, rigs: list[str]):
+        self.raw: dict[tuple[str, str], list[bytes]] = {}
+        self.events: list[bytes] = []
+        self.alive: set[tuple[str, str]] = set()
+        self.gone: list[tuple[str, str]] = []
+        self.progress: dict[str, int] = {r: -1 for r in rigs}
+        self.final_metrics: dict[str, bytes] = {}
+        self.lock = threading.Lock()
+
+    def on_stream(self, rig: str, stream: str):
+        lst = self.raw.setdefault((rig, stream), [])
+        append = lst.append
+        if stream == "levels":
+            from twotank_msgs.codec import Decoder
+
+            dec = Decoder("levels")
+            prog = self.progress
+
+            def cb(sample, _a=append, _d=dec, _r=rig):
+                b = sample.payload.to_bytes()
+                _a(b)
+                try:
+                    s = _d.decode(b).seq
+                    if s > prog[_r]:
+                        prog[_r] = s
+                except ValueError:
+                    pass
+            return cb
+        if stream == "metrics":
+            from twotank_msgs.codec import Decoder
+
+            dec = Decoder("metrics")
+
+            def cbm(sample, _a=append, _d=dec, _r=rig):
+                b = sample.payload.to_bytes()
+                _a(b)
+                try:
+                    if _d.decode(b).final:
+                        self.final_metrics[_r] = b
+                except ValueError:
+                    pass
+            return cbm
+        return lambda sample, _a=append: _a(sample.payload.to_bytes())
+
+    def on_alive(self, sample):
+        import zenoh
+
+        from twotank_msgs import keys
+
+        try:
+            rig, _, name = keys.parse(str(sample.key_expr))
+        except ValueError:
+            return
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add((rig, name))
+            else:
+                self.alive.discard((rig, name))
+                self.gone.append((rig, name))
+
+
+class Progress:
+    """A progress line on stderr: sim time, × real time, ETA (redrawn on a tty, plain lines else)."""
+
+    def __init__(self, total_s: float, stream=sys.stderr):
+        self.total, self.stream = total_s, stream
+        self.tty = stream.isatty()
+        self.t0 = time.monotonic()
+        self.last_plain = -1.0
+
+    def update(self, sim_s: float, final: bool = False) -> None:
+        wall = time.monotonic() - self.t0
+        rate = sim_s / wall if wall > 0 else 0.0
+        eta = (self.total - sim_s) / rate if rate > 0 else float("inf")
+        frac = min(1.0, sim_s / self.total) if self.total > 0 else 1.0
+        text = f"sim {sim_s:8.1f} / {self.total:g} s  {rate:7.1f}x real time  ETA {eta:5.1f} s" if eta != float("inf") \
+            else f"sim {sim_s:8.1f} / {self.total:g} s  (starting)"
+        if self.tty:
+            bar = "#" * int(frac * 30)
+            self.stream.write(f"\r[{bar:<30}] {text}" + ("\n" if final else ""))
+            self.stream.flush()
+        elif final or frac - self.last_plain >= 0.1:
+            self.last_plain = frac
+            self.stream.write(f"twotank run: {frac * 100:5.1f}%  {text}\n")
+            self.stream.flush()
+
+
+def _decode_all(raw: list[bytes], stream: str) -> list:
+    from twotank_msgs.codec import BadMessage, Decoder
+
+    dec, out = Decoder(stream), []
+    for b in raw:
+        try:
+            out.append(dec.decode(b))
+        except BadMessage:
+            pass
+    return out
+
+
+def build_trace(col: Collector, rig: str, n: int):
+    """(RunResult-like arrays, law name, missing) from the collected samples of ``rig``: t, h1, h2,
+    r over k = 0..N, u and internals over k = 0..N-1 (by seq; the last copy of a seq wins)."""
+    from agents.simulate import RunResult
+
+    lv = {m.seq: m for m in _decode_all(col.raw.get((rig, "levels"), []), "levels")}
+    rf = {m.seq: m for m in _decode_all(col.raw.get((rig, "reference"), []), "reference")}
+    pu = {m.seq: m for m in _decode_all(col.raw.get((rig, "pump"), []), "pump")}
+    ct = {m.seq: m for m in _decode_all(col.raw.get((rig, "controller"), []), "controller")}
+    missing = {"levels": [k for k in range(n + 1) if k not in lv], "reference": [k for k in range(n + 1) if k not in rf],
+               "pump": [k for k in range(n) if k not in pu]}
+    nan = float("nan")
+    t = np.array([lv[k].t if k in lv else k * 0.0 + nan for k in range(n + 1)])
+    h1 = np.array([lv[k].h1 if k in lv else nan for k in range(n + 1)])
+    h2 = np.array([lv[k].h2 if k in lv else nan for k in range(n + 1)])
+    r = np.array([rf[k].r if k in rf else nan for k in range(n + 1)])
+    u = np.array([pu[k].u if k in pu else nan for k in range(n)])
+    law = next(iter(ct.values())).law if ct else ""
+    names = list(ct[0].internals) if 0 in ct else (list(next(iter(ct.values())).internals) if ct else [])
+    internals = {nm: np.array([ct[k].internals.get(nm, nan) if k in ct else nan for k in range(n)]) for nm in names}
+    return RunResult(scenario="", law=law, t=t, h1=h1, h2=h2, r=r, u=u, internals=internals), missing
+
+
+def agent_argv(loaded: Loaded, entry, connect: list[str], listen: list[str], overrides: list[str],
+               mode: str | None) -> list[str]:
+    argv = [sys.executable, "-m", "agents.cli", "agent", entry.kind, "--config", str(Path(loaded.path).resolve()),
+            "--rig", entry.rig, "--name", entry.name]
+    for ep in connect:
+        argv += ["--connect", ep]
+    for ep in listen:
+        argv += ["--listen", ep]
+    if mode:
+        argv += ["--mode", mode]
+    for s in overrides:
+        argv += ["--set", s]
+    if entry.kind == "plant":
+        argv += ["--wait-for", LAUNCHER]
+    return argv
+
+
+def _default_out(name: str) -> Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path("runs") / f"{name}-{stamp}"
+    out, i = base, 1
+    while out.exists():
+        i += 1
+        out = base.with_name(f"{base.name}-{i}")
+    return out
+
+
+def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True) -> int:
+    import zenoh
+
+    from agents.runtime.session import open_session
+    from agents.summary import build_run_entry, write_summary
+    from twotank_msgs import keys
+    from twotank_msgs.keys import Stream
+
+    dep = loaded.deploy
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "logs").mkdir(exist_ok=True)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env["PYTHONUNBUFFERED"] = "1"
+    procs: list[Proc] = []
+    agent_procs: dict[tuple[str, str], Proc] = {}
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    session = None
+    decls: list[Any] = []
+    rigs = [r.name for r in dep.rigs]
+    col = Collector(rigs)
+    rc = 1
+    try:
+        # -- the Zenoh layout ------------------------------------------------------------------
+        peer = dep.zenoh.mode == "peer"
+        agent_listen: dict[tuple[str, str], list[str]] = {}
+        if peer:
+            for a in loaded.agents:
+                agent_listen[(a.rig, a.name)] = [f"tcp/127.0.0.1:{free_port()}"]
+            everyone = [ep for eps in agent_listen.values() for ep in eps]
+            connect_of = {key: [ep for ep in everyone if ep not in agent_listen[key]] for key in agent_listen}
+            own_connect = everyone
+        else:
+            if dep.router.start:
+                listen = [resolve_endpoint(ep) for ep in dep.router.listen]
+                argv = [sys.executable, "-m", "agents.cli", "router"] + [x for ep in listen for x in ("--listen", ep)]
+                if dep.router.config:
+                    argv += ["--config", str((Path(loaded.path).parent / dep.router.config).resolve())]
+                procs.append(Proc("router", argv, out / "logs" / "router.log", env))
+                connect = [connectable(ep) for ep in listen]
+            else:
+                connect = list(dep.zenoh.connect)
+                if not connect:
+                    raise ConfigError(f"{loaded.path}: router.start is false but zenoh.connect is empty")
+            connect_of = {(a.rig, a.name): connect for a in loaded.agents}
+            own_connect = connect
+        session = open_session(dep.zenoh, mode="peer" if peer else "client", connect=own_connect,
+                               connect_timeout_ms=-1 if peer else 15000)
+        for rig in rigs:
+            for s in (Stream.LEVELS, Stream.REFERENCE, Stream.PUMP, Stream.CONTROLLER, Stream.METRICS):
+                decls.append(session.declare_subscriber(keys.stream(rig, s), col.on_stream(rig, s.value)))
+            decls.append(session.declare_subscriber(keys.stream(rig, Stream.EVENTS),
+                                                    lambda smp: col.events.append(smp.payload.to_bytes())))
+        decls.append(session.liveliness().declare_subscriber(keys.alive_all("*"), col.on_alive, history=True))
+        for rig in rigs:
+            decls.append(session.liveliness().declare_token(keys.alive(rig, LAUNCHER)))
+
+        # -- the agents --------------------------------------------------------------------------
+        for a in loaded.agents:
+            key = (a.rig, a.name)
+            argv = agent_argv(loaded, a, connect_of[key], agent_listen.get(key, []), overrides,
+                              "peer" if peer else None)
+            p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, out / "logs" / f"{a.rig}.{a.name}.log", env)
+            procs.append(p)
+            agent_procs[key] = p
+
+        def dead() -> Proc | None:
+            return next((p for p in procs if p.poll() is not None), None)
+
+        want = set(agent_procs)
+        deadline = time.monotonic() + dep.lockstep.start_timeout_s
+        while not want <= col.alive:
+            if stop.is_set():
+                print("twotank run: interrupted while starting", file=sys.stderr)
+                return 130
+            d = dead()
+            if d is not None:
+                print(f"twotank run: {d.label} exited with code {d.poll()} before coming up; its log "
+                      f"({d.log_path}):\n{d.tail()}", file=sys.stderr)
+                return 1
+            if time.monotonic() > deadline:
+                missing = ", ".join(f"{r}/{n}" for r, n in sorted(want - col.alive))
+                print(f"twotank run: agent(s) {missing} not up after {dep.lockstep.start_timeout_s} s "
+                      f"(no liveliness token); logs in {out / 'logs'}", file=sys.stderr)
+                return 1
+            time.sleep(0.05)
+        print(f"twotank run: {len(want)} agents up on {len(rigs)} rig(s) "
+              f"({'peer links' if peer else 'via ' + ', '.join(own_connect)}); {dep.mode}", file=sys.stderr)
+
+        # -- the run ---------------------------------------------------------------------------
+        n_of = {r: loaded.scenarios[r].n_samples for r in rigs}
+        ts_of = {r: loaded.scenarios[r].ts_s for r in rigs}
+        metrics_rigs = {r for r in rigs if loaded.find_kind(r, "metrics") is not None}
+        total = max(n_of[r] * ts_of[r] for r in rigs)
+        bar = Progress(total) if progress else None
+        t_run = time.monotonic()
+        last_prog, last_change = None, time.monotonic()
+        stall_s = dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else 10.0
+        n_gone = 0
+        while True:
+            if stop.is_set():
+                print("\ntwotank run: interrupted", file=sys.stderr)
+                return 130
+            with col.lock:
+                gone = col.gone[n_gone:]
+                n_gone = len(col.gone)
+            for rig, name in gone:
+                if (rig, name) in agent_procs:
+                    p = agent_procs[(rig, name)]
+                    time.sleep(0.2)  # let the exit code land
+                    code = p.poll()
+                    print(f"\ntwotank run: agent {rig}/{name} went away (liveliness token lost"
+                          f"{'' if code is None else f', exit code {code}'}); stopping everything. "
+                          f"Log ({p.log_path}):\n{p.tail()}", file=sys.stderr)
+                    return 1
+            d = dead()
+            if d is not None:
+                print(f"\ntwotank run: {d.label} died (exit code {d.poll()}); stopping everything. "
+                      f"Log ({d.log_path}):\n{d.tail()}", file=sys.stderr)
+                return 1
+            prog = dict(col.progress)
+            done = all(prog[r] >= n_of[r] for r in rigs) and metrics_rigs <= set(col.final_metrics)
+            sim = min(max(prog[r], 0) * ts_of[r] for r in rigs)
+            if bar:
+                bar.update(sim, final=done)
+            if done:
+                break
+            if prog != last_prog:
+                last_prog, last_change = prog, time.monotonic()
+            elif time.monotonic() - last_change > stall_s:
+                print(f"\ntwotank run: no progress for {stall_s:g} s (samples reached: {prog}); stopping",
+                      file=sys.stderr)
+                return 1
+            time.sleep(0.05)
+        wall = time.monotonic() - t_run
+        stop_all(procs)
+        procs.clear()
+
+        # -- outputs -------------------------------------------------------------------------------
+        from agents.simulate import save_trace
+
+        entries = []
+        for rig in rigs:
+            scen, n = loaded.scenarios[rig], n_of[rig]
+            res, missing = build_trace(col, rig, n)
+            res.scenario = scen.name
+            ctrl = loaded.find_kind(rig, "controller")
+            res.law = res.law or (ctrl.config.law if ctrl else "")
+            lost = {k: len(v) for k, v in missing.items() if v}
+            if lost:
+                print(f"twotank run: rig {rig}: samples missing from the trace: {lost}", file=sys.stderr)
+            save_trace(out / f"{rig}.npz", res)
+            if rig in col.final_metrics:
+                from twotank_msgs.codec import Decoder
+
+                metrics = Decoder("metrics").decode(col.final_metrics[rig])
+            else:
+                from agents.simulate import compute_metrics
+
+                metrics = compute_metrics(scen, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u)
+            entries.append(build_run_entry(rig, res.law, res.h1[-1], res.h2[-1], metrics, wall_s=wall,
+                                           real_time_factor=n * ts_of[rig] / wall if wall > 0 else None))
+        evs = _decode_all(col.events, "events")
+        with open(out / "events.jsonl", "wb") as f:
+            for ev in evs:
+                f.write(msgspec.json.encode(ev) + b"\n")
+        first = loaded.scenarios[rigs[0]]
+        write_summary(out, first.name, entries, duration_s=first.duration_s, ts_s=first.ts_s,
+                      substeps=first.substeps, source="twotank run", deploy=str(loaded.path), mode=dep.mode)
+        print(f"twotank run: {total:g} s simulated in {wall:.2f} s ({total / wall:.1f}x real time); wrote "
+              f"{out / 'summary.json'}, {', '.join(f'{r}.npz' for r in rigs)}, events.jsonl", file=sys.stderr)
+        rc = 0
+        return 0
+    except ConfigError as e:
+        print(f"twotank run: {e}", file=sys.stderr)
+        return 2
+    finally:
+        stop_all(procs)
+        for d in decls:
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        if session is not None:
+            session.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+        _ = rc
+
+
+def cli(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(
+        prog="twotank run",
+        description="Start a router and every agent of a deploy file (each its own process), run the "
+                    "scenario to its end, write DIR/summary.json (as twotank simulate does), DIR/<rig>.npz "
+                    "and DIR/events.jsonl.")
+    ap.add_argument("deploy", metavar="DEPLOY.toml", help="a deploy file (deploy/*.toml)")
+    ap.add_argument("--out", metavar="DIR", help="output directory (default runs/<deploy>-<timestamp>/)")
+    ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
+                    help="override a deploy field (mode=realtime, rigs.0.agents.controller.law=\"bc\") or, "
+                         "for any other key, a scenario field (duration_s=20); repeatable")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    try:
+        loaded = load_deploy(args.deploy, args.overrides)
+    except ConfigError as e:
+        print(f"twotank run: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else _default_out(Path(args.deploy).stem)
+    return run(loaded, args.overrides, out, progress=not args.no_progress)

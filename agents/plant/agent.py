@@ -1,0 +1,277 @@
+"""The sim-plant agent: the clock of its rig. Publishes ``levels``, applies ``pump`` and
+``disturbance`` through the safety kernel (:mod:`agents.plant.safety`), integrates the model
+(:func:`agents.plant.model.step`, the scenario's TRUE plant and substeps).
+
+Lock-step protocol (``mode = "lockstep"``, simulation only; the step order of
+:mod:`agents.simulate`, so the trace is the in-process one, bit for bit)::
+
+    start   every agent declares its subscribers, then its liveliness token. The plant waits
+            for the tokens of ``wait_for`` (default: every other agent of its rig, plus the
+            launcher's) — whoever shows a token is ready to receive.
+    step k  plant      publishes Levels(seq=k, t=k·Ts, h1, h2, u_applied=u_{k-1})
+            scheduler  on levels k: keeps reference/disturbance published up to k + W (ahead)
+            controller on levels k: reference k is already buffered → publishes Pump(seq=k)
+            plant      waits for pump k (and disturbance k, already buffered), applies safety
+                       (clamp; a no-op for a law that clamps), steps the model over Ts, k += 1
+    end     after levels N (t = N·Ts) the plant publishes the event ``run.end`` and idles
+            until it is stopped.
+
+Exactly one round trip (levels k → controller → pump k) is on a step's critical path; whatever
+depends only on time was published ahead, and metrics / recorder only listen. A pump k that does
+not come within ``lockstep.timeout_s`` (or a disturbance k) is handled as the safety rules say:
+pump 0 (and nominal disturbance) for that step plus a ``lockstep.timeout`` event; the run never
+hangs. Once the controller's token has gone, the plant no longer waits for its commands (the
+pump is held at 0 by the watchdog).
+
+Realtime (``mode = "realtime"``): a deadline loop, ``next += Ts``, on the wall clock. Between
+deadlines the plant drains its inbox (pump commands, disturbances, liveliness); at each deadline
+it applies the latest accepted command (watchdog: none fresh for ``safety.watchdog_periods``
+periods → 0 V), steps the model over Ts and publishes the next sample. It measures its lateness
+(deadline → publish) and the sample → pump-command latency, reported in the ``run.end`` event's
+data (p50/p99, ms).
+
+Parameters (``twotank/<rig>/params/<plant>``): the safety limits (``[safety]`` of the deploy file).
+Pump messages that do not decode (garbage, NaN, ±inf, out of ±100 V) are rejected and counted.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from agents.plant import model
+from agents.plant.safety import Safety, SafetyRules
+from agents.runtime.agent import ALIVE, WAKE, Agent, run_agent
+from agents.runtime.deploy import SafetyLimits
+from twotank_msgs.codec import BadMessage, Decoder, encode
+from twotank_msgs.keys import Stream
+from twotank_msgs.messages import Levels
+
+LAUNCHER = "launcher"  #: the agent name the launcher's liveliness token uses on each rig
+
+
+def rules_of(limits: SafetyLimits, ts_s: float) -> SafetyRules:
+    """The safety kernel's rules from the deploy file's limits (watchdog in s: periods × Ts)."""
+    return SafetyRules(u_min_v=limits.u_min_v, u_max_v=limits.u_max_v, overflow_cm=limits.overflow_cm,
+                       overflow_release_cm=limits.overflow_release_cm, watchdog_s=limits.watchdog_periods * ts_s)
+
+
+def percentiles(values: list[float], qs=(50, 99)) -> dict[str, float]:
+    """Nearest-rank percentiles of ``values`` (empty: {})."""
+    if not values:
+        return {}
+    s = sorted(values)
+    return {f"p{q}": s[min(len(s) - 1, max(0, math.ceil(q / 100 * len(s)) - 1))] for q in qs}
+
+
+class PlantLoop:
+    """State shared by both time modes: the model, the safety kernel, the inbox handling."""
+
+    def __init__(self, agent: Agent):
+        self.agent = agent
+        scen = agent.scenario
+        self.ts, self.n, self.sub = float(scen.ts_s), scen.n_samples, int(scen.substeps)
+        self.k_true = model.coefficients(scen.plant_params())
+        self.h1, self.h2 = float(scen.initial.h1_cm), float(scen.initial.h2_cm)
+        self.safety = Safety(rules_of(agent.deploy.safety, self.ts))
+        ctrl = agent.loaded.find_kind(agent.rig, "controller")
+        self.controller = ctrl.name if ctrl else None
+        self.has_scheduler = agent.loaded.find_kind(agent.rig, "scheduler") is not None
+        self.pumps: dict[int, float] = {}
+        self.pump_rx: dict[int, float] = {}  # seq -> wall time of arrival (latency figures)
+        self.dists: dict[int, tuple[float, float]] = {}
+        self.alive: set[str] = set()
+        self.latest_u: float | None = None  # realtime: newest command not yet handed to safety
+        self.dec_pump, self.dec_dist = Decoder(Stream.PUMP), Decoder(Stream.DISTURBANCE)
+        self.lv_pub = agent.publisher(Stream.LEVELS, express=True)
+        self.now = 0.0  # the safety kernel's clock: t_k in lock-step, wall time since start in realtime
+
+    def publish_events(self, events, seq: int, t: float) -> None:
+        for ev in events:
+            self.agent.event(ev.kind, ev.message, severity=ev.severity, seq=seq, t=t,
+                             data={**ev.data, **self.safety.counters()})
+
+    def handle(self, item: tuple, seq: int, t: float, realtime: bool) -> None:
+        """One inbox item: a pump command, a disturbance or a liveliness change."""
+        tag = item[0]
+        if tag == "pump":
+            try:
+                p = self.dec_pump.decode(item[1])
+            except BadMessage as e:
+                self.publish_events(self.safety.reject(e.reason[:200], self.now), seq, t)
+                return
+            if realtime:
+                self.latest_u = p.u
+                self.pump_rx.setdefault(p.seq, time.perf_counter())
+            elif p.seq >= seq:
+                self.pumps[p.seq] = p.u
+        elif tag == "disturbance":
+            try:
+                d = self.dec_dist.decode(item[1])
+            except BadMessage as e:
+                self.agent.event("plant.bad_message", str(e), severity="warning", seq=seq, t=t)
+                return
+            if d.seq >= seq:
+                self.dists[d.seq] = (d.q_in, d.outlet1_scale)
+        elif tag == ALIVE:
+            name, up = item[1], item[2]
+            (self.alive.add if up else self.alive.discard)(name)
+            if name == self.controller:
+                self.publish_events(self.safety.controller_alive(up, self.now), seq, t)
+
+    def levels(self, seq: int, t: float, u_applied: float) -> None:
+        self.lv_pub.put(encode(Levels(t=t, seq=seq, h1=self.h1, h2=self.h2, u_applied=u_applied,
+                                      overflow=bool(model.overflowing(self.h1, self.h2, self.k_true)))))
+
+    def wait_start(self, wait_for: list[str]) -> None:
+        """Block until every agent of ``wait_for`` shows its liveliness token (or time out)."""
+        a = self.agent
+        deadline = time.monotonic() + a.deploy.lockstep.start_timeout_s
+        while not a.stopping and not set(wait_for) <= self.alive:
+            item = a.inbox.get(max(0.01, min(0.5, deadline - time.monotonic())))
+            if item is not None:
+                self.handle(item, 0, 0.0, realtime=False)
+            if time.monotonic() > deadline:
+                missing = sorted(set(wait_for) - self.alive)
+                raise TimeoutError(f"agents {missing} of rig {a.rig} not up after "
+                                   f"{a.deploy.lockstep.start_timeout_s} s")
+        a.log.info("all of %s up: starting", sorted(wait_for))
+
+    def apply_params(self, seq: int, t: float) -> None:
+        new = self.agent.take_params(seq, t)
+        if new is not None:
+            self.safety.rules = rules_of(new, self.ts)
+
+    def end(self, wall_s: float, extra: dict) -> None:
+        a = self.agent
+        sim_s = self.n * self.ts
+        data = {"samples": self.n, "sim_s": sim_s, "wall_s": wall_s,
+                "x_real_time": sim_s / wall_s if wall_s > 0 else 0.0, **self.safety.counters(), **extra}
+        a.event("run.end", f"run finished: {sim_s:g} s simulated in {wall_s:.2f} s", seq=self.n, t=sim_s, data=data)
+
+    # -- lock-step ---------------------------------------------------------------------------
+    def run_lockstep(self) -> None:
+        a = self.agent
+        get, handle, timeout = a.inbox.get, self.handle, a.deploy.lockstep.timeout_s
+        ts, n, sub, kt, safety = self.ts, self.n, self.sub, self.k_true, self.safety
+        pumps, dists, step = self.pumps, self.dists, model.step
+        ctrl = self.controller
+        u_applied = 0.0
+        t_start = time.perf_counter()
+        for k in range(n + 1):
+            t = k * ts
+            self.now = t
+            self.levels(k, t, u_applied)
+            if k == n or a.stopping:
+                break
+            need_pump = ctrl is not None and (ctrl in self.alive)
+            deadline = None
+            while (need_pump and k not in pumps) or (self.has_scheduler and k not in dists):
+                if a.stopping:
+                    return
+                if deadline is None:
+                    deadline = time.monotonic() + timeout
+                rem = deadline - time.monotonic()
+                item = get(rem) if rem > 0 else None
+                if item is None:
+                    missing = [w for w, ok in (("pump", not need_pump or k in pumps),
+                                               ("disturbance", not self.has_scheduler or k in dists)) if not ok]
+                    a.event("lockstep.timeout", f"no {' and '.join(missing)} for sample {k} within {timeout} s: "
+                            f"pump 0 V{' and no disturbance' if 'disturbance' in missing else ''} for this step",
+                            severity="error", seq=k, t=t)
+                    break
+                handle(item, k, t, False)
+                need_pump = need_pump and ctrl in self.alive
+            self.apply_params(k, t)
+            u_cmd = pumps.pop(k, None)
+            if u_cmd is not None:
+                self.publish_events(safety.command(u_cmd, t), k, t)
+            else:
+                self.publish_events(safety.reject(f"no pump command for sample {k}", t), k, t) \
+                    if ctrl in self.alive else None
+            u, evs = safety.output(t, self.h1, self.h2)
+            if evs:
+                self.publish_events(evs, k, t)
+            q, o = dists.pop(k, (0.0, 1.0))
+            self.h1, self.h2 = step(self.h1, self.h2, u, q, o, kt, ts, sub)
+            u_applied = u
+        self.end(time.perf_counter() - t_start, {})
+
+    # -- realtime ------------------------------------------------------------------------------
+    def run_realtime(self) -> None:
+        a = self.agent
+        get, handle, safety = a.inbox.get, self.handle, self.safety
+        ts, n, sub, kt, step = self.ts, self.n, self.sub, self.k_true, model.step
+        lateness, latency, pub_at = [], [], {}
+        u_applied = 0.0
+        dist = (0.0, 1.0)
+        t0 = time.perf_counter()
+        nxt = t0
+        for k in range(n + 1):
+            t = k * ts
+            self.now = time.perf_counter() - t0
+            pub_at[k] = time.perf_counter()
+            self.levels(k, t, u_applied)
+            lateness.append(pub_at[k] - nxt)
+            if k == n or a.stopping:
+                break
+            nxt += ts
+            while True:  # drain the inbox until the deadline
+                rem = nxt - time.perf_counter()
+                if rem <= 0:
+                    break
+                item = get(rem)
+                if item is not None:
+                    self.now = time.perf_counter() - t0
+                    handle(item, k, t, True)
+                    if self.latest_u is not None:
+                        self.publish_events(safety.command(self.latest_u, self.now), k, t)
+                        self.latest_u = None
+                if a.stopping:
+                    return
+            self.now = time.perf_counter() - t0
+            self.apply_params(k, t)
+            for s in [s for s in self.pump_rx if s in pub_at]:
+                latency.append(self.pump_rx.pop(s) - pub_at[s])
+            u, evs = safety.output(self.now, self.h1, self.h2)
+            if evs:
+                self.publish_events(evs, k, t)
+            dist = self.dists.pop(k, dist)  # a late disturbance keeps the last one in force
+            for s in [s for s in self.dists if s < k]:
+                del self.dists[s]
+            self.h1, self.h2 = step(self.h1, self.h2, u, dist[0], dist[1], kt, ts, sub)
+            u_applied = u
+            pub_at.pop(k - 10, None)
+        ms = lambda d: {key: v * 1e3 for key, v in percentiles(d).items()}  # noqa: E731
+        extra = {**{f"lateness_{q}_ms": v for q, v in ms(lateness[1:]).items()},
+                 **{f"latency_{q}_ms": v for q, v in ms(latency).items()}}
+        self.end(time.perf_counter() - t0, extra)
+
+
+def body(agent: Agent) -> None:
+    loop = PlantLoop(agent)
+    agent.serve_params(agent.deploy.safety)
+    agent.subscribe(Stream.PUMP)
+    agent.subscribe(Stream.DISTURBANCE)
+    cfg = agent.config
+    wait_for = list(cfg.wait_for) if cfg.wait_for is not None else \
+        [e.name for e in agent.loaded.rig_agents(agent.rig) if e.name != agent.name]
+    wait_for += [w for w in agent.args.wait_for if w not in wait_for]
+    for name in set(wait_for) | ({loop.controller} if loop.controller else set()):
+        agent.watch(name)
+    agent.ready()
+    loop.wait_start(wait_for)
+    if agent.stopping:
+        return
+    if agent.deploy.mode == "lockstep":
+        loop.run_lockstep()
+    else:
+        loop.run_realtime()
+    while not agent.stopping:  # the run is over: stay up (token, params) until stopped
+        item = agent.inbox.get(0.5)
+        if item is not None and item[0] not in (WAKE,):
+            loop.handle(item, loop.n, loop.n * loop.ts, realtime=True)
+
+
+def main(argv: list[str]) -> int:
+    return run_agent("plant", argv, body)

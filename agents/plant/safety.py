@@ -1,0 +1,136 @@
+"""Safety of the pump, enforced on the plant side (sim plant and rig bridge alike).
+
+Pure kernel: no I/O, no clock of its own — the caller passes ``now_s`` (experiment time in
+lock-step, wall time in realtime) and the levels, and gets back the voltage to apply and the events
+to publish. Rules (DESIGN.md "Safety"):
+
+1. A command is clamped to [u_min_v, u_max_v] V (counted in ``clamped``).
+2. A NaN / ±inf / undecodable command is rejected: the pump is held at 0 V until the next valid
+   command (counted in ``rejected``, event ``safety.rejected``).
+3. Watchdog: no fresh command for more than ``watchdog_s`` → 0 V (event ``watchdog.stale``, once,
+   and ``watchdog.recovered`` when commands come back). The controller's liveliness token going
+   away → 0 V at once (event ``watchdog.controller_lost``) until it is back and commands again.
+4. Overflow interlock: either level at or above ``overflow_cm`` → 0 V (event ``interlock.overflow``)
+   until both are below ``overflow_release_cm`` (event ``interlock.released``).
+
+Usage (per sample, or per control period)::
+
+    s = Safety(SafetyRules(watchdog_s=0.3))
+    events = s.command(u_v, now_s)          # a pump command arrived (float, maybe NaN)
+    events += s.reject("bad bytes", now_s)  # an undecodable message arrived
+    events += s.controller_alive(False, now_s)
+    u_apply, more = s.output(now_s, h1_cm, h2_cm)
+
+Each event is a :class:`SafetyEvent` (kind, severity, message, data) that the agent turns into a
+``twotank_msgs.Event``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+
+class SafetyRules(NamedTuple):
+    """Limits: pump range (V), interlock levels (cm), watchdog time (s, of the caller's clock)."""
+
+    u_min_v: float = 0.0
+    u_max_v: float = 12.0
+    overflow_cm: float = 29.0
+    overflow_release_cm: float = 28.0
+    watchdog_s: float = 0.3
+
+
+class SafetyEvent(NamedTuple):
+    """What to publish: a dotted kind, a severity (info/warning/error), a sentence, figures."""
+
+    kind: str
+    severity: str
+    message: str
+    data: dict
+
+
+class Safety:
+    """The state machine of the rules above. Not thread-safe: call it from one thread."""
+
+    def __init__(self, rules: SafetyRules = SafetyRules()):
+        if not rules.u_min_v < rules.u_max_v:
+            raise ValueError(f"u_min_v ({rules.u_min_v}) must be < u_max_v ({rules.u_max_v})")
+        if not rules.overflow_release_cm <= rules.overflow_cm:
+            raise ValueError(f"overflow_release_cm ({rules.overflow_release_cm}) must be <= overflow_cm ({rules.overflow_cm})")
+        if not rules.watchdog_s > 0:
+            raise ValueError(f"watchdog_s must be > 0 s, got {rules.watchdog_s!r}")
+        self.rules = rules
+        self.u_cmd = 0.0  #: last accepted command, clamped, V (0 after a rejection)
+        self.t_cmd: float | None = None  #: time of the last fresh command (None: none yet)
+        self.alive = True  #: the controller's token is present (the caller reports changes)
+        self.stale = False
+        self.interlocked = False
+        self.rejected = 0
+        self.clamped = 0
+        self.watchdog_trips = 0
+        self.interlock_trips = 0
+
+    def command(self, u_v: float, now_s: float) -> list[SafetyEvent]:
+        """A pump command arrived at ``now_s``: clamp it, or reject it if not finite."""
+        if not isinstance(u_v, (int, float)) or isinstance(u_v, bool) or not math.isfinite(u_v):
+            return self.reject(f"pump command {u_v!r} is not a finite voltage", now_s)
+        r = self.rules
+        u = float(u_v)
+        if u < r.u_min_v or u > r.u_max_v:
+            self.clamped += 1
+            u = r.u_min_v if u < r.u_min_v else r.u_max_v
+        self.u_cmd, self.t_cmd = u, now_s
+        if self.stale:
+            self.stale = False
+            return [SafetyEvent("watchdog.recovered", "info", f"fresh pump commands again at {now_s:.3f} s", {"t_s": now_s})]
+        return []
+
+    def reject(self, reason: str, now_s: float) -> list[SafetyEvent]:
+        """A command that cannot be used (undecodable, NaN, inf): hold the pump at 0 V."""
+        self.rejected += 1
+        self.u_cmd = 0.0
+        return [SafetyEvent("safety.rejected", "warning", f"pump command rejected, pump held at 0 V: {reason}",
+                            {"rejected": self.rejected, "t_s": now_s})]
+
+    def controller_alive(self, alive: bool, now_s: float) -> list[SafetyEvent]:
+        """The controller's liveliness token appeared (True) or went away (False)."""
+        if alive == self.alive:
+            return []
+        self.alive = alive
+        if not alive:
+            self.watchdog_trips += 1
+            self.u_cmd, self.t_cmd = 0.0, None  # nothing it sent before counts any more
+            return [SafetyEvent("watchdog.controller_lost", "error",
+                                f"controller's liveliness token gone at {now_s:.3f} s: pump held at 0 V", {"t_s": now_s})]
+        return [SafetyEvent("watchdog.controller_back", "info", f"controller's token is back at {now_s:.3f} s", {"t_s": now_s})]
+
+    def output(self, now_s: float, h1_cm: float, h2_cm: float) -> tuple[float, list[SafetyEvent]]:
+        """The voltage to apply from ``now_s`` on (V), and the events this decision raises."""
+        r = self.rules
+        events: list[SafetyEvent] = []
+        hi = h1_cm if h1_cm > h2_cm else h2_cm
+        if not self.interlocked and hi >= r.overflow_cm:
+            self.interlocked = True
+            self.interlock_trips += 1
+            events.append(SafetyEvent("interlock.overflow", "error",
+                                      f"level {hi:.2f} cm >= {r.overflow_cm} cm: pump held at 0 V",
+                                      {"h1_cm": h1_cm, "h2_cm": h2_cm, "t_s": now_s}))
+        elif self.interlocked and hi < r.overflow_release_cm:
+            self.interlocked = False
+            events.append(SafetyEvent("interlock.released", "info",
+                                      f"levels back below {r.overflow_release_cm} cm", {"h1_cm": h1_cm, "h2_cm": h2_cm, "t_s": now_s}))
+        if self.alive and self.t_cmd is not None and now_s - self.t_cmd > r.watchdog_s and not self.stale:
+            self.stale = True
+            self.watchdog_trips += 1
+            events.append(SafetyEvent("watchdog.stale", "error",
+                                      f"no fresh pump command for {now_s - self.t_cmd:.3f} s (> {r.watchdog_s} s): pump held at 0 V",
+                                      {"age_s": now_s - self.t_cmd, "t_s": now_s}))
+        if self.interlocked or self.stale or not self.alive or self.t_cmd is None:
+            return 0.0, events
+        return self.u_cmd, events
+
+    def counters(self) -> dict[str, int]:
+        """rejected, clamped, watchdog_trips, interlock_trips (for events and the run's summary)."""
+        return {"rejected": self.rejected, "clamped": self.clamped,
+                "watchdog_trips": self.watchdog_trips, "interlock_trips": self.interlock_trips}

@@ -1,0 +1,380 @@
+"""The agent runtime: what every agent process shares (see /work/notes/RUNTIME_API.md).
+
+An agent module is a ``main(argv)`` that calls :func:`run_agent` with a ``body(agent)`` function.
+:class:`Agent` gives the body:
+
+- ``agent.loaded`` / ``agent.entry.config`` / ``agent.scenario``: the deploy file, this agent's
+  table (decoded by its kind's config Struct) and its rig's scenario;
+- ``agent.session``: the Zenoh session (client around the router unless the deploy says peer);
+- ``agent.publisher(Stream.X)``: a declared publisher on ``twotank/<rig>/<stream>``;
+- ``agent.subscribe(Stream.X)``: the samples go, as ``(tag, bytes)``, into ``agent.inbox``, a
+  bounded queue that the body drains from its own thread. Subscriber callbacks never block and
+  never decode: they only hand the bytes off (a full inbox drops and counts);
+- ``agent.watch(other_agent)``: liveliness of another agent (history on), as ``("alive", name,
+  bool)`` items in the inbox;
+- ``agent.params``: a :class:`ParamStore` answering ``twotank/<rig>/params/<agent>``;
+- ``agent.event(kind, message, ...)``: an Event on ``twotank/<rig>/events``;
+- ``agent.ready()``: declares the liveliness token ``twotank/<rig>/alive/<agent>`` — call it
+  once every subscriber is declared, so whoever sees the token can rely on them;
+- ``agent.stopping``: set by SIGINT/SIGTERM (the inbox is woken too); the body returns, the
+  runtime undeclares everything, closes the session and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import sys
+import threading
+from typing import Any, Callable
+
+import msgspec
+import zenoh
+
+from agents.runtime.config import ConfigError
+from agents.runtime.deploy import AgentEntry, Loaded, load_deploy
+from agents.runtime.session import open_session
+from twotank_msgs import keys
+from twotank_msgs.codec import encode
+from twotank_msgs.keys import Stream
+from twotank_msgs.messages import Event
+
+#: Inbox item tags the runtime itself produces.
+ALIVE = "alive"  # ("alive", agent_name, is_alive)
+WAKE = "wake"  # (WAKE, None, None): a stop request woke the body
+
+
+def setup_logging(rig: str, name: str, level: str = "INFO") -> logging.Logger:
+    """Log lines on stderr naming the rig and the agent: ``12:00:01.123 INFO nominal/plant: ...``."""
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format="%(asctime)s.%(msecs)03d %(levelname)s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+        stream=sys.stderr,
+    )
+    return logging.getLogger(f"{rig}/{name}")
+
+
+class Inbox:
+    """A bounded, non-blocking hand-off from Zenoh callbacks to the agent's thread.
+
+    ``put`` never blocks (a full inbox drops the item and counts it in ``dropped``); ``get(timeout)``
+    returns the next ``(tag, a, b)`` item or None on timeout.
+    """
+
+    def __init__(self, capacity: int = 100_000):
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self.capacity = capacity
+        self.dropped = 0
+
+    def put(self, item: tuple) -> None:
+        if self._q.qsize() >= self.capacity:
+            self.dropped += 1
+            return
+        self._q.put(item)
+
+    def get(self, timeout: float | None = None) -> tuple | None:
+        try:
+            return self._q.get(timeout=timeout) if timeout is None or timeout > 0 else self._q.get_nowait()
+        except queue.Empty:
+            return None
+
+    def get_nowait(self) -> tuple | None:
+        try:
+            return self._q.get_nowait()
+        except queue.Empty:
+            return None
+
+    def wake(self) -> None:
+        """Unblock a waiting ``get`` (used on stop requests)."""
+        self._q.put((WAKE, None, None))
+
+
+class ParamStore:
+    """An agent's run-time parameters: a msgspec Struct, read and changed through the queryable.
+
+    ``current`` is the Struct in force (read it from the agent's thread). A ``set`` from the
+    queryable is validated at once — the changes merged into the current values and converted
+    into the Struct type, so unknown keys, wrong types and failed ``__post_init__`` checks are an
+    error reply naming the key and the value, and nothing changes — then queued; the agent's
+    thread picks it up with :meth:`take` at a sample boundary (so a change applies to whole
+    samples) and the runtime publishes a ``param.set`` event.
+    ``validate``: an optional extra check ``f(new_struct)`` raising ValueError.
+    """
+
+    def __init__(self, value: msgspec.Struct, validate: Callable[[Any], None] | None = None,
+                 readonly: tuple[str, ...] = ()):
+        self.current = value
+        self._validate = validate
+        self._readonly = set(readonly) | self._tag_fields(value)
+        self._pending: queue.SimpleQueue = queue.SimpleQueue()
+
+    @staticmethod
+    def _tag_fields(value) -> set[str]:
+        tf = getattr(type(value).__struct_config__, "tag_field", None)
+        return {tf} if tf and getattr(type(value).__struct_config__, "tag", None) else set()
+
+    def as_dict(self) -> dict[str, Any]:
+        return msgspec.to_builtins(self.current)
+
+    def check(self, changes: dict[str, Any]) -> msgspec.Struct:
+        """The new Struct with ``changes`` applied; ValueError naming the bad key or value."""
+        if not isinstance(changes, dict) or not changes:
+            raise ValueError("a parameter set needs a non-empty JSON object {key: value}")
+        base = self.as_dict()
+        for k in changes:
+            if k in self._readonly:
+                raise ValueError(f"parameter {k!r} cannot be changed at run time")
+            if k not in base:
+                raise ValueError(f"unknown parameter {k!r}; known: {', '.join(sorted(set(base) - self._readonly))}")
+        try:
+            new = msgspec.convert({**base, **changes}, type(self.current), strict=False)
+        except msgspec.ValidationError as e:
+            raise ValueError(f"bad value in {changes}: {e}") from None
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"bad value in {changes}: {e}") from None
+        if self._validate is not None:
+            self._validate(new)
+        return new
+
+    def offer(self, changes: dict[str, Any]) -> msgspec.Struct:
+        """Validate and queue a change (called from the queryable); returns the new Struct."""
+        new = self.check(changes)
+        self._pending.put((new, dict(changes)))
+        return new
+
+    def take(self) -> tuple[msgspec.Struct, dict[str, Any]] | None:
+        """The next queued (new params, changes) and make it current, or None. Agent thread only."""
+        try:
+            new, changes = self._pending.get_nowait()
+        except queue.Empty:
+            return None
+        self.current = new
+        return new, changes
+
+
+class Agent:
+    """One agent process's runtime state (see the module docstring)."""
+
+    def __init__(self, kind: str, args: argparse.Namespace, loaded: Loaded, entry: AgentEntry):
+        self.kind, self.args, self.loaded, self.entry = kind, args, loaded, entry
+        self.rig, self.name = entry.rig, entry.name
+        self.config = entry.config
+        self.deploy = loaded.deploy
+        self.scenario = loaded.scenarios[entry.rig]
+        self.log = setup_logging(self.rig, self.name, args.log_level)
+        self.inbox = Inbox()
+        self.stop_event = threading.Event()
+        self.params: ParamStore | None = None
+        self._decls: list[Any] = []
+        self._pubs: dict[Stream, zenoh.Publisher] = {}
+        self._token = None
+        mode = args.mode or self.deploy.zenoh.mode
+        self.session = open_session(self.deploy.zenoh, mode=mode, connect=args.connect or None,
+                                    listen=args.listen or None)
+        self._events = self.publisher(Stream.EVENTS)
+        self.log.info("session open (%s mode, connect %s)", mode, args.connect or self.deploy.zenoh.connect)
+
+    # -- properties ------------------------------------------------------------------------
+    @property
+    def stopping(self) -> bool:
+        return self.stop_event.is_set()
+
+    def stop(self) -> None:
+        """Ask the body to return (what SIGINT/SIGTERM do)."""
+        self.stop_event.set()
+        self.inbox.wake()
+
+    # -- declarations ----------------------------------------------------------------------
+    def key(self, stream: Stream) -> str:
+        return keys.stream(self.rig, stream)
+
+    def publisher(self, stream: Stream, *, express: bool = False) -> zenoh.Publisher:
+        """A publisher on this rig's ``stream`` (one per stream, reused). BLOCK congestion control:
+        a lock-step run must not lose a sample to a full queue. ``express``: send at once,
+        without waiting to batch (for the messages on a step's critical path)."""
+        pub = self._pubs.get(stream)
+        if pub is None:
+            pub = self.session.declare_publisher(self.key(stream), congestion_control=zenoh.CongestionControl.BLOCK,
+                                                 express=express)
+            self._pubs[stream] = pub
+        return pub
+
+    def subscribe(self, stream: Stream, tag: str | None = None, rig: str | None = None) -> None:
+        """Subscribe to ``stream`` of ``rig`` (default: this rig): each sample goes into the inbox
+        as ``(tag or stream.value, payload bytes, None)``. The callback only hands off."""
+        tag = tag or stream.value
+        put = self.inbox.put
+
+        def on_sample(sample: zenoh.Sample, _tag=tag, _put=put):
+            _put((_tag, sample.payload.to_bytes(), None))
+
+        self._decls.append(self.session.declare_subscriber(keys.stream(rig or self.rig, stream), on_sample))
+
+    def watch(self, agent_name: str, rig: str | None = None) -> None:
+        """Follow another agent's liveliness token: ``("alive", agent_name, True/False)`` items in
+        the inbox, starting with the current state (history on)."""
+        put = self.inbox.put
+
+        def on_token(sample: zenoh.Sample, _n=agent_name, _put=put):
+            _put((ALIVE, _n, sample.kind == zenoh.SampleKind.PUT))
+
+        self._decls.append(self.session.liveliness().declare_subscriber(
+            keys.alive(rig or self.rig, agent_name), on_token, history=True))
+
+    def serve_params(self, value: msgspec.Struct, validate: Callable[[Any], None] | None = None,
+                     readonly: tuple[str, ...] = ()) -> ParamStore:
+        """Declare ``twotank/<rig>/params/<agent>``: a query without payload gets the parameters
+        as JSON; a query whose payload is a JSON object sets them (validated; an error reply
+        names the bad key or value and nothing changes)."""
+        store = ParamStore(value, validate, readonly)
+        self.params = store
+        key = keys.params(self.rig, self.name)
+        log = self.log
+
+        def on_query(query: zenoh.Query):
+            try:
+                payload = query.payload
+                if payload is None or len(payload) == 0:
+                    query.reply(key, json.dumps(store.as_dict()))
+                    return
+                try:
+                    changes = json.loads(payload.to_bytes())
+                except ValueError as e:
+                    query.reply_err(f"parameter set: payload is not JSON ({e})")
+                    return
+                try:
+                    new = store.offer(changes)
+                except ValueError as e:
+                    log.warning("parameter set refused: %s", e)
+                    query.reply_err(str(e))
+                    return
+                log.info("parameter set accepted: %s", changes)
+                query.reply(key, msgspec.json.encode(new))
+            finally:
+                query.drop()
+
+        self._decls.append(self.session.declare_queryable(key, on_query))
+        return store
+
+    def take_params(self, seq: int = 0, t: float = 0.0) -> msgspec.Struct | None:
+        """At a sample boundary: the new parameters if a set arrived (and publish the
+        ``param.set`` event stamped with this sample), else None."""
+        if self.params is None:
+            return None
+        got = self.params.take()
+        if got is None:
+            return None
+        new, changes = got
+        data = {k: (v if isinstance(v, (int, float, str, bool)) else json.dumps(v)) for k, v in changes.items()}
+        self.event("param.set", f"parameters changed from sample {seq}: {changes}", seq=seq, t=t, data=data)
+        return new
+
+    def ready(self) -> None:
+        """Declare the liveliness token (after every subscriber and queryable)."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(keys.alive(self.rig, self.name))
+            self.log.info("up: %s", keys.alive(self.rig, self.name))
+
+    # -- publishing ------------------------------------------------------------------------
+    def event(self, kind: str, message: str = "", *, severity: str = "info", seq: int = 0, t: float = 0.0,
+              data: dict[str, Any] | None = None) -> None:
+        """Publish an Event (and log it: warnings and errors at their level)."""
+        ev = Event(t=max(0.0, float(t)), seq=max(0, int(seq)), source=self.name, kind=kind, severity=severity,
+                   message=message, data=data or {})
+        level = {"info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}[severity]
+        self.log.log(level, "event %s: %s", kind, message)
+        try:
+            self._events.put(encode(ev))
+        except Exception as e:  # a closing session must not turn an event into a crash
+            self.log.warning("could not publish event %s: %s", kind, e)
+
+    # -- teardown --------------------------------------------------------------------------
+    def close(self) -> None:
+        """Undeclare the token, subscribers, queryable and publishers, close the session."""
+        for obj in ([self._token] if self._token is not None else []) + self._decls + list(self._pubs.values()):
+            try:
+                obj.undeclare()
+            except Exception:
+                pass
+        self._token = None
+        self._decls.clear()
+        self._pubs.clear()
+        try:
+            self.session.close()
+        except Exception:
+            pass
+
+
+def agent_parser(kind: str) -> argparse.ArgumentParser:
+    """The command line every agent takes (``twotank agent KIND ...``)."""
+    p = argparse.ArgumentParser(prog=f"twotank agent {kind}", description=f"Run the {kind} agent of a deploy file.")
+    p.add_argument("--config", required=True, metavar="DEPLOY.toml", help="the deploy file")
+    p.add_argument("--name", default=None, help=f"agent name in the deploy file (default: the only {kind} agent)")
+    p.add_argument("--rig", default=None, help="rig name (default: the rig that has an agent of that name)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; overrides zenoh.connect)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on (peer mode; repeatable)")
+    p.add_argument("--mode", choices=("client", "peer"), default=None, help="override zenoh.mode")
+    p.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
+                   help="override a deploy or scenario field (same as twotank run --set)")
+    p.add_argument("--wait-for", action="append", default=[], metavar="AGENT",
+                   help="(plant) also wait for this agent's liveliness token before sample 0")
+    p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    return p
+
+
+def resolve_entry(loaded: Loaded, kind: str, name: str | None, rig: str | None) -> AgentEntry:
+    """The deploy entry this process runs; ConfigError naming what is ambiguous or missing."""
+    cands = [a for a in loaded.agents if (rig is None or a.rig == rig) and (a.name == name if name else a.kind == kind)]
+    if not cands:
+        raise ConfigError(f"{loaded.path}: no {kind} agent{f' named {name!r}' if name else ''}"
+                          f"{f' on rig {rig!r}' if rig else ''}")
+    if len(cands) > 1:
+        where = ", ".join(f"{a.rig}/{a.name}" for a in cands)
+        raise ConfigError(f"{loaded.path}: several agents match ({where}): give --rig and --name")
+    if cands[0].kind != kind:
+        raise ConfigError(f"{loaded.path}: agent {cands[0].rig}/{cands[0].name} is a {cands[0].kind!r}, not a {kind!r}")
+    return cands[0]
+
+
+def run_agent(kind: str, argv: list[str], body: Callable[[Agent], Any]) -> int:
+    """Parse ``argv``, load the deploy file, open the session, run ``body(agent)``, clean up.
+
+    Returns the exit code: 0 after a normal end or SIGINT/SIGTERM, 2 on a configuration error,
+    1 if the body raised.
+    """
+    args = agent_parser(kind).parse_args(argv)
+    try:
+        loaded = load_deploy(args.config, args.overrides)
+        entry = resolve_entry(loaded, kind, args.name, args.rig)
+    except ConfigError as e:
+        print(f"twotank agent {kind}: {e}", file=sys.stderr)
+        return 2
+    agent = Agent(kind, args, loaded, entry)
+
+    def on_signal(signum, _frame):
+        agent.log.info("%s: stopping", signal.Signals(signum).name)
+        agent.stop()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    rc = 0
+    try:
+        body(agent)
+    except ConfigError as e:
+        agent.log.error("%s", e)
+        rc = 2
+    except Exception:
+        agent.log.exception("agent failed")
+        rc = 1
+    finally:
+        if agent.inbox.dropped:
+            agent.log.warning("inbox dropped %d items (full)", agent.inbox.dropped)
+        agent.close()
+        agent.log.info("closed")
+    return rc

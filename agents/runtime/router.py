@@ -1,0 +1,39 @@
+"""``twotank router``: a Zenoh router in a Python process (for a lab host, or the launcher).
+
+Listens on the given endpoints (default tcp/127.0.0.1:7447), multicast scouting and gossip off,
+optionally from a JSON5 config file (``deploy/zenoh/``: authentication, access control). Runs
+until SIGINT/SIGTERM, then closes and exits 0. Prints ``router listening on ...`` once open.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from agents.runtime.deploy import ZenohConfig
+from agents.runtime.session import open_session
+
+
+def cli(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="twotank router", description="Run a Zenoh router alone.")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+    p.add_argument("--config", default="", metavar="FILE.json5",
+                   help="Zenoh JSON5 router config (e.g. deploy/zenoh/router-lab.json5); --listen still applies")
+    args = p.parse_args(argv)
+    listen = args.listen or (None if args.config else ["tcp/127.0.0.1:7447"])
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        session = open_session(ZenohConfig(), mode="router", listen=listen, config_file=args.config)
+    except Exception as e:
+        print(f"twotank router: cannot start: {e}", file=sys.stderr)
+        return 1
+    print(f"router listening on {', '.join(listen or ['(config file)'])} (zid {session.zid()})", file=sys.stderr, flush=True)
+    while not stop.wait(0.5):
+        pass
+    session.close()
+    return 0
