@@ -31,6 +31,7 @@ AGENT_KINDS: dict[str, str] = {
     "metrics": "agents.metrics.agent:main",
     "recorder": "agents.recorder.agent:main",
     "rig": "agents.rig.agent:main",
+    "emulator": "agents.rig.emulator:main",
 }
 
 

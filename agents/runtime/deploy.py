@@ -184,6 +184,7 @@ AGENT_CONFIGS: dict[str, str] = {
     "metrics": "agents.runtime.deploy:MetricsAgentConfig",
     "recorder": "agents.recorder.agent:RecorderConfig",
     "rig": "agents.rig.agent:RigConfig",
+    "emulator": "agents.rig.emulator:EmulatorAgentConfig",
 }
 
 
