@@ -143,10 +143,11 @@ def test_pump_figures_energy_tv_and_time_above_29():
 
 # -- per disturbance --------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("e_pre", [0.0, 0.3])
+@pytest.mark.parametrize("e_pre", [0.0, 0.3, -0.8])
 def test_disturbance_bump_peak_and_rejection(e_pre):
-    """|e| = e_pre + A·e^(-(t - 100)/τ) after t = 100 s: peak e_pre + A, back in the band
-    max(2 % r, e_pre + 0.1) after τ·ln(A / (band - e_pre))."""
+    """e = e_pre + A·e^(-(t - 100)/τ) after t = 100 s, e_pre a static error before it: the peak
+    deviation from the pre-disturbance error is A, and it is back within 2 % of r (0.2 cm) of that
+    error after τ·ln(A / 0.2)."""
     ts, tau, A = 0.1, 10.0, 1.5
     t = times(300.0, ts)
     r = np.full_like(t, 10.0)
@@ -156,12 +157,29 @@ def test_disturbance_bump_peak_and_rejection(e_pre):
     k = MetricsKernel([Plateau(10.0, 4.0, 0.0, 50.0, 300.0)], [ev], ts)
     m = run(k, t, h1, h1, r, r)
     (d,) = m.disturbances
-    band = max(0.2, e_pre + 0.1)
     assert d.kind == "outlet" and d.t_start_s == 100.0 and d.t_end_s == 120.0
-    assert d.band_cm == pytest.approx(band)
-    assert d.peak_dev_cm == pytest.approx(e_pre + A)
+    assert d.band_cm == pytest.approx(0.2)
+    assert d.pre_error_cm == pytest.approx(e_pre)
+    assert d.peak_dev_cm == pytest.approx(A)
     assert d.t_peak_s == pytest.approx(100.0)
-    assert d.rejection_time_s == pytest.approx(tau * math.log(A / (band - e_pre)), abs=ts)
+    assert d.peak_error_cm == pytest.approx(max(abs(e_pre), abs(e_pre + A)))
+    # (for e_pre < 0, e crosses the reference on the way down, x ≈ 4..9 s, and leaves |e| ≤ 0.2
+    # again: passing through the band is not a return, the last sample outside counts)
+    assert d.rejection_time_s == pytest.approx(tau * math.log(A / 0.2), abs=ts)
+
+
+def test_rejection_counts_a_return_onto_the_reference():
+    """An integrator may remove the static error the disturbance found: back on r is rejected too."""
+    ts = 0.1
+    t = times(300.0, ts)
+    r = np.full_like(t, 10.0)
+    e = np.where(t < 100.0, -0.8, np.where(t < 130.0, 0.6, 0.0))  # before, bump, then on r
+    k = MetricsKernel([Plateau(10.0, 4.0, 0.0, 50.0, 300.0)], [Inflow(t_start_s=100.0, t_end_s=105.0, q_cm3_s=50.0)], ts)
+    m = run(k, t, r + e, r, r, r)
+    (d,) = m.disturbances
+    assert d.pre_error_cm == pytest.approx(-0.8)
+    assert d.peak_dev_cm == pytest.approx(1.4) and d.peak_error_cm == pytest.approx(0.6)
+    assert d.rejection_time_s == pytest.approx(30.0)
 
 
 def test_disturbance_not_rejected_is_none_and_window_ends_with_plateau():

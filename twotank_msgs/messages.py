@@ -101,7 +101,8 @@ class PlateauMetrics(msgspec.Struct, kw_only=True, frozen=True):
 
 
 class DisturbanceMetrics(msgspec.Struct, kw_only=True, frozen=True):
-    """Figures of one disturbance: peak deviation of h1 from r (cm) and rejection time (s)."""
+    """Figures of one disturbance: peak deviation of h1 from its pre-disturbance tracking (cm) and
+    rejection time (s); see agents.metrics.kernel for the definitions."""
 
     kind: str
     t_start_s: float
@@ -110,7 +111,9 @@ class DisturbanceMetrics(msgspec.Struct, kw_only=True, frozen=True):
     rejection_time_s: float | None = None
     # Added after schema v1 (optional, defaults: old receivers ignore them).
     t_peak_s: float | None = None  #: time of the peak deviation, s
-    band_cm: float | None = None  #: |h1 - r| band that counts as rejected, cm
+    band_cm: float | None = None  #: deviation band that counts as rejected, cm
+    pre_error_cm: float | None = None  #: mean h1 - r over the 20 s before the start, cm
+    peak_error_cm: float | None = None  #: max |h1 - r| from the start to the plateau's end, cm
 
 
 class Metrics(Message):

@@ -48,16 +48,18 @@ the plateau's last ``window_s`` = 20 s, [max(t_start, t_end − 20), t_end).
   y_final_cm          y_∞.
 
 Per disturbance (starting at t_d; its window is [t_d, end of the plateau whose [t_ramp, t_end)
-holds t_d), or to the end of the run if none does):
-  peak_dev_cm         max |e| over the window (t_peak_s: when, first occurrence).
-  rejection_time_s    (first sample time after the last sample outside the band in the window) − t_d,
-                      band_cm = max(2 % of r, e_pre + 0.1 cm), e_pre = mean |e| over the 20 s
-                      (``window_s``) before t_d (0 if no sample there) and r the plateau's level
-                      (or the first window sample's r). The pre-disturbance error term keeps the
-                      figure defined under model mismatch, where the static error may exceed 2 %;
-                      a mean rather than one sample keeps sensor noise out of the band. 0 if the
-                      deviation never leaves the band; None while the latest window sample is
-                      outside it.
+holds t_d), or to the end of the run if none does). ē_pre is the signed mean error over the 20 s
+(``window_s``) before t_d (0 if no sample there): the tracking error the disturbance found, which
+under model mismatch is a static error of several % that must not be mistaken for its effect.
+  peak_dev_cm         max |e − ē_pre| over the window: the disturbance's own effect (= max |h1 − r|
+                      when the loop was on the reference before it). t_peak_s: when (first
+                      occurrence). peak_error_cm: the literal max |h1 − r| over the window.
+  rejection_time_s    (first sample time after the last sample "outside" in the window) − t_d, a
+                      sample being outside when both |e − ē_pre| > band_cm (not back to the error it
+                      had) and |e| > band_cm (not on the reference either: an integrator may remove
+                      the pre-disturbance error meanwhile); band_cm = max(2 % of r, 0.1 cm), r the
+                      plateau's level (or the first window sample's r). 0 if no sample is outside;
+                      None while the latest window sample is outside.
 """
 
 from __future__ import annotations
@@ -209,56 +211,65 @@ class _Disturbance:
     """Accumulators of one disturbance event."""
 
     def __init__(self, kind: str, t_start: float, t_end: float, t_win_end: float, r_ref,
-                 half: float, window_s: float, band_pct: float, margin_cm: float):
+                 half: float, window_s: float, band_pct: float, floor_cm: float):
         self.kind, self.t_start, self.t_end = kind, t_start, t_end
         self.win = (t_start - half, t_win_end - half)
         self.pre = (t_start - window_s - half, t_start - half)
-        self.r_ref, self.band_pct, self.margin = r_ref, band_pct, margin_cm
-        self.n_pre, self.s_pre = 0, 0.0  # |e| before the start: the pre-disturbance error
-        self.band = None  # fixed at the first window sample
-        self.peak = self.t_peak = None
+        self.r_ref, self.band_pct, self.floor = r_ref, band_pct, floor_cm
+        self.n_pre, self.s_pre = 0, 0.0  # signed e before the start: the pre-disturbance error
+        self.e_pre = None  # its mean, fixed (with the band) at the first window sample
+        self.band = None
+        self.peak = self.t_peak = None  # max |e - e_pre|
+        self.peak_err = None  # max |e|
         self.settle_t = None
         self.seen = False
 
-    def _fix_band(self, r_first: float):
+    def _fix(self, r_first: float):
         r = self.r_ref if self.r_ref is not None else r_first
-        e_pre = self.s_pre / self.n_pre if self.n_pre else 0.0
-        self.band = max(self.band_pct / 100.0 * r, e_pre + self.margin)
+        self.e_pre = self.s_pre / self.n_pre if self.n_pre else 0.0
+        self.band = max(self.band_pct / 100.0 * r, self.floor)
 
-    def sample(self, t, ae, r):
+    def sample(self, t, e, ae, r):
         lo, hi = self.pre
         if lo <= t < hi:
             self.n_pre += 1
-            self.s_pre += ae
+            self.s_pre += e
             return
         lo, hi = self.win
         if not lo <= t < hi:
             return
         if self.band is None:
-            self._fix_band(r)
-        if self.peak is None or ae > self.peak:
-            self.peak, self.t_peak = ae, t
-        if ae > self.band:
+            self._fix(r)
+        dev = abs(e - self.e_pre)
+        if self.peak is None or dev > self.peak:
+            self.peak, self.t_peak = dev, t
+        if self.peak_err is None or ae > self.peak_err:
+            self.peak_err = ae
+        if dev > self.band and ae > self.band:
             self.settle_t = None
         elif self.settle_t is None:
             self.settle_t = t
         self.seen = True
 
-    def chunk(self, t, ae, r):
+    def chunk(self, t, e, ae, r):
         j0, j1 = np.searchsorted(t, self.pre)
         if j1 > j0:
             self.n_pre += int(j1 - j0)
-            self.s_pre = _acc(self.s_pre, ae[j0:j1])
+            self.s_pre = _acc(self.s_pre, e[j0:j1])
         i0, i1 = np.searchsorted(t, self.win)
         if i1 <= i0:
             return
-        ts, es = t[i0:i1], ae[i0:i1]
+        ts, aes = t[i0:i1], ae[i0:i1]
         if self.band is None:
-            self._fix_band(float(r[i0]))
-        k = int(es.argmax())
-        if self.peak is None or es[k] > self.peak:
-            self.peak, self.t_peak = float(es[k]), float(ts[k])
-        out = es > self.band
+            self._fix(float(r[i0]))
+        devs = np.abs(e[i0:i1] - self.e_pre)
+        k = int(devs.argmax())
+        if self.peak is None or devs[k] > self.peak:
+            self.peak, self.t_peak = float(devs[k]), float(ts[k])
+        m = float(aes.max())
+        if self.peak_err is None or m > self.peak_err:
+            self.peak_err = m
+        out = (devs > self.band) & (aes > self.band)
         if out.any():
             k = len(out) - 1 - int(out[::-1].argmax())
             self.settle_t = float(ts[k + 1]) if k + 1 < len(ts) else None
@@ -270,7 +281,8 @@ class _Disturbance:
         rej = self.settle_t - self.t_start if self.seen and self.settle_t is not None else None
         return DisturbanceMetrics(kind=self.kind, t_start_s=self.t_start, t_end_s=self.t_end,
                                   peak_dev_cm=self.peak, rejection_time_s=rej,
-                                  t_peak_s=self.t_peak, band_cm=self.band)
+                                  t_peak_s=self.t_peak, band_cm=self.band,
+                                  pre_error_cm=self.e_pre, peak_error_cm=self.peak_err)
 
 
 def _kind(ev) -> str:
@@ -292,17 +304,17 @@ class MetricsKernel:
     window_s: length of the plateau tail for y_∞, steady error and steady voltage (paper: 20 s), and
       of the span before a disturbance its pre-disturbance error is averaged over, s.
     band_pct: settling band and base rejection band, % of r.
-    reject_margin_cm: margin over the pre-disturbance error of the rejection band, cm.
+    band_floor_cm: smallest rejection band, cm (keeps sensor noise at low levels out of it).
     h_high_cm: level above which time is counted in ``time_above_29_s``, cm.
     """
 
     def __init__(self, plateaus, disturbances=(), ts_s: float = 0.1, *, window_s: float = 20.0,
-                 band_pct: float = 2.0, reject_margin_cm: float = 0.1, h_high_cm: float = 29.0):
+                 band_pct: float = 2.0, band_floor_cm: float = 0.1, h_high_cm: float = 29.0):
         for name, v in (("ts_s", ts_s), ("window_s", window_s), ("band_pct", band_pct)):
             if not (isinstance(v, _SCALARS) and math.isfinite(v) and v > 0):
                 raise ValueError(f"MetricsKernel: {name} must be a finite number > 0, got {v!r}")
-        if not (math.isfinite(reject_margin_cm) and reject_margin_cm >= 0):
-            raise ValueError(f"MetricsKernel: reject_margin_cm must be >= 0, got {reject_margin_cm!r}")
+        if not (math.isfinite(band_floor_cm) and band_floor_cm >= 0):
+            raise ValueError(f"MetricsKernel: band_floor_cm must be >= 0, got {band_floor_cm!r}")
         self.ts_s = float(ts_s)
         self.h_high_cm = float(h_high_cm)
         half = 0.5 * self.ts_s
@@ -318,7 +330,7 @@ class MetricsKernel:
             t_win_end = home[0].t_end_s if home else math.inf
             r_ref = float(home[0].r_cm) if home else None
             self._dists.append(_Disturbance(_kind(e), float(e.t_start_s), float(e.t_end_s), t_win_end,
-                                            r_ref, half, window_s, band_pct, reject_margin_cm))
+                                            r_ref, half, window_s, band_pct, band_floor_cm))
         self.n = 0
         self._s_ae = self._s_e2 = self._s_u = self._s_u2 = self._s_tv = 0.0
         self._n_high = 0
@@ -376,7 +388,7 @@ class MetricsKernel:
         for p in self._plateaus:
             p.sample(t, h1, ae, r, u)
         for d in self._dists:
-            d.sample(t, ae, r)
+            d.sample(t, e, ae, r)
         self.n += 1
         self._last = (t, h1, r, u)
 
@@ -416,7 +428,7 @@ class MetricsKernel:
         for p in self._plateaus:
             p.chunk(t, h1, ae, r, u)
         for d in self._dists:
-            d.chunk(t, ae, r)
+            d.chunk(t, e, ae, r)
         self.n += n
         self._last = (float(t[-1]), float(h1[-1]), float(r[-1]), float(u[-1]))
 
