@@ -1,0 +1,282 @@
+"""The lab router's security, with real Zenoh sessions against a real router subprocess running the
+committed deploy/zenoh/router-lab.json5 (only ports and file paths overridden):
+
+- authentication: no credentials, a wrong password, an unknown user -> zenoh.open raises (the router
+  closes the transport during the handshake); the right credentials open;
+- TLS: a client without the lab CA, or trusting another CA, is refused; with mTLS a client without a
+  certificate is refused, one with a lab certificate connects;
+- access control (default deny): the full role x stream matrix of puts, checked by an independent
+  subscriber; a monitor's put on pump and its `param set` never reach anyone; only the operator's
+  query reaches a params queryable; only agent roles can declare liveliness tokens.
+"""
+
+from __future__ import annotations
+
+import stat
+import subprocess
+import threading
+
+import pytest
+import zenoh
+
+from agents.runtime import secrets
+from agents.runtime.config import ConfigError
+from labnet import ROUTER_LAB, Router, client_config, free_port, lab_router_overrides, make_certs, wait_for
+from twotank_msgs import keys
+from twotank_msgs.codec import encode
+from twotank_msgs.keys import Stream
+from twotank_msgs.messages import Event, Pump
+
+RIG = "lab1"
+
+#: Which role may put on which stream (everything else must be dropped by the router).
+ALLOWED_PUTS = {
+    "plant": {Stream.LEVELS, Stream.EVENTS},
+    "rig": {Stream.LEVELS, Stream.EVENTS},
+    "controller": {Stream.PUMP, Stream.CONTROLLER, Stream.EVENTS},
+    "scheduler": {Stream.REFERENCE, Stream.DISTURBANCE, Stream.EVENTS},
+    "metrics": {Stream.METRICS, Stream.EVENTS},
+    "recorder": {Stream.EVENTS},
+    "operator": set(),
+    "monitor": set(),
+}
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    """Secrets, certificates and a TLS router with auth + ACL; yields (endpoint, creds, certs, tmp)."""
+    tmp = tmp_path_factory.mktemp("lab")
+    sdir = tmp / "secrets"
+    secrets.init(sdir)
+    certs = make_certs(tmp / "certs", "router", "controller", "monitor")
+    port = free_port()
+    router = Router(ROUTER_LAB, lab_router_overrides(port, sdir, certs), tmp / "router.log").start()
+    creds = {r: secrets.load_credentials(sdir / f"{r}.toml") for r in secrets.ROLES}
+    try:
+        yield f"tls/127.0.0.1:{port}", creds, certs, tmp
+    finally:
+        router.stop()
+
+
+def open_as(lab, role: str) -> zenoh.Session:
+    endpoint, creds, certs, _ = lab
+    c = creds[role]
+    return zenoh.open(client_config(endpoint, c.user, c.password, ca=certs / "ca.pem"))
+
+
+# --- secrets init -----------------------------------------------------------------------------------
+
+
+def test_secrets_init_writes_private_files_and_never_overwrites(tmp_path):
+    d = tmp_path / "s"
+    written = secrets.init(d, ["controller", "monitor"])
+    assert stat.S_IMODE(d.stat().st_mode) == 0o700
+    for f in written:
+        assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+    ctl = secrets.load_credentials(d / "controller.toml")
+    mon = secrets.load_credentials(d / "monitor.toml")
+    assert ctl.user == "controller" and len(ctl.password) >= 32 and ctl.password != mon.password
+    assert "password=<hidden>" in repr(ctl) and ctl.password not in repr(ctl)
+    lines = (d / "router-users.txt").read_text().splitlines()
+    assert sorted(lines) == sorted([f"controller:{ctl.password}", f"monitor:{mon.password}"])
+
+    with pytest.raises(FileExistsError, match="controller.toml"):
+        secrets.init(d, ["controller"])
+    assert secrets.load_credentials(d / "controller.toml") == ctl  # untouched
+    # A new role later: the dictionary keeps the others.
+    secrets.init(d, ["plant"])
+    users = {line.split(":")[0] for line in (d / "router-users.txt").read_text().splitlines()}
+    assert users == {"controller", "monitor", "plant"}
+    secrets.init(d, ["controller"], force=True)
+    assert secrets.load_credentials(d / "controller.toml").password != ctl.password
+
+    assert secrets.cli(["init", "--dir", str(d), "--roles", "monitor"]) == 1  # exists, no --force
+
+
+def test_credentials_readable_by_others_are_refused(tmp_path):
+    secrets.init(tmp_path, ["monitor"])
+    f = tmp_path / "monitor.toml"
+    f.chmod(0o644)
+    with pytest.raises(ConfigError, match="chmod 600"):
+        secrets.load_credentials(f)
+    with pytest.raises(ValueError, match="invalid"):
+        secrets.init(tmp_path / "x", ["bad:name"])
+
+
+def test_make_certs_issues_verifiable_certificates_with_sans(tmp_path):
+    certs = make_certs(tmp_path / "c", "router=DNS:zenoh.lab,IP:10.0.0.2", "monitor")
+    for name in ("router", "monitor"):
+        subprocess.run(["openssl", "verify", "-CAfile", certs / "ca.pem", certs / f"{name}.pem"], check=True,
+                       capture_output=True)
+        assert stat.S_IMODE((certs / f"{name}-key.pem").stat().st_mode) == 0o600
+    text = subprocess.run(["openssl", "x509", "-in", certs / "router.pem", "-noout", "-text"], check=True,
+                          capture_output=True, text=True).stdout
+    assert "DNS:zenoh.lab" in text and "IP Address:10.0.0.2" in text and "IP Address:127.0.0.1" in text
+    assert "CN = router" in text
+    ca_before = (certs / "ca.pem").read_bytes()
+    make_certs(certs, "controller")  # adds a host, keeps the CA
+    assert (certs / "ca.pem").read_bytes() == ca_before and (certs / "controller.pem").exists()
+
+
+# --- authentication and TLS -------------------------------------------------------------------------
+
+
+def test_right_credentials_open(lab):
+    s = open_as(lab, "monitor")
+    s.close()
+
+
+@pytest.mark.parametrize("who", ["no credentials", "wrong password", "unknown user"])
+def test_bad_credentials_are_refused_at_open(lab, who):
+    endpoint, creds, certs, _ = lab
+    user, pw = {"no credentials": (None, None),
+                "wrong password": ("controller", creds["monitor"].password),
+                "unknown user": ("intruder", "secret")}[who]
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        zenoh.open(client_config(endpoint, user, pw, ca=certs / "ca.pem"))
+
+
+def test_tls_without_the_lab_ca_is_refused(lab, tmp_path):
+    endpoint, creds, certs, _ = lab
+    c = creds["monitor"]
+    with pytest.raises(zenoh.ZError):  # system roots only: the lab CA is unknown
+        zenoh.open(client_config(endpoint, c.user, c.password))
+    other = make_certs(tmp_path / "other", "x")  # a different CA
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(client_config(endpoint, c.user, c.password, ca=other / "ca.pem"))
+    with pytest.raises(zenoh.ZError):  # plain TCP on the TLS port
+        zenoh.open(client_config(endpoint.replace("tls/", "tcp/"), c.user, c.password))
+
+
+def test_mutual_tls_needs_a_lab_client_certificate(lab, tmp_path):
+    _, creds, certs, tmp = lab
+    port = free_port()
+    router = Router(ROUTER_LAB, lab_router_overrides(port, tmp / "secrets", certs, mtls=True),
+                    tmp_path / "router-mtls.log").start()
+    try:
+        endpoint, c = f"tls/127.0.0.1:{port}", creds["controller"]
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(client_config(endpoint, c.user, c.password, ca=certs / "ca.pem"))
+        other = make_certs(tmp_path / "other", "controller")  # a certificate from another CA
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(client_config(endpoint, c.user, c.password, ca=certs / "ca.pem",
+                                     cert=other / "controller.pem", key=other / "controller-key.pem"))
+        s = zenoh.open(client_config(endpoint, c.user, c.password, ca=certs / "ca.pem",
+                                     cert=certs / "controller.pem", key=certs / "controller-key.pem"))
+        s.close()
+    finally:
+        router.stop()
+
+
+# --- access control ---------------------------------------------------------------------------------
+
+
+def test_each_role_puts_only_its_own_streams(lab):
+    """Every role puts on every stream; an independent recorder session sees exactly the allowed ones."""
+    got: set[tuple[str, str]] = set()
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        with lock:
+            got.add((sample.payload.to_bytes().decode(), str(sample.key_expr)))
+
+    watcher = open_as(lab, "recorder")
+    sessions = {r: open_as(lab, r) for r in ALLOWED_PUTS}
+    try:
+        watcher.declare_subscriber(keys.everything(RIG), on_sample)
+        # The sub's declaration has reached the router once an allowed put gets through.
+        assert wait_for(lambda: (sessions["plant"].put(keys.stream(RIG, Stream.EVENTS), b"probe") or
+                                 ("probe", keys.stream(RIG, Stream.EVENTS)) in got))
+        with lock:
+            got.clear()
+        expected = set()
+        for role, s in sessions.items():
+            for st in Stream:
+                s.put(keys.stream(RIG, st), role.encode())
+                if st in ALLOWED_PUTS[role]:
+                    expected.add((role, keys.stream(RIG, st)))
+        assert wait_for(lambda: expected <= got)
+        # Denied puts, if they were going to arrive, would have arrived with the allowed ones;
+        # a settle period lets a straggler show up before asserting.
+        wait_for(lambda: False, timeout_s=0.5)
+        with lock:
+            assert got - {("probe", keys.stream(RIG, Stream.EVENTS))} == expected
+    finally:
+        for s in [watcher, *sessions.values()]:
+            s.close()
+
+
+def test_monitor_and_plant_cannot_command_the_pump(lab):
+    """A controller-rights subscriber on pump receives the controller's command, never the others'."""
+    pump = keys.stream(RIG, Stream.PUMP)
+    got: list[str] = []
+    plant_side = open_as(lab, "plant")  # the plant side subscribes pump
+    ctl, mon, plant2 = open_as(lab, "controller"), open_as(lab, "monitor"), open_as(lab, "rig")
+    try:
+        plant_side.declare_subscriber(pump, lambda s: got.append(s.payload.to_bytes().decode()))
+        assert wait_for(lambda: ctl.put(pump, "probe") or "probe" in got)
+        for s, who in [(mon, "monitor"), (plant2, "rig"), (ctl, "controller")]:
+            # A well-formed, plausible command: only the sender's role tells it apart.
+            s.put(pump, encode(Pump(t=1.0, seq=10, u=12.0, source=who)).hex())
+        ctl_cmd = encode(Pump(t=1.0, seq=10, u=12.0, source="controller")).hex()
+        assert wait_for(lambda: ctl_cmd in got)
+        wait_for(lambda: False, timeout_s=0.5)
+        assert [g for g in got if g != "probe"] == [ctl_cmd]
+    finally:
+        for s in (plant_side, ctl, mon, plant2):
+            s.close()
+
+
+def test_param_set_from_monitor_never_reaches_the_agent(lab):
+    """Only the operator's query reaches a params queryable; the monitor's and the plant's get nothing."""
+    key = keys.params(RIG, "controller")
+    seen: list[str] = []
+
+    def on_query(q):
+        seen.append(str(q.selector))
+        q.reply(q.key_expr, b"ok")
+
+    agent = open_as(lab, "controller")
+    others = {r: open_as(lab, r) for r in ("operator", "monitor", "plant", "scheduler")}
+    try:
+        agent.declare_queryable(key, on_query)
+        assert wait_for(lambda: any(r.ok for r in others["operator"].get(key + "?probe", timeout=1.0)))
+        seen.clear()
+        replies = {}
+        for role, s in others.items():
+            replies[role] = [r.ok.payload.to_bytes() for r in s.get(key + f"?set&kp=0&by={role}", timeout=1.0) if r.ok]
+        assert replies == {"operator": [b"ok"], "monitor": [], "plant": [], "scheduler": []}
+        assert seen == [f"{key}?set&kp=0&by=operator"]
+    finally:
+        for s in [agent, *others.values()]:
+            s.close()
+
+
+def test_only_agents_declare_liveliness_tokens(lab):
+    """A monitor's (or operator's) token never appears; an agent's does; everyone can read liveliness."""
+    alive: set[str] = set()
+    reader = open_as(lab, "monitor")
+    sessions = {r: open_as(lab, r) for r in ("controller", "monitor", "operator")}
+    try:
+        reader.liveliness().declare_subscriber(keys.alive_all(RIG), lambda s: alive.add(str(s.key_expr)),
+                                               history=True)
+        tokens = [s.liveliness().declare_token(keys.alive(RIG, f"{r}-x")) for r, s in sessions.items()]
+        assert wait_for(lambda: keys.alive(RIG, "controller-x") in alive)
+        wait_for(lambda: False, timeout_s=0.5)
+        assert alive == {keys.alive(RIG, "controller-x")}
+        listed = {str(r.ok.key_expr) for r in reader.liveliness().get(keys.alive_all(RIG), timeout=1.0) if r.ok}
+        assert listed == {keys.alive(RIG, "controller-x")}
+        # Events: an agent role may report one, a monitor may not.
+        ev = []
+        reader.declare_subscriber(keys.stream(RIG, Stream.EVENTS), lambda s: ev.append(s.payload.to_bytes()))
+        msg = encode(Event(t=0.0, seq=0, source="x", kind="test"))
+        assert wait_for(lambda: sessions["controller"].put(keys.stream(RIG, Stream.EVENTS), msg) or ev)
+        sessions["monitor"].put(keys.stream(RIG, Stream.EVENTS), b"monitor")
+        sessions["controller"].put(keys.stream(RIG, Stream.EVENTS), b"after")
+        assert wait_for(lambda: b"after" in ev)
+        wait_for(lambda: False, timeout_s=0.5)
+        assert b"monitor" not in ev
+        del tokens
+    finally:
+        for s in [reader, *sessions.values()]:
+            s.close()
