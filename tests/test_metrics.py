@@ -8,7 +8,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from agents.metrics import MetricsKernel
+from agents.metrics import MetricsBatch, MetricsKernel
 from agents.scenario import Inflow, Outlet, load_scenario
 from agents.scheduler.kernel import Plateau, plateaus, reference, table
 from twotank_msgs import Decoder, Metrics, Stream, encode
@@ -286,6 +286,24 @@ def test_snapshot_is_a_valid_metrics_message():
     assert back == m and back.final and back.seq == 10000
     assert [d.t_start_s for d in m.disturbances] == [150.0, 500.0, 800.0]
     assert [p.r_cm for p in m.plateaus] == [10.0, 16.0, 8.0]
+
+
+def test_batch_rows_equal_single_runs():
+    sc, t, h1, h2, r, u = _realistic_trace("experiment-external")
+    rng = np.random.default_rng(11)
+    H1 = h1 + 0.05 * rng.standard_normal((4, len(t)))
+    U = np.clip(u + rng.standard_normal((4, len(t))), 0.0, 12.0)
+    batch = MetricsBatch.from_scenario(4, sc)
+    for a, b in ((0, 3000), (3000, 3001), (3001, len(t))):  # chunks; r and h2 shared by every variant
+        batch.update(t[a:b], H1[:, a:b], h2[a:b], r[a:b], U[:, a:b])
+    got = batch.snapshot(final=True)
+    for i in range(4):
+        single = MetricsKernel.from_scenario(sc)
+        single.update(t, H1[i], h2, r, U[i])
+        assert encode(got[i]) == encode(single.snapshot(final=True))
+    assert got[0] != got[1]
+    with pytest.raises(ValueError, match="shape"):
+        batch.update(t[:2] + 2000.0, H1[:3, :2], h2[:2], r[:2], U[:, :2])
 
 
 # -- errors -----------------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
 """Metrics: the streaming metrics kernel (:mod:`.kernel`) and the metrics agent."""
 
-from agents.metrics.kernel import MetricsKernel
+from agents.metrics.kernel import MetricsBatch, MetricsKernel
 
-__all__ = ["MetricsKernel"]
+__all__ = ["MetricsBatch", "MetricsKernel"]

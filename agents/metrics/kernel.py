@@ -460,4 +460,48 @@ class MetricsKernel:
         )
 
 
-__all__ = ["MetricsKernel"]
+class MetricsBatch:
+    """Metrics of a batch of variants run on the same scenario: one :class:`MetricsKernel` per
+    variant, so variant i's figures are bit-for-bit those of a single run of it.
+
+    ``update(t, h1, h2, r, u)``: t a 1-D chunk of times (shared), the others arrays of shape
+    (n_variants, chunk) or (chunk,) (shared by every variant, e.g. r). ``snapshot`` returns one
+    Metrics per variant. Cost: one kernel update per variant and chunk (≈ 0.4 ms for a 10,000-sample
+    chunk), not vectorised across variants.
+    """
+
+    def __init__(self, n_variants: int, plateaus, disturbances=(), ts_s: float = 0.1, **kw):
+        if not (isinstance(n_variants, int) and n_variants >= 1):
+            raise ValueError(f"MetricsBatch: n_variants must be an int >= 1, got {n_variants!r}")
+        plateaus, disturbances = list(plateaus), list(disturbances)
+        self.kernels = [MetricsKernel(plateaus, disturbances, ts_s, **kw) for _ in range(n_variants)]
+
+    @classmethod
+    def from_scenario(cls, n_variants: int, scenario, **kw) -> "MetricsBatch":
+        """A batch for ``n_variants`` runs of an ``agents.scenario.Scenario``."""
+        from agents.scheduler.kernel import plateaus
+
+        return cls(n_variants, plateaus(scenario.reference, scenario.duration_s), scenario.disturbances,
+                   scenario.ts_s, **kw)
+
+    def update(self, t, h1, h2, r, u) -> None:
+        """Feed a chunk to every variant (see the class docstring for the shapes)."""
+        t = np.asarray(t, dtype=np.float64)
+        n = len(self.kernels)
+        rows = []
+        for name, v in (("h1", h1), ("h2", h2), ("r", r), ("u", u)):
+            a = np.asarray(v, dtype=np.float64)
+            if a.ndim == 1:
+                a = np.broadcast_to(a, (n, a.shape[0]))
+            if a.ndim != 2 or a.shape[0] != n:
+                raise ValueError(f"MetricsBatch.update: {name} must have shape ({n}, chunk) or (chunk,), got {a.shape}")
+            rows.append(a)
+        for i, k in enumerate(self.kernels):
+            k.update(t, rows[0][i], rows[1][i], rows[2][i], rows[3][i])
+
+    def snapshot(self, t: float | None = None, seq: int | None = None, final: bool = False) -> list[Metrics]:
+        """One Metrics per variant."""
+        return [k.snapshot(t, seq, final) for k in self.kernels]
+
+
+__all__ = ["MetricsBatch", "MetricsKernel"]
