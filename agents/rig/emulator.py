@@ -27,7 +27,7 @@ import sys
 import time
 import tty
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import msgspec
 from msgspec import Meta
@@ -266,8 +266,9 @@ def load_config(path: str | None, overrides: list[str]) -> tuple[EmulatorConfig,
     return decode(doc, EmulatorConfig, source), port
 
 
-def serve(cfg: EmulatorConfig, scenario: Scenario, link: str | None, log=print) -> int:
-    """Run the emulated board until SIGTERM/SIGINT (the deadline loop ``next += period``)."""
+def serve(cfg: EmulatorConfig, scenario: Scenario, link: str | None, log=print, should_stop=None) -> int:
+    """Run the emulated board (the deadline loop ``next += period``) until SIGTERM/SIGINT, or, when
+    ``should_stop`` is given (the agent runtime owns those signals), until it returns True."""
     stop = {"stop": False, "toggle": 0}
     rfd, wfd = os.pipe()
     os.set_blocking(rfd, False)
@@ -280,8 +281,11 @@ def serve(cfg: EmulatorConfig, scenario: Scenario, link: str | None, log=print) 
     def on_usr1(signum, _frame):
         stop["toggle"] += 1
 
-    prev = {s: signal.signal(s, h) for s, h in ((signal.SIGTERM, on_stop), (signal.SIGINT, on_stop),
-                                                   (signal.SIGUSR1, on_usr1))}
+    handlers = [(signal.SIGUSR1, on_usr1)]
+    if should_stop is None:
+        handlers += [(signal.SIGTERM, on_stop), (signal.SIGINT, on_stop)]
+        should_stop = lambda: stop["stop"]  # noqa: E731
+    prev = {s: signal.signal(s, h) for s, h in handlers}
     now = time.monotonic()
     board = Board(cfg, scenario, now)
     pty: Pty | None = Pty(link)
@@ -291,7 +295,7 @@ def serve(cfg: EmulatorConfig, scenario: Scenario, link: str | None, log=print) 
     nxt = now + board.period_ms / 1000.0
     late_ticks = 0
     try:
-        while not stop["stop"]:
+        while not should_stop():
             if stop["toggle"]:
                 stop["toggle"] -= 1
                 if pty is not None:
@@ -369,6 +373,39 @@ def cli(argv: list[str]) -> int:
         return 2
     link = args.link or port
     return serve(cfg, scenario, link, log=lambda m: print(m, file=sys.stderr, flush=True))
+
+
+class EmulatorAgentConfig(msgspec.Struct, **_Cfg):
+    """The emulator as an entry of a deploy file (``kind = "emulator"``), so that ``twotank run``
+    starts it with the rest: ``config`` the rig file (relative to the deploy file) whose
+    ``[emulator]`` table and ``port`` it uses; ``link`` overrides the port. On a real lab the entry
+    is simply absent."""
+
+    kind: Literal["emulator"] = "emulator"
+    config: str = ""
+    link: str = ""
+    host: str = ""
+
+
+def _agent_body(agent) -> None:
+    cfg: EmulatorAgentConfig = agent.config
+    path = cfg.config
+    if path and not os.path.isabs(path):
+        path = str(Path(agent.loaded.path).parent / path)
+    emu, port = load_config(path or None, [])
+    link = cfg.link or port
+    if not link:
+        raise ConfigError(f"{agent.loaded.path}: emulator {agent.name}: no link path (give `link` or a rig file with a port)")
+    agent.ready()  # no bus traffic: the token only tells the launcher the board is powered
+    serve(emu, agent.scenario, link, log=agent.log.info, should_stop=lambda: agent.stopping)
+
+
+def main(argv: list[str]) -> int:
+    """``twotank agent emulator --config DEPLOY.toml``: the emulator of a deploy file, with that
+    deploy's scenario (and its ``--set`` overrides)."""
+    from agents.runtime.agent import run_agent
+
+    return run_agent("emulator", argv, _agent_body)
 
 
 if __name__ == "__main__":
