@@ -1,0 +1,178 @@
+"""The emulated board through a real pseudo-terminal with pyserial: protocol, plant, watchdog, unplug."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import serial
+
+from agents.plant.model import coefficients, steady_state
+from agents.rig import protocol as p
+from agents.rig.calibration import Calibration, level_cm
+from agents.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture
+def emulator(tmp_path):
+    """Start ``twotank emulate-rig`` with the given --set items; yields (proc, link path)."""
+    procs = []
+
+    def start(*sets, scenario="paper-nominal"):
+        link = str(tmp_path / f"rig{len(procs)}")
+        args = [sys.executable, "-m", "agents.cli", "emulate-rig", "--link", link, "--scenario", scenario]
+        for s in sets:
+            args += ["--set", s]
+        proc = subprocess.Popen(args, stdout=subprocess.PIPE, text=True, cwd=ROOT,
+                                env={**os.environ, "PYTHONPATH": str(ROOT)})
+        procs.append(proc)
+        assert proc.stdout.readline().strip().startswith("/dev/")
+        return proc, link
+
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+        assert proc.wait(10) == 0
+
+
+class Host:
+    """A bare host on the port: writes frames, collects board frames."""
+
+    def __init__(self, link):
+        self.port = serial.Serial(link, 115200, timeout=0.05)
+        self.port.reset_input_buffer()
+        self.parser = p.Parser(p.BOARD_FRAMES)
+        self.seq = 0
+
+    def send(self, make):
+        self.seq += 1
+        self.port.write(p.encode(make(self.seq)))
+
+    def frames(self, duration_s, pump_mv=None):
+        """Board frames over ``duration_s``; answer each sample with P(pump_mv) if given."""
+        out, end = [], time.monotonic() + duration_s
+        while time.monotonic() < end:
+            for f in self.parser.feed(self.port.read(512)):
+                out.append(f)
+                if pump_mv is not None and type(f) is p.Sample:
+                    self.send(lambda s: p.PumpCmd(s, pump_mv))
+        return out
+
+    def close(self):
+        self.port.close()
+
+
+def samples(frames):
+    return [f for f in frames if type(f) is p.Sample]
+
+
+def test_hello_settings_and_pump_round_trip(emulator):
+    _, link = emulator()
+    h = Host(link)
+    try:
+        h.send(p.VersionReq)
+        hello = next(f for f in h.frames(1.0) if type(f) is p.Hello)
+        assert (hello.proto, hello.adc_max, hello.vref_mv, hello.pump_max_mv, hello.period_ms) == (1, 1023, 5000, 12000, 100)
+        h.send(lambda s: p.SetPeriod(s, 20))
+        h.send(lambda s: p.SetWatchdog(s, 300))
+        got = samples(h.frames(0.6, pump_mv=6500))
+        assert len(got) >= 15                       # 20 ms period now
+        last = got[-1]
+        assert last.pump_mv == 6500 and last.status & p.PUMP_ON and not last.status & p.WATCHDOG
+        assert last.cmd_seq > 3 and last.rx_bad == 0
+        h.send(p.VersionReq)
+        hello2 = next(f for f in h.frames(0.5) if type(f) is p.Hello)
+        assert (hello2.period_ms, hello2.watchdog_ms) == (20, 300)
+        assert samples(h.frames(0.2))[-1].pump_mv == 0   # V stops the pump
+        assert h.parser.counters().corrupted == 0 and h.parser.counters().out_of_order == 0
+    finally:
+        h.close()
+
+
+def test_bad_host_frames_are_dropped_and_counted(emulator):
+    _, link = emulator("period_ms=20")
+    h = Host(link)
+    try:
+        h.send(p.VersionReq)
+        h.send(lambda s: p.PumpCmd(s, 3000))
+        good = p.encode(p.PumpCmd(50, 9000))
+        h.port.write(good.replace(b"9000", b"9001"))          # corrupted: CRC mismatch
+        h.port.write(good[:7] + p.encode(p.PumpCmd(51, 3000)))  # truncated, then a valid one
+        h.port.write(p.encode(p.PumpCmd(40, 9000)))           # out of order (40 < 52)
+        h.port.write(b"\x00garbage\xff\n")
+        time.sleep(0.2)
+        last = samples(h.frames(0.3))[-1]
+        assert last.rx_bad == 3 and last.pump_mv == 3000 and last.cmd_seq == 51
+    finally:
+        h.close()
+
+
+def test_steady_levels_equal_the_plant_model(emulator):
+    """At a constant voltage the emulated levels settle where the model's steady state is."""
+    scen = load_scenario("paper-nominal")
+    k = coefficients(scen.plant_params())
+    u_v = 7.0
+    h1_ss = (k.c1 * u_v / k.c) ** 2 * (k.c / k.c2) ** 2   # from dh2 = 0 and dh1 = 0
+    h2_ss, u_check = steady_state(h1_ss, k)
+    assert u_check == pytest.approx(u_v)
+    # start at the steady state: the emulated rig must stay there (sample the model, quantise)
+    _, link = emulator(f"initial.h1_cm={h1_ss}", f"initial.h2_cm={h2_ss}", "period_ms=20", "seed=3")
+    h = Host(link)
+    try:
+        h.send(p.VersionReq)
+        got = samples(h.frames(2.0, pump_mv=7000))[-40:]
+        cal = Calibration()
+        h1 = sum(level_cm(s.adc1, cal.h1) for s in got) / len(got)
+        h2 = sum(level_cm(s.adc2, cal.h2) for s in got) / len(got)
+        lsb1, lsb2 = 5 / 1023 * 9.3458, 5 / 1023 * 8.5106
+        assert h1 == pytest.approx(h1_ss, abs=lsb1)    # noise 2 mV rms, averaged; one LSB
+        assert h2 == pytest.approx(h2_ss, abs=lsb2)
+    finally:
+        h.close()
+
+
+def test_firmware_watchdog_stops_the_pump_when_the_host_goes_silent(emulator):
+    _, link = emulator("period_ms=20", "watchdog_ms=200")
+    h = Host(link)
+    try:
+        h.send(p.VersionReq)
+        assert samples(h.frames(0.4, pump_mv=8000))[-1].pump_mv == 8000
+        after = samples(h.frames(0.6))                  # the host stops answering
+        tripped = [s for s in after if s.status & p.WATCHDOG]
+        assert tripped and all(s.pump_mv == 0 for s in tripped)
+        assert after[-1].status & p.WATCHDOG and after[-1].pump_mv == 0
+        assert samples(h.frames(0.2, pump_mv=5000))[-1].pump_mv == 5000  # a valid P re-arms it
+    finally:
+        h.close()
+
+
+def test_unplug_and_replug_at_the_same_link(emulator):
+    proc, link = emulator("period_ms=20", "reset_on_replug=true")
+    h = Host(link)
+    h.send(p.VersionReq)
+    before = samples(h.frames(0.3, pump_mv=4000))
+    assert before[-1].seq > 5
+    proc.send_signal(signal.SIGUSR1)                    # unplug
+    with pytest.raises(serial.SerialException):
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            h.port.read(100)
+    h.close()
+    assert not os.path.lexists(link)
+    proc.send_signal(signal.SIGUSR1)                    # plug back in
+    assert proc.stdout.readline().strip().startswith("/dev/")
+    h2 = Host(link)
+    try:
+        h2.send(p.VersionReq)
+        got = h2.frames(0.5)
+        hello = next(f for f in got if type(f) is p.Hello)
+        assert hello.seq < before[-1].seq               # the board rebooted (auto-reset): seq restarted
+        assert samples(got)[-1].status & p.WATCHDOG and samples(got)[-1].pump_mv == 0
+    finally:
+        h2.close()
