@@ -565,7 +565,8 @@ def route_overrides(items: Sequence[str], laws: Sequence[str]) -> list[str]:
     return out
 
 
-def _default_out(scenario_name: str) -> Path:
+def default_out_dir(scenario_name: str) -> Path:
+    """runs/<scenario>-<YYYYmmdd-HHMMSS>/ under the current directory (a -2, -3... suffix if taken)."""
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     base = Path("runs") / f"{scenario_name}-{stamp}"
     out, i = base, 1
@@ -625,7 +626,7 @@ def cli(argv: list[str]) -> int:
         if dup:
             raise ConfigError(f"--controller {dup[0]!r} given more than once")
         scenario = load_scenario(args.scenario, route_overrides(args.overrides, laws))
-        out = Path(args.out) if args.out else _default_out(scenario.name)
+        out = Path(args.out) if args.out else default_out_dir(scenario.name)
         out, summary, results = run_comparison(scenario, laws, out)
     except (ConfigError, ValueError) as e:
         print(f"twotank simulate: error: {e}", file=sys.stderr)
