@@ -257,9 +257,19 @@ def agent_argv(loaded: Loaded, entry, connect: list[str], listen: list[str], ove
         argv += ["--mode", mode]
     for s in overrides:
         argv += ["--set", s]
-    if entry.kind == "plant":
+    if entry.kind in ("plant", "rig"):  # the plant side (sim plant or rig bridge) is the clock
         argv += ["--wait-for", LAUNCHER]
     return argv
+
+
+def _write_events(path: Path, raw: list[bytes]) -> None:
+    with open(path, "wb") as f:
+        for ev in _decode_all(list(raw), "events"):
+            f.write(msgspec.json.encode(ev) + b"\n")
+
+
+def _grace(seconds: float) -> None:
+    time.sleep(seconds)
 
 
 def _default_out(name: str) -> Path:
@@ -372,6 +382,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         last_prog, last_change = None, time.monotonic()
         stall_s = dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else 10.0
         n_gone = 0
+        # After a death, the plants get a few periods to act on it (pump 0, events) before the stop.
+        grace_s = max(1.0, 5 * max(ts_of.values()))
         while True:
             if stop.is_set():
                 print("\ntwotank run: interrupted", file=sys.stderr)
@@ -387,11 +399,13 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                     print(f"\ntwotank run: agent {rig}/{name} went away (liveliness token lost"
                           f"{'' if code is None else f', exit code {code}'}); stopping everything. "
                           f"Log ({p.log_path}):\n{p.tail()}", file=sys.stderr)
+                    _grace(grace_s)
                     return 1
             d = dead()
             if d is not None:
                 print(f"\ntwotank run: {d.label} died (exit code {d.poll()}); stopping everything. "
                       f"Log ({d.log_path}):\n{d.tail()}", file=sys.stderr)
+                _grace(grace_s)
                 return 1
             prog = dict(col.progress)
             done = all(prog[r] >= n_of[r] for r in rigs) and metrics_rigs <= set(col.final_metrics)
@@ -435,10 +449,6 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                 metrics = compute_metrics(scen, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u)
             entries.append(build_run_entry(rig, res.law, res.h1[-1], res.h2[-1], metrics, wall_s=wall,
                                            real_time_factor=n * ts_of[rig] / wall if wall > 0 else None))
-        evs = _decode_all(col.events, "events")
-        with open(out / "events.jsonl", "wb") as f:
-            for ev in evs:
-                f.write(msgspec.json.encode(ev) + b"\n")
         first = loaded.scenarios[rigs[0]]
         write_summary(out, first.name, entries, duration_s=first.duration_s, ts_s=first.ts_s,
                       substeps=first.substeps, source="twotank run", deploy=str(loaded.path), mode=dep.mode)
@@ -451,6 +461,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         return 2
     finally:
         stop_all(procs)
+        _write_events(out / "events.jsonl", col.events)  # also after a failure: what happened
         for d in decls:
             try:
                 d.undeclare()

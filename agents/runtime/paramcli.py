@@ -1,0 +1,71 @@
+"""``twotank param get|set --connect ENDPOINT --rig R --agent A [KEY=VALUE]...``: read or change an
+agent's run-time parameters through its ``twotank/<rig>/params/<agent>`` queryable.
+
+``get`` prints the parameters as JSON. ``set`` sends the changes (each VALUE a TOML literal: 6,
+0.5, true, "text") as a JSON object; the agent validates them all (an error names the bad key or
+value and nothing changes), applies them from its next sample and publishes a ``param.set`` event.
+Exit 0 on success, 1 on an error reply or no reply.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from agents.runtime.config import ConfigError, parse_value
+from agents.runtime.deploy import ZenohConfig
+from agents.runtime.session import open_session
+from twotank_msgs import keys
+
+
+def query(session, rig: str, agent: str, changes: dict | None, timeout_s: float = 5.0) -> tuple[bool, str]:
+    """(ok, text): the agent's reply to a get (changes None) or a set; text is JSON or the error."""
+    key = keys.params(rig, agent)
+    payload = json.dumps(changes) if changes else None
+    replies = session.get(key, payload=payload, timeout=timeout_s)
+    for reply in replies:
+        if reply.ok is not None:
+            return True, reply.ok.payload.to_string()
+        return False, reply.err.payload.to_string()
+    return False, f"no reply from {key} within {timeout_s} s (is the agent up? is --connect right?)"
+
+
+def parse_changes(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        k, sep, v = item.partition("=")
+        if not sep or not k.strip():
+            raise ConfigError(f"{item!r}: expected KEY=VALUE")
+        out[k.strip()] = parse_value(v.strip())
+    return out
+
+
+def cli(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="twotank param", description="Read or change an agent's parameters at run time.")
+    p.add_argument("action", choices=("get", "set"))
+    p.add_argument("changes", nargs="*", metavar="KEY=VALUE", help="(set) the parameters to change")
+    p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
+                   help="the router (or peer) to reach the lab through, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--rig", required=True)
+    p.add_argument("--agent", required=True)
+    p.add_argument("--user", default="")
+    p.add_argument("--password", default="")
+    p.add_argument("--timeout-s", type=float, default=5.0)
+    args = p.parse_args(argv)
+    try:
+        changes = parse_changes(args.changes) if args.action == "set" else None
+        if args.action == "set" and not changes:
+            raise ConfigError("set needs at least one KEY=VALUE")
+        zc = ZenohConfig(user=args.user, password=args.password, connect_timeout_ms=int(args.timeout_s * 1000))
+        keys.params(args.rig, args.agent)  # names checked before connecting
+    except (ConfigError, ValueError) as e:
+        print(f"twotank param: {e}", file=sys.stderr)
+        return 2
+    session = open_session(zc, connect=args.connect)
+    try:
+        ok, text = query(session, args.rig, args.agent, changes, args.timeout_s)
+    finally:
+        session.close()
+    print(text if ok else f"twotank param: {args.rig}/{args.agent}: {text}", file=sys.stdout if ok else sys.stderr)
+    return 0 if ok else 1

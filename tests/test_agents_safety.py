@@ -1,0 +1,201 @@
+"""Pump safety: the pure kernel, and the real plant agent under garbage, NaN and a killed controller
+(realtime, real processes on 127.0.0.1)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgspec
+import pytest
+import zenoh
+
+from agents.launcher import free_port
+from agents.plant.safety import Safety, SafetyRules
+from agents.runtime.deploy import ZenohConfig
+from agents.runtime.session import open_session
+from twotank_msgs import keys
+from twotank_msgs.codec import Decoder, encode
+from twotank_msgs.keys import Stream
+from twotank_msgs.messages import Pump
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# -- the kernel -------------------------------------------------------------------------------
+
+
+def test_clamps_and_counts():
+    s = Safety(SafetyRules(watchdog_s=1.0))
+    assert s.output(0.0, 10.0, 10.0)[0] == 0.0  # no command yet: pump off
+    assert s.command(15.0, 0.0) == [] and s.output(0.0, 10.0, 10.0)[0] == 12.0
+    s.command(-3.0, 0.1)
+    assert s.output(0.1, 10.0, 10.0)[0] == 0.0 and s.clamped == 2
+    s.command(6.5, 0.2)
+    assert s.output(0.2, 10.0, 10.0) == (6.5, [])
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_command_is_rejected_and_pump_held_at_zero(bad):
+    s = Safety()
+    s.command(5.0, 0.0)
+    ev = s.command(bad, 0.05)
+    assert [e.kind for e in ev] == ["safety.rejected"] and s.rejected == 1
+    assert s.output(0.05, 10.0, 10.0)[0] == 0.0
+    s.command(4.0, 0.1)  # the next valid command is applied again
+    assert s.output(0.1, 10.0, 10.0)[0] == 4.0
+
+
+def test_watchdog_stale_and_recovery():
+    s = Safety(SafetyRules(watchdog_s=0.3))
+    s.command(6.0, 0.0)
+    assert s.output(0.29, 10.0, 10.0) == (6.0, [])
+    u, ev = s.output(0.31, 10.0, 10.0)
+    assert u == 0.0 and [e.kind for e in ev] == ["watchdog.stale"]
+    assert s.output(0.5, 10.0, 10.0) == (0.0, [])  # the event once, the pump stays off
+    assert [e.kind for e in s.command(5.0, 0.6)] == ["watchdog.recovered"]
+    assert s.output(0.6, 10.0, 10.0)[0] == 5.0
+
+
+def test_controller_token_lost_stops_the_pump_at_once():
+    s = Safety()
+    s.command(6.0, 0.0)
+    ev = s.controller_alive(False, 0.01)
+    assert [e.kind for e in ev] == ["watchdog.controller_lost"] and ev[0].severity == "error"
+    assert s.output(0.01, 10.0, 10.0)[0] == 0.0
+    s.command(6.0, 0.02)
+    assert s.output(0.02, 10.0, 10.0)[0] == 0.0  # still lost
+    s.controller_alive(True, 0.03)
+    s.command(6.0, 0.04)
+    assert s.output(0.04, 10.0, 10.0)[0] == 6.0
+
+
+def test_overflow_interlock_with_hysteresis():
+    s = Safety(SafetyRules(overflow_cm=29.0, overflow_release_cm=28.0, watchdog_s=100.0))
+    s.command(12.0, 0.0)
+    u, ev = s.output(0.0, 10.0, 29.2)
+    assert u == 0.0 and [e.kind for e in ev] == ["interlock.overflow"]
+    assert s.output(1.0, 10.0, 28.5)[0] == 0.0  # between release and trip: still held
+    u, ev = s.output(2.0, 10.0, 27.9)
+    assert u == 12.0 and [e.kind for e in ev] == ["interlock.released"]
+
+
+def test_bad_rules_named():
+    with pytest.raises(ValueError, match="overflow_release_cm"):
+        Safety(SafetyRules(overflow_cm=20.0, overflow_release_cm=25.0))
+
+
+# -- the plant agent, realtime, real processes ---------------------------------------------------
+
+
+class Lab:
+    """`twotank run` in the background, with a router port we know, and a session of our own."""
+
+    def __init__(self, tmp: Path, *sets: str):
+        self.port = free_port()
+        self.out = tmp / "out"
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out", str(self.out),
+             "--no-progress", "--set", f'router.listen=["tcp/127.0.0.1:{self.port}"]', *[a for s in sets for a in ("--set", s)]],
+            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.session = open_session(ZenohConfig(), connect=[f"tcp/127.0.0.1:{self.port}"], connect_timeout_ms=20000)
+        self.levels: list = []
+        self.events: list = []
+        dl, de = Decoder(Stream.LEVELS), Decoder(Stream.EVENTS)
+        self.subs = [
+            self.session.declare_subscriber(keys.stream("nominal", Stream.LEVELS),
+                                            lambda s: self.levels.append(dl.decode(s.payload.to_bytes()))),
+            self.session.declare_subscriber(keys.stream("nominal", Stream.EVENTS),
+                                            lambda s: self.events.append(de.decode(s.payload.to_bytes()))),
+        ]
+
+    def wait_seq(self, seq: int, timeout_s: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not (self.levels and self.levels[-1].seq >= seq):
+            assert self.proc.poll() is None, self.proc.communicate()[1]
+            assert time.monotonic() < deadline, "the plant does not publish"
+            time.sleep(0.01)
+
+    def finish(self, timeout_s: float = 60.0):
+        try:
+            _, err = self.proc.communicate(timeout=timeout_s)
+        finally:
+            self.close()
+        return self.proc.returncode, err
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            self.proc.communicate(timeout=30)
+        if not self.session.is_closed():
+            self.session.close()  # undeclares the subscribers
+
+
+REALTIME = ("mode=realtime", 'rigs.0.agents.controller.law="constant"', "rigs.0.agents.controller.gains.u_v=6.0")
+
+
+def test_garbage_and_nan_on_pump_are_rejected_counted_and_survived(tmp_path):
+    lab = Lab(tmp_path, *REALTIME, "duration_s=3")
+    try:
+        lab.wait_seq(5)
+        key = keys.stream("nominal", Stream.PUMP)
+        lab.session.put(key, b"\xc1garbage, not msgpack")
+        lab.session.put(key, encode(Pump(t=0.5, seq=5, u=float("nan"))))
+        lab.session.put(key, encode(Pump(t=0.5, seq=5, u=float("inf"))))
+        lab.session.put(key, msgspec.msgpack.encode({"type": "Pump", "t": 0.5}))  # fields missing
+        rc, err = lab.finish()
+    finally:
+        lab.close()
+    assert rc == 0, err
+    rejected = [e for e in lab.events if e.kind == "safety.rejected"]
+    assert len(rejected) == 4 and rejected[-1].data["rejected"] == 4
+    assert any("not a finite" in e.message or "nan" in e.message.lower() or "Expected" in e.message for e in rejected)
+    end = [json.loads(x) for x in (lab.out / "events.jsonl").read_text().splitlines() if '"run.end"' in x]
+    assert end and end[0]["data"]["rejected"] == 4
+    assert lab.levels[-1].seq == 30  # the plant ran to the end
+    assert max(lv.u_applied for lv in lab.levels) == 6.0  # and commands were applied around the garbage
+
+
+def _pid_of(cmd_part: str, also: str) -> int:
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if cmd_part in cmd and also in cmd:
+                return int(d.name)
+    raise AssertionError(f"no process with {cmd_part!r} and {also!r}")
+
+
+def test_kill_9_controller_stops_pump_within_3_periods_and_is_reported(tmp_path):
+    lab = Lab(tmp_path, *REALTIME, "duration_s=30")
+    try:
+        lab.wait_seq(15)
+        pid = _pid_of("agent controller", f"router.listen=[\"tcp/127.0.0.1:{lab.port}\"]")
+        seq_at_kill = lab.levels[-1].seq
+        os.kill(pid, signal.SIGKILL)
+        time.sleep(1.0)
+        rc, err = lab.finish()
+    finally:
+        lab.close()
+    assert rc != 0
+    assert "nominal/controller" in err and ("went away" in err or "died" in err)
+    after = [lv for lv in lab.levels if lv.seq > seq_at_kill + 3]
+    assert after, "no sample after the kill"
+    assert all(lv.u_applied == 0.0 for lv in after)
+    before = [lv for lv in lab.levels if 2 <= lv.seq <= seq_at_kill]
+    assert before and all(lv.u_applied == 6.0 for lv in before)
+    kinds = {e.kind for e in lab.events if e.source == "plant"}
+    assert kinds & {"watchdog.controller_lost", "watchdog.stale"}
+    # no orphan: every agent of this lab is gone
+    time.sleep(0.5)
+    with pytest.raises(AssertionError):
+        _pid_of("agents.cli agent", f"router.listen=[\"tcp/127.0.0.1:{lab.port}\"]")

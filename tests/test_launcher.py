@@ -1,0 +1,93 @@
+"""`twotank run` with real processes on 127.0.0.1: lock-step == in-process simulation, bit for bit;
+a bad deploy file fails before anything starts."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.scenario import load_scenario
+from agents.simulate import load_trace, simulate
+from agents.summary import metrics_dict
+
+ROOT = Path(__file__).resolve().parent.parent
+DURATION = "60"  # s of experiment: 600 lock-step samples, well under a second of run
+
+
+def twotank(*args, timeout=120):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory):
+    outs = []
+    for i in range(2):
+        out = tmp_path_factory.mktemp(f"run{i}")
+        p = twotank("run", "deploy/paper-nominal.toml", "--out", str(out), "--set", f"duration_s={DURATION}")
+        assert p.returncode == 0, p.stderr
+        outs.append(out)
+    return outs
+
+
+def test_lockstep_run_equals_simulate_bit_for_bit(two_runs):
+    scen = load_scenario("paper-nominal", [f"duration_s={DURATION}"])
+    ref = simulate(scen, scen.gains("ntsmc"))
+    tr = load_trace(two_runs[0] / "nominal.npz")
+    n = scen.n_samples
+    for name in ("t", "h1", "h2", "r"):
+        assert tr[name].shape == (n + 1,)
+        assert np.array_equal(tr[name], getattr(ref, name)), name
+    assert np.array_equal(tr["u"], ref.u)
+    for name, arr in ref.internals.items():
+        assert np.array_equal(tr[f"internal.{name}"], arr), name
+    summary = json.loads((two_runs[0] / "summary.json").read_text())
+    run = summary["runs"][0]
+    assert summary["scenario"] == "paper-nominal" and run["controller"] == "ntsmc"
+    assert run["metrics"] == json.loads(json.dumps(metrics_dict(ref.metrics)))
+    assert run["final"] == {"h1_cm": ref.final_h1, "h2_cm": ref.final_h2}
+
+
+def test_second_lockstep_run_gives_the_same_bits(two_runs):
+    a, b = (load_trace(d / "nominal.npz") for d in two_runs)
+    assert sorted(a) == sorted(b)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    ma, mb = (json.loads((d / "summary.json").read_text())["runs"][0]["metrics"] for d in two_runs)
+    assert ma == mb
+
+
+def test_run_events_and_logs(two_runs):
+    events = [json.loads(line) for line in (two_runs[0] / "events.jsonl").read_text().splitlines()]
+    end = [e for e in events if e["kind"] == "run.end"]
+    assert len(end) == 1 and end[0]["source"] == "plant" and end[0]["data"]["samples"] == 600
+    assert end[0]["data"]["rejected"] == 0
+    logs = sorted(p.name for p in (two_runs[0] / "logs").iterdir())
+    assert logs == ["nominal.controller.log", "nominal.metrics.log", "nominal.plant.log",
+                    "nominal.scheduler.log", "router.log"]
+    assert "nominal/plant" in (two_runs[0] / "logs" / "nominal.plant.log").read_text()
+
+
+def test_misspelled_deploy_field_fails_before_anything_starts(tmp_path):
+    text = (ROOT / "deploy" / "paper-nominal.toml").read_text().replace('law = "ntsmc"', 'lwa = "ntsmc"')
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    out = tmp_path / "out"
+    p = twotank("run", str(bad), "--out", str(out))
+    assert p.returncode == 2
+    assert "lwa" in p.stderr and "rigs[0].agents.controller" in p.stderr
+    assert not out.exists()  # nothing started, nothing written
+
+
+def test_bad_override_names_the_field(tmp_path):
+    p = twotank("run", "deploy/paper-nominal.toml", "--out", str(tmp_path / "o"), "--set", "duraton_s=5")
+    assert p.returncode == 2 and "duraton_s" in p.stderr
+    p = twotank("run", "deploy/paper-nominal.toml", "--out", str(tmp_path / "o"), "--set", "lockstep.timeout_s=-1")
+    assert p.returncode == 2 and "timeout_s" in p.stderr
