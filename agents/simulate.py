@@ -28,7 +28,11 @@ two small reusable objects (the law only reads their attributes) and writes the 
 preallocated lists. :func:`simulate_batch` runs B variants (plant parameters, controller-model
 parameters, gains, initial levels) at once on numpy arrays along the batch axis; laws and plant are
 the same functions, so variant i of a batch equals the single run of that variant, bit for bit, for
-every law built from + - * / and √ (IEEE-exact in both numpy and ``math``).
+every law built from + - * / and √ (IEEE-exact in both numpy and ``math``: bc, ibc, pid, constant).
+ntsmc and ntsmc-smooth use fractional powers, and numpy's vectorised ``power`` differs from libm's
+``pow`` (Python's ``**``) by up to 1 ulp on this build (AVX-512); the sliding mode amplifies that
+through its switching (≈1e-4 cm on h1 after 300 s), so their batches match single runs closely,
+not bitwise. The single run is the reference: the distributed agents work on floats too.
 
 CLI: ``twotank simulate SCENARIO [--controller NAME]... [--set KEY=VALUE]... [--out DIR]``
 (see :func:`cli` and ``twotank simulate --help``). Outputs: ``DIR/summary.json``
@@ -52,7 +56,7 @@ import numpy as np
 
 from agents.plant import model as plant_model
 from agents.runtime.config import ConfigError
-from agents.scenario import Inflow, Outlet, Scenario, find, load_scenario
+from agents.scenario import Inflow, Outlet, Scenario, load_scenario
 from agents.scheduler import kernel as sched
 
 #: Pump limits the plant side enforces whatever the law commands, V.
