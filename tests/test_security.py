@@ -37,6 +37,7 @@ ALLOWED_PUTS = {
     "scheduler": {Stream.REFERENCE, Stream.DISTURBANCE, Stream.EVENTS},
     "metrics": {Stream.METRICS, Stream.EVENTS},
     "recorder": {Stream.EVENTS},
+    "emulator": {Stream.EVENTS},
     "operator": set(),
     "monitor": set(),
 }
@@ -261,11 +262,14 @@ def test_only_agents_declare_liveliness_tokens(lab):
         reader.liveliness().declare_subscriber(keys.alive_all(RIG), lambda s: alive.add(str(s.key_expr)),
                                                history=True)
         tokens = [s.liveliness().declare_token(keys.alive(RIG, f"{r}-x")) for r, s in sessions.items()]
-        assert wait_for(lambda: keys.alive(RIG, "controller-x") in alive)
+        tokens.append(sessions["monitor"].liveliness().declare_token(keys.alive(RIG, "launcher")))
+        tokens.append(sessions["operator"].liveliness().declare_token(keys.alive(RIG, "launcher")))
+        want = {keys.alive(RIG, "controller-x"), keys.alive(RIG, "launcher")}
+        assert wait_for(lambda: want <= alive)
         wait_for(lambda: False, timeout_s=0.5)
-        assert alive == {keys.alive(RIG, "controller-x")}
+        assert alive == want  # the operator's launcher token only; nothing from the monitor
         listed = {str(r.ok.key_expr) for r in reader.liveliness().get(keys.alive_all(RIG), timeout=1.0) if r.ok}
-        assert listed == {keys.alive(RIG, "controller-x")}
+        assert listed == want
         # Events: an agent role may report one, a monitor may not.
         ev = []
         reader.declare_subscriber(keys.stream(RIG, Stream.EVENTS), lambda s: ev.append(s.payload.to_bytes()))

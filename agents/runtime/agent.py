@@ -174,7 +174,7 @@ class Agent:
         self._token = None
         mode = args.mode or self.deploy.zenoh.mode
         self.session = open_session(self.deploy.zenoh, mode=mode, connect=args.connect or None,
-                                    listen=args.listen or None)
+                                    listen=args.listen or None, kind=kind, name=self.name)
         self._events = self.publisher(Stream.EVENTS)
         self.log.info("session open (%s mode, connect %s)", mode, args.connect or self.deploy.zenoh.connect)
 

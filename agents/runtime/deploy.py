@@ -53,6 +53,14 @@ class ZenohConfig(msgspec.Struct, **_Cfg):
     user, password: credentials for a router with usrpwd authentication (both or neither).
     connect_timeout_ms: how long a client waits for its router at start (-1: forever, so an agent
       started before the router waits for it; the systemd units rely on this).
+    credentials: a credentials file written by ``twotank secrets init`` (``user``/``password``,
+      mode 0600), so no password sits in the deploy file. ``{kind}`` and ``{name}`` are replaced by
+      the agent's kind and name: ``"secrets/zenoh/{kind}.toml"`` gives each agent its role's file
+      (the launcher and ``twotank param`` use kind ``operator``). Relative paths: the working
+      directory. Exclusive with user/password.
+    tls_ca: the lab CA (``root_ca_certificate``) to trust the router's certificate (tls/ endpoints).
+    tls_cert, tls_key: this host's certificate and key for mutual TLS (``enable_mtls``); both or
+      neither; ``{kind}``/``{name}`` replaced as above.
     """
 
     mode: Literal["client", "peer"] = "client"
@@ -60,10 +68,18 @@ class ZenohConfig(msgspec.Struct, **_Cfg):
     user: str = ""
     password: str = ""
     connect_timeout_ms: int = -1
+    credentials: str = ""
+    tls_ca: str = ""
+    tls_cert: str = ""
+    tls_key: str = ""
 
     def __post_init__(self):
         if bool(self.user) != bool(self.password):
             raise ValueError("zenoh.user and zenoh.password go together: give both or neither")
+        if self.credentials and self.user:
+            raise ValueError("zenoh.credentials and zenoh.user/password exclude each other: give one")
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ValueError("zenoh.tls_cert and zenoh.tls_key go together: give both or neither")
 
 
 class RouterConfig(msgspec.Struct, **_Cfg):

@@ -27,9 +27,10 @@ import msgspec
 
 from .config import ConfigError, load
 
-#: Every role the lab router knows (its ACL names them). ``operator`` runs ``twotank param`` and the
-#: launcher; ``monitor`` only reads.
-ROLES: tuple[str, ...] = ("plant", "rig", "controller", "scheduler", "metrics", "recorder", "monitor", "operator")
+#: Every role the lab router knows (its ACL names them): one per agent kind, ``operator`` for
+#: ``twotank param`` and the launcher, ``monitor`` for ``twotank monitor`` (read only).
+ROLES: tuple[str, ...] = (
+    "plant", "rig", "controller", "scheduler", "metrics", "recorder", "emulator", "monitor", "operator")
 DEFAULT_DIR = Path("secrets/zenoh")
 DICTIONARY = "router-users.txt"
 #: Random bytes per password (base64url text of 32 characters).

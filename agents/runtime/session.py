@@ -22,11 +22,16 @@ def zenoh_config(
     listen: list[str] | None = None,
     connect_timeout_ms: int | None = None,
     config_file: str = "",
+    kind: str = "operator",
+    name: str = "",
 ) -> zenoh.Config:
     """A zenoh.Config: ``zc`` with the given overrides (None: keep the deploy file's value).
 
     mode: "client", "peer" or "router"; connect/listen: endpoint lists; config_file: a JSON5 Zenoh
-    config to start from (router configs with authentication / access control).
+    config to start from (router configs with authentication / access control); kind, name: the
+    agent's, for the ``{kind}``/``{name}`` of ``zc.credentials``/``zc.tls_cert``/``zc.tls_key``
+    (tools that are not agents are ``operator``). Raises ConfigError on an unreadable or
+    non-private credentials file.
     """
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     mode = mode or zc.mode
@@ -48,7 +53,24 @@ def zenoh_config(
     if zc.user:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(zc.user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(zc.password))
+    if mode != "router":  # a router's own TLS and auth come from its config file
+        _secure(conf, zc, kind, name or kind)
     return conf
+
+
+def _secure(conf: zenoh.Config, zc: ZenohConfig, kind: str, name: str) -> None:
+    """Credentials file and TLS files of ``zc`` (``{kind}``/``{name}`` filled in) into ``conf``."""
+    fill = lambda s: s.replace("{kind}", kind).replace("{name}", name)  # noqa: E731
+    if zc.credentials:
+        from agents.runtime.secrets import load_credentials, zenoh_auth_json
+
+        conf.insert_json5("transport/auth/usrpwd", zenoh_auth_json(load_credentials(fill(zc.credentials))))
+    if zc.tls_ca:
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(fill(zc.tls_ca)))
+    if zc.tls_cert:
+        conf.insert_json5("transport/link/tls/connect_certificate", json.dumps(fill(zc.tls_cert)))
+        conf.insert_json5("transport/link/tls/connect_private_key", json.dumps(fill(zc.tls_key)))
+        conf.insert_json5("transport/link/tls/enable_mtls", "true")
 
 
 def open_session(zc: ZenohConfig, **overrides) -> zenoh.Session:
