@@ -1,0 +1,95 @@
+"""The agent runtime with real processes on 127.0.0.1: liveliness of every agent, the params
+queryable (get, validated set, a change of behaviour mid-run, published as an event), `twotank param`."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agents.runtime.paramcli import query
+from agents.simulate import load_trace
+from test_agents_safety import Lab
+
+ROOT = Path(__file__).resolve().parent.parent
+CONSTANT = ('rigs.0.agents.controller.law="constant"', "rigs.0.agents.controller.gains.u_v=6.0")
+
+
+def test_agents_up_params_get_set_and_mid_run_change(tmp_path):
+    lab = Lab(tmp_path, *CONSTANT, "duration_s=600")
+    try:
+        lab.wait_seq(100)
+        # every agent (and the launcher) is found by liveliness
+        names = set()
+        for reply in lab.session.liveliness().get("twotank/nominal/alive/*", timeout=5.0):
+            names.add(str(reply.ok.key_expr).rsplit("/", 1)[1])
+        assert {"plant", "controller", "scheduler", "metrics", "launcher"} <= names
+        # get: the law's gains as JSON
+        ok, text = query(lab.session, "nominal", "controller", None)
+        assert ok and json.loads(text)["u_v"] == 6.0 and json.loads(text)["law"] == "constant"
+        # a bad set is refused, naming the key or value, and changes nothing
+        ok, text = query(lab.session, "nominal", "controller", {"u_vv": 1.0})
+        assert not ok and "u_vv" in text
+        ok, text = query(lab.session, "nominal", "controller", {"u_v": "high"})
+        assert not ok and "u_v" in text
+        ok, text = query(lab.session, "nominal", "controller", {"law": "bc"})
+        assert not ok and "law" in text
+        # the command line tool, against the same queryable
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        cli = subprocess.run([sys.executable, "-m", "agents.cli", "param", "get", "--connect",
+                              f"tcp/127.0.0.1:{lab.port}", "--rig", "nominal", "--agent", "controller"],
+                             cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+        assert cli.returncode == 0, cli.stderr
+        assert json.loads(cli.stdout)["u_v"] == 6.0
+        # a good set changes the behaviour from the next sample on
+        seq_before = lab.levels[-1].seq
+        ok, text = query(lab.session, "nominal", "controller", {"u_v": 2.5})
+        assert ok and json.loads(text)["u_v"] == 2.5
+        assert lab.levels[-1].seq < 6000, "the run ended before the change: make it longer"
+        rc, err = lab.finish()
+    finally:
+        lab.close()
+    assert rc == 0, err
+    u = load_trace(lab.out / "nominal.npz")["u"]
+    sets = [e for e in lab.events if e.kind == "param.set"]
+    assert len(sets) == 1 and sets[0].source == "controller" and sets[0].data == {"u_v": 2.5}
+    k0 = sets[0].seq
+    assert seq_before <= k0 < 6000
+    assert np.all(u[:k0] == 6.0) and np.all(u[k0:] == 2.5)
+    events = [json.loads(x) for x in (lab.out / "events.jsonl").read_text().splitlines()]
+    assert any(e["kind"] == "param.set" for e in events)
+
+
+def test_agent_with_bad_config_reports_and_exits_2(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run([sys.executable, "-m", "agents.cli", "agent", "controller", "--config", "deploy/paper-nominal.toml",
+                        "--set", "rigs.0.agents.controller.gains.k_wrong=1"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2 and "k_wrong" in p.stderr
+    p = subprocess.run([sys.executable, "-m", "agents.cli", "agent", "plant", "--config", "deploy/paper-nominal.toml",
+                        "--name", "controller"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+    assert p.returncode == 2 and "not a 'plant'" in p.stderr
+
+
+def test_router_alone_starts_and_stops_cleanly(tmp_path):
+    from agents.launcher import free_port
+
+    port = free_port()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+                         cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        line = p.stderr.readline()
+        assert f"tcp/127.0.0.1:{port}" in line
+        p.terminate()
+        assert p.wait(timeout=15) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    time.sleep(0)
