@@ -91,3 +91,17 @@ def test_bad_override_names_the_field(tmp_path):
     assert p.returncode == 2 and "duraton_s" in p.stderr
     p = twotank("run", "deploy/paper-nominal.toml", "--out", str(tmp_path / "o"), "--set", "lockstep.timeout_s=-1")
     assert p.returncode == 2 and "timeout_s" in p.stderr
+
+
+def test_comparison_three_rigs_each_equal_their_simulation(tmp_path):
+    p = twotank("run", "deploy/paper-comparison.toml", "--out", str(tmp_path), "--set", "duration_s=30",
+                "--no-progress")
+    assert p.returncode == 0, p.stderr
+    scen = load_scenario("paper-nominal", ["duration_s=30"])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert [r["rig"] for r in summary["runs"]] == ["ntsmc", "bc", "ibc"]
+    for run in summary["runs"]:
+        ref = simulate(scen, scen.gains(run["controller"]))
+        tr = load_trace(tmp_path / f"{run['rig']}.npz")
+        assert np.array_equal(tr["h1"], ref.h1) and np.array_equal(tr["u"], ref.u), run["rig"]
+        assert run["metrics"] == json.loads(json.dumps(metrics_dict(ref.metrics)))
