@@ -1,0 +1,199 @@
+"""The rig bridge through a real pty (the emulator) and a real router: watchdogs, unplug/replug,
+and a short realtime run of deploy/rig-emulated.toml."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import serial
+import zenoh
+
+from agents.rig import protocol as p
+from twotank_msgs import keys
+from twotank_msgs.codec import Decoder, encode
+from twotank_msgs.keys import Stream
+from twotank_msgs.messages import Pump
+
+ROOT = Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+PY = [sys.executable, "-m", "agents.cli"]
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+DEPLOY = """
+scenario = "paper-nominal"
+mode = "realtime"
+[safety]
+watchdog_periods = 3
+[[rigs]]
+name = "bench"
+[rigs.agents.plant]
+kind = "rig"
+port = "{link}"
+wait_for = ["controller"]
+[rigs.agents.controller]
+kind = "controller"
+law = "constant"
+"""
+
+
+class Bus:
+    """The test's Zenoh session: plays the controller (token + pump answers), records levels/events."""
+
+    def __init__(self, endpoint: str, rig: str):
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        self.s = zenoh.open(conf)
+        self.lock = threading.Lock()
+        self.levels, self.events = [], []
+        self.answer_u: float | None = None
+        self.rig = rig
+        self.pub = self.s.declare_publisher(keys.stream(rig, Stream.PUMP))
+        self.dl, self.de = Decoder(Stream.LEVELS), Decoder(Stream.EVENTS)
+        self.subs = [self.s.declare_subscriber(keys.stream(rig, Stream.LEVELS), self._on_levels),
+                     self.s.declare_subscriber(keys.stream(rig, Stream.EVENTS), self._on_event)]
+        self.token = self.s.liveliness().declare_token(keys.alive(rig, "controller"))
+
+    def _on_levels(self, sample):
+        lv = self.dl.decode(sample.payload.to_bytes())
+        with self.lock:
+            self.levels.append(lv)
+            u = self.answer_u
+        if u is not None:  # a test controller: answer each sample (tiny, so done in the callback)
+            self.pub.put(encode(Pump(t=lv.t, seq=lv.seq, u=u, source="test")))
+
+    def _on_event(self, sample):
+        ev = self.de.decode(sample.payload.to_bytes())
+        with self.lock:
+            self.events.append(ev)
+
+    def wait(self, cond, timeout_s: float, what: str):
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            with self.lock:
+                if cond(self):
+                    return
+            time.sleep(0.02)
+        with self.lock:
+            raise AssertionError(f"timed out waiting for {what}; events: {[e.kind for e in self.events]}, "
+                                 f"last levels: {self.levels[-3:]}")
+
+    def kinds(self):
+        with self.lock:
+            return [e.kind for e in self.events]
+
+    def close(self):
+        for x in self.subs + [self.pub, self.token]:
+            x.undeclare()
+        self.s.close()
+
+
+@pytest.fixture
+def lab(tmp_path):
+    procs = []
+
+    def spawn(args, name):
+        log = open(tmp_path / f"{name}.log", "w")
+        proc = subprocess.Popen(PY + args, stdout=subprocess.PIPE if name == "emulator" else log, stderr=log,
+                                cwd=ROOT, env=ENV, text=True)
+        procs.append(proc)
+        return proc
+
+    yield spawn, tmp_path
+    for proc in reversed(procs):
+        if proc.poll() is None:
+            proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def test_watchdogs_and_unplug_replug(lab):
+    spawn, tmp = lab
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    link = str(tmp / "rig")
+    (tmp / "deploy.toml").write_text(DEPLOY.format(link=link))
+    spawn(["router", "--listen", ep], "router")
+    emu = spawn(["emulate-rig", "--link", link, "--set", "watchdog_ms=300", "--set", "pump_dead_zone_v=0"], "emulator")
+    assert emu.stdout.readline().startswith("/dev/")
+    bus = Bus(ep, "bench")
+    try:
+        bridge = spawn(["agent", "rig", "--config", str(tmp / "deploy.toml"), "--connect", ep], "bridge")
+        bus.answer_u = 6.0
+        bus.wait(lambda b: any(lv.u_applied == 6.0 for lv in b.levels), 20, "the pump at 6 V")
+        assert "serial.connected" in bus.kinds()
+
+        # the controller goes silent: the bridge's watchdog (3 periods) stops the pump
+        bus.answer_u = None
+        bus.wait(lambda b: "watchdog.stale" in [e.kind for e in b.events], 5, "watchdog.stale")
+        bus.wait(lambda b: b.levels[-1].u_applied == 0.0, 2, "the pump at 0 V")
+        bus.answer_u = 6.0
+        bus.wait(lambda b: b.levels[-1].u_applied == 6.0, 3, "the pump back at 6 V")
+
+        # the cable is pulled: an event, no crash, no levels; plugged back: resumes, time runs on
+        emu.send_signal(signal.SIGUSR1)
+        bus.wait(lambda b: "serial.lost" in [e.kind for e in b.events], 5, "serial.lost")
+        with bus.lock:
+            k_lost = bus.levels[-1].seq
+        time.sleep(1.0)
+        with bus.lock:
+            assert bus.levels[-1].seq == k_lost       # the board is the clock: no samples, no levels
+        emu.send_signal(signal.SIGUSR1)
+        assert emu.stdout.readline().startswith("/dev/")
+        bus.wait(lambda b: [e.kind for e in b.events].count("serial.connected") >= 2, 10, "serial.connected again")
+        bus.wait(lambda b: b.levels[-1].u_applied == 6.0 and b.levels[-1].seq > k_lost + 5, 5, "levels resumed")
+        assert bridge.poll() is None
+        with bus.lock:
+            seqs = [lv.seq for lv in bus.levels]
+        assert seqs == sorted(set(seqs))                 # strictly increasing across the replug
+
+        # the host dies: the board's own watchdog stops the pump
+        bridge.send_signal(signal.SIGKILL)
+        bridge.wait(5)
+        time.sleep(0.6)                                  # > the board's 300 ms watchdog
+        port = serial.Serial(link, 115200, timeout=0.05)
+        port.reset_input_buffer()
+        par, got, end = p.Parser(), [], time.monotonic() + 0.6
+        while time.monotonic() < end:
+            got += [f for f in par.feed(port.read(256)) if type(f) is p.Sample]
+        port.close()
+        assert got and all(s.status & p.WATCHDOG and s.pump_mv == 0 for s in got)
+    finally:
+        bus.close()
+
+
+def test_short_realtime_run_of_the_rig_deploy_file(tmp_path):
+    """`twotank run deploy/rig-emulated.toml` alone: emulator, bridge, scheduler, controller, metrics."""
+    link = str(tmp_path / "rig")
+    out = tmp_path / "run"
+    proc = subprocess.run(PY + ["run", "deploy/rig-emulated.toml", "--out", str(out), "--set", "duration_s=20",
+                                "--set", f"rigs.0.agents.plant.port={link}", "--set", f"rigs.0.agents.board.link={link}"],
+                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=90)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    kinds = [e["kind"] for e in events]
+    assert "serial.connected" in kinds and "run.end" in kinds
+    end = next(e for e in events if e["kind"] == "run.end" and e["source"] == "plant")
+    assert end["data"]["corrupted"] == 0 and end["data"]["samples"] == 200
+    assert not os.path.lexists(link)                    # the emulator removed its link
