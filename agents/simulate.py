@@ -62,6 +62,9 @@ from agents.scheduler import kernel as sched
 #: Pump limits the plant side enforces whatever the law commands, V.
 U_MIN_V, U_MAX_V = 0.0, 12.0
 
+#: Values (samples × variants) buffered per signal before a batch feeds its metrics kernels.
+METRICS_CHUNK_VALUES = 2_000_000
+
 #: The paper's comparison: what ``twotank simulate`` runs when no --controller is given.
 DEFAULT_LAWS = ("ntsmc", "bc", "ibc")
 
@@ -177,7 +180,12 @@ def compute_metrics(scenario: Scenario, t, h1, h2, r, u):
     """The run's ``twotank_msgs.Metrics`` from samples k = 0..N-1 (1-D arrays, lab units)."""
     kern = _metrics_kernel(scenario)
     kern.update(t, h1, h2, r, u)
-    return kern.snapshot(t=float(t[-1]) if len(t) else 0.0, seq=max(len(t) - 1, 0), final=True)
+    return kern.snapshot(**_final_stamp(t))
+
+
+def _final_stamp(t) -> dict[str, Any]:
+    """The stamp of a run's final Metrics: the last sample fed (k = N-1), final."""
+    return {"t": float(t[-1]) if len(t) else 0.0, "seq": max(len(t) - 1, 0), "final": True}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -291,6 +299,7 @@ class BatchResult:
     h2: np.ndarray | None = None
     u: np.ndarray | None = None
     internals: dict[str, np.ndarray] = field(default_factory=dict)
+    metrics: list | None = None  # one twotank_msgs.Metrics per variant (metrics=True)
     wall_s: float = 0.0
 
     def run(self, i: int) -> RunResult:
@@ -354,7 +363,7 @@ def _check_fields(struct_type, cols: Mapping[str, Any], what: str):
 
 
 def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarray]], b: int,
-                 trace: bool) -> dict[str, Any]:
+                 trace: bool, metrics: bool) -> dict[str, Any]:
     """The closed loop of B variants in the documented step order (one block, numpy along B)."""
     spec = law_spec(law_cfg)
     sch = schedule(scenario)
@@ -383,6 +392,13 @@ def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarr
         H1, H2, U = np.empty((n + 1, b)), np.empty((n + 1, b)), np.empty((n, b))
         H1[0], H2[0] = h1, h2
         I: list[Any] = [None] * n
+    if metrics:  # streamed to one kernel per variant in chunks of c samples (chunk-invariant figures)
+        from agents.metrics.kernel import MetricsBatch
+
+        mb = MetricsBatch.from_scenario(b, scenario)
+        c = max(1, min(n, METRICS_CHUNK_VALUES // b))
+        C1, C2, CU = np.empty((c, b)), np.empty((c, b)), np.empty((c, b))
+        j = k0 = 0
     law_step, plant_step, clip = spec.step, plant_model.step, np.clip
     t0 = time.perf_counter()
     state = spec.init(P, smp)
@@ -392,14 +408,24 @@ def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarr
         smp.h1, smp.h2 = h1, h2
         ref.r, ref.r_dot, ref.r_ddot = R[k], RD[k], RDD[k]
         u, state, internals = law_step(smp, ref, state, P)
+        if metrics:
+            C1[j], C2[j], CU[j] = h1, h2, u
+            j += 1
+            if j == c:
+                mb.update(sch.t[k0:k0 + j], C1[:j].T, C2[:j].T, sch.r[k0:k0 + j], CU[:j].T)
+                k0, j = k0 + j, 0
         h1, h2 = plant_step(h1, h2, clip(u, U_MIN_V, U_MAX_V), Q[k], O[k], k_true, ts, sub)
         if trace:
             U[k], H1[k + 1], H2[k + 1], I[k] = u, h1, h2, internals
+    if metrics and j:
+        mb.update(sch.t[k0:k0 + j], C1[:j].T, C2[:j].T, sch.r[k0:k0 + j], CU[:j].T)
     out = {"final_h1": np.asarray(h1, dtype=np.float64), "final_h2": np.asarray(h2, dtype=np.float64),
            "wall_s": time.perf_counter() - t0, "law": spec.name}
     if trace:
         out.update(h1=H1, h2=H2, u=U, internals={
             name: np.stack([np.broadcast_to(d[name], (b,)) for d in I]) for name in (I[0] if I else ())})
+    if metrics:
+        out["metrics"] = mb.snapshot(**_final_stamp(sch.t[:n]))
     return out
 
 
@@ -407,10 +433,11 @@ def _slice_cols(cols, lo: int, hi: int):
     return {g: {f: c[lo:hi] for f, c in group.items()} for g, group in cols.items()}
 
 
-def _run_blocks(scenario: Scenario, law_cfg, cols, b: int, trace: bool, block: int) -> dict[str, Any]:
+def _run_blocks(scenario: Scenario, law_cfg, cols, b: int, trace: bool, metrics: bool,
+                block: int) -> dict[str, Any]:
     """_batch_block over consecutive blocks of at most ``block`` variants, results concatenated."""
-    parts = [_batch_block(scenario, law_cfg, _slice_cols(cols, lo, min(lo + block, b)), min(lo + block, b) - lo, trace)
-             for lo in range(0, b, block)]
+    parts = [_batch_block(scenario, law_cfg, _slice_cols(cols, lo, min(lo + block, b)), min(lo + block, b) - lo,
+                          trace, metrics) for lo in range(0, b, block)]
     return _concat(parts)
 
 
@@ -418,6 +445,8 @@ def _concat(parts: list[dict[str, Any]]) -> dict[str, Any]:
     out = {"final_h1": np.concatenate([p["final_h1"] for p in parts]),
            "final_h2": np.concatenate([p["final_h2"] for p in parts]),
            "wall_s": sum(p["wall_s"] for p in parts), "law": parts[0]["law"]}
+    if "metrics" in parts[0]:
+        out["metrics"] = [m for p in parts for m in p["metrics"]]
     if "h1" in parts[0]:
         for key in ("h1", "h2", "u"):
             out[key] = np.concatenate([p[key] for p in parts], axis=1)
@@ -428,16 +457,15 @@ def _concat(parts: list[dict[str, Any]]) -> dict[str, Any]:
 
 def _worker(args):
     """One worker process of simulate_batch (spawned): its share of the variants, in blocks."""
-    scenario, law_cfg, cols, b, trace, block = args
-    return _run_blocks(scenario, law_cfg, cols, b, trace, block)
+    return _run_blocks(*args)
 
 
 def simulate_batch(scenario: Scenario, law_cfg, *, plant: Mapping[str, Sequence[float]] | None = None,
                    model: Mapping[str, Sequence[float]] | None = None,
                    gains: Mapping[str, Sequence[float]] | None = None,
                    h1_cm: Sequence[float] | None = None, h2_cm: Sequence[float] | None = None,
-                   n_variants: int | None = None, trace: bool = False, block: int = 2048,
-                   workers: int = 1) -> BatchResult:
+                   n_variants: int | None = None, trace: bool = False, metrics: bool = False,
+                   block: int = 2048, workers: int = 1) -> BatchResult:
     """Run B variants of ``scenario`` under one law, in the documented step order, numpy along B.
 
     plant / model: PlantParams field → B values for the true plant / the controller's model
@@ -451,7 +479,9 @@ def simulate_batch(scenario: Scenario, law_cfg, *, plant: Mapping[str, Sequence[
     it). workers: processes (spawned) sharing the blocks; 1 runs in this process.
     trace=True keeps the full traces, (N+1, B) for h1, h2 and (N, B) for u and each internal:
     8·B·N·(3 + internals) bytes — 10,000 variants of a 1000 s run at 0.1 s need ~8 GB, so keep
-    it for small batches; otherwise only the final levels are returned.
+    it for small batches; otherwise only the final levels are returned. metrics=True: one
+    ``twotank_msgs.Metrics`` per variant (``BatchResult.metrics``), equal to the single run's, from
+    the samples streamed in chunks (no full trace needed; costs ≈ 1 ms per variant per 1000 s run).
     """
     _check_fields(plant_model.PlantParams, plant or {}, "PlantParams (plant=)")
     _check_fields(plant_model.PlantParams, model or {}, "PlantParams (model=)")
@@ -463,13 +493,13 @@ def simulate_batch(scenario: Scenario, law_cfg, *, plant: Mapping[str, Sequence[
     t0 = time.perf_counter()
     workers = min(workers, b)
     if workers == 1:
-        out = _run_blocks(scenario, law_cfg, cols, b, trace, block)
+        out = _run_blocks(scenario, law_cfg, cols, b, trace, metrics, block)
     else:
         import concurrent.futures as cf
         import multiprocessing as mp
 
         bounds = np.linspace(0, b, workers + 1).astype(int)
-        jobs = [(scenario, law_cfg, _slice_cols(cols, lo, hi), int(hi - lo), trace, block)
+        jobs = [(scenario, law_cfg, _slice_cols(cols, lo, hi), int(hi - lo), trace, metrics, block)
                 for lo, hi in zip(bounds[:-1], bounds[1:])]
         with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
             out = _concat(list(ex.map(_worker, jobs)))
@@ -479,6 +509,7 @@ def simulate_batch(scenario: Scenario, law_cfg, *, plant: Mapping[str, Sequence[
                       wall_s=time.perf_counter() - t0)
     if trace:
         res.h1, res.h2, res.u, res.internals = out["h1"], out["h2"], out["u"], out["internals"]
+    res.metrics = out.get("metrics")
     return res
 
 

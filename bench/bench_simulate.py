@@ -71,6 +71,13 @@ def bench_batch(sc, sizes, laws, workers_list) -> None:
                 mem = rss_mb() if w == 1 else max(rss_mb(), rss_mb(resource.RUSAGE_CHILDREN))
                 print(f"   {law:<6} {b:>6} {w:>7} {wall:8.2f} {sim_s * b / wall:22,.0f} {mem:12.0f}"
                       f"   (h1 final {res.final_h1.min():.3f}..{res.final_h1.max():.3f} cm)")
+    b = min(sizes)
+    t0 = time.perf_counter()
+    res = S.simulate_batch(sc, sc.gains(laws[0]), plant={"Kp_scale": np.linspace(0.8, 1.2, b)}, metrics=True)
+    wall = time.perf_counter() - t0
+    worst = max(p.steady_error_pct for m in res.metrics for p in m.plateaus)
+    print(f"   {laws[0]:<6} {b:>6} {1:>7} {wall:8.2f} {sim_s * b / wall:22,.0f} {rss_mb():12.0f}"
+          f"   with metrics=True (one Metrics per variant; worst steady error {worst:.2f} %)")
 
 
 def closed_loop_ivp(sc, law: str, method: str, rtol: float, atol: float):

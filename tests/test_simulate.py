@@ -200,12 +200,28 @@ def test_batch_equals_single_runs(law):
             assert set(single.internals) == set(one.internals)
 
 
+@pytest.mark.parametrize("law", ["bc", "ibc"])
+def test_batch_metrics_equal_single_run_metrics(law, monkeypatch):
+    """Streamed in chunks of 7 samples (and blocks of 2 variants), the per-variant metrics are
+    the single runs' metrics, bit for bit."""
+    monkeypatch.setattr(S, "METRICS_CHUNK_VALUES", 7 * 2)
+    sc = load_scenario("experiment-external", ["duration_s=200"])  # a plateau and one pour
+    kp, h1s = [0.85, 1.0, 1.1], [4.0, 5.0, 4.5]
+    br = S.simulate_batch(sc, sc.gains(law), plant={"Kp_scale": kp}, h1_cm=h1s, metrics=True, block=2)
+    assert len(br.metrics) == 3
+    for i in range(3):
+        single = S.simulate(with_variant(sc, kp[i], h1s[i]), sc.gains(law))
+        assert br.metrics[i] == single.metrics
+        assert br.metrics[i].disturbances[0].peak_dev_cm is not None
+
+
 def test_batch_in_worker_processes_equals_in_process():
     sc = load_scenario("paper-external", ["duration_s=100"])
     kp = np.linspace(0.8, 1.2, 6)
     here = S.simulate_batch(sc, sc.gains("bc"), plant={"Kp_scale": kp})
-    spawned = S.simulate_batch(sc, sc.gains("bc"), plant={"Kp_scale": kp}, workers=2)
+    spawned = S.simulate_batch(sc, sc.gains("bc"), plant={"Kp_scale": kp}, workers=2, metrics=True)
     assert np.array_equal(here.final_h1, spawned.final_h1) and np.array_equal(here.final_h2, spawned.final_h2)
+    assert len(spawned.metrics) == 6 and here.metrics is None
     assert here.final_h1[0] < here.final_h1[-1]  # a stronger pump, a higher level after 100 s of climb
 
 
