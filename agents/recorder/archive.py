@@ -124,6 +124,10 @@ class ArchiveWriter:
         """Archive a liveliness change of ``twotank/<rig>/alive/<agent>``."""
         self.write(key, _ALIVE[bool(alive)], sample_ns, receive_ns, seq)
 
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record ``name`` (str → str), e.g. the recorder's counts at the end."""
+        self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
+
     def flush(self) -> None:
         """Close the chunk in progress and push it to the OS: a later SIGKILL keeps everything so far."""
         if not self._closed:

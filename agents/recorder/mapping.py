@@ -178,6 +178,10 @@ class Mapper:
             self._n_signal[rig] = 0
         return self.rigs.index(rig)
 
+    def latest(self, rig: str) -> tuple[float, int]:
+        """The latest (t s, seq) seen on ``rig`` ((0, 0) before any)."""
+        return self._last.get(rig, (0.0, 0))
+
     def take_new_rigs(self) -> list[str]:
         """Rigs seen for the first time since the last call (the writer re-sends the blueprint)."""
         out, self._new_rigs = self._new_rigs, []

@@ -120,19 +120,23 @@ class RrdWriter:
         """Map and buffer one decoded bus message received at ``wall_ns`` (ns since the epoch)."""
         self.add(self.mapper.map(key, msg), wall_ns)
 
-    def ingest(self, key: str, data: bytes, wall_ns: int) -> None:
-        """Decode (any message type), map and buffer raw bus bytes; bytes that do not decode, or not as
-        the key's stream, are counted (``n_bad``) and logged as a warning in the rig's events."""
+    def ingest(self, key: str, data: bytes, wall_ns: int):
+        """Decode (any message type), map and buffer raw bus bytes; returns the message, or None for
+        bytes that do not decode, or not as the key's stream: those are counted (``n_bad``) and logged
+        as a warning in the rig's events (the archive keeps the bytes)."""
+        msg = None
         try:
             msg = self._decoder.decode(data)
             rows = self.mapper.map(key, msg)
         except (BadMessage, ValueError) as e:
             self.n_bad += 1
+            msg = None
             try:
                 rows = self.mapper.bad_message(key, str(e))
             except ValueError:  # not even a twotank key: nothing to show it on
-                return
+                return None
         self.add(rows, wall_ns)
+        return msg
 
     def log_liveliness(self, key: str, alive: bool, wall_ns: int) -> None:
         """Buffer a liveliness change of ``twotank/<rig>/alive/<agent>``."""

@@ -1,0 +1,203 @@
+"""The recorder agent (``twotank agent recorder --config DEPLOY.toml [--out DIR] [--run NAME]``).
+
+Subscribes ``twotank/**`` and the liveliness of every agent (``twotank/*/alive/*``, history on) and
+writes, in its own process so it never slows the control loop:
+
+- ``DIR/<run>.rrd`` — the Rerun recording (entities, timelines, blueprint: :mod:`.mapping`),
+  finalised on SIGTERM/SIGINT so ``rerun rrd verify`` passes;
+- ``DIR/<run>.mcap`` — the raw bus (:mod:`.archive`), flushed every ``flush_s`` so a SIGKILL leaves
+  a file readable up to its last flush;
+- optionally a live gRPC stream bound to ``grpc`` (``HOST:PORT``): on any machine that can reach it,
+  ``rerun --connect rerun+http://HOST:PORT/proxy`` (or, through an SSH tunnel,
+  ``ssh -N -L 9876:127.0.0.1:PORT user@HOST`` then ``rerun --connect rerun+http://127.0.0.1:9876/proxy``).
+
+Subscriber callbacks only stamp the receive time and hand the bytes to a bounded inbox; the body
+(this process's worker) decodes, maps, batches and writes. A full inbox drops and counts (it should
+not happen: the figures are in bench/bench_recorder.py); the count is logged, published as a warning
+event when it grows, and written into the archive's ``twotank.recorder`` metadata at the end.
+
+A restarted recorder does not touch the files of the one it replaces: it writes the next free name,
+``<run>.1.rrd`` / ``<run>.1.mcap`` (then ``.2``, ...), under the same Rerun recording id (derived from
+the output directory and run name), so opening all the .rrd files of a run in the viewer shows one
+recording with a gap where the recorder was down.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import uuid
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+import zenoh
+from msgspec import Meta
+
+from agents.recorder import archive
+from agents.recorder.rrd import RrdWriter
+from agents.runtime.agent import WAKE, Agent, run_agent
+from twotank_msgs import keys
+
+_DATA, _LIVE = "d", "l"
+
+
+class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The recorder's deploy table (``[rigs.agents.recorder]``, on any one rig: it records every rig).
+
+    out_dir: directory of the files (``twotank run --out DIR`` / ``--out`` override it).
+    run: file stem (default: the deploy file's stem).
+    grpc: ``HOST:PORT`` to serve the live stream on (``0.0.0.0:9876``: every interface of the lab
+      host; empty: no live stream).
+    grpc_memory_limit: what the gRPC server keeps for viewers that connect late (Rerun syntax).
+    batch_rows, batch_ms: Rerun batching (rows over all entities, ms), whichever comes first.
+    flush_s: the archive is flushed (its chunk closed and written) at least this often, s.
+    inbox: capacity of the callback → worker queue, items.
+    """
+
+    kind: Literal["recorder"] = "recorder"
+    out_dir: str = "runs"
+    run: str = ""
+    grpc: Annotated[str, Meta(pattern=r"^$|^[^:\s]+:\d{1,5}$")] = ""
+    grpc_memory_limit: str = "1GiB"
+    batch_rows: Annotated[int, Meta(ge=1, le=10_000_000)] = 4096
+    batch_ms: Annotated[float, Meta(gt=0.0, le=60_000.0)] = 200.0
+    flush_s: Annotated[float, Meta(gt=0.0, le=3600.0)] = 1.0
+    inbox: Annotated[int, Meta(ge=1000, le=100_000_000)] = 1_000_000
+    host: str = ""
+
+
+def grpc_bind(spec: str) -> tuple[str, int] | None:
+    """``"HOST:PORT"`` → (host, port); ``""`` → None. ValueError naming a bad port."""
+    if not spec:
+        return None
+    host, _, port = spec.rpartition(":")
+    p = int(port)
+    if not 0 < p < 65536:
+        raise ValueError(f"recorder grpc {spec!r}: port {p} is not in 1..65535")
+    return host, p
+
+
+def output_paths(out_dir: Path, run: str) -> tuple[Path, Path]:
+    """(rrd, mcap) paths: ``<run>.rrd/.mcap``, or the next ``<run>.N.*`` if either exists."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem, n = run, 0
+    while (out_dir / f"{stem}.rrd").exists() or (out_dir / f"{stem}.mcap").exists():
+        n += 1
+        stem = f"{run}.{n}"
+    return out_dir / f"{stem}.rrd", out_dir / f"{stem}.mcap"
+
+
+def recording_id(out_dir: Path, run: str) -> str:
+    """The Rerun recording id of a run: the same for every file of it (restarts included)."""
+    return str(uuid.uuid5(uuid.NAMESPACE_URL, f"twotank:{out_dir.resolve()}/{run}"))
+
+
+def make_body(out: str | None, run: str | None):
+    def body(agent: Agent) -> None:
+        cfg: RecorderConfig = agent.config
+        out_dir = Path(out or cfg.out_dir)
+        name = run or cfg.run or Path(agent.loaded.path).stem
+        keys.check_name("run", name.replace(".", "_"))
+        rigs = [r.name for r in agent.deploy.rigs]
+        rrd_path, mcap_path = output_paths(out_dir, name)
+        rid = recording_id(out_dir, name)
+        rrdw = RrdWriter(rrd_path, rigs=rigs, grpc_bind=grpc_bind(cfg.grpc), recording_id=rid,
+                         batch_rows=cfg.batch_rows, batch_ms=cfg.batch_ms, grpc_memory_limit=cfg.grpc_memory_limit)
+        arch = archive.ArchiveWriter(mcap_path, metadata={
+            "run": name, "rigs": ",".join(rigs), "recording_id": rid, "deploy": agent.loaded.path,
+            "mode": agent.deploy.mode, "started_ns": str(time.time_ns())})
+        agent.inbox.capacity = cfg.inbox
+        agent.log.info("writing %s and %s%s", rrd_path, mcap_path,
+                       f"; live stream at {rrdw.grpc_uri}" if rrdw.grpc_uri else "")
+
+        put, now = agent.inbox.put, time.time_ns
+
+        def on_sample(s: zenoh.Sample) -> None:  # never blocks: stamp and hand off
+            put((_DATA, str(s.key_expr), s.payload.to_bytes(), now()))
+
+        def on_token(s: zenoh.Sample) -> None:
+            put((_LIVE, str(s.key_expr), s.kind == zenoh.SampleKind.PUT, now()))
+
+        sess = agent.session
+        subs = [sess.declare_subscriber(keys.ALL, on_sample),
+                sess.liveliness().declare_subscriber(keys.alive_all("*"), on_token, history=True)]
+        agent.ready()
+
+        stats = {"messages": 0, "liveliness": 0, "foreign": 0}
+        reported_drops = 0
+
+        def handle(item) -> None:
+            tag, key, payload, recv_ns = item
+            if tag == _DATA:
+                try:
+                    rig, kind, _ = keys.parse(key)
+                except ValueError:
+                    stats["foreign"] += 1  # under twotank/ but not the lab's layout: not ours to record
+                    return
+                if kind in ("alive", "params"):
+                    stats["foreign"] += 1
+                    return
+                msg = rrdw.ingest(key, payload, recv_ns)
+                if msg is not None:
+                    arch.write(key, payload, archive.seconds_to_ns(msg.t), recv_ns, msg.seq)
+                else:  # undecodable: archived as is, at the rig's latest time
+                    t, seq = rrdw.mapper.latest(rig)
+                    arch.write(key, payload, archive.seconds_to_ns(t), recv_ns, seq)
+                stats["messages"] += 1
+            elif tag == _LIVE:
+                rig = keys.parse(key)[0]
+                rrdw.log_liveliness(key, payload, recv_ns)
+                t, seq = rrdw.mapper.latest(rig)
+                arch.write_liveliness(key, payload, archive.seconds_to_ns(t), recv_ns, seq)
+                stats["liveliness"] += 1
+
+        get, get_nowait = agent.inbox.get, agent.inbox.get_nowait
+        next_flush = time.monotonic() + cfg.flush_s
+        try:
+            while not agent.stopping:
+                item = get(0.05)
+                n = 0
+                while item is not None and n < 5000:  # a burst, then look at the clock
+                    if item[0] != WAKE:
+                        handle(item)
+                    n += 1
+                    item = get_nowait()
+                if item is not None and item[0] != WAKE:
+                    handle(item)
+                rrdw.tick()
+                if time.monotonic() >= next_flush:
+                    arch.flush()
+                    next_flush = time.monotonic() + cfg.flush_s
+                    if agent.inbox.dropped > reported_drops:
+                        reported_drops = agent.inbox.dropped
+                        agent.event("recorder.dropped", f"inbox full: {reported_drops} samples dropped so far",
+                                    severity="warning", data={"dropped": reported_drops})
+            # Stop: no new samples, then write everything already received.
+            for s in subs:
+                s.undeclare()
+            item = get_nowait()
+            while item is not None:
+                if item[0] != WAKE:
+                    handle(item)
+                item = get_nowait()
+        finally:
+            arch.add_metadata("twotank.recorder", dict(stats, dropped=agent.inbox.dropped, undecodable=rrdw.n_bad,
+                                                       rows=rrdw.n_rows))
+            arch.close()
+            rrdw.close()
+            agent.log.info("closed %s and %s: %d messages, %d liveliness changes, %d undecodable, %d dropped",
+                           rrd_path.name, mcap_path.name, stats["messages"], stats["liveliness"], rrdw.n_bad,
+                           agent.inbox.dropped)
+
+    return body
+
+
+def main(argv: list[str]) -> int:
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--out", default=None, metavar="DIR", help="directory of the .rrd/.mcap (overrides out_dir)")
+    pre.add_argument("--run", default=None, metavar="NAME", help="file stem (overrides run)")
+    ns, rest = pre.parse_known_args(argv)
+    if any(a in ("-h", "--help") for a in rest):
+        pre.print_help()
+    return run_agent("recorder", rest, make_body(ns.out, ns.run))
