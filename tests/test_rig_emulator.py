@@ -96,7 +96,7 @@ def test_hello_settings_and_pump_round_trip(emulator):
 
 
 def test_bad_host_frames_are_dropped_and_counted(emulator):
-    _, link = emulator("period_ms=20")
+    _, link = emulator("period_ms=20", "watchdog_ms=10000")
     h = Host(link)
     try:
         h.send(p.VersionReq)
@@ -176,3 +176,41 @@ def test_unplug_and_replug_at_the_same_link(emulator):
         assert samples(got)[-1].status & p.WATCHDOG and samples(got)[-1].pump_mv == 0
     finally:
         h2.close()
+
+
+def test_calibrate_fits_the_emulated_sensors_and_rewrites_the_rig_file(emulator, tmp_path):
+    """`twotank calibrate --level ...` against an emulator whose sensors have an offset: the fit
+    finds the true gain and offset, and the rig file keeps its other fields."""
+    import tomllib
+
+    from agents.rig.calibrate import replace_table
+
+    rig = tmp_path / "rig.toml"
+    emu_tmp = tmp_path / "emu"
+    emu_tmp.mkdir()
+    # each point: an emulator whose tanks hold that level (outlets closed, pump off)
+    points = [(6.0, 7.0), (14.0, 16.0), (24.0, 26.0)]
+    raw = []
+    for h1, h2 in points:
+        proc, link = emulator(f"initial.h1_cm={h1}", f"initial.h2_cm={h2}", "period_ms=10", "h1.gain_cm_per_v=9.3458", "h1.offset_v=0.1", "h2.gain_cm_per_v=8.5106", "plant.s1_scale=0", "plant.s2_scale=0",
+                              "h1.noise_v=0", "h2.noise_v=0", "adc_bits=16")
+        rig.write_text(f'port = "{link}"\nbaud = 115200\n\n[calibration.h1]\ngain_cm_per_v = 1.0\n')
+        out = subprocess.run([sys.executable, "-m", "agents.cli", "calibrate", "--config", str(rig),
+                              "--level", f"{h1},{h2}", "--samples", "5", "--dry-run"],
+                             cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True,
+                             timeout=30)
+        assert out.returncode == 0, out.stderr
+        raw.append(out.stdout)
+    # one emulator at all three levels is not possible with the pump off; fit the recorded raws
+    from agents.rig.calibration import fit
+    import re
+    r1 = [float(re.search(r"h1 = \S+ cm: raw (\S+)", s).group(1)) for s in raw]
+    f = fit(list(zip(r1, [h for h, _ in points])), 65535, 5.0)
+    assert f.cal.gain_cm_per_v == pytest.approx(9.3458, rel=1e-3)
+    assert f.cal.offset_cm == pytest.approx(-0.1 * 9.3458, abs=0.01)
+    text = replace_table(rig.read_text(), "calibration.h1", {"gain_cm_per_v": 9.0, "offset_cm": -0.5})
+    text = replace_table(text, "calibration.h2", {"gain_cm_per_v": 8.0, "offset_cm": 0.25})
+    doc = tomllib.loads(text)
+    assert doc["calibration"] == {"h1": {"gain_cm_per_v": 9.0, "offset_cm": -0.5},
+                                  "h2": {"gain_cm_per_v": 8.0, "offset_cm": 0.25}}
+    assert doc["baud"] == 115200

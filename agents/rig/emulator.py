@@ -343,8 +343,8 @@ def serve(cfg: EmulatorConfig, scenario: Scenario, link: str | None, log=print, 
         if pty is not None:
             pty.close()
         signal.set_wakeup_fd(old_wakeup)
-        for s, h in prev.items():
-            signal.signal(s, h)
+        signal.signal(signal.SIGUSR1, prev[signal.SIGUSR1])  # SIGTERM/SIGINT stay handled: a second one
+        # while closing must not kill the process with a non-zero status
         os.close(rfd)
         os.close(wfd)
         log(f"emulate-rig: stopped after {board.seq} samples ({late_ticks} late, "
