@@ -53,6 +53,8 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     batch_rows, batch_ms: Rerun batching (rows over all entities, ms), whichever comes first.
     flush_s: the archive is flushed (its chunk closed and written) at least this often, s.
     inbox: capacity of the callback → worker queue, items.
+    linger_s: after SIGTERM/SIGINT, keep recording this long (s) before closing: samples in flight
+      and the other agents' tokens going away (a launcher stops everyone at once) still get in.
     """
 
     kind: Literal["recorder"] = "recorder"
@@ -64,6 +66,7 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     batch_ms: Annotated[float, Meta(gt=0.0, le=60_000.0)] = 200.0
     flush_s: Annotated[float, Meta(gt=0.0, le=3600.0)] = 1.0
     inbox: Annotated[int, Meta(ge=1000, le=100_000_000)] = 1_000_000
+    linger_s: Annotated[float, Meta(ge=0.0, le=60.0)] = 0.5
     host: str = ""
 
 
@@ -173,7 +176,12 @@ def make_body(out: str | None, run: str | None):
                         reported_drops = agent.inbox.dropped
                         agent.event("recorder.dropped", f"inbox full: {reported_drops} samples dropped so far",
                                     severity="warning", data={"dropped": reported_drops})
-            # Stop: no new samples, then write everything already received.
+            # Stop: linger (in-flight samples, the others' tokens going), then write what is queued.
+            t_end = time.monotonic() + cfg.linger_s
+            while time.monotonic() < t_end:
+                item = get(0.02)
+                if item is not None and item[0] != WAKE:
+                    handle(item)
             for s in subs:
                 s.undeclare()
             item = get_nowait()
