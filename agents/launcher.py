@@ -130,7 +130,34 @@ class Collector:
         self.gone: list[tuple[str, str]] = []
         self.progress: dict[str, int] = {r: -1 for r in rigs}
         self.final_metrics: dict[str, bytes] = {}
+        self.channels: list = []
         self.lock = threading.Lock()
+
+    def drain(self) -> None:
+        """Move what the channels hold into the raw lists; update progress and final metrics."""
+        from twotank_msgs.codec import BadMessage, Decoder
+
+        for rig, stream, sub in self.channels:
+            lst = self.events if stream == "events" else self.raw.setdefault((rig, stream), [])
+            got = []
+            while True:
+                smp = sub.try_recv()
+                if smp is None:
+                    break
+                got.append(smp.payload.to_bytes())
+            if not got:
+                continue
+            lst.extend(got)
+            try:
+                if stream == "levels":
+                    self.progress[rig] = max(self.progress[rig], max(Decoder("levels").decode(b).seq for b in got[-3:]))
+                elif stream == "metrics":
+                    dec = Decoder("metrics")
+                    for b in got:
+                        if dec.decode(b).final:
+                            self.final_metrics[rig] = b
+            except BadMessage:
+                pass
 
     def on_stream(self, rig: str, stream: str):
         lst = self.raw.setdefault((rig, stream), [])
@@ -331,11 +358,13 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             own_connect = connect
         session = open_session(dep.zenoh, mode="peer" if peer else "client", connect=own_connect,
                                connect_timeout_ms=-1 if peer else 15000)
+        # The trace waits in Zenoh FIFO channels (no Python work per sample: the launcher takes no
+        # CPU from the agents on the critical path) and is drained every 50 ms by the loop below.
         for rig in rigs:
-            for s in (Stream.LEVELS, Stream.REFERENCE, Stream.PUMP, Stream.CONTROLLER, Stream.METRICS):
-                decls.append(session.declare_subscriber(keys.stream(rig, s), col.on_stream(rig, s.value)))
-            decls.append(session.declare_subscriber(keys.stream(rig, Stream.EVENTS),
-                                                    lambda smp: col.events.append(smp.payload.to_bytes())))
+            for s in (Stream.LEVELS, Stream.REFERENCE, Stream.PUMP, Stream.CONTROLLER, Stream.METRICS, Stream.EVENTS):
+                sub = session.declare_subscriber(keys.stream(rig, s), zenoh.handlers.FifoChannel(1_000_000))
+                decls.append(sub)
+                col.channels.append((rig, s.value, sub))
         decls.append(session.liveliness().declare_subscriber(keys.alive_all("*"), col.on_alive, history=True))
         for rig in rigs:
             decls.append(session.liveliness().declare_token(keys.alive(rig, LAUNCHER)))
@@ -345,6 +374,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             key = (a.rig, a.name)
             argv = agent_argv(loaded, a, connect_of[key], agent_listen.get(key, []), overrides,
                               "peer" if peer else None)
+            if a.kind == "recorder":  # the recorder writes its .rrd/.mcap next to summary.json
+                argv += ["--out", str(out)]
             p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, out / "logs" / f"{a.rig}.{a.name}.log", env)
             procs.append(p)
             agent_procs[key] = p
@@ -407,6 +438,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                       f"Log ({d.log_path}):\n{d.tail()}", file=sys.stderr)
                 _grace(grace_s)
                 return 1
+            col.drain()
             prog = dict(col.progress)
             done = all(prog[r] >= n_of[r] for r in rigs) and metrics_rigs <= set(col.final_metrics)
             sim = min(max(prog[r], 0) * ts_of[r] for r in rigs)
@@ -424,6 +456,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         wall = time.monotonic() - t_run
         stop_all(procs)
         procs.clear()
+        time.sleep(0.05)
+        col.drain()
 
         # -- outputs -------------------------------------------------------------------------------
         from agents.simulate import save_trace
@@ -461,6 +495,10 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         return 2
     finally:
         stop_all(procs)
+        try:
+            col.drain()
+        except Exception:
+            pass
         _write_events(out / "events.jsonl", col.events)  # also after a failure: what happened
         for d in decls:
             try:

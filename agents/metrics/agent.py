@@ -21,8 +21,8 @@ def body(agent: Agent) -> None:
     scen = agent.scenario
     n = scen.n_samples
     kern = MetricsKernel.from_scenario(scen)
-    agent.subscribe(Stream.LEVELS)
-    agent.subscribe(Stream.REFERENCE)
+    agent.subscribe_batched(Stream.LEVELS)
+    agent.subscribe_batched(Stream.REFERENCE)
     pub = agent.publisher(Stream.METRICS)
     agent.ready()
     every = max(1, int(round(agent.config.period_s / scen.ts_s)))
@@ -32,7 +32,7 @@ def body(agent: Agent) -> None:
     k = 0  # next sample to feed
     done = False
     while not agent.stopping:
-        item = agent.inbox.get(0.5)
+        item = agent.get(0.5)
         if item is None or done:
             continue
         tag = item[0]

@@ -29,6 +29,7 @@ import queue
 import signal
 import sys
 import threading
+import time
 from typing import Any, Callable
 
 import msgspec
@@ -170,6 +171,7 @@ class Agent:
         self.stop_event = threading.Event()
         self.params: ParamStore | None = None
         self._decls: list[Any] = []
+        self._polled: list[tuple[str, Any]] = []
         self._pubs: dict[Stream, zenoh.Publisher] = {}
         self._token = None
         mode = args.mode or self.deploy.zenoh.mode
@@ -213,6 +215,38 @@ class Agent:
             _put((_tag, sample.payload.to_bytes(), None))
 
         self._decls.append(self.session.declare_subscriber(keys.stream(rig or self.rig, stream), on_sample))
+
+    def subscribe_batched(self, stream: Stream, tag: str | None = None, rig: str | None = None,
+                          capacity: int = 200_000) -> None:
+        """Like :meth:`subscribe`, for listeners off the critical path (metrics, recorder, scheduler):
+        samples wait in a Zenoh FIFO channel (no Python work, no wake-up per sample) and
+        :meth:`get` moves them into the inbox every ``poll_s``. Fewer context switches on a
+        loaded machine leave the CPU to the plant and the controller."""
+        sub = self.session.declare_subscriber(keys.stream(rig or self.rig, stream), zenoh.handlers.FifoChannel(capacity))
+        self._decls.append(sub)
+        self._polled.append((tag or stream.value, sub))
+
+    def get(self, timeout: float | None = 0.5, poll_s: float = 0.01) -> tuple | None:
+        """The next inbox item (None after ``timeout``), draining the batched subscribers first."""
+        if not self._polled:
+            return self.inbox.get(timeout)
+        deadline = time.monotonic() + (timeout or 0.0)
+        while True:
+            for tag, sub in self._polled:
+                while True:
+                    smp = sub.try_recv()
+                    if smp is None:
+                        break
+                    self.inbox.put((tag, smp.payload.to_bytes(), None))
+            item = self.inbox.get_nowait()
+            if item is not None:
+                return item
+            rem = deadline - time.monotonic()
+            if rem <= 0 or self.stopping:
+                return None
+            item = self.inbox.get(min(poll_s, rem))
+            if item is not None:
+                return item
 
     def watch(self, agent_name: str, rig: str | None = None) -> None:
         """Follow another agent's liveliness token: ``("alive", agent_name, True/False)`` items in

@@ -42,7 +42,7 @@ def body(agent: Agent) -> None:
     ts, n = float(scen.ts_s), scen.n_samples
     window = agent.deploy.lockstep.window
     tab, events = kernel.table(scen.reference), scen.disturbances
-    agent.subscribe(Stream.LEVELS)
+    agent.subscribe_batched(Stream.LEVELS)
     ref_pub = agent.publisher(Stream.REFERENCE)
     dist_pub = agent.publisher(Stream.DISTURBANCE)
     agent.ready()
@@ -51,7 +51,7 @@ def body(agent: Agent) -> None:
     next_seq = 0  # first sample not yet published
     seen = -1
     while not agent.stopping:
-        item = agent.inbox.get(0.5)
+        item = agent.get(0.5)
         if item is None or item[0] != "levels":
             continue
         try:
