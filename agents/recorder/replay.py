@@ -1,0 +1,114 @@
+"""``twotank replay FILE.mcap [--speed X | --lockstep] [--connect ENDPOINT]...``: republish an archive.
+
+Every data record goes back on its own key with its archived bytes, in the archive's (arrival)
+order — to re-render a run in a viewer, recompute metrics, or feed an agent:
+
+- ``--speed X`` (default 1): paced on the archived *receive* times, X times faster (the original
+  timing: a lock-step run replays at its lock-step pace, a realtime run at Ts per sample);
+- ``--lockstep``: as fast as possible, in order (publishers use BLOCK congestion control, so a
+  slow subscriber slows the replay down instead of losing samples).
+
+Before the first sample it waits (``--wait-s``, default 5 s) until a subscriber matches every
+``levels`` key of the archive, so nothing is published into the void. ``--liveliness`` also
+replays the agents' tokens (off by default: on a live lab they would impersonate real agents).
+Client mode, connecting to ``--connect`` (default tcp/127.0.0.1:7447), scouting off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import zenoh
+
+from agents.recorder import archive
+from agents.runtime.deploy import ZenohConfig
+from agents.runtime.session import open_session
+
+
+def replay(path: str | Path, session: zenoh.Session, *, speed: float | None = 1.0, wait_s: float = 5.0,
+           liveliness: bool = False, log=print) -> dict:
+    """Republish the archive ``path`` on ``session``; ``speed`` None = lock-step (as fast as possible).
+    Returns counts: published, liveliness, keys, complete, waited_s, wall_s."""
+    if speed is not None and not speed > 0:
+        raise ValueError(f"speed must be > 0 (times the original pace), got {speed!r}")
+    recs = archive.read(path)
+    pubs: dict[str, zenoh.Publisher] = {}
+    for r in recs.records:
+        if not r.is_liveliness and r.key not in pubs:
+            pubs[r.key] = session.declare_publisher(r.key, congestion_control=zenoh.CongestionControl.BLOCK)
+    clocks = [p for k, p in pubs.items() if k.endswith("/levels")] or list(pubs.values())
+    t0 = time.monotonic()
+    while not all(p.matching_status for p in clocks) and time.monotonic() - t0 < wait_s:
+        time.sleep(0.01)
+    waited = time.monotonic() - t0
+    if not all(p.matching_status for p in clocks):
+        log(f"twotank replay: no subscriber on some levels key after {wait_s:g} s: publishing anyway")
+    tokens: dict[str, object] = {}
+    n = n_live = 0
+    start_wall, first_ns = time.monotonic(), None
+    try:
+        for r in recs.records:
+            if speed is not None:
+                first_ns = r.receive_ns if first_ns is None else first_ns
+                due = start_wall + max(0, r.receive_ns - first_ns) / 1e9 / speed
+                lag = due - time.monotonic()
+                if lag > 0:
+                    time.sleep(lag)
+            if r.is_liveliness:
+                if liveliness:
+                    if r.alive and r.key not in tokens:
+                        tokens[r.key] = session.liveliness().declare_token(r.key)
+                    elif not r.alive and r.key in tokens:
+                        tokens.pop(r.key).undeclare()
+                    n_live += 1
+                continue
+            pubs[r.key].put(r.data)
+            n += 1
+    finally:
+        for tok in tokens.values():
+            tok.undeclare()
+        for p in pubs.values():
+            p.undeclare()
+    return {"published": n, "liveliness": n_live, "keys": len(pubs), "complete": recs.complete,
+            "waited_s": waited, "wall_s": time.monotonic() - start_wall}
+
+
+def cli(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="twotank replay", description=__doc__.splitlines()[0])
+    ap.add_argument("mcap", type=Path, help="the archive (DIR/<run>.mcap)")
+    pace = ap.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="times the original pace (default 1)")
+    pace.add_argument("--lockstep", action="store_true", help="as fast as possible, in order")
+    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="router endpoint (repeatable; default tcp/127.0.0.1:7447)")
+    ap.add_argument("--user", default="", help="router user (usrpwd authentication)")
+    ap.add_argument("--password", default="", help="router password")
+    ap.add_argument("--wait-s", type=float, default=5.0, help="wait this long for subscribers (s, default 5)")
+    ap.add_argument("--liveliness", action="store_true", help="also replay the agents' liveliness tokens")
+    args = ap.parse_args(argv)
+    if not args.mcap.is_file():
+        print(f"twotank replay: {args.mcap}: no such file", file=sys.stderr)
+        return 2
+    if not args.lockstep and not args.speed > 0:
+        print(f"twotank replay: --speed must be > 0, got {args.speed}", file=sys.stderr)
+        return 2
+    try:
+        zc = ZenohConfig(connect=args.connect or ["tcp/127.0.0.1:7447"], user=args.user, password=args.password,
+                         connect_timeout_ms=10000)
+    except (ValueError, Exception) as e:
+        print(f"twotank replay: {e}", file=sys.stderr)
+        return 2
+    session = open_session(zc, mode="client")
+    try:
+        r = replay(args.mcap, session, speed=None if args.lockstep else args.speed, wait_s=args.wait_s,
+                   liveliness=args.liveliness, log=lambda m: print(m, file=sys.stderr))
+        time.sleep(0.2)  # let the last samples leave before the session closes
+    finally:
+        session.close()
+    cut = "" if r["complete"] else " (archive cut short: replayed up to its last flush)"
+    print(f"twotank replay: {r['published']} samples on {r['keys']} keys in {r['wall_s']:.2f} s{cut}",
+          file=sys.stderr)
+    return 0
