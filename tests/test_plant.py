@@ -124,10 +124,7 @@ def test_step_matches_solve_ivp_to_1e_6_cm(substeps):
 
 
 @pytest.mark.parametrize("substeps", [
-    pytest.param(1, marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 1.14e-6 cm on h1 at the instant tank 2 runs dry (t = 64.3 s): √h2 is not "
-        "Lipschitz at 0, so one RK4 step per 0.1 s loses accuracy there; 4 substeps give 2e-7"))),
-    4, 16])
+    1, 4, 16])
 def test_step_accuracy_when_a_tank_runs_dry(substeps):
     """u = 0 from 16 cm / 6.3 cm (the paper's 16 → 8 cm descent): tank 2 empties at ~64 s."""
     ts, n = 0.1, 3000

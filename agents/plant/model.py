@@ -17,8 +17,9 @@ import math
 from typing import NamedTuple
 
 import msgspec
+import numpy as np
 
-from agents.numeric import clip, maximum, sqrt_floor
+from agents.numeric import _SCALARS, clip, maximum, sqrt_floor
 
 
 class PlantParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -119,13 +120,14 @@ def derivatives(t, x, u, k: Coeffs):
     return (-k.c2 * outlet1 * r1 + k.a * r2, -k.c * r2 + k.c1 * u_v + k.inv_S2 * q_d)
 
 
-def step(h1, h2, u_v, q_d, outlet1, k: Coeffs, dt: float, substeps: int = 1):
-    """Levels (h1, h2) in cm after ``dt`` s under inputs held constant (zero-order hold).
+#: Below this level (cm) a step is refined ×REFINE_FACTOR: √h has no bounded slope at 0, so a
+#: single RK4 step across a tank running dry loses accuracy (1.1e-6 cm measured at Ts = 0.1 s).
+REFINE_BELOW_CM = 1.0
+REFINE_FACTOR = 16
 
-    Fixed-step RK4 with ``substeps`` steps; after each, levels are kept within [0, h_max].
-    u_v: pump voltage (V) as applied (the caller clamps it); q_d: inflow into tank 2 (cm³/s);
-    outlet1: factor on tank 1's outlet (1 nominal, 0 closed).
-    """
+
+def _rk4(h1, h2, u_v, q_d, outlet1, k: Coeffs, dt: float, substeps: int):
+    """Fixed-step RK4 of the model over dt with ``substeps`` steps, levels kept in [0, h_max]."""
     h = dt / substeps
     c2o = k.c2 * outlet1
     a, c = k.a, k.c
@@ -143,6 +145,36 @@ def step(h1, h2, u_v, q_d, outlet1, k: Coeffs, dt: float, substeps: int = 1):
         h1 = clip(h1 + h / 6.0 * (k11 + 2.0 * k21 + 2.0 * k31 + k41), 0.0, hmax)
         h2 = clip(h2 + h / 6.0 * (k12 + 2.0 * k22 + 2.0 * k32 + k42), 0.0, hmax)
     return h1, h2
+
+
+def _take(x, idx):
+    """x[idx] for a per-variant array, x itself for a value shared by every variant."""
+    return x[idx] if isinstance(x, np.ndarray) and x.ndim else x
+
+
+def step(h1, h2, u_v, q_d, outlet1, k: Coeffs, dt: float, substeps: int = 1):
+    """Levels (h1, h2) in cm after ``dt`` s under inputs held constant (zero-order hold).
+
+    Fixed-step RK4 with ``substeps`` steps (×REFINE_FACTOR where a tank is below
+    REFINE_BELOW_CM, elementwise for arrays); after each, levels are kept within [0, h_max].
+    u_v: pump voltage (V) as applied (the caller clamps it); q_d: inflow into tank 2 (cm³/s);
+    outlet1: factor on tank 1's outlet (1 nominal, 0 closed). Any argument may be a per-variant
+    array (k's fields too); an element's result does not depend on the other elements.
+    """
+    if type(h1) in _SCALARS and type(h2) in _SCALARS:
+        if h1 < REFINE_BELOW_CM or h2 < REFINE_BELOW_CM:
+            substeps *= REFINE_FACTOR
+        return _rk4(h1, h2, u_v, q_d, outlet1, k, dt, substeps)
+    h1, h2 = np.broadcast_arrays(np.asarray(h1, dtype=float), np.asarray(h2, dtype=float))
+    n1, n2 = _rk4(h1, h2, u_v, q_d, outlet1, k, dt, substeps)
+    low = np.nonzero((h1 < REFINE_BELOW_CM) | (h2 < REFINE_BELOW_CM))
+    if low[0].size:
+        kk = Coeffs(*(_take(f, low) for f in k))
+        r1, r2 = _rk4(h1[low], h2[low], _take(u_v, low), _take(q_d, low), _take(outlet1, low),
+                      kk, dt, substeps * REFINE_FACTOR)
+        n1, n2 = np.array(n1, dtype=float), np.array(n2, dtype=float)
+        n1[low], n2[low] = r1, r2
+    return n1, n2
 
 
 def overflowing(h1, h2, k: Coeffs):
