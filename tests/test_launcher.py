@@ -69,9 +69,9 @@ def test_run_events_and_logs(two_runs):
     end = [e for e in events if e["kind"] == "run.end"]
     assert len(end) == 1 and end[0]["source"] == "plant" and end[0]["data"]["samples"] == 600
     assert end[0]["data"]["rejected"] == 0
-    logs = sorted(p.name for p in (two_runs[0] / "logs").iterdir())
-    assert logs == ["nominal.controller.log", "nominal.metrics.log", "nominal.plant.log",
-                    "nominal.scheduler.log", "router.log"]
+    logs = {p.name for p in (two_runs[0] / "logs").iterdir()}
+    assert {"nominal.controller.log", "nominal.metrics.log", "nominal.plant.log",
+            "nominal.scheduler.log", "router.log"} <= logs  # (+ the recorder's, when the deploy has one)
     assert "nominal/plant" in (two_runs[0] / "logs" / "nominal.plant.log").read_text()
 
 
