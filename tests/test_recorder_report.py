@@ -1,0 +1,52 @@
+"""twotank report: from a real `twotank simulate` run directory to report.md with the comparison
+tables and PNG figures; without matplotlib, the tables alone and a clear message."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(args, tmp_path, pre=""):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), MPLCONFIGDIR=str(tmp_path / "mpl"))
+    code = pre + "import sys; from agents.cli import main; raise SystemExit(main(sys.argv[1:]))"
+    return subprocess.run([sys.executable, "-c", code, *args], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_report_tables_and_figures(tmp_path):
+    d = tmp_path / "ext"
+    p = _run(["simulate", "paper-external", "--out", str(d), "--set", "duration_s=500"], tmp_path)
+    assert p.returncode == 0, p.stderr
+    p = _run(["report", str(d), "--out", str(tmp_path / "all.md")], tmp_path)
+    assert p.returncode == 0, p.stderr
+    md = (d / "report.md").read_text()
+    summary = json.loads((d / "summary.json").read_text())
+    for run in summary["runs"]:  # one row per law, with its numbers
+        iae = run["metrics"]["iae_cm_s"]
+        assert f"| {run['rig']} | {run['controller']} |" in md and f"{iae:.4g}" in md
+    assert "### Per plateau" in md and "### Disturbances" in md
+    for name in ("fig_levels.png", "fig_pump.png", "fig_error.png"):
+        assert (d / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"]({name})" in md
+    assert "## " + str(d) in (tmp_path / "all.md").read_text()
+
+
+def test_report_without_matplotlib_writes_tables_and_says_so(tmp_path):
+    d = tmp_path / "nom"
+    assert _run(["simulate", "paper-nominal", "--out", str(d), "-c", "bc", "--set", "duration_s=100"],
+                tmp_path).returncode == 0
+    p = _run(["report", str(d)], tmp_path, pre="import sys; sys.modules['matplotlib'] = None; ")
+    assert p.returncode == 0, p.stderr
+    assert "matplotlib is not installed" in p.stderr
+    md = (d / "report.md").read_text()
+    assert "| bc | bc |" in md and "report` extra" in md and not (d / "fig_levels.png").exists()
+
+
+def test_report_names_a_directory_without_summary(tmp_path):
+    p = _run(["report", str(tmp_path)], tmp_path)
+    assert p.returncode == 2 and "no summary.json" in p.stderr
