@@ -1,35 +1,56 @@
-"""``twotank demo``: the paper's comparison in one command.
+"""``twotank demo``: the paper's comparison in one command, as a distributed lab on this machine.
 
-First version: the closed loop of NTSMC, BC and IBC on the ``paper-external`` scenario, simulated
-in this process (``twotank simulate paper-external``); the comparison table goes to stdout, the
-summary and the traces to ``--out`` (default runs/paper-external-<timestamp>/).
+Runs ``deploy/paper-demo.toml`` with the launcher (``twotank run``): a local router on 127.0.0.1,
+three rigs (NTSMC, BC, IBC) on the ``paper-external`` scenario, each rig its own plant, controller,
+scheduler and metrics processes, lock-step, and a recorder. Prints the comparison table and where
+everything went: summary.json, one .npz trace per rig, the Rerun recording (.rrd) and the MCAP
+archive, and a Markdown report with figures when matplotlib is installed (the ``report`` extra).
+``--in-process`` runs the same comparison in this process instead (``twotank simulate``).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-from agents.simulate import DEFAULT_LAWS, default_out_dir, run_comparison
-from agents.runtime.config import ConfigError
-from agents.scenario import load_scenario
-from agents.summary import format_table
+from agents.launcher import ROOT
+from agents.launcher import cli as run_cli
 
+DEPLOY = ROOT / "deploy" / "paper-demo.toml"
 SCENARIO = "paper-external"
 
 
 def cli(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="twotank demo", description=(
-        f"Simulate the paper's comparison ({', '.join(DEFAULT_LAWS)}) on the {SCENARIO} scenario, print "
-        "the comparison table, write summary.json and one .npz trace per law."))
-    ap.add_argument("--out", metavar="DIR", help=f"output directory (default runs/{SCENARIO}-<timestamp>/)")
+    ap = argparse.ArgumentParser(prog="twotank demo", description=__doc__.split("\n\n")[1])
+    ap.add_argument("--out", metavar="DIR", help="output directory (default runs/paper-demo-<timestamp>/)")
+    ap.add_argument("--in-process", action="store_true", help="simulate in this process (twotank simulate)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="as for twotank run")
     args = ap.parse_args(argv)
-    try:
-        scenario = load_scenario(SCENARIO)
-        out, summary, _ = run_comparison(scenario, DEFAULT_LAWS, args.out or default_out_dir(scenario.name))
-    except (ConfigError, ValueError) as e:
-        print(f"twotank demo: error: {e}", file=sys.stderr)
-        return 2
-    print(format_table(summary))
-    print(f"\nsummary: {out / 'summary.json'}\ntraces:  {', '.join(str(out / f'{law}.npz') for law in DEFAULT_LAWS)}")
+    if args.in_process:
+        from agents.simulate import cli as simulate_cli
+
+        extra = ["--out", args.out] if args.out else []
+        return simulate_cli([SCENARIO, *extra, *(x for s in args.set for x in ("--set", s))])
+    if args.out is None:
+        from agents.launcher import _default_out
+
+        args.out = str(_default_out(DEPLOY.stem))
+    rc = run_cli([str(DEPLOY), "--out", args.out, *(x for s in args.set for x in ("--set", s))])
+    if rc != 0:
+        return rc
+    out = Path(args.out)
+    from agents.summary import format_table, read_summary
+
+    print(format_table(read_summary(out / "summary.json")))
+    lines = [f"\nsummary:  {out / 'summary.json'}",
+             f"traces:   {', '.join(str(p) for p in sorted(out.glob('*.npz')))}"]
+    rrd = sorted(out.glob("*.rrd"))
+    if rrd:
+        lines.append(f"recording: {rrd[0]}   (open it: rerun {rrd[0]})")
+    from agents.recorder.report import cli as report_cli
+
+    if report_cli([str(out)]) == 0:  # tables always; figures when matplotlib (the `report` extra) is there
+        lines.append(f"report:    {out / 'report.md'}")
+    print("\n".join(lines))
     return 0
