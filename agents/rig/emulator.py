@@ -6,6 +6,7 @@ has the imperfections of the real one, each in :class:`EmulatorConfig`: 10-bit A
 on a 5 V reference, sensor noise (seeded), a sensor offset, a pump dead zone, and optionally a
 model mismatch (plant overrides on top of the scenario's plant). The scenario's disturbances act on
 the emulated tanks; their clock starts at the first valid pump command (when the experiment starts).
+Until then the tanks are held at the scenario's initial levels, as the sim plant is at sample 0.
 
 Unplugging: SIGUSR1 toggles the cable. Unplugged, the pty is closed and the ``--link`` symlink
 removed (the host sees the device vanish) while the board keeps running, so its watchdog stops the
@@ -128,12 +129,16 @@ class Board:
         dt = now - self.t_plant
         if dt <= 0:
             return
+        if self.t_exp0 is None:
+            # Before the experiment starts (no valid pump command yet) the tanks are held at the
+            # scenario's initial levels: the host's startup time must not drain them (the sim plant
+            # starts at those levels at sample 0 however long its peers take to come up).
+            self.t_plant = now
+            return
         u = self.pump_mv / 1000.0
         if u < self.cfg.pump_dead_zone_v:
             u = 0.0
-        q, outlet = (0.0, 1.0)
-        if self.t_exp0 is not None:
-            q, outlet = disturbance(self.t_plant - self.t_exp0, self.scenario.disturbances)
+        q, outlet = disturbance(self.t_plant - self.t_exp0, self.scenario.disturbances)
         n = max(1, math.ceil(dt / self.h_step_s - 1e-9))
         self.h1, self.h2 = step(self.h1, self.h2, u, q, outlet, self.k, dt, n)
         self.t_plant = now
