@@ -9,6 +9,7 @@ import os
 import signal
 import socket
 import subprocess
+import threading
 import sys
 import time
 from pathlib import Path
@@ -132,3 +133,134 @@ def wait_for(pred, timeout_s: float = 10.0, period_s: float = 0.02) -> bool:
         if time.monotonic() > deadline:
             return False
         time.sleep(period_s)
+
+
+# --- a whole rig as separate processes (no launcher: an agent's death must not stop the others) ---
+
+
+def rss_kb(pid: int) -> int:
+    """Resident set size of a process, kB (0 if it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+class RigProcs:
+    """A plain router (``twotank router``) and every agent of a deploy file's rig, each started
+    as ``python -m agents.cli agent KIND ...`` (the launcher's command line), so that a test can
+    kill -9 and restart any of them. Logs in ``logdir``."""
+
+    def __init__(self, deploy: Path, rig: str, agents: dict[str, str], overrides: list[str], logdir: Path,
+                 port: int | None = None):
+        self.deploy, self.rig, self.agents, self.overrides = deploy, rig, agents, overrides
+        self.logdir = logdir
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.starts: dict[str, int] = {}
+        self.env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+
+    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+        self.starts[name] = self.starts.get(name, 0) + 1
+        log = open(self.logdir / f"{name}.{self.starts[name]}.log", "wb")
+        p = subprocess.Popen([sys.executable, "-m", "agents.cli", *argv], stdout=log, stderr=subprocess.STDOUT,
+                             env=self.env, cwd=REPO)
+        log.close()
+        self.procs[name] = p
+        return p
+
+    def start_router(self) -> None:
+        self._spawn("router", ["router", "--listen", self.endpoint])
+
+    def start(self, name: str) -> None:
+        kind = self.agents[name]
+        argv = ["agent", kind, "--config", str(self.deploy), "--rig", self.rig, "--name", name,
+                "--connect", self.endpoint, "--log-level", "INFO"]
+        for s in self.overrides:
+            argv += ["--set", s]
+        self._spawn(name, argv)
+
+    def start_all(self) -> None:
+        self.start_router()
+        for name in self.agents:
+            self.start(name)
+
+    def log(self, name: str) -> str:
+        return (self.logdir / f"{name}.{self.starts[name]}.log").read_text(errors="replace")
+
+    def alive(self, name: str) -> bool:
+        p = self.procs.get(name)
+        return p is not None and p.poll() is None
+
+    def kill9(self, name: str) -> None:
+        p = self.procs[name]
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+
+    def stop_all(self) -> None:
+        for name, p in reversed(list(self.procs.items())):
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs.values():
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(10)
+
+
+class Observer:
+    """An independent session that records a rig's levels, pump, events and liveliness.
+
+    Callbacks only append (key, bytes, wall time) under a lock; decoding is done on demand.
+    It reconnects by itself if the router restarts (client, connect retries, no exit on failure).
+    """
+
+    def __init__(self, endpoint: str, rig: str):
+        from agents.runtime.deploy import ZenohConfig
+        from agents.runtime.session import zenoh_config
+
+        self.rig = rig
+        self.lock = threading.Lock()
+        self.items: list[tuple[str, bytes, float]] = []
+        self.alive_log: list[tuple[str, bool, float]] = []
+        self.session = zenoh.open(zenoh_config(ZenohConfig(connect=[endpoint]), mode="client"))
+        from twotank_msgs import keys as k
+
+        def on_sample(s):
+            with self.lock:
+                self.items.append((str(s.key_expr), s.payload.to_bytes(), time.time()))
+
+        def on_alive(s):
+            with self.lock:
+                self.alive_log.append((str(s.key_expr).rsplit("/", 1)[-1], s.kind == zenoh.SampleKind.PUT, time.time()))
+
+        self._decls = [self.session.declare_subscriber(k.everything(rig), on_sample),
+                       self.session.liveliness().declare_subscriber(k.alive_all(rig), on_alive, history=True)]
+
+    def decoded(self, stream):
+        """[(msg, wall)] of ``stream`` received so far (undecodable ones skipped)."""
+        from twotank_msgs import keys as k
+        from twotank_msgs.codec import BadMessage, Decoder
+
+        key, dec, out = k.stream(self.rig, stream), Decoder(stream), []
+        with self.lock:
+            items = [(b, w) for kk, b, w in self.items if kk == key]
+        for b, w in items:
+            try:
+                out.append((dec.decode(b), w))
+            except BadMessage:
+                pass
+        return out
+
+    def close(self) -> None:
+        for d in self._decls:
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        self.session.close()
