@@ -182,12 +182,19 @@ class RigProcs:
                 "--connect", self.endpoint, "--log-level", "INFO"]
         for s in self.overrides:
             argv += ["--set", s]
-        self._spawn(name, argv)
+        self._spawn(name, argv + getattr(self, "extra", {}).get(name, []))
 
-    def start_all(self) -> None:
+    def start_all(self, observer: bool = False) -> "Observer | None":
+        """Router, then (``observer``) an Observer whose token the plant waits for before sample 0,
+        so that it sees every sample from 0; then every agent. Returns the Observer (or None)."""
         self.start_router()
+        obs = None
+        if observer:
+            obs = Observer(self.endpoint, self.rig, token=True)
+            self.extra = {"plant": ["--wait-for", Observer.NAME]}
         for name in self.agents:
             self.start(name)
+        return obs
 
     def log(self, name: str) -> str:
         return (self.logdir / f"{name}.{self.starts[name]}.log").read_text(errors="replace")
@@ -220,7 +227,9 @@ class Observer:
     It reconnects by itself if the router restarts (client, connect retries, no exit on failure).
     """
 
-    def __init__(self, endpoint: str, rig: str):
+    NAME = "observer"  #: its liveliness token's agent name, when it declares one
+
+    def __init__(self, endpoint: str, rig: str, token: bool = False):
         from agents.runtime.deploy import ZenohConfig
         from agents.runtime.session import zenoh_config
 
@@ -241,6 +250,8 @@ class Observer:
 
         self._decls = [self.session.declare_subscriber(k.everything(rig), on_sample),
                        self.session.liveliness().declare_subscriber(k.alive_all(rig), on_alive, history=True)]
+        if token:  # declared after the subscribers: whoever sees it can rely on them
+            self._decls.append(self.session.liveliness().declare_token(k.alive(rig, self.NAME)))
 
     def decoded(self, stream):
         """[(msg, wall)] of ``stream`` received so far (undecodable ones skipped)."""

@@ -42,8 +42,7 @@ WATCHDOG_PERIODS = 3
 def rig(tmp_path_factory):
     logdir = tmp_path_factory.mktemp("faults")
     lab = RigProcs(REPO / "deploy" / "paper-nominal.toml", RIG, AGENTS, OVERRIDES, logdir)
-    lab.start_all()
-    obs = Observer(lab.endpoint, RIG)
+    obs = lab.start_all(observer=True)
     try:
         assert wait_for(lambda: any(lv.seq >= 20 and lv.u_applied > 0 for lv, _ in obs.decoded(Stream.LEVELS)),
                         timeout_s=90), {n: lab.log(n)[-2000:] for n in lab.procs}
