@@ -86,6 +86,47 @@ def test_overflow_interlock_with_hysteresis():
     assert u == 12.0 and [e.kind for e in ev] == ["interlock.released"]
 
 
+def test_seq_rule_accepts_recent_answers_only_and_never_goes_back():
+    s = Safety(SafetyRules(watchdog_s=100.0, seq_window=3))
+    assert s.check_seq(10, 10, 0.0) == (True, [])
+    assert s.check_seq(10, 11, 0.1)[0]  # a duplicate of the last accepted: not older
+    ok, ev = s.check_seq(9, 11, 0.2)  # within the window but older than the last accepted
+    assert not ok and [e.kind for e in ev] == ["safety.stale_seq"] and "older than the last" in ev[0].message
+    assert s.check_seq(13, 13, 0.3)[0]
+    assert not s.check_seq(9, 20, 0.4)[0]  # k - 11: a replay
+    assert not s.check_seq(21, 20, 0.5)[0]  # a future seq answers no published sample
+    assert not s.check_seq(2**53, 20, 0.6)[0]
+    assert s.check_seq(17, 20, 0.7)[0]  # k - 3: still a recent answer
+    assert s.stale_seq == 4 and s.counters()["stale_seq"] == 4
+    assert s.rejected == 0  # ignored, not a rejection: the command in force stays
+
+
+def test_ignored_seq_keeps_the_command_in_force_and_does_not_feed_the_watchdog():
+    s = Safety(SafetyRules(watchdog_s=0.3, seq_window=3))
+    assert s.check_seq(5, 5, 0.0)[0]
+    s.command(6.0, 0.0)
+    for i in range(5):  # stale commands while the loop goes on
+        ok, _ = s.check_seq(0, 5 + i, 0.1 * i)
+        assert not ok
+    assert s.output(0.2, 10.0, 10.0)[0] == 6.0
+    u, ev = s.output(0.5, 10.0, 10.0)  # nothing fresh came: the watchdog trips all the same
+    assert u == 0.0 and "watchdog.stale" in [e.kind for e in ev]
+
+
+def test_a_flood_of_stale_commands_gives_one_event_per_interval_with_the_count():
+    s = Safety(SafetyRules(watchdog_s=100.0, seq_window=3, event_interval_s=1.0))
+    events = []
+    for i in range(3000):  # 3000 stale commands over 2.999 s
+        now = i * 0.001
+        events += s.check_seq(0, 100, now)[1]
+        if i % 100 == 0:
+            events += s.output(now, 10.0, 10.0)[1]
+    events += s.output(3.5, 10.0, 10.0)[1]  # the rest is reported once the interval is over
+    assert [e.kind for e in events] == ["safety.stale_seq"] * 4
+    assert sum(e.data["ignored"] for e in events) == 3000 and events[-1].data["stale_seq"] == 3000
+    assert s.output(10.0, 10.0, 10.0)[1] == []  # nothing pending: nothing more
+
+
 def test_bad_rules_named():
     with pytest.raises(ValueError, match="overflow_release_cm"):
         Safety(SafetyRules(overflow_cm=20.0, overflow_release_cm=25.0))

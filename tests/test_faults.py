@@ -184,6 +184,44 @@ def test_malformed_input_on_every_key_no_crash_no_unsafe_pump(rig):
     assert tried > 500
 
 
+def test_stale_future_and_flooded_pump_seqs_are_ignored_counted_and_rate_limited(rig):
+    """Replayed (k - 50), future (k + 1000) and absurd (2**53) pump seqs, flooded for 2 s with a
+    voltage the controller never commands: never applied, each one counted, a handful of events."""
+    lab, obs = rig
+    mark = 7.777  # V: not a value ntsmc (0, 12 or a continuum) lands on exactly
+
+    def plant_stale() -> int:
+        return max([ev.data.get("stale_seq", 0) for ev, _ in obs.decoded(Stream.EVENTS) if ev.source == "plant"],
+                   default=0)
+
+    fz = zenoh.open(client_config(lab.endpoint))
+    try:
+        pub = fz.declare_publisher(keys.stream(RIG, Stream.PUMP))
+        k0, stale0, n_ev0 = last_seq(obs), plant_stale(), len(obs.decoded(Stream.EVENTS))
+        sent, t0 = 0, time.monotonic()
+        while time.monotonic() - t0 < 2.0:
+            k = last_seq(obs)
+            for seq in (max(0, k - 50), k + 1000, 2**53):
+                pub.put(encode(Pump(t=0.0, seq=seq, u=mark, source="replay")))
+                sent += 1
+            time.sleep(0.002)
+        flood_s = time.monotonic() - t0
+        assert wait_for(lambda: plant_stale() >= stale0 + sent, timeout_s=20), (plant_stale(), stale0, sent)
+        k1 = last_seq(obs)
+        assert wait_for(lambda: last_seq(obs) >= k1 + 5, timeout_s=10)
+    finally:
+        fz.close()
+    stale_events = [ev for ev, _ in obs.decoded(Stream.EVENTS)[n_ev0:] if ev.kind == "safety.stale_seq"]
+    print(f"stale/future pump commands sent {sent} in {flood_s:.1f} s -> counted {plant_stale() - stale0}, "
+          f"{len(stale_events)} events")
+    assert plant_stale() - stale0 == sent  # every one counted, none shed
+    assert 1 <= len(stale_events) <= flood_s / 1.0 + 2  # one event a second, not one per message
+    assert sum(ev.data["ignored"] for ev in stale_events) == sent
+    applied = [lv.u_applied for lv in levels_between(obs, k0, 10**9)]
+    assert applied and mark not in applied and any(u > 0 for u in applied)  # the controller still drives
+    assert others_alive(lab, "")
+
+
 def test_kill9_plant_others_survive_and_it_rejoins(rig):
     lab, obs = rig
     lab.kill9("plant")

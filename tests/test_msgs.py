@@ -96,12 +96,18 @@ def test_undecodable_bytes(data, why):
     (levels_doc(h1=-50.0), "h1"),  # out of bounds
     (levels_doc(t=-1.0), "t"),
     (levels_doc(seq=-1), "seq"),
+    (levels_doc(seq=2**63), "seq"),  # beyond a float-exact integer: garbage or an attack
+    (levels_doc(seq=2**53 + 1), "seq"),
     ({"type": "Levels", "t": 1.0, "seq": 1, "h1": 1.0}, "h2"),  # missing field
 ])
 def test_bad_levels_name_the_field(doc, field):
     with pytest.raises(BadMessage) as ei:
         Decoder(Stream.LEVELS).decode(pack(doc))
     assert f"`{field}`" in ei.value.reason or f"$.{field}" in ei.value.reason
+
+
+def test_seq_bound_is_float_exact():
+    assert Decoder(Stream.PUMP).decode(pack({"type": "Pump", "t": 0.0, "seq": 2**53, "u": 1.0})).seq == 2**53
 
 
 def test_missing_type_tag():

@@ -15,8 +15,11 @@ from msgspec import Meta
 
 #: Experiment time, s (sample time of the plant side: seq * Ts).
 Time = Annotated[float, Meta(ge=0.0, le=1e9, description="experiment time, s")]
-#: Index of the plant sample a message belongs to.
-Seq = Annotated[int, Meta(ge=0, description="plant sample index")]
+#: Index of the plant sample a message belongs to: 0..2**53 (an integer a float holds exactly;
+#: at 1 kHz that is 285 000 years). Tightened after schema v1 (was ge=0 only): a seq beyond it can
+#: only be garbage or an attack, and now fails to decode instead of reaching a plant's safety.
+SEQ_MAX = 2**53
+Seq = Annotated[int, Meta(ge=0, le=SEQ_MAX, description="plant sample index")]
 #: A liquid level, cm. Physical: never negative; the tanks are ~30 cm high (bound is generous so a
 #: miscalibrated sensor still decodes and is flagged by the receiver, not dropped).
 Level = Annotated[float, Meta(ge=-10.0, le=200.0, description="liquid level, cm")]

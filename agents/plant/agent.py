@@ -31,7 +31,10 @@ periods → 0 V), steps the model over Ts and publishes the next sample. It meas
 data (p50/p99, ms).
 
 Parameters (``twotank/<rig>/params/<plant>``): the safety limits (``[safety]`` of the deploy file).
-Pump messages that do not decode (garbage, NaN, ±inf, out of ±100 V) are rejected and counted.
+Pump messages that do not decode (garbage, NaN, ±inf, out of ±100 V) are rejected and counted;
+those whose seq answers no recent sample (older than ``safety.watchdog_periods`` samples, from the
+future, or older than the last accepted one) are ignored and counted (``stale_seq``, one
+``safety.stale_seq`` event per second at most).
 """
 
 from __future__ import annotations
@@ -53,7 +56,8 @@ LAUNCHER = "launcher"  #: the agent name the launcher's liveliness token uses on
 def rules_of(limits: SafetyLimits, ts_s: float) -> SafetyRules:
     """The safety kernel's rules from the deploy file's limits (watchdog in s: periods × Ts)."""
     return SafetyRules(u_min_v=limits.u_min_v, u_max_v=limits.u_max_v, overflow_cm=limits.overflow_cm,
-                       overflow_release_cm=limits.overflow_release_cm, watchdog_s=limits.watchdog_periods * ts_s)
+                       overflow_release_cm=limits.overflow_release_cm, watchdog_s=limits.watchdog_periods * ts_s,
+                       seq_window=math.ceil(limits.watchdog_periods))
 
 
 def percentiles(values: list[float], qs=(50, 99)) -> dict[str, float]:
@@ -92,13 +96,19 @@ class PlantLoop:
                              data={**ev.data, **self.safety.counters()})
 
     def handle(self, item: tuple, seq: int, t: float, realtime: bool) -> None:
-        """One inbox item: a pump command, a disturbance or a liveliness change."""
+        """One inbox item at current sample ``seq``: a pump command, a disturbance or a liveliness
+        change. A pump command whose seq answers no recent sample is ignored (safety rule 5)."""
         tag = item[0]
         if tag == "pump":
             try:
                 p = self.dec_pump.decode(item[1])
             except BadMessage as e:
                 self.publish_events(self.safety.reject(e.reason[:200], self.now), seq, t)
+                return
+            ok, evs = self.safety.check_seq(p.seq, seq, self.now)
+            if evs:
+                self.publish_events(evs, seq, t)
+            if not ok:
                 return
             if realtime:
                 self.latest_u = p.u

@@ -12,6 +12,12 @@ to publish. Rules (DESIGN.md "Safety"):
    away → 0 V at once (event ``watchdog.controller_lost``) until it is back and commands again.
 4. Overflow interlock: either level at or above ``overflow_cm`` → 0 V (event ``interlock.overflow``)
    until both are below ``overflow_release_cm`` (event ``interlock.released``).
+5. Sequence: a command answers plant sample ``seq``; at current sample ``k`` it is usable only if
+   ``k - seq_window <= seq <= k`` (a future seq answers no sample yet published: absurd; an old one
+   is a replay or a delayed message) and ``seq`` is not older than the last accepted command's.
+   Otherwise it is ignored — the command in force stays, it refreshes nothing, so the watchdog
+   runs on — and counted in ``stale_seq``; event ``safety.stale_seq`` at most once per
+   ``event_interval_s`` with the count since the last one (a flood gives one event a second).
 
 Usage (per sample, or per control period)::
 
@@ -19,6 +25,7 @@ Usage (per sample, or per control period)::
     events = s.command(u_v, now_s)          # a pump command arrived (float, maybe NaN)
     events += s.reject("bad bytes", now_s)  # an undecodable message arrived
     events += s.controller_alive(False, now_s)
+    ok, evs = s.check_seq(seq, k, now_s)   # before command(): only if ok
     u_apply, more = s.output(now_s, h1_cm, h2_cm)
 
 Each event is a :class:`SafetyEvent` (kind, severity, message, data) that the agent turns into a
@@ -32,13 +39,17 @@ from typing import NamedTuple
 
 
 class SafetyRules(NamedTuple):
-    """Limits: pump range (V), interlock levels (cm), watchdog time (s, of the caller's clock)."""
+    """Limits: pump range (V), interlock levels (cm), watchdog time (s, of the caller's clock),
+    how many samples old a command may be (``seq_window``, samples; the watchdog's periods), and
+    the shortest interval between two ``safety.stale_seq`` events (s, of the caller's clock)."""
 
     u_min_v: float = 0.0
     u_max_v: float = 12.0
     overflow_cm: float = 29.0
     overflow_release_cm: float = 28.0
     watchdog_s: float = 0.3
+    seq_window: int = 3
+    event_interval_s: float = 1.0
 
 
 class SafetyEvent(NamedTuple):
@@ -60,8 +71,11 @@ class Safety:
             raise ValueError(f"overflow_release_cm ({rules.overflow_release_cm}) must be <= overflow_cm ({rules.overflow_cm})")
         if not rules.watchdog_s > 0:
             raise ValueError(f"watchdog_s must be > 0 s, got {rules.watchdog_s!r}")
+        if not rules.seq_window >= 0:
+            raise ValueError(f"seq_window must be >= 0 samples, got {rules.seq_window!r}")
         self.rules = rules
         self.u_cmd = 0.0  #: last accepted command, clamped, V (0 after a rejection)
+        self.last_seq: int | None = None  #: seq of the last command accepted by check_seq
         self.t_cmd: float | None = None  #: time of the last fresh command (None: none yet)
         self.alive = True  #: the controller's token is present (the caller reports changes)
         self.stale = False
@@ -70,6 +84,38 @@ class Safety:
         self.clamped = 0
         self.watchdog_trips = 0
         self.interlock_trips = 0
+        self.stale_seq = 0
+        self._seq_pending = 0  # ignored since the last safety.stale_seq event
+        self._seq_why = ""
+        self._seq_event_at: float | None = None
+
+    def check_seq(self, seq: int, k: int, now_s: float) -> tuple[bool, list[SafetyEvent]]:
+        """May a command answering sample ``seq`` be used at current sample ``k`` (rule 5)?
+        (True, []) if so; else (False, events): the command is to be ignored (the one in force
+        stays), counted, and reported at most once per ``event_interval_s``."""
+        lo = k - self.rules.seq_window
+        last = self.last_seq
+        if lo <= seq <= k and (last is None or seq >= last):
+            self.last_seq = seq
+            return True, []
+        self.stale_seq += 1
+        self._seq_pending += 1
+        why = ("from the future" if seq > k else "too old" if seq < lo else f"older than the last accepted ({last})")
+        self._seq_why = f"seq {seq} at sample {k}: {why}"
+        return False, self._flush_seq(now_s)
+
+    def _flush_seq(self, now_s: float) -> list[SafetyEvent]:
+        """The pending ``safety.stale_seq`` event, if any and if the last one is old enough."""
+        if not self._seq_pending:
+            return []
+        at = self._seq_event_at
+        if at is not None and 0.0 <= now_s - at < self.rules.event_interval_s:
+            return []
+        n, self._seq_pending, self._seq_event_at = self._seq_pending, 0, now_s
+        return [SafetyEvent("safety.stale_seq", "warning",
+                            f"{n} pump command(s) ignored: their seq answers no recent sample (window "
+                            f"k-{self.rules.seq_window}..k, not older than the last accepted); last: {self._seq_why}",
+                            {"ignored": n, "stale_seq": self.stale_seq, "t_s": now_s})]
 
     def command(self, u_v: float, now_s: float) -> list[SafetyEvent]:
         """A pump command arrived at ``now_s``: clamp it, or reject it if not finite."""
@@ -108,7 +154,7 @@ class Safety:
     def output(self, now_s: float, h1_cm: float, h2_cm: float) -> tuple[float, list[SafetyEvent]]:
         """The voltage to apply from ``now_s`` on (V), and the events this decision raises."""
         r = self.rules
-        events: list[SafetyEvent] = []
+        events: list[SafetyEvent] = self._flush_seq(now_s)  # a flood's count, once the interval is over
         hi = h1_cm if h1_cm > h2_cm else h2_cm
         if not self.interlocked and hi >= r.overflow_cm:
             self.interlocked = True
@@ -131,6 +177,6 @@ class Safety:
         return self.u_cmd, events
 
     def counters(self) -> dict[str, int]:
-        """rejected, clamped, watchdog_trips, interlock_trips (for events and the run's summary)."""
-        return {"rejected": self.rejected, "clamped": self.clamped,
-                "watchdog_trips": self.watchdog_trips, "interlock_trips": self.interlock_trips}
+        """rejected, clamped, watchdog_trips, interlock_trips, stale_seq (for events and the run's summary)."""
+        return {"rejected": self.rejected, "clamped": self.clamped, "watchdog_trips": self.watchdog_trips,
+                "interlock_trips": self.interlock_trips, "stale_seq": self.stale_seq}

@@ -224,7 +224,6 @@ class Bridge:
         self.last_sample_wall = 0.0
         self.u_written: float | None = None
         self.last_status = 0
-        self.late_commands = 0
         self.started = False  # sample 0 published: the experiment runs
         self.lat: list[float] = []  # sample received -> pump frame written, s (bench figures)
         self.t_rx = 0.0
@@ -306,8 +305,9 @@ class Bridge:
             self._events(self.safety.reject(str(e), now))
             self._write_pump(0.0)
             return
-        if msg.seq < self.k - 1:  # an answer to an old sample is not a fresh command
-            self.late_commands += 1
+        ok, evs = self.safety.check_seq(msg.seq, self.k, now)  # an old or future seq is no fresh command
+        self._events(evs)
+        if not ok:
             return
         self._events(self.safety.command(msg.u, now))
         u, evs = self.safety.output(now, *getattr(self, "h", (0.0, 0.0)))
@@ -329,8 +329,7 @@ class Bridge:
 
     def stats(self, final: bool = False):
         c = self.link.parser.counters()
-        data = {**c._asdict(), **self.safety.counters(), "late_commands": self.late_commands,
-                "samples": self.k + 1}
+        data = {**c._asdict(), **self.safety.counters(), "samples": self.k + 1}
         data.update(self.latency_ms())
         self.agent.event("serial.stats", f"serial link{' (final)' if final else ''}: {data}",
                          seq=max(self.k, 0), t=max(self.k, 0) * self.ts_s, data=data)
