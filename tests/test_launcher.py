@@ -105,3 +105,16 @@ def test_comparison_three_rigs_each_equal_their_simulation(tmp_path):
         tr = load_trace(tmp_path / f"{run['rig']}.npz")
         assert np.array_equal(tr["h1"], ref.h1) and np.array_equal(tr["u"], ref.u), run["rig"]
         assert run["metrics"] == json.loads(json.dumps(metrics_dict(ref.metrics)))
+
+
+def test_realtime_run_loses_no_sample_at_start(tmp_path):
+    """The first window of references goes out when the agents are up (not on levels 0), and the
+    realtime controller waits half a period for a late reference: pump 0 is answered, every
+    sample is in the trace (it used to lose pump 0 with "no reference for sample 0")."""
+    p = twotank("run", "deploy/paper-realtime.toml", "--out", str(tmp_path), "--no-progress", "--set", "duration_s=3")
+    assert p.returncode == 0, p.stderr
+    assert "missing" not in p.stderr, p.stderr
+    events = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
+    assert not [e for e in events if e["kind"] == "controller.no_reference"]
+    tr = load_trace(tmp_path / "nominal.npz")
+    assert tr["u"].shape == (30,) and np.isfinite(tr["u"]).all() and np.isfinite(tr["r"]).all()

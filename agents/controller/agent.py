@@ -10,8 +10,10 @@ scheduler publishes references a window ahead, so the answer is immediate (only 
 for its reference). ``pump`` k goes out first (it is on the plant's critical path, sent
 ``express``), the ``controller`` internals after it.
 
-If reference k does not come within ``lockstep.timeout_s`` (realtime: at once) the last known
-reference is held and an event says so. Parameters (``twotank/<rig>/params/<agent>``): the law's
+If reference k does not come within ``lockstep.timeout_s`` (realtime: half a sample period — the
+scheduler publishes the first window when the agents are up and republishes its window when this
+agent's token appears, so only a start-up race waits, briefly) the last known reference is held
+and an event says so. Parameters (``twotank/<rig>/params/<agent>``): the law's
 gains, validated by the law's own ``prepare``; a change applies from the next sample on and is
 published as a ``param.set`` event stamped with that sample.
 """
@@ -43,7 +45,7 @@ def body(agent: Agent) -> None:
     agent.log.info("law %s, gains %s", spec.name, gains)
 
     lockstep = agent.deploy.mode == "lockstep"
-    timeout = agent.deploy.lockstep.timeout_s if lockstep else 0.0
+    timeout = agent.deploy.lockstep.timeout_s if lockstep else 0.5 * ts  # s: wait for reference k
     dec_lv, dec_ref = Decoder(Stream.LEVELS), Decoder(Stream.REFERENCE)
     refs: dict[int, object] = {}
     pending: collections.deque = collections.deque()  # (levels, arrival time)

@@ -4,14 +4,21 @@ AHEAD of the plant, and ``events`` at each disturbance onset and end.
 Both depend only on time (t_k = k·Ts), so they are never on the critical path of a step: driven by
 the ``levels`` it sees, the scheduler keeps samples up to k + W published (W =
 ``lockstep.window``), refilling by half windows. The controller and the plant buffer them by
-``seq``. Only sample 0 waits for them (nothing is published before the plant's first sample, so
-no message is sent before every subscriber is there). Values come from
-:mod:`agents.scheduler.kernel` (the same floats as the in-process simulator).
+``seq``.
+
+Who receives a window: the scheduler follows the liveliness of every other agent of its rig (a
+token is declared after the agent's subscribers, so whoever shows one receives). The first window
+(samples 0..W) goes out as soon as the agents the plant waits for are up — before the plant's
+sample 0, so the controller has reference 0 when levels 0 comes. After that, any agent whose token
+appears (a restarted controller or metrics agent, a late recorder) gets the window in force
+republished at once (samples from the current one up to the end of the window), instead of
+waiting up to W samples for the next refill. Values come from :mod:`agents.scheduler.kernel`
+(the same floats as the in-process simulator).
 """
 
 from __future__ import annotations
 
-from agents.runtime.agent import Agent, run_agent
+from agents.runtime.agent import ALIVE, Agent, run_agent
 from agents.scenario import Inflow
 from agents.scheduler import kernel
 from twotank_msgs.codec import BadMessage, Decoder, encode
@@ -37,6 +44,17 @@ def disturbance_edges(scenario) -> list[tuple[int, str, str, dict]]:
     return sorted(out, key=lambda e: e[0])
 
 
+def first_window_waits_for(agent: Agent) -> set[str]:
+    """The agents whose tokens the first window waits for: those the plant side waits for (its
+    ``wait_for``, default every agent of the rig) and the plant side itself, minus this one."""
+    rig = agent.loaded.rig_agents(agent.rig)
+    plant = next((e for e in rig if e.kind in ("plant", "rig")), None)
+    names = {e.name for e in rig}
+    if plant is not None and getattr(plant.config, "wait_for", None) is not None:
+        names = set(plant.config.wait_for) | {plant.name}
+    return {n for n in names if n != agent.name and n in {e.name for e in rig}}
+
+
 def body(agent: Agent) -> None:
     scen = agent.scenario
     ts, n = float(scen.ts_s), scen.n_samples
@@ -45,14 +63,43 @@ def body(agent: Agent) -> None:
     agent.subscribe_batched(Stream.LEVELS)
     ref_pub = agent.publisher(Stream.REFERENCE)
     dist_pub = agent.publisher(Stream.DISTURBANCE)
+    for e in agent.loaded.rig_agents(agent.rig):
+        if e.name != agent.name:
+            agent.watch(e.name)
     agent.ready()
     edges = disturbance_edges(scen)
     dec = Decoder(Stream.LEVELS)
+    first = first_window_waits_for(agent)
+    up: set[str] = set()
     next_seq = 0  # first sample not yet published
-    seen = -1
+    seen = -1  # newest levels seq seen
+
+    def publish(j0: int, j1: int) -> None:
+        for j in range(j0, j1 + 1):
+            t = j * ts
+            r = kernel.reference(t, tab)
+            d = kernel.disturbance(t, events)
+            ref_pub.put(encode(Reference(t=t, seq=j, r=r.r, r_dot=r.r_dot, r_ddot=r.r_ddot)))
+            dist_pub.put(encode(Disturbance(t=t, seq=j, q_in=d.q_in, outlet1_scale=d.outlet1_scale)))
+
     while not agent.stopping:
         item = agent.get(0.5)
-        if item is None or item[0] != "levels":
+        if item is None:
+            continue
+        if item[0] == ALIVE:
+            name, alive = item[1], item[2]
+            if not alive:
+                up.discard(name)
+                continue
+            up.add(name)
+            if next_seq > 0:  # a newcomer: the window in force, at once
+                agent.log.info("%s is up: republishing samples %d..%d", name, max(seen, 0), next_seq - 1)
+                publish(max(seen, 0), next_seq - 1)
+            elif first <= up:
+                next_seq = min(n, window) + 1
+                publish(0, next_seq - 1)
+            continue
+        if item[0] != "levels":
             continue
         try:
             k = dec.decode(item[1]).seq
@@ -64,12 +111,7 @@ def body(agent: Agent) -> None:
         seen = k
         if next_seq <= min(n, k + window // 2):
             until = min(n, k + window)
-            for j in range(next_seq, until + 1):
-                t = j * ts
-                r = kernel.reference(t, tab)
-                d = kernel.disturbance(t, events)
-                ref_pub.put(encode(Reference(t=t, seq=j, r=r.r, r_dot=r.r_dot, r_ddot=r.r_ddot)))
-                dist_pub.put(encode(Disturbance(t=t, seq=j, q_in=d.q_in, outlet1_scale=d.outlet1_scale)))
+            publish(max(next_seq, k), until)
             next_seq = until + 1
         while edges and edges[0][0] <= k:
             seq, kind, msg, data = edges.pop(0)
