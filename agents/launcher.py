@@ -473,11 +473,16 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             if lost:
                 print(f"twotank run: rig {rig}: samples missing from the trace: {lost}", file=sys.stderr)
             save_trace(out / f"{rig}.npz", res)
+            metrics = None
             if rig in col.final_metrics:
                 from twotank_msgs.codec import Decoder
 
                 metrics = Decoder("metrics").decode(col.final_metrics[rig])
-            else:
+                if metrics.from_seq:  # a metrics agent that joined mid-run: the trace has it all
+                    print(f"twotank run: rig {rig}: the metrics agent's figures start at sample "
+                          f"{metrics.from_seq} (partial); the summary's are computed from the trace", file=sys.stderr)
+                    metrics = None
+            if metrics is None:
                 from agents.simulate import compute_metrics
 
                 metrics = compute_metrics(scen, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u)

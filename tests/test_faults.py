@@ -92,9 +92,7 @@ def test_kill9_controller_pump_to_zero_then_rejoins(rig):
     assert pumps and all(0.0 <= p.u <= 12.0 for p in pumps)
 
 
-@pytest.mark.parametrize("name", ["scheduler", pytest.param("metrics", marks=pytest.mark.xfail(
-    strict=True, reason="runtime gap: a restarted metrics agent waits for sample 0 (it feeds the kernel from k = 0) "
-                        "and so never publishes again mid-run; it also buffers every later sample meanwhile"))])
+@pytest.mark.parametrize("name", ["scheduler", "metrics"])
 def test_kill9_listener_agents_the_loop_goes_on_and_they_rejoin(rig, name):
     lab, obs = rig
     k_kill = last_seq(obs)
@@ -110,6 +108,11 @@ def test_kill9_listener_agents_the_loop_goes_on_and_they_rejoin(rig, name):
     n_before = len(obs.decoded(stream))
     assert wait_for(lambda: len(obs.decoded(stream)) > n_before and
                     obs.decoded(stream)[-1][0].seq >= k_restart, timeout_s=20), lab.log(name)[-3000:]
+    if name == "metrics":  # it started from the first sample it saw, and says its figures are partial
+        m = obs.decoded(stream)[-1][0]
+        assert k_kill < m.from_seq <= m.seq and m.n_samples == m.seq - m.from_seq + 1, (m.from_seq, m.seq, m.n_samples)
+        assert any(ev.kind == "metrics.partial" and ev.data["from_seq"] == m.from_seq
+                   for ev, _ in obs.decoded(Stream.EVENTS))
     assert others_alive(lab, "")
 
 

@@ -136,6 +136,7 @@ class Metrics(Message):
     disturbances: list[DisturbanceMetrics] = []
     # Added after schema v1 (optional, default: old receivers ignore it).
     n_samples: int = 0  #: samples the figures are computed over
+    from_seq: int = 0  #: first sample the figures cover: 0 = the whole run, > 0 = partial (joined mid-run)
 
 
 Severity = Literal["info", "warning", "error"]

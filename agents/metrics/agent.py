@@ -7,9 +7,16 @@ order — with h1, h2 from ``levels`` k, r from ``reference`` k and u_k the volt
 actually applied over [t_k, t_k+1), which ``levels`` k+1 carries (``u_applied``): the figures
 are those of what the pump did, after safety, not of what was commanded. Off the critical path:
 the agent only listens, and buffers by seq whatever arrives first.
+
+It starts from the first sample it can feed: sample 0 at a normal start; a metrics agent started
+(or restarted) mid-run starts from the first sample whose levels and reference it has (the
+scheduler republishes its window when this agent's token appears) and says so: its Metrics carry
+``from_seq`` > 0 (partial figures, over samples from_seq..), and it publishes as usual.
 """
 
 from __future__ import annotations
+
+import msgspec
 
 from agents.metrics.kernel import MetricsKernel
 from agents.runtime.agent import Agent, run_agent
@@ -29,8 +36,14 @@ def body(agent: Agent) -> None:
     dec_lv, dec_ref = Decoder(Stream.LEVELS), Decoder(Stream.REFERENCE)
     levels: dict[int, object] = {}
     refs: dict[int, float] = {}
-    k = 0  # next sample to feed
+    k: int | None = None  # next sample to feed (None: not started yet)
+    k0 = 0  # first sample fed (> 0: joined mid-run, partial figures)
     done = False
+
+    def snapshot(final: bool = False):
+        m = kern.snapshot(seq=k - 1, final=final)
+        return msgspec.structs.replace(m, from_seq=k0) if k0 else m
+
     while not agent.stopping:
         item = agent.get(0.5)
         if item is None or done:
@@ -39,28 +52,44 @@ def body(agent: Agent) -> None:
         try:
             if tag == "levels":
                 lv = dec_lv.decode(item[1])
-                if lv.seq >= k:
+                if k is None or lv.seq >= k:
                     levels[lv.seq] = lv
             elif tag == "reference":
                 r = dec_ref.decode(item[1])
-                if r.seq >= k:
+                if k is None or r.seq >= k:
                     refs[r.seq] = r.r
             else:
                 continue
         except BadMessage as e:
             agent.event("metrics.bad_message", str(e), severity="warning")
             continue
+        if k is None:  # start at the first sample with both its levels and its reference
+            both = levels.keys() & refs.keys()
+            if not both:
+                if len(levels) > 10_000 or len(refs) > 10_000:  # nothing pairs up: keep the newest only
+                    for d in (levels, refs):
+                        for s in sorted(d)[:len(d) // 2]:
+                            del d[s]
+                continue
+            k = k0 = min(both)
+            for d in (levels, refs):
+                for s in [s for s in d if s < k]:
+                    del d[s]
+            if k0:
+                agent.event("metrics.partial", f"joined mid-run: metrics from sample {k0} on (partial)",
+                            severity="warning", seq=k0, t=levels[k0].t, data={"from_seq": k0})
         # Feed every sample whose levels, next levels (u applied) and reference are in.
         while k < n and k in levels and (k + 1) in levels and k in refs:
             lv, nxt = levels.pop(k), levels[k + 1]
             kern.update(lv.t, lv.h1, lv.h2, refs.pop(k), nxt.u_applied)
-            if (k + 1) % every == 0 and k + 1 < n:
-                pub.put(encode(kern.snapshot()))
             k += 1
+            if k % every == 0 and k < n:
+                pub.put(encode(snapshot()))
         if k == n and n in levels:
-            final = kern.snapshot(final=True)
+            final = snapshot(final=True)
             pub.put(encode(final))
-            agent.log.info("final metrics: iae %.3f cm·s, u %s..%s V", final.iae_cm_s, final.u_min_v, final.u_max_v)
+            agent.log.info("final metrics%s: iae %.3f cm·s, u %s..%s V", f" (from sample {k0})" if k0 else "",
+                           final.iae_cm_s, final.u_min_v, final.u_max_v)
             done = True
 
 
