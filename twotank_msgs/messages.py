@@ -44,12 +44,16 @@ class Levels(Message):
     u_applied: pump voltage the plant side actually applied over the interval that ended at this
       sample, V (after clamping and safety).
     overflow: a tank is at its brim (30 cm) and spilling.
+    u_cmd_last: the last valid pump command the plant side accepted, V (clamped), kept through
+      rejections and watchdog stops: what a restarted controller starts from (bumpless).
     """
 
     h1: Level
     h2: Level
     u_applied: Volts = 0.0
     overflow: bool = False
+    # Added after schema v1 (optional, default: old receivers ignore it).
+    u_cmd_last: Volts = 0.0
 
 
 class Pump(Message):

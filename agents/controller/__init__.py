@@ -8,6 +8,10 @@ Every law is a :class:`LawSpec`:
   gains, the controller's model coefficients (``agents.plant.model.Coeffs``, possibly mismatched
   with the plant) and the sample period ts_s (s). Pure; ValueError naming a bad gain and its value.
 - ``init(P, sample) -> state``: the law's initial state, a tuple (``()`` if stateless).
+- ``bumpless(P, sample, reference, u_target) -> state`` (optional, None for stateless laws, which
+  are bumpless by nature): the state whose first ``step`` on (sample, reference) outputs
+  ``u_target`` (V, clipped into the pump range first, so the state stays within what the
+  anti-windup allows) — how a controller restarted mid-run takes over without a bump.
 - ``step(sample, reference, state, P) -> (u, new_state, internals)``: ``sample`` has ``.h1``,
   ``.h2`` (cm), ``reference`` has ``.r`` (cm), ``.r_dot`` (cm/s), ``.r_ddot`` (cm/s²); ``u`` is
   the pump voltage (V), clamped to [u_min_v, u_max_v]; ``internals`` maps the names in
@@ -32,6 +36,7 @@ class LawSpec(NamedTuple):
     init: Callable               # init(P, sample) -> state
     step: Callable               # step(sample, reference, state, P) -> (u, new_state, internals)
     internals: tuple[str, ...]   # the keys of the internals dict
+    bumpless: Callable | None = None  # bumpless(P, sample, reference, u_target V) -> state (None: stateless)
 
 
 LAWS: dict[str, LawSpec] = {
@@ -41,8 +46,8 @@ LAWS: dict[str, LawSpec] = {
     "bc": LawSpec("bc", backstepping.BCGains, backstepping.prepare_bc, backstepping.init_bc,
                   backstepping.step_bc, backstepping.BC_INTERNALS),
     "ibc": LawSpec("ibc", backstepping.IBCGains, backstepping.prepare_ibc, backstepping.init_ibc,
-                   backstepping.step_ibc, backstepping.IBC_INTERNALS),
-    "pid": LawSpec("pid", pid.PIDGains, pid.prepare, pid.init, pid.step, pid.INTERNALS),
+                   backstepping.step_ibc, backstepping.IBC_INTERNALS, backstepping.bumpless_ibc),
+    "pid": LawSpec("pid", pid.PIDGains, pid.prepare, pid.init, pid.step, pid.INTERNALS, pid.bumpless),
     "constant": LawSpec("constant", constant.ConstantGains, constant.prepare, constant.init,
                         constant.step, constant.INTERNALS),
 }

@@ -10,6 +10,10 @@ scheduler publishes references a window ahead, so the answer is immediate (only 
 for its reference). ``pump`` k goes out first (it is on the plant's critical path, sent
 ``express``), the ``controller`` internals after it.
 
+Bumpless restart: a controller whose first sample is not 0 (restarted mid-run) initialises a law
+with state (``LawSpec.bumpless``: ibc, pid) so that its first output is the plant's last valid
+command (``Levels.u_cmd_last``), not the output of a zeroed integrator.
+
 If reference k does not come within ``lockstep.timeout_s`` (realtime: half a sample period — the
 scheduler publishes the first window when the agents are up and republishes its window when this
 agent's token appears, so only a start-up race waits, briefly) the last known reference is held
@@ -99,6 +103,11 @@ def body(agent: Agent) -> None:
                 P = spec.prepare(new, model, ts)
             if state is None:
                 state = spec.init(P, lv)
+                if k > 0 and spec.bumpless is not None:  # started mid-run: take over where the pump was
+                    state = spec.bumpless(P, lv, ref, lv.u_cmd_last)
+                    agent.event("controller.bumpless", f"started at sample {k}: state set so that u = "
+                                f"{lv.u_cmd_last:.3f} V (the plant's last valid command)", seq=k, t=lv.t,
+                                data={"u_target_v": lv.u_cmd_last})
             u, state, internals = law_step(lv, ref, state, P)
             u = float(u)
             pump_pub.put(encode(Pump(t=lv.t, seq=k, u=u, source=name)))

@@ -154,6 +154,26 @@ def init_ibc(P: BCP, sample) -> tuple:
     return (0.0 * sample.h1,)
 
 
+def bumpless_ibc(P: BCP, sample, reference, u_target) -> tuple:
+    """(ξ,) such that the first step_ibc on (sample, reference) outputs u_target (V), cm·s.
+
+    u* = clip(u_target, u_min, u_max); with G = 2√h2/(a·c1) (√h2 floored) the law inverts to
+
+        v* = u*/G - a·c/2,    ξ = (-v*/k2 - (η - c2·√r + k1·(h1 - r))) / ki
+
+    Clipping u* first keeps ξ within what the conditional integration could have built (the
+    output is unsaturated, at a pump limit at most). ki = 0 (no integrator): ξ = 0.
+    """
+    hf = P.h_floor
+    r2 = sqrt_floor(sample.h2, hf)
+    r = reference.r
+    v_t = clip(u_target, P.u_min, P.u_max) / (P.two_over_ac1 * r2) - P.ac_half
+    rest = P.a * r2 - P.c2 * sqrt_floor(r, hf) + P.k1 * (sample.h1 - r)
+    if P.ki == 0.0:
+        return (0.0 * sample.h1,)
+    return ((-v_t / P.k2 - rest) / P.ki,)
+
+
 def step_bc(sample, reference, state, P: BCP):
     """Backstepping (eq. 31-32): (u V, (), internals {e1 cm, eta cm/s, v cm/s², u_raw V})."""
     hf = P.h_floor

@@ -71,6 +71,24 @@ def init(P: PIDP, sample) -> tuple:
     return (0.0 * h1, h1 + 0.0 * h1, 0.0 * h1)
 
 
+def bumpless(P: PIDP, sample, reference, u_target) -> tuple:
+    """(σ, h1, 0) such that the first step on (sample, reference) outputs u_target (V).
+
+    Starting with h1_prev = h1 and ḣ1f = 0 the first derivative term is kd·ṙ, so with
+    u* = clip(u_target, u_min, u_max) (the anti-windup range)
+
+        σ = (u* - u_ff(r) - kp·(r - h1) - kd·ṙ) / ki          [cm·s]
+
+    ki = 0 (no integrator): σ = 0.
+    """
+    h1 = sample.h1
+    if P.ki == 0.0:
+        return init(P, sample)
+    u_t = clip(u_target, P.u_min, P.u_max)
+    rest = P.ff * sqrt_floor(reference.r, P.h_floor) + P.kp * (reference.r - h1) + P.kd * reference.r_dot
+    return ((u_t - rest) / P.ki, h1 + 0.0 * h1, 0.0 * h1)
+
+
 def step(sample, reference, state, P: PIDP):
     """PID: (u V, (σ', h1, ḣ1f'), internals {e1 = h1 - r cm, p, i, d, u_ff, u_raw V})."""
     sigma, h1_prev, dh1f = state

@@ -131,7 +131,8 @@ class PlantLoop:
 
     def levels(self, seq: int, t: float, u_applied: float) -> None:
         self.lv_pub.put(encode(Levels(t=t, seq=seq, h1=self.h1, h2=self.h2, u_applied=u_applied,
-                                      overflow=bool(model.overflowing(self.h1, self.h2, self.k_true)))))
+                                      overflow=bool(model.overflowing(self.h1, self.h2, self.k_true)),
+                                      u_cmd_last=self.safety.u_last)))
 
     def wait_start(self, wait_for: list[str]) -> None:
         """Block until every agent of ``wait_for`` shows its liveliness token (or time out)."""

@@ -75,6 +75,9 @@ class Safety:
             raise ValueError(f"seq_window must be >= 0 samples, got {rules.seq_window!r}")
         self.rules = rules
         self.u_cmd = 0.0  #: last accepted command, clamped, V (0 after a rejection)
+        #: last valid command, clamped, V: kept through rejections and watchdog stops (what the pump
+        #: was commanded before it, for a restarted controller's bumpless start; Levels.u_cmd_last)
+        self.u_last = 0.0
         self.last_seq: int | None = None  #: seq of the last command accepted by check_seq
         self.t_cmd: float | None = None  #: time of the last fresh command (None: none yet)
         self.alive = True  #: the controller's token is present (the caller reports changes)
@@ -126,7 +129,7 @@ class Safety:
         if u < r.u_min_v or u > r.u_max_v:
             self.clamped += 1
             u = r.u_min_v if u < r.u_min_v else r.u_max_v
-        self.u_cmd, self.t_cmd = u, now_s
+        self.u_cmd, self.t_cmd, self.u_last = u, now_s, u
         if self.stale:
             self.stale = False
             return [SafetyEvent("watchdog.recovered", "info", f"fresh pump commands again at {now_s:.3f} s", {"t_s": now_s})]

@@ -280,7 +280,7 @@ class Bridge:
         h2 = min(max(level_cm(s.adc2, self.cal.h2, h.adc_max, vref), LEVEL_MIN_CM), LEVEL_MAX_CM)
         self._status(s, k)
         self.pub.put(encode(Levels(t=k * self.ts_s, seq=k, h1=h1, h2=h2, u_applied=s.pump_mv / 1000.0,
-                                   overflow=max(h1, h2) >= self.h_max_cm)))
+                                   overflow=max(h1, h2) >= self.h_max_cm, u_cmd_last=self.safety.u_last)))
         u, evs = self.safety.output(now, h1, h2)
         self._events(evs)
         if u == 0.0:  # the safety holds the pump off: say so at once (also keeps the board fed)
