@@ -76,6 +76,25 @@ def test_agent_with_bad_config_reports_and_exits_2(tmp_path):
     assert p.returncode == 2 and "not a 'plant'" in p.stderr
 
 
+def test_agent_with_bad_credentials_file_is_a_clean_error_naming_it(tmp_path):
+    """The session opens before the body: a missing, public or malformed credentials file is exit 2
+    with one line naming the file, not a traceback."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    public = tmp_path / "public.toml"
+    public.write_text('user = "controller"\npassword = "x"\n')
+    public.chmod(0o644)
+    broken = tmp_path / "broken.toml"
+    broken.write_text("user = \n")
+    broken.chmod(0o600)
+    for path, why in ((tmp_path / "missing.toml", "no such credentials file"), (public, "make it private"),
+                      (broken, "")):
+        p = subprocess.run([sys.executable, "-m", "agents.cli", "agent", "controller", "--config",
+                            "deploy/paper-nominal.toml", "--connect", "tcp/127.0.0.1:9", "--set",
+                            f"zenoh.credentials={path}"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+        assert p.returncode == 2, p.stderr
+        assert str(path) in p.stderr and why in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
 def test_router_alone_starts_and_stops_cleanly(tmp_path):
     from agents.launcher import free_port
 

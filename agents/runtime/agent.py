@@ -379,8 +379,8 @@ def resolve_entry(loaded: Loaded, kind: str, name: str | None, rig: str | None) 
 def run_agent(kind: str, argv: list[str], body: Callable[[Agent], Any]) -> int:
     """Parse ``argv``, load the deploy file, open the session, run ``body(agent)``, clean up.
 
-    Returns the exit code: 0 after a normal end or SIGINT/SIGTERM, 2 on a configuration error,
-    1 if the body raised.
+    Returns the exit code: 0 after a normal end or SIGINT/SIGTERM, 2 on a configuration error
+    (deploy file, credentials file), 1 if the session cannot open or the body raised.
     """
     args = agent_parser(kind).parse_args(argv)
     try:
@@ -389,7 +389,14 @@ def run_agent(kind: str, argv: list[str], body: Callable[[Agent], Any]) -> int:
     except ConfigError as e:
         print(f"twotank agent {kind}: {e}", file=sys.stderr)
         return 2
-    agent = Agent(kind, args, loaded, entry)
+    try:  # the session opens here: a bad credentials file is a configuration error, not a crash
+        agent = Agent(kind, args, loaded, entry)
+    except ConfigError as e:
+        print(f"twotank agent {kind}: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # zenoh refusing the config or the router (TLS files, auth)
+        print(f"twotank agent {kind}: cannot open the Zenoh session: {e}", file=sys.stderr)
+        return 1
 
     def on_signal(signum, _frame):
         agent.log.info("%s: stopping", signal.Signals(signum).name)
