@@ -216,15 +216,9 @@ def render_ansi(lines: list[str], width: int, height: int) -> str:
 
 def open_tap(args) -> tuple[Tap, str]:
     """The monitor's session (client, explicit endpoint, scouting off, credentials/TLS) and Tap."""
-    import zenoh
+    from agents.runtime.toolsession import open_tool_session, tool_zenoh
 
-    from agents.runtime.deploy import ZenohConfig
-    from agents.runtime.session import zenoh_config
-
-    zc = ZenohConfig(connect=list(args.connect), credentials=args.credentials or "", tls_ca=args.ca or "",
-                     tls_cert=args.cert or "", tls_key=args.key or "",
-                     connect_timeout_ms=int(args.connect_timeout_s * 1000))
-    session = zenoh.open(zenoh_config(zc, mode="client", kind="monitor", name="monitor"))
+    session = open_tool_session(tool_zenoh(args, args.connect_timeout_s), "monitor")
     return Tap(session, args.rig), ", ".join(args.connect)
 
 
@@ -238,14 +232,13 @@ def drain(tap: Tap, dash: Dashboard, budget: int = 100000) -> None:
 
 
 def cli(argv: list[str]) -> int:
+    from agents.runtime.toolsession import add_session_args
+
     p = argparse.ArgumentParser(prog="twotank monitor", description="Read-only terminal dashboard of a running lab.")
     p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
                    help="the lab router, e.g. tls/10.0.0.2:7447 (repeatable)")
     p.add_argument("--rig", default="*", help="rig to watch (default: every rig)")
-    p.add_argument("--credentials", metavar="FILE", help="credentials file (secrets/zenoh/monitor.toml)")
-    p.add_argument("--ca", metavar="FILE", help="lab CA certificate for tls/ endpoints")
-    p.add_argument("--cert", metavar="FILE", help="this host's certificate (mutual TLS)")
-    p.add_argument("--key", metavar="FILE", help="this host's private key (mutual TLS)")
+    add_session_args(p, "monitor")
     p.add_argument("--rate-hz", type=float, default=4.0, help="redraws per second (default 4)")
     p.add_argument("--plain", action="store_true", help="plain text frames, no ANSI (pipes, logs)")
     p.add_argument("--once", action="store_true", help="collect for --wait-s, print one plain frame, exit")

@@ -253,6 +253,55 @@ def test_param_set_from_monitor_never_reaches_the_agent(lab):
             s.close()
 
 
+def test_twotank_param_through_the_secure_router_operator_sets_monitor_cannot(lab):
+    """A real controller agent (deploy/lab-secure.toml, its role's credentials, TLS) behind the lab
+    router; `twotank param` with --credentials/--ca: the operator's set is applied, the monitor's set
+    (and even its get) never reaches the agent."""
+    import json
+    import os
+    import signal
+    import sys
+
+    from labnet import REPO
+
+    endpoint, _, certs, tmp = lab
+    sdir, ca = tmp / "secrets", certs / "ca.pem"
+    env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+    log = open(tmp / "param-controller.log", "wb")
+    agent = subprocess.Popen(
+        [sys.executable, "-m", "agents.cli", "agent", "controller", "--config", str(REPO / "deploy" / "lab-secure.toml"),
+         "--connect", endpoint, "--set", f"zenoh.credentials={sdir}/{{kind}}.toml", "--set", f"zenoh.tls_ca={ca}"],
+        cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+    def param(role: str, *args: str) -> subprocess.CompletedProcess:
+        creds = role if "/" in role else sdir / f"{role}.toml"
+        return subprocess.run([sys.executable, "-m", "agents.cli", "param", *args, "--connect", endpoint, "--rig", "bench1",
+                               "--agent", "controller", "--credentials", str(creds), "--ca", str(ca),
+                               "--timeout-s", "2"], cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+
+    try:
+        assert wait_for(lambda: param("operator", "get").returncode == 0 or agent.poll() is not None, timeout_s=30), \
+            (tmp / "param-controller.log").read_text()
+        got = param("operator", "set", "L=2.5")  # validated and queued for the next sample: the reply is the new set
+        assert got.returncode == 0 and json.loads(got.stdout)["L"] == 2.5, got.stderr
+        refused = param("monitor", "set", "L=9.0")
+        assert refused.returncode == 1 and "no reply" in refused.stderr, refused.stderr
+        assert param("monitor", "get").returncode == 1  # a monitor may not even query parameters
+        wrong = param(str(sdir / "missing.toml"), "get")
+        assert wrong.returncode == 2 and "missing.toml" in wrong.stderr
+    finally:
+        agent.send_signal(signal.SIGTERM)
+        try:
+            agent.wait(15)
+        except subprocess.TimeoutExpired:
+            agent.kill()
+            agent.wait(10)
+        log.close()
+    assert agent.returncode == 0
+    text = (tmp / "param-controller.log").read_text()
+    assert "parameter set accepted: {'L': 2.5}" in text and "9.0" not in text  # the monitor's never arrived
+
+
 def test_only_agents_declare_liveliness_tokens(lab):
     """A monitor's (or operator's) token never appears; an agent's does; everyone can read liveliness."""
     alive: set[str] = set()

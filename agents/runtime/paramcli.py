@@ -1,5 +1,8 @@
-"""``twotank param get|set --connect ENDPOINT --rig R --agent A [KEY=VALUE]...``: read or change an
-agent's run-time parameters through its ``twotank/<rig>/params/<agent>`` queryable.
+"""``twotank param get|set --connect ENDPOINT --rig R --agent A [--credentials FILE] [--ca FILE]
+[--cert FILE --key FILE] [KEY=VALUE]...``: read or change an agent's run-time parameters through its
+``twotank/<rig>/params/<agent>`` queryable. On the secure lab router it runs as the ``operator`` role
+(the only one whose queries on params/* the router lets through), with the monitor's session code
+(:mod:`agents.runtime.toolsession`).
 
 ``get`` prints the parameters as JSON. ``set`` sends the changes (each VALUE a TOML literal: 6,
 0.5, true, "text") as a JSON object; the agent validates them all (an error names the bad key or
@@ -14,8 +17,7 @@ import json
 import sys
 
 from agents.runtime.config import ConfigError, parse_value
-from agents.runtime.deploy import ZenohConfig
-from agents.runtime.session import open_session
+from agents.runtime.toolsession import add_session_args, open_tool_session, tool_zenoh
 from twotank_msgs import keys
 
 
@@ -51,18 +53,22 @@ def cli(argv: list[str]) -> int:
     p.add_argument("--agent", required=True)
     p.add_argument("--user", default="")
     p.add_argument("--password", default="")
+    add_session_args(p, "operator")
     p.add_argument("--timeout-s", type=float, default=5.0)
     args = p.parse_args(argv)
     try:
         changes = parse_changes(args.changes) if args.action == "set" else None
         if args.action == "set" and not changes:
             raise ConfigError("set needs at least one KEY=VALUE")
-        zc = ZenohConfig(user=args.user, password=args.password, connect_timeout_ms=int(args.timeout_s * 1000))
+        zc = tool_zenoh(args, args.timeout_s, user=args.user, password=args.password)
         keys.params(args.rig, args.agent)  # names checked before connecting
+        session = open_tool_session(zc, "operator")
     except (ConfigError, ValueError) as e:
         print(f"twotank param: {e}", file=sys.stderr)
         return 2
-    session = open_session(zc, connect=args.connect)
+    except Exception as e:  # refused by the router (auth, TLS) or unreachable
+        print(f"twotank param: cannot connect to {', '.join(args.connect)}: {e}", file=sys.stderr)
+        return 1
     try:
         ok, text = query(session, args.rig, args.agent, changes, args.timeout_s)
     finally:
