@@ -108,6 +108,13 @@ def test_kill9_listener_agents_the_loop_goes_on_and_they_rejoin(rig, name):
     n_before = len(obs.decoded(stream))
     assert wait_for(lambda: len(obs.decoded(stream)) > n_before and
                     obs.decoded(stream)[-1][0].seq >= k_restart, timeout_s=20), lab.log(name)[-3000:]
+    # The plant side published the gap, once each way, stamped with the samples it happened at.
+    assert wait_for(lambda: [ev.seq for ev, _ in obs.decoded(Stream.EVENTS) if ev.kind == "agent.up"
+                             and ev.data.get("agent") == name and ev.seq >= k_restart], timeout_s=10)
+    gap = [(ev.kind, ev.seq) for ev, _ in obs.decoded(Stream.EVENTS)
+           if ev.kind in ("agent.lost", "agent.up") and ev.data.get("agent") == name and ev.seq >= k_kill]
+    assert [kd for kd, _ in gap] == ["agent.lost", "agent.up"] and all(ev.source == "plant" for ev, _ in
+                                                                        obs.decoded(Stream.EVENTS) if ev.kind == "agent.lost"), gap
     if name == "metrics":  # it started from the first sample it saw, and says its figures are partial
         m = obs.decoded(stream)[-1][0]
         assert k_kill < m.from_seq <= m.seq and m.n_samples == m.seq - m.from_seq + 1, (m.from_seq, m.seq, m.n_samples)
@@ -200,6 +207,7 @@ def test_stale_future_and_flooded_pump_seqs_are_ignored_counted_and_rate_limited
     fz = zenoh.open(client_config(lab.endpoint))
     try:
         pub = fz.declare_publisher(keys.stream(RIG, Stream.PUMP))
+        time.sleep(1.5)  # a count still pending from earlier tests goes out first (one event a second)
         k0, stale0, n_ev0 = last_seq(obs), plant_stale(), len(obs.decoded(Stream.EVENTS))
         sent, t0 = 0, time.monotonic()
         while time.monotonic() - t0 < 2.0:

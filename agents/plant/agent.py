@@ -30,6 +30,9 @@ periods → 0 V), steps the model over Ts and publishes the next sample. It meas
 (deadline → publish) and the sample → pump-command latency, reported in the ``run.end`` event's
 data (p50/p99, ms).
 
+Liveliness: the plant follows every agent of its rig and publishes ``agent.lost`` / ``agent.up``
+when one goes away / comes back (:mod:`agents.plant.presence`).
+
 Parameters (``twotank/<rig>/params/<plant>``): the safety limits (``[safety]`` of the deploy file).
 Pump messages that do not decode (garbage, NaN, ±inf, out of ±100 V) are rejected and counted;
 those whose seq answers no recent sample (older than ``safety.watchdog_periods`` samples, from the
@@ -43,6 +46,7 @@ import math
 import time
 
 from agents.plant import model
+from agents.plant.presence import Presence
 from agents.plant.safety import Safety, SafetyRules
 from agents.runtime.agent import ALIVE, WAKE, Agent, run_agent
 from agents.runtime.deploy import SafetyLimits
@@ -81,6 +85,7 @@ class PlantLoop:
         ctrl = agent.loaded.find_kind(agent.rig, "controller")
         self.controller = ctrl.name if ctrl else None
         self.has_scheduler = agent.loaded.find_kind(agent.rig, "scheduler") is not None
+        self.presence = Presence(e.name for e in agent.loaded.rig_agents(agent.rig) if e.name != agent.name)
         self.pumps: dict[int, float] = {}
         self.pump_rx: dict[int, float] = {}  # seq -> wall time of arrival (latency figures)
         self.dists: dict[int, tuple[float, float]] = {}
@@ -126,6 +131,9 @@ class PlantLoop:
         elif tag == ALIVE:
             name, up = item[1], item[2]
             (self.alive.add if up else self.alive.discard)(name)
+            ev = self.presence.change(name, up)
+            if ev is not None:
+                self.agent.event(ev.kind, ev.message, severity=ev.severity, seq=seq, t=t, data=ev.data)
             if name == self.controller:
                 self.publish_events(self.safety.controller_alive(up, self.now), seq, t)
 
@@ -268,12 +276,13 @@ def body(agent: Agent) -> None:
     wait_for = list(cfg.wait_for) if cfg.wait_for is not None else \
         [e.name for e in agent.loaded.rig_agents(agent.rig) if e.name != agent.name]
     wait_for += [w for w in agent.args.wait_for if w not in wait_for]
-    for name in set(wait_for) | ({loop.controller} if loop.controller else set()):
+    for name in set(wait_for) | loop.presence.names:  # every agent of the rig: agent.lost / agent.up
         agent.watch(name)
     agent.ready()
     loop.wait_start(wait_for)
     if agent.stopping:
         return
+    loop.presence.start()
     if agent.deploy.mode == "lockstep":
         loop.run_lockstep()
     else:

@@ -29,6 +29,7 @@ import serial
 from msgspec import Meta
 
 from agents.plant.agent import percentiles, rules_of
+from agents.plant.presence import Presence
 from agents.plant.safety import Safety
 from agents.rig import protocol as proto
 from agents.rig.calibration import Calibration, level_cm
@@ -364,10 +365,9 @@ def body(agent) -> None:
     wait = cfg.wait_for if cfg.wait_for is not None else others
     wait = list(dict.fromkeys(wait + list(agent.args.wait_for)))
     agent.subscribe(Stream.PUMP)
-    for n in wait:
+    presence = Presence(others)  # every agent of the rig: agent.lost / agent.up
+    for n in set(wait) | set(others):
         agent.watch(n)
-    if ctl is not None and ctl.name not in wait:
-        agent.watch(ctl.name)
     agent.serve_params(rf.calibration)
     agent.ready()
     agent.log.info("waiting for %s", ", ".join(wait) or "nobody")
@@ -388,6 +388,8 @@ def body(agent) -> None:
                 tag, a, b = item
                 if tag == "serial":
                     if type(a) is proto.Sample:
+                        if bridge.k >= 0 and not presence.started:
+                            presence.start()
                         if not bridge.on_sample(a, b) and not done:
                             done = True
                             bridge.end(time.monotonic() - t_start)
@@ -399,10 +401,14 @@ def body(agent) -> None:
                                 data={"port": rf.port})
                 elif tag == Stream.PUMP.value:
                     bridge.on_pump(a, now)
-                elif tag == "alive" and ctl is not None and a == ctl.name:
-                    bridge._events(bridge.safety.controller_alive(bool(b), now))
-                    if not b:
-                        bridge._write_pump(0.0)
+                elif tag == "alive":
+                    ev = presence.change(a, bool(b))
+                    if ev is not None:
+                        bridge._events([ev])
+                    if ctl is not None and a == ctl.name:
+                        bridge._events(bridge.safety.controller_alive(bool(b), now))
+                        if not b:
+                            bridge._write_pump(0.0)
             new = agent.take_params(max(bridge.k, 0), max(bridge.k, 0) * bridge.ts_s)
             if new is not None:
                 bridge.cal = new
