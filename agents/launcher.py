@@ -16,7 +16,12 @@
    (:mod:`agents.summary`, the file ``twotank simulate`` writes), ``DIR/<rig>.npz`` (the trace, in
    :func:`agents.simulate.save_trace`'s format) and ``DIR/events.jsonl``; exits 0.
 
-An agent that dies or never comes up: a message naming it, everything else stopped, exit 1.
+An agent that dies or never comes up: a message naming it, everything else stopped, exit 1 —
+unless its deploy table says ``restart = "on-failure"``: then a death with a non-zero exit code
+(kill -9 included) restarts it, up to MAX_RESTARTS times with a doubling backoff from
+RESTART_BACKOFF_S, logged and published as the event ``agent.restarted`` (source ``launcher``,
+data: agent, restarts, exit_code), and the run goes on. The plant side meanwhile does what the
+safety rules say (a controller's loss: pump 0) and publishes ``agent.lost`` / ``agent.up``.
 """
 
 from __future__ import annotations
@@ -42,6 +47,8 @@ from agents.runtime.deploy import Loaded, load_deploy
 
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCHER = "launcher"
+MAX_RESTARTS = 3  #: restarts per agent with restart = "on-failure"
+RESTART_BACKOFF_S = 0.5  #: wait before the first restart, doubled at each next one
 
 
 def free_port() -> int:
@@ -370,15 +377,24 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             decls.append(session.liveliness().declare_token(keys.alive(rig, LAUNCHER)))
 
         # -- the agents --------------------------------------------------------------------------
-        for a in loaded.agents:
+        entries_of = {(a.rig, a.name): a for a in loaded.agents}
+        restarts: dict[tuple[str, str], int] = {}
+
+        def spawn(a) -> Proc:
             key = (a.rig, a.name)
             argv = agent_argv(loaded, a, connect_of[key], agent_listen.get(key, []), overrides,
                               "peer" if peer else None)
             if a.kind == "recorder":  # the recorder writes its .rrd/.mcap next to summary.json
                 argv += ["--out", str(out)]
-            p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, out / "logs" / f"{a.rig}.{a.name}.log", env)
+            n = restarts.get(key, 0)
+            log = out / "logs" / (f"{a.rig}.{a.name}.log" if n == 0 else f"{a.rig}.{a.name}.{n}.log")
+            p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, log, env)
             procs.append(p)
             agent_procs[key] = p
+            return p
+
+        for a in loaded.agents:
+            spawn(a)
 
         def dead() -> Proc | None:
             return next((p for p in procs if p.poll() is not None), None)
@@ -413,6 +429,18 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         last_prog, last_change = None, time.monotonic()
         stall_s = dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else 10.0
         n_gone = 0
+        pending: dict[tuple[str, str], tuple[float, int]] = {}  # agent -> (restart at, exit code)
+        pubs: dict[str, Any] = {}
+
+        def event_pub(rig: str):
+            if rig not in pubs:
+                pubs[rig] = session.declare_publisher(keys.stream(rig, Stream.EVENTS))
+                decls.append(pubs[rig])
+            return pubs[rig]
+
+        from twotank_msgs.codec import encode
+        from twotank_msgs.messages import Event
+
         # After a death, the plants get a few periods to act on it (pump 0, events) before the stop.
         grace_s = max(1.0, 5 * max(ts_of.values()))
         while True:
@@ -423,7 +451,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                 gone = col.gone[n_gone:]
                 n_gone = len(col.gone)
             for rig, name in gone:
-                if (rig, name) in agent_procs:
+                if (rig, name) in agent_procs and entries_of[(rig, name)].restart == "never":
                     p = agent_procs[(rig, name)]
                     time.sleep(0.2)  # let the exit code land
                     code = p.poll()
@@ -432,6 +460,38 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                           f"Log ({p.log_path}):\n{p.tail()}", file=sys.stderr)
                     _grace(grace_s)
                     return 1
+            now = time.monotonic()
+            for key, p in list(agent_procs.items()):  # restart = "on-failure": a failed agent comes back
+                code = p.poll()
+                if code is None or code == 0 or entries_of[key].restart != "on-failure" or key in pending:
+                    continue
+                n = restarts.get(key, 0)
+                if n >= MAX_RESTARTS:
+                    print(f"\ntwotank run: {p.label} failed again (exit code {code}) after {n} restarts: giving up",
+                          file=sys.stderr)
+                    continue  # dead() below ends the run
+                procs.remove(p)
+                p.close_log()
+                pending[key] = (now + RESTART_BACKOFF_S * 2 ** n, code)
+                print(f"\ntwotank run: {p.label} died (exit code {code}); restarting it in "
+                      f"{RESTART_BACKOFF_S * 2 ** n:g} s (restart {n + 1} of {MAX_RESTARTS})", file=sys.stderr)
+            for key, (at, code) in list(pending.items()):
+                if now < at:
+                    continue
+                del pending[key]
+                restarts[key] = restarts.get(key, 0) + 1
+                p = spawn(entries_of[key])
+                rig = key[0]
+                k = max(col.progress.get(rig, 0), 0)
+                msg = (f"agent {rig}/{key[1]} restarted (restart {restarts[key]} of {MAX_RESTARTS}, "
+                       f"it exited with code {code}); log {p.log_path.name}")
+                print(f"twotank run: {msg}", file=sys.stderr)
+                try:
+                    event_pub(rig).put(encode(Event(t=k * ts_of[rig], seq=k, source=LAUNCHER, kind="agent.restarted",
+                                                    severity="warning", message=msg,
+                                                    data={"agent": key[1], "restarts": restarts[key], "exit_code": code})))
+                except Exception as e:  # e.g. a router whose ACL does not let the operator role put events
+                    print(f"twotank run: could not publish agent.restarted: {e}", file=sys.stderr)
             d = dead()
             if d is not None:
                 print(f"\ntwotank run: {d.label} died (exit code {d.poll()}); stopping everything. "

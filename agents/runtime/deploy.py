@@ -243,13 +243,20 @@ class Deploy(msgspec.Struct, **_Cfg):
             raise ValueError(f"rigs: rig names must be unique, {sorted(dup)} repeated")
 
 
+#: ``restart`` in any agent table: what ``twotank run`` does when that agent's process dies.
+RESTART_POLICIES = ("never", "on-failure")
+
+
 class AgentEntry(msgspec.Struct, frozen=True):
-    """One agent of a loaded deploy file: rig, name, kind and its decoded config."""
+    """One agent of a loaded deploy file: rig, name, kind, its decoded config, and its restart
+    policy (``restart`` in its table, for every kind: "never" — the default, a death ends the
+    run — or "on-failure": the launcher restarts it, a few times, with a backoff)."""
 
     rig: str
     name: str
     kind: str
     config: Any
+    restart: str = "never"
 
 
 class Loaded(msgspec.Struct, frozen=True):
@@ -332,8 +339,12 @@ def load_deploy(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
             if not isinstance(table, dict) or "kind" not in table:
                 raise ConfigError(f"{where}: needs a `kind` field (one of {', '.join(AGENT_CONFIGS)})")
             typ = config_type(str(table["kind"]), where)
+            table = dict(table)
+            restart = table.pop("restart", "never")  # the launcher's, not the agent's: any kind has it
+            if restart not in RESTART_POLICIES:
+                raise ConfigError(f"{where}.restart: {restart!r} is not one of {', '.join(RESTART_POLICIES)}")
             cfg = decode(table, typ, where)
-            agents.append(AgentEntry(rig=rig.name, name=name, kind=cfg.kind, config=cfg))
+            agents.append(AgentEntry(rig=rig.name, name=name, kind=cfg.kind, config=cfg, restart=restart))
             check = getattr(cfg, "check_deploy", None)
             if check is not None:  # cross-checks that need the scenario (e.g. the law's gains)
                 try:
