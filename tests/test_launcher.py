@@ -118,3 +118,37 @@ def test_realtime_run_loses_no_sample_at_start(tmp_path):
     assert not [e for e in events if e["kind"] == "controller.no_reference"]
     tr = load_trace(tmp_path / "nominal.npz")
     assert tr["u"].shape == (30,) and np.isfinite(tr["u"]).all() and np.isfinite(tr["r"]).all()
+
+
+def _lab_processes(marker: str) -> list[int]:
+    """Pids of live processes whose command line contains ``marker`` (the run's unique out dir)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit() and int(d.name) != os.getpid():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if marker in cmd:
+                pids.append(int(d.name))
+    return pids
+
+
+def test_agent_that_dies_before_coming_up_is_named_and_everything_stops(tmp_path):
+    # The recorder is told to serve its live stream on a port another process holds: it exits
+    # before declaring its token. The launcher must name it, stop the others, exit non-zero.
+    import socket
+
+    out = tmp_path / "out"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        p = twotank("run", "deploy/paper-nominal.toml", "--out", str(out), "--no-progress",
+                    "--set", f'rigs.0.agents.recorder.grpc="127.0.0.1:{port}"', "--set", "duration_s=5",
+                    timeout=90)
+    assert p.returncode != 0
+    assert "nominal/recorder" in p.stderr and "before coming up" in p.stderr, p.stderr
+    assert f"127.0.0.1:{port}" in p.stderr  # the recorder's log tail says what was wrong
+    assert not (out / "summary.json").exists()
+    assert _lab_processes(str(out)) == []  # no orphan: router and agents are gone

@@ -380,7 +380,9 @@ def run_agent(kind: str, argv: list[str], body: Callable[[Agent], Any]) -> int:
     """Parse ``argv``, load the deploy file, open the session, run ``body(agent)``, clean up.
 
     Returns the exit code: 0 after a normal end or SIGINT/SIGTERM, 2 on a configuration error
-    (deploy file, credentials file), 1 if the session cannot open or the body raised.
+    (deploy file, credentials file), 1 if the session cannot open or the body raised (an OSError
+    — a port in use, a file it cannot write — is logged as one line, anything else with its
+    traceback).
     """
     args = agent_parser(kind).parse_args(argv)
     try:
@@ -410,6 +412,9 @@ def run_agent(kind: str, argv: list[str], body: Callable[[Agent], Any]) -> int:
     except ConfigError as e:
         agent.log.error("%s", e)
         rc = 2
+    except OSError as e:  # the environment said no (a port in use, a file it cannot write): one line
+        agent.log.error("agent failed: %s", e)
+        rc = 1
     except Exception:
         agent.log.exception("agent failed")
         rc = 1
