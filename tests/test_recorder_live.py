@@ -1,0 +1,71 @@
+"""The recorder's live gRPC stream, watched the way a remote machine would: ``rerun URL --save``
+(the Rerun viewer's own client, without a window) connected while ``twotank run`` is running."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agents.recorder.rrd import read_series
+from agents.simulate import load_trace
+
+ROOT = Path(__file__).resolve().parents[1]
+RERUN = Path(sys.executable).parent / "rerun"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "twotank run ended before the live stream came up"
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise AssertionError(f"nothing listening on 127.0.0.1:{port} after {timeout_s} s")
+
+
+def test_a_remote_viewer_connected_mid_run_receives_every_sample(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), XDG_CONFIG_HOME=str(tmp_path / "xdg_config"),
+               XDG_DATA_HOME=str(tmp_path / "xdg_data"))
+    port, out, live = free_port(), tmp_path / "run", tmp_path / "live.rrd"
+    run = subprocess.Popen(
+        [sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out", str(out), "--no-progress",
+         "--set", "mode=realtime", "--set", "duration_s=6",
+         "--set", f'rigs.0.agents.recorder.grpc="127.0.0.1:{port}"'],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    viewer = None
+    try:
+        wait_listening(port, run)
+        viewer = subprocess.Popen([str(RERUN), f"rerun+http://127.0.0.1:{port}/proxy", "--save", str(live)],
+                                  env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        _, err = run.communicate(timeout=90)
+        assert run.returncode == 0, err
+    finally:
+        for p in (run, viewer):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGINT)
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+    got = read_series(live, "/nominal/levels/h1")
+    trace = load_trace(out / "nominal.npz")
+    n = len(trace["h1"])  # 61 samples: 0..60
+    # Everything, including what was logged before the viewer connected (the server keeps it).
+    assert list(got["seq"]) == list(range(n))
+    assert np.array_equal(got["value"], np.asarray(trace["h1"]))
+    assert {"t", "seq", "wall_time"} <= got["timelines"]
