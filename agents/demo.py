@@ -11,7 +11,6 @@ archive, and a Markdown report with figures when matplotlib is installed (the ``
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from agents.launcher import ROOT
@@ -33,9 +32,9 @@ def cli(argv: list[str]) -> int:
         extra = ["--out", args.out] if args.out else []
         return simulate_cli([SCENARIO, *extra, *(x for s in args.set for x in ("--set", s))])
     if args.out is None:
-        from agents.launcher import _default_out
+        from agents.summary import default_out_dir
 
-        args.out = str(_default_out(DEPLOY.stem))
+        args.out = str(default_out_dir(DEPLOY.stem))
     rc = run_cli([str(DEPLOY), "--out", args.out, *(x for s in args.set for x in ("--set", s))])
     if rc != 0:
         return rc

@@ -27,8 +27,6 @@ safety rules say (a controller's loss: pump 0) and publishes ``agent.lost`` / ``
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
-import json
 import os
 import signal
 import socket
@@ -44,6 +42,7 @@ import numpy as np
 
 from agents.runtime.config import ConfigError
 from agents.runtime.deploy import Loaded, load_deploy
+from agents.summary import default_out_dir
 
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCHER = "launcher"
@@ -304,16 +303,6 @@ def _write_events(path: Path, raw: list[bytes]) -> None:
 
 def _grace(seconds: float) -> None:
     time.sleep(seconds)
-
-
-def _default_out(name: str) -> Path:
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = Path("runs") / f"{name}-{stamp}"
-    out, i = base, 1
-    while out.exists():
-        i += 1
-        out = base.with_name(f"{base.name}-{i}")
-    return out
 
 
 def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True) -> int:
@@ -595,5 +584,5 @@ def cli(argv: list[str]) -> int:
     except ConfigError as e:
         print(f"twotank run: error: {e}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else _default_out(Path(args.deploy).stem)
+    out = Path(args.out) if args.out else default_out_dir(Path(args.deploy).stem)
     return run(loaded, args.overrides, out, progress=not args.no_progress)

@@ -42,7 +42,6 @@ CLI: ``twotank simulate SCENARIO [--controller NAME]... [--set KEY=VALUE]... [--
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import math
 import sys
 import time
@@ -600,17 +599,6 @@ def route_overrides(items: Sequence[str], laws: Sequence[str]) -> list[str]:
     return out
 
 
-def default_out_dir(scenario_name: str) -> Path:
-    """runs/<scenario>-<YYYYmmdd-HHMMSS>/ under the current directory (a -2, -3... suffix if taken)."""
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = Path("runs") / f"{scenario_name}-{stamp}"
-    out, i = base, 1
-    while out.exists():
-        i += 1
-        out = base.with_name(f"{base.name}-{i}")
-    return out
-
-
 def run_comparison(scenario: Scenario, laws: Sequence[str], out_dir: str | Path | None,
                    *, log=print) -> tuple[Path | None, dict[str, Any], list[RunResult]]:
     """Simulate ``scenario`` under each law (its scenario gains), write DIR/summary.json and one
@@ -661,6 +649,8 @@ def cli(argv: list[str]) -> int:
         if dup:
             raise ConfigError(f"--controller {dup[0]!r} given more than once")
         scenario = load_scenario(args.scenario, route_overrides(args.overrides, laws))
+        from agents.summary import default_out_dir
+
         out = Path(args.out) if args.out else default_out_dir(scenario.name)
         out, summary, results = run_comparison(scenario, laws, out)
     except (ConfigError, ValueError) as e:

@@ -23,6 +23,7 @@ in a run) are allowed; readers ignore what they do not know. Units are in the ke
 
 from __future__ import annotations
 
+import datetime as _dt
 import math
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -175,3 +176,15 @@ def format_table(summary: Mapping[str, Any]) -> str:
 
 
 __all__ = ["build_run_entry", "comparison_rows", "format_table", "metrics_dict", "read_summary", "write_summary"]
+
+
+def default_out_dir(name: str) -> Path:
+    """runs/<name>-<YYYYmmdd-HHMMSS>/ under the current directory (a -2, -3... suffix if taken):
+    where `twotank simulate`, `run` and `demo` write by default."""
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path("runs") / f"{name}-{stamp}"
+    out, i = base, 1
+    while out.exists():
+        i += 1
+        out = base.with_name(f"{base.name}-{i}")
+    return out

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import msgspec
 import pytest
-import zenoh
 
 from agents.launcher import free_port
 from agents.plant.safety import Safety, SafetyRules

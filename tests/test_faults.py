@@ -17,7 +17,6 @@ Sample counts (not wall time) are asserted; how fast things recover is measured 
 from __future__ import annotations
 
 import math
-import os
 import random
 import time
 
@@ -25,7 +24,7 @@ import msgspec
 import pytest
 import zenoh
 
-from labnet import REPO, Observer, RigProcs, client_config, wait_for
+from labnet import REPO, RigProcs, client_config, wait_for
 from twotank_msgs import keys
 from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream

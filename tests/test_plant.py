@@ -82,7 +82,7 @@ def test_mass_balance_per_tank_against_the_closed_form():
     s1 = math.pi * p.d1_cm**2 / 4 * p.orifice_area_scale * p.s1_scale
     s2 = math.pi * p.d2_cm**2 / 4 * p.orifice_area_scale * p.s2_scale
     r2g = math.sqrt(2 * p.g_cm_s2)
-    dt, hold = 0.01, 1.0  # fine steps for the quadrature; inputs change every second
+    dt = 0.01  # fine steps for the quadrature; the inputs change every second (100 steps)
     n = 60000  # 600 s
     rng = np.random.default_rng(3)
     u = rng.uniform(3.0, 11.0, n // 100).repeat(100)

@@ -10,16 +10,13 @@ from __future__ import annotations
 
 import collections
 import json
-import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 import zenoh
 
 from twotank_msgs import Decoder, keys
@@ -27,24 +24,11 @@ from agents.recorder import archive
 from agents.recorder.rrd import read_series
 from agents.runtime.deploy import ZenohConfig
 from agents.runtime.session import open_session
+from agents.launcher import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = Path(sys.executable).parent / "rerun"
 RIG = "nominal"
-
-
-@pytest.fixture
-def env(tmp_path):
-    return dict(os.environ, PYTHONPATH=str(ROOT), XDG_CONFIG_HOME=str(tmp_path / "xdg_config"),
-                XDG_DATA_HOME=str(tmp_path / "xdg_data"))
-
-
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def verify(path, env) -> subprocess.CompletedProcess:

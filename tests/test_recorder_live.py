@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import socket
 import subprocess
@@ -15,15 +14,10 @@ import numpy as np
 
 from agents.recorder.rrd import read_series
 from agents.simulate import load_trace
+from agents.launcher import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = Path(sys.executable).parent / "rerun"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
@@ -37,9 +31,7 @@ def wait_listening(port: int, proc: subprocess.Popen, timeout_s: float = 30.0) -
     raise AssertionError(f"nothing listening on 127.0.0.1:{port} after {timeout_s} s")
 
 
-def test_a_remote_viewer_connected_mid_run_receives_every_sample(tmp_path):
-    env = dict(os.environ, PYTHONPATH=str(ROOT), XDG_CONFIG_HOME=str(tmp_path / "xdg_config"),
-               XDG_DATA_HOME=str(tmp_path / "xdg_data"))
+def test_a_remote_viewer_connected_mid_run_receives_every_sample(tmp_path, env):
     port, out, live = free_port(), tmp_path / "run", tmp_path / "live.rrd"
     run = subprocess.Popen(
         [sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out", str(out), "--no-progress",

@@ -3,15 +3,12 @@ the recorded final metrics exactly (the metrics kernel fed as the metrics agent 
 
 from __future__ import annotations
 
-import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import pytest
 import zenoh
 
 from twotank_msgs import Decoder, encode, keys
@@ -20,23 +17,10 @@ from agents.recorder import archive
 from agents.runtime.deploy import ZenohConfig
 from agents.runtime.session import open_session
 from agents.scenario import load_scenario
+from agents.launcher import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 RIG = "nominal"
-
-
-@pytest.fixture
-def env(tmp_path):
-    return dict(os.environ, PYTHONPATH=str(ROOT), XDG_CONFIG_HOME=str(tmp_path / "xdg_config"),
-                XDG_DATA_HOME=str(tmp_path / "xdg_data"))
-
-
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def recompute(levels: dict, refs: dict, n: int, scen):

@@ -4,7 +4,6 @@ and a short realtime run of deploy/rig-emulated.toml."""
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -20,18 +19,11 @@ from twotank_msgs import keys
 from twotank_msgs.codec import Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Pump
+from agents.launcher import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 PY = [sys.executable, "-m", "agents.cli"]
-
-
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 DEPLOY = """

@@ -50,7 +50,6 @@ pump). Pure kernel; floats (fast path) or numpy arrays (a batch), elementwise id
 
 from __future__ import annotations
 
-import math
 from typing import Literal, NamedTuple
 
 from agents.controller.base import LawGains, check_context, nonnegative, positive

@@ -18,7 +18,6 @@ frames to the agent's inbox; the agent's thread does everything else and writes 
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from pathlib import Path
