@@ -3,11 +3,24 @@
 Defaults are the lab's rules: client mode around a router, every endpoint explicit, multicast
 scouting and gossip off (nothing is discovered, everything is named), a client waits for a router
 that is still starting (``connect/timeout_ms`` -1), optional usrpwd credentials.
+
+CPU placement (:func:`place_threads`, applied by :func:`open_session` before Zenoh starts its
+threads, which inherit it): the processes on a lock-step step's critical path (the router, the
+plant or rig bridge, the controller, the board emulator) share ONE core, the listeners (recorder,
+metrics, scheduler) get the others. Why: a message between threads on two different cores costs
+a cross-core wake-up, expensive here (2-core VM: the bare router round trip is ~290 us spread over
+both cores, ~80 us with the three processes on one), and a listener woken by every sample must not
+take the core the next hop needs. The core is picked from the session's endpoints, so every process
+of one run (same router, or same peer endpoints) lands on the same core and concurrent runs spread.
+``TWOTANK_CPU_PLACEMENT=off`` in the environment turns it off.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import zlib
+from pathlib import Path
 
 import zenoh
 
@@ -73,6 +86,63 @@ def _secure(conf: zenoh.Config, zc: ZenohConfig, kind: str, name: str) -> None:
         conf.insert_json5("transport/link/tls/enable_mtls", "true")
 
 
+#: Agent kinds on the critical path of a step (sample -> command -> next sample) and kinds that only listen.
+CRITICAL_KINDS = frozenset({"plant", "controller", "rig", "emulator"})
+LISTENER_KINDS = frozenset({"recorder", "metrics", "scheduler"})
+
+
+def _cpus() -> list[int]:
+    """The CPUs this machine (or cgroup) offers, whatever mask the parent process left us."""
+    try:
+        spec = Path("/sys/fs/cgroup/cpuset.cpus.effective").read_text().strip()
+        out = []
+        for part in filter(None, spec.split(",")):
+            a, _, b = part.partition("-")
+            out += range(int(a), int(b or a) + 1)
+        if out:
+            return out
+    except (OSError, ValueError):
+        pass
+    return list(range(os.cpu_count() or 1))
+
+
+def place_threads(role: str, endpoints: list[str] | tuple[str, ...] = ()) -> set[int] | None:
+    """Pin every thread of this process, and the threads it creates later, to the CPUs of ``role``:
+    "critical" -> one core (picked from the ports of ``endpoints``: a router's listen endpoints are its
+    clients' connect endpoints, and a peer's listen + connect endpoints are every peer's), "listener"
+    -> the other cores. Returns the CPU set, or None when nothing was done (one CPU, an unknown role,
+    ``TWOTANK_CPU_PLACEMENT=off``, or the OS refused)."""
+    if os.environ.get("TWOTANK_CPU_PLACEMENT", "auto").lower() in ("off", "0", "no", "false"):
+        return None
+    cpus = _cpus()
+    if len(cpus) < 2 or role not in ("critical", "listener"):
+        return None
+    ports = sorted({ep.rsplit(":", 1)[-1] for ep in endpoints})
+    crit = cpus[zlib.crc32(",".join(ports).encode()) % len(cpus)]
+    mask = {crit} if role == "critical" else set(cpus) - {crit}
+    done = False
+    for tid in os.listdir("/proc/self/task"):  # sched_setaffinity(0) would move the calling thread only
+        try:
+            os.sched_setaffinity(int(tid), mask)
+            done = True
+        except OSError:
+            pass
+    return mask if done else None
+
+
+def session_role(kind: str, mode: str) -> str | None:
+    """The CPU placement role of a process opening a session: "critical", "listener" or None (tools)."""
+    if mode == "router" or kind in CRITICAL_KINDS:
+        return "critical"
+    return "listener" if kind in LISTENER_KINDS else None
+
+
 def open_session(zc: ZenohConfig, **overrides) -> zenoh.Session:
-    """zenoh.open(zenoh_config(zc, **overrides))."""
+    """zenoh.open(zenoh_config(zc, **overrides)), after :func:`place_threads` for the process's role
+    (the router, agents; other tools are left where they are)."""
+    mode = overrides.get("mode") or zc.mode
+    role = session_role(overrides.get("kind", "operator"), mode)
+    if role is not None:
+        listen = list(overrides.get("listen") or [])
+        place_threads(role, listen if mode == "router" else list(overrides.get("connect") or zc.connect) + listen)
     return zenoh.open(zenoh_config(zc, **overrides))
