@@ -23,6 +23,7 @@ import queue
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -45,6 +46,8 @@ if mode == "peer" and role == "ping":
 else:
     c.insert_json5("connect/endpoints", json.dumps([ep]))
     c.insert_json5("connect/timeout_ms", "-1")
+from agents.runtime.session import place_threads
+place_threads("critical", [ep])  # the agents' placement (a no-op with TWOTANK_CPU_PLACEMENT=off)
 s = zenoh.open(c)
 inkey, outkey = ("bench/pong", "bench/ping") if role == "ping" else ("bench/ping", "bench/pong")
 q = queue.SimpleQueue()
@@ -68,22 +71,25 @@ s.close()
 '''
 
 
-def round_trip(mode: str, n: int) -> float:
-    """Mean seconds per round trip of the bare ping-pong chain (mode: 'router' or 'peer')."""
+def round_trip(mode: str, n: int, placed: bool = True) -> float:
+    """Mean seconds per round trip of the bare ping-pong chain (mode: 'router' or 'peer'); placed:
+    the three processes on one core as the agents' critical path (agents/runtime/session.py), else
+    left to the kernel (TWOTANK_CPU_PLACEMENT=off)."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
+    env = ENV if placed else dict(ENV, TWOTANK_CPU_PLACEMENT="off")
     procs = []
     try:
         if mode == "router":
             procs.append(subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep],
-                                          cwd=ROOT, env=ENV, stderr=subprocess.DEVNULL))
+                                          cwd=ROOT, env=env, stderr=subprocess.DEVNULL))
         zmode = "client" if mode == "router" else "peer"
-        ping = subprocess.Popen([sys.executable, "-c", PINGPONG, "ping", zmode, ep, str(n)], env=ENV,
+        ping = subprocess.Popen([sys.executable, "-c", PINGPONG, "ping", zmode, ep, str(n)], env=env,
                                 stdout=subprocess.PIPE, text=True)
         procs.append(ping)
         if mode == "peer":
             time.sleep(0.5)
-        procs.append(subprocess.Popen([sys.executable, "-c", PINGPONG, "pong", zmode, ep, "0"], env=ENV))
+        procs.append(subprocess.Popen([sys.executable, "-c", PINGPONG, "pong", zmode, ep, "0"], env=env))
         out, _ = ping.communicate(timeout=120)
         return float(out.strip())
     finally:
@@ -93,61 +99,209 @@ def round_trip(mode: str, n: int) -> float:
                 p.wait(10)
 
 
+def _descendants(pid: int) -> list[int]:
+    """Every descendant process of ``pid`` (from /proc/<pid>/task/*/children)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        for ch in Path(f"/proc/{p}/task").glob("*/children"):
+            try:
+                kids = [int(x) for x in ch.read_text().split()]
+            except OSError:
+                continue
+            out += kids
+            todo += kids
+    return out
+
+
+def _label(pid: int) -> str | None:
+    """The agent name (``--name``), ``router`` or ``launcher`` of a process of a `twotank run`."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return None
+    argv = [a.decode() for a in argv]
+    if "--name" in argv:
+        i = argv.index("--name")
+        rig = argv[argv.index("--rig") + 1] if "--rig" in argv else ""
+        return f"{rig}/{argv[i + 1]}"
+    if "router" in argv:
+        return "router"
+    return None
+
+
+def _schedstat(pid: int) -> tuple[int, int, int] | None:
+    """(ns on a CPU, ns runnable but waiting for a CPU, times scheduled in), summed over the threads."""
+    run = wait = n = 0
+    try:
+        for t in Path(f"/proc/{pid}/task").iterdir():
+            try:
+                a, b, c = (int(x) for x in (t / "schedstat").read_text().split())
+            except (OSError, ValueError):
+                continue
+            run, wait, n = run + a, wait + b, n + c
+    except OSError:
+        return None
+    return run, wait, n
+
+
 def run_deploy(deploy: str, *sets: str) -> dict:
-    """`twotank run` a deploy file; the `run.end` events' data (per plant) and the launcher's wall."""
+    """`twotank run` a deploy file; the `run.end` events' data (per plant), the launcher's wall and
+    ``cpu``: per process (agent name, router, launcher), its scheduler counters sampled every 0.1 s
+    as [(t, (run_ns, wait_ns, slices))], t on this process's perf_counter, plus ``t_up``: when the
+    launcher said every agent was up (the plants start stepping then)."""
     with tempfile.TemporaryDirectory() as d:
         args = [sys.executable, "-m", "agents.cli", "run", deploy, "--out", d, "--no-progress"]
         for s in sets:
             args += ["--set", s]
         t0 = time.perf_counter()
-        p = subprocess.run(args, cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=600)
+        p = subprocess.Popen(args, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        err: list[str] = []
+        t_up: list[float] = []
+
+        def read_err():
+            for line in p.stderr:
+                err.append(line)
+                if not t_up and " agents up on " in line:
+                    t_up.append(time.perf_counter())
+
+        reader = threading.Thread(target=read_err, daemon=True)
+        reader.start()
+        series: dict[str, list] = {"launcher": []}
+        labels: dict[int, str | None] = {}
+        while p.poll() is None and time.perf_counter() - t0 < 600:
+            now = time.perf_counter()
+            for pid in [p.pid] + _descendants(p.pid):
+                if pid not in labels:
+                    labels[pid] = "launcher" if pid == p.pid else _label(pid)
+                st = _schedstat(pid) if labels[pid] else None
+                if st is not None:
+                    series.setdefault(labels[pid], []).append((now, st))
+            time.sleep(0.1)  # coarse: reading /proc costs CPU too, and the window is interpolated
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+        reader.join(5)
         wall = time.perf_counter() - t0
         if p.returncode != 0:
-            raise RuntimeError(f"{deploy} {sets}: exit {p.returncode}\n{p.stderr[-2000:]}")
+            raise RuntimeError(f"{deploy} {sets}: exit {p.returncode}\n{''.join(err)[-2000:]}")
         ends = [json.loads(x) for x in (Path(d) / "events.jsonl").read_text().splitlines() if '"run.end"' in x]
-        return {"ends": [e["data"] for e in ends], "wall_s": wall}
+        return {"ends": [e["data"] for e in ends], "wall_s": wall, "cpu": series, "t_up": t_up[0] if t_up else None}
+
+
+TICK = r'''
+import sys, time
+ts, n = float(sys.argv[1]), int(sys.argv[2])
+late, nxt = [], time.perf_counter()
+for k in range(n):
+    nxt += ts
+    while (r := nxt - time.perf_counter()) > 0:
+        time.sleep(r)
+    late.append(time.perf_counter() - nxt)
+late.sort()
+print(late[len(late) // 2] * 1e3, late[min(len(late) - 1, int(0.99 * len(late)))] * 1e3, late[-1] * 1e3)
+'''
+
+
+def deadline_floor(ts: float, duration_s: float) -> subprocess.Popen:
+    """A bare Python deadline loop (sleep to ``next += Ts``, nothing else) for ``duration_s``, run next
+    to a realtime run: its lateness p50/p99/max (ms, on stdout) is what the machine itself allows
+    (a VM whose vCPUs are paused for tens of ms shows it here too)."""
+    return subprocess.Popen([sys.executable, "-c", TICK, str(ts), str(int(duration_s / ts))],
+                            stdout=subprocess.PIPE, text=True)
+
+
+def _at(series: list, t: float) -> tuple[float, ...] | None:
+    """A process's counters at time t, interpolated between the two samples around it."""
+    for (ta, a), (tb, b) in zip(series, series[1:]):
+        if ta <= t <= tb:
+            f = (t - ta) / (tb - ta) if tb > ta else 0.0
+            return tuple(x + f * (y - x) for x, y in zip(a, b))
+    return None
+
+
+def breakdown(r: dict) -> str:
+    """Per process, over the middle 80 % of the run (start-up and teardown excluded): CPU time,
+    time runnable but waiting for a core, and times scheduled in, per step. Shows who shares the
+    2 cores with the critical path (plant -> router -> controller -> router -> plant)."""
+    if r["t_up"] is None or not r["ends"]:
+        return "   (no breakdown: start of the run not seen)"
+    e = max(r["ends"], key=lambda x: x["wall_s"])
+    ta, tb = r["t_up"] + 0.1 * e["wall_s"], r["t_up"] + 0.9 * e["wall_s"]
+    steps = 0.8 * e["samples"] * len(r["ends"])  # steps of every rig in the window
+    rows, tot_run, tot_wait = [], 0.0, 0.0
+    for name, ser in sorted(r["cpu"].items()):
+        a, b = _at(ser, ta), _at(ser, tb)
+        if a is None or b is None:
+            continue
+        run_ns, wait_ns, sl = ((y - x) / steps for x, y in zip(a, b))
+        tot_run += run_ns
+        tot_wait += wait_ns
+        rows.append(f"{name}: cpu {run_ns / 1e3:5.1f} / wait {wait_ns / 1e3:5.1f} us, {sl:4.1f} wake-ups")
+    per = e["wall_s"] / e["samples"] * 1e6 / len(r["ends"])
+    head = (f"   per step ({per:.0f} us of wall, {2 * per:.0f} us of 2 cores): all processes cpu {tot_run / 1e3:.0f} us,"
+            f" runnable-waiting {tot_wait / 1e3:.0f} us")
+    return head + "\n" + "\n".join("     " + "; ".join(rows[i:i + 2]) for i in range(0, len(rows), 2))
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=3000, help="lock-step samples per run (Ts = 0.1 s)")
     ap.add_argument("--quick", action="store_true", help="shorter realtime runs")
+    ap.add_argument("--parts", default="rt,lockstep,realtime",
+                    help="comma-separated subset of rt,lockstep,realtime,comparison to run (default: all but "
+                         "comparison is implied by lockstep)")
     args = ap.parse_args()
+    parts = set(args.parts.split(","))
     n = args.steps
     print(f"bench_bus: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start "
           "(shared machine: figures are pessimistic)")
 
-    rt_router = round_trip("router", n)
-    rt_peer = round_trip("peer", n)
+    nan = float("nan")
+    placed = os.environ.get("TWOTANK_CPU_PLACEMENT", "auto").lower() not in ("off", "0", "no", "false")
+    rts = {(m, pl): round_trip(m, n, pl) if "rt" in parts else nan
+           for m in ("router", "peer") for pl in ((True, False) if placed else (False,))}
+    rt_router, rt_peer = rts[("router", placed)], rts[("peer", placed)]
     print("\n1. bare Zenoh round-trip chain (2 processes, 40 B, callback->queue hand-off)")
-    print(f"   via a Python router : {rt_router * 1e6:7.1f} us/round trip  ({0.1 / rt_router:6.0f}x real time at Ts=0.1 s)")
-    print(f"   peer to peer        : {rt_peer * 1e6:7.1f} us/round trip  ({0.1 / rt_peer:6.0f}x real time at Ts=0.1 s)")
+    for (m, pl), rt in rts.items():
+        where = "on one core, as the agents" if pl else "spread by the kernel     "
+        label = "via a Python router" if m == "router" else "peer to peer       "
+        print(f"   {label}, {where}: {rt * 1e6:7.1f} us/round trip  ({0.1 / rt:6.0f}x real time at Ts=0.1 s)")
+    print(f"   (per-step ratios below are against the chain placed as the agents are: "
+          f"{'one core' if placed else 'spread'}; TWOTANK_CPU_PLACEMENT={'auto' if placed else 'off'})")
 
     dur = f"duration_s={n * 0.1:g}"
-    res = {
-        "paper-nominal, router": (run_deploy("deploy/paper-nominal.toml", dur), rt_router, 150),
-        "paper-nominal, peer links": (run_deploy("deploy/paper-nominal.toml", dur, 'zenoh.mode="peer"'), rt_peer, 250),
-        "paper-comparison (3 rigs), router": (run_deploy("deploy/paper-comparison.toml", dur), rt_router, None),
-    }
+    res = {}
+    if "lockstep" in parts:
+        res["paper-nominal, router"] = (run_deploy("deploy/paper-nominal.toml", dur), rt_router, 150)
+        res["paper-nominal, peer links"] = (run_deploy("deploy/paper-nominal.toml", dur, 'zenoh.mode="peer"'), rt_peer, 250)
+    if "lockstep" in parts or "comparison" in parts:
+        res["paper-comparison (3 rigs), router"] = (run_deploy("deploy/paper-comparison.toml", dur), rt_router, None)
     print(f"\n2. lock-step, {n} samples of Ts = 0.1 s per rig (plant's sample 0 -> N, start-up excluded)")
-    print(f"   {'run':36s} {'x real time':>12s} {'per step':>10s} {'/ round trip':>13s}  target")
+    print(f"   {'run':36s} {'x real time':>12s} {'per step':>10s} {'/ round trip':>13s} {'(/ spread rt)':>14s}  target")
     for name, (r, rt, target) in res.items():
+        rt_spread = rts[("router" if rt is rt_router else "peer", False)]
         for i, e in enumerate(r["ends"]):
             per = e["wall_s"] / e["samples"]
             tgt = f">= {target}x, <= 1.5x rt" if target else "(3 rigs share 2 cores)"
             label = name if len(r["ends"]) == 1 else f"{name} #{i}"
-            print(f"   {label:36s} {e['x_real_time']:11.1f}x {per * 1e6:8.1f}us {per / rt:12.2f}x  {tgt}")
+            print(f"   {label:36s} {e['x_real_time']:11.1f}x {per * 1e6:8.1f}us {per / rt:12.2f}x {per / rt_spread:13.2f}x  {tgt}")
         print(f"   {'':36s} (whole `twotank run`, start-up and teardown included: {r['wall_s']:.1f} s)")
+        print(breakdown(r))
 
     print("\n3. realtime (wall clock): period jitter = lateness of each sample after its deadline;"
           " latency = levels k published -> pump k received by the plant")
-    for ts, dur_s in ((0.1, 10.0 if args.quick else 30.0), (0.01, 5.0 if args.quick else 15.0)):
+    for ts, dur_s in ((0.1, 10.0 if args.quick else 30.0), (0.01, 5.0 if args.quick else 15.0)) * ("realtime" in parts):
+        floor = deadline_floor(ts, dur_s + 3.0)  # covers the run (start-up ~2-3 s)
         r = run_deploy("deploy/paper-realtime.toml", f"ts_s={ts}", f"duration_s={dur_s}")
+        f50, f99, fmax = (float(x) for x in floor.communicate(timeout=60)[0].split())
         e = r["ends"][0]
         print(f"   Ts = {ts:5.3f} s, {e['samples']:5d} samples: jitter p50 {e.get('lateness_p50_ms', float('nan')):.3f} ms,"
               f" p99 {e.get('lateness_p99_ms', float('nan')):.3f} ms (target <= 2);"
               f" latency p50 {e.get('latency_p50_ms', float('nan')):.3f} ms, p99 {e.get('latency_p99_ms', float('nan')):.3f} ms"
               f" (target <= 3); watchdog trips {e['watchdog_trips']}")
+        print(f"   {'':20s} machine floor (bare Python deadline loop at the same Ts, same time): lateness p50 "
+              f"{f50:.3f} ms, p99 {f99:.3f} ms, max {fmax:.1f} ms")
     print(f"\nload average at end {os.getloadavg()[0]:.2f}")
     return 0
 
