@@ -1,4 +1,4 @@
-"""The agent runtime: what every agent process shares (see /work/notes/RUNTIME_API.md).
+"""The agent runtime: what every agent process shares (the guide: docs/agents.md).
 
 An agent module is a ``main(argv)`` that calls :func:`run_agent` with a ``body(agent)`` function.
 :class:`Agent` gives the body:
@@ -23,6 +23,7 @@ An agent module is a ``main(argv)`` that calls :func:`run_agent` with a ``body(a
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import queue
@@ -308,8 +309,14 @@ class Agent:
         return new
 
     def ready(self) -> None:
-        """Declare the liveliness token (after every subscriber and queryable)."""
+        """Declare the liveliness token (after every subscriber and queryable).
+
+        Also freezes the objects made so far (imports, config, session: ~63k) out of the garbage
+        collector: a full collection over them takes ~10 ms (a third of the 100 Hz watchdog, 30x a
+        lock-step step); afterwards collections only walk what the loop allocates."""
         if self._token is None:
+            gc.collect()
+            gc.freeze()
             self._token = self.session.liveliness().declare_token(keys.alive(self.rig, self.name))
             self.log.info("up: %s", keys.alive(self.rig, self.name))
 
