@@ -308,7 +308,7 @@ def _grace(seconds: float) -> None:
 def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True) -> int:
     import zenoh
 
-    from agents.runtime.session import open_session
+    from agents.runtime.session import open_session, place_threads
     from agents.summary import build_run_entry, write_summary
     from twotank_msgs import keys
     from twotank_msgs.keys import Stream
@@ -342,6 +342,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             if dep.router.start:
                 listen = [resolve_endpoint(ep) for ep in dep.router.listen]
                 argv = [sys.executable, "-m", "agents.cli", "router"] + [x for ep in listen for x in ("--listen", ep)]
+                if dep.zenoh.cpu_placement:
+                    argv.append("--cpu-placement")
                 if dep.router.config:
                     argv += ["--config", str((Path(loaded.path).parent / dep.router.config).resolve())]
                 procs.append(Proc("router", argv, out / "logs" / "router.log", env))
@@ -352,6 +354,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                     raise ConfigError(f"{loaded.path}: router.start is false but zenoh.connect is empty")
             connect_of = {(a.rig, a.name): connect for a in loaded.agents}
             own_connect = connect
+        if dep.zenoh.cpu_placement:  # the trace is a listener: off the critical path's core
+            place_threads("listener", own_connect)
         session = open_session(dep.zenoh, mode="peer" if peer else "client", connect=own_connect,
                                connect_timeout_ms=-1 if peer else 15000)
         # The trace waits in Zenoh FIFO channels (no Python work per sample: the launcher takes no

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import queue
 import subprocess
 import sys
 import tempfile
@@ -33,10 +32,11 @@ sys.path.insert(0, str(ROOT))
 from agents.launcher import free_port  # noqa: E402
 
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+PLACED = True  # zenoh.cpu_placement of every run (--no-placement: false)
 
 PINGPONG = r'''
 import json, queue, sys, time, zenoh
-role, mode, ep, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+role, mode, ep, n, placed = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5] == "1"
 c = zenoh.Config()
 c.insert_json5("mode", json.dumps(mode))
 c.insert_json5("scouting/multicast/enabled", "false")
@@ -46,8 +46,9 @@ if mode == "peer" and role == "ping":
 else:
     c.insert_json5("connect/endpoints", json.dumps([ep]))
     c.insert_json5("connect/timeout_ms", "-1")
-from agents.runtime.session import place_threads
-place_threads("critical", [ep])  # the agents' placement (a no-op with TWOTANK_CPU_PLACEMENT=off)
+if placed:
+    from agents.runtime.session import place_threads
+    place_threads("critical", [ep])  # the agents' placement (zenoh.cpu_placement)
 s = zenoh.open(c)
 inkey, outkey = ("bench/pong", "bench/ping") if role == "ping" else ("bench/ping", "bench/pong")
 q = queue.SimpleQueue()
@@ -74,22 +75,23 @@ s.close()
 def round_trip(mode: str, n: int, placed: bool = True) -> float:
     """Mean seconds per round trip of the bare ping-pong chain (mode: 'router' or 'peer'); placed:
     the three processes on one core as the agents' critical path (agents/runtime/session.py), else
-    left to the kernel (TWOTANK_CPU_PLACEMENT=off)."""
+    left to the kernel (zenoh.cpu_placement = false)."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    env = ENV if placed else dict(ENV, TWOTANK_CPU_PLACEMENT="off")
+    env, flag = ENV, "1" if placed else "0"
     procs = []
     try:
         if mode == "router":
-            procs.append(subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep],
+            procs.append(subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep]
+                                          + (["--cpu-placement"] if placed else []),
                                           cwd=ROOT, env=env, stderr=subprocess.DEVNULL))
         zmode = "client" if mode == "router" else "peer"
-        ping = subprocess.Popen([sys.executable, "-c", PINGPONG, "ping", zmode, ep, str(n)], env=env,
+        ping = subprocess.Popen([sys.executable, "-c", PINGPONG, "ping", zmode, ep, str(n), flag], env=env,
                                 stdout=subprocess.PIPE, text=True)
         procs.append(ping)
         if mode == "peer":
             time.sleep(0.5)
-        procs.append(subprocess.Popen([sys.executable, "-c", PINGPONG, "pong", zmode, ep, "0"], env=env))
+        procs.append(subprocess.Popen([sys.executable, "-c", PINGPONG, "pong", zmode, ep, "0", flag], env=env))
         out, _ = ping.communicate(timeout=120)
         return float(out.strip())
     finally:
@@ -152,6 +154,8 @@ def run_deploy(deploy: str, *sets: str) -> dict:
     launcher said every agent was up (the plants start stepping then)."""
     with tempfile.TemporaryDirectory() as d:
         args = [sys.executable, "-m", "agents.cli", "run", deploy, "--out", d, "--no-progress"]
+        if not PLACED:
+            sets = (*sets, "zenoh.cpu_placement=false")
         for s in sets:
             args += ["--set", s]
         t0 = time.perf_counter()
@@ -248,6 +252,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=3000, help="lock-step samples per run (Ts = 0.1 s)")
     ap.add_argument("--quick", action="store_true", help="shorter realtime runs")
+    ap.add_argument("--no-placement", action="store_true",
+                    help="run everything with zenoh.cpu_placement = false (the kernel places the processes)")
     ap.add_argument("--parts", default="rt,lockstep,realtime",
                     help="comma-separated subset of rt,lockstep,realtime,comparison to run (default: all but "
                          "comparison is implied by lockstep)")
@@ -258,7 +264,8 @@ def main() -> int:
           "(shared machine: figures are pessimistic)")
 
     nan = float("nan")
-    placed = os.environ.get("TWOTANK_CPU_PLACEMENT", "auto").lower() not in ("off", "0", "no", "false")
+    global PLACED
+    placed = PLACED = not args.no_placement
     rts = {(m, pl): round_trip(m, n, pl) if "rt" in parts else nan
            for m in ("router", "peer") for pl in ((True, False) if placed else (False,))}
     rt_router, rt_peer = rts[("router", placed)], rts[("peer", placed)]
@@ -268,7 +275,7 @@ def main() -> int:
         label = "via a Python router" if m == "router" else "peer to peer       "
         print(f"   {label}, {where}: {rt * 1e6:7.1f} us/round trip  ({0.1 / rt:6.0f}x real time at Ts=0.1 s)")
     print(f"   (per-step ratios below are against the chain placed as the agents are: "
-          f"{'one core' if placed else 'spread'}; TWOTANK_CPU_PLACEMENT={'auto' if placed else 'off'})")
+          f"{'one core' if placed else 'spread'}; zenoh.cpu_placement = {str(placed).lower()})")
 
     dur = f"duration_s={n * 0.1:g}"
     res = {}

@@ -61,6 +61,10 @@ class ZenohConfig(msgspec.Struct, **_Cfg):
     tls_ca: the lab CA (``root_ca_certificate``) to trust the router's certificate (tls/ endpoints).
     tls_cert, tls_key: this host's certificate and key for mutual TLS (``enable_mtls``); both or
       neither; ``{kind}``/``{name}`` replaced as above.
+    cpu_placement: pin the processes of a step's critical path (router, plant or rig bridge,
+      controller, emulator) to one core and the listeners to the others
+      (:func:`agents.runtime.session.place_threads`): on a one-host lab a cross-core wake-up per hop
+      costs more than the work. Turn it off when the machine is shared with other busy work.
     """
 
     mode: Literal["client", "peer"] = "client"
@@ -72,6 +76,7 @@ class ZenohConfig(msgspec.Struct, **_Cfg):
     tls_ca: str = ""
     tls_cert: str = ""
     tls_key: str = ""
+    cpu_placement: bool = True
 
     def __post_init__(self):
         if bool(self.user) != bool(self.password):

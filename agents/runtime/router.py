@@ -22,13 +22,16 @@ def cli(argv: list[str]) -> int:
                    help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
     p.add_argument("--config", default="", metavar="FILE.json5",
                    help="Zenoh JSON5 router config (e.g. deploy/zenoh/router-lab.json5); --listen still applies")
+    p.add_argument("--cpu-placement", action="store_true",
+                   help="pin the router to the core of the lock-step critical path (what twotank run does "
+                        "on one host; see zenoh.cpu_placement)")
     args = p.parse_args(argv)
     listen = args.listen or (None if args.config else ["tcp/127.0.0.1:7447"])
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
-        session = open_session(ZenohConfig(), mode="router", listen=listen, config_file=args.config)
+        session = open_session(ZenohConfig(cpu_placement=args.cpu_placement), mode="router", listen=listen, config_file=args.config)
     except Exception as e:
         print(f"twotank router: cannot start: {e}", file=sys.stderr)
         return 1

@@ -12,7 +12,8 @@ a cross-core wake-up, expensive here (2-core VM: the bare router round trip is ~
 both cores, ~80 us with the three processes on one), and a listener woken by every sample must not
 take the core the next hop needs. The core is picked from the session's endpoints, so every process
 of one run (same router, or same peer endpoints) lands on the same core and concurrent runs spread.
-``TWOTANK_CPU_PLACEMENT=off`` in the environment turns it off.
+``cpu_placement = false`` in the deploy file's ``[zenoh]`` table turns it off (the router the launcher
+starts follows it through ``twotank router --cpu-placement``).
 """
 
 from __future__ import annotations
@@ -111,9 +112,7 @@ def place_threads(role: str, endpoints: list[str] | tuple[str, ...] = ()) -> set
     "critical" -> one core (picked from the ports of ``endpoints``: a router's listen endpoints are its
     clients' connect endpoints, and a peer's listen + connect endpoints are every peer's), "listener"
     -> the other cores. Returns the CPU set, or None when nothing was done (one CPU, an unknown role,
-    ``TWOTANK_CPU_PLACEMENT=off``, or the OS refused)."""
-    if os.environ.get("TWOTANK_CPU_PLACEMENT", "auto").lower() in ("off", "0", "no", "false"):
-        return None
+    or the OS refused)."""
     cpus = _cpus()
     if len(cpus) < 2 or role not in ("critical", "listener"):
         return None
@@ -142,7 +141,7 @@ def open_session(zc: ZenohConfig, **overrides) -> zenoh.Session:
     (the router, agents; other tools are left where they are)."""
     mode = overrides.get("mode") or zc.mode
     role = session_role(overrides.get("kind", "operator"), mode)
-    if role is not None:
+    if role is not None and zc.cpu_placement:
         listen = list(overrides.get("listen") or [])
         place_threads(role, listen if mode == "router" else list(overrides.get("connect") or zc.connect) + listen)
     return zenoh.open(zenoh_config(zc, **overrides))
