@@ -148,8 +148,8 @@ def main() -> int:
         ma, mb = a[len(a) // 2], b[len(b) // 2]
         print(f"lock-step paper-nominal {args.duration_s:g} s: without recorder {ma:.0f}x real time "
               f"(runs {', '.join(f'{x:.0f}' for x in a)}), with recorder {mb:.0f}x (runs {', '.join(f'{x:.0f}' for x in b)}): "
-              f"{(1 - mb / ma) * 100:+.1f} % slower")
-    print("(2-core machine shared with other jobs: the figures are pessimistic)")
+              f"{abs(1 - mb / ma) * 100:.1f} % {'slower' if mb < ma else 'faster'} with it (target: at most 10 % slower)")
+    print(f"(2 cores, load average {os.getloadavg()[0]:.2f} at the end: other work on the machine slows every figure)")
     return 0
 
 
