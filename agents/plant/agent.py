@@ -219,7 +219,7 @@ class PlantLoop:
     # -- realtime ------------------------------------------------------------------------------
     def run_realtime(self) -> None:
         a = self.agent
-        get, handle, safety = a.inbox.get, self.handle, self.safety
+        get, get_nowait, handle, safety = a.inbox.get, a.inbox.get_nowait, self.handle, self.safety
         ts, n, sub, kt, step = self.ts, self.n, self.sub, self.k_true, model.step
         lateness, latency, pub_at = [], [], {}
         u_applied = 0.0
@@ -235,11 +235,21 @@ class PlantLoop:
             if k == n or a.stopping:
                 break
             nxt += ts
-            while True:  # drain the inbox until the deadline
+            # Drain the inbox until the deadline, then what had already arrived by then (bounded, so
+            # a flood cannot hold the clock): after a stall of this process, the commands waiting
+            # in the inbox are still fresh and must reach the watchdog before it decides.
+            backlog = None
+            while True:
                 rem = nxt - time.perf_counter()
-                if rem <= 0:
-                    break
-                item = get(rem)
+                if rem > 0:
+                    item = get(rem)
+                else:
+                    if backlog is None:
+                        backlog = min(a.inbox.pending(), 1000)
+                    if backlog <= 0:
+                        break
+                    backlog -= 1
+                    item = get_nowait()
                 if item is not None:
                     self.now = time.perf_counter() - t0
                     handle(item, k, t, True)

@@ -90,6 +90,10 @@ class Inbox:
         except queue.Empty:
             return None
 
+    def pending(self) -> int:
+        """How many items are waiting (approximate while callbacks keep putting)."""
+        return self._q.qsize()
+
     def wake(self) -> None:
         """Unblock a waiting ``get`` (used on stop requests)."""
         self._q.put((WAKE, None, None))
