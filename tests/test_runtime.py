@@ -46,10 +46,16 @@ def test_agents_up_params_get_set_and_mid_run_change(tmp_path):
                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
         assert cli.returncode == 0, cli.stderr
         assert json.loads(cli.stdout)["u_v"] == 6.0
-        # a good set changes the behaviour from the next sample on
+        # through the command line as a user types it (KEY=VALUE after the options): a misspelled
+        # key is refused naming it, a good set changes the behaviour from the next sample on
+        param = [sys.executable, "-m", "agents.cli", "param", "set", "--connect", f"tcp/127.0.0.1:{lab.port}",
+                 "--rig", "nominal", "--agent", "controller"]
+        bad = subprocess.run(param + ["uv=2.5"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+        assert bad.returncode != 0 and "'uv'" in bad.stderr, bad.stderr
         seq_before = lab.levels[-1].seq
-        ok, text = query(lab.session, "nominal", "controller", {"u_v": 2.5})
-        assert ok and json.loads(text)["u_v"] == 2.5
+        good = subprocess.run(param + ["u_v=2.5"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+        assert good.returncode == 0, good.stderr
+        assert json.loads(good.stdout)["u_v"] == 2.5
         assert lab.levels[-1].seq < 6000, "the run ended before the change: make it longer"
         rc, err = lab.finish()
     finally:

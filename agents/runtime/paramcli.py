@@ -55,7 +55,7 @@ def cli(argv: list[str]) -> int:
     p.add_argument("--password", default="")
     add_session_args(p, "operator")
     p.add_argument("--timeout-s", type=float, default=5.0)
-    args = p.parse_args(argv)
+    args = p.parse_intermixed_args(argv)  # KEY=VALUE may come after the options, as users type it
     try:
         changes = parse_changes(args.changes) if args.action == "set" else None
         if args.action == "set" and not changes:
