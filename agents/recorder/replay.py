@@ -24,8 +24,8 @@ from pathlib import Path
 import zenoh
 
 from agents.recorder import archive
-from agents.runtime.deploy import ZenohConfig
-from agents.runtime.session import open_session
+from agents.runtime.config import ConfigError
+from agents.runtime.toolsession import add_session_args, open_tool_session, tool_zenoh
 
 
 def replay(path: str | Path, session: zenoh.Session, *, speed: float | None = 1.0, wait_s: float = 5.0,
@@ -84,8 +84,7 @@ def cli(argv: list[str]) -> int:
     pace.add_argument("--lockstep", action="store_true", help="as fast as possible, in order")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="router endpoint (repeatable; default tcp/127.0.0.1:7447)")
-    ap.add_argument("--user", default="", help="router user (usrpwd authentication)")
-    ap.add_argument("--password", default="", help="router password")
+    add_session_args(ap, "operator")
     ap.add_argument("--wait-s", type=float, default=5.0, help="wait this long for subscribers (s, default 5)")
     ap.add_argument("--liveliness", action="store_true", help="also replay the agents' liveliness tokens")
     args = ap.parse_args(argv)
@@ -95,13 +94,15 @@ def cli(argv: list[str]) -> int:
     if not args.lockstep and not args.speed > 0:
         print(f"twotank replay: --speed must be > 0, got {args.speed}", file=sys.stderr)
         return 2
+    args.connect = args.connect or ["tcp/127.0.0.1:7447"]
     try:
-        zc = ZenohConfig(connect=args.connect or ["tcp/127.0.0.1:7447"], user=args.user, password=args.password,
-                         connect_timeout_ms=10000)
-    except (ValueError, Exception) as e:
+        session = open_tool_session(tool_zenoh(args, connect_timeout_s=10.0), "operator")
+    except ConfigError as e:
         print(f"twotank replay: {e}", file=sys.stderr)
         return 2
-    session = open_session(zc, mode="client")
+    except Exception as e:  # zenoh refusing the router (unreachable, credentials, TLS)
+        print(f"twotank replay: cannot open the Zenoh session: {e}", file=sys.stderr)
+        return 1
     try:
         r = replay(args.mcap, session, speed=None if args.lockstep else args.speed, wait_s=args.wait_s,
                    liveliness=args.liveliness, log=lambda m: print(m, file=sys.stderr))
