@@ -159,3 +159,17 @@ def test_calibration_fit_recovers_line():
 def test_calibration_fit_errors(pts, why):
     with pytest.raises(ValueError, match=why):
         cal.fit(pts)
+
+
+def test_frame_length_limit_is_80_bytes_from_dollar_to_newline():
+    """PROTOCOL.md: a frame is at most 80 bytes from '$' to '\\n' (the firmware's limit too)."""
+    from agents.rig import protocol as P
+
+    def line(total: int) -> bytes:  # a CRC-valid line of exactly `total` bytes
+        body = "S,1," + "0" * (total - 7 - 4)
+        return f"${body}*{P.crc16(body.encode()):04X}\n".encode()
+
+    for total, truncated in ((80, 0), (81, 1)):
+        p = P.Parser()
+        p.feed(line(total))
+        assert len(line(total)) == total and p.counters().truncated == truncated, total

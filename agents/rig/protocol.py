@@ -242,7 +242,7 @@ class Parser:
                 i = dollar
                 continue
             buf += data[i:end]
-            if len(buf) > MAX_FRAME:
+            if len(buf) >= MAX_FRAME:  # buf holds no "\n" yet: with it the frame would exceed MAX_FRAME
                 self._drop_truncated(f"no end of frame within {MAX_FRAME} bytes")
                 i = end
                 continue

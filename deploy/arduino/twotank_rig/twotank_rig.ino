@@ -200,7 +200,7 @@ static void pollSerial() {
     } else if (ch == '\n') {
       inFrame = false;
       handleLine();
-    } else if (rxLen >= MAX_FRAME) {
+    } else if (rxLen >= MAX_FRAME - 2) {  // with its "$" and "\n" the frame would exceed MAX_FRAME
       inFrame = false;
       reject();
     } else {
