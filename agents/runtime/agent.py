@@ -103,7 +103,8 @@ class ParamStore:
     """An agent's run-time parameters: a msgspec Struct, read and changed through the queryable.
 
     ``current`` is the Struct in force (read it from the agent's thread). A ``set`` from the
-    queryable is validated at once — the changes merged into the current values and converted
+    queryable is validated at once — the changes merged into the latest offered values (so two
+    sets before the next take() both hold) and converted
     into the Struct type, so unknown keys, wrong types and failed ``__post_init__`` checks are an
     error reply naming the key and the value, and nothing changes — then queued; the agent's
     thread picks it up with :meth:`take` at a sample boundary (so a change applies to whole
@@ -114,6 +115,10 @@ class ParamStore:
     def __init__(self, value: msgspec.Struct, validate: Callable[[Any], None] | None = None,
                  readonly: tuple[str, ...] = ()):
         self.current = value
+        # The newest accepted Struct (current plus every queued change); offer() runs on a Zenoh
+        # thread, so it is read and replaced under the lock.
+        self._latest = value
+        self._lock = threading.Lock()
         self._validate = validate
         self._readonly = set(readonly) | self._tag_fields(value)
         self._pending: queue.SimpleQueue = queue.SimpleQueue()
@@ -127,10 +132,15 @@ class ParamStore:
         return msgspec.to_builtins(self.current)
 
     def check(self, changes: dict[str, Any]) -> msgspec.Struct:
-        """The new Struct with ``changes`` applied; ValueError naming the bad key or value."""
+        """The new Struct with ``changes`` applied to the latest offered values (the queued changes
+        included); ValueError naming the bad key or value."""
+        with self._lock:
+            return self._check(self._latest, changes)
+
+    def _check(self, latest: msgspec.Struct, changes: dict[str, Any]) -> msgspec.Struct:
         if not isinstance(changes, dict) or not changes:
             raise ValueError("a parameter set needs a non-empty JSON object {key: value}")
-        base = self.as_dict()
+        base = msgspec.to_builtins(latest)
         for k in changes:
             if k in self._readonly:
                 raise ValueError(f"parameter {k!r} cannot be changed at run time")
@@ -148,8 +158,10 @@ class ParamStore:
 
     def offer(self, changes: dict[str, Any]) -> msgspec.Struct:
         """Validate and queue a change (called from the queryable); returns the new Struct."""
-        new = self.check(changes)
-        self._pending.put((new, dict(changes)))
+        with self._lock:
+            new = self._check(self._latest, changes)
+            self._latest = new
+            self._pending.put((new, dict(changes)))
         return new
 
     def take(self) -> tuple[msgspec.Struct, dict[str, Any]] | None:
