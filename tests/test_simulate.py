@@ -200,6 +200,21 @@ def test_batch_equals_single_runs(law):
             assert set(single.internals) == set(one.internals)
 
 
+def test_batch_of_ntsmc_smooth_eps_variants_equals_single_runs():
+    """A batch whose ntsmc-smooth variants differ in eps_e2 (eps an array, so the choice of the
+    linear region is made per variant) runs, and each variant equals its single run (to 1e-2 cm,
+    the fractional-power tolerance of test_batch_equals_single_runs)."""
+    sc = load_scenario("experiment-external", ["duration_s=200"])
+    cfg = sc.gains("ntsmc-smooth")
+    eps = [0.01, 0.02]
+    br = S.simulate_batch(sc, cfg, gains={"eps_e2": eps}, trace=True)
+    for i, e in enumerate(eps):
+        single = S.simulate(sc, msgspec.structs.replace(cfg, eps_e2=e), metrics=False)
+        one = br.run(i)
+        assert np.abs(single.h1 - one.h1).max() < 1e-2
+        assert np.abs(single.u - one.u).max() < 0.05
+
+
 @pytest.mark.parametrize("law", ["bc", "ibc"])
 def test_batch_metrics_equal_single_run_metrics(law, monkeypatch):
     """Streamed in chunks of 7 samples (and blocks of 2 variants), the per-variant metrics are

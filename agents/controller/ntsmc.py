@@ -174,10 +174,13 @@ def step(sample, reference, state, P: NTSMCP):
     e1u = P.lam * e1
     e2u = P.lam * e2
     S = e1u + P.inv_beta * spow(e2u, P.pq)
-    if P.eps > 0.0:  # ntsmc-smooth: finite gain at e2 = 0
-        pw = where(abs(e2u) < P.eps, P.eps_slope * e2u, spow(e2u, P.a2))
-    else:
-        pw = spow(e2u, P.a2)
+    if type(P.eps) is float:  # one experiment: plain-float branch, no numpy
+        if P.eps > 0.0:  # ntsmc-smooth: finite gain at e2 = 0
+            pw = where(abs(e2u) < P.eps, P.eps_slope * e2u, spow(e2u, P.a2))
+        else:
+            pw = spow(e2u, P.a2)
+    else:  # a batch: eps is per variant (an array), so the choice is elementwise
+        pw = where((P.eps > 0.0) & (abs(e2u) < P.eps), P.eps_slope * e2u, spow(e2u, P.a2))
     w = P.bqp * pw + P.Lmu * sat(S * P.inv_phi)  # length/s²
     # u = -(f - r̈ + w/λ)/g, with 1/g = √h2·2/(a·c1)
     u_raw = -(f - reference.r_ddot + w * P.inv_lam) * (P.two_over_ac1 * r2)
