@@ -225,6 +225,7 @@ class Bridge:
         self.u_written: float | None = None
         self.last_status = 0
         self.started = False  # sample 0 published: the experiment runs
+        self.ended = False  # end() ran: the last sample is out and the pump is off for good
         self.lat: list[float] = []  # sample received -> pump frame written, s (bench figures)
         self.t_rx = 0.0
         self.dec = Decoder(Stream.PUMP)
@@ -299,6 +300,9 @@ class Bridge:
                                  severity="warning", seq=k, t=k * self.ts_s, data={"status": s.status})
 
     def on_pump(self, payload: bytes, now: float):
+        if self.ended:  # a late answer to the last levels must not restart the pump after the run
+            self._write_pump(0.0)
+            return
         try:
             msg = self.dec.decode(payload)
         except BadMessage as e:
@@ -315,7 +319,9 @@ class Bridge:
         self._write_pump(u, self.t_rx if msg.seq == self.k else None)
 
     def end(self, wall_s: float):
-        """The ``run.end`` event (as the sim plant's): samples, wall time, serial round trip."""
+        """The ``run.end`` event (as the sim plant's): samples, wall time, serial round trip.
+        From here on the pump stays at 0 V whatever pump commands still arrive."""
+        self.ended = True
         self._write_pump(0.0)
         c = self.link.parser.counters()
         data = {"samples": self.n_last, "sim_s": self.n_last * self.ts_s, "wall_s": wall_s,
