@@ -244,3 +244,12 @@ def test_scalar_and_array_paths_agree_elementwise():
         assert (d1[i], d2[i]) == (e1, e2)
         assert (s2[i], su[i]) == steady_state(float(h1[i]), FIT)
     assert isinstance(b1, float)  # the scalar path stays plain Python floats
+
+
+@pytest.mark.parametrize("h1", [12.0, 2.0])  # 2 cm: below REFINE_BELOW_CM, the refined path
+def test_step_with_numpy_scalars_equals_the_float_result(h1):
+    """np.float64 levels and 0-d array inputs take the scalar path and give the float result."""
+    want = step(h1, 9.0, 6.5, 0.0, 1.0, FIT, 0.1, 3)
+    got = step(np.float64(h1), np.float64(9.0), np.asarray(6.5), np.float64(0.0), 1, FIT, 0.1, 3)
+    assert got == want
+    assert all(type(x) is float for x in got)

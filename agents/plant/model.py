@@ -165,6 +165,11 @@ def step(h1, h2, u_v, q_d, outlet1, k: Coeffs, dt: float, substeps: int = 1):
         if h1 < REFINE_BELOW_CM or h2 < REFINE_BELOW_CM:
             substeps *= REFINE_FACTOR
         return _rk4(h1, h2, u_v, q_d, outlet1, k, dt, substeps)
+    if all(np.ndim(x) == 0 for x in (h1, h2, u_v, q_d, outlet1, *k)):
+        # numpy scalars / 0-d arrays: one experiment, so the plain-float path (np.nonzero below
+        # cannot index 0-d arrays)
+        return step(float(h1), float(h2), float(u_v), float(q_d), float(outlet1),
+                    Coeffs(*(float(f) for f in k)), dt, substeps)
     h1, h2 = np.broadcast_arrays(np.asarray(h1, dtype=float), np.asarray(h2, dtype=float))
     n1, n2 = _rk4(h1, h2, u_v, q_d, outlet1, k, dt, substeps)
     low = np.nonzero((h1 < REFINE_BELOW_CM) | (h2 < REFINE_BELOW_CM))
