@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from agents.runtime.agent import ParamStore
-from agents.runtime.deploy import SafetyLimits
+from agents.runtime.config import ConfigError
+from agents.runtime.deploy import SafetyLimits, load_deploy
 
 
 def test_two_sets_before_take_both_hold():
@@ -27,3 +30,24 @@ def test_refused_set_changes_nothing_queued():
         store.offer({"nope": 1})
     store.take()
     assert store.current.u_max_v == 10.0 and store.take() is None
+
+
+ROOT = Path(__file__).resolve().parent.parent
+NOMINAL = ROOT / "deploy" / "paper-nominal.toml"
+
+
+@pytest.mark.parametrize("override, field", [
+    ("safety.u_max_v=13", "u_max_v"),             # above the pump's 12 V rating
+    ("safety.overflow_cm=31", "overflow_cm"),     # above any tank
+    ("safety.watchdog_periods=101", "watchdog_periods"),
+])
+def test_safety_limit_out_of_range_is_a_config_error_naming_it(override, field):
+    with pytest.raises(ConfigError, match=field):
+        load_deploy(NOMINAL, [override])
+
+
+def test_overflow_at_or_above_the_tank_brim_is_a_config_error():
+    # h_max_cm of the scenario's plant lowered to 25 cm: overflow_cm = 29 could never trip
+    with pytest.raises(ConfigError, match=r"overflow_cm.*h_max_cm"):
+        load_deploy(NOMINAL, ["plant.h_max_cm=25"])
+    assert load_deploy(NOMINAL).deploy.safety.overflow_cm == 29.0  # the shipped file is fine

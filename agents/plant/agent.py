@@ -279,7 +279,13 @@ class PlantLoop:
 
 def body(agent: Agent) -> None:
     loop = PlantLoop(agent)
-    agent.serve_params(agent.deploy.safety)
+    h_max_cm = agent.scenario.plant_params().h_max_cm
+
+    def below_brim(lim):  # as load_deploy: an interlock above the brim could never fire
+        if not lim.overflow_cm < h_max_cm:
+            raise ValueError(f"overflow_cm = {lim.overflow_cm} cm must be below h_max_cm = {h_max_cm} cm")
+
+    agent.serve_params(agent.deploy.safety, validate=below_brim)
     agent.subscribe(Stream.PUMP)
     agent.subscribe(Stream.DISTURBANCE)
     cfg = agent.config

@@ -123,11 +123,14 @@ class SafetyLimits(msgspec.Struct, **_Cfg):
     watchdog_periods: no fresh pump command for this many sample periods → pump 0.
     """
 
-    u_min_v: Annotated[float, Meta(ge=0.0, le=100.0)] = 0.0
-    u_max_v: Annotated[float, Meta(gt=0.0, le=100.0)] = 12.0
-    overflow_cm: Annotated[float, Meta(gt=0.0, le=200.0)] = 29.0
-    overflow_release_cm: Annotated[float, Meta(gt=0.0, le=200.0)] = 28.0
-    watchdog_periods: Annotated[float, Meta(gt=0.0, le=1e6)] = 3.0
+    # Bounds a safety rule may not leave: the pump is rated 12 V; the tanks are about 30 cm
+    # tall (load_deploy also checks overflow_cm against each rig's h_max_cm, or the interlock
+    # could never fire); a watchdog of more than 100 periods is no watchdog.
+    u_min_v: Annotated[float, Meta(ge=0.0, le=12.0)] = 0.0
+    u_max_v: Annotated[float, Meta(gt=0.0, le=12.0)] = 12.0
+    overflow_cm: Annotated[float, Meta(gt=0.0, le=30.0)] = 29.0
+    overflow_release_cm: Annotated[float, Meta(gt=0.0, le=30.0)] = 28.0
+    watchdog_periods: Annotated[float, Meta(gt=0.0, le=100.0)] = 3.0
 
     def __post_init__(self):
         if not self.u_min_v < self.u_max_v:
@@ -339,6 +342,11 @@ def load_deploy(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
             scenarios[rig.name] = load_scenario(scen_name, scen_over)
         except ConfigError as e:
             raise ConfigError(f"{path}: rigs[{i}] ({rig.name}) scenario: {e}") from None
+        h_max_cm = scenarios[rig.name].plant_params().h_max_cm
+        if not deploy.safety.overflow_cm < h_max_cm:
+            raise ConfigError(f"{path}: safety.overflow_cm = {deploy.safety.overflow_cm} cm must be below "
+                              f"rig {rig.name!r}'s tank height h_max_cm = {h_max_cm} cm, or the overflow "
+                              f"interlock can never fire")
         for name, table in rig.agents.items():
             where = f"{path}: rigs[{i}].agents.{name}"
             if not isinstance(table, dict) or "kind" not in table:
