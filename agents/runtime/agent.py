@@ -212,13 +212,15 @@ class Agent:
         return keys.stream(self.rig, stream)
 
     def publisher(self, stream: Stream, *, express: bool = False) -> zenoh.Publisher:
-        """A publisher on this rig's ``stream`` (one per stream, reused). BLOCK congestion control:
-        a lock-step run must not lose a sample to a full queue. ``express``: send at once,
-        without waiting to batch (for the messages on a step's critical path)."""
+        """A publisher on this rig's ``stream`` (one per stream, reused). Congestion control:
+        BLOCK in lockstep (a lock-step run must not lose a sample to a full queue), DROP in
+        realtime (a BLOCK put on a full queue can stall the sender for seconds, and the plant's
+        clock and the rig bridge must never wait for a slow subscriber). ``express``: send at
+        once, without waiting to batch (for the messages on a step's critical path)."""
         pub = self._pubs.get(stream)
         if pub is None:
-            pub = self.session.declare_publisher(self.key(stream), congestion_control=zenoh.CongestionControl.BLOCK,
-                                                 express=express)
+            cc = zenoh.CongestionControl.BLOCK if self.deploy.mode == "lockstep" else zenoh.CongestionControl.DROP
+            pub = self.session.declare_publisher(self.key(stream), congestion_control=cc, express=express)
             self._pubs[stream] = pub
         return pub
 
