@@ -14,7 +14,7 @@ Bumpless restart: a controller whose first sample is not 0 (restarted mid-run) i
 with state (``LawSpec.bumpless``: ibc, pid) so that its first output is the plant's last valid
 command (``Levels.u_cmd_last``), not the output of a zeroed integrator.
 
-If reference k does not come within ``lockstep.timeout_s`` (realtime: half a sample period — the
+If reference k does not come within half of ``lockstep.timeout_s`` (realtime: half a sample period — the
 scheduler publishes the first window when the agents are up and republishes its window when this
 agent's token appears, so only a start-up race waits, briefly) the last known reference is held
 and an event says so. Parameters (``twotank/<rig>/params/<agent>``): the law's
@@ -49,7 +49,10 @@ def body(agent: Agent) -> None:
     agent.log.info("law %s, gains %s", spec.name, gains)
 
     lockstep = agent.deploy.mode == "lockstep"
-    timeout = agent.deploy.lockstep.timeout_s if lockstep else 0.5 * ts  # s: wait for reference k
+    # s: wait for reference k. Lockstep: half the plant's timeout, since the plant counts its own
+    # from before levels k reached us; waiting the whole of it, the held-reference answer would
+    # always come after the plant had given up on sample k and be discarded.
+    timeout = 0.5 * agent.deploy.lockstep.timeout_s if lockstep else 0.5 * ts
     dec_lv, dec_ref = Decoder(Stream.LEVELS), Decoder(Stream.REFERENCE)
     refs: dict[int, object] = {}
     pending: collections.deque = collections.deque()  # (levels, arrival time)
