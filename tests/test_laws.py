@@ -271,9 +271,10 @@ def test_bc_with_an_exact_model_has_no_static_error_only_ramp_lag():
     for r0, steady, ramp_end in errs:
         assert steady < 0.05, (r0, steady)   # the hold error vanishes
         assert ramp_end > 20.0, (r0, ramp_end)  # the paper's "27 / 20 / 45 %" is this lag
-    # the linearised ramp lag -ṙ/(α + k1) on the first ramp, before the pump saturates much
+    # the linearised ramp lag -ṙ·(1 + α/k2)/(α + k1) on the first ramp (≈ 32 % vs 34 % simulated)
     alpha = K.c2 / (2 * math.sqrt(10.0))
-    assert errs[0][2] == pytest.approx(0.12 / (alpha + 0.032) / 10.0 * 100, rel=0.2)
+    lag = 0.12 * (1.0 + alpha / 0.11) / (alpha + 0.032)
+    assert errs[0][2] == pytest.approx(lag / 10.0 * 100, rel=0.1)
 
 
 def test_ibc_removes_the_mismatch_static_error_that_bc_keeps():

@@ -19,10 +19,10 @@ already uses the corrected sign). The paper's virtual control (eq. 31) and its i
 k1, k2 in 1/s (paper: k1 = 0.032, k2 = 0.11). Note that eq. 31 has no ṙ term, so the law lags a
 ramp: linearised about h1 = r, with α = c2/(2√r),
 
-    ż1 = -α·z1 + δη - ṙ,   δη̇ = -k2·δη - k1·k2·z1      (z1 = h1 - r, δη = η - c2·√r)
+    ż1 = -α·z1 + δη - ṙ,   δη̇ = -k2·δη - k1·k2·z1 - α·ṙ      (z1 = h1 - r, δη = η - c2·√r)
 
-the ramp error settles at z1 = -ṙ / (α + k1) (≈ -3.0 cm on the 4 → 10 cm ramp, 0.12 cm/s at
-10 cm: the paper's "27 %"), while with an exact model the error on a hold goes to 0 (the
+the ramp error settles at z1 = -ṙ·(1 + α/k2) / (α + k1) (≈ -3.2 cm on the 4 → 10 cm ramp,
+0.12 cm/s at 10 cm, paper-fit: 32 %, the paper's "27 %"), while with an exact model the error on a hold goes to 0 (the
 equilibrium of the loop is h1 = r, η = c2·√r, v = 0). A real static error comes from model
 mismatch: with the controller's (c2, a, c1) different from the plant's, the hold equilibrium is
 at v ≠ 0 and φ_model(r) + η ≠ 0, which k1·z1 must balance (see docs/laws.md for the figures).
