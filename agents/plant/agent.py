@@ -21,7 +21,8 @@ depends only on time was published ahead, and metrics / recorder only listen. A 
 not come within ``lockstep.timeout_s`` (or a disturbance k) is handled as the safety rules say:
 pump 0 (and nominal disturbance) for that step plus a ``lockstep.timeout`` event; the run never
 hangs. Once the controller's token has gone, the plant no longer waits for its commands (the
-pump is held at 0 by the watchdog).
+pump is held at 0 by the watchdog); once the scheduler's token has gone, it no longer waits for
+disturbances (nominal ones are used).
 
 Realtime (``mode = "realtime"``): a deadline loop, ``next += Ts``, on the wall clock. Between
 deadlines the plant drains its inbox (pump commands, disturbances, liveliness); at each deadline
@@ -84,7 +85,9 @@ class PlantLoop:
         self.safety = Safety(rules_of(agent.deploy.safety, self.ts))
         ctrl = agent.loaded.find_kind(agent.rig, "controller")
         self.controller = ctrl.name if ctrl else None
-        self.has_scheduler = agent.loaded.find_kind(agent.rig, "scheduler") is not None
+        sched = agent.loaded.find_kind(agent.rig, "scheduler")
+        self.scheduler = sched.name if sched else None
+        self.has_scheduler = sched is not None
         self.presence = Presence(e.name for e in agent.loaded.rig_agents(agent.rig) if e.name != agent.name)
         self.pumps: dict[int, float] = {}
         self.pump_rx: dict[int, float] = {}  # seq -> wall time of arrival (latency figures)
@@ -174,7 +177,7 @@ class PlantLoop:
         get, handle, timeout = a.inbox.get, self.handle, a.deploy.lockstep.timeout_s
         ts, n, sub, kt, safety = self.ts, self.n, self.sub, self.k_true, self.safety
         pumps, dists, step = self.pumps, self.dists, model.step
-        ctrl = self.controller
+        ctrl, sched = self.controller, self.scheduler
         u_applied = 0.0
         t_start = time.perf_counter()
         for k in range(n + 1):
@@ -184,8 +187,10 @@ class PlantLoop:
             if k == n or a.stopping:
                 break
             need_pump = ctrl is not None and (ctrl in self.alive)
+            # as for the pump: a scheduler whose token is gone sends nothing, so don't wait for it
+            need_dist = sched is not None and (sched in self.alive)
             deadline = None
-            while (need_pump and k not in pumps) or (self.has_scheduler and k not in dists):
+            while (need_pump and k not in pumps) or (need_dist and k not in dists):
                 if a.stopping:
                     return
                 if deadline is None:
@@ -194,13 +199,14 @@ class PlantLoop:
                 item = get(rem) if rem > 0 else None
                 if item is None:
                     missing = [w for w, ok in (("pump", not need_pump or k in pumps),
-                                               ("disturbance", not self.has_scheduler or k in dists)) if not ok]
+                                               ("disturbance", not need_dist or k in dists)) if not ok]
                     a.event("lockstep.timeout", f"no {' and '.join(missing)} for sample {k} within {timeout} s: "
                             f"pump 0 V{' and no disturbance' if 'disturbance' in missing else ''} for this step",
                             severity="error", seq=k, t=t)
                     break
                 handle(item, k, t, False)
                 need_pump = need_pump and ctrl in self.alive
+                need_dist = need_dist and sched in self.alive
             self.apply_params(k, t)
             u_cmd = pumps.pop(k, None)
             if u_cmd is not None:
