@@ -50,3 +50,14 @@ def test_report_without_matplotlib_writes_tables_and_says_so(tmp_path):
 def test_report_names_a_directory_without_summary(tmp_path):
     p = _run(["report", str(tmp_path)], tmp_path)
     assert p.returncode == 2 and "no summary.json" in p.stderr
+
+
+def test_disturbance_table_tells_the_deviation_from_the_error_apart():
+    """peak_dev_cm is headed as the deviation from the pre-disturbance error, and the literal
+    peak max |h1 − r| (peak_error_cm) has its own column (no | inside a cell)."""
+    from agents.recorder.report import tables
+    dist = {"kind": "inflow", "t_start_s": 460.0, "t_end_s": 480.0, "peak_dev_cm": 0.2125,
+            "peak_error_cm": 1.375, "rejection_time_s": 12.5}
+    md = "\n".join(tables({"runs": [{"rig": "r1", "controller": "bc", "metrics": {"disturbances": [dist]}}]}))
+    assert "| peak deviation from the pre-disturbance error (cm) | peak error of h1 from r (cm) |" in md
+    assert "| r1 | bc | inflow | 460 | 480 | 0.2125 | 1.375 | 12.5 |" in md

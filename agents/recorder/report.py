@@ -27,7 +27,8 @@ PLATEAU_COLS = (("r_cm", "r (cm)"), ("rise_time_s", "rise (s)"), ("overshoot_pct
                 ("settling_time_s", "settling (s)"), ("steady_error_pct", "steady error (%)"),
                 ("ramp_end_error_pct", "ramp-end error (%)"), ("u_steady_v", "u steady (V)"))
 DIST_COLS = (("kind", "disturbance"), ("t_start_s", "start (s)"), ("t_end_s", "end (s)"),
-             ("peak_dev_cm", "peak deviation of h1 from r (cm)"), ("rejection_time_s", "rejection (s)"))
+             ("peak_dev_cm", "peak deviation from the pre-disturbance error (cm)"),
+             ("peak_error_cm", "peak error of h1 from r (cm)"), ("rejection_time_s", "rejection (s)"))
 
 
 def fmt(x) -> str:
