@@ -213,6 +213,14 @@ def test_plateaus_with_a_leading_hold_and_merged_holds():
     assert plateaus(ReferenceProfile(points=[(0.0, 7.0)]), 30.0) == [Plateau(7.0, 7.0, 0.0, 0.0, 30.0)]
 
 
+
+def test_plateaus_after_a_ramp_of_several_sloped_pieces():
+    """A ramp 4 → 7 → 10 cm of two slopes leads to the 10 cm plateau from 4 cm at t = 0 (not from
+    its last piece, 7 cm at 25 s); a later ramp after a hold starts afresh."""
+    prof = ReferenceProfile(points=[(0.0, 4.0), (25.0, 7.0), (50.0, 10.0), (300.0, 10.0),
+                                    (320.0, 12.0), (350.0, 16.0), (400.0, 16.0)])
+    assert plateaus(prof, 400.0) == [Plateau(10.0, 4.0, 0.0, 50.0, 300.0), Plateau(16.0, 10.0, 300.0, 350.0, 400.0)]
+
 def test_disturbance_kernel_sums_inflows_and_multiplies_scales():
     evs = [Inflow(t_start_s=10.0, t_end_s=20.0, q_cm3_s=5.0), Inflow(t_start_s=15.0, t_end_s=30.0, q_cm3_s=2.5),
            Outlet(t_start_s=12.0, t_end_s=18.0, scale=0.5), Outlet(t_start_s=16.0, t_end_s=17.0, scale=0.0)]

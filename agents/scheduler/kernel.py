@@ -81,12 +81,17 @@ def plateaus(profile: ReferenceProfile, duration_s: float) -> list[Plateau]:
         pts.append((duration_s, pts[-1][1]))
     out: list[Plateau] = []
     prev_r, ramp_t = pts[0][1], pts[0][0]
+    sloped = False  # was the previous segment part of a ramp?
     for (t0, r0), (t1, r1) in zip(pts, pts[1:]):
         if t0 >= duration_s:
             break
         if r1 != r0:
-            prev_r, ramp_t = r0, t0
-        elif out and out[-1].r_cm == r0 and out[-1].t_end_s == t0:
+            if not sloped:  # a ramp of several sloped pieces starts at its first piece
+                prev_r, ramp_t = r0, t0
+            sloped = True
+            continue
+        sloped = False
+        if out and out[-1].r_cm == r0 and out[-1].t_end_s == t0:
             out[-1] = out[-1]._replace(t_end_s=min(t1, duration_s))
         else:
             out.append(Plateau(r0, prev_r, ramp_t, t0, min(t1, duration_s)))
