@@ -75,6 +75,18 @@ def test_controller_token_lost_stops_the_pump_at_once():
     assert s.output(0.04, 10.0, 10.0)[0] == 6.0
 
 
+def test_command_sent_while_controller_lost_does_not_count_after_its_return():
+    s = Safety()
+    s.command(4.0, 0.0)
+    s.controller_alive(False, 0.01)
+    s.command(7.0, 0.02)  # accepted while the token is gone (e.g. a late packet)
+    s.controller_alive(True, 0.03)
+    assert s.output(0.03, 10.0, 10.0)[0] == 0.0  # back, but no fresh command yet: pump off
+    assert s.u_last == 7.0  # still there for a bumpless start
+    s.command(5.0, 0.04)
+    assert s.output(0.04, 10.0, 10.0)[0] == 5.0
+
+
 def test_overflow_interlock_with_hysteresis():
     s = Safety(SafetyRules(overflow_cm=29.0, overflow_release_cm=28.0, watchdog_s=100.0))
     s.command(12.0, 0.0)

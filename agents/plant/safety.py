@@ -152,6 +152,9 @@ class Safety:
             self.u_cmd, self.t_cmd = 0.0, None  # nothing it sent before counts any more
             return [SafetyEvent("watchdog.controller_lost", "error",
                                 f"controller's liveliness token gone at {now_s:.3f} s: pump held at 0 V", {"t_s": now_s})]
+        # A command accepted while the token was gone is no command of the returned controller:
+        # the pump stays at 0 until a fresh one arrives (u_last stays, for its bumpless start).
+        self.u_cmd, self.t_cmd = 0.0, None
         return [SafetyEvent("watchdog.controller_back", "info", f"controller's token is back at {now_s:.3f} s", {"t_s": now_s})]
 
     def output(self, now_s: float, h1_cm: float, h2_cm: float) -> tuple[float, list[SafetyEvent]]:
