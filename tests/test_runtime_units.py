@@ -1,14 +1,21 @@
-"""Unit tests of the runtime's in-process pieces (no Zenoh session): ParamStore, Agent.get."""
+"""Unit tests of the runtime's pieces: ParamStore, safety limits at load time, draining batched
+subscribers (one real Zenoh peer session on 127.0.0.1)."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
-from agents.runtime.agent import ParamStore
+from agents.launcher import free_port
+from agents.runtime.agent import Inbox, ParamStore, drain_batched
 from agents.runtime.config import ConfigError
-from agents.runtime.deploy import SafetyLimits, load_deploy
+from agents.runtime.deploy import SafetyLimits, ZenohConfig, load_deploy
+from agents.runtime.session import open_session
+from twotank_msgs import keys
+from twotank_msgs.keys import Stream
 
 
 def test_two_sets_before_take_both_hold():
@@ -51,3 +58,30 @@ def test_overflow_at_or_above_the_tank_brim_is_a_config_error():
     with pytest.raises(ConfigError, match=r"overflow_cm.*h_max_cm"):
         load_deploy(NOMINAL, ["plant.h_max_cm=25"])
     assert load_deploy(NOMINAL).deploy.safety.overflow_cm == 29.0  # the shipped file is fine
+
+
+def test_draining_batched_subscribers_leaves_what_does_not_fit_in_the_fifo():
+    port = free_port()
+    session = open_session(ZenohConfig(mode="peer"), listen=[f"tcp/127.0.0.1:{port}"], connect=[])
+    try:
+        key = keys.stream("unit", Stream.LEVELS)
+        sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(100))
+        pub = session.declare_publisher(key)
+        for i in range(5):
+            pub.put(bytes([i]))
+        inbox = Inbox(capacity=3)
+        got: list[bytes] = []
+        deadline = time.monotonic() + 10.0  # local delivery is quick; this only bounds a failure
+        while len(got) < 5 and time.monotonic() < deadline:
+            drain_batched([("levels", sub)], inbox)
+            assert inbox.pending() <= 3 and inbox.dropped == 0
+            item = inbox.get_nowait()
+            if item is None:
+                time.sleep(0.01)
+            else:
+                got.append(item[1])
+        assert got == [bytes([i]) for i in range(5)] and inbox.dropped == 0
+        pub.undeclare()
+        sub.undeclare()
+    finally:
+        session.close()

@@ -99,6 +99,22 @@ class Inbox:
         self._q.put((WAKE, None, None))
 
 
+def drain_batched(polled: list[tuple[str, Any]], inbox: Inbox) -> int:
+    """Move samples from the Zenoh FIFO subscribers ``polled`` ((tag, subscriber) pairs) into
+    ``inbox``, only while it has room: what does not fit waits in the FIFO (which back-pressures)
+    instead of being dropped by a full inbox (a lost levels would stall the metrics for good).
+    Returns how many were moved."""
+    moved = 0
+    for tag, sub in polled:
+        while inbox.pending() < inbox.capacity:
+            smp = sub.try_recv()
+            if smp is None:
+                break
+            inbox.put((tag, smp.payload.to_bytes(), None))
+            moved += 1
+    return moved
+
+
 class ParamStore:
     """An agent's run-time parameters: a msgspec Struct, read and changed through the queryable.
 
@@ -251,12 +267,7 @@ class Agent:
             return self.inbox.get(timeout)
         deadline = time.monotonic() + (timeout or 0.0)
         while True:
-            for tag, sub in self._polled:
-                while True:
-                    smp = sub.try_recv()
-                    if smp is None:
-                        break
-                    self.inbox.put((tag, smp.payload.to_bytes(), None))
+            drain_batched(self._polled, self.inbox)
             item = self.inbox.get_nowait()
             if item is not None:
                 return item
