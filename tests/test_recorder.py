@@ -250,3 +250,19 @@ def test_export_of_a_cut_archive_and_undecodable_bytes(tmp_path):
     r = export(tmp_path / "bad_cut.mcap", tmp_path / "bad.rrd")
     assert (r["records"], r["bad"], r["complete"]) == (3, 2, False)
     assert verify(tmp_path / "bad.rrd").returncode == 0
+
+
+def test_export_and_replay_of_a_file_that_is_not_an_mcap_exit_2_naming_it(tmp_path):
+    bad = tmp_path / "notmcap.txt"
+    bad.write_text("time,h1\n0,4.0\n")
+    with pytest.raises(ValueError, match="not an MCAP archive"):
+        archive.read(bad)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    for verb in (["export", str(bad), "--rrd", str(tmp_path / "x.rrd")],
+                 ["replay", str(bad), "--connect", "tcp/127.0.0.1:9"]):  # refused before any session
+        p = subprocess.run([sys.executable, "-m", "agents.cli", *verb], capture_output=True, text=True,
+                           timeout=60, env=env, cwd=ROOT)
+        assert p.returncode == 2, p.stderr
+        assert str(bad) in p.stderr and "not an MCAP archive" in p.stderr
+        assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "x.rrd").exists()

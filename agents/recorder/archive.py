@@ -151,13 +151,33 @@ class Archive(NamedTuple):
     complete: bool
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _check_magic(f, path) -> None:
+    """ValueError naming ``path`` unless the open file ``f`` starts with the MCAP magic (a file cut
+    short inside the magic counts as an empty archive); leaves ``f`` at its start."""
+    head = f.read(len(MCAP_MAGIC))
+    f.seek(0)
+    if head != MCAP_MAGIC and not (len(head) < len(MCAP_MAGIC) and MCAP_MAGIC.startswith(head)):
+        raise ValueError(f"{path}: not an MCAP archive (starts with {head!r})")
+
+
+def check(path: str | Path) -> None:
+    """ValueError naming ``path`` if it is not an MCAP archive (checks its magic bytes only)."""
+    with open(path, "rb") as f:
+        _check_magic(f, path)
+
+
 def iter_records(path: str | Path, status: dict | None = None) -> Iterator[Record]:
     """The records of an archive in file order (= arrival order). Stops cleanly at a truncated tail;
-    if given, ``status`` gets ``complete`` (bool), ``metadata`` and ``schemas``."""
+    ValueError naming the file if it is not an MCAP archive. If given, ``status`` gets ``complete``
+    (bool), ``metadata`` and ``schemas``."""
     status = status if status is not None else {}
     status.update(complete=False, metadata={}, schemas={})
     channels: dict[int, str] = {}
     with open(path, "rb") as f:
+        _check_magic(f, path)
         try:
             for rec in StreamReader(f).records:
                 if isinstance(rec, Message):

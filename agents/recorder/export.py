@@ -56,7 +56,11 @@ def cli(argv: list[str]) -> int:
     if not args.mcap.is_file():
         print(f"twotank export: {args.mcap}: no such file", file=sys.stderr)
         return 2
-    r = export(args.mcap, args.rrd, recording_id=args.recording_id)
+    try:
+        r = export(args.mcap, args.rrd, recording_id=args.recording_id)
+    except ValueError as e:  # not an MCAP archive
+        print(f"twotank export: {e}", file=sys.stderr)
+        return 2
     cut = "" if r["complete"] else " (archive cut short: exported up to its last flush)"
     print(f"{args.rrd}: {r['records']} records, {r['rows']} rows, {r['bad']} undecodable, "
           f"rigs {','.join(r['rigs'])}{cut}")

@@ -91,6 +91,11 @@ def cli(argv: list[str]) -> int:
     if not args.mcap.is_file():
         print(f"twotank replay: {args.mcap}: no such file", file=sys.stderr)
         return 2
+    try:
+        archive.check(args.mcap)  # before the Zenoh session: a wrong file is the user's error
+    except ValueError as e:
+        print(f"twotank replay: {e}", file=sys.stderr)
+        return 2
     if not args.lockstep and not args.speed > 0:
         print(f"twotank replay: --speed must be > 0, got {args.speed}", file=sys.stderr)
         return 2
