@@ -3,6 +3,7 @@
 import math
 import random
 
+import msgspec
 import pytest
 
 from agents.rig import calibration as cal
@@ -160,6 +161,20 @@ def test_calibration_fit_errors(pts, why):
     with pytest.raises(ValueError, match=why):
         cal.fit(pts)
 
+
+
+@pytest.mark.parametrize("gain,offset,why", [
+    (9.0, 150.0, r"h2: fitted offset \+150 cm is beyond ±100 cm"),
+    (9.0, -120.0, r"h2: fitted offset -120 cm is beyond ±100 cm"),
+    (5000.0, 0.0, r"h2: fitted gain 5000 cm/V is above 1000 cm/V"),
+])
+def test_calibration_fit_outside_the_sensorcal_bounds_names_sensor_and_value(gain, offset, why):
+    """A line SensorCal's Meta bounds would refuse is refused by fit() itself, naming the sensor."""
+    pts = [(v * cal.ADC_MAX / cal.VREF_V, gain * v + offset) for v in (0.5, 1.0, 2.0)]
+    with pytest.raises(ValueError, match=why):
+        cal.fit(pts, sensor="h2")
+    ok = cal.fit([(v * cal.ADC_MAX / cal.VREF_V, 9.0 * v + 99.0) for v in (0.5, 1.0, 2.0)], sensor="h2")
+    assert msgspec.convert(msgspec.to_builtins(ok.cal), cal.SensorCal) == ok.cal  # within the bounds
 
 def test_frame_length_limit_is_80_bytes_from_dollar_to_newline():
     """PROTOCOL.md: a frame is at most 80 bytes from '$' to '\\n' (the firmware's limit too)."""

@@ -123,9 +123,9 @@ def cli(argv: list[str]) -> int:
         board.close()
     h = board.hello
     try:
-        f1 = fit(pts1, h.adc_max, h.vref_mv / 1000)
-        f2 = fit(pts2, h.adc_max, h.vref_mv / 1000)
-    except ValueError as e:
+        f1 = fit(pts1, h.adc_max, h.vref_mv / 1000, sensor="h1")
+        f2 = fit(pts2, h.adc_max, h.vref_mv / 1000, sensor="h2")
+    except ValueError as e:  # no / bad points, or a line outside SensorCal's bounds: file untouched
         print(f"twotank calibrate: {e}", file=sys.stderr)
         return 1
     text = path.read_text(encoding="utf-8")

@@ -22,13 +22,15 @@ A1_CM_PER_V = 9.3458
 A2_CM_PER_V = 8.5106
 ADC_MAX = 1023
 VREF_V = 5.0
+GAIN_MAX_CM_PER_V = 1000.0  # bounds of SensorCal: beyond them a fit is a wiring / typing mistake
+OFFSET_MAX_CM = 100.0
 
 
 class SensorCal(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """One sensor's line: level_cm = gain_cm_per_v · V + offset_cm."""
 
-    gain_cm_per_v: Annotated[float, Meta(gt=0.0, le=1000.0)]
-    offset_cm: Annotated[float, Meta(ge=-100.0, le=100.0)] = 0.0
+    gain_cm_per_v: Annotated[float, Meta(gt=0.0, le=GAIN_MAX_CM_PER_V)]
+    offset_cm: Annotated[float, Meta(ge=-OFFSET_MAX_CM, le=OFFSET_MAX_CM)] = 0.0
 
 
 class Calibration(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -61,19 +63,21 @@ class Fit(NamedTuple):
     n: int
 
 
-def fit(points: Sequence[tuple[float, float]], adc_max: int = ADC_MAX, vref_v: float = VREF_V) -> Fit:
+def fit(points: Sequence[tuple[float, float]], adc_max: int = ADC_MAX, vref_v: float = VREF_V,
+        sensor: str = "sensor") -> Fit:
     """Least-squares line level_cm = gain·V + offset through (raw adc, known level cm) points.
 
     One point (or all at one raw value): gain only, offset 0 (the paper's h = a·V). Raises
-    ValueError naming the problem: no points, non-finite values, a non-positive gain (sensor wired
-    backwards or levels typed in the wrong order).
+    ValueError naming the problem (and ``sensor``, e.g. "h1"): no points, non-finite values, a
+    non-positive gain (sensor wired backwards or levels typed in the wrong order), a gain above
+    GAIN_MAX_CM_PER_V or an offset beyond ±OFFSET_MAX_CM (SensorCal's bounds).
     """
     pts = [(float(r), float(h)) for r, h in points]
     if not pts:
-        raise ValueError("calibration fit needs at least one (raw, level) point")
+        raise ValueError(f"calibration of {sensor}: the fit needs at least one (raw, level) point")
     for r, h in pts:
         if not (math.isfinite(r) and math.isfinite(h)):
-            raise ValueError(f"calibration point (raw={r!r}, level_cm={h!r}) is not finite")
+            raise ValueError(f"calibration of {sensor}: point (raw={r!r}, level_cm={h!r}) is not finite")
     vs = [volts(r, adc_max, vref_v) for r, _ in pts]
     hs = [h for _, h in pts]
     n = len(pts)
@@ -81,13 +85,19 @@ def fit(points: Sequence[tuple[float, float]], adc_max: int = ADC_MAX, vref_v: f
     svv = sum((v - vm) ** 2 for v in vs)
     if n == 1 or svv <= 1e-12 * max(1.0, vm * vm):
         if vm <= 0:
-            raise ValueError(f"calibration: mean sensor voltage {vm!r} V is not > 0; cannot fit a gain")
+            raise ValueError(f"calibration of {sensor}: mean sensor voltage {vm!r} V is not > 0; cannot fit a gain")
         gain, offset = hm / vm, 0.0
     else:
         gain = sum((v - vm) * (h - hm) for v, h in zip(vs, hs)) / svv
         offset = hm - gain * vm
     if not gain > 0:
-        raise ValueError(f"calibration: fitted gain {gain:.4g} cm/V is not > 0 (levels in the wrong order, "
+        raise ValueError(f"calibration of {sensor}: fitted gain {gain:.4g} cm/V is not > 0 (levels in the wrong order, "
                          "or the sensor reads backwards)")
+    if gain > GAIN_MAX_CM_PER_V:
+        raise ValueError(f"calibration of {sensor}: fitted gain {gain:.4g} cm/V is above "
+                         f"{GAIN_MAX_CM_PER_V:g} cm/V (are the raw readings from this sensor?)")
+    if not abs(offset) <= OFFSET_MAX_CM:
+        raise ValueError(f"calibration of {sensor}: fitted offset {offset:+.4g} cm is beyond "
+                         f"±{OFFSET_MAX_CM:g} cm (levels typed wrong, or the sensor is not linear)")
     rms = math.sqrt(sum((gain * v + offset - h) ** 2 for v, h in zip(vs, hs)) / n)
     return Fit(SensorCal(gain_cm_per_v=gain, offset_cm=offset), rms, n)
