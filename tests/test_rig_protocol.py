@@ -42,11 +42,33 @@ def test_encode_rejects_bad_fields():
     (b"S,1,2*0000", "start with"),
     (b"$S,1,2", "CRC"),
     (b"$P,1,7100*93E4", "CRC mismatch"),
-    (b"$P,1,7100*ZZZZ", "not hex"),
+    (b"$P,1,7100*ZZZZ", "not 4 upper-case hex"),
 ])
 def test_decode_errors_say_why(line, why):
     with pytest.raises(p.ProtocolError, match=why):
         p.decode(line)
+
+
+def test_crc_must_be_exactly_4_upper_case_hex_digits():
+    """PROTOCOL.md: the CRC is 4 upper-case hex digits. The right value spelt otherwise (lower case;
+    for a CRC < 0x100, "0x..", "+0..", " 0.." that int(x, 16) takes) is refused, and the parser
+    counts such a line as corrupted."""
+    line = p.encode(FRAMES[1])  # b"$...*XXXX\n"
+    assert any(c in b"ABCDEF" for c in line[-5:-1])
+    lower = line[:-5] + line[-5:-1].lower() + b"\n"
+    with pytest.raises(p.ProtocolError, match="upper-case"):
+        p.decode(lower[:-1])
+    seq = next(i for i in range(1 << 16) if p.crc16(b"V,%d" % i) < 0x100)  # a CRC 00XX
+    body = b"V,%d" % seq
+    crc = p.crc16(body)
+    assert p.decode(b"$%s*%04X" % (body, crc)) == p.VersionReq(seq)
+    for spelt in (b"0x%02X" % crc, b"+0%02X" % crc, b" 0%02X" % crc):
+        assert int(spelt, 16) == crc and len(spelt) == 4
+        with pytest.raises(p.ProtocolError, match="upper-case"):
+            p.decode(b"$%s*%s" % (body, spelt))
+    par = p.Parser()
+    assert par.feed(lower + line) == [FRAMES[1]]
+    assert par.counters().corrupted == 1 and par.counters().frames == 1
 
 
 def _line(body: bytes) -> bytes:

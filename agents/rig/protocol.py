@@ -158,10 +158,10 @@ def decode(line: bytes) -> Frame:
     if star < 0 or len(line) - star != 5:
         raise ProtocolError("no '*CRC' (4 hex digits) at the end")
     body, crc_txt = line[1:star], line[star + 1:]
-    try:
-        crc = int(crc_txt, 16)
-    except ValueError:
-        raise ProtocolError(f"CRC {crc_txt!r} is not hex") from None
+    # PROTOCOL.md: exactly 4 upper-case hex digits (int(x, 16) would also take "1a2b", "0x1A", "+1A2")
+    if not all(c in b"0123456789ABCDEF" for c in crc_txt):
+        raise ProtocolError(f"CRC {crc_txt!r} is not 4 upper-case hex digits")
+    crc = int(crc_txt, 16)
     if crc != crc16(body):
         raise ProtocolError(f"CRC mismatch: frame says {crc:04X}, body gives {crc16(body):04X}")
     parts = body.split(b",")
