@@ -85,3 +85,15 @@ def test_draining_batched_subscribers_leaves_what_does_not_fit_in_the_fifo():
         sub.undeclare()
     finally:
         session.close()
+
+
+def test_unknown_wait_for_name_is_a_config_error_naming_it(tmp_path):
+    text = NOMINAL.read_text()
+    assert "[rigs.agents.plant]" in text
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("[rigs.agents.plant]", '[rigs.agents.plant]\nwait_for = ["controler", "launcher"]', 1)
+                   .replace('scenario = "paper-nominal"', f'scenario = "{ROOT}/deploy/scenarios/paper-nominal.toml"', 1))
+    with pytest.raises(ConfigError, match=r"wait_for: 'controler'"):
+        load_deploy(bad)
+    bad.write_text(bad.read_text().replace('"controler", ', ""))
+    assert load_deploy(bad).agents  # "launcher" is a known name

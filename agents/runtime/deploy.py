@@ -364,5 +364,13 @@ def load_deploy(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
                     check(scenarios[rig.name])
                 except (ValueError, TypeError) as e:
                     raise ConfigError(f"{where}: {e}") from None
+        # wait_for names another agent of this rig (or the launcher's token); a typo would
+        # otherwise only show as a start-up timeout
+        known = set(rig.agents) | {"launcher"}
+        for e in agents:
+            for w in (getattr(e.config, "wait_for", None) or []) if e.rig == rig.name else []:
+                if w not in known:
+                    raise ConfigError(f"{path}: rigs[{i}].agents.{e.name}.wait_for: {w!r} is no agent of rig "
+                                      f"{rig.name!r} (known: {', '.join(sorted(known))})")
     return Loaded(deploy=deploy, path=str(path), scenario_overrides=tuple(scen_over),
                   scenarios=scenarios, agents=tuple(agents))
