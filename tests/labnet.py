@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import zenoh
+from procs import stop
 
 REPO = Path(__file__).resolve().parents[1]
 ROUTER_LAB = REPO / "deploy" / "zenoh" / "router-lab.json5"
@@ -90,13 +91,8 @@ class Router:
             self.proc.wait(10)
 
     def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
+        if self.proc:
+            stop([self.proc])
         if getattr(self, "_logf", None):
             self._logf.close()
 
@@ -209,15 +205,7 @@ class RigProcs:
         p.wait(10)
 
     def stop_all(self) -> None:
-        for name, p in reversed(list(self.procs.items())):
-            if p.poll() is None:
-                p.terminate()
-        for p in self.procs.values():
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(10)
+        stop(reversed(list(self.procs.values())))
 
 
 class Observer:

@@ -22,6 +22,7 @@ from twotank_msgs import keys
 from twotank_msgs.codec import encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Event, Levels, Pump
+from procs import stop
 
 
 def secure_lab_files(tmp: Path) -> tuple[Path, Path, Path]:
@@ -62,13 +63,7 @@ def live_run(tmp_path_factory):
         assert up and m and proc.poll() is None, (tmp / "run.log").read_text()
         yield m.group(1), sdir, certs
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(10)
+        stop([proc], signal.SIGINT, timeout_s=30)
         log.close()
 
 

@@ -25,6 +25,7 @@ from agents.recorder.rrd import read_series
 from agents.runtime.deploy import ZenohConfig
 from agents.runtime.session import open_session
 from agents.launcher import free_port
+from procs import stop
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = Path(sys.executable).parent / "rerun"
@@ -148,15 +149,7 @@ def test_kill9_recorder_loop_goes_on_archive_readable_restart_resumes(tmp_path, 
         procs["recorder#2"].send_signal(signal.SIGTERM)
         assert procs["recorder#2"].wait(30) == 0
     finally:
-        for name, p in reversed(list(procs.items())):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs.values():
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop(reversed(list(procs.values())))
         if session is not None:
             session.close()
 

@@ -15,6 +15,7 @@ import numpy as np
 from agents.recorder.rrd import read_series
 from agents.simulate import load_trace
 from agents.launcher import free_port
+from procs import stop
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = Path(sys.executable).parent / "rerun"
@@ -46,14 +47,7 @@ def test_a_remote_viewer_connected_mid_run_receives_every_sample(tmp_path, env):
         _, err = run.communicate(timeout=90)
         assert run.returncode == 0, err
     finally:
-        for p in (run, viewer):
-            if p is not None and p.poll() is None:
-                p.send_signal(signal.SIGINT)
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+        stop([run, viewer], signal.SIGINT)
     got = read_series(live, "/nominal/levels/h1")
     trace = load_trace(out / "nominal.npz")
     n = len(trace["h1"])  # 61 samples: 0..60

@@ -3,7 +3,6 @@ the recorded final metrics exactly (the metrics kernel fed as the metrics agent 
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ from agents.runtime.deploy import ZenohConfig
 from agents.runtime.session import open_session
 from agents.scenario import load_scenario
 from agents.launcher import free_port
+from procs import stop
 
 ROOT = Path(__file__).resolve().parents[1]
 RIG = "nominal"
@@ -70,9 +70,4 @@ def test_replay_recomputes_the_recorded_metrics_exactly(tmp_path, env):
     finally:
         if session is not None:
             session.close()
-        router.send_signal(signal.SIGTERM)
-        try:
-            router.wait(10)
-        except subprocess.TimeoutExpired:
-            router.kill()
-            router.wait()
+        stop([router])

@@ -20,6 +20,7 @@ from twotank_msgs.codec import Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Pump
 from agents.launcher import free_port
+from procs import stop
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -109,14 +110,7 @@ def lab(tmp_path):
         return proc
 
     yield spawn, tmp_path
-    for proc in reversed(procs):
-        if proc.poll() is None:
-            proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    stop(reversed(procs))
 
 
 def test_watchdogs_and_unplug_replug(lab):

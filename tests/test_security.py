@@ -26,6 +26,7 @@ from twotank_msgs import keys
 from twotank_msgs.codec import encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Event, Pump
+from procs import stop
 
 RIG = "lab1"
 
@@ -259,7 +260,6 @@ def test_twotank_param_through_the_secure_router_operator_sets_monitor_cannot(la
     (and even its get) never reaches the agent."""
     import json
     import os
-    import signal
     import sys
 
     from labnet import REPO
@@ -290,12 +290,7 @@ def test_twotank_param_through_the_secure_router_operator_sets_monitor_cannot(la
         wrong = param(str(sdir / "missing.toml"), "get")
         assert wrong.returncode == 2 and "missing.toml" in wrong.stderr
     finally:
-        agent.send_signal(signal.SIGTERM)
-        try:
-            agent.wait(15)
-        except subprocess.TimeoutExpired:
-            agent.kill()
-            agent.wait(10)
+        stop([agent], timeout_s=15)
         log.close()
     assert agent.returncode == 0
     text = (tmp / "param-controller.log").read_text()
