@@ -20,6 +20,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "export": ("agents.recorder.export:cli", "rebuild a Rerun .rrd from an MCAP archive"),
     "report": ("agents.recorder.report:cli", "turn run directories into a Markdown report with figures"),
     "monitor": ("agents.monitor:cli", "read-only terminal dashboard of a running lab"),
+    "operator": ("agents.operator:cli", "the console at the rig: coming disturbances, what to do, marks of when they happened"),
     "secrets": ("agents.runtime.secrets:cli", "write per-role credentials for the lab router"),
 }
 

@@ -150,7 +150,7 @@ class Dashboard:
                 elif msg.seq <= r.last_seq and msg.seq != 0:  # 0: a new run starts
                     r.stale += 1
             r.last_seq = msg.seq
-        elif st is Stream.EVENTS:
+        elif st in (Stream.EVENTS, Stream.OPERATOR):  # the operator's marks are events of the rig too
             r.events.append(msg)
             r.warnings += msg.severity == "warning"
             r.errors += msg.severity == "error"

@@ -36,6 +36,10 @@ SAMPLES = {
     ),
     Stream.EVENTS: Event(t=460.0, seq=4600, source="plant", kind="safety.nan", severity="error",
                          message="pump command was NaN: pump held at 0 V", data={"u": 0.0, "n": 3, "ok": False}),
+    Stream.OPERATOR: Event(t=151.2, seq=1512, source="ana", kind="operator.start",
+                           message="disturbance 0 (inflow, scheduled 150 s) started at t = 151.2 s (+1.2 s)",
+                           data={"index": 0, "kind": "inflow", "scheduled_s": 150.0, "wall_time": 1.7e9,
+                                 "operator": "ana"}),
 }
 
 

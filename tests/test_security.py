@@ -39,7 +39,7 @@ ALLOWED_PUTS = {
     "metrics": {Stream.METRICS, Stream.EVENTS},
     "recorder": {Stream.EVENTS},
     "emulator": {Stream.EVENTS},
-    "operator": set(),
+    "operator": {Stream.OPERATOR},  # the console's marks, on its own key, nothing else
     "monitor": set(),
 }
 

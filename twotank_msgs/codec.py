@@ -29,6 +29,7 @@ STREAM_TYPES: dict[Stream, type[Message]] = {
     Stream.CONTROLLER: Controller,
     Stream.METRICS: Metrics,
     Stream.EVENTS: Event,
+    Stream.OPERATOR: Event,
 }
 
 _encoder = msgspec.msgpack.Encoder()

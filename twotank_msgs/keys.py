@@ -19,6 +19,8 @@ class Stream(str, enum.Enum):
     CONTROLLER = "controller"
     METRICS = "metrics"
     EVENTS = "events"
+    #: marks of the person at the rig (``twotank operator``): Event messages, kinds ``operator.*``
+    OPERATOR = "operator"
 
 
 def check_name(what: str, name: str) -> str:

@@ -278,7 +278,7 @@ class Mapper:
                     self._scalar(out, rig, stream, f, t, seq, v)
             if msg.final:
                 out.append(Row(entity(rig, "metrics", "final"), "doc", t, seq, metrics_markdown(rig, msg)))
-        elif stream == "events" and isinstance(msg, Event):
+        elif stream in ("events", "operator") and isinstance(msg, Event):  # operator marks: events too
             data = " ".join(f"{k}={_fmt(v)}" for k, v in msg.data.items())
             text = f"[{msg.source}] {msg.kind}: {msg.message}" + (f" ({data})" if data else "")
             out.append(Row(entity(rig, "events"), "text", t, seq, text, LEVELS.get(msg.severity, "INFO")))
