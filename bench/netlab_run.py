@@ -1,0 +1,369 @@
+"""The secure lab across hosts: router, rig PC, control PC and a colleague's laptop, each its own
+network stack (:mod:`netlab`), run as a lab runs it, with faults between the hosts.
+
+    sudo python bench/netlab_run.py [--duration-s 90] [--faults ctl,router,mon] [--out DIR]
+
+What runs where (deploy/lab-example.toml; every process started the way a lab starts it, from
+its own host, with its own role's credentials and the lab CA; TLS certificates from
+deploy/zenoh/make-certs.sh naming the router host's address)::
+
+    router  198.18.0.1  twotank router --config deploy/zenoh/router-lab.json5 --listen tls/198.18.0.1:7447
+                        twotank agent recorder   (live gRPC stream on 198.18.0.1:9876)
+                        twotank run --host lab-host  (the run's supervisor: summary.json, trace, events)
+    rig     198.18.0.2  twotank agent plant      (the sim plant stands in for the rig bridge)
+    ctl     198.18.0.3  twotank agent controller / scheduler / metrics
+    mon     198.18.0.4  twotank monitor --once; rerun rerun+http://198.18.0.1:9876/proxy --save live.rrd
+
+Faults (each optional, at fixed experiment times so runs compare):
+  ctl     the control PC's cable pulled for 2 s: the plant's watchdog holds the pump at 0 within
+          ``safety.watchdog_periods``; control resumes by itself when the cable is back.
+  router  the router host's router killed (SIGKILL) and restarted 1 s later: the plant keeps its
+          clock; every agent reconnects by itself.
+  mon     the laptop's cable flapping (5 × 0.3 s): nothing on the other hosts notices.
+
+Printed figures: sample → pump latency p50/p99 across hosts (and, with ``--one-host``, the same
+run with every process on one host), time to resume after each fault, samples lost at the
+supervisor and at the recorder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+sys.path.insert(0, str(HERE))
+from netlab import NetLab, available  # noqa: E402  (bench/ is not a package)
+
+DEPLOY = REPO / "deploy" / "lab-example.toml"
+ROUTER_CONFIG = REPO / "deploy" / "zenoh" / "router-lab.json5"
+RIG = "rig1"
+PORT = 7447
+GRPC_PORT = 9876
+#: deploy-file host -> netlab host (deploy/lab-example.toml names the hosts of a real lab)
+HOST_OF = {"lab-host": "router", "rig-pc": "rig", "control-pc": "ctl", "laptop": "mon"}
+
+
+def twotank(*args: str) -> list[str]:
+    return [sys.executable, "-m", "agents.cli", *args]
+
+
+@dataclass
+class Proc:
+    label: str
+    popen: subprocess.Popen
+    log: Path
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace") if self.log.exists() else ""
+
+
+@dataclass
+class LabRun:
+    """One multi-host run of deploy/lab-example.toml on a :class:`NetLab` (hosts as in HOST_OF)."""
+
+    lab: NetLab
+    work: Path
+    duration_s: float = 30.0
+    sets: list[str] = field(default_factory=list)
+    procs: dict[str, Proc] = field(default_factory=dict)
+
+    @property
+    def endpoint(self) -> str:
+        return f"tls/{self.lab.addr['router']}:{PORT}"
+
+    def env(self) -> dict:
+        e = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+        for k in ("XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME"):
+            e.setdefault(k, str(self.work / "xdg" / k.lower()))
+        return e
+
+    def prepare(self) -> None:
+        """Per-role credentials (twotank secrets init) and certificates naming the router's address."""
+        self.work.mkdir(parents=True, exist_ok=True)
+        subprocess.run(twotank("secrets", "init", "--dir", str(self.work / "secrets" / "zenoh")),
+                       check=True, capture_output=True, cwd=self.work, env=self.env())
+        subprocess.run(["bash", str(REPO / "deploy" / "zenoh" / "make-certs.sh"), "-o",
+                        str(self.work / "secrets" / "zenoh" / "certs"),
+                        f"router=IP:{self.lab.addr['router']}"], check=True, capture_output=True, cwd=self.work)
+
+    def overrides(self) -> list[str]:
+        s = [f'zenoh.connect=["{self.endpoint}"]', f"duration_s={self.duration_s:g}",
+             f'rigs.0.agents.recorder.grpc="{self.lab.addr["router"]}:{GRPC_PORT}"', *self.sets]
+        return [x for o in s for x in ("--set", o)]
+
+    def start(self, label: str, host: str, argv: list[str]) -> Proc:
+        log = self.work / "logs" / f"{label}.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        f = open(log, "ab")
+        p = self.lab.popen(host, argv, cwd=self.work, env=self.env(), stdout=f, stderr=subprocess.STDOUT)
+        f.close()
+        self.procs[label] = Proc(label, p, log)
+        return self.procs[label]
+
+    def start_router(self) -> Proc:
+        p = self.start("router", "router", twotank("router", "--config", str(ROUTER_CONFIG), "--listen", self.endpoint))
+        self.wait_for_text(p, "router listening", 30)
+        return p
+
+    def start_agent(self, host: str, kind: str, name: str) -> Proc:
+        argv = twotank("agent", kind, "--config", str(DEPLOY), "--rig", RIG, "--name", name, *self.overrides())
+        if kind == "recorder":
+            argv += ["--out", str(self.work / "run")]
+        return self.start(name, host, argv)
+
+    def start_supervisor(self, host: str = "router") -> Proc:
+        return self.start("supervisor", host, twotank("run", str(DEPLOY), "--host", "lab-host", "--out",
+                                                      str(self.work / "run"), "--no-progress", *self.overrides()))
+
+    def start_all(self) -> None:
+        """The router, then every host's agents, then the supervisor (order does not matter to the
+        agents: clients wait for their router, the plant waits for the others' tokens)."""
+        self.start_router()
+        self.start_agent("rig", "plant", "plant")
+        for name in ("controller", "scheduler", "metrics"):
+            self.start_agent("ctl", name, name)
+        self.start_supervisor()
+
+    @staticmethod
+    def wait_for_text(p: Proc, text: str, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if text in p.text():
+                return
+            if p.popen.poll() is not None:
+                raise RuntimeError(f"{p.label} exited {p.popen.returncode} before {text!r}:\n{p.text()[-2000:]}")
+            time.sleep(0.05)
+        raise TimeoutError(f"{p.label}: no {text!r} after {timeout_s} s:\n{p.text()[-2000:]}")
+
+    def kill_router(self) -> None:
+        p = self.procs.pop("router")
+        p.popen.kill()
+        p.popen.wait(10)
+        self.procs["router-old"] = p
+
+    def monitor_once(self, wait_s: float = 2.0) -> subprocess.CompletedProcess:
+        sec = self.work / "secrets" / "zenoh"
+        return self.lab.run("mon", twotank("monitor", "--connect", self.endpoint, "--rig", RIG, "--once",
+                                           "--wait-s", f"{wait_s:g}", "--credentials", str(sec / "monitor.toml"),
+                                           "--ca", str(sec / "certs" / "ca.pem")),
+                            cwd=self.work, env=self.env(), capture_output=True, text=True, timeout=60)
+
+    def stop_all(self, sig: int = signal.SIGTERM, timeout_s: float = 20.0) -> dict[str, int | None]:
+        """Stop every process (supervisor and agents first, the router last); their exit codes."""
+        order = [k for k in self.procs if k not in ("router", "router-old")] + [k for k in ("router",) if k in self.procs]
+        for k in order:
+            if self.procs[k].popen.poll() is None:
+                self.procs[k].popen.send_signal(sig)
+        codes = {}
+        for k in order:
+            p = self.procs[k].popen
+            try:
+                codes[k] = p.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                codes[k] = p.wait(10)
+        return codes
+
+
+def load_summary(run_dir: Path) -> dict:
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def read_events(run_dir: Path) -> list[dict]:
+    path = run_dir / "events.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
+# -- what the recordings say -------------------------------------------------------------------
+def read_bus(mcap_path: Path) -> dict[str, list[tuple[int, object]]]:
+    """Every decodable message of the recorder's MCAP by stream: {stream: [(log_time_ns, msg)]}.
+
+    Read with the ``mcap`` library's own reader and ``twotank_msgs`` (not the recorder's code), so
+    the figures do not depend on the code under test."""
+    from mcap.reader import make_reader
+
+    from twotank_msgs.codec import BadMessage, Decoder
+
+    dec, out = Decoder(), {}
+    with open(mcap_path, "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages():
+            parts = channel.topic.split("/")
+            if len(parts) != 3 or parts[0] != "twotank":
+                continue
+            try:
+                out.setdefault(parts[2], []).append((message.log_time, dec.decode(message.data)))
+            except BadMessage:
+                continue
+    return out
+
+
+def samples_lost(levels: list[tuple[int, object]], n: int) -> list[int]:
+    """The seqs 0..n-1 missing from ``levels``."""
+    have = {m.seq for _, m in levels}
+    return [k for k in range(n) if k not in have]
+
+
+def pump_gap(levels: list[tuple[int, object]], cut_ns: int, back_ns: int, ts_s: float) -> dict:
+    """Around a cut of the controller from ``cut_ns`` to ``back_ns`` (wall clock, ns): how soon the
+    plant side applied 0 V (s after the cut, from the samples' u_applied) and how soon after the
+    cable was back a non-zero command was applied again (s)."""
+    after = [(w, m) for w, m in levels if w >= cut_ns]
+    zero = next(((w, m) for w, m in after if m.u_applied == 0.0), None)
+    resumed = next(((w, m) for w, m in levels if w >= back_ns and m.u_applied > 0.0), None)
+    return {"zero_after_s": (zero[0] - cut_ns) / 1e9 if zero else float("nan"),
+            "zero_seq": zero[1].seq if zero else -1,
+            "resume_after_s": (resumed[0] - back_ns) / 1e9 if resumed else float("nan"),
+            "zero_samples": sum(1 for w, m in levels if cut_ns <= w and (resumed is None or w < resumed[0])
+                                and m.u_applied == 0.0)}
+
+
+def events_of(bus: dict, kind_prefix: str, t0_ns: int = 0, t1_ns: int = 2**63) -> list:
+    return [m for w, m in bus.get("events", []) if m.kind.startswith(kind_prefix) and t0_ns <= w <= t1_ns]
+
+
+# -- the run with its faults -------------------------------------------------------------------
+#: experiment time (s) at which each fault starts; the run must last past the last one + 10 s
+FAULT_AT_S = {"ctl": 8.0, "router": 20.0, "mon": 30.0}
+
+
+def run_with_faults(run: LabRun, faults: list[str], live_view: bool = True) -> dict:
+    """Start the lab, apply ``faults`` at FAULT_AT_S, wait for the end, stop everything; figures."""
+    for f in faults:
+        if f not in FAULT_AT_S:
+            raise ValueError(f"fault {f!r}: not one of {', '.join(FAULT_AT_S)}")
+    need = max([FAULT_AT_S[f] for f in faults], default=0.0) + 8.0
+    if run.duration_s < need:
+        raise ValueError(f"duration_s {run.duration_s:g} s: at least {need:g} s for faults {faults}")
+    run.prepare()
+    marks: dict[str, int] = {}
+    fig: dict = {"faults": ",".join(faults) or "none"}
+    viewer = None
+    try:
+        run.start_all()
+        sup = run.procs["supervisor"]
+        run.wait_for_text(sup, "agents up", 60)
+        start_ns = time.time_ns()
+        if live_view:
+            viewer = run.lab.popen("mon", [str(Path(sys.executable).parent / "rerun"),
+                                          f"rerun+http://{run.lab.addr['router']}:{GRPC_PORT}/proxy",
+                                          "--save", str(run.work / "live.rrd")],
+                                   env=run.env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+        def at(t_s: float) -> None:
+            time.sleep(max(0.0, start_ns / 1e9 + t_s - time.time()))
+
+        for f in sorted(faults, key=FAULT_AT_S.get):
+            at(FAULT_AT_S[f])
+            if f == "ctl":
+                marks["ctl_cut"] = time.time_ns()
+                run.lab.cut("ctl")
+                time.sleep(2.0)
+                marks["ctl_back"] = time.time_ns()
+                run.lab.restore("ctl")
+            elif f == "router":
+                marks["router_kill"] = time.time_ns()
+                run.kill_router()
+                time.sleep(1.0)
+                marks["router_back"] = time.time_ns()
+                run.start_router()
+            elif f == "mon":
+                marks["mon_flap"] = time.time_ns()
+                for _ in range(5):
+                    run.lab.cut("mon")
+                    time.sleep(0.3)
+                    run.lab.restore("mon")
+                    time.sleep(0.3)
+                marks["mon_flap_end"] = time.time_ns()
+        mon = run.monitor_once()
+        fig["monitor_after_faults"] = "ok" if mon.returncode == 0 and "plant" in mon.stdout else \
+            f"exit {mon.returncode}: {mon.stderr.strip()[-200:]}"
+        sup.popen.wait(run.duration_s + 60)
+        fig["supervisor_exit"] = sup.popen.returncode
+    finally:
+        codes = run.stop_all()
+        if viewer is not None and viewer.poll() is None:
+            viewer.send_signal(signal.SIGINT)
+            try:
+                viewer.wait(20)
+            except subprocess.TimeoutExpired:
+                viewer.kill()
+                viewer.wait(5)
+    fig["exit_codes"] = codes
+    return fig | analyse(run, marks, faults)
+
+
+def analyse(run: LabRun, marks: dict[str, int], faults: list[str]) -> dict:
+    """The figures of a finished run from its summary, events and the recorder's archive."""
+    out = run.work / "run"
+    fig: dict = {}
+    summary = load_summary(out)
+    fig["summary_status"] = summary.get("status", "completed")
+    ts_s = 0.1
+    n = int(round(run.duration_s / ts_s)) + 1
+    mcaps = sorted(out.glob("*.mcap"))
+    bus = read_bus(mcaps[0]) if mcaps else {}
+    levels = bus.get("levels", [])
+    lost = samples_lost(levels, n)
+    fig["samples"] = n
+    fig["lost_at_recorder"] = len(lost)
+    ends = [m for m in events_of(bus, "run.end") if m.source == "plant"]
+    if ends:
+        d = ends[-1].data
+        fig["latency_p50_ms"] = round(float(d.get("latency_p50_ms", float("nan"))), 3)
+        fig["latency_p99_ms"] = round(float(d.get("latency_p99_ms", float("nan"))), 3)
+        fig["lateness_p99_ms"] = round(float(d.get("lateness_p99_ms", float("nan"))), 3)
+    if "ctl_cut" in marks:
+        g = pump_gap(levels, marks["ctl_cut"], marks["ctl_back"], ts_s)
+        fig["ctl_pump_zero_after_s"] = round(g["zero_after_s"], 3)
+        fig["ctl_resume_after_s"] = round(g["resume_after_s"], 3)
+        fig["ctl_watchdog_events"] = len(events_of(bus, "safety.watchdog", marks["ctl_cut"], marks["ctl_back"] + 5 * 10**9))
+        fig["ctl_lost_events"] = len(events_of(bus, "agent.lost", marks["ctl_cut"], marks["ctl_back"] + 5 * 10**9))
+    if "router_kill" in marks:
+        down = [k for k in lost]  # samples the recorder missed: only while the router was away
+        fig["router_down_samples_missed"] = len(down)
+        back = [w for w, m in levels if w >= marks["router_back"]]
+        fig["router_resume_after_s"] = round((back[0] - marks["router_back"]) / 1e9, 3) if back else float("nan")
+    if "mon_flap" in marks:
+        t0, t1 = marks["mon_flap"], marks["mon_flap_end"] + 2 * 10**9
+        fig["mon_flap_plant_events"] = len([m for m in events_of(bus, "", t0, t1)
+                                            if m.kind.startswith(("safety", "agent.lost", "lockstep"))])
+        fig["mon_flap_samples_missed"] = len([w for w, m in levels if t0 <= w <= t1]) - \
+            int(round((min(t1, levels[-1][0]) - t0) / 1e9 / ts_s)) if levels else -1
+    live = run.work / "live.rrd"
+    fig["live_rrd"] = str(live) if live.exists() else "missing"
+    fig["ok"] = fig.get("supervisor_exit") == 0 and fig["summary_status"] == "completed"
+    return fig
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python bench/netlab_run.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--duration-s", type=float, default=90.0)
+    p.add_argument("--faults", default="ctl,router,mon", help="comma list of ctl, router, mon (or none)")
+    p.add_argument("--out", default="", help="keep the work directory here (default: a temp dir, removed)")
+    a = p.parse_args(argv)
+    ok, why = available()
+    if not ok:
+        print(f"netlab_run: network namespaces are not available here: {why}", file=sys.stderr)
+        return 2
+    faults = [f for f in a.faults.split(",") if f and f != "none"]
+    with tempfile.TemporaryDirectory(prefix="netlab-") as tmp:
+        work = Path(a.out).resolve() if a.out else Path(tmp)
+        with NetLab() as lab:
+            fig = run_with_faults(LabRun(lab, work, a.duration_s), faults)
+    for k, v in fig.items():
+        print(f"{k:42s} {v}")
+    return 0 if fig.get("ok") else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

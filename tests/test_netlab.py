@@ -1,0 +1,120 @@
+"""The lab across hosts, on hosts made of network namespaces (bench/netlab.py): router host, rig PC,
+control PC and a colleague's laptop, each its own network stack, joined by a bridge; the secure
+configuration (TLS certificates naming the router host's address, per-role credentials, ACL);
+faults between the hosts. Also the systemd units, checked with ``systemd-analyze verify``.
+
+Namespaces need root and iproute2: where they are not available the tests say why and skip,
+except under CI=true, where that is a failure (.ci/run runs as root and installs iproute2).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+import netlab  # noqa: E402
+from netlab import NetLab  # noqa: E402
+
+OK, WHY = netlab.available()
+if not OK and os.environ.get("CI") == "true":
+    raise RuntimeError(f"CI=true but network namespaces are not available: {WHY}")
+needs_netns = pytest.mark.skipif(not OK, reason=f"network namespaces not available here: {WHY}")
+
+
+def namespaces() -> set[str]:
+    r = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=True)
+    return {line.split()[0] for line in r.stdout.splitlines() if line.strip()}
+
+
+@needs_netns
+def test_hosts_are_separate_stacks_linked_by_a_cable_that_can_be_pulled_and_nothing_is_left():
+    with NetLab(hosts=("a", "b", "c")) as lab:
+        made = {lab.ns(h) for h in lab.hosts} | {lab.switch}
+        assert made <= namespaces()
+        srv = lab.popen("a", [sys.executable, "-c",
+                              "import socket,time\ns=socket.socket();s.bind(('0.0.0.0',7447));s.listen()\n"
+                              "print('up',flush=True);time.sleep(30)"], stdout=subprocess.PIPE, text=True)
+        try:
+            assert srv.stdout.readline().strip() == "up"
+            assert lab.reachable("b", "a", 7447) and lab.reachable("c", "a", 7447)
+            # Each host has its own 127.0.0.1: the listener on a is not on b's loopback.
+            code = "import socket,sys\ns=socket.socket();sys.exit(s.connect_ex(('127.0.0.1',7447)) == 0)"
+            assert lab.run("b", [sys.executable, "-c", code]).returncode == 0
+            # No route out of the lab: only the lab's own /24 on eth0, no default route.
+            routes = lab.run("b", ["ip", "route"], capture_output=True, text=True).stdout
+            assert "default" not in routes and f"{netlab.SUBNET}.0/24 dev eth0" in routes
+            lab.cut("b")
+            assert not lab.reachable("b", "a", 7447, timeout_s=0.5)
+            assert lab.reachable("c", "a", 7447)  # the others keep their cables
+            lab.restore("b")
+            assert lab.reachable("b", "a", 7447, timeout_s=3.0)
+        finally:
+            srv.kill()
+            srv.wait()
+    assert not (made & namespaces()), "namespaces left behind"
+
+
+@needs_netns
+def test_namespaces_are_removed_when_the_block_fails_and_stale_ones_are_collected():
+    lab = NetLab(hosts=("x",))
+    with pytest.raises(RuntimeError):
+        with lab:
+            assert lab.ns("x") in namespaces()
+            raise RuntimeError("a failing test")
+    assert lab.ns("x") not in namespaces() and lab.switch not in namespaces()
+    # A lab whose creator died (kill -9) is collected by remove_stale(); a live one is not.
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = f"{netlab.PREFIX}{int(dead.stdout)}-x"
+    subprocess.run(["ip", "netns", "add", stale], check=True)
+    with NetLab(hosts=("y",)) as live:
+        removed = netlab.remove_stale()
+        assert stale in removed and stale not in namespaces()
+        assert live.ns("y") in namespaces()
+
+
+def test_bad_host_names_are_refused_naming_them():
+    with pytest.raises(ValueError, match="'Rig-PC'"):
+        NetLab(hosts=("Rig-PC",))
+    with pytest.raises(KeyError, match="no host 'nope'"):
+        NetLab(hosts=("a",)).ns("nope")
+
+
+SYSTEMD_VERIFY = shutil.which("systemd-analyze")
+
+
+@pytest.mark.skipif(SYSTEMD_VERIFY is None and os.environ.get("CI") != "true", reason="no systemd-analyze here")
+def test_systemd_units_verify_and_the_template_splits_kind_name_rig(tmp_path):
+    """The units as shipped, with the install paths pointed at this checkout (what the install
+    comment tells a lab to adapt), pass ``systemd-analyze verify``; the template's ExecStart runs
+    ``twotank agent KIND --config DEPLOY --name NAME --rig RIG`` for instance KIND-NAME-RIG."""
+    venv = Path(sys.executable).parent.parent
+    units = {}
+    for src in sorted((REPO / "deploy" / "systemd").glob("*.service")):
+        text = src.read_text().replace("/opt/twotank-lab/.venv", str(venv)).replace("/opt/twotank-lab", str(REPO))
+        text = text.replace("User=twotank", "User=root")
+        dst = tmp_path / f"twotank-{src.name}"
+        dst.write_text(text)
+        units[src.name] = dst
+    assert set(units) == {"agent@.service", "router.service"}
+    r = subprocess.run([SYSTEMD_VERIFY or "systemd-analyze", "verify", *map(str, units.values())],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and not r.stderr.strip(), r.stderr
+    # The template's command, as systemd runs it for instance controller-ctl1-rig1 (%i substituted,
+    # C escapes such as \n unescaped), with twotank replaced by a program that prints its argv.
+    line = next(x for x in units["agent@.service"].read_text().splitlines() if x.startswith("ExecStart="))
+    cmd = re.fullmatch(r"ExecStart=/bin/sh -c '(.*)'", line).group(1)
+    cmd = cmd.replace("%i", "controller-ctl1-rig1").replace("\\n", "\n")
+    cmd = cmd.replace(f"{venv}/bin/twotank", f"{sys.executable} -c 'import sys; print(sys.argv[1:])'")
+    out = subprocess.run(["/bin/sh", "-c", cmd], capture_output=True, text=True,
+                         env={"DEPLOY": "deploy/lab-example.toml", "PATH": os.environ["PATH"]})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == str(["agent", "controller", "--config", "deploy/lab-example.toml",
+                                      "--name", "ctl1", "--rig", "rig1"])
