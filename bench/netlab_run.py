@@ -1,7 +1,7 @@
 """The secure lab across hosts: router, rig PC, control PC and a colleague's laptop, each its own
 network stack (:mod:`netlab`), run as a lab runs it, with faults between the hosts.
 
-    sudo python bench/netlab_run.py [--duration-s 90] [--faults ctl,router,mon] [--out DIR]
+    sudo python bench/netlab_run.py [--duration-s 60] [--faults ctl,router,mon] [--only hosts,one-host,faults]
 
 What runs where (deploy/lab-example.toml; every process started the way a lab starts it, from
 its own host, with its own role's credentials and the lab CA; TLS certificates from
@@ -102,6 +102,7 @@ class LabRun:
         return [x for o in s for x in ("--set", o)]
 
     def start(self, label: str, host: str, argv: list[str]) -> Proc:
+        host = "router" if self.one_host else host
         log = self.work / "logs" / f"{label}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
         f = open(log, "ab")
@@ -125,14 +126,21 @@ class LabRun:
         return self.start("supervisor", host, twotank("run", str(DEPLOY), "--host", "lab-host", "--out",
                                                       str(self.work / "run"), "--no-progress", *self.overrides()))
 
-    def start_all(self) -> None:
+    supervised: bool = True
+    one_host: bool = False  #: every process on the router host (the comparison for the latency)
+
+    def start_all(self) -> Proc:
         """The router, then every host's agents, then the supervisor (order does not matter to the
-        agents: clients wait for their router, the plant waits for the others' tokens)."""
+        agents: clients wait for their router, the plant waits for the others' tokens); returns the
+        process whose output says when the run has started and whose exit ends it."""
         self.start_router()
-        self.start_agent("rig", "plant", "plant")
+        plant = self.start_agent("rig", "plant", "plant")
         for name in ("controller", "scheduler", "metrics"):
             self.start_agent("ctl", name, name)
-        self.start_supervisor()
+        if not self.supervised:
+            self.start_agent("router", "recorder", "recorder")
+            return plant
+        return self.start_supervisor()
 
     @staticmethod
     def wait_for_text(p: Proc, text: str, timeout_s: float) -> None:
@@ -220,11 +228,19 @@ def pump_gap(levels: list[tuple[int, object]], cut_ns: int, back_ns: int, ts_s: 
     after = [(w, m) for w, m in levels if w >= cut_ns]
     zero = next(((w, m) for w, m in after if m.u_applied == 0.0), None)
     resumed = next(((w, m) for w, m in levels if w >= back_ns and m.u_applied > 0.0), None)
+    before = [m.seq for w, m in levels if w < cut_ns]
     return {"zero_after_s": (zero[0] - cut_ns) / 1e9 if zero else float("nan"),
+            "cut_seq": before[-1] if before else -1,
             "zero_seq": zero[1].seq if zero else -1,
             "resume_after_s": (resumed[0] - back_ns) / 1e9 if resumed else float("nan"),
             "zero_samples": sum(1 for w, m in levels if cut_ns <= w and (resumed is None or w < resumed[0])
                                 and m.u_applied == 0.0)}
+
+
+def missing_between(levels: list[tuple[int, object]], t0_ns: int, t1_ns: int) -> int:
+    """How many seqs are missing between the first and the last sample received in [t0, t1]."""
+    seqs = sorted({m.seq for w, m in levels if t0_ns <= w <= t1_ns})
+    return (seqs[-1] - seqs[0] + 1 - len(seqs)) if seqs else -1
 
 
 def events_of(bus: dict, kind_prefix: str, t0_ns: int = 0, t1_ns: int = 2**63) -> list:
@@ -233,7 +249,7 @@ def events_of(bus: dict, kind_prefix: str, t0_ns: int = 0, t1_ns: int = 2**63) -
 
 # -- the run with its faults -------------------------------------------------------------------
 #: experiment time (s) at which each fault starts; the run must last past the last one + 10 s
-FAULT_AT_S = {"ctl": 8.0, "router": 20.0, "mon": 30.0}
+FAULT_AT_S = {"ctl": 6.0, "router": 14.0, "mon": 22.0}
 
 
 def run_with_faults(run: LabRun, faults: list[str], live_view: bool = True) -> dict:
@@ -249,9 +265,8 @@ def run_with_faults(run: LabRun, faults: list[str], live_view: bool = True) -> d
     fig: dict = {"faults": ",".join(faults) or "none"}
     viewer = None
     try:
-        run.start_all()
-        sup = run.procs["supervisor"]
-        run.wait_for_text(sup, "agents up", 60)
+        sup = run.start_all()
+        run.wait_for_text(sup, "agents up" if run.supervised else ": starting", 60)
         start_ns = time.time_ns()
         if live_view:
             viewer = run.lab.popen("mon", [str(Path(sys.executable).parent / "rerun"),
@@ -287,8 +302,11 @@ def run_with_faults(run: LabRun, faults: list[str], live_view: bool = True) -> d
         mon = run.monitor_once()
         fig["monitor_after_faults"] = "ok" if mon.returncode == 0 and "plant" in mon.stdout else \
             f"exit {mon.returncode}: {mon.stderr.strip()[-200:]}"
-        sup.popen.wait(run.duration_s + 60)
-        fig["supervisor_exit"] = sup.popen.returncode
+        if run.supervised:
+            sup.popen.wait(run.duration_s + 60)
+            fig["supervisor_exit"] = sup.popen.returncode
+        else:
+            run.wait_for_text(sup, "run finished", run.duration_s + 60)
     finally:
         codes = run.stop_all()
         if viewer is not None and viewer.poll() is None:
@@ -298,16 +316,19 @@ def run_with_faults(run: LabRun, faults: list[str], live_view: bool = True) -> d
             except subprocess.TimeoutExpired:
                 viewer.kill()
                 viewer.wait(5)
-    fig["exit_codes"] = codes
-    return fig | analyse(run, marks, faults)
+    bad = {k: v for k, v in codes.items() if v != 0}
+    fig["exit_codes"] = "all 0" if not bad else ",".join(f"{k}={v}" for k, v in bad.items())
+    fig |= analyse(run, marks, faults)
+    fig["ok"] = not bad and fig.get("summary_status") in ("completed", "n/a")
+    return fig
 
 
 def analyse(run: LabRun, marks: dict[str, int], faults: list[str]) -> dict:
     """The figures of a finished run from its summary, events and the recorder's archive."""
     out = run.work / "run"
     fig: dict = {}
-    summary = load_summary(out)
-    fig["summary_status"] = summary.get("status", "completed")
+    fig["summary_status"] = load_summary(out).get("status", "completed") if (out / "summary.json").exists() else \
+        ("n/a" if not run.supervised else "missing")
     ts_s = 0.1
     n = int(round(run.duration_s / ts_s)) + 1
     mcaps = sorted(out.glob("*.mcap"))
@@ -326,43 +347,67 @@ def analyse(run: LabRun, marks: dict[str, int], faults: list[str]) -> dict:
         g = pump_gap(levels, marks["ctl_cut"], marks["ctl_back"], ts_s)
         fig["ctl_pump_zero_after_s"] = round(g["zero_after_s"], 3)
         fig["ctl_resume_after_s"] = round(g["resume_after_s"], 3)
-        fig["ctl_watchdog_events"] = len(events_of(bus, "safety.watchdog", marks["ctl_cut"], marks["ctl_back"] + 5 * 10**9))
+        fig["ctl_samples_to_zero"] = g["zero_seq"] - g["cut_seq"] if g["zero_seq"] >= 0 else -1
+        fig["ctl_watchdog_events"] = len(events_of(bus, "watchdog.", marks["ctl_cut"], marks["ctl_back"] + 5 * 10**9))
         fig["ctl_lost_events"] = len(events_of(bus, "agent.lost", marks["ctl_cut"], marks["ctl_back"] + 5 * 10**9))
     if "router_kill" in marks:
         down = [k for k in lost]  # samples the recorder missed: only while the router was away
         fig["router_down_samples_missed"] = len(down)
+        seq_at = lambda ns: max([m.seq for w, m in levels if w <= ns], default=-1)  # noqa: E731
+        fig["router_missed_outside_outage"] = len([k for k in lost if not seq_at(marks["router_kill"]) < k
+                                                   <= seq_at(marks["router_back"] + 10 * 10**9)])
         back = [w for w, m in levels if w >= marks["router_back"]]
         fig["router_resume_after_s"] = round((back[0] - marks["router_back"]) / 1e9, 3) if back else float("nan")
     if "mon_flap" in marks:
         t0, t1 = marks["mon_flap"], marks["mon_flap_end"] + 2 * 10**9
         fig["mon_flap_plant_events"] = len([m for m in events_of(bus, "", t0, t1)
                                             if m.kind.startswith(("safety", "agent.lost", "lockstep"))])
-        fig["mon_flap_samples_missed"] = len([w for w, m in levels if t0 <= w <= t1]) - \
-            int(round((min(t1, levels[-1][0]) - t0) / 1e9 / ts_s)) if levels else -1
+        fig["mon_flap_samples_missed"] = missing_between(levels, t0, t1)
     live = run.work / "live.rrd"
-    fig["live_rrd"] = str(live) if live.exists() else "missing"
-    fig["ok"] = fig.get("supervisor_exit") == 0 and fig["summary_status"] == "completed"
+    if live.exists():
+        from agents.recorder.rrd import read_series
+        got = read_series(live, f"/{RIG}/levels/h1")
+        fig["lost_at_live_viewer"] = n - len({int(k) for k in got["seq"]} & set(range(n)))
+    else:
+        fig["lost_at_live_viewer"] = "no live.rrd"
     return fig
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python bench/netlab_run.py", description=__doc__.split("\n\n")[0])
-    p.add_argument("--duration-s", type=float, default=90.0)
+    p.add_argument("--duration-s", type=float, default=60.0, help="each run's experiment time (default 60 s)")
     p.add_argument("--faults", default="ctl,router,mon", help="comma list of ctl, router, mon (or none)")
-    p.add_argument("--out", default="", help="keep the work directory here (default: a temp dir, removed)")
+    p.add_argument("--only", default="hosts,one-host,faults",
+                   help="which runs: hosts (across hosts, no fault), one-host (every process on one host, "
+                        "no fault), faults (across hosts with --faults); default all three")
+    p.add_argument("--out", default="", help="keep the work directories under DIR (default: temp, removed)")
+    p.add_argument("--unsupervised", action="store_true", help="no `twotank run --host` supervisor (agents only)")
     a = p.parse_args(argv)
     ok, why = available()
     if not ok:
         print(f"netlab_run: network namespaces are not available here: {why}", file=sys.stderr)
         return 2
     faults = [f for f in a.faults.split(",") if f and f != "none"]
+    runs = {"hosts": ([], False), "one-host": ([], True), "faults": (faults, False)}
+    only = [r for r in a.only.split(",") if r]
+    for r in only:
+        if r not in runs:
+            print(f"netlab_run: --only {r!r}: not one of {', '.join(runs)}", file=sys.stderr)
+            return 2
+    figs: dict[str, dict] = {}
     with tempfile.TemporaryDirectory(prefix="netlab-") as tmp:
-        work = Path(a.out).resolve() if a.out else Path(tmp)
-        with NetLab() as lab:
-            fig = run_with_faults(LabRun(lab, work, a.duration_s), faults)
-    for k, v in fig.items():
-        print(f"{k:42s} {v}")
-    return 0 if fig.get("ok") else 1
+        base = Path(a.out).resolve() if a.out else Path(tmp)
+        for name in only:
+            fl, one = runs[name]
+            print(f"-- run {name!r}: {a.duration_s:g} s realtime, faults {','.join(fl) or 'none'}", flush=True)
+            with NetLab() as lab:
+                figs[name] = run_with_faults(LabRun(lab, base / name, a.duration_s, supervised=not a.unsupervised,
+                                                    one_host=one), fl)
+    keys = list(dict.fromkeys(k for f in figs.values() for k in f))
+    print(f"\n{'figure':30s}" + "".join(f"{n:>16s}" for n in figs))
+    for k in keys:
+        print(f"{k:30s}" + "".join(f"{str(f.get(k, '-')):>16s}" for f in figs.values()))
+    return 0 if all(f.get("ok") for f in figs.values()) else 1
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ except under CI=true, where that is a failure (.ci/run runs as root and installs
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -16,6 +17,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -118,3 +120,46 @@ def test_systemd_units_verify_and_the_template_splits_kind_name_rig(tmp_path):
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == str(["agent", "controller", "--config", "deploy/lab-example.toml",
                                       "--name", "ctl1", "--rig", "rig1"])
+
+
+@needs_netns
+def test_secure_realtime_lab_across_hosts_survives_faults_between_them(tmp_path, env):
+    """deploy/lab-example.toml as a lab runs it (router, rig PC, control PC, laptop; TLS with the
+    router's certificate naming its address; per-role credentials; `twotank run --host lab-host`
+    supervising), 30 s realtime, with the control PC's cable pulled for 2 s, the router killed and
+    restarted, and the laptop's cable flapping."""
+    from netlab_run import LabRun, read_bus, run_with_faults
+
+    with NetLab() as lab:
+        run = LabRun(lab, tmp_path / "lab", duration_s=30.0)
+        fig = run_with_faults(run, ["ctl", "router", "mon"])
+    print(fig)
+    out = run.work / "run"
+    assert fig["exit_codes"] == "all 0", fig
+    assert fig["summary_status"] == "completed", fig
+    n = fig["samples"]
+    assert n == 301
+    # Control PC cut: the plant side held the pump at 0 within the watchdog (3 periods, +1 for the
+    # sample in flight), said so, and control came back by itself once the cable was back.
+    assert 0 <= fig["ctl_samples_to_zero"] <= 3 + 1, fig
+    assert fig["ctl_watchdog_events"] >= 2, fig  # watchdog.stale, then watchdog.recovered
+    assert np.isfinite(fig["ctl_resume_after_s"]), "control did not resume after the cable came back"
+    # Router restarted: the rig kept its clock (one run, seq 0..n-1 with no restart), the recorder
+    # missed only what was published while it could not be reached, everyone reconnected.
+    bus = read_bus(next(out.glob("*.mcap")))
+    seqs = [m.seq for _, m in bus["levels"]]
+    assert seqs == sorted(seqs) and seqs[-1] == n - 1
+    assert fig["router_missed_outside_outage"] == 0, fig
+    assert np.isfinite(fig["router_resume_after_s"])
+    # The laptop's flapping cable: nothing on the other hosts noticed.
+    assert fig["mon_flap_plant_events"] == 0 and fig["mon_flap_samples_missed"] == 0, fig
+    assert fig["monitor_after_faults"] == "ok"
+    assert isinstance(fig["lost_at_live_viewer"], int)
+    # Complete outputs: summary.json, the trace with every sample slot, a verified .rrd.
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["runs"][0]["rig"] == "rig1"
+    assert len(np.load(out / "rig1.npz")["t"]) == n
+    rrd = next(out.glob("*.rrd"))
+    v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
+                       capture_output=True, text=True, env=env)
+    assert v.returncode == 0, v.stderr
