@@ -83,7 +83,7 @@ class Proc:
         self.log_path = log_path
         self._log = open(log_path, "wb")
         self.popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-                                      env=env, cwd=str(ROOT))
+                                      env=env)  # the caller's cwd: relative paths mean what they said
 
     @property
     def pid(self) -> int:
@@ -301,11 +301,16 @@ def _write_events(path: Path, raw: list[bytes]) -> None:
             f.write(msgspec.json.encode(ev) + b"\n")
 
 
+def _host_of(entry) -> str:
+    """The deploy file's ``host`` of an agent entry ("" if its table names none)."""
+    return getattr(entry.config, "host", "")
+
+
 def _grace(seconds: float) -> None:
     time.sleep(seconds)
 
 
-def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True) -> int:
+def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True, host: str | None = None) -> int:
     import zenoh
 
     from agents.runtime.session import open_session, place_threads
@@ -386,13 +391,18 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             agent_procs[key] = p
             return p
 
-        for a in loaded.agents:
+        local = [a for a in loaded.agents if host is None or _host_of(a) == host]
+        if host is not None:  # a lab across hosts: this host's agents, the others are someone else's
+            remote = [f"{a.rig}/{a.name} ({_host_of(a) or 'no host'})" for a in loaded.agents if a not in local]
+            print(f"twotank run: host {host!r}: starting {', '.join(f'{a.rig}/{a.name}' for a in local) or 'no agent'}"
+                  f"; supervising {', '.join(remote) or 'no other agent'}", file=sys.stderr)
+        for a in local:
             spawn(a)
 
         def dead() -> Proc | None:
             return next((p for p in procs if p.poll() is not None), None)
 
-        want = set(agent_procs)
+        want = {(a.rig, a.name) for a in loaded.agents}  # local and remote: every token
         deadline = time.monotonic() + dep.lockstep.start_timeout_s
         while not want <= col.alive:
             if stop.is_set():
@@ -444,6 +454,13 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                 gone = col.gone[n_gone:]
                 n_gone = len(col.gone)
             for rig, name in gone:
+                if host is not None and (rig, name) in entries_of and (
+                        (rig, name) not in agent_procs or agent_procs[(rig, name)].poll() is None):
+                    # Across hosts a lost token is a cable or a router as often as a dead agent: the
+                    # plant side's safety acts on it; the run ends only if the clock stalls (below).
+                    print(f"\ntwotank run: agent {rig}/{name} (host {_host_of(entries_of[(rig, name)])!r}) went away "
+                          f"(liveliness token lost); the run goes on", file=sys.stderr)
+                    continue
                 if (rig, name) in agent_procs and entries_of[(rig, name)].restart == "never":
                     p = agent_procs[(rig, name)]
                     time.sleep(0.2)  # let the exit code land
@@ -582,6 +599,9 @@ def cli(argv: list[str]) -> int:
                     help="override a deploy field (mode=realtime, rigs.0.agents.controller.law=\"bc\") or, "
                          "for any other key, a scenario field (duration_s=20); repeatable")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--host", metavar="HOST", default=None,
+                    help="a lab across hosts: start only the agents whose `host` is HOST and supervise every "
+                         "agent of the deploy file (tokens, trace, summary.json); default: start them all here")
     args = ap.parse_args(argv)
     try:
         loaded = load_deploy(args.deploy, args.overrides)
@@ -589,4 +609,4 @@ def cli(argv: list[str]) -> int:
         print(f"twotank run: error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_out_dir(Path(args.deploy).stem)
-    return run(loaded, args.overrides, out, progress=not args.no_progress)
+    return run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host)
