@@ -32,6 +32,7 @@ AGENT_KINDS: dict[str, str] = {
     "recorder": "agents.recorder.agent:main",
     "rig": "agents.rig.agent:main",
     "emulator": "agents.rig.emulator:main",
+    "boardsim": "agents.rig.boardsim:main",
 }
 
 

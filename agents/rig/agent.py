@@ -32,6 +32,7 @@ from agents.plant.presence import Presence
 from agents.plant.safety import Safety
 from agents.rig import protocol as proto
 from agents.rig.calibration import Calibration, level_cm
+from agents.rig.boardsim import BoardSimConfig
 from agents.rig.emulator import EmulatorConfig
 from agents.runtime.config import ConfigError, decode, read_toml
 from twotank_msgs.codec import BadMessage, Decoder, encode
@@ -51,6 +52,7 @@ class RigFile(msgspec.Struct, **_Cfg):
     ~1.5 s). reconnect_s: retry period while the port is away. stats_period_s: how often the
     protocol counters are published (event ``serial.stats``).
     emulator: the emulated rig behind this file (``twotank emulate-rig --config``); ignored here.
+    boardsim: the simulated board behind this file (``twotank emulate-rig --firmware``); ignored here.
     """
 
     port: str = "/dev/ttyACM0"
@@ -62,6 +64,7 @@ class RigFile(msgspec.Struct, **_Cfg):
     reconnect_s: Annotated[float, Meta(gt=0.0, le=60.0)] = 0.5
     stats_period_s: Annotated[float, Meta(gt=0.0)] = 30.0
     emulator: EmulatorConfig | None = None
+    boardsim: BoardSimConfig | None = None
 
 
 class RigConfig(msgspec.Struct, **_Cfg):

@@ -91,6 +91,46 @@ def plant_of(cfg: EmulatorConfig, scenario: Scenario) -> PlantParams:
     return msgspec.structs.replace(scenario.plant_params(), **cfg.plant) if cfg.plant else scenario.plant_params()
 
 
+class Tanks:
+    """The rig's two tanks behind an emulated board: the plant kernel (:func:`agents.plant.model.step`,
+    the sim plant's integration step) advanced in the caller's time (s) under the pump voltage in
+    force, with the scenario's disturbances on the experiment clock.
+
+    The experiment clock starts at ``start(now)`` (the first valid pump command). Until then the
+    tanks are held at the scenario's initial levels: the host's startup time must not drain them
+    (the sim plant starts at those levels at sample 0 however long its peers take to come up).
+    Below ``dead_zone_v`` the pump moves no water.
+    """
+
+    def __init__(self, plant: PlantParams, scenario: Scenario, now: float, dead_zone_v: float = 0.0):
+        self.scenario = scenario
+        self.k = coefficients(plant)
+        self.h_step_s = scenario.ts_s / scenario.substeps  # the integration step the sim plant uses
+        self.h1, self.h2 = scenario.initial.h1_cm, scenario.initial.h2_cm
+        self.dead_zone_v = dead_zone_v
+        self.t_plant = now
+        self.t_exp0: float | None = None  #: the caller's time of the experiment's start
+
+    def start(self, now: float) -> None:
+        """Start the experiment clock at ``now`` (no-op once started)."""
+        if self.t_exp0 is None:
+            self.t_exp0 = now
+
+    def advance(self, now: float, u_v: float) -> None:
+        """Integrate from ``t_plant`` to ``now`` (s) under a pump voltage ``u_v`` (V) held constant."""
+        dt = now - self.t_plant
+        if dt <= 0:
+            return
+        if self.t_exp0 is None:
+            self.t_plant = now
+            return
+        u = 0.0 if u_v < self.dead_zone_v else u_v
+        q, outlet = disturbance(self.t_plant - self.t_exp0, self.scenario.disturbances)
+        n = max(1, math.ceil(dt / self.h_step_s - 1e-9))
+        self.h1, self.h2 = step(self.h1, self.h2, u, q, outlet, self.k, dt, n)
+        self.t_plant = now
+
+
 class Board:
     """The emulated board and tanks. Time ``now`` is a monotonic clock in s, passed in by the caller.
 
@@ -100,11 +140,7 @@ class Board:
 
     def __init__(self, cfg: EmulatorConfig, scenario: Scenario, now: float):
         self.cfg, self.scenario = cfg, scenario
-        self.k = coefficients(plant_of(cfg, scenario))
-        self.h_step_s = scenario.ts_s / scenario.substeps  # the integration step the sim plant uses
-        self.h1, self.h2 = scenario.initial.h1_cm, scenario.initial.h2_cm
-        self.t_plant = now
-        self.t_exp0: float | None = None  # wall time of the first valid pump command
+        self.tanks = Tanks(plant_of(cfg, scenario), scenario, now, cfg.pump_dead_zone_v)
         self.rng = random.Random(cfg.seed)
         self.adc_max = (1 << cfg.adc_bits) - 1
         self.pump_max_mv = int(round(cfg.pump_max_v * 1000))
@@ -124,24 +160,19 @@ class Board:
         self.watchdog_trips = 0
 
     # -- the tanks ---------------------------------------------------------------------------
+    @property
+    def h1(self) -> float:
+        return self.tanks.h1
+
+    @property
+    def h2(self) -> float:
+        return self.tanks.h2
+
     def advance(self, now: float) -> None:
-        """Integrate the tanks from ``t_plant`` to ``now`` under the pump voltage in force."""
-        dt = now - self.t_plant
-        if dt <= 0:
-            return
-        if self.t_exp0 is None:
-            # Before the experiment starts (no valid pump command yet) the tanks are held at the
-            # scenario's initial levels: the host's startup time must not drain them (the sim plant
-            # starts at those levels at sample 0 however long its peers take to come up).
-            self.t_plant = now
-            return
-        u = self.pump_mv / 1000.0
-        if u < self.cfg.pump_dead_zone_v:
-            u = 0.0
-        q, outlet = disturbance(self.t_plant - self.t_exp0, self.scenario.disturbances)
-        n = max(1, math.ceil(dt / self.h_step_s - 1e-9))
-        self.h1, self.h2 = step(self.h1, self.h2, u, q, outlet, self.k, dt, n)
-        self.t_plant = now
+        """Integrate the tanks to ``now`` under the pump voltage in force."""
+        # the 8-bit PWM of the firmware: the pump gets the command to the nearest duty step
+        duty = proto.pwm_duty(self.pump_mv, self.pump_max_mv)
+        self.tanks.advance(now, duty / 255.0 * self.pump_max_mv / 1000.0)
 
     def _watchdog(self, now: float) -> None:
         t_trip = self.t_cmd + self.watchdog_ms / 1000.0
@@ -176,8 +207,7 @@ class Board:
                 self.pump_mv = min(f.mv, self.pump_max_mv)
                 self.tripped = False
                 self.t_cmd = now
-                if self.t_exp0 is None:
-                    self.t_exp0 = now
+                self.tanks.start(now)
             elif typ is proto.SetWatchdog:
                 self.watchdog_ms = f.ms
             elif typ is proto.SetPeriod:
@@ -367,8 +397,19 @@ def cli(argv: list[str]) -> int:
                     help="scenario (name under deploy/scenarios or a path): plant, initial levels, disturbances")
     ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                     help="override an emulator field (adc_bits=24, h1.noise_v=0, plant.Kp_scale=0.9, ...) "
-                         "or a scenario field (initial.h1_cm=10)")
+                         "or a scenario field (initial.h1_cm=10); with --firmware, a [boardsim] field")
+    ap.add_argument("--firmware", default=None, metavar="ELF",
+                    help="run the compiled firmware (build.sh's .elf) in the AVR simulator instead of this "
+                         "Python emulation (agents.rig.boardsim; the rig file's [boardsim] table); "
+                         "`--firmware build` builds it first")
+    ap.add_argument("--trace", default=None, metavar="FILE",
+                    help="with --firmware: write the board's frames, duty changes and ticks (board time) "
+                         "to FILE as JSON lines")
     args = ap.parse_args(argv)
+    if args.firmware is not None:
+        from agents.rig.boardsim import cli_serve
+
+        return cli_serve(args)
     emu_over, scen_over = split_overrides(args.overrides)
     try:
         cfg, port = load_config(args.config, emu_over)

@@ -301,6 +301,12 @@ def volts_to_mv(u_v: float, pump_max_mv: int) -> int:
     return 0 if mv < 0 else (pump_max_mv if mv > pump_max_mv else mv)
 
 
+def pwm_duty(mv: int, pump_max_mv: int) -> int:
+    """The board's 8-bit PWM duty (0..255) for a clamped pump command of ``mv`` mV (PROTOCOL.md:
+    round(mv·255/pump_max_mv), halves up, in integers as the firmware computes it)."""
+    return (mv * 255 + pump_max_mv // 2) // pump_max_mv
+
+
 if __name__ == "__main__":  # the examples of PROTOCOL.md with their real checksums
     for fr in (Hello(0, 1, 10000, 100, 500, 1023, 5000, 12000), Sample(0, 87, 95, 0, 0, 0, WATCHDOG),
                PumpCmd(1, 7100)):

@@ -209,6 +209,7 @@ AGENT_CONFIGS: dict[str, str] = {
     "recorder": "agents.recorder.agent:RecorderConfig",
     "rig": "agents.rig.agent:RigConfig",
     "emulator": "agents.rig.emulator:EmulatorAgentConfig",
+    "boardsim": "agents.rig.boardsim:BoardSimAgentConfig",
 }
 
 

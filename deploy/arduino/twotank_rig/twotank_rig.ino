@@ -73,8 +73,8 @@ static void txSend() {
   Serial.write('\n');
 }
 
-static void applyPump() {
-  analogWrite(PIN_PWM, (int)(pumpMv * 255UL / PUMP_MAX_MV));
+static void applyPump() {            // duty to the nearest of the 255 steps (truncating lost up to 47 mV)
+  analogWrite(PIN_PWM, (int)((pumpMv * 255UL + PUMP_MAX_MV / 2) / PUMP_MAX_MV));
 }
 
 static void stopPump() {
@@ -150,6 +150,7 @@ static void handleLine() {
     uint8_t digits = 0;
     while (i < bodyLen && rx[i] >= '0' && rx[i] <= '9') {
       uint8_t d = rx[i] - '0';
+      if (digits == 10) { reject(); return; }  // PROTOCOL.md: at most 10 digits (leading zeros too)
       if (v > 429496729UL || (v == 429496729UL && d > 5)) { reject(); return; }  // > 2^32 - 1
       v = v * 10 + d;
       digits++;
