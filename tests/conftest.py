@@ -16,3 +16,12 @@ def env(tmp_path):
     Rerun's (and anything else's) config and data under the test's temp dir, not the home folder."""
     return dict(os.environ, PYTHONPATH=str(ROOT), XDG_CONFIG_HOME=str(tmp_path / "xdg_config"),
                 XDG_DATA_HOME=str(tmp_path / "xdg_data"))
+
+
+@pytest.fixture(scope="session")
+def firmware_binaries(tmp_path_factory):
+    """(firmware .elf, board simulator) built once per session by deploy/arduino's scripts
+    (tests/firmware.py: a missing toolchain skips, or fails under CI=true)."""
+    from firmware import build
+
+    return build(tmp_path_factory.mktemp("firmware-build"))

@@ -14,22 +14,17 @@ from agents.plant.model import coefficients, step
 from agents.rig import protocol as p
 from agents.rig.calibration import A1_CM_PER_V, A2_CM_PER_V
 from agents.scenario import load_scenario
-from firmware import Board, Host, build, samples
+from firmware import Board, Host, samples
 
 H0 = 4.0  # paper-nominal's initial levels, cm
 
 
-@pytest.fixture(scope="session")
-def binaries(tmp_path_factory):
-    return build(tmp_path_factory.mktemp("firmware-build"))
-
-
 @pytest.fixture
-def board(tmp_path, binaries):
+def board(tmp_path, firmware_binaries):
     boards = []
 
     def start(*sets, **kw):
-        b = Board(tmp_path, binaries, *sets, name=f"board{len(boards)}", **kw)
+        b = Board(tmp_path, firmware_binaries, *sets, name=f"board{len(boards)}", **kw)
         boards.append(b)
         return b
 

@@ -159,11 +159,7 @@ class Link:
                         if f.proto != proto.PROTO_VERSION:
                             port.close()
                             return f"board speaks protocol {f.proto}, this bridge {proto.PROTO_VERSION}"
-                        with self.lock:
-                            for make in (lambda s: proto.SetWatchdog(s, self.rf.board_watchdog_ms),
-                                         lambda s: proto.SetPeriod(s, self.period_ms)):
-                                self.cmd_seq = (self.cmd_seq + 1) % proto.U32
-                                port.write(proto.encode(make(self.cmd_seq)))
+                        self._settings(port)
                         return port, f
             port.close()
             return f"no hello from the board on {self.rf.port} within {self.rf.hello_timeout_s} s"
@@ -173,6 +169,15 @@ class Link:
             except Exception:
                 pass
             return f"lost {self.rf.port} during the handshake: {e}"
+
+    def _settings(self, port) -> None:
+        """Send the session's W and T (after each hello: a board that rebooted is back at its boot
+        settings)."""
+        with self.lock:
+            for make in (lambda s: proto.SetWatchdog(s, self.rf.board_watchdog_ms),
+                         lambda s: proto.SetPeriod(s, self.period_ms)):
+                self.cmd_seq = (self.cmd_seq + 1) % proto.U32
+                port.write(proto.encode(make(self.cmd_seq)))
 
     def _run(self):
         last_reason = ""
@@ -195,6 +200,10 @@ class Link:
                     if data:
                         now = time.monotonic()
                         for f in self.parser.feed(data):
+                            if type(f) is proto.Hello:  # unasked: the board rebooted on the same port
+                                self.log.warning("board on %s sent a hello unasked (it rebooted): "
+                                                 "sending its settings again", self.rf.port)
+                                self._settings(port)
                             self.put(("serial", f, now))
             except (serial.SerialException, OSError, TypeError) as e:
                 # TypeError: pyserial on a closed fd during shutdown
