@@ -131,7 +131,8 @@ def test_board_reset_and_replug_mid_run(tmp_path, firmware_binaries):
     # after each reboot the bridge set the period again: back to 50 ms from its T frame on
     t_end = max(r["t"] for r in tr)
     for t_boot, t_next in zip(resets, [unplugged, t_end]):
-        t_set = next(r["t"] for r in tr if r["ev"] == "SetPeriod" and r["t"] > t_boot)
+        t_set = next((r["t"] for r in tr if r["ev"] == "SetPeriod" and t_boot < r["t"] < t_next), None)
+        assert t_set is not None, f"the bridge did not set the period again after the reboot at {t_boot:.3f} s"
         periods = _periods_after(tr, t_set + 0.051, t_next)
         assert len(periods) >= 10 and all(abs(d - 0.050) < 0.0025 for d in periods), periods
     # unplugged, the firmware's watchdog stopped the pump (the MCU runs on; nobody feeds it)
