@@ -355,6 +355,7 @@ def serve(cfg: BoardSimConfig, cal: Calibration, scenario: Scenario, link: str |
     log(f"boardsim: {firmware.name} on {cfg.mcu} @ {cfg.freq_hz / 1e6:g} MHz (AVCC {cfg.avcc_v:g} V) in {harness} "
         f"(pid {proc.pid}){f', linked at {link}' if link else ''}")
     plugged, pending, ended, last_words = True, b"", False, b""
+    cpu0 = time.process_time()
 
     def send(data: bytes) -> None:
         try:
@@ -447,6 +448,7 @@ def serve(cfg: BoardSimConfig, cal: Calibration, scenario: Scenario, link: str |
         f = last_words.split()
         rig.tick = (int(f[1]) / 1e6, int(f[2]) / 1e6, int(f[3]) / 1e6, int(f[4]) / 1e6)
     fig = rig.figures()
+    fig["plant_cpu_s"] = time.process_time() - cpu0  # this process: the plant, the pipe, the trace
     if proc.returncode not in (0, None) and not should_stop() and not stop["stop"]:
         raise RuntimeError(f"boardsim: the harness exited with status {proc.returncode} (see its message above)")
     log("boardsim: stopped: " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in fig.items()))
