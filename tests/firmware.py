@@ -138,14 +138,28 @@ class Host:
                     return out
         return out
 
-    def next_sample(self, timeout_s: float = 3.0, after_seq: int | None = None):
+    def samples_n(self, n: int, pump_mv: int | None = None, timeout_s: float = 60.0) -> list:
+        """The next ``n`` samples (n periods of board time, however slow the loaded host makes the
+        board), answering each with P(pump_mv) if given."""
+        got: list = []
+        end = time.monotonic() + timeout_s
+        while len(got) < n and time.monotonic() < end:
+            for f in self.parser.feed(self.port.read(512)):
+                if type(f) is p.Sample:
+                    got.append(f)
+                    if pump_mv is not None:
+                        self.send(lambda s: p.PumpCmd(s, pump_mv))
+        assert len(got) >= n, f"{len(got)} of {n} samples within {timeout_s} s"
+        return got
+
+    def next_sample(self, timeout_s: float = 15.0, after_seq: int | None = None):
         """The next sample frame (with seq > after_seq if given)."""
         got = self.frames(timeout_s, until=lambda f: type(f) is p.Sample and (after_seq is None or f.seq > after_seq))
         s = [f for f in got if type(f) is p.Sample]
         assert s, f"no sample within {timeout_s} s"
         return s[-1]
 
-    def hello(self, timeout_s: float = 3.0):
+    def hello(self, timeout_s: float = 15.0):
         self.send(p.VersionReq)
         got = self.frames(timeout_s, until=lambda f: type(f) is p.Hello)
         assert got and type(got[-1]) is p.Hello, f"no hello within {timeout_s} s"

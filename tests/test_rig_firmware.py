@@ -14,7 +14,7 @@ from agents.plant.model import coefficients, step
 from agents.rig import protocol as p
 from agents.rig.calibration import A1_CM_PER_V, A2_CM_PER_V
 from agents.scenario import load_scenario
-from firmware import Board, Host, samples
+from firmware import Board, Host
 
 H0 = 4.0  # paper-nominal's initial levels, cm
 
@@ -56,12 +56,12 @@ def test_hello_and_samples_at_the_configured_period(board):
         # the ADC path: the initial levels through the calibration, the 10-bit ADC, the firmware's average
         assert (s.adc1, s.adc2) == (adc_count(H0, A1_CM_PER_V), adc_count(H0, A2_CM_PER_V))
         assert s.status & p.WATCHDOG and s.pump_mv == 0          # no P since V: pump held off
-        h.frames(0.45)                                           # a few samples at the boot period
+        h.samples_n(4)                                           # a few samples at the boot period
         h.send(lambda q: p.SetPeriod(q, 20))
-        h.frames(0.6)
+        h.samples_n(30)
         hello2 = h.hello()
         assert hello2.period_ms == 20
-        h.frames(0.2)
+        h.samples_n(5)
     finally:
         h.close()
     tr = b.trace()
@@ -81,14 +81,14 @@ def test_pump_command_sets_the_duty_and_the_tanks_follow(board):
     try:
         h.hello()
         h.send(lambda q: p.SetPeriod(q, 20))
-        got = samples(h.frames(1.0, pump_mv=7100))
+        got = h.samples_n(50, pump_mv=7100)
         last = got[-1]
         assert last.pump_mv == 7100 and last.status & p.PUMP_ON and not last.status & p.WATCHDOG
         assert last.rx_bad == 0
         # above the pump's supply: clamped to pump_max_mv, 100 % duty
-        got2 = samples(h.frames(2.5, pump_mv=15000))
+        got2 = h.samples_n(125, pump_mv=15000)
         assert got2[-1].pump_mv == 12000 and got2[-1].status & p.PUMP_ON
-        got3 = samples(h.frames(0.3, pump_mv=0))
+        got3 = h.samples_n(15, pump_mv=0)
         assert got3[-1].pump_mv == 0 and not got3[-1].status & p.PUMP_ON
     finally:
         h.close()
@@ -121,12 +121,12 @@ def test_watchdog_stops_the_pump_after_watchdog_ms_of_silence(board):
         h.hello()
         h.send(lambda q: p.SetPeriod(q, 20))
         h.send(lambda q: p.SetWatchdog(q, 200))
-        assert samples(h.frames(0.5, pump_mv=8000))[-1].pump_mv == 8000
-        after = samples(h.frames(0.6))                         # the host goes silent
+        assert h.samples_n(25, pump_mv=8000)[-1].pump_mv == 8000
+        after = h.samples_n(30)                                # the host goes silent (0.6 s)
         tripped = [s for s in after if s.status & p.WATCHDOG]
         assert tripped and all(s.pump_mv == 0 for s in tripped)
         assert after[-1].status & p.WATCHDOG and after[-1].pump_mv == 0
-        assert samples(h.frames(0.3, pump_mv=5000))[-1].pump_mv == 5000  # a valid P re-arms it
+        assert h.samples_n(15, pump_mv=5000)[-1].pump_mv == 5000  # a valid P re-arms it
     finally:
         h.close()
     tr = b.trace()
@@ -212,7 +212,7 @@ def test_every_malformed_frame_is_rejected_and_counted(board):
             assert s.rx_bad == bad and s.pump_mv == 3000, f"{what}: {s}"
         # RX_ERROR flags the sample after a rejection, and only that one
         h.write(frame(b"X,1,1"))
-        got = samples(h.frames(0.2))
+        got = h.samples_n(10)
         assert [bool(x.status & p.RX_ERROR) for x in got].count(True) == 1
         bad += 1
         # tolerated: a '\r' before the '\n', garbage between frames
