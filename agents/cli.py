@@ -21,6 +21,8 @@ VERBS: dict[str, tuple[str, str]] = {
     "report": ("agents.recorder.report:cli", "turn run directories into a Markdown report with figures"),
     "monitor": ("agents.monitor:cli", "read-only terminal dashboard of a running lab"),
     "secrets": ("agents.runtime.secrets:cli", "write per-role credentials for the lab router"),
+    "sweep": ("agents.sweep.app:cli", "Monte-Carlo / grid sweeps of laws over uncertain plants, on the batch kernel"),
+    "tune": ("agents.sweep.tune:cli", "tune a law's gains for a robust objective over a sample of plants"),
 }
 
 #: agent kind -> "module:function" taking argv; what ``twotank agent KIND`` runs.
