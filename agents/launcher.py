@@ -3,8 +3,9 @@
 1. Loads and checks the deploy file (every agent table, every scenario): a bad field is an error
    naming it, before anything starts (exit 2).
 2. Starts a router (``twotank router``, a Python process in router mode) on 127.0.0.1 on a free
-   port, unless the deploy file says otherwise (``[router]``), or, in ``zenoh.mode = "peer"``,
-   no router: each agent gets a listen port and the endpoints of all the others.
+   port, unless the deploy file says otherwise (``[router]``), and waits until it says it listens
+   (so every session below connects at its first attempt); or, in ``zenoh.mode = "peer"``, no
+   router: each agent gets a listen port and the endpoints of all the others.
 3. Opens its own session, subscribes to every rig's streams (the trace), declares the token
    ``twotank/<rig>/alive/launcher`` of each rig (the plants wait for it: nothing is missed), and
    starts every agent as its own OS process: ``python -m agents.cli agent KIND --config DEPLOY
@@ -104,6 +105,27 @@ class Proc:
             self._log.close()
         except Exception:
             pass
+
+
+#: What ``twotank router`` prints once its session is open and listening (agents.runtime.router).
+ROUTER_READY = b"router listening on"
+
+
+def wait_listening(router: Proc, timeout_s: float, stop: threading.Event | None = None) -> bool:
+    """Wait until ``router`` has printed :data:`ROUTER_READY` in its log (it listens: a client
+    connecting now gets in at its first attempt, with no retry backoff). False if it exited, did
+    not listen within ``timeout_s``, or ``stop`` was set."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not (stop is not None and stop.is_set()):
+        try:
+            if ROUTER_READY in router.log_path.read_bytes():
+                return True
+        except OSError:
+            pass
+        if router.poll() is not None:
+            return False
+        time.sleep(0.005)
+    return False
 
 
 def stop_all(procs: list[Proc], grace_s: float = 5.0) -> None:
@@ -290,7 +312,9 @@ def agent_argv(loaded: Loaded, entry, connect: list[str], listen: list[str], ove
         argv += ["--mode", mode]
     for s in overrides:
         argv += ["--set", s]
-    if entry.kind in ("plant", "rig"):  # the plant side (sim plant or rig bridge) is the clock
+    if entry.kind in ("plant", "rig", "scheduler"):
+        # the plant side (sim plant or rig bridge) is the clock: it starts once the launcher's
+        # trace listens; so does the scheduler's first window (the trace has every reference)
         argv += ["--wait-for", LAUNCHER]
     return argv
 
@@ -332,12 +356,18 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         # -- the Zenoh layout ------------------------------------------------------------------
         peer = dep.zenoh.mode == "peer"
         agent_listen: dict[tuple[str, str], list[str]] = {}
+        own_listen: list[str] = []
         if peer:
             for a in loaded.agents:
                 agent_listen[(a.rig, a.name)] = [f"tcp/127.0.0.1:{free_port()}"]
             everyone = [ep for eps in agent_listen.values() for ep in eps]
-            connect_of = {key: [ep for ep in everyone if ep not in agent_listen[key]] for key in agent_listen}
-            own_connect = everyone
+            # The launcher listens too, before any agent starts: each agent's first connect reaches
+            # it at once (dialing agents that are still starting would wait on connect retries, and
+            # samples published meanwhile would be missing from the trace).
+            own_listen = [f"tcp/127.0.0.1:{free_port()}"]
+            connect_of = {key: [ep for ep in everyone if ep not in agent_listen[key]] + own_listen
+                          for key in agent_listen}
+            own_connect = []
         else:
             if dep.router.start:
                 listen = [resolve_endpoint(ep) for ep in dep.router.listen]
@@ -346,7 +376,17 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                     argv.append("--cpu-placement")
                 if dep.router.config:
                     argv += ["--config", str((Path(loaded.path).parent / dep.router.config).resolve())]
-                procs.append(Proc("router", argv, out / "logs" / "router.log", env))
+                router = Proc("router", argv, out / "logs" / "router.log", env)
+                procs.append(router)
+                if not wait_listening(router, dep.lockstep.start_timeout_s, stop):
+                    if stop.is_set():
+                        print("twotank run: interrupted while starting", file=sys.stderr)
+                        return 130
+                    code = router.poll()
+                    print(f"twotank run: the router {'exited with code %s' % code if code is not None else 'did not listen'}"
+                          f" {'before listening' if code is not None else f'after {dep.lockstep.start_timeout_s} s'}; "
+                          f"its log ({router.log_path}):\n{router.tail()}", file=sys.stderr)
+                    return 1
                 connect = [connectable(ep) for ep in listen]
             else:
                 connect = list(dep.zenoh.connect)
@@ -355,9 +395,9 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             connect_of = {(a.rig, a.name): connect for a in loaded.agents}
             own_connect = connect
         if dep.zenoh.cpu_placement:  # the trace is a listener: off the critical path's core
-            place_threads("listener", own_connect)
+            place_threads("listener", own_connect + own_listen + [ep for eps in agent_listen.values() for ep in eps])
         session = open_session(dep.zenoh, mode="peer" if peer else "client", connect=own_connect,
-                               connect_timeout_ms=-1 if peer else 15000)
+                               listen=own_listen if peer else None, connect_timeout_ms=-1 if peer else 15000)
         # The trace waits in Zenoh FIFO channels (no Python work per sample: the launcher takes no
         # CPU from the agents on the critical path) and is drained every 50 ms by the loop below.
         for rig in rigs:
@@ -408,7 +448,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                 print(f"twotank run: agent(s) {missing} not up after {dep.lockstep.start_timeout_s} s "
                       f"(no liveliness token); logs in {out / 'logs'}", file=sys.stderr)
                 return 1
-            time.sleep(0.05)
+            time.sleep(0.01)
         print(f"twotank run: {len(want)} agents up on {len(rigs)} rig(s) "
               f"({'peer links' if peer else 'via ' + ', '.join(own_connect)}); {dep.mode}", file=sys.stderr)
 

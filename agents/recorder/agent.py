@@ -25,6 +25,7 @@ recording with a gap where the recorder was down.
 from __future__ import annotations
 
 import argparse
+import gc
 import time
 import uuid
 from pathlib import Path
@@ -34,8 +35,6 @@ import msgspec
 import zenoh
 from msgspec import Meta
 
-from agents.recorder import archive
-from agents.recorder.rrd import RrdWriter
 from agents.runtime.agent import WAKE, Agent, run_agent
 from twotank_msgs import keys
 
@@ -105,15 +104,7 @@ def make_body(out: str | None, run: str | None):
         rigs = [r.name for r in agent.deploy.rigs]
         rrd_path, mcap_path = output_paths(out_dir, name)
         rid = recording_id(out_dir, name)
-        rrdw = RrdWriter(rrd_path, rigs=rigs, grpc_bind=grpc_bind(cfg.grpc), recording_id=rid,
-                         batch_rows=cfg.batch_rows, batch_ms=cfg.batch_ms, grpc_memory_limit=cfg.grpc_memory_limit)
-        arch = archive.ArchiveWriter(mcap_path, metadata={
-            "run": name, "rigs": ",".join(rigs), "recording_id": rid, "deploy": agent.loaded.path,
-            "mode": agent.deploy.mode, "started_ns": str(time.time_ns())})
         agent.inbox.capacity = cfg.inbox
-        agent.log.info("writing %s and %s%s", rrd_path, mcap_path,
-                       f"; live stream at {rrdw.grpc_uri}" if rrdw.grpc_uri else "")
-
         put, now = agent.inbox.put, time.time_ns
 
         def on_sample(s: zenoh.Sample) -> None:  # never blocks: stamp and hand off
@@ -125,7 +116,34 @@ def make_body(out: str | None, run: str | None):
         sess = agent.session
         subs = [sess.declare_subscriber(keys.ALL, on_sample),
                 sess.liveliness().declare_subscriber(keys.alive_all("*"), on_token, history=True)]
-        agent.ready()
+
+        def open_writers():
+            # Rerun and mcap are imported here, not at the top: every process that loads a deploy
+            # file naming a recorder imports this module (for RecorderConfig), and `import rerun`
+            # costs 0.3-0.7 s of CPU (mcap 0.03-0.05 s; python -X importtime).
+            from agents.recorder import archive
+            from agents.recorder.rrd import RrdWriter
+
+            rrdw = RrdWriter(rrd_path, rigs=rigs, grpc_bind=grpc_bind(cfg.grpc), recording_id=rid,
+                             batch_rows=cfg.batch_rows, batch_ms=cfg.batch_ms, grpc_memory_limit=cfg.grpc_memory_limit)
+            arch = archive.ArchiveWriter(mcap_path, metadata={
+                "run": name, "rigs": ",".join(rigs), "recording_id": rid, "deploy": agent.loaded.path,
+                "mode": agent.deploy.mode, "started_ns": str(time.time_ns())})
+            gc.freeze()  # Rerun's module objects too, as ready() does for the rest: no collection walks them
+            agent.log.info("writing %s and %s%s", rrd_path, mcap_path,
+                           f"; live stream at {rrdw.grpc_uri}" if rrdw.grpc_uri else "")
+            return archive, rrdw, arch
+
+        # Without a live stream, the token goes up as soon as the subscribers are declared and
+        # what arrives waits in the inbox while Rerun loads: the whole lab waited for that import
+        # at start-up (the plant starts once every token is up). With one, its port is bound
+        # first, so a port in use fails before the token (the launcher names the recorder).
+        if cfg.grpc:
+            archive, rrdw, arch = open_writers()
+            agent.ready()
+        else:
+            agent.ready()
+            archive, rrdw, arch = open_writers()
 
         stats = {"messages": 0, "liveliness": 0, "foreign": 0}
         reported_drops = 0

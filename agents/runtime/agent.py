@@ -393,7 +393,7 @@ def agent_parser(kind: str) -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                    help="override a deploy or scenario field (same as twotank run --set)")
     p.add_argument("--wait-for", action="append", default=[], metavar="AGENT",
-                   help="(plant) also wait for this agent's liveliness token before sample 0")
+                   help="(plant: before sample 0; scheduler: before its first window) also wait for this agent's liveliness token")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
     return p
 

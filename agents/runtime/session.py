@@ -2,7 +2,8 @@
 
 Defaults are the lab's rules: client mode around a router, every endpoint explicit, multicast
 scouting and gossip off (nothing is discovered, everything is named), a client waits for a router
-that is still starting (``connect/timeout_ms`` -1), optional usrpwd credentials.
+that is still starting (``connect/timeout_ms`` -1) and retries every 0.1-1 s (:data:`CONNECT_RETRY`,
+not Zenoh's 1-4 s backoff), optional usrpwd credentials.
 
 CPU placement (:func:`place_threads`, applied by :func:`open_session` before Zenoh starts its
 threads, which inherit it): the processes on a lock-step step's critical path (the router, the
@@ -26,6 +27,10 @@ from pathlib import Path
 import zenoh
 
 from agents.runtime.deploy import ZenohConfig
+
+
+#: connect/retry of clients and peers (ms; see zenoh_config).
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 def zenoh_config(
@@ -58,12 +63,19 @@ def zenoh_config(
         conf.insert_json5("listen/endpoints", "[]")  # clients and peers listen only when told to
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    # With scouting off there is nothing to wait for: a router's zenoh.open would otherwise sleep
+    # scouting/delay (500 ms by default, measured) before returning, though it already listens.
+    conf.insert_json5("scouting/delay", "0")
     if mode != "router":
         t = zc.connect_timeout_ms if connect_timeout_ms is None else connect_timeout_ms
         conf.insert_json5("connect/timeout_ms", json.dumps(t))
         if mode == "client":
             # A client whose router restarts keeps retrying instead of exiting.
             conf.insert_json5("connect/exit_on_failure", "false")
+        # Zenoh's default retry backs off 1 s, 2 s, 4 s: a client started a moment before its router
+        # (or a peer before the peer it dials) would sit idle for seconds after it listens. Retry
+        # fast instead (every 0.1 s at first, at most every 1 s: cheap, all on 127.0.0.1 or a LAN).
+        conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     if zc.user:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(zc.user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(zc.password))

@@ -8,7 +8,8 @@ the ``levels`` it sees, the scheduler keeps samples up to k + W published (W =
 
 Who receives a window: the scheduler follows the liveliness of every other agent of its rig (a
 token is declared after the agent's subscribers, so whoever shows one receives). The first window
-(samples 0..W) goes out as soon as the agents the plant waits for are up — before the plant's
+(samples 0..W) goes out as soon as the agents the plant waits for are up (and those of
+``--wait-for``: ``twotank run`` names its own trace, ``launcher``) — before the plant's
 sample 0, so the controller has reference 0 when levels 0 comes. After that, any agent whose token
 appears (a restarted controller or metrics agent, a late recorder) gets the window in force
 republished at once (samples from the current one up to the end of the window), instead of
@@ -63,13 +64,13 @@ def body(agent: Agent) -> None:
     agent.subscribe_batched(Stream.LEVELS)
     ref_pub = agent.publisher(Stream.REFERENCE)
     dist_pub = agent.publisher(Stream.DISTURBANCE)
-    for e in agent.loaded.rig_agents(agent.rig):
-        if e.name != agent.name:
-            agent.watch(e.name)
+    first = first_window_waits_for(agent) | set(agent.args.wait_for)  # --wait-for: the launcher's trace
+    for name in {e.name for e in agent.loaded.rig_agents(agent.rig)} | first:
+        if name != agent.name:
+            agent.watch(name)
     agent.ready()
     edges = disturbance_edges(scen)
     dec = Decoder(Stream.LEVELS)
-    first = first_window_waits_for(agent)
     up: set[str] = set()
     next_seq = 0  # first sample not yet published
     seen = -1  # newest levels seq seen
