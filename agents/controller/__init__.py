@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
-from agents.controller import backstepping, constant, ntsmc, pid
+from agents.controller import backstepping, bcstd, constant, lqi, ntsmc, observer, pid, stsmc
 
 
 class LawSpec(NamedTuple):
@@ -50,11 +50,16 @@ LAWS: dict[str, LawSpec] = {
     "pid": LawSpec("pid", pid.PIDGains, pid.prepare, pid.init, pid.step, pid.INTERNALS, pid.bumpless),
     "constant": LawSpec("constant", constant.ConstantGains, constant.prepare, constant.init,
                         constant.step, constant.INTERNALS),
+    "bc-std": LawSpec("bc-std", bcstd.BCStdGains, bcstd.prepare, bcstd.init, bcstd.step, bcstd.INTERNALS),
+    "stsmc": LawSpec("stsmc", stsmc.STSMCGains, stsmc.prepare, stsmc.init, stsmc.step, stsmc.INTERNALS,
+                     stsmc.bumpless),
+    "lqi": LawSpec("lqi", lqi.LQIGains, lqi.prepare, lqi.init, lqi.step, lqi.INTERNALS, lqi.bumpless),
 }
 
 #: The config of any law, tagged by its ``law`` field: decodes ``{"law": "bc", "k1_per_s": 0.032}``.
 LawConfig = (ntsmc.NTSMCGains | ntsmc.NTSMCSmoothGains | backstepping.BCGains
-             | backstepping.IBCGains | pid.PIDGains | constant.ConstantGains)
+             | backstepping.IBCGains | pid.PIDGains | constant.ConstantGains
+             | bcstd.BCStdGains | stsmc.STSMCGains | lqi.LQIGains)
 
 
 def get(name: str) -> LawSpec:
@@ -66,8 +71,15 @@ def get(name: str) -> LawSpec:
 
 
 def spec_of(gains) -> LawSpec:
-    """The law a gains struct configures (by its tag)."""
-    return get(type(gains).__struct_config__.tag)
+    """The law a gains struct configures (by its tag): the registry's, or for a model-based law
+    with ``h2_from = "observer"`` the same law with h2 from the observer (agents/controller/observer.py)."""
+    spec = get(type(gains).__struct_config__.tag)
+    if getattr(gains, "h2_from", "sensor") == "observer":
+        spec = _OBSERVED.get(spec.name) or _OBSERVED.setdefault(spec.name, observer.observed(spec))
+    return spec
+
+
+_OBSERVED: dict[str, LawSpec] = {}
 
 
 __all__ = ["LAWS", "LawConfig", "LawSpec", "get", "spec_of"]

@@ -58,11 +58,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from agents.controller.base import LawGains, check_context, nonnegative, positive
+from agents.controller.base import ModelGains, check_context, nonnegative, positive, require_h2_from
 from agents.numeric import clip, sqrt_floor, where
 
 
-class BCGains(LawGains, tag="bc", tag_field="law"):
+class BCGains(ModelGains, tag="bc", tag_field="law"):
     """Backstepping gains (paper section 6.2): k1_per_s (position, 1/s), k2_per_s (η loop, 1/s)."""
 
     k1_per_s: float = 0.032
@@ -73,7 +73,7 @@ class BCGains(LawGains, tag="bc", tag_field="law"):
         positive(self, "k1_per_s", "k2_per_s")
 
 
-class IBCGains(LawGains, tag="ibc", tag_field="law"):
+class IBCGains(ModelGains, tag="ibc", tag_field="law"):
     """Integral backstepping gains: BC's k1_per_s, k2_per_s and ki_per_s2, the integral gain (1/s²);
     int_band_cm: the error is integrated only while |h1 - r| < int_band_cm (cm; 1e9 = always).
 
@@ -127,6 +127,7 @@ def char_poly(k1_per_s: float, k2_per_s: float, ki_per_s2: float, c2: float, r_c
 
 def _prepare(gains, model, ts_s: float, ki: float, band: float) -> BCP:
     gains.check()
+    require_h2_from(gains, "sensor")
     check_context(model, ts_s)
     return BCP(c2=model.c2, a=model.a, ac_half=0.5 * model.a * model.c,
                two_over_ac1=2.0 / (model.a * model.c1), k1=gains.k1_per_s, k2=gains.k2_per_s,

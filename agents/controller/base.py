@@ -73,3 +73,45 @@ def check_context(model, ts_s: float) -> None:
         v = getattr(model, n)
         if not (math.isfinite(v) and v > 0.0):
             raise ValueError(f"model coefficient {n} must be finite and > 0, got {v!r}")
+
+
+H2_SOURCES = ("sensor", "observer")
+
+
+class ModelGains(LawGains, frozen=True, forbid_unknown_fields=True):
+    """Fields of every model-based law (one that reads h2): where h2 comes from, and the
+    extended-Kalman observer's tuning when it comes from the observer (agents/controller/observer.py).
+
+    h2_from: "sensor" (the measured h2, the default) or "observer" (h2 estimated from h1 and u on
+      the controller's model: one-sensor operation). Chosen when the law is prepared; it cannot
+      change at run time (the law's state differs).
+    obs_r_cm2: variance of the h1 measurement, cm² (0.05 cm noise: 0.0025).
+    obs_q1_cm2_s, obs_q2_cm2_s: process-noise intensities on h1 and h2, cm²/s: how much the
+      model's ḣ1, ḣ2 are trusted (a larger q2 follows inflows into tank 2 and model error faster,
+      and passes more h1 noise into ĥ2).
+    obs_p2_0_cm2: initial variance of ĥ2, cm² (ĥ2 starts at the model's rest level for h1).
+    """
+
+    h2_from: str = "sensor"
+    obs_r_cm2: float = 0.0025
+    obs_q1_cm2_s: float = 1e-4
+    obs_q2_cm2_s: float = 2e-3
+    obs_p2_0_cm2: float = 25.0
+
+    def check(self) -> None:
+        super().check()
+        if self.h2_from not in H2_SOURCES:
+            raise ValueError(f"{self.law_name()} gains: h2_from must be one of {', '.join(map(repr, H2_SOURCES))}, "
+                             f"got {self.h2_from!r}")
+        positive(self, "obs_r_cm2", "obs_p2_0_cm2")
+        nonnegative(self, "obs_q1_cm2_s", "obs_q2_cm2_s")
+
+
+def require_h2_from(gains, source: str) -> None:
+    """The law is prepared for h2 from ``source`` ("sensor" or "observer"): ValueError otherwise
+    (a law prepared with the measured h2 cannot switch to the observer at run time, nor back)."""
+    have = getattr(gains, "h2_from", "sensor")
+    if have != source:
+        raise ValueError(f"{gains.law_name()} gains: h2_from={have!r} needs the law prepared for it "
+                         f"(agents.controller.spec_of(gains)); this one reads h2 from the {source}, "
+                         f"and h2_from cannot change at run time")

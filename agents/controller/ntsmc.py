@@ -52,14 +52,14 @@ from __future__ import annotations
 
 from typing import Literal, NamedTuple
 
-from agents.controller.base import LawGains, check_context, nonnegative, positive
+from agents.controller.base import ModelGains, check_context, nonnegative, positive, require_h2_from
 from agents.numeric import clip, sat, spow, sqrt_floor, where
 
 #: metres (or cm) per cm: the factor from the lab's cm to the law's length unit.
 UNIT_SCALE = {"m": 0.01, "cm": 1.0}
 
 
-class NTSMCGains(LawGains, tag="ntsmc", tag_field="law"):
+class NTSMCGains(ModelGains, tag="ntsmc", tag_field="law"):
     """The paper's NTSMC gains (section 6.2), in ``length_unit`` (s for time).
 
     L: disturbance bound (length/s²); mu: reaching margin (length/s²); beta: surface gain;
@@ -145,6 +145,7 @@ def approach_rate_cap(gains: NTSMCGains) -> float:
 def prepare(gains: NTSMCGains, model, ts_s: float) -> NTSMCP:
     """Constants of ntsmc / ntsmc-smooth from the gains and the controller's model Coeffs."""
     gains.check()
+    require_h2_from(gains, "sensor")
     check_context(model, ts_s)
     lam = UNIT_SCALE[gains.length_unit]
     pq = gains.p / gains.q

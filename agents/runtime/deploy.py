@@ -165,7 +165,7 @@ class ControllerAgentConfig(msgspec.Struct, **_Cfg):
         """(LawSpec, gains Struct): the scenario's gains of ``law`` (its ``[controllers.<law>]``
         table, else the law's defaults) with this table's ``gains`` applied; ValueError naming a
         bad law, field or value."""
-        from agents.controller import get
+        from agents.controller import get, spec_of
 
         spec = get(self.law)
         base = msgspec.to_builtins(scenario.gains(self.law))
@@ -173,7 +173,7 @@ class ControllerAgentConfig(msgspec.Struct, **_Cfg):
             gains = msgspec.convert({**base, **self.gains, "law": spec.name}, spec.gains)
         except msgspec.ValidationError as e:
             raise ValueError(f"gains: {e}") from None
-        return spec, gains
+        return spec_of(gains), gains  # h2_from = "observer": the law with the observer
 
     def check_deploy(self, scenario) -> None:
         """Fail at load time on a bad law or gains (the law's own prepare checks included)."""
