@@ -92,7 +92,7 @@ def switches(u):
 
 
 def test_registry_names_tags_and_internals():
-    assert set(LAWS) == {"ntsmc", "ntsmc-smooth", "bc", "ibc", "pid", "constant"}
+    assert set(LAWS) == {"ntsmc", "ntsmc-smooth", "bc", "ibc", "pid", "constant", "bc-std", "stsmc", "lqi"}
     for name, spec in LAWS.items():
         g = spec.gains()
         assert type(g).__struct_config__.tag == name and spec_of(g) is spec
@@ -100,7 +100,7 @@ def test_registry_names_tags_and_internals():
         u, state, internals = spec.step(Lv(*rest(10.0)), Rf(10.0), spec.init(P, Lv(*rest(10.0))), P)
         assert tuple(internals) == spec.internals
         assert isinstance(u, float) and all(isinstance(v, float) for v in internals.values())
-    with pytest.raises(ValueError, match="unknown control law 'smc'.*ntsmc, ntsmc-smooth, bc, ibc, pid, constant"):
+    with pytest.raises(ValueError, match="unknown control law 'smc'.*ntsmc, ntsmc-smooth, bc, ibc, pid, constant, bc-std, stsmc, lqi"):
         get("smc")
 
 

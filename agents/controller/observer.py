@@ -22,9 +22,10 @@ P⁻ = diag(R, p2_0). S is a scalar (one sensor), so no matrix is inverted: ever
 Convergence. The pair (J, H) is observable wherever a/(2√h2) ≠ 0, i.e. always (√h2 is floored):
 h1's equation sees h2 through a·√h2. For a detectable linearisation with Q > 0 on the unmeasured
 state the Riccati recursion converges and the error dynamics e⁺ = (I - K·H)·F·e are stable (the
-standard EKF local result); with the default tuning at 10 cm the steady gain is K ≈ (0.02, 0.09) and
-the error poles are z ≈ 0.99 (time constant ≈ 10 s, against 50 s for tank 2 alone). A wrong initial ĥ2
-(tests/test_observers.py: h2 off by 3 cm) converges within a minute. With model mismatch the estimate is
+standard EKF local result); with the default tuning at rest at 10 cm (paper-fit) the steady gain
+is K ≈ (0.067, 0.21) and the error poles are z ≈ 0.939 and 0.991 (time constants 1.6 s and 11 s,
+against 50 s for tank 2 alone). A wrong initial ĥ2 (tests/test_laws_more.py: h2 off by +3 or
+-1.5 cm) is within 0.0015 cm after 10 s and 1e-5 cm after 60 s. With model mismatch the estimate is
 biased: ĥ2 is the level that makes the *model's* h1 equation match the measured h1, which
 is what a model-based law needs to hold h1 (docs/laws.md measures it).
 

@@ -150,3 +150,10 @@ def step(sample, reference, state, P: STSMCP):
     hold = (hi & (e1 < 0.0)) | (lo & (e1 > 0.0)) | (abs(e1) >= P.band)
     xi_new = xi + where(hold, 0.0, P.ts * e1)
     return u, (nu_new, xi_new), {"sigma": sigma, "e1": e1, "e2": e2, "nu": nu, "xi": xi, "w": w, "u_raw": u_raw}
+
+
+def max_perturbation_rate(k1: float, k2: float) -> float:
+    """The largest bound C on |Δ̇| (cm/s³) for which (k1, k2) meet Levant's sufficient condition
+    k2 > C, k1² ≥ 4·C·(k2 + C)/(k2 - C): the root in (0, k2) of 4C² + (4k2 + k1²)·C - k1²·k2 = 0."""
+    b = 4.0 * k2 + k1 * k1
+    return (-b + (b * b + 16.0 * k1 * k1 * k2) ** 0.5) / 8.0
