@@ -5,7 +5,7 @@ This package imports nothing of ``agents``. ``python -m twotank_msgs schema`` pr
 """
 
 from . import keys
-from .codec import SCHEMA_VERSION, STREAM_TYPES, BadMessage, Decoder, decoder, encode
+from .codec import MAX_BYTES, MAX_BYTES_OF, SCHEMA_VERSION, STREAM_TYPES, BadMessage, Decoder, decoder, encode
 from .keys import Stream
 from .messages import (
     ALL_MESSAGES,
@@ -24,6 +24,6 @@ from .messages import (
 
 __all__ = [
     "ALL_MESSAGES", "AnyMessage", "BadMessage", "Controller", "Decoder", "Disturbance",
-    "DisturbanceMetrics", "Event", "Levels", "Message", "Metrics", "PlateauMetrics", "Pump",
+    "DisturbanceMetrics", "Event", "Levels", "MAX_BYTES", "MAX_BYTES_OF", "Message", "Metrics", "PlateauMetrics", "Pump",
     "Reference", "SCHEMA_VERSION", "STREAM_TYPES", "Stream", "decoder", "encode", "keys",
 ]

@@ -31,6 +31,22 @@ STREAM_TYPES: dict[Stream, type[Message]] = {
     Stream.EVENTS: Event,
 }
 
+#: Largest payload a decoder accepts on each stream, bytes, checked before any decoding. The
+#: messages are far smaller (Levels ~80 B, a final Metrics with ten plateaus ~2 KB); the bound leaves
+#: room for fields a newer sender adds, and keeps a flood of large payloads cheap to reject. The lab
+#: routers (deploy/zenoh/*.json5) drop anything above MAX_BYTES on twotank/** before it reaches an agent.
+MAX_BYTES_OF: dict[Stream, int] = {
+    Stream.LEVELS: 4096,
+    Stream.PUMP: 4096,
+    Stream.REFERENCE: 4096,
+    Stream.DISTURBANCE: 4096,
+    Stream.CONTROLLER: 16384,
+    Stream.METRICS: 65536,
+    Stream.EVENTS: 16384,
+}
+#: The largest of them: the any-message decoder's bound (recorder, replay) and the routers' limit.
+MAX_BYTES = max(MAX_BYTES_OF.values())
+
 _encoder = msgspec.msgpack.Encoder()
 
 
@@ -51,20 +67,39 @@ class Decoder:
     """Decoder of one stream (one per subscriber: decoders are not shared across threads).
 
     ``decode`` returns the message or raises :class:`BadMessage` naming the stream and the reason
-    (malformed msgpack, wrong type, missing field, NaN or out-of-bounds value, wrong message type).
+    (larger than ``max_bytes``, malformed msgpack, nested too deep, wrong type, missing field, NaN or
+    out-of-bounds value, wrong message type). Whatever the bytes, BadMessage is the only exception it
+    raises, so one ``except BadMessage`` in a receiver covers every way a payload can be bad.
+    ``max_bytes``: the size bound, bytes (default: :data:`MAX_BYTES_OF` the stream, :data:`MAX_BYTES`
+    for the any-message decoder).
     """
 
-    def __init__(self, stream: Stream | str | None = None):
+    def __init__(self, stream: Stream | str | None = None, max_bytes: int | None = None):
         self.stream = Stream(stream) if stream is not None else None
         typ = STREAM_TYPES[self.stream] if self.stream is not None else AnyMessage
         self._dec = msgspec.msgpack.Decoder(typ)
         self._name = self.stream.value if self.stream is not None else "any"
+        if max_bytes is None:
+            max_bytes = MAX_BYTES_OF[self.stream] if self.stream is not None else MAX_BYTES
+        if not isinstance(max_bytes, int) or max_bytes < 1:
+            raise ValueError(f"max_bytes must be a positive number of bytes, got {max_bytes!r}")
+        self.max_bytes = max_bytes
 
     def decode(self, data: bytes | bytearray | memoryview):
         try:
+            size = len(data)
+        except TypeError:
+            raise BadMessage(self._name, f"payload is a {type(data).__name__}, not bytes", 0) from None
+        if size > self.max_bytes:
+            raise BadMessage(self._name, f"larger than the stream's bound of {self.max_bytes} bytes", size)
+        try:
             return self._dec.decode(data)
         except (msgspec.DecodeError, msgspec.ValidationError) as e:
-            raise BadMessage(self._name, str(e), len(data)) from None
+            raise BadMessage(self._name, str(e), size) from None
+        except RecursionError:  # msgspec recurses per nesting level: ~1000 nested arrays exhaust the stack
+            raise BadMessage(self._name, "nested too deep to be a message", size) from None
+        except Exception as e:  # anything else the bytes can provoke (MemoryError, TypeError, ...)
+            raise BadMessage(self._name, f"{type(e).__name__}: {e}", size) from None
 
 
 def decoder(stream: Stream | str | None = None) -> Decoder:
