@@ -328,3 +328,121 @@ def test_only_agents_declare_liveliness_tokens(lab):
     finally:
         for s in [reader, *sessions.values()]:
             s.close()
+
+
+# --- params keys per role, message size ----------------------------------------------------------
+
+#: The params keys (agent names) each role may serve on the lab router: its own agents' only.
+OWN_PARAMS = {"plant": {"plant", "plant-2", "rig"}, "rig": {"plant", "plant-2", "rig"}, "controller": {"controller", "controller_b"},
+              "scheduler": {"scheduler"}, "metrics": {"metrics"}, "recorder": {"recorder"},
+              "emulator": {"board", "emulator"}, "operator": set(), "monitor": set()}
+NAMES = sorted(set().union(*OWN_PARAMS.values()))
+
+
+def test_each_role_serves_only_its_own_params_keys(lab):
+    """Every role declares a params queryable for every agent name; the operator's get and set on each
+    key reach exactly the queryables of the role that owns it, and only their replies come back (a
+    metrics-role queryable on params/plant sees nothing and its fake reply never arrives)."""
+    seen: set[tuple[str, str]] = set()
+    lock = threading.Lock()
+
+    def serve(role, name):
+        def on_query(q):
+            with lock:
+                seen.add((role, name))
+            q.reply(q.key_expr, role.encode())
+        return on_query
+
+    sessions = {r: open_as(lab, r) for r in OWN_PARAMS}
+    op = open_as(lab, "operator")  # the querier serves nothing itself (a session's own queryables answer it locally)
+    sessions["querier"] = op
+    try:
+        for role, s in sessions.items():
+            for name in NAMES if role != "querier" else []:
+                s.declare_queryable(keys.params(RIG, name), serve(role, name))
+        # the declarations have reached the router once the controller's own queryable answers
+        assert wait_for(lambda: any(r.ok for r in op.get(keys.params(RIG, "controller"), timeout=1.0)))
+        wait_for(lambda: False, timeout_s=0.5)
+        with lock:
+            seen.clear()
+        replied: dict[str, set[str]] = {}
+        for name in NAMES:
+            got = set()
+            for sel in (keys.params(RIG, name), keys.params(RIG, name) + "?set"):
+                got |= {r.ok.payload.to_bytes().decode() for r in op.get(sel, payload=b'{"x": 1}', timeout=1.0, target=zenoh.QueryTarget.ALL,
+                                                           consolidation=zenoh.ConsolidationMode.NONE) if r.ok}
+            replied[name] = got
+    finally:
+        for s in sessions.values():
+            s.close()
+    expected = {(role, name) for role, names in OWN_PARAMS.items() for name in names}
+    assert seen == expected
+    assert replied == {name: {role for role, names in OWN_PARAMS.items() if name in names} for name in NAMES}
+    assert "metrics" not in replied["plant"] and ("metrics", "plant") not in seen
+
+
+def test_router_configs_bound_sizes_as_the_codec_does():
+    """Every committed router config, and the router `twotank run` starts without one, drop payloads
+    above twotank_msgs.MAX_BYTES on twotank/** and read no transport message above 1 MiB."""
+    import json
+
+    from agents.runtime.deploy import ZenohConfig
+    from agents.runtime.session import SIZE_FILTER, zenoh_config
+    from twotank_msgs import MAX_BYTES
+
+    confs = {p.name: zenoh.Config.from_file(str(p)) for p in sorted(ROUTER_LAB.parent.glob("*.json5"))}
+    confs["twotank router (no config)"] = zenoh_config(ZenohConfig(), mode="router", listen=["tcp/127.0.0.1:0"])
+    assert len(confs) >= 3
+    for name, c in confs.items():
+        lpf = json.loads(c.get_json("low_pass_filter"))
+        assert [(f["key_exprs"], f["size_limit"], sorted(f["flows"])) for f in lpf] == \
+            [(["twotank/**"], MAX_BYTES, ["egress", "ingress"])], name
+        assert set(lpf[0]["messages"]) == set(SIZE_FILTER[0]["messages"]), name
+        assert json.loads(c.get_json("transport/link/rx/max_message_size")) == 1 << 20, name
+
+
+@pytest.mark.parametrize("config", ["router-lab.json5", "router.json5", None])
+def test_router_drops_payloads_above_the_size_bound(lab, tmp_path, config):
+    """A put larger than twotank_msgs.MAX_BYTES (and a 1 MiB one) from an allowed role never reaches
+    the subscriber; one at the bound does, and the sender's session stays usable."""
+    from twotank_msgs import MAX_BYTES
+
+    pump = keys.stream(RIG, Stream.PUMP)
+    router = proc = None
+    if config == "router.json5":
+        port = free_port()
+        router = Router(ROUTER_LAB.parent / config, {"listen/endpoints": [f"tcp/127.0.0.1:{port}"]},
+                        tmp_path / "router.log").start()
+        ep = f"tcp/127.0.0.1:{port}"
+        sender, receiver = zenoh.open(client_config(ep)), zenoh.open(client_config(ep))
+    elif config is None:  # the router `twotank run` starts: `twotank router --listen ...`, no config file
+        import os
+        import sys
+
+        from labnet import REPO
+
+        port = free_port()
+        ep = f"tcp/127.0.0.1:{port}"
+        proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep], cwd=REPO,
+                                env=dict(os.environ, PYTHONPATH=str(REPO)), stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+        c = client_config(ep)
+        c.insert_json5("connect/timeout_ms", "-1")
+        sender, receiver = zenoh.open(c), zenoh.open(c)
+    else:
+        sender, receiver = open_as(lab, "controller"), open_as(lab, "plant")
+    got: list[int] = []
+    try:
+        receiver.declare_subscriber(pump, lambda s: got.append(len(s.payload.to_bytes())))
+        assert wait_for(lambda: sender.put(pump, b"probe") or 5 in got)
+        for n in (MAX_BYTES + 1, 1 << 20, 4 << 20, MAX_BYTES, 100):
+            sender.put(pump, b"\x00" * n)
+        assert wait_for(lambda: 100 in got)
+        wait_for(lambda: False, timeout_s=0.5)
+        assert [n for n in got if n != 5] == [MAX_BYTES, 100]
+    finally:
+        sender.close()
+        receiver.close()
+        if router is not None:
+            router.stop()
+        stop([proc])

@@ -26,6 +26,14 @@ from pathlib import Path
 import zenoh
 
 from agents.runtime.deploy import ZenohConfig
+from twotank_msgs import MAX_BYTES
+
+#: What a router without a config file (the one ``twotank run`` starts) gets, as deploy/zenoh/*.json5
+#: have it: payloads above twotank_msgs.MAX_BYTES on the lab's keys are dropped at the router, and no
+#: transport message above RX_MAX_MESSAGE_BYTES is read.
+SIZE_FILTER = [{"id": "message-size", "flows": ["ingress", "egress"], "messages": ["put", "delete", "query", "reply"],
+                "key_exprs": ["twotank/**"], "size_limit": MAX_BYTES}]
+RX_MAX_MESSAGE_BYTES = 1 << 20
 
 
 def zenoh_config(
@@ -49,6 +57,9 @@ def zenoh_config(
     """
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     mode = mode or zc.mode
+    if mode == "router" and not config_file:  # a config file says its own limits (deploy/zenoh/*.json5 do)
+        conf.insert_json5("low_pass_filter", json.dumps(SIZE_FILTER))
+        conf.insert_json5("transport/link/rx/max_message_size", json.dumps(RX_MAX_MESSAGE_BYTES))
     conf.insert_json5("mode", json.dumps(mode))
     endpoints = list(connect if connect is not None else zc.connect)
     conf.insert_json5("connect/endpoints", json.dumps(endpoints))
