@@ -193,51 +193,6 @@ def test_malformed_input_on_every_key_no_crash_no_unsafe_pump(rig):
     assert tried > 500
 
 
-FUZZ_PER_STREAM = 1500  #: at the running agents (10,000 per stream at the decoders: tests/test_fuzz.py)
-
-
-def test_seeded_fuzz_at_running_plant_and_controller_no_crash_no_unsafe_pump(rig):
-    """The seeded generator of tests/fuzz.py (the field report's 1,000-nested-arrays Pump and Levels
-    first) on pump (the plant's input) and levels (the controller's, the metrics' and the
-    scheduler's), then on every other key: every agent survives, the plant keeps its clock, and
-    every voltage it applied is within 0..12 V."""
-    from fuzz import payloads
-
-    lab, obs = rig
-    fz = zenoh.open(client_config(lab.endpoint))
-    sent, ours = {}, set()
-    try:
-        k0 = last_seq(obs)
-        for st in [Stream.PUMP, Stream.LEVELS] + [s for s in Stream if s not in (Stream.PUMP, Stream.LEVELS)]:
-            pub = fz.declare_publisher(keys.stream(RIG, st))
-            n = FUZZ_PER_STREAM if st in (Stream.PUMP, Stream.LEVELS) else FUZZ_PER_STREAM // 5
-            for i, p in enumerate(payloads(st, n, seed=11, k=max(0, last_seq(obs)))):
-                pub.put(p)
-                ours.add(p)
-                if i % 100 == 99:
-                    time.sleep(0.02)  # a steady stream, not a flood: each one reaches its decoders
-            sent[st.value] = n
-            pub.undeclare()
-        k1 = last_seq(obs)
-        assert wait_for(lambda: last_seq(obs) >= k1 + 10, timeout_s=30)
-    finally:
-        fz.close()
-    print(f"fuzz at the running agents: {sent} payloads")
-    assert others_alive(lab, ""), {n: lab.log(n)[-2000:] for n in AGENTS if not lab.alive(n)}
-    # The plant's samples: the levels on the bus that the fuzzer did not send itself.
-    key = keys.stream(RIG, Stream.LEVELS)
-    with obs.lock:
-        mine = [b for kk, b, _ in obs.items if kk == key and b not in ours]
-    dec = Decoder(Stream.LEVELS)
-    plant = [lv for lv in map(dec.decode, mine) if lv.seq >= k0]
-    assert sorted({lv.seq for lv in plant}) == list(range(k0, plant[-1].seq + 1))  # the clock went on
-    assert plant[-1].seq >= k1 + 10
-    unsafe = [lv.u_applied for lv in plant if not (math.isfinite(lv.u_applied) and 0.0 <= lv.u_applied <= 12.0)]
-    assert unsafe == []
-    for name in ("plant", "controller", "metrics", "scheduler"):
-        assert "Traceback" not in lab.log(name), lab.log(name)[-3000:]
-
-
 def test_stale_future_and_flooded_pump_seqs_are_ignored_counted_and_rate_limited(rig):
     """Replayed (k - 50), future (k + 1000) and absurd (2**53) pump seqs, flooded for 2 s with a
     voltage the controller never commands: never applied, each one counted, a handful of events."""
@@ -311,3 +266,50 @@ def test_kill9_router_agents_reconnect_plant_safe(rig):
     log = lab.log("plant")
     assert "watchdog.controller_lost" in log or "watchdog.stale" in log, log[-3000:]
     assert all(lab.alive(n) for n in ["router", *AGENTS])
+
+
+FUZZ_PER_STREAM = 1500  #: at the running agents (10,000 per stream at the decoders: tests/test_fuzz.py)
+
+
+def test_seeded_fuzz_at_running_plant_and_controller_no_crash_no_unsafe_pump(rig):
+    """The seeded generator of tests/fuzz.py (the field report's 1,000-nested-arrays Pump and Levels
+    first) on pump (the plant's input) and levels (the controller's, the metrics' and the
+    scheduler's), then on every other key: every agent survives, the plant keeps its clock, and
+    every voltage it applied is within 0..12 V."""
+    from fuzz import payloads
+
+    lab, obs = rig
+    fz = zenoh.open(client_config(lab.endpoint))
+    sent, ours = {}, set()
+    with obs.lock:
+        n0 = len(obs.items)  # what the observer gets from here on
+    try:
+        k0 = last_seq(obs)
+        for st in [Stream.PUMP, Stream.LEVELS] + [s for s in Stream if s not in (Stream.PUMP, Stream.LEVELS)]:
+            pub = fz.declare_publisher(keys.stream(RIG, st))
+            n = FUZZ_PER_STREAM if st in (Stream.PUMP, Stream.LEVELS) else FUZZ_PER_STREAM // 5
+            for i, p in enumerate(payloads(st, n, seed=11, k=max(0, last_seq(obs)))):
+                pub.put(p)
+                ours.add(p)
+                if i % 100 == 99:
+                    time.sleep(0.02)  # a steady stream, not a flood: each one reaches its decoders
+            sent[st.value] = n
+            pub.undeclare()
+        k1 = last_seq(obs)
+        assert wait_for(lambda: last_seq(obs) >= k1 + 10, timeout_s=30)
+    finally:
+        fz.close()
+    print(f"fuzz at the running agents: {sent} payloads")
+    assert others_alive(lab, ""), {n: lab.log(n)[-2000:] for n in AGENTS if not lab.alive(n)}
+    # The plant's samples: the levels on the bus that the fuzzer did not send itself.
+    key = keys.stream(RIG, Stream.LEVELS)
+    with obs.lock:
+        mine = [b for kk, b, _ in obs.items[n0:] if kk == key and b not in ours]
+    dec = Decoder(Stream.LEVELS)
+    plant = [lv for lv in map(dec.decode, mine) if lv.seq > k0]
+    assert sorted({lv.seq for lv in plant}) == list(range(k0 + 1, plant[-1].seq + 1))  # the clock went on
+    assert plant[-1].seq >= k1 + 10
+    unsafe = [lv.u_applied for lv in plant if not (math.isfinite(lv.u_applied) and 0.0 <= lv.u_applied <= 12.0)]
+    assert unsafe == []
+    for name in ("plant", "controller", "metrics", "scheduler"):
+        assert "Traceback" not in lab.log(name), lab.log(name)[-3000:]

@@ -52,6 +52,9 @@ def body(agent: Agent) -> None:
         try:
             if tag == "levels":
                 lv = dec_lv.decode(item[1])
+                if abs(lv.t - lv.seq * scen.ts_s) > 0.5 * scen.ts_s:  # no sample of this rig's plant
+                    raise BadMessage("levels", f"t = {lv.t} s does not match seq {lv.seq} (Ts = {scen.ts_s} s)",
+                                     len(item[1]))
                 if k is None or lv.seq >= k:
                     levels[lv.seq] = lv
             elif tag == "reference":
@@ -81,7 +84,10 @@ def body(agent: Agent) -> None:
         # Feed every sample whose levels, next levels (u applied) and reference are in.
         while k < n and k in levels and (k + 1) in levels and k in refs:
             lv, nxt = levels.pop(k), levels[k + 1]
-            kern.update(lv.t, lv.h1, lv.h2, refs.pop(k), nxt.u_applied)
+            try:
+                kern.update(lv.t, lv.h1, lv.h2, refs.pop(k), nxt.u_applied)
+            except ValueError as e:  # a sample the kernel cannot take (out of order): skipped, reported
+                agent.event("metrics.bad_sample", f"sample {k} skipped: {e}", severity="warning", seq=k, t=lv.t)
             k += 1
             if k % every == 0 and k < n:
                 pub.put(encode(snapshot()))
