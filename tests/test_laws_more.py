@@ -363,3 +363,35 @@ def test_distributed_lockstep_run_of_the_new_laws_equals_simulate(tmp_path):
         for name, arr in ref.internals.items():
             assert np.array_equal(tr[f"internal.{name}"], arr), (run["rig"], name)
     assert "internal.h2_hat" in load_trace(tmp_path / "ibc.npz")
+
+
+# --- sweeps (the batch loop) and the CLI -------------------------------------------------------
+
+
+@pytest.mark.parametrize("gains, field, values", [
+    (STSMCGains(), "k2", [2e-5, 5e-5, 1e-4]),
+    (LQIGains(), "q_h1_per_cm2", [1.0, 4.0, 16.0]),
+    (BCStdGains(), "lambda_per_s2", [5e-4, 1e-3, 2e-3]),
+    (OBS(IBCGains()), "obs_q2_cm2_s", [1e-4, 2e-3, 1e-2]),
+], ids=["stsmc", "lqi", "bc-std", "ibc-observer"])
+def test_simulate_batch_over_a_gain_equals_the_single_runs(gains, field, values):
+    """The sweeps' path: simulate_batch with one gain varying (the law re-prepared per variant and
+    stacked) gives each variant's single run, bit for bit."""
+    from agents import simulate as S
+    from agents.scenario import load_scenario
+
+    scen = load_scenario("experiment-external", ["duration_s=200"])
+    res = S.simulate_batch(scen, gains, gains={field: values}, trace=True)
+    for i, v in enumerate(values):
+        one = S.simulate(scen, msgspec.structs.replace(gains, **{field: v}), metrics=False)
+        assert np.array_equal(res.h1[:, i], one.h1) and np.array_equal(res.u[:, i], one.u), (field, v)
+
+
+def test_simulate_help_lists_the_new_laws_and_their_gains():
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run([sys.executable, "-m", "agents.cli", "simulate", "--help"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    for line in ("  bc-std: ", "  stsmc: ", "  lqi: "):
+        assert line in p.stdout
+    assert "lambda_per_s2=0.001" in p.stdout and "ramp_feedforward=False" in p.stdout and "h2_from='sensor'" in p.stdout
