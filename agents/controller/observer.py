@@ -52,7 +52,6 @@ OBS_INTERNALS = ("h2_hat", "h1_innov")
 OBS_FIELDS = ("o_c2", "o_a", "o_c", "o_c1", "o_hmax", "o_ts", "o_r", "o_q1", "o_q2", "o_p20", "o_hf")
 
 _FLAT: dict[type, type] = {}  # inner P type -> the flat P type with the observer's fields appended
-_FLAT_TYPES: set[type] = set()
 
 
 class _Levels:
@@ -70,7 +69,6 @@ def _flat_type(inner_type: type) -> type:
         t = namedtuple(f"Observed{inner_type.__name__}", tuple(inner_type._fields) + OBS_FIELDS)
         t.__doc__ = f"{inner_type.__name__} with the observer's constants appended (o_*: cm, s, V)."
         _FLAT[inner_type] = t
-        _FLAT_TYPES.add(t)
     return t
 
 
@@ -140,8 +138,3 @@ def observed(spec):
             return obs + tuple(inner_bumpless(P, _Levels(0.0, 0, sample.h1, obs[1]), reference, u_target))
 
     return LawSpec(spec.name, spec.gains, prepare, init, step, tuple(spec.internals) + OBS_INTERNALS, bumpless)
-
-
-def is_observed(P) -> bool:
-    """True for the constants of a law prepared with h2 from the observer."""
-    return type(P) in _FLAT_TYPES
