@@ -583,6 +583,10 @@ def cli(argv: list[str]) -> int:
                          "for any other key, a scenario field (duration_s=20); repeatable")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    from agents.scenario import absolute_file_overrides
+
+    # model files given on the command line are relative to this directory; the agents run elsewhere
+    args.overrides = absolute_file_overrides(args.overrides)
     try:
         loaded = load_deploy(args.deploy, args.overrides)
     except ConfigError as e:

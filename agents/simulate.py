@@ -9,7 +9,7 @@ follow it exactly, so a lockstep run over Zenoh gives the same trace as this one
     state  = law.init(P, levels_0)
     for k in 0 .. N-1:
         t_k      = k * Ts                           # a product, never an accumulated sum
-        levels_k = (t_k, h1, h2)                    # what the plant publishes
+        levels_k = (t_k, m(h1), m(h2))              # what the plant publishes: the readings, see below
         ref_k    = reference(t_k, table)            # agents.scheduler.kernel
         dist_k   = disturbance(t_k, events)         # held over [t_k, t_k+1)
         u_k, state, internals_k = law.step(levels_k, ref_k, state, P)
@@ -17,6 +17,10 @@ follow it exactly, so a lockstep run over Zenoh gives the same trace as this one
         h1, h2 = plant.step(h1, h2, u_applied, dist_k.q_in, dist_k.outlet1_scale,
                             coefficients(scenario.plant_params()), Ts, scenario.substeps)  # the TRUE plant
     # the plant publishes its last sample N at t_N = N * Ts
+
+m(h) is the sensor reading (``[sensors]`` of the scenario, :mod:`agents.plant.sensors`): h itself
+by default, else h + seeded noise row k, quantised. The plant integrates the true levels; the law,
+the metrics and the trace see the readings.
 
 The metrics kernel sees ``(t_k, h1_k, h2_k, r_k, u_k)`` for k = 0..N-1 (fed once, after the loop, as
 array chunks: the kernel is chunk-invariant, so this equals feeding it sample by sample).
@@ -54,6 +58,7 @@ import msgspec
 import numpy as np
 
 from agents.plant import model as plant_model
+from agents.plant import sensors
 from agents.runtime.config import ConfigError
 from agents.scenario import Inflow, Outlet, Scenario, load_scenario
 from agents.scheduler import kernel as sched
@@ -231,10 +236,19 @@ def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True) -> RunResult:
     k_true = plant_model.coefficients(scenario.plant_params())
 
     h1, h2 = float(scenario.initial.h1_cm), float(scenario.initial.h2_cm)
-    smp, ref = LevelsSample(0.0, 0, h1, h2), ReferenceSample()
+    # the readings (what the plant side publishes, the law sees and the trace keeps): the true
+    # levels, or with [sensors] the true levels + seeded noise, quantised (agents.plant.sensors)
+    noisy = sensors.active(scenario.sensors)
+    if noisy:
+        E = sensors.noise_table(scenario.sensors, n + 1)
+        E1, E2, qc, measure = E[:, 0].tolist(), E[:, 1].tolist(), float(scenario.sensors.quantum_cm), sensors.measure
+        m1, m2 = measure(h1, E1[0], qc), measure(h2, E2[0], qc)
+    else:
+        m1, m2 = h1, h2
+    smp, ref = LevelsSample(0.0, 0, m1, m2), ReferenceSample()
     T, R, RD, RDD = sch.t.tolist(), sch.r.tolist(), sch.r_dot.tolist(), sch.r_ddot.tolist()
     Q, O = sch.q_in.tolist(), sch.outlet1.tolist()
-    H1, H2 = [h1] * (n + 1), [h2] * (n + 1)
+    H1, H2 = [m1] * (n + 1), [m2] * (n + 1)
     U: list[float] = [0.0] * n
     I: list[Any] = [None] * n
 
@@ -247,8 +261,8 @@ def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True) -> RunResult:
         tk = T[k]
         smp.t = tk
         smp.seq = k
-        smp.h1 = h1
-        smp.h2 = h2
+        smp.h1 = m1
+        smp.h2 = m2
         ref.t = tk
         ref.seq = k
         ref.r = R[k]
@@ -257,8 +271,12 @@ def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True) -> RunResult:
         u, state, I[k] = law_step(smp, ref, state, P)
         U[k] = u
         h1, h2 = plant_step(h1, h2, lo if u < lo else (hi if u > hi else u), Q[k], O[k], k_true, ts, sub)
-        H1[k + 1] = h1
-        H2[k + 1] = h2
+        if noisy:
+            m1, m2 = measure(h1, E1[k + 1], qc), measure(h2, E2[k + 1], qc)
+        else:
+            m1, m2 = h1, h2
+        H1[k + 1] = m1
+        H2[k + 1] = m2
     wall = time.perf_counter() - t0
 
     res = RunResult(
@@ -384,12 +402,20 @@ def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarr
     h1 = init["h1_cm"] if "h1_cm" in init else np.full(b, float(scenario.initial.h1_cm))
     h2 = init["h2_cm"] if "h2_cm" in init else np.full(b, float(scenario.initial.h2_cm))
 
-    smp, ref = LevelsSample(0.0, 0, h1, h2), ReferenceSample()
+    # readings as in simulate(): the same noise rows for every variant (common random numbers)
+    noisy = sensors.active(scenario.sensors)
+    if noisy:
+        E = sensors.noise_table(scenario.sensors, n + 1)
+        E1, E2, qc, measure = E[:, 0].tolist(), E[:, 1].tolist(), float(scenario.sensors.quantum_cm), sensors.measure
+        m1, m2 = measure(h1, E1[0], qc), measure(h2, E2[0], qc)
+    else:
+        m1, m2 = h1, h2
+    smp, ref = LevelsSample(0.0, 0, m1, m2), ReferenceSample()
     T, R, RD, RDD = sch.t.tolist(), sch.r.tolist(), sch.r_dot.tolist(), sch.r_ddot.tolist()
     Q, O = sch.q_in.tolist(), sch.outlet1.tolist()
     if trace:
         H1, H2, U = np.empty((n + 1, b)), np.empty((n + 1, b)), np.empty((n, b))
-        H1[0], H2[0] = h1, h2
+        H1[0], H2[0] = m1, m2
         I: list[Any] = [None] * n
     if metrics:  # streamed to one kernel per variant in chunks of c samples (chunk-invariant figures)
         from agents.metrics.kernel import MetricsBatch
@@ -404,21 +430,25 @@ def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarr
     for k in range(n):
         smp.t = ref.t = T[k]
         smp.seq = ref.seq = k
-        smp.h1, smp.h2 = h1, h2
+        smp.h1, smp.h2 = m1, m2
         ref.r, ref.r_dot, ref.r_ddot = R[k], RD[k], RDD[k]
         u, state, internals = law_step(smp, ref, state, P)
         if metrics:
-            C1[j], C2[j], CU[j] = h1, h2, u
+            C1[j], C2[j], CU[j] = m1, m2, u
             j += 1
             if j == c:
                 mb.update(sch.t[k0:k0 + j], C1[:j].T, C2[:j].T, sch.r[k0:k0 + j], CU[:j].T)
                 k0, j = k0 + j, 0
         h1, h2 = plant_step(h1, h2, clip(u, U_MIN_V, U_MAX_V), Q[k], O[k], k_true, ts, sub)
+        if noisy:
+            m1, m2 = measure(h1, E1[k + 1], qc), measure(h2, E2[k + 1], qc)
+        else:
+            m1, m2 = h1, h2
         if trace:
-            U[k], H1[k + 1], H2[k + 1], I[k] = u, h1, h2, internals
+            U[k], H1[k + 1], H2[k + 1], I[k] = u, m1, m2, internals
     if metrics and j:
         mb.update(sch.t[k0:k0 + j], C1[:j].T, C2[:j].T, sch.r[k0:k0 + j], CU[:j].T)
-    out = {"final_h1": np.asarray(h1, dtype=np.float64), "final_h2": np.asarray(h2, dtype=np.float64),
+    out = {"final_h1": np.asarray(m1, dtype=np.float64), "final_h2": np.asarray(m2, dtype=np.float64),
            "wall_s": time.perf_counter() - t0, "law": spec.name}
     if trace:
         out.update(h1=H1, h2=H2, u=U, internals={
@@ -562,7 +592,7 @@ def _epilog() -> str:
     return "\n".join([
         f"scenarios (deploy/scenarios/, or give a path to a .toml): {scen}",
         "",
-        f"laws (--controller, repeatable; default: {' '.join(DEFAULT_LAWS)}, the paper's comparison),",
+        f"laws (--controller, repeatable; default: the scenario's `laws`, else {' '.join(DEFAULT_LAWS)}, the paper's comparison),",
         "with their gains and defaults:",
         *laws,
         "",
@@ -635,14 +665,21 @@ def cli(argv: list[str]) -> int:
         epilog=_epilog())
     ap.add_argument("scenario", metavar="SCENARIO", help="a scenario name (deploy/scenarios/NAME.toml) or a path to a .toml")
     ap.add_argument("--controller", "-c", action="append", metavar="NAME", dest="laws",
-                    help=f"a control law to run (repeatable; default: {' '.join(DEFAULT_LAWS)})")
+                    help=f"a control law to run (repeatable; default: the scenario's `laws`, else {' '.join(DEFAULT_LAWS)})")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                     help="override a scenario or controller field by its dotted name (repeatable; see below)")
     ap.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario>-<timestamp>/)")
     args = ap.parse_args(argv)
 
-    laws = list(args.laws or DEFAULT_LAWS)
     try:
+        if args.laws:
+            laws = list(args.laws)
+        else:  # the scenario's own laws (an open-loop experiment names its law), else the paper's three
+            from agents.scenario import find
+            from agents.runtime.config import read_toml
+
+            named = read_toml(find(args.scenario)).get("laws")
+            laws = list(named) if isinstance(named, list) and named else list(DEFAULT_LAWS)
         for law in laws:
             _registry().get(law)
         dup = sorted({law for law in laws if laws.count(law) > 1})

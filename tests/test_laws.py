@@ -32,6 +32,7 @@ MISMATCHED = msgspec.structs.replace(PAPER_FIT, Kp_scale=0.9, s1_scale=1.1)
 class Lv(NamedTuple):
     h1: object
     h2: object
+    t: object = 0.0  # the sample's time (s), as twotank_msgs.Levels has: what an open-loop law reads
 
 
 class Rf(NamedTuple):
@@ -67,7 +68,7 @@ def closed_loop(law, gains=None, *, plant=PAPER_FIT, model=PAPER_FIT, h0=(4.0, 4
     for k in range(n):
         t = k * TS
         rf = ref(t)
-        u, state, _ = spec.step(Lv(h1, h2), rf, state, P)
+        u, state, _ = spec.step(Lv(h1, h2, t), rf, state, P)
         out[k] = (t, h1, h2, rf.r, u)
         h1, h2 = pm.step(h1, h2, u, 0.0, 1.0, kp, TS, 2)
     return out.T
@@ -92,7 +93,7 @@ def switches(u):
 
 
 def test_registry_names_tags_and_internals():
-    assert set(LAWS) == {"ntsmc", "ntsmc-smooth", "bc", "ibc", "pid", "constant"}
+    assert set(LAWS) == {"ntsmc", "ntsmc-smooth", "bc", "ibc", "pid", "constant", "staircase"}
     for name, spec in LAWS.items():
         g = spec.gains()
         assert type(g).__struct_config__.tag == name and spec_of(g) is spec
@@ -100,7 +101,7 @@ def test_registry_names_tags_and_internals():
         u, state, internals = spec.step(Lv(*rest(10.0)), Rf(10.0), spec.init(P, Lv(*rest(10.0))), P)
         assert tuple(internals) == spec.internals
         assert isinstance(u, float) and all(isinstance(v, float) for v in internals.values())
-    with pytest.raises(ValueError, match="unknown control law 'smc'.*ntsmc, ntsmc-smooth, bc, ibc, pid, constant"):
+    with pytest.raises(ValueError, match="unknown control law 'smc'.*ntsmc, ntsmc-smooth, bc, ibc, pid, constant, staircase"):
         get("smc")
 
 

@@ -13,7 +13,8 @@ Every law is a :class:`LawSpec`:
   ``u_target`` (V, clipped into the pump range first, so the state stays within what the
   anti-windup allows) — how a controller restarted mid-run takes over without a bump.
 - ``step(sample, reference, state, P) -> (u, new_state, internals)``: ``sample`` has ``.h1``,
-  ``.h2`` (cm), ``reference`` has ``.r`` (cm), ``.r_dot`` (cm/s), ``.r_ddot`` (cm/s²); ``u`` is
+  ``.h2`` (cm) and ``.t`` (s, the sample's experiment time: what an open-loop law such as
+  ``staircase`` reads), ``reference`` has ``.r`` (cm), ``.r_dot`` (cm/s), ``.r_ddot`` (cm/s²); ``u`` is
   the pump voltage (V), clamped to [u_min_v, u_max_v]; ``internals`` maps the names in
   ``internals`` to floats.
 
@@ -26,11 +27,11 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
-from agents.controller import backstepping, constant, ntsmc, pid
+from agents.controller import backstepping, constant, ntsmc, pid, staircase
 
 
 class LawSpec(NamedTuple):
-    name: str                    # "ntsmc", "ntsmc-smooth", "bc", "ibc", "pid", "constant"
+    name: str                    # "ntsmc", "ntsmc-smooth", "bc", "ibc", "pid", "constant", "staircase"
     gains: type                  # the msgspec.Struct config of the law (tag = name, tag_field = "law")
     prepare: Callable            # prepare(gains, model: Coeffs, ts_s: float) -> P
     init: Callable               # init(P, sample) -> state
@@ -50,11 +51,13 @@ LAWS: dict[str, LawSpec] = {
     "pid": LawSpec("pid", pid.PIDGains, pid.prepare, pid.init, pid.step, pid.INTERNALS, pid.bumpless),
     "constant": LawSpec("constant", constant.ConstantGains, constant.prepare, constant.init,
                         constant.step, constant.INTERNALS),
+    "staircase": LawSpec("staircase", staircase.StaircaseGains, staircase.prepare, staircase.init,
+                         staircase.step, staircase.INTERNALS),
 }
 
 #: The config of any law, tagged by its ``law`` field: decodes ``{"law": "bc", "k1_per_s": 0.032}``.
 LawConfig = (ntsmc.NTSMCGains | ntsmc.NTSMCSmoothGains | backstepping.BCGains
-             | backstepping.IBCGains | pid.PIDGains | constant.ConstantGains)
+             | backstepping.IBCGains | pid.PIDGains | constant.ConstantGains | staircase.StaircaseGains)
 
 
 def get(name: str) -> LawSpec:

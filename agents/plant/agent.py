@@ -46,7 +46,7 @@ from __future__ import annotations
 import math
 import time
 
-from agents.plant import model
+from agents.plant import model, sensors
 from agents.plant.presence import Presence
 from agents.plant.safety import Safety, SafetyRules
 from agents.runtime.agent import ALIVE, WAKE, Agent, run_agent
@@ -81,7 +81,12 @@ class PlantLoop:
         scen = agent.scenario
         self.ts, self.n, self.sub = float(scen.ts_s), scen.n_samples, int(scen.substeps)
         self.k_true = model.coefficients(scen.plant_params())
-        self.h1, self.h2 = float(scen.initial.h1_cm), float(scen.initial.h2_cm)
+        self.h1, self.h2 = float(scen.initial.h1_cm), float(scen.initial.h2_cm)  # the true levels, cm
+        # the readings published (and seen by the safety kernel, as on a rig): the true levels, or
+        # with the scenario's [sensors] + seeded noise, quantised, row k at sample k (as simulate does)
+        self.noise = sensors.NoiseStream(scen.sensors) if sensors.active(scen.sensors) else None
+        self.quantum = float(scen.sensors.quantum_cm)
+        self.m1, self.m2 = self.h1, self.h2
         self.safety = Safety(rules_of(agent.deploy.safety, self.ts))
         ctrl = agent.loaded.find_kind(agent.rig, "controller")
         self.controller = ctrl.name if ctrl else None
@@ -141,7 +146,14 @@ class PlantLoop:
                 self.publish_events(self.safety.controller_alive(up, self.now), seq, t)
 
     def levels(self, seq: int, t: float, u_applied: float) -> None:
-        self.lv_pub.put(encode(Levels(t=t, seq=seq, h1=self.h1, h2=self.h2, u_applied=u_applied,
+        """Publish sample ``seq``: the readings of the true levels (set self.m1, self.m2)."""
+        if self.noise is not None:
+            e1, e2 = self.noise.row(seq)
+            self.m1 = sensors.measure(self.h1, e1, self.quantum)
+            self.m2 = sensors.measure(self.h2, e2, self.quantum)
+        else:
+            self.m1, self.m2 = self.h1, self.h2
+        self.lv_pub.put(encode(Levels(t=t, seq=seq, h1=self.m1, h2=self.m2, u_applied=u_applied,
                                       overflow=bool(model.overflowing(self.h1, self.h2, self.k_true)),
                                       u_cmd_last=self.safety.u_last)))
 
@@ -214,7 +226,7 @@ class PlantLoop:
             else:
                 self.publish_events(safety.reject(f"no pump command for sample {k}", t), k, t) \
                     if ctrl in self.alive else None
-            u, evs = safety.output(t, self.h1, self.h2)
+            u, evs = safety.output(t, self.m1, self.m2)
             if evs:
                 self.publish_events(evs, k, t)
             q, o = dists.pop(k, (0.0, 1.0))
@@ -268,7 +280,7 @@ class PlantLoop:
             self.apply_params(k, t)
             for s in [s for s in self.pump_rx if s in pub_at]:
                 latency.append(self.pump_rx.pop(s) - pub_at[s])
-            u, evs = safety.output(self.now, self.h1, self.h2)
+            u, evs = safety.output(self.now, self.m1, self.m2)
             if evs:
                 self.publish_events(evs, k, t)
             dist = self.dists.pop(k, dist)  # a late disturbance keeps the last one in force

@@ -29,6 +29,7 @@ a field of :class:`Deploy` changes the deploy file (``mode=realtime``,
 from __future__ import annotations
 
 import importlib
+import json
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -217,11 +218,14 @@ class RigConfig(msgspec.Struct, **_Cfg):
 
     scenario: this rig's scenario if it differs from the deploy file's.
     agents: agent name -> its table (``kind`` = plant | controller | scheduler | metrics | ...).
+    model: a model file (relative to the deploy file; ``twotank identify`` writes one) that
+      replaces the scenario's ``[model]`` on this rig: the plant the laws assume. "" = the scenario's.
     """
 
     name: str
     agents: dict[str, dict[str, Any]]
     scenario: str = ""
+    model: str = ""
 
     def __post_init__(self):
         check_name("rig", self.name)
@@ -338,8 +342,11 @@ def load_deploy(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
     scenarios: dict[str, Any] = {}
     for i, rig in enumerate(deploy.rigs):
         scen_name = _resolve_scenario(rig.scenario or deploy.scenario, path.parent)
+        rig_over = list(scen_over)
+        if rig.model:  # the rig's model file replaces the scenario's [model] (before the command line's --set)
+            rig_over.insert(0, f"model={{ file = {json.dumps(str((path.parent / rig.model).resolve()))} }}")
         try:
-            scenarios[rig.name] = load_scenario(scen_name, scen_over)
+            scenarios[rig.name] = load_scenario(scen_name, rig_over)
         except ConfigError as e:
             raise ConfigError(f"{path}: rigs[{i}] ({rig.name}) scenario: {e}") from None
         h_max_cm = scenarios[rig.name].plant_params().h_max_cm
