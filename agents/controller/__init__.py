@@ -13,7 +13,8 @@ Every law is a :class:`LawSpec`:
   ``u_target`` (V, clipped into the pump range first, so the state stays within what the
   anti-windup allows) — how a controller restarted mid-run takes over without a bump.
 - ``step(sample, reference, state, P) -> (u, new_state, internals)``: ``sample`` has ``.h1``,
-  ``.h2`` (cm), ``reference`` has ``.r`` (cm), ``.r_dot`` (cm/s), ``.r_ddot`` (cm/s²); ``u`` is
+  ``.h2`` (cm) and ``.t`` (s, the sample's experiment time: what an open-loop law such as
+  ``staircase`` reads), ``reference`` has ``.r`` (cm), ``.r_dot`` (cm/s), ``.r_ddot`` (cm/s²); ``u`` is
   the pump voltage (V), clamped to [u_min_v, u_max_v]; ``internals`` maps the names in
   ``internals`` to floats.
 
@@ -26,11 +27,11 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
-from agents.controller import backstepping, bcstd, constant, lqi, ntsmc, observer, pid, stsmc
+from agents.controller import backstepping, bcstd, constant, lqi, ntsmc, observer, pid, staircase, stsmc
 
 
 class LawSpec(NamedTuple):
-    name: str                    # "ntsmc", "ntsmc-smooth", "bc", "ibc", "pid", "constant"
+    name: str                    # "ntsmc", "ntsmc-smooth", "bc", "ibc", "pid", "constant", "staircase"
     gains: type                  # the msgspec.Struct config of the law (tag = name, tag_field = "law")
     prepare: Callable            # prepare(gains, model: Coeffs, ts_s: float) -> P
     init: Callable               # init(P, sample) -> state
@@ -54,12 +55,14 @@ LAWS: dict[str, LawSpec] = {
     "stsmc": LawSpec("stsmc", stsmc.STSMCGains, stsmc.prepare, stsmc.init, stsmc.step, stsmc.INTERNALS,
                      stsmc.bumpless),
     "lqi": LawSpec("lqi", lqi.LQIGains, lqi.prepare, lqi.init, lqi.step, lqi.INTERNALS, lqi.bumpless),
+    "staircase": LawSpec("staircase", staircase.StaircaseGains, staircase.prepare, staircase.init,
+                         staircase.step, staircase.INTERNALS),
 }
 
 #: The config of any law, tagged by its ``law`` field: decodes ``{"law": "bc", "k1_per_s": 0.032}``.
 LawConfig = (ntsmc.NTSMCGains | ntsmc.NTSMCSmoothGains | backstepping.BCGains
              | backstepping.IBCGains | pid.PIDGains | constant.ConstantGains
-             | bcstd.BCStdGains | stsmc.STSMCGains | lqi.LQIGains)
+             | bcstd.BCStdGains | stsmc.STSMCGains | lqi.LQIGains | staircase.StaircaseGains)
 
 
 def get(name: str) -> LawSpec:
