@@ -73,3 +73,25 @@ def isfinite(x):
     if type(x) in _SCALARS:
         return math.isfinite(x)
     return np.isfinite(x)
+
+
+def fmt_figure(x, sig: int = 4, max_decimals: int = 6) -> str:
+    """A figure for a table: fixed-point with ``sig`` significant digits (at most ``max_decimals``
+    decimals), thousands grouped, never in exponent notation ("88,836", "7.963", "0.02934");
+    "—" for None, NaN or ±inf (a figure that is not defined); ints as they are ("1,216")."""
+    if x is None:
+        return "—"
+    if isinstance(x, bool):
+        return str(x)
+    if isinstance(x, (int, np.integer)):
+        return f"{int(x):,}"
+    if not isinstance(x, (float, np.floating)):
+        return str(x)
+    x = float(x)
+    if not math.isfinite(x):
+        return "—"
+    if x == 0.0:
+        return "0"
+    d = min(max_decimals, max(0, sig - 1 - math.floor(math.log10(abs(x)))))
+    s = f"{x:,.{d}f}"
+    return "0" if s in ("-0", "-0." + "0" * d) else s

@@ -129,7 +129,7 @@ def test_mapping_mirrors_keys_with_units_and_joins_error_pct():
     assert {r.entity for r in rows} >= {"/a/metrics/iae_cm_s", "/a/metrics/final"}
     assert [s.unit for s in m.take_new_styles() if s.entity == "/a/metrics/iae_cm_s"] == ["cm·s"]
     doc = next(r for r in rows if r.kind == "doc")
-    assert "| iae_cm_s | 2 |" in doc.value
+    assert "| IAE (cm·s) | 2.000 |" in doc.value  # labels with units, 4 significant digits
 
 
 def test_mapping_events_liveliness_laws_and_bad_keys():
@@ -151,15 +151,63 @@ def test_mapping_events_liveliness_laws_and_bad_keys():
 
 
 def test_blueprint_single_rig_and_overlaid_rigs():
-    one = mapping.blueprint(["a"])
+    one = mapping.blueprint(["a"]).root
     views = _views(one)
     assert {v.kind for v in views} == {"timeseries", "textlog", "state", "doc"}
     levels = next(v for v in views if "levels" in v.name)
     assert set(levels.contents) == {"/a/levels/h1", "/a/levels/h2", "/a/reference/r"}
-    three = mapping.blueprint(["ntsmc", "bc", "ibc"])
+    three = mapping.blueprint(["ntsmc", "bc", "ibc"]).root
     assert three.kind == "tabs" and [c.name for c in three.children] == ["compare", "ntsmc", "bc", "ibc"]
-    cmp_h1 = next(v for v in _views(three.children[0]) if "h1" in v.name)
+    cmp_views = _views(three.children[0])
+    cmp_h1 = next(v for v in cmp_views if "h1" in v.name)
     assert {"/ntsmc/levels/h1", "/bc/levels/h1", "/ibc/levels/h1"} <= set(cmp_h1.contents)
+    assert any(v.kind == "doc" and v.contents == (mapping.COMPARE_FINAL,) for v in cmp_views)
+
+
+def test_blueprint_live_follows_a_window_finished_shows_the_whole_run():
+    live = mapping.blueprint(["a"])
+    assert live.play == "following" and live.x_range == ("cursor", -mapping.LIVE_WINDOW_S, pytest.approx(6.0))
+    ext = {"/a/levels/h1": (4.0, 16.2), "/a/levels/h2": (0.0, 9.8), "/a/reference/r": (4.0, 16.0),
+           "/a/pump/u": (0.0, 12.0)}
+    done = mapping.blueprint(["a"], span=(0.0, 999.9), extents=ext)
+    assert done.x_range == ("absolute", 0.0, 999.9) and done.selection == (0.0, 999.9)
+    views = {v.name: v for v in _views(done.root)}
+    levels = next(v for n, v in views.items() if "levels" in n)
+    lo, hi = levels.y_range
+    assert lo == 0.0 and hi >= 16.2 * (1 + mapping.LEGEND_HEADROOM) - 1e-9  # the legend's band is above the data
+    assert levels.legend is not None
+    pump = next(v for n, v in views.items() if "pump" in n)
+    assert pump.y_range[0] <= 0.0 and pump.y_range[1] > 12.0
+
+
+def test_blueprint_plots_each_controller_internal_on_its_own_scale():
+    m = mapping.Mapper(["a"])
+    assert m.take_layout_change()  # a new rig
+    m.map(keys.stream("a", Stream.CONTROLLER), Controller(t=0.0, seq=0, law="ntsmc", u=4.0,
+                                                           internals={"S": 1e6, "e1": 0.1, "u_raw": 30.0}))
+    assert m.take_layout_change() and not m.take_layout_change()
+    root = mapping.blueprint(m.rigs, internals=m.internals).root
+    ctrl = [v for v in _views(root) if "controller" in v.name]
+    assert sorted(v.contents for v in ctrl) == sorted(((f"/a/controller/{n}",) for n in ("u", "S", "e1", "u_raw")))
+
+
+def test_series_colours_tell_the_signals_apart():
+    m = mapping.Mapper(["a", "b"])
+    for rig in ("a", "b"):
+        m.map(keys.stream(rig, Stream.LEVELS), Levels(t=0.0, seq=0, h1=5.0, h2=2.0))
+        m.map(keys.stream(rig, Stream.REFERENCE), Reference(t=0.0, seq=0, r=5.0))
+        m.map(keys.stream(rig, Stream.PUMP), Pump(t=0.0, seq=0, u=5.0))
+    st = {s.entity: s for s in m.take_new_styles()}
+
+    def dist(c1, c2):
+        return sum((x - y) ** 2 for x, y in zip(c1, c2)) ** 0.5
+
+    for rig in ("a", "b"):
+        h1, h2, r = (st[f"/{rig}/levels/h1"].color, st[f"/{rig}/levels/h2"].color, st[f"/{rig}/reference/r"].color)
+        assert dist(h1, h2) > 150 and dist(h1, r) > 150 and dist(h2, r) > 100
+        assert st[f"/{rig}/reference/r"].width > st[f"/{rig}/levels/h1"].width  # r shows where h1 is on it
+        assert st[f"/{rig}/pump/u"].minmax and not st[f"/{rig}/levels/h1"].minmax  # chatter shows as a band
+    assert dist(st["/a/levels/h1"].color, st["/b/levels/h1"].color) > 150
 
 
 def _views(node):
@@ -183,7 +231,39 @@ def test_rrd_holds_every_levels_sample_on_the_timelines_and_verifies(tmp_path):
         assert np.array_equal(err["seq"], np.arange(n))  # levels k and reference k always joined
     from rerun.chunk import RrdReader
     reader = RrdReader(rrd_path)
-    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1  # opens with the layout
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) >= 1  # opens with the layout
+    # The last layout sent (at close) shows the whole run 0..t_end on every plot's x axis.
+    t_end_ns = round((n - 1) * TS * 1e9)
+    assert {"start": 0, "end": t_end_ns} in blueprint_values(rrd_path, "TimeAxis:view_range")
+    assert 3 in blueprint_values(rrd_path, "TimePanelBlueprint:play_state")  # following: parked at the end
+
+
+def test_final_metrics_are_static_so_visible_at_any_cursor(tmp_path):
+    rigs = ("ntsmc", "bc")
+    rrd_path, _ = record(tmp_path, synthetic_bus(rigs, 300), rigs)
+    from rerun.chunk import RrdReader
+
+    docs = {}
+    for c in RrdReader(rrd_path).stream().filter(is_static=True).to_chunks():
+        rb = c.to_record_batch()
+        if "TextDocument:text" in rb.schema.names:
+            docs[c.entity_path] = rb.column("TextDocument:text").to_pylist()[-1][-1]  # the last one logged wins
+    assert "IAE (cm·s)" in docs["/ntsmc/metrics/final"] and "in progress" not in docs["/ntsmc/metrics/final"]
+    cmp = docs[mapping.COMPARE_FINAL]
+    assert "| figure | ntsmc | bc |" in cmp and "r = 10.00 cm: rise (s) | 41.50 | 41.50 |" in cmp
+
+
+def blueprint_values(path, column: str) -> list:
+    """Every value of a blueprint component column over all blueprint stores of an .rrd."""
+    from rerun.chunk import RrdReader
+
+    r, out = RrdReader(path), []
+    for b in r.blueprints():
+        for c in r.stream(store=b).to_chunks():
+            rb = c.to_record_batch()
+            if column in rb.schema.names:
+                out += [v for lst in rb.column(column).to_pylist() for v in (lst or [])]
+    return out
 
 
 def test_mcap_holds_every_message_of_every_key_with_schemas(tmp_path):

@@ -42,7 +42,10 @@ def test_a_remote_viewer_connected_mid_run_receives_every_sample(tmp_path, env):
     viewer = None
     try:
         wait_listening(port, run)
-        viewer = subprocess.Popen([str(RERUN), f"rerun+http://127.0.0.1:{port}/proxy", "--save", str(live)],
+        # --bind/--port: the client's own local server on 127.0.0.1 (its default is every interface)
+        # and a free port, not 9876 (a viewer open on this machine holds that one: "address in use").
+        viewer = subprocess.Popen([str(RERUN), f"rerun+http://127.0.0.1:{port}/proxy", "--save", str(live),
+                                   "--bind", "127.0.0.1", "--port", str(free_port())],
                                   env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         _, err = run.communicate(timeout=90)
         assert run.returncode == 0, err

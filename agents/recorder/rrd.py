@@ -12,6 +12,7 @@ Not thread-safe: one writer thread (the recorder's worker) owns it.
 
 from __future__ import annotations
 
+import math
 import socket
 import time
 import uuid
@@ -24,19 +25,34 @@ import rerun.blueprint as rrb
 from twotank_msgs import BadMessage, Decoder
 
 from . import mapping
-from .mapping import Container, Row, Style, View
+from .mapping import Layout, Row, Style, View
 
 APPLICATION_ID = "twotank-lab"
 
 
-def to_blueprint(layout: Container) -> rrb.Blueprint:
-    """The ``rerun.blueprint`` of a layout of :mod:`.mapping`, with the time panel on ``t``."""
+def _time_range(kind: str, lo: float, hi: float):
+    if kind == "absolute":
+        return rr.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=lo),
+                            end=rrb.TimeRangeBoundary.absolute(seconds=hi))
+    return rr.TimeRange(start=rrb.TimeRangeBoundary.cursor_relative(seconds=lo),
+                        end=rrb.TimeRangeBoundary.cursor_relative(seconds=hi))
+
+
+def to_blueprint(layout: Layout) -> rrb.Blueprint:
+    """The ``rerun.blueprint`` of a :class:`.mapping.Layout`: the time panel on ``t``, every plot's
+    x axis on the layout's range and linked (zoom one, all follow), y ranges and legend corners of
+    the views, the side panels collapsed so the plots get the window."""
+    x_axis = rrb.TimeAxis(view_range=_time_range(*layout.x_range))
 
     def conv(node):
         if isinstance(node, View):
             contents = list(node.contents)
             if node.kind == "timeseries":
-                return rrb.TimeSeriesView(name=node.name, origin="/", contents=contents)
+                legend = (rrb.PlotLegend(visible=False) if node.legend is None
+                          else rrb.PlotLegend(corner=node.legend, visible=True))
+                axis_y = rrb.ScalarAxis(range=node.y_range) if node.y_range is not None else None
+                return rrb.TimeSeriesView(name=node.name, origin="/", contents=contents, axis_x=x_axis,
+                                          axis_y=axis_y, plot_legend=legend)
             if node.kind == "textlog":
                 return rrb.TextLogView(name=node.name, origin="/", contents=contents)
             if node.kind == "state":
@@ -45,18 +61,24 @@ def to_blueprint(layout: Container) -> rrb.Blueprint:
                 return rrb.TextDocumentView(name=node.name, origin="/", contents=contents)
             raise ValueError(f"view kind {node.kind!r} is not one of timeseries, textlog, state, doc")
         kids = [conv(c) for c in node.children]
+        shares = [c.share for c in node.children]
         name = node.name or None
         if node.kind == "vertical":
-            return rrb.Vertical(*kids, name=name)
+            return rrb.Vertical(*kids, name=name, row_shares=shares or None)
         if node.kind == "horizontal":
-            return rrb.Horizontal(*kids, name=name)
+            return rrb.Horizontal(*kids, name=name, column_shares=shares or None)
         if node.kind == "grid":
-            return rrb.Grid(*kids, name=name, grid_columns=2)
+            return rrb.Grid(*kids, name=name, grid_columns=max(1, math.ceil(len(kids) / 2)))  # two rows
         if node.kind == "tabs":
-            return rrb.Tabs(*kids, name=name)
+            return rrb.Tabs(*kids, name=name, active_tab=0 if kids else None)
         raise ValueError(f"container kind {node.kind!r} is not one of vertical, horizontal, grid, tabs")
 
-    return rrb.Blueprint(conv(layout), rrb.TimePanel(timeline="t"), collapse_panels=False)
+    sel = layout.selection
+    panel = rrb.TimePanel(timeline="t", state="collapsed", play_state=layout.play, playback_speed=1.0,
+                          time_selection=(rr.encodings.AbsoluteTimeRange(round(sel[0] * 1e9), round(sel[1] * 1e9))
+                                          if sel is not None else None))
+    return rrb.Blueprint(conv(layout.root), panel, rrb.BlueprintPanel(state="collapsed"),
+                         rrb.SelectionPanel(state="collapsed"))
 
 
 class _Buf:
@@ -115,9 +137,14 @@ class RrdWriter:
             server = rr.GrpcServerSink(ip, int(port), server_memory_limit=grpc_memory_limit)
             self.grpc_uri = server.uri
             sinks.append(server)
-        self._blueprint_rigs = list(self.mapper.rigs)
         self.mapper.take_new_rigs()
-        self.rec.set_sinks(*sinks, default_blueprint=to_blueprint(mapping.blueprint(self._blueprint_rigs)))
+        self.mapper.take_layout_change()
+        #: entity → (min, max) of the scalars written; the experiment-time span (s) of every row
+        self.extents: dict[str, tuple[float, float]] = {}
+        self.span: tuple[float, float] | None = None
+        self.rec.set_sinks(*sinks, default_blueprint=to_blueprint(self.layout(final=False)))
+        self._docs_logged: set[str] = set()
+        self._log_docs(self.mapper.placeholders())
         self._bufs: dict[str, _Buf] = {}
         self._pending = 0
         self._last_flush = time.monotonic()
@@ -159,10 +186,14 @@ class RrdWriter:
         styles = self.mapper.take_new_styles()
         if styles:
             self._log_styles(styles)
-        if self.mapper._new_rigs:
-            self._update_blueprint(self.mapper.take_new_rigs())
+        if self.mapper.take_layout_change():
+            self.mapper.take_new_rigs()
+            self._update_blueprint()
         bufs = self._bufs
         for row in rows:
+            if row.kind == "doc":  # a document: static, shown whatever the cursor
+                self._log_docs([row])
+                continue
             b = bufs.get(row.entity)
             if b is None:
                 b = bufs[row.entity] = _Buf(row.kind)
@@ -187,26 +218,48 @@ class RrdWriter:
     def _log_styles(self, styles: list[Style]) -> None:
         for s in styles:
             mode = rr.components.InterpolationMode.StepAfter if s.step else rr.components.InterpolationMode.Linear
-            self.rec.log(s.entity, rr.SeriesLines(names=s.name, colors=[s.color], widths=1.5,
-                                                  interpolation_mode=mode), static=True)
+            self.rec.log(s.entity, rr.SeriesLines(names=s.name, colors=[s.color], widths=s.width,
+                                                  interpolation_mode=mode,
+                                                  aggregation_policy="MinMax" if s.minmax else None), static=True)
 
-    def _update_blueprint(self, new_rigs: list[str]) -> None:
-        self._blueprint_rigs += [r for r in new_rigs if r not in self._blueprint_rigs]
-        self.rec.send_blueprint(to_blueprint(mapping.blueprint(self._blueprint_rigs)), make_active=True,
-                                make_default=True)
+    def _log_docs(self, rows: list[Row]) -> None:
+        for row in rows:
+            self._docs_logged.add(row.entity)
+            self.rec.log(row.entity, rr.TextDocument(str(row.value), media_type="text/markdown"), static=True)
+
+    def layout(self, final: bool) -> mapping.Layout:
+        """The blueprint's layout now: live (a following window), or ``final`` (the whole run, with
+        the y ranges of the data written)."""
+        m = self.mapper
+        if final and self.span is not None:
+            return mapping.blueprint(m.rigs, internals=m.internals, span=self.span, extents=self.extents)
+        return mapping.blueprint(m.rigs, internals=m.internals)
+
+    def _update_blueprint(self) -> None:
+        self.rec.send_blueprint(to_blueprint(self.layout(final=False)), make_active=True, make_default=True)
+        self._log_docs([r for r in self.mapper.placeholders() if r.entity not in self._docs_logged])
 
     def flush(self) -> None:
         """Send every buffered row, one ``send_columns`` chunk per entity."""
         for ent, b in self._bufs.items():
             if not b.values:
                 continue
+            t_ns = np.asarray(b.t_ns, dtype=np.int64)
             idx = [
-                rr.TimeColumn("t", duration=np.asarray(b.t_ns, dtype=np.int64).astype("timedelta64[ns]")),
+                rr.TimeColumn("t", duration=t_ns.astype("timedelta64[ns]")),
                 rr.TimeColumn("seq", sequence=np.asarray(b.seq, dtype=np.int64)),
                 rr.TimeColumn("wall_time", timestamp=np.asarray(b.wall_ns, dtype=np.int64).astype("datetime64[ns]")),
             ]
+            t_lo, t_hi = float(t_ns.min()) / 1e9, float(t_ns.max()) / 1e9
+            self.span = (t_lo, t_hi) if self.span is None else (min(self.span[0], t_lo), max(self.span[1], t_hi))
             if b.kind == "scalar":
-                cols = rr.Scalars.columns(scalars=np.asarray(b.values, dtype=np.float64))
+                vals = np.asarray(b.values, dtype=np.float64)
+                fin = vals[np.isfinite(vals)]
+                if fin.size:
+                    lo, hi = float(fin.min()), float(fin.max())
+                    old = self.extents.get(ent)
+                    self.extents[ent] = (lo, hi) if old is None else (min(old[0], lo), max(old[1], hi))
+                cols = rr.Scalars.columns(scalars=vals)
             elif b.kind == "text":
                 cols = rr.TextLog.columns(text=b.values, level=b.levels)
             elif b.kind == "state":
@@ -226,6 +279,8 @@ class RrdWriter:
             return
         self._closed = True
         self.flush()
+        if self.span is not None:  # the finished recording opens on the whole run
+            self.rec.send_blueprint(to_blueprint(self.layout(final=True)), make_active=True, make_default=True)
         self.rec.flush()
         self.rec.disconnect()
 
