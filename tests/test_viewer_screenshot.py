@@ -1,0 +1,81 @@
+"""What a person sees: a recording opened in the real Rerun viewer (software-rendered under Xvfb),
+screenshotted, and the picture checked — the reference's gold and each rig's colour are on screen,
+the whole run is in view (the traces reach the right edge of the plot), and nothing is left
+loading. Needs xvfb, mesa-vulkan-drivers, xdotool, imagemagick (.ci/run installs them); under
+CI=true a missing one fails the test."""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.recorder import mapping
+from agents.recorder.rrd import RrdWriter
+from twotank_msgs import Levels, Metrics, Pump, Reference, keys, encode
+from twotank_msgs.keys import Stream
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+import viewer_screenshot as vs  # noqa: E402
+
+
+def _need_tools():
+    miss = vs.missing_tools()
+    if miss:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI must install: {', '.join(miss)}")
+        pytest.skip(f"not installed: {', '.join(miss)}")
+
+
+def _recording(path: Path, n: int = 3000) -> None:
+    """Two rigs, 300 s: a ramp and a plateau, one pump chattering 0 ↔ 12 V."""
+    w = RrdWriter(path, rigs=["a", "b"])
+    wall = time.time_ns()
+    for k in range(n):
+        t = k * 0.1
+        r = 4.0 + min(t, 50.0) * 0.12
+        for i, rig in enumerate(("a", "b")):
+            h1 = 4.0 + 6.0 * (1.0 - math.exp(-t / (20.0 + 10 * i)))
+            w.ingest(keys.stream(rig, Stream.LEVELS), encode(Levels(t=t, seq=k, h1=h1, h2=0.4 * h1)), wall)
+            w.ingest(keys.stream(rig, Stream.REFERENCE), encode(Reference(t=t, seq=k, r=r)), wall)
+            u = (12.0 if k % 2 else 0.0) if i == 0 else 7.0
+            w.ingest(keys.stream(rig, Stream.PUMP), encode(Pump(t=t, seq=k, u=u)), wall)
+            if k == n - 1:
+                w.ingest(keys.stream(rig, Stream.METRICS), encode(Metrics(t=t, seq=k, iae_cm_s=1.0, final=True)), wall)
+        wall += 1000
+    w.close()
+
+
+def _near(img: np.ndarray, rgb, tol: int = 40) -> np.ndarray:
+    return (np.abs(img[..., :3].astype(int) - np.asarray(rgb[:3])).sum(axis=-1) < tol)
+
+
+def test_the_viewer_opens_a_finished_recording_on_the_whole_run(tmp_path):
+    _need_tools()
+    from PIL import Image
+
+    rrd = tmp_path / "two.rrd"
+    _recording(rrd)
+    png = vs.screenshot(rrd, tmp_path / "shot.png", settle_s=10.0)
+    img = np.asarray(Image.open(png).convert("RGB"))
+    h, w, _ = img.shape
+    assert (w, h) == vs.WINDOW
+    gold = _near(img, mapping.REFERENCE_COLOR)
+    blue = _near(img, mapping.RIG_COLORS[0])
+    red = _near(img, mapping.RIG_COLORS[1])
+    assert gold.sum() > 300, "the reference (gold) is not on screen"
+    assert blue.sum() > 300 and red.sum() > 300, "the rigs' colours are not on screen"
+    # The whole run is in view: the reference is drawn across the levels plot, from its ramp (4 cm,
+    # low on screen, at the left) to its plateau (10 cm, at the right edge). Rerun's default, 60 s
+    # around t = 0, would leave the right of the plot empty; a window at the end, the ramp out.
+    top = gold[: h // 2]
+    cols = np.flatnonzero(top.any(axis=0))
+    assert cols.size and cols.max() - cols.min() > 0.45 * w, (cols.min(), cols.max())
+    rows_at = [np.flatnonzero(top[:, c]).mean() for c in cols]
+    assert np.mean(rows_at[:10]) - np.mean(rows_at[-10:]) > 20, "no ramp at the left: not the whole run"
