@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import importlib
+import re
 import sys
 
 #: verb -> ("module:function", one-line help). The function takes argv (after the verb), returns the exit code.
@@ -18,6 +19,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "calibrate": ("agents.rig.calibrate:cli", "record raw sensor readings at known levels, write the calibration"),
     "replay": ("agents.recorder.replay:cli", "republish an MCAP archive on Zenoh"),
     "export": ("agents.recorder.export:cli", "rebuild a Rerun .rrd from an MCAP archive"),
+    "view": ("agents.recorder.view:cli", "open a recording in the Rerun viewer, or serve it to browsers (--web)"),
     "report": ("agents.recorder.report:cli", "turn run directories into a Markdown report with figures"),
     "monitor": ("agents.monitor:cli", "read-only terminal dashboard of a running lab"),
     "secrets": ("agents.runtime.secrets:cli", "write per-role credentials for the lab router"),
@@ -41,9 +43,34 @@ def resolve(target: str):
     return getattr(importlib.import_module(mod), fn)
 
 
+def describe(doc: str | None) -> str:
+    """A verb's ``--help`` description from its module docstring: the first paragraph, whole, without
+    its leading ````usage````: and RST quotes ("``twotank report DIR...``: run directories → ..." →
+    "Run directories → ...")."""
+    para = " ".join((doc or "").strip().split("\n\n")[0].split())
+    para = re.sub(r"^``[^`]*``:\s*", "", para)
+    para = para.replace("``", "")
+    return para[:1].upper() + para[1:] if para else ""
+
+
+def version() -> str:
+    """``twotank-lab X.Y.Z (wire schema vN)``: the installed distribution and the message contract."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    from twotank_msgs import SCHEMA_VERSION
+
+    try:
+        v = dist_version("twotank-lab")
+    except PackageNotFoundError:  # run from a source tree that was not installed
+        v = "(not installed)"
+    return f"twotank-lab {v} (wire schema v{SCHEMA_VERSION})"
+
+
 def _usage() -> str:
     w = max(len(v) for v in VERBS)
-    lines = ["usage: twotank VERB [ARGS...]   (twotank VERB --help for a verb's options)", "", "verbs:"]
+    lines = ["usage: twotank VERB [ARGS...]   (twotank VERB --help for a verb's options; twotank --version)", "",
+             "verbs:"]
     for verb, (target, help_) in VERBS.items():
         lines.append(f"  {verb:<{w}}  {help_}")
     return "\n".join(lines)
@@ -54,6 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0 if argv else 2
+    if argv[0] in ("--version", "-V", "version"):
+        print(version())
+        return 0
     verb, rest = argv[0], argv[1:]
     if verb not in VERBS:
         print(f"twotank: unknown verb {verb!r}\n\n{_usage()}", file=sys.stderr)

@@ -41,6 +41,7 @@ from twotank_msgs.keys import Stream
 PUBLISHER_OF = {Stream.LEVELS: ("plant", "rig"), Stream.PUMP: ("controller",), Stream.CONTROLLER: ("controller",),
                 Stream.REFERENCE: ("scheduler",), Stream.DISTURBANCE: ("scheduler",), Stream.METRICS: ("metrics",)}
 SAFETY_KINDS = ("safety.", "watchdog.", "interlock.")
+REF_WINDOW = 4096  #: references kept per rig (by seq), for r at the levels' sample
 
 
 class Tap:
@@ -107,6 +108,18 @@ class RigState:
     warnings: int = 0
     errors: int = 0
     safety: int = 0
+    #: references by seq: the scheduler publishes a window ahead, the dashboard shows r at the levels' seq
+    refs: collections.OrderedDict = field(default_factory=collections.OrderedDict)
+
+    def reference_at(self, seq: int):
+        """The reference of sample ``seq`` (the latest one at or before it), or None."""
+        if seq in self.refs:
+            return self.refs[seq]
+        best = None
+        for k, v in self.refs.items():
+            if k <= seq and (best is None or k > best.seq):
+                best = v
+        return best
 
 
 class Dashboard:
@@ -150,6 +163,10 @@ class Dashboard:
                 elif msg.seq <= r.last_seq and msg.seq != 0:  # 0: a new run starts
                     r.stale += 1
             r.last_seq = msg.seq
+        elif st is Stream.REFERENCE:
+            r.refs[msg.seq] = msg
+            while len(r.refs) > REF_WINDOW:
+                r.refs.popitem(last=False)
         elif st is Stream.EVENTS:
             r.events.append(msg)
             r.warnings += msg.severity == "warning"
@@ -179,14 +196,18 @@ class Dashboard:
                     out.append(f"  {st.value:<16}{'-':>8}")
                     continue
                 out.append(f"  {st.value:<16}{s.count:>8}{s.last.seq:>9}{s.last.t:>10.1f}{now - s.wall:>9.1f}")
-            lv, ref, pump, ctl, met = (getattr(r.streams.get(x), "last", None) for x in
-                                       (Stream.LEVELS, Stream.REFERENCE, Stream.PUMP, Stream.CONTROLLER, Stream.METRICS))
+            lv, pump, ctl, met = (getattr(r.streams.get(x), "last", None) for x in
+                                  (Stream.LEVELS, Stream.PUMP, Stream.CONTROLLER, Stream.METRICS))
+            # r at the levels' sample, not the scheduler's newest (it publishes a window ahead)
+            ref = r.reference_at(lv.seq) if lv is not None else getattr(r.streams.get(Stream.REFERENCE), "last", None)
             line = "  levels   "
             line += (f"h1 {lv.h1:6.2f} cm  h2 {lv.h2:6.2f} cm  applied {lv.u_applied:5.2f} V"
                      f"{'  OVERFLOW' if lv.overflow else ''}") if lv else "-"
             out.append(line)
+            err_now = (f"error {abs(lv.h1 - ref.r) / ref.r * 100:.2f} % (eq. 47)"
+                       if lv is not None and ref is not None and ref.r > 0 else "")
             out.append("  control  " + "   ".join(filter(None, [
-                f"r {ref.r:6.2f} cm" if ref else "r -",
+                f"r {ref.r:6.2f} cm (t {ref.t:.1f} s)" if ref else "r -", err_now,
                 f"pump {pump.u:5.2f} V" + (f" ({pump.source})" if pump.source else "") if pump else "pump -",
                 f"law {ctl.law}" if ctl else ""])))
             if met is not None:
@@ -195,7 +216,7 @@ class Dashboard:
                 out.append(f"  metrics  {'final' if met.final else 'running'}: error {err}  IAE {met.iae_cm_s:.1f} cm·s"
                            f"  ISE {met.ise_cm2_s:.1f} cm²·s  u_max {umax}  energy {met.energy_v2_s:.0f} V²·s")
             else:
-                out.append("  metrics  -")
+                out.append("  metrics  none yet (the metrics agent publishes its figures periodically)")
             out.append(f"  counts   lost {r.lost}  stale {r.stale}  bad {r.bad}  warnings {r.warnings}"
                        f"  errors {r.errors}  safety {r.safety}  dashboard drops {dropped}")
             out.append("  events (last 8)")

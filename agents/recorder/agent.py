@@ -49,6 +49,9 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     run: file stem (default: the deploy file's stem).
     grpc: ``HOST:PORT`` to serve the live stream on (``0.0.0.0:9876``: every interface of the lab
       host; empty: no live stream).
+    web: ``HOST:PORT`` to serve Rerun's web viewer on (HTTP), bound to HOST only, showing the live
+      stream of ``grpc`` (which it needs): a colleague opens the printed address in a browser,
+      nothing to install. Empty: no web viewer.
     grpc_memory_limit: what the gRPC server keeps for viewers that connect late (Rerun syntax).
     batch_rows, batch_ms: Rerun batching (rows over all entities, ms), whichever comes first.
     flush_s: the archive is flushed (its chunk closed and written) at least this often, s.
@@ -61,6 +64,7 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     out_dir: str = "runs"
     run: str = ""
     grpc: Annotated[str, Meta(pattern=r"^$|^[^:\s]+:\d{1,5}$")] = ""
+    web: Annotated[str, Meta(pattern=r"^$|^[^:\s]+:\d{1,5}$")] = ""
     grpc_memory_limit: str = "1GiB"
     batch_rows: Annotated[int, Meta(ge=1, le=10_000_000)] = 4096
     batch_ms: Annotated[float, Meta(gt=0.0, le=60_000.0)] = 200.0
@@ -68,6 +72,14 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     inbox: Annotated[int, Meta(ge=1000, le=100_000_000)] = 1_000_000
     linger_s: Annotated[float, Meta(ge=0.0, le=60.0)] = 0.5
     host: str = ""
+
+    def __post_init__(self):
+        if self.web and not self.grpc:
+            raise ValueError(f"recorder web = {self.web!r} needs grpc = \"HOST:PORT\" too: the web viewer "
+                             f"reads the live stream from the recorder's gRPC server")
+        if self.web and self.grpc and grpc_bind(self.web)[1] == grpc_bind(self.grpc)[1] \
+                and grpc_bind(self.web)[0] == grpc_bind(self.grpc)[0]:
+            raise ValueError(f"recorder web = {self.web!r} and grpc = {self.grpc!r}: two servers, two ports")
 
 
 def grpc_bind(spec: str) -> tuple[str, int] | None:
@@ -155,9 +167,19 @@ def make_body(out: str | None, run: str | None):
                 arch.write_liveliness(key, payload, archive.seconds_to_ns(t), recv_ns, seq)
                 stats["liveliness"] += 1
 
-        get, get_nowait = agent.inbox.get, agent.inbox.get_nowait
-        next_flush = time.monotonic() + cfg.flush_s
+        web = web_log = None
         try:
+            if cfg.web:  # the web viewer: a `rerun --serve-web --bind HOST` child showing our gRPC stream
+                from agents.recorder.view import WebViewer, browser_host, check_bindable, page_url
+
+                (whost, wport), (ghost, gport) = grpc_bind(cfg.web), grpc_bind(cfg.grpc)
+                check_bindable(whost, wport, "recorder web")
+                web_log = open(out_dir / f"{rrd_path.stem}.web.log", "wb")
+                web = WebViewer(whost, wport, [f"rerun+http://{browser_host(ghost)}:{gport}/proxy"], log=web_log)
+                web.wait_up()
+                agent.log.info("web viewer on %s:%d: open %s", whost, wport, page_url(whost, wport, ghost, gport))
+            get, get_nowait = agent.inbox.get, agent.inbox.get_nowait
+            next_flush = time.monotonic() + cfg.flush_s
             while not agent.stopping:
                 item = get(0.05)
                 n = 0
@@ -194,6 +216,10 @@ def make_body(out: str | None, run: str | None):
                                                        rows=rrdw.n_rows))
             arch.close()
             rrdw.close()
+            if web is not None:
+                web.stop()
+            if web_log is not None:
+                web_log.close()
             agent.log.info("closed %s and %s: %d messages, %d liveliness changes, %d undecodable, %d dropped",
                            rrd_path.name, mcap_path.name, stats["messages"], stats["liveliness"], rrdw.n_bad,
                            agent.inbox.dropped)

@@ -12,6 +12,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from agents.cli import describe
+
 from . import archive
 from .rrd import RrdWriter
 
@@ -48,7 +50,7 @@ def export(mcap_path: str | Path, rrd_path: str | Path, *, recording_id: str | N
 
 
 def cli(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="twotank export", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="twotank export", description=describe(__doc__))
     ap.add_argument("mcap", type=Path, help="the archive (DIR/<run>.mcap)")
     ap.add_argument("--rrd", type=Path, required=True, help="the .rrd to write (overwritten)")
     ap.add_argument("--recording-id", default=None, help="recording id (default: the archive's)")

@@ -21,6 +21,8 @@ import sys
 import time
 from pathlib import Path
 
+from agents.cli import describe
+
 import zenoh
 
 from agents.recorder import archive
@@ -77,7 +79,7 @@ def replay(path: str | Path, session: zenoh.Session, *, speed: float | None = 1.
 
 
 def cli(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="twotank replay", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="twotank replay", description=describe(__doc__))
     ap.add_argument("mcap", type=Path, help="the archive (DIR/<run>.mcap)")
     pace = ap.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=1.0, help="times the original pace (default 1)")

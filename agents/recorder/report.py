@@ -18,6 +18,8 @@ import json
 import sys
 from pathlib import Path
 
+from agents.cli import describe
+
 import numpy as np
 
 RUN_COLS = (("iae_cm_s", "IAE (cm·s)"), ("ise_cm2_s", "ISE (cm²·s)"), ("u_max_v", "Umax (V)"),
@@ -170,7 +172,7 @@ def report_dir(d: Path, with_figures: bool = True) -> tuple[Path, list[str]]:
 
 
 def cli(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="twotank report", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="twotank report", description=describe(__doc__))
     ap.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="run directories (with summary.json)")
     ap.add_argument("--out", type=Path, default=None, help="also write one report with every DIR's tables")
     ap.add_argument("--no-figures", action="store_true", help="tables only")

@@ -31,12 +31,63 @@ def _dotted(msg: str) -> str:
     return f"{msg[: m.start()]} (at `{where}`)" if where else msg[: m.start()]
 
 
+def _candidates(t, part: str) -> list:
+    """The types one path step (a field name or an index) leads to from the msgspec type info ``t``."""
+    import msgspec.inspect as mi
+
+    if isinstance(t, mi.UnionType):
+        return [x for m in t.types for x in _candidates(m, part)]
+    if isinstance(t, (mi.StructType, mi.DataclassType)):
+        return [f.type for f in t.fields if part in (f.name, f.encode_name)]
+    if isinstance(t, (mi.ListType, mi.VarTupleType, mi.SetType, mi.FrozenSetType)) and part.isdigit():
+        return [t.item_type]
+    if isinstance(t, mi.DictType):
+        return [t.value_type]
+    return []
+
+
+def _literals(t) -> list:
+    import msgspec.inspect as mi
+
+    if isinstance(t, mi.LiteralType):
+        return list(t.values)
+    if isinstance(t, mi.EnumType):
+        return [m.value for m in t.cls]
+    if isinstance(t, mi.UnionType):
+        return [v for m in t.types for v in _literals(m)]
+    return []
+
+
+def enum_choices(typ: type, where: str) -> list:
+    """The values a Literal/Enum field at the dotted path ``where`` (``rigs[0].mode``) of ``typ`` takes."""
+    import msgspec.inspect as mi
+
+    types = [mi.type_info(typ)]
+    for part in re.findall(r"[^.\[\]]+", where):
+        types = [x for t in types for x in _candidates(t, part)]
+    out: list = []
+    for t in types:
+        out += [v for v in _literals(t) if v not in out]
+    return out
+
+
 def decode(doc: dict[str, Any], typ: type[T], source: str) -> T:
-    """Decode a raw TOML document into ``typ``; raise ConfigError naming ``source`` and the field."""
+    """Decode a raw TOML document into ``typ``; raise ConfigError naming ``source`` and the field
+    (and, for a value outside a fixed set, the values it takes)."""
     try:
         return msgspec.convert(doc, typ, strict=True)
     except msgspec.ValidationError as e:
-        raise ConfigError(f"{source}: {_dotted(str(e))}") from None
+        msg = str(e)
+        m = re.search(r" - at `\$\.?(.*)`$", msg)
+        if msg.startswith("Invalid enum value") and m:
+            try:
+                choices = enum_choices(typ, m.group(1))
+            except Exception:  # a type the walk does not know: the plain message
+                choices = []
+            if choices:
+                raise ConfigError(f"{source}: {_dotted(msg)}; valid values: "
+                                  + ", ".join(repr(c) for c in choices)) from None
+        raise ConfigError(f"{source}: {_dotted(msg)}") from None
     except (ValueError, TypeError) as e:  # raised by a Struct's __post_init__ check
         raise ConfigError(f"{source}: {e}") from None
 

@@ -13,12 +13,18 @@ Exit 0 on success, 1 on an error reply or no reply.
 from __future__ import annotations
 
 import argparse
+import getpass
 import json
+import os
 import sys
 
 from agents.runtime.config import ConfigError, parse_value
 from agents.runtime.toolsession import add_session_args, open_tool_session, tool_zenoh
 from twotank_msgs import keys
+
+from agents.plant.safety import SafetyRules
+
+PUMP_MAX_V = SafetyRules().u_max_v  #: the plant side's clamp by default (the pump's 12 V)
 
 
 def query(session, rig: str, agent: str, changes: dict | None, timeout_s: float = 5.0) -> tuple[bool, str]:
@@ -43,6 +49,30 @@ def parse_changes(items: list[str]) -> dict:
     return out
 
 
+def read_password(user: str, env: dict | None = None) -> str:
+    """The router password of ``user``: ``$TWOTANK_PASSWORD``, else a prompt on the terminal (never an
+    argument, which every user of the host sees in ``ps``). ConfigError when neither is there."""
+    env = os.environ if env is None else env
+    pw = env.get("TWOTANK_PASSWORD", "")
+    if pw:
+        return pw
+    if sys.stdin.isatty():
+        return getpass.getpass(f"router password for {user}: ")
+    raise ConfigError(f"--user {user}: no password: set TWOTANK_PASSWORD, run on a terminal to be asked, "
+                      f"or use --credentials FILE (twotank secrets init writes one)")
+
+
+def clamp_warnings(changes: dict) -> list[str]:
+    """What a change asks that the plant side will not do: pump limits outside its 0..12 V clamp."""
+    out = []
+    for k, v in changes.items():
+        name = k.rsplit(".", 1)[-1]
+        if name in ("u_max_v", "u_min_v", "u_v") and isinstance(v, (int, float)) and not 0.0 <= v <= PUMP_MAX_V:
+            out.append(f"{k}={v}: the plant side clamps the pump at 0..{PUMP_MAX_V:g} V (its safety limits) "
+                       f"whatever the controller asks: above that the law saturates at the clamp")
+    return out
+
+
 def cli(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="twotank param", description="Read or change an agent's parameters at run time.")
     p.add_argument("action", choices=("get", "set"))
@@ -51,8 +81,9 @@ def cli(argv: list[str]) -> int:
                    help="the router (or peer) to reach the lab through, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--rig", required=True)
     p.add_argument("--agent", required=True)
-    p.add_argument("--user", default="")
-    p.add_argument("--password", default="")
+    p.add_argument("--user", default="", help="router user name, with the password from $TWOTANK_PASSWORD or "
+                   "a prompt (better: --credentials FILE; a password is never taken on the command line, "
+                   "where `ps` shows it)")
     add_session_args(p, "operator")
     p.add_argument("--timeout-s", type=float, default=5.0)
     args = p.parse_intermixed_args(argv)  # KEY=VALUE may come after the options, as users type it
@@ -60,7 +91,10 @@ def cli(argv: list[str]) -> int:
         changes = parse_changes(args.changes) if args.action == "set" else None
         if args.action == "set" and not changes:
             raise ConfigError("set needs at least one KEY=VALUE")
-        zc = tool_zenoh(args, args.timeout_s, user=args.user, password=args.password)
+        for w in clamp_warnings(changes or {}):
+            print(f"twotank param: warning: {w}", file=sys.stderr)
+        password = read_password(args.user) if args.user else ""
+        zc = tool_zenoh(args, args.timeout_s, user=args.user, password=password)
         keys.params(args.rig, args.agent)  # names checked before connecting
         session = open_tool_session(zc, "operator")
     except (ConfigError, ValueError) as e:

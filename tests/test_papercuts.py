@@ -1,0 +1,122 @@
+"""The newcomer's papercuts (issue "What a person sees"), each as a user meets it: the CLI run as a
+subprocess where the message is the point, the function directly where that is enough."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from agents import monitor
+from agents.runtime.config import ConfigError
+from agents.runtime.paramcli import clamp_warnings, read_password
+from agents.runtime.toolsession import normalize_endpoint, wait_reachable
+from agents.launcher import free_port
+from twotank_msgs import Levels, Reference, encode, keys
+from twotank_msgs.keys import Stream
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def twotank(*args: str, env=None, timeout: float = 60.0, input: str | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=timeout, input=input)
+
+
+def test_version(env):
+    p = twotank("--version", env=env)
+    assert p.returncode == 0 and p.stdout.startswith("twotank-lab ") and "wire schema v" in p.stdout
+
+
+def test_an_enum_typo_lists_the_valid_values(env):
+    p = twotank("run", "deploy/paper-nominal.toml", "--set", "mode=lockstp", env=env)
+    assert p.returncode == 2
+    assert "'lockstp'" in p.stderr and "valid values: 'lockstep', 'realtime'" in p.stderr
+    p = twotank("simulate", "paper-nominal", "--set", "controllers.ntsmc.length_unit=mm", env=env)
+    assert p.returncode == 2 and "valid values:" in p.stderr and "'m'" in p.stderr
+
+
+def test_connect_takes_host_port_as_tcp_and_names_a_bad_endpoint():
+    assert normalize_endpoint("127.0.0.1:7447") == "tcp/127.0.0.1:7447"
+    assert normalize_endpoint("tcp/127.0.0.1:7447") == "tcp/127.0.0.1:7447"
+    with pytest.raises(ConfigError, match="'localhost'.*PROTO/HOST:PORT"):
+        normalize_endpoint("localhost")
+    with pytest.raises(ConfigError, match="unknown protocol 'tpc'"):
+        normalize_endpoint("tpc/127.0.0.1:7447")
+
+
+def test_replay_without_a_router_says_so_in_one_line(env, tmp_path):
+    from agents.recorder import archive
+
+    mcap = tmp_path / "a.mcap"
+    w = archive.ArchiveWriter(mcap)
+    w.write(keys.stream("a", Stream.LEVELS), encode(Levels(t=0.0, seq=0, h1=5.0, h2=2.0)), 0, 0, 0)
+    w.close()
+    port = free_port()  # nothing listens there
+    t0 = time.monotonic()
+    p = twotank("replay", str(mcap), "--speed", "10", "--connect", f"127.0.0.1:{port}", env=env)
+    assert p.returncode == 2
+    assert f"no Zenoh router is listening at tcp/127.0.0.1:{port}" in p.stderr and "twotank run" in p.stderr
+    assert "orchestrator" not in p.stderr and "Json5" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    assert time.monotonic() - t0 < 40
+
+
+def test_wait_reachable_sees_a_listener_that_comes_up_late():
+    import socket
+    import threading
+
+    port = free_port()
+    srv = socket.socket()
+
+    def later():
+        time.sleep(0.5)
+        srv.bind(("127.0.0.1", port))
+        srv.listen()
+
+    th = threading.Thread(target=later)
+    th.start()
+    try:
+        assert wait_reachable([f"tcp/127.0.0.1:{port}"], 5.0)
+    finally:
+        th.join()
+        srv.close()
+    assert not wait_reachable([f"tcp/127.0.0.1:{free_port()}"], 0.3)
+
+
+def test_param_takes_no_password_argument_and_warns_of_the_clamp(env):
+    p = twotank("param", "get", "--connect", "127.0.0.1:1", "--rig", "a", "--agent", "c", "--password", "x", env=env)
+    assert p.returncode == 2 and "--password" in p.stderr  # argparse: unrecognized
+    assert read_password("op", {"TWOTANK_PASSWORD": "s3cret"}) == "s3cret"
+    if not sys.stdin.isatty():
+        with pytest.raises(ConfigError, match="TWOTANK_PASSWORD"):
+            read_password("op", {})
+    w = clamp_warnings({"u_max_v": 50, "k1": 2.0})
+    assert len(w) == 1 and "u_max_v=50" in w[0] and "0..12 V" in w[0]
+    assert clamp_warnings({"u_max_v": 11.5}) == []
+    p = twotank("param", "set", "u_max_v=50", "--connect", f"127.0.0.1:{free_port()}", "--rig", "a",
+                "--agent", "controller", "--timeout-s", "0.2", env=env)
+    assert "warning: u_max_v=50: the plant side clamps the pump at 0..12 V" in p.stderr
+
+
+def test_monitor_shows_the_reference_at_the_levels_sample_not_the_look_ahead():
+    d = monitor.Dashboard("tcp/x", "r1")
+    now = time.time()
+    for k in range(400):  # the scheduler is 100 samples ahead of the plant
+        d.ingest(("data", keys.stream("r1", Stream.REFERENCE), encode(Reference(t=k * 0.1, seq=k, r=4.0 + 0.12 * k * 0.1)), now))
+    for k in range(301):
+        d.ingest(("data", keys.stream("r1", Stream.LEVELS), encode(Levels(t=k * 0.1, seq=k, h1=7.0, h2=3.0)), now))
+    text = "\n".join(d.frame(now))
+    assert "r   7.60 cm (t 30.0 s)" in text  # r(30 s) = 4 + 0.12·30, not r(39.9 s) = 8.79
+    assert "error 7.89 % (eq. 47)" in text  # |7 − 7.6| / 7.6
+    assert "metrics  none yet" in text
+
+
+@pytest.mark.parametrize("verb", ["report", "export", "replay", "run", "view"])
+def test_help_is_whole_sentences(env, verb):
+    p = twotank(verb, "--help", env=env)
+    assert p.returncode == 0, p.stderr
+    desc = p.stdout.split("\n\n")[1].strip()  # argparse: usage, blank line, description
+    assert desc.endswith((".", ")")) and "``" not in desc, desc
