@@ -21,10 +21,9 @@ import sys
 import time
 from pathlib import Path
 
-from agents.cli import describe
-
 import zenoh
 
+from agents.cli import describe
 from agents.recorder import archive
 from agents.runtime.config import ConfigError
 from agents.runtime.toolsession import add_session_args, open_tool_session, tool_zenoh

@@ -1,14 +1,17 @@
 """``twotank report DIR... [--out FILE.md]``: run directories → Markdown reports with the paper-style
-comparison tables and PNG figures.
+comparison tables and figures.
 
 Reads ``DIR/summary.json`` (:mod:`agents.summary`: the runs, their law and final metrics) and the
 traces ``DIR/<rig>.npz`` (:func:`agents.simulate.save_trace`: t, h1, h2, r in s / cm, u in V).
-Writes ``DIR/report.md`` and, if matplotlib is installed (the ``report`` extra), the figures
-``DIR/fig_levels.png`` (levels vs reference, like the paper's Figures 3–5), ``DIR/fig_pump.png``
-(pump voltage) and ``DIR/fig_error.png`` (tracking error %, eq. 47, like Figure 16): one panel per
-run, on a shared time axis. ``--out`` also writes one report with the tables of every DIR.
-Numbers, not adjectives: every cell is a figure with its unit in the column header ("—": not
-defined, e.g. no rise time for a plateau the response never reached).
+Writes ``DIR/report.md`` and, if matplotlib is installed (the ``report`` extra), the figures, each
+as PNG (200 dpi), PDF and SVG, with the laws overlaid on one axes per quantity as the paper does:
+``fig_levels`` (h1 of every law over the dashed reference r, like Figures 3–5), ``fig_pump`` (pump
+voltage u), ``fig_error`` (tracking error %, eq. 47, like Figure 16), and ``fig_disturbance_<i>``
+(h1 − r, u and error zoomed around disturbance i: a 0.03 cm response is invisible at full scale);
+disturbances shaded, legends outside the data, every law on the same scales. The figures' data is
+``fig_data.csv`` (one row per sample). ``--out`` also writes one report with the tables of every
+DIR. Numbers, not adjectives: every cell is a figure with its unit in the column header, 4
+significant digits in fixed point ("—": not defined, e.g. no rise time for a plateau never reached).
 """
 
 from __future__ import annotations
@@ -18,9 +21,10 @@ import json
 import sys
 from pathlib import Path
 
-from agents.cli import describe
-
 import numpy as np
+
+from agents.cli import describe
+from agents.numeric import fmt_figure
 
 RUN_COLS = (("iae_cm_s", "IAE (cm·s)"), ("ise_cm2_s", "ISE (cm²·s)"), ("u_max_v", "Umax (V)"),
             ("u_min_v", "Umin (V)"), ("u_mean_v", "Umean (V)"), ("energy_v2_s", "energy (V²·s)"),
@@ -34,14 +38,9 @@ DIST_COLS = (("kind", "disturbance"), ("t_start_s", "start (s)"), ("t_end_s", "e
 
 
 def fmt(x) -> str:
-    """A table cell: 4 significant digits, '—' for a figure that is not defined."""
-    if x is None:
-        return "—"
-    if isinstance(x, bool):
-        return str(x)
-    if isinstance(x, (int, float)):
-        return f"{x:.4g}"
-    return str(x)
+    """A table cell: 4 significant digits in fixed point, thousands grouped, '—' for a figure that
+    is not defined (:func:`agents.numeric.fmt_figure`: the same format as the recorder's tables)."""
+    return fmt_figure(x)
 
 
 def _table(header: list[str], rows: list[list]) -> list[str]:
@@ -49,24 +48,26 @@ def _table(header: list[str], rows: list[list]) -> list[str]:
             + ["| " + " | ".join(fmt(c) for c in r) + " |" for r in rows])
 
 
-def tables(summary: dict, label: str = "") -> list[str]:
-    """The comparison tables of one summary.json, as Markdown lines (``label``: a run-set column)."""
+def tables(summary: dict, label: str = "", level: int = 2) -> list[str]:
+    """The comparison tables of one summary.json, as Markdown lines (``label``: a run-set column),
+    each under a heading of ``level`` (2: ``##``, in a run's report; 3 under a run set's ``##``)."""
     lead = [label] if label else []
     lead_h = ["runs"] if label else []
     runs = summary.get("runs", [])
-    lines = ["### Whole run", ""]
+    h = "#" * level
+    lines = [f"{h} Whole run", ""]
     lines += _table(lead_h + ["rig", "law", "h1 end (cm)"] + [h for _, h in RUN_COLS],
                     [lead + [r["rig"], r["controller"], r.get("final", {}).get("h1_cm")]
                      + [r["metrics"].get(k) for k, _ in RUN_COLS] for r in runs])
     prow = [lead + [r["rig"], r["controller"]] + [p.get(k) for k, _ in PLATEAU_COLS]
             for r in runs for p in r["metrics"].get("plateaus", [])]
     if prow:
-        lines += ["", "### Per plateau of the reference (overshoot eq. 48, errors eq. 47)", ""]
+        lines += ["", f"{h} Per plateau of the reference (overshoot eq. 48, errors eq. 47)", ""]
         lines += _table(lead_h + ["rig", "law"] + [h for _, h in PLATEAU_COLS], prow)
     drow = [lead + [r["rig"], r["controller"]] + [d.get(k) for k, _ in DIST_COLS]
             for r in runs for d in r["metrics"].get("disturbances", [])]
     if drow:
-        lines += ["", "### Disturbances", ""]
+        lines += ["", f"{h} Disturbances", ""]
         lines += _table(lead_h + ["rig", "law"] + [h for _, h in DIST_COLS], drow)
     return lines
 
@@ -88,8 +89,43 @@ def error_pct(h1: np.ndarray, r: np.ndarray) -> np.ndarray:
         return np.where(r > 0, np.abs(h1 - r) / r * 100.0, np.nan)
 
 
+def label_of(run: dict) -> str:
+    """A run's name in a legend: its law, and its rig when the rig is not named after the law."""
+    rig, law = run["rig"], run.get("controller") or ""
+    return law if rig == law or not law else f"{rig} ({law})"
+
+
+def write_csv(path: Path, runs: list[dict], traces: dict) -> Path:
+    """The figures' data, one row per sample k: t (s), r (cm), then per run h1, h2 (cm), u (V, held
+    over [t_k, t_k+1): empty on the last sample) and error % (eq. 47)."""
+    import csv
+
+    t = traces[runs[0]["rig"]]["t"]
+    cols = {"t_s": t, "r_cm": traces[runs[0]["rig"]]["r"]}
+    for r in runs:
+        tr, n = traces[r["rig"]], len(t)
+        rig = r["rig"]
+        cols[f"h1_cm.{rig}"] = tr["h1"][:n]
+        cols[f"h2_cm.{rig}"] = tr["h2"][:n]
+        u = np.full(n, np.nan)
+        u[: min(n, len(tr["u"]))] = tr["u"][:n]
+        cols[f"u_v.{rig}"] = u
+        cols[f"error_pct.{rig}"] = error_pct(tr["h1"][:n], tr["r"][:n])
+    names = list(cols)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(names)
+        for i in range(len(t)):
+            w.writerow(["" if not np.isfinite(v := float(cols[c][i])) else repr(v) for c in names])
+    return path
+
+
+FIG_FORMATS = ("png", "pdf", "svg")
+
+
 def figures(d: Path, summary: dict, traces: dict) -> list[Path]:
-    """Write the PNG figures of a run directory; returns their paths. Raises ImportError without matplotlib."""
+    """Write the figures of a run directory (PNG, PDF, SVG each) and their data as CSV; returns the
+    PNG paths (the report links them). Raises ImportError without matplotlib."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -98,47 +134,99 @@ def figures(d: Path, summary: dict, traces: dict) -> list[Path]:
     runs = [r for r in summary.get("runs", []) if r["rig"] in traces]
     if not runs:
         return []
-    law = {r["rig"]: r["controller"] for r in runs}
-    paths = []
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    color = {r["rig"]: colors[i % len(colors)] for i, r in enumerate(runs)}
+    dists = runs[0]["metrics"].get("disturbances", [])
+    ref = traces[runs[0]["rig"]]
+    scen = summary.get("scenario", d.name)
+    paths: list[Path] = []
+    write_csv(d / "fig_data.csv", runs, traces)
 
-    def panels(name: str, ylabel: str, draw) -> None:
-        fig, axes = plt.subplots(len(runs), 1, figsize=(9, 2.6 * len(runs) + 0.6), sharex=True, squeeze=False)
-        for ax, r in zip(axes[:, 0], runs):
-            for i, dist in enumerate(r["metrics"].get("disturbances", [])):  # shaded: when it acts
-                ax.axvspan(dist["t_start_s"], dist["t_end_s"], color="tab:gray", alpha=0.15,
-                           label="disturbance" if i == 0 else None)
-            draw(ax, traces[r["rig"]])
-            ax.set_title(f"{r['rig']} ({law[r['rig']]})", fontsize=10, loc="left")
-            ax.set_ylabel(ylabel)
-            ax.grid(True, alpha=0.3)
-            ax.legend(loc="upper right", fontsize=8, ncols=3)
-        axes[-1, 0].set_xlabel("t (s)")
-        fig.suptitle(f"{summary.get('scenario', '')}: {name}", fontsize=11)
-        fig.tight_layout()
-        p = d / f"fig_{name.split()[0]}.png"
-        fig.savefig(p, dpi=110)
+    def save(fig, stem: str) -> None:
+        for ext in FIG_FORMATS:
+            fig.savefig(d / f"{stem}.{ext}", dpi=200, bbox_inches="tight")
         plt.close(fig)
-        paths.append(p)
+        paths.append(d / f"{stem}.png")
 
-    def levels(ax, tr):
-        ax.plot(tr["t"], tr["r"], "k--", lw=1.2, label="reference r")
-        ax.plot(tr["t"], tr["h1"], lw=1.5, label="h1 (tank 1)")
-        ax.plot(tr["t"], tr["h2"], lw=0.9, alpha=0.7, label="h2 (tank 2)")
+    def shade(ax, with_label: bool) -> None:
+        for i, dist in enumerate(dists):
+            ax.axvspan(dist["t_start_s"], dist["t_end_s"], color="0.6", alpha=0.25, lw=0,
+                       label="disturbance" if with_label and i == 0 else None)
 
-    def pump(ax, tr):
+    def finish(ax, ylabel: str, legend: bool = True) -> None:
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+        ax.margins(x=0)
+        if legend:  # outside the data, right of the axes
+            ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+
+    def pump_line(ax, tr, run, lw=0.8):
         u = tr["u"]
-        ax.step(tr["t"][: len(u)], u, where="post", lw=1.0, color="tab:orange", label="u")
-        ax.set_ylim(-0.5, 12.5)
+        ax.step(tr["t"][: len(u)], u, where="post", lw=lw, color=color[run["rig"]], alpha=0.75, label=label_of(run))
 
-    def error(ax, tr):
+    # --- one axes per quantity, the laws overlaid ---------------------------------------------------
+    fig, ax = plt.subplots(figsize=(9, 3.6))
+    shade(ax, True)
+    ax.plot(ref["t"], ref["r"], "k--", lw=1.2, label="reference r", zorder=5)  # on top of the h1s
+    for run in runs:
+        tr = traces[run["rig"]]
+        ax.plot(tr["t"], tr["h1"], lw=1.4, color=color[run["rig"]], label=f"h1, {label_of(run)}")
+    ax.set_xlabel("t (s)")
+    ax.set_title(f"{scen}: level h1 of tank 1", fontsize=10, loc="left")
+    finish(ax, "h1 (cm)")
+    save(fig, "fig_levels")
+
+    fig, ax = plt.subplots(figsize=(9, 3.2))
+    shade(ax, True)
+    for run in runs:
+        pump_line(ax, traces[run["rig"]], run)
+    ax.set_ylim(-0.5, 12.5)
+    ax.set_xlabel("t (s)")
+    ax.set_title(f"{scen}: pump voltage u (0..12 V)", fontsize=10, loc="left")
+    finish(ax, "u (V)")
+    save(fig, "fig_pump")
+
+    fig, ax = plt.subplots(figsize=(9, 3.2))
+    shade(ax, True)
+    hi = 1.0
+    for run in runs:
+        tr = traces[run["rig"]]
         e = error_pct(tr["h1"], tr["r"])
-        ax.plot(tr["t"], e, lw=1.0, color="tab:red", label="|h1 − r| / r · 100")
-        hi = np.nanpercentile(e, 99) if np.isfinite(e).any() else 1.0
-        ax.set_ylim(0, max(1.0, 1.1 * hi))
+        ax.plot(tr["t"], e, lw=1.0, color=color[run["rig"]], label=label_of(run))
+        if np.isfinite(e).any():
+            hi = max(hi, float(np.nanpercentile(e, 99)))
+    ax.set_ylim(0, 1.1 * hi)
+    ax.set_xlabel("t (s)")
+    ax.set_title(f"{scen}: tracking error |h1 − r| / r · 100 (eq. 47)", fontsize=10, loc="left")
+    finish(ax, "error (%)")
+    save(fig, "fig_error")
 
-    panels("levels vs reference", "level (cm)", levels)
-    panels("pump voltage", "u (V)", pump)
-    panels("error (tracking, eq. 47)", "error (%)", error)
+    # --- zoomed around each disturbance: h1 − r, u, error on a shared time window ------------------
+    for i, dist in enumerate(dists):
+        t0, t1 = dist["t_start_s"], dist["t_end_s"]
+        lo, hi_t = t0 - max(20.0, 0.5 * (t1 - t0)), t1 + max(60.0, 2.0 * (t1 - t0))
+        fig, axes = plt.subplots(3, 1, figsize=(9, 6.4), sharex=True)
+        for ax in axes:
+            ax.axvspan(t0, t1, color="0.6", alpha=0.25, lw=0, label=f"{dist['kind']} ({t0:g}–{t1:g} s)")
+        for run in runs:
+            tr = traces[run["rig"]]
+            m = (tr["t"] >= lo) & (tr["t"] <= hi_t)
+            axes[0].plot(tr["t"][m], (tr["h1"] - tr["r"])[m], lw=1.3, color=color[run["rig"]], label=label_of(run))
+            mu = m[: len(tr["u"])]
+            axes[1].step(tr["t"][: len(tr["u"])][mu], tr["u"][mu], where="post", lw=0.9, color=color[run["rig"]],
+                         alpha=0.8, label=label_of(run))
+            axes[2].plot(tr["t"][m], error_pct(tr["h1"], tr["r"])[m], lw=1.1, color=color[run["rig"]],
+                         label=label_of(run))
+        axes[0].axhline(0.0, color="k", lw=0.8, ls="--")
+        axes[0].set_title(f"{scen}: disturbance {i + 1}, {dist['kind']} from {t0:g} to {t1:g} s (zoomed)",
+                          fontsize=10, loc="left")
+        finish(axes[0], "h1 − r (cm)")
+        finish(axes[1], "u (V)", legend=False)
+        finish(axes[2], "error (%)", legend=False)
+        axes[1].set_ylim(-0.5, 12.5)
+        axes[2].set_xlabel("t (s)")
+        axes[2].set_xlim(lo, hi_t)
+        save(fig, f"fig_disturbance_{i + 1}")
     return paths
 
 
@@ -148,11 +236,11 @@ def report_dir(d: Path, with_figures: bool = True) -> tuple[Path, list[str]]:
     if not sp.is_file():
         raise FileNotFoundError(f"{d}: no summary.json (is it the --out DIR of twotank run / simulate?)")
     summary = json.loads(sp.read_text())
-    tab = tables(summary)
+    tab = tables(summary, level=2)
     lines = [f"# {summary.get('scenario', d.name)} — {d.name}", ""]
     meta = {k: summary[k] for k in ("duration_s", "ts_s", "mode", "source", "deploy") if k in summary}
     if meta:
-        lines += [", ".join(f"{k} = {v}" for k, v in meta.items()), ""]
+        lines += [", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in meta.items()), ""]
     lines += tab
     figs: list[Path] = []
     note = ""
@@ -163,7 +251,9 @@ def report_dir(d: Path, with_figures: bool = True) -> tuple[Path, list[str]]:
             note = ("Figures need matplotlib, the `report` extra: `pip install 'twotank-lab[report]'` "
                     "(the tables above do not).")
     if figs:
-        lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figs]
+        lines += ["", "## Figures", "",
+                  "Each as PNG, PDF and SVG; the data behind them in [fig_data.csv](fig_data.csv).", ""]
+        lines += [f"![{p.stem}]({p.name})" for p in figs]
     if note:
         lines += ["", note]
     out = d / "report.md"
@@ -191,7 +281,7 @@ def cli(argv: list[str]) -> int:
             print(f"twotank report: {e}", file=sys.stderr)
             return 2
         print(f"twotank report: wrote {path}")
-        combined += [f"## {d}", ""] + tab + [""]
+        combined += [f"## {d}", ""] + tables(json.loads((d / "summary.json").read_text()), level=3) + [""]
     if args.out is not None:
         args.out.write_text("\n".join(combined))
         print(f"twotank report: wrote {args.out}")
