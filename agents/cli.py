@@ -51,7 +51,7 @@ def describe(doc: str | None) -> str:
     "Run directories → ...")."""
     para = " ".join((doc or "").strip().split("\n\n")[0].split())
     para = re.sub(r"^``[^`]*``:\s*", "", para)
-    para = para.replace("``", "")
+    para = re.sub(r":\w+:`([^`]*)`", r"\1", para).replace("``", "")
     return para[:1].upper() + para[1:] if para else ""
 
 

@@ -1,0 +1,95 @@
+"""``twotank export SOURCE --csv DIR`` and ``--foxglove OUT``: the archive's traces for other tools.
+The Foxglove MCAP is read back with the TypeScript MCAP reader (@mcap/core, what Foxglove uses; run
+by node from tests/js/node_modules, which .ci/run installs with npm), not with the Python library
+that wrote it: JSON channels, self-contained JSON schemas, every message, values as sent."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import msgspec
+import pytest
+
+from agents.recorder import archive
+from test_recorder import record, synthetic_bus
+
+ROOT = Path(__file__).resolve().parents[1]
+JS = ROOT / "tests" / "js"
+
+
+def export(*args, env) -> subprocess.CompletedProcess:
+    p = subprocess.run([sys.executable, "-m", "agents.cli", "export", *map(str, args)], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    return p
+
+
+def test_csv_traces_one_file_per_rig_and_stream_with_units(tmp_path, env):
+    rigs = ("ntsmc", "bc")
+    bus = synthetic_bus(rigs, 300)
+    _, mcap = record(tmp_path, bus, rigs)
+    out = tmp_path / "csv"
+    p = export(tmp_path, "--csv", out, env=env)  # SOURCE: the run directory
+    assert "0 undecodable" in p.stdout
+    with open(out / "bc.levels.csv") as f:
+        rows = list(csv.DictReader(f))
+    levels = [m for k, m in bus if k == "twotank/bc/levels"]
+    assert [int(r["seq"]) for r in rows] == [m.seq for m in levels]
+    assert [float(r["h1_cm"]) for r in rows] == [m.h1 for m in levels]  # exact: repr of the float
+    assert {"t_s", "receive_ns", "h2_cm", "u_applied_v", "overflow"} <= set(rows[0])
+    with open(out / "ntsmc.controller.csv") as f:
+        ctrl = list(csv.DictReader(f))
+    assert {"law", "u_v", "internal.S", "internal.e1"} <= set(ctrl[0]) and ctrl[0]["law"] == "ntsmc"
+    with open(out / "ntsmc.events.csv") as f:
+        ev = list(csv.DictReader(f))
+    assert ev[0]["kind"] == "disturbance.start" and json.loads(ev[0]["data"]) == {"q_in_cm3_s": 3.0}
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        f"{r}.{s}.csv" for r in rigs for s in ("levels", "reference", "disturbance", "pump", "controller",
+                                                 "events", "metrics", "alive"))
+
+
+def _node_reader():
+    node = shutil.which("node")
+    ok = node and (JS / "node_modules" / "@mcap" / "core").is_dir() and (JS / "node_modules" / "@foxglove" / "wasm-zstd").is_dir()
+    if not ok:
+        if os.environ.get("CI") == "true":
+            pytest.fail("CI must install node and tests/js's packages (npm ci in tests/js)")
+        pytest.skip("node or tests/js/node_modules (@mcap/core, @foxglove/wasm-zstd) not installed")
+    return node
+
+
+def test_foxglove_mcap_reads_in_the_typescript_reader_as_json_with_schemas(tmp_path, env):
+    node = _node_reader()
+    rigs = ("ntsmc", "bc")
+    bus = synthetic_bus(rigs, 300)
+    _, mcap = record(tmp_path, bus, rigs)
+    out = tmp_path / "fox.mcap"
+    export(mcap, "--foxglove", out, env=env)
+    p = subprocess.run([node, str(JS / "check_mcap.mjs"), str(out)], capture_output=True, text=True, timeout=60,
+                       env=dict(env, NODE_PATH=str(JS / "node_modules")))
+    assert p.returncode == 0, p.stderr
+    got = json.loads(p.stdout)
+    topics = {t["topic"]: t for t in got["topics"]}
+    want = Counter(f"/{r.key}" for r in archive.read(mcap).records)
+    for topic, n in want.items():  # every archived message, on its key's topic
+        assert topics[topic]["count"] == n, topic
+    for t in topics.values():  # Foxglove decodes json with a jsonschema; a self-contained one
+        assert t["messageEncoding"] == "json" and t["schemaEncoding"] == "jsonschema"
+        assert "$ref" not in json.dumps(t["schema"]) and t["schema"]["type"] == "object"
+        assert set(t["first"]["value"]) <= set(t["schema"]["properties"]), t["topic"]
+    lv = topics["/twotank/bc/levels"]
+    first = next(m for k, m in bus if k == "twotank/bc/levels")
+    assert lv["first"]["value"] == json.loads(msgspec.json.encode(first))
+    assert lv["schemaName"] == "twotank_msgs.Levels" and int(lv["first"]["publishTime"]) == round(first.t * 1e9)
+    ctl = topics["/twotank/ntsmc/controller"]["first"]["value"]
+    assert set(ctl["internals"]) == {"S", "e1"}
+    log = topics["/twotank/ntsmc/log"]  # events in Foxglove's Log panel
+    assert log["schemaName"] == "foxglove.Log" and log["count"] == 1
+    assert "disturbance.start: water poured" in log["first"]["value"]["message"] and log["first"]["value"]["level"] == 2
