@@ -35,13 +35,10 @@ def cli(argv: list[str]) -> int:
         from agents.summary import default_out_dir
 
         args.out = str(default_out_dir(DEPLOY.stem))
-    rc = run_cli([str(DEPLOY), "--out", args.out, *(x for s in args.set for x in ("--set", s))])
+    rc = run_cli([str(DEPLOY), "--out", args.out, *(x for s in args.set for x in ("--set", s))])  # prints the table
     if rc != 0:
         return rc
     out = Path(args.out)
-    from agents.summary import format_table, read_summary
-
-    print(format_table(read_summary(out / "summary.json")))
     lines = [f"\nsummary:  {out / 'summary.json'}",
              f"traces:   {', '.join(str(p) for p in sorted(out.glob('*.npz')))}"]
     rrd = sorted(out.glob("*.rrd"))

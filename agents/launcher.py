@@ -418,7 +418,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             argv = agent_argv(loaded, a, connect_of[key], agent_listen.get(key, []), overrides,
                               "peer" if peer else None)
             if a.kind == "recorder":  # the recorder writes its .rrd/.mcap next to summary.json
-                argv += ["--out", str(out)]
+                argv += ["--out", str(out.resolve())]  # absolute: the agents run in the repository's root
             n = restarts.get(key, 0)
             log = out / "logs" / (f"{a.rig}.{a.name}.log" if n == 0 else f"{a.rig}.{a.name}.{n}.log")
             p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, log, env)
@@ -584,7 +584,12 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         first = loaded.scenarios[rigs[0]]
         write_summary(out, first.name, entries, duration_s=first.duration_s, ts_s=first.ts_s,
                       substeps=first.substeps, source="twotank run", deploy=str(loaded.path), mode=dep.mode)
-        print(f"twotank run: {total:g} s simulated in {wall:.2f} s ({total / wall:.1f}x real time); wrote "
+        on_rig = [r for r in rigs if loaded.find_kind(r, "rig") is not None]
+        what = ("simulated" if not on_rig else
+                f"run on the rig{'s' if len(on_rig) > 1 else ''} ({', '.join(on_rig)})" if len(on_rig) == len(rigs)
+                else f"run (on the rig: {', '.join(on_rig)}; simulated: "
+                     f"{', '.join(r for r in rigs if r not in on_rig)})")
+        print(f"twotank run: {total:g} s {what} in {wall:.2f} s ({total / wall:.1f}x real time); wrote "
               f"{out / 'summary.json'}, {', '.join(f'{r}.npz' for r in rigs)}, events.jsonl", file=sys.stderr)
         rc = 0
         return 0
@@ -622,11 +627,43 @@ def cli(argv: list[str]) -> int:
                     help="override a deploy field (mode=realtime, rigs.0.agents.controller.law=\"bc\") or, "
                          "for any other key, a scenario field (duration_s=20); repeatable")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--no-table", action="store_true", help="do not print the comparison table at the end")
     args = ap.parse_args(argv)
     try:
+        not_a_scenario(args.deploy)
         loaded = load_deploy(args.deploy, args.overrides)
+        if args.out:
+            check_out_dir(Path(args.out))
     except ConfigError as e:
         print(f"twotank run: error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_out_dir(Path(args.deploy).stem)
-    return run(loaded, args.overrides, out, progress=not args.no_progress)
+    rc = run(loaded, args.overrides, out, progress=not args.no_progress)
+    if rc == 0 and not args.no_table and (out / "summary.json").is_file():
+        from agents.summary import format_table, read_summary
+
+        print(format_table(read_summary(out / "summary.json")))
+    return rc
+
+
+def not_a_scenario(path: str) -> None:
+    """ConfigError saying so when ``path`` is a scenario file (what ``twotank simulate`` takes), not
+    a deploy file: it has a scenario's fields and no ``rigs``."""
+    from agents.runtime.config import read_toml
+
+    doc = read_toml(path)
+    if "rigs" not in doc and ({"reference", "plant", "controllers"} & set(doc) or "name" in doc):
+        raise ConfigError(f"{path} is a scenario file, not a deploy file: run it in one process with "
+                          f"`twotank simulate {path}`, or distributed with a deploy file that names it "
+                          f"(scenario = \"{Path(path).stem}\"; e.g. deploy/paper-nominal.toml)")
+
+
+def check_out_dir(out: Path) -> None:
+    """ConfigError when ``--out`` already holds files: a second run would mix its files with the
+    first's (recordings get .1 names, the summary is overwritten). An empty directory is fine."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        held = sorted(p.name for p in out.iterdir())[:4]
+        raise ConfigError(f"--out {out} is not empty (it holds {', '.join(held)}{', ...' if len(held) == 4 else ''}): "
+                          f"give a new directory, or leave --out out for a fresh runs/<deploy>-<time>/")

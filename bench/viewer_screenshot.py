@@ -39,13 +39,6 @@ def missing_tools() -> list[str]:
     return out
 
 
-def _free_display() -> int:
-    for n in range(90, 200):
-        if not Path(f"/tmp/.X11-unix/X{n}").exists() and not Path(f"/tmp/.X{n}-lock").exists():
-            return n
-    raise RuntimeError("no free X display number in :90..:199")
-
-
 class Xvfb:
     """A virtual X display (``with Xvfb() as display: ...``), TCP off, Composite off (the viewer's
     wgpu surface renders opaque), stopped by pid at the end."""
@@ -56,16 +49,18 @@ class Xvfb:
         self.display = ""
 
     def __enter__(self) -> str:
-        n = _free_display()
-        self.display = f":{n}"
-        self.proc = subprocess.Popen(["Xvfb", self.display, "-screen", "0", f"{self.size[0]}x{self.size[1]}x24",
+        # -displayfd: Xvfb picks a free display number itself and writes it to the pipe (no race with
+        # another Xvfb started at the same time, by another test run on this machine).
+        r, w = os.pipe()
+        self.proc = subprocess.Popen(["Xvfb", "-displayfd", str(w), "-screen", "0", f"{self.size[0]}x{self.size[1]}x24",
                                       "-nolisten", "tcp", "-extension", "Composite"],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 10
-        while not Path(f"/tmp/.X11-unix/X{n}").exists():
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"Xvfb {self.display} did not start")
-            time.sleep(0.05)
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, pass_fds=(w,))
+        os.close(w)
+        with os.fdopen(r) as f:
+            n = f.readline().strip()
+        if not n.isdigit():
+            raise RuntimeError(f"Xvfb did not start (exit code {self.proc.poll()})")
+        self.display = f":{n}"
         return self.display
 
     def __exit__(self, *exc) -> None:
@@ -108,12 +103,15 @@ def screenshot(rrd: Path, png: Path, *, tab: int = 0, settle_s: float = 12.0, ti
         env = _env(display, Path(tmp))
         argv = [str(RERUN), str(rrd), "--bind", "127.0.0.1", "--port", str(_free_port()),
                 "--window-size", f"{WINDOW[0]}x{WINDOW[1]}", "--hide-welcome-screen"]
-        viewer = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        log = open(Path(tmp) / "viewer.log", "w+")
+        viewer = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT)
         try:
             deadline = time.monotonic() + timeout_s
             while not _xdotool(env, "search", "--name", "Rerun").stdout.strip():
                 if viewer.poll() is not None:
-                    raise RuntimeError(f"the viewer exited with code {viewer.returncode} before showing a window")
+                    log.seek(0)
+                    raise RuntimeError(f"the viewer exited with code {viewer.returncode} before showing a window:\n"
+                                       + log.read()[-3000:])
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"no viewer window after {timeout_s:g} s")
                 time.sleep(0.2)
@@ -131,6 +129,7 @@ def screenshot(rrd: Path, png: Path, *, tab: int = 0, settle_s: float = 12.0, ti
             except subprocess.TimeoutExpired:
                 viewer.kill()
                 viewer.wait()
+            log.close()
         return png
 
 

@@ -59,7 +59,7 @@ def test_replay_without_a_router_says_so_in_one_line(env, tmp_path):
     t0 = time.monotonic()
     p = twotank("replay", str(mcap), "--speed", "10", "--connect", f"127.0.0.1:{port}", env=env)
     assert p.returncode == 2
-    assert f"no Zenoh router is listening at tcp/127.0.0.1:{port}" in p.stderr and "twotank run" in p.stderr
+    assert f"no Zenoh router is listening at tcp/127.0.0.1:{port}." in p.stderr and "twotank run" in p.stderr
     assert "orchestrator" not in p.stderr and "Json5" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
     assert time.monotonic() - t0 < 40
 
@@ -120,3 +120,41 @@ def test_help_is_whole_sentences(env, verb):
     assert p.returncode == 0, p.stderr
     desc = p.stdout.split("\n\n")[1].strip()  # argparse: usage, blank line, description
     assert desc.endswith((".", ")")) and "``" not in desc, desc
+
+
+def test_run_given_a_scenario_says_so(env):
+    p = twotank("run", "deploy/scenarios/paper-nominal.toml", env=env)
+    assert p.returncode == 2
+    assert "is a scenario file, not a deploy file" in p.stderr and "twotank simulate" in p.stderr
+    assert "unknown field" not in p.stderr
+
+
+def test_run_refuses_a_non_empty_out(env, tmp_path):
+    out = tmp_path / "used"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")
+    p = twotank("run", "deploy/paper-nominal.toml", "--out", str(out), env=env)
+    assert p.returncode == 2 and "is not empty (it holds summary.json)" in p.stderr
+    assert sorted(x.name for x in out.iterdir()) == ["summary.json"]  # nothing started, nothing written
+
+
+def test_run_prints_the_comparison_table_and_a_rig_run_is_not_simulated(env, tmp_path):
+    p = twotank("run", "deploy/paper-nominal.toml", "--out", str(tmp_path / "sim"), "--no-progress",
+                "--set", "duration_s=20", env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "IAE (cm·s)" in p.stdout and "nominal" in p.stdout  # the table, on stdout
+    assert "20 s simulated in" in p.stderr
+    assert list((tmp_path / "sim").glob("*.rrd"))  # a relative or absolute --out: the recording is in it
+    p = twotank("run", "deploy/rig-emulated.toml", "--out", str(tmp_path / "rig"), "--no-progress", "--no-table",
+                "--set", "duration_s=3", env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "3 s run on the rig (nominal) in" in p.stderr and "simulated" not in p.stderr
+    assert "IAE (cm·s)" not in p.stdout
+
+
+def test_relative_out_puts_the_recording_there(env, tmp_path):
+    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", str(ROOT / "deploy" / "paper-nominal.toml"),
+                        "--out", "rel", "--no-progress", "--no-table", "--set", "duration_s=5"],
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert list((tmp_path / "rel").glob("*.rrd")) and list((tmp_path / "rel").glob("*.mcap"))

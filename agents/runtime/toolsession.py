@@ -81,16 +81,19 @@ def tool_zenoh(args: argparse.Namespace, connect_timeout_s: float, user: str = "
 
 def open_tool_session(zc: ZenohConfig, role: str):
     """A client session for ``zc`` as ``role``. Raises ConfigError (credentials file; nothing
-    listening at any endpoint within its connect timeout, with what to do) or zenoh's error (refused)."""
+    listening at any endpoint once Zenoh gave up, with what to do) or zenoh's error (refused)."""
     import zenoh
 
     from agents.runtime.session import zenoh_config
 
-    timeout_s = zc.connect_timeout_ms / 1000 if zc.connect_timeout_ms >= 0 else 3600.0
-    if not wait_reachable(list(zc.connect), timeout_s):
-        raise ConfigError(f"no Zenoh router is listening at {', '.join(zc.connect)} (waited {timeout_s:g} s). "
-                          f"Start the lab first (`twotank run DEPLOY.toml` starts its router on 127.0.0.1), "
-                          f"or run one alone (`twotank router --listen tcp/127.0.0.1:7447`), or give "
-                          f"--connect the router's endpoint")
-
-    return zenoh.open(zenoh_config(zc, mode="client", kind=role, name=role))
+    try:
+        return zenoh.open(zenoh_config(zc, mode="client", kind=role, name=role))
+    except Exception:
+        # Zenoh's own error here is a raw Rust one ("Unable to connect to any of [...]! at
+        # .../orchestrator.rs"): when nothing listens at all, say that, and what to do.
+        if not wait_reachable(list(zc.connect), 0.0):
+            raise ConfigError(f"no Zenoh router is listening at {', '.join(zc.connect)}. Start the lab first "
+                              f"(`twotank run DEPLOY.toml` starts its router on 127.0.0.1), or run one alone "
+                              f"(`twotank router --listen tcp/127.0.0.1:7447`), or give --connect the router's "
+                              f"endpoint") from None
+        raise
