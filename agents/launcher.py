@@ -629,6 +629,10 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-table", action="store_true", help="do not print the comparison table at the end")
     args = ap.parse_args(argv)
+    from agents.scenario import absolute_file_overrides
+
+    # model files given on the command line are relative to this directory; the agents run elsewhere
+    args.overrides = absolute_file_overrides(args.overrides)
     try:
         not_a_scenario(args.deploy)
         loaded = load_deploy(args.deploy, args.overrides)
