@@ -79,8 +79,9 @@ def connectable(ep: str) -> str:
 class Proc:
     """A child process of the launcher: what it is, its Popen, its log file."""
 
-    def __init__(self, label: str, argv: list[str], log_path: Path, env: dict):
+    def __init__(self, label: str, argv: list[str], log_path: Path, env: dict, stop_phase: int = 0):
         self.label = label
+        self.stop_phase = stop_phase  # stop_all stops lower phases first (STOP_* below)
         self.log_path = log_path
         self._log = open(log_path, "wb")
         self.popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
@@ -128,23 +129,32 @@ def wait_listening(router: Proc, timeout_s: float, stop: threading.Event | None 
     return False
 
 
+#: stop_all's order: the agents, then those that record the others (they see them go), then the router.
+STOP_AGENT, STOP_RECORDER, STOP_ROUTER = 0, 1, 2
+
+
 def stop_all(procs: list[Proc], grace_s: float = 5.0) -> None:
-    """SIGTERM every live process, wait up to ``grace_s``, SIGKILL what is left (by pid), reap all."""
-    for p in procs:
-        if p.poll() is None:
+    """SIGTERM every live process, wait up to ``grace_s``, SIGKILL what is left (by pid), reap all;
+    phase by phase (:data:`STOP_AGENT`, then :data:`STOP_RECORDER`, then :data:`STOP_ROUTER`): a
+    recorder stopped after the agents has already seen every other token go away, so it need not
+    linger for them (its teardown was a fixed 0.5 s wait), and the router goes last."""
+    for phase in sorted({p.stop_phase for p in procs}):
+        group = [p for p in procs if p.stop_phase == phase]
+        for p in group:
+            if p.poll() is None:
+                try:
+                    p.popen.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + grace_s
+        for p in group:
             try:
-                p.popen.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-    deadline = time.monotonic() + grace_s
-    for p in procs:
-        try:
-            p.popen.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            print(f"twotank run: {p.label} (pid {p.pid}) ignored SIGTERM: killing it", file=sys.stderr)
-            p.popen.kill()
-            p.popen.wait()
-        p.close_log()
+                p.popen.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                print(f"twotank run: {p.label} (pid {p.pid}) ignored SIGTERM: killing it", file=sys.stderr)
+                p.popen.kill()
+                p.popen.wait()
+            p.close_log()
 
 
 class Collector:
@@ -376,7 +386,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                     argv.append("--cpu-placement")
                 if dep.router.config:
                     argv += ["--config", str((Path(loaded.path).parent / dep.router.config).resolve())]
-                router = Proc("router", argv, out / "logs" / "router.log", env)
+                router = Proc("router", argv, out / "logs" / "router.log", env, stop_phase=STOP_ROUTER)
                 procs.append(router)
                 if not wait_listening(router, dep.lockstep.start_timeout_s, stop):
                     if stop.is_set():
@@ -421,7 +431,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                 argv += ["--out", str(out)]
             n = restarts.get(key, 0)
             log = out / "logs" / (f"{a.rig}.{a.name}.log" if n == 0 else f"{a.rig}.{a.name}.{n}.log")
-            p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, log, env)
+            p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, log, env,
+                     stop_phase=STOP_RECORDER if a.kind == "recorder" else STOP_AGENT)
             procs.append(p)
             agent_procs[key] = p
             return p

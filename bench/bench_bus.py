@@ -72,11 +72,11 @@ s.close()
 '''
 
 
-def round_trip(mode: str, n: int, placed: bool = True) -> float:
+def round_trip(mode: str, n: int, placed: bool = True, port: int | None = None) -> float:
     """Mean seconds per round trip of the bare ping-pong chain (mode: 'router' or 'peer'); placed:
     the three processes on one core as the agents' critical path (agents/runtime/session.py), else
-    left to the kernel (zenoh.cpu_placement = false)."""
-    port = free_port()
+    left to the kernel (zenoh.cpu_placement = false); port: the endpoint's (default: a free one)."""
+    port = port or free_port()
     ep = f"tcp/127.0.0.1:{port}"
     env, flag = ENV, "1" if placed else "0"
     procs = []

@@ -25,7 +25,6 @@ recording with a gap where the recorder was down.
 from __future__ import annotations
 
 import argparse
-import gc
 import time
 import uuid
 from pathlib import Path
@@ -39,6 +38,7 @@ from agents.runtime.agent import WAKE, Agent, run_agent
 from twotank_msgs import keys
 
 _DATA, _LIVE = "d", "l"
+LINGER_QUIET_S = 0.2  #: the stop linger ends after this long without a sample or token change, s
 
 
 class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -52,8 +52,9 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     batch_rows, batch_ms: Rerun batching (rows over all entities, ms), whichever comes first.
     flush_s: the archive is flushed (its chunk closed and written) at least this often, s.
     inbox: capacity of the callback → worker queue, items.
-    linger_s: after SIGTERM/SIGINT, keep recording this long (s) before closing: samples in flight
-      and the other agents' tokens going away (a launcher stops everyone at once) still get in.
+    linger_s: after SIGTERM/SIGINT, keep recording up to this long (s) before closing, and stop
+      earlier once nothing has come for LINGER_QUIET_S: samples in flight and the other agents'
+      tokens going away (stopped together with the recorder) still get in.
     """
 
     kind: Literal["recorder"] = "recorder"
@@ -117,33 +118,21 @@ def make_body(out: str | None, run: str | None):
         subs = [sess.declare_subscriber(keys.ALL, on_sample),
                 sess.liveliness().declare_subscriber(keys.alive_all("*"), on_token, history=True)]
 
-        def open_writers():
-            # Rerun and mcap are imported here, not at the top: every process that loads a deploy
-            # file naming a recorder imports this module (for RecorderConfig), and `import rerun`
-            # costs 0.3-0.7 s of CPU (mcap 0.03-0.05 s; python -X importtime).
-            from agents.recorder import archive
-            from agents.recorder.rrd import RrdWriter
+        # Rerun and mcap are imported here, not at the top: every process that loads a deploy file
+        # naming a recorder imports this module (for RecorderConfig), and `import rerun` costs
+        # 0.3-0.7 s of CPU (mcap 0.03-0.05 s; python -X importtime) in each. The files are open
+        # before the token goes up: what the recorder has received is on disk by its next flush.
+        from agents.recorder import archive
+        from agents.recorder.rrd import RrdWriter
 
-            rrdw = RrdWriter(rrd_path, rigs=rigs, grpc_bind=grpc_bind(cfg.grpc), recording_id=rid,
-                             batch_rows=cfg.batch_rows, batch_ms=cfg.batch_ms, grpc_memory_limit=cfg.grpc_memory_limit)
-            arch = archive.ArchiveWriter(mcap_path, metadata={
-                "run": name, "rigs": ",".join(rigs), "recording_id": rid, "deploy": agent.loaded.path,
-                "mode": agent.deploy.mode, "started_ns": str(time.time_ns())})
-            gc.freeze()  # Rerun's module objects too, as ready() does for the rest: no collection walks them
-            agent.log.info("writing %s and %s%s", rrd_path, mcap_path,
-                           f"; live stream at {rrdw.grpc_uri}" if rrdw.grpc_uri else "")
-            return archive, rrdw, arch
-
-        # Without a live stream, the token goes up as soon as the subscribers are declared and
-        # what arrives waits in the inbox while Rerun loads: the whole lab waited for that import
-        # at start-up (the plant starts once every token is up). With one, its port is bound
-        # first, so a port in use fails before the token (the launcher names the recorder).
-        if cfg.grpc:
-            archive, rrdw, arch = open_writers()
-            agent.ready()
-        else:
-            agent.ready()
-            archive, rrdw, arch = open_writers()
+        rrdw = RrdWriter(rrd_path, rigs=rigs, grpc_bind=grpc_bind(cfg.grpc), recording_id=rid,
+                         batch_rows=cfg.batch_rows, batch_ms=cfg.batch_ms, grpc_memory_limit=cfg.grpc_memory_limit)
+        arch = archive.ArchiveWriter(mcap_path, metadata={
+            "run": name, "rigs": ",".join(rigs), "recording_id": rid, "deploy": agent.loaded.path,
+            "mode": agent.deploy.mode, "started_ns": str(time.time_ns())})
+        agent.log.info("writing %s and %s%s", rrd_path, mcap_path,
+                       f"; live stream at {rrdw.grpc_uri}" if rrdw.grpc_uri else "")
+        agent.ready()
 
         stats = {"messages": 0, "liveliness": 0, "foreign": 0}
         reported_drops = 0
@@ -194,12 +183,16 @@ def make_body(out: str | None, run: str | None):
                         reported_drops = agent.inbox.dropped
                         agent.event("recorder.dropped", f"inbox full: {reported_drops} samples dropped so far",
                                     severity="warning", data={"dropped": reported_drops})
-            # Stop: linger (in-flight samples, the others' tokens going), then write what is queued.
+            # Stop: linger (in-flight samples, the others' tokens going), then write what is queued;
+            # the linger ends early once nothing has come for LINGER_QUIET_S (twotank run stops
+            # the recorder after the other agents: by then their tokens are gone already).
             t_end = time.monotonic() + cfg.linger_s
-            while time.monotonic() < t_end:
+            quiet_until = time.monotonic() + LINGER_QUIET_S
+            while (now_s := time.monotonic()) < t_end and now_s < quiet_until:
                 item = get(0.02)
                 if item is not None and item[0] != WAKE:
                     handle(item)
+                    quiet_until = time.monotonic() + LINGER_QUIET_S
             for s in subs:
                 s.undeclare()
             item = get_nowait()

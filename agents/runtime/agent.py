@@ -182,6 +182,8 @@ class ParamStore:
 
     def take(self) -> tuple[msgspec.Struct, dict[str, Any]] | None:
         """The next queued (new params, changes) and make it current, or None. Agent thread only."""
+        if self._pending.empty():  # the common case, once per sample: no exception raised and caught
+            return None
         try:
             new, changes = self._pending.get_nowait()
         except queue.Empty:

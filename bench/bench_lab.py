@@ -1,0 +1,336 @@
+"""The lab's speed ladder, in ONE run: floor → bare loop → minimal lab → full lab, and start-up.
+
+    python bench/bench_lab.py [--steps 3000] [--repeat 3] [--startup-runs 5] [--modes router,peer]
+
+Every figure is measured in this run, on this machine, with the agents' process placement
+(``zenoh.cpu_placement``, the default). Rungs, each through a ``twotank router`` and with peer
+links:
+
+1. floor: the bare Zenoh round trip between two processes (40 B, callback → queue hand-off;
+   bench/bench_bus.py's chain), µs per round trip;
+2. bare lock-step loop: two raw zenoh-python processes, plant ↔ controller, the lab's messages
+   (``twotank_msgs`` codec), kernels (``agents.plant.model.step``, the deploy file's law) and
+   step order, and nothing else (no runtime, scheduler, safety, params, liveliness);
+2b. (router only) the bare loop with four passive subscribers of both its streams (Zenoh FIFO
+   channels drained every 10 ms, on the listener core) — as many listeners as the full lab has on
+   ``levels`` (scheduler, metrics, recorder, the launcher's trace): what the router's fan-out costs;
+3. minimal lab: ``twotank run`` of deploy/paper-nominal.toml with only plant, controller and
+   scheduler;
+4. full lab: ``twotank run deploy/paper-nominal.toml`` as shipped (recorder, metrics and the
+   launcher's trace included).
+
+For each: × real time of the loop (sample 0 → N; the plant's ``run.end`` for the lab) and of the
+whole command (exec → exit: start-up and teardown included), µs per step, and the ratios to the
+floor and to the bare loop. Then start-up (exec of ``twotank run`` → its "agents up" line) and
+teardown (the plant's last sample → the command's exit) over ``--startup-runs`` short runs, and
+where the CPU of a full-lab step goes (per process, on both cores).
+
+Targets (issue 11): start-up ≤ 1.5 s, teardown ≤ 1 s; full lab ≥ 150× via the router and ≥ 250×
+with peer links; a step ≤ 1.5× the round trip. The machine may be shared: read the ratios, which
+come from the same run, before the absolute figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import zlib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import bench_bus  # noqa: E402
+from agents.launcher import free_port  # noqa: E402
+from agents.runtime.session import _cpus  # noqa: E402
+
+ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+DEPLOY = "deploy/paper-nominal.toml"
+
+#: The bare lock-step loop: argv = role mode endpoint deploy steps. The plant prints its loop time.
+BARE = r'''
+import json, queue, sys, time, zenoh
+role, mode, ep, deploy, n = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5])  # [6]: listeners, [7]: index
+from agents.runtime.deploy import load_deploy
+from agents.runtime.session import place_threads
+from agents.plant import model
+from agents.plant.model import coefficients
+from agents.scheduler import kernel
+from twotank_msgs.codec import Decoder, encode
+from twotank_msgs.messages import Levels, Pump
+loaded = load_deploy(deploy, [f"duration_s={n * 0.1:g}"])
+rig = loaded.deploy.rigs[0].name
+scen = loaded.scenarios[rig]
+c = zenoh.Config()
+c.insert_json5("mode", json.dumps(mode))
+c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("scouting/gossip/enabled", "false")
+c.insert_json5("scouting/delay", "0")
+if mode == "peer" and role == "plant":  # the others dial the plant
+    c.insert_json5("listen/endpoints", json.dumps([ep]))
+else:
+    c.insert_json5("connect/endpoints", json.dumps([ep]))
+    c.insert_json5("connect/timeout_ms", "-1")
+    c.insert_json5("connect/retry", '{"period_init_ms": 20, "period_max_ms": 100, "period_increase_factor": 2}')
+place_threads("listener" if role == "listener" else "critical", [ep])
+s = zenoh.open(c)
+q = queue.SimpleQueue()
+inkey, outkey = ("bare/pump", "bare/levels") if role == "plant" else ("bare/levels", "bare/pump")
+sub = s.declare_subscriber(inkey, lambda smp: q.put(smp.payload.to_bytes()))
+pub = s.declare_publisher(outkey, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+tok = s.liveliness().declare_token("bare/alive/" + role)
+ts, N, sub_n = float(scen.ts_s), scen.n_samples, int(scen.substeps)
+if role == "listener":  # a passive subscriber of both streams (FIFO, drained every 10 ms), as the lab's listeners
+    subs = [s.declare_subscriber(k, zenoh.handlers.FifoChannel(1_000_000)) for k in ("bare/levels", "bare/pump")]
+    tok2 = s.liveliness().declare_token("bare/alive/listener" + sys.argv[7])
+    got = 0
+    while got < 2 * N + 1:
+        for x in subs:
+            while x.try_recv() is not None:
+                got += 1
+        time.sleep(0.01)
+elif role == "plant":
+    want = {"bare/alive/controller"} | {f"bare/alive/listener{i}" for i in range(int(sys.argv[6]))}
+    ls = s.liveliness().declare_subscriber("bare/alive/*", zenoh.handlers.FifoChannel(64), history=True)
+    seen = set()
+    while not want <= seen:
+        seen.add(str(ls.recv().key_expr))
+    kt = coefficients(scen.plant_params())
+    h1, h2, u_applied = float(scen.initial.h1_cm), float(scen.initial.h2_cm), 0.0
+    dec, step, get = Decoder("pump"), model.step, q.get
+    events = scen.disturbances
+    print("start", flush=True)
+    t0 = time.perf_counter()
+    for k in range(N + 1):
+        t = k * ts
+        pub.put(encode(Levels(t=t, seq=k, h1=h1, h2=h2, u_applied=u_applied,
+                              overflow=bool(model.overflowing(h1, h2, kt)), u_cmd_last=u_applied)))
+        if k == N:
+            break
+        p = dec.decode(get(timeout=10))
+        u = min(12.0, max(0.0, p.u))
+        d = kernel.disturbance(t, events)
+        h1, h2 = step(h1, h2, u, d.q_in, d.outlet1_scale, kt, ts, sub_n)
+        u_applied = u
+    print(time.perf_counter() - t0, h1, flush=True)
+else:
+    cfg = loaded.find_kind(rig, "controller").config
+    spec, gains = cfg.law_gains(scen)
+    P = spec.prepare(gains, coefficients(scen.model_params()), ts)
+    tab = kernel.table(scen.reference)
+    dec, get, state = Decoder("levels"), q.get, None
+    while True:
+        lv = dec.decode(get())
+        if state is None:
+            state = spec.init(P, lv)
+        u, state, _ = spec.step(lv, kernel.reference(lv.t, tab), state, P)
+        pub.put(encode(Pump(t=lv.t, seq=lv.seq, u=float(u), source="controller")))
+        if lv.seq == N:
+            break
+s.close()
+'''
+
+
+def bare_loop(mode: str, n: int, listeners: int = 0, port: int | None = None) -> dict:
+    """The bare lock-step loop (module docstring, rung 2) over ``n`` samples, with ``listeners``
+    passive subscribers of both its streams (rung 2b; router only): loop_s (the plant's
+    sample 0 -> N), whole_s (router and both processes spawned -> all exited), and, as
+    bench_bus.run_deploy gives them, ``cpu`` (per process, schedstat sampled every 0.1 s), ``t_up``
+    (the loop's start) and ``ends`` (for bench_bus.breakdown)."""
+    ep = f"tcp/127.0.0.1:{port or free_port()}"
+    procs: dict[str, subprocess.Popen] = {}
+    t0 = time.perf_counter()
+    try:
+        if mode == "router":
+            procs["router"] = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep,
+                                                "--cpu-placement"], cwd=ROOT, env=ENV, stderr=subprocess.DEVNULL)
+        zmode = "client" if mode == "router" else "peer"
+        lst = str(listeners)
+        procs["bare/plant"] = plant = subprocess.Popen([sys.executable, "-c", BARE, "plant", zmode, ep, DEPLOY, str(n), lst],
+                                                       cwd=ROOT, env=ENV, stdout=subprocess.PIPE, text=True)
+        procs["bare/controller"] = ctrl = subprocess.Popen([sys.executable, "-c", BARE, "controller", zmode, ep, DEPLOY,
+                                                            str(n), lst], cwd=ROOT, env=ENV)
+        for i in range(listeners):
+            procs[f"bare/listener{i}"] = subprocess.Popen([sys.executable, "-c", BARE, "listener", zmode, ep, DEPLOY,
+                                                           str(n), lst, str(i)], cwd=ROOT, env=ENV)
+        lines: list[tuple[float, str]] = []
+        reader = threading.Thread(target=lambda: lines.extend((time.perf_counter(), ln) for ln in plant.stdout),
+                                  daemon=True)
+        reader.start()
+        series: dict[str, list] = {}
+        while plant.poll() is None and time.perf_counter() - t0 < 300:
+            now = time.perf_counter()
+            for label, p in procs.items():
+                st = bench_bus._schedstat(p.pid)
+                if st is not None:
+                    series.setdefault(label, []).append((now, st))
+            time.sleep(0.1)
+        for p in procs.values():
+            if p is not procs.get("router"):
+                p.wait(60)
+        reader.join(5)
+        whole = time.perf_counter() - t0
+        t_start = next(t for t, ln in lines if ln.startswith("start"))
+        loop_s = float(next(ln for _, ln in lines if not ln.startswith("start")).split()[0])
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.terminate()
+                p.wait(10)
+    return {"loop_s": loop_s, "whole_s": whole, "samples": n, "cpu": series, "t_up": t_start,
+            "ends": [{"wall_s": loop_s, "samples": n}]}
+
+
+MINIMAL = """# bench/bench_lab.py: deploy/paper-nominal.toml with only the plant, the controller and the scheduler
+scenario = "paper-nominal"
+mode = "lockstep"
+[zenoh]
+mode = "client"
+[router]
+listen = ["tcp/127.0.0.1:0"]
+[lockstep]
+timeout_s = 2.0
+window = 200
+[safety]
+overflow_cm = 29.0
+overflow_release_cm = 28.0
+watchdog_periods = 3
+[[rigs]]
+name = "nominal"
+[rigs.agents.plant]
+kind = "plant"
+[rigs.agents.controller]
+kind = "controller"
+law = "ntsmc"
+[rigs.agents.scheduler]
+kind = "scheduler"
+"""
+
+
+def port_on_core(i: int) -> int:
+    """A free port whose endpoint places a run's critical path on CPU ``i`` (mod the CPU count;
+    :func:`agents.runtime.session.place_threads` picks the core from the port): every rung of a
+    round then shares one core, whatever else the machine runs on the other."""
+    cpus = _cpus()
+    while True:
+        p = free_port()
+        if zlib.crc32(str(p).encode()) % len(cpus) == i % len(cpus):
+            return p
+
+
+def lab(deploy: str, n: int, peer: bool, port: int | None = None) -> dict:
+    """``twotank run`` of ``deploy`` over ``n`` samples: bench_bus.run_deploy's result plus loop_s
+    (the plant's run.end wall_s), whole_s, up_s (exec → "agents up") and down_s (last sample → exit)."""
+    sets = [f"duration_s={n * 0.1:g}"] + (['zenoh.mode="peer"'] if peer else [])
+    if port and not peer:
+        sets.append(f'router.listen=["tcp/127.0.0.1:{port}"]')
+    t0 = time.perf_counter()
+    r = bench_bus.run_deploy(deploy, *sets)
+    end = r["ends"][0]
+    r.update(loop_s=end["wall_s"], whole_s=r["wall_s"], samples=end["samples"],
+             up_s=(r["t_up"] - t0) if r["t_up"] else float("nan"))
+    r["down_s"] = r["whole_s"] - r["up_s"] - r["loop_s"]
+    return r
+
+
+def _pick(runs: list[dict], best: bool) -> dict:
+    """The run with the shortest loop (best) or the median one (runs of one rung)."""
+    runs = sorted(runs, key=lambda x: x["loop_s"])
+    return runs[0] if best else runs[(len(runs) - 1) // 2]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--steps", type=int, default=3000, help="lock-step samples per run (Ts = 0.1 s)")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="rounds over every rung, interleaved (a burst of load hits one round, not one rung)")
+    ap.add_argument("--startup-runs", type=int, default=5, help="short runs (10 samples) timing start-up and teardown")
+    ap.add_argument("--modes", default="router,peer", help="router, peer or both (default)")
+    args = ap.parse_args()
+    n, modes = args.steps, args.modes.split(",")
+    print(f"bench_lab: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start "
+          f"(a shared machine shows in the absolute figures; the ratios come from this same run)")
+    runs: dict[tuple[str, str], list] = {}
+    with tempfile.TemporaryDirectory() as d:
+        minimal = Path(d) / "paper-nominal-minimal.toml"
+        minimal.write_text(MINIMAL.replace('scenario = "paper-nominal"',
+                                           f'scenario = "{(ROOT / "deploy/scenarios/paper-nominal.toml").as_posix()}"'))
+        for i in range(args.repeat):
+            for mode in modes:
+                # Via the router, round i puts every rung's critical path on core i (mod the cores);
+                # peer runs' ports are the launcher's, their core is whichever it gives.
+                peer = mode == "peer"
+                port = (lambda: None) if peer else (lambda: port_on_core(i))
+                rt = bench_bus.round_trip(mode, n, True, port())
+                runs.setdefault((mode, "floor"), []).append({"loop_s": rt * n, "samples": n})
+                runs.setdefault((mode, "bare"), []).append(bare_loop(mode, n, 0, port()))
+                if mode == "router":
+                    runs.setdefault((mode, "bare+4"), []).append(bare_loop(mode, n, 4, port()))
+                runs.setdefault((mode, "minimal"), []).append(lab(str(minimal), n, peer, port()))
+                runs.setdefault((mode, "full"), []).append(lab(DEPLOY, n, peer, port()))
+        ups = [lab(DEPLOY, 10, False) for _ in range(args.startup_runs)]
+
+    sim = n * 0.1
+    print(f"\n1-4. lock-step, {n} samples of Ts = 0.1 s ({sim:g} s simulated) per run, {args.repeat} rounds; "
+          f"placement as the agents (one core for the critical path)")
+    labels = {"floor": "1. floor: bare round trip", "bare": "2. bare lock-step loop (2 processes)",
+              "bare+4": "2b. bare loop + 4 passive listeners", "minimal": "3. minimal lab (plant, ctrl, sched)",
+              "full": "4. full lab (paper-nominal.toml)"}
+    for mode in modes:
+        print(f"\n   {'via a Python router' if mode == 'router' else 'peer links'}: best of {args.repeat} "
+              f"(median of {args.repeat})")
+        print(f"   {'':38s} {'x real time':>16s} {'(whole cmd)':>16s} {'per step us':>16s} {'/ floor':>14s} "
+              f"{'/ bare':>14s}")
+        rungs = [rung for rung in labels if (mode, rung) in runs]
+        picks = {best: {rung: _pick(runs[(mode, rung)], best) for rung in rungs} for best in (True, False)}
+        for rung in rungs:
+            label = labels[rung]
+            cells = []
+            for best in (True, False):
+                x, fl, bare = picks[best][rung], picks[best]["floor"], picks[best]["bare"]
+                step = x["loop_s"] / x["samples"]
+                cells.append((sim / x["loop_s"], sim / x["whole_s"] if "whole_s" in x else None, step * 1e6,
+                              step / (fl["loop_s"] / fl["samples"]), step / (bare["loop_s"] / bare["samples"])))
+            (a1, w1, s1, f1, b1), (a2, w2, s2, f2, b2) = cells
+            whole = f"{w1:7.1f}x ({w2:5.1f}x)" if w1 is not None else " " * 16
+            print(f"   {label:38s} {a1:7.1f}x ({a2:5.1f}x) {whole} {s1:7.1f} ({s2:6.1f}) {f1:5.2f}x ({f2:4.2f}x) "
+                  f"{b1:5.2f}x ({b2:4.2f}x)")
+        full, fl = picks[True]["full"], picks[True]["floor"]
+        step = full["loop_s"] / full["samples"]
+        tgt = 150 if mode == "router" else 250
+        print(f"   full lab (best round): {sim / full['loop_s']:.1f}x real time (target >= {tgt}x), a step "
+              f"{step / (fl['loop_s'] / n):.2f}x the round trip (target <= 1.5x)")
+        per_round = [(f["loop_s"] / f["samples"]) / (r["loop_s"] / r["samples"])
+                     for f, r in zip(runs[(mode, "full")], runs[(mode, "floor")])]
+        per_bare = [(f["loop_s"] / f["samples"]) / (b["loop_s"] / b["samples"])
+                    for f, b in zip(runs[(mode, "full")], runs[(mode, "bare")])]
+        print(f"   full lab / floor, round by round: {', '.join(f'{x:.2f}x' for x in per_round)}; "
+              f"/ bare loop: {', '.join(f'{x:.2f}x' for x in per_bare)}")
+        print("   where the CPU goes (median round), bare loop:")
+        print(bench_bus.breakdown(picks[False]["bare"]))
+        print("   full lab:")
+        print(bench_bus.breakdown(picks[False]["full"]))
+
+    print(f"\n5. start-up and teardown of `twotank run {DEPLOY}` (router, 10 samples), over {len(ups)} runs")
+    if ups:
+        up, down = [u["up_s"] for u in ups], [u["down_s"] for u in ups]
+        print(f"   exec -> 'agents up': median {statistics.median(up):.2f} s, min {min(up):.2f}, max {max(up):.2f} "
+              f"(target <= 1.5 s)")
+        print(f"   last sample -> exit: median {statistics.median(down):.2f} s, min {min(down):.2f}, max {max(down):.2f} "
+              f"(target <= 1 s)")
+        lx = [r for k, v in runs.items() if k[1] == "full" for r in v]
+        if lx:
+            print("   full-lab runs above, start-up / teardown: " + ", ".join(f"{r['up_s']:.2f} / {r['down_s']:.2f}" for r in lx))
+    print(f"\nload average at end {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
