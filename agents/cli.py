@@ -16,6 +16,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "param": ("agents.runtime.paramcli:cli", "read or change an agent's parameters at run time"),
     "emulate-rig": ("agents.rig.emulator:cli", "emulate the Arduino rig on a pseudo-terminal"),
     "calibrate": ("agents.rig.calibrate:cli", "record raw sensor readings at known levels, write the calibration"),
+    "identify": ("agents.identify.cli:cli", "fit a rig's physical parameters to its recordings, write a model file"),
     "replay": ("agents.recorder.replay:cli", "republish an MCAP archive on Zenoh"),
     "export": ("agents.recorder.export:cli", "rebuild a Rerun .rrd from an MCAP archive"),
     "report": ("agents.recorder.report:cli", "turn run directories into a Markdown report with figures"),

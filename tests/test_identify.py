@@ -1,0 +1,147 @@
+"""`twotank identify`: from a recording of the identification staircase to a model file that makes
+the model-based laws right (issue "From a rig's recording to its model").
+
+The staircase is shortened (9 steps of 60 s instead of 240 s: the same code path, 540 s of data)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from agents.identify import kernel, recording
+from agents.identify.fit import fit
+from agents.plant.model import preset
+from agents.scenario import load_model_file, load_scenario
+from agents.simulate import run_comparison, simulate
+
+ROOT = Path(__file__).resolve().parent.parent
+SHORT = ["controllers.staircase.step_s=60", "duration_s=540"]
+TRUTH = kernel.physical_of(msgspec.structs.replace(preset("paper-fit"), Kp_scale=0.9, s1_scale=1.1))
+
+
+def twotank(*args, cwd=ROOT, timeout=120):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def staircase_run(tmp_path_factory):
+    """A noisy (0.05 cm) shortened staircase of experiment-external's rig: pump 10 % weaker, tank-1
+    outlet 10 % larger than paper-fit (deploy/scenarios/identify-staircase.toml)."""
+    out = tmp_path_factory.mktemp("staircase")
+    scen = load_scenario("identify-staircase", SHORT)
+    assert scen.sensors.noise_std_cm == 0.05
+    assert scen.plant_params().Kp_scale == 0.9 and scen.plant_params().s1_scale == 1.1
+    run_comparison(scen, ["staircase"], out)
+    return out
+
+
+def steady_errors(model_file: str | None) -> list[float]:
+    over = [f"model.file={model_file}"] if model_file else []
+    scen = load_scenario("experiment-external", over)
+    res = simulate(scen, scen.gains("bc"))
+    return [p.steady_error_pct for p in res.metrics.plateaus]
+
+
+def test_identified_from_a_noisy_staircase_within_1_percent_then_bc_holds_every_plateau(staircase_run, tmp_path):
+    model = tmp_path / "rig-model.toml"
+    p = twotank("identify", str(staircase_run), "--out", str(model))
+    assert p.returncode == 0, p.stderr
+    for name in ("Kp", "s1", "s2", "95 % interval", "held-out fit"):
+        assert name in p.stdout
+    got = kernel.physical_of(load_model_file(model))
+    for name in ("Kp", "s1", "s2"):
+        assert abs(getattr(got, name) / getattr(TRUTH, name) - 1.0) < 0.01, (name, getattr(got, name), getattr(TRUTH, name))
+    # the fit report, next to the model file
+    for f in ("rig-model-fit.csv", "rig-model-params.csv", "rig-model-fit.png"):
+        assert (tmp_path / f).stat().st_size > 0, f
+    nominal = steady_errors(None)
+    identified = steady_errors(str(model))
+    print(f"BC steady error on experiment-external: nominal model {nominal}, identified model {identified}")
+    assert min(nominal) > 3.0  # 4.6 / 3.6 / 5.1 % with paper-fit as the model
+    assert len(identified) == 3 and max(identified) < 1.0
+
+
+def test_the_archive_of_a_distributed_run_gives_the_trace_of_its_run_directory(tmp_path):
+    """The recorder's .mcap (levels' u_applied as the input) and the launcher's trace (pump commands)
+    are the same recording: identify reads either. (300 s of lock-step: long enough that the
+    recorder, which loads Rerun after its token is up, has its archive open before the run ends even
+    on a loaded machine.)"""
+    p = twotank("run", "deploy/identify-staircase.toml", "--out", str(tmp_path), "--no-progress",
+                "--set", "controllers.staircase.step_s=30", "--set", "duration_s=270")
+    assert p.returncode == 0, p.stderr
+    assert "ignored SIGTERM" not in p.stderr, p.stderr
+    (a,) = recording.read([tmp_path])
+    (b,) = recording.read([tmp_path / "identify-staircase.mcap"])
+    assert a.rig == b.rig == "ident" and a.ts_s == b.ts_s == 0.1
+    for name in ("t", "h1", "h2", "u"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert len(set(a.u.tolist())) == 9  # the nine steps
+
+
+def test_a_recording_that_never_excites_the_parameters_is_named_not_a_confident_answer(tmp_path):
+    """At rest under a constant voltage only the ratios Kp/s1, Kp/s2 show: no model file, exit 3,
+    the parameters named with their (infinite or wide) intervals."""
+    from agents.plant.model import coefficients, steady_state
+
+    h2, u = steady_state(10.0, coefficients(preset("paper-fit")))
+    scen = load_scenario("step-10cm", ["duration_s=120", "initial.h1_cm=10.0", f"initial.h2_cm={h2!r}",
+                                       "sensors.noise_std_cm=0.05", "reference.points=[[0.0, 10.0]]"])
+    res = simulate(scen, msgspec.structs.replace(scen.gains("constant"), u_v=u))
+    from agents.simulate import save_trace
+    from agents.summary import build_run_entry, write_summary
+
+    save_trace(tmp_path / "constant.npz", res)
+    write_summary(tmp_path, scen.name, [build_run_entry("constant", "constant", res.final_h1, res.final_h2,
+                                                        res.metrics)], ts_s=scen.ts_s)
+    p = twotank("identify", str(tmp_path))
+    assert p.returncode == 3, p.stdout + p.stderr
+    assert "not identified" in p.stderr and "NOT IDENTIFIED" in p.stdout
+    assert "pump constant (Kp)" in p.stderr
+    assert not (tmp_path / "model.toml").exists()
+    assert (tmp_path / "model-params.csv").is_file()  # the report says it too
+
+
+def test_dead_zone_never_reached_by_the_staircase_is_named(staircase_run):
+    recs = recording.read([staircase_run])
+    res = fit(recs, preset("paper-fit"), ("Kp", "s1", "dead_zone"))
+    assert set(res.not_identified) == {"dead_zone"}, res.not_identified
+    assert "pump dead zone (dead_zone)" in res.not_identified["dead_zone"]
+    assert abs(res.value("Kp") / TRUTH.Kp - 1.0) < 0.01  # what is identified stays right
+
+
+def test_sensor_offsets_are_identified(tmp_path):
+    """A rig whose tank-1 sensor reads 0.3 cm high: fitting the offsets finds it (and the plant)."""
+    scen = load_scenario("identify-staircase", SHORT)
+    res = simulate(scen, scen.gains("staircase"), metrics=False)
+    rec = recording.Recording("sim", "staircase", 0.1, res.t, res.h1 + 0.3, res.h2, res.u)
+    out = fit([rec], preset("paper-fit"), ("Kp", "s1", "s2", "offset1", "offset2"))
+    assert not out.not_identified
+    assert abs(out.value("offset1") - 0.3) < 0.03 and abs(out.value("offset2")) < 0.03
+    assert abs(out.value("Kp") / TRUTH.Kp - 1.0) < 0.01 and abs(out.value("s1") / TRUTH.s1 - 1.0) < 0.01
+
+
+@pytest.mark.parametrize("args, match", [
+    (["/nonexistent/run"], "/nonexistent/run: no such file or directory"),
+    (["{run}", "--fit", "Kp,bogus"], "unknown parameter(s) bogus; known: Kp, s1, s2"),
+    (["{run}", "--holdout", "1.5"], "--holdout"),
+    (["{run}", "--prior", "{run}/absent.toml"], "absent.toml: no such file"),
+    (["{run}", "--start", "Kp=strong"], "'strong' is not a number"),
+])
+def test_bad_arguments_are_named_errors(staircase_run, args, match):
+    p = twotank("identify", *[a.format(run=staircase_run) for a in args])
+    assert p.returncode == 2 and match in p.stderr, p.stderr
+
+
+def test_a_file_that_is_not_a_recording_is_named(tmp_path):
+    bad = tmp_path / "notes.mcap"
+    bad.write_text("hello")
+    p = twotank("identify", str(bad))
+    assert p.returncode == 2 and "notes.mcap" in p.stderr and "not an MCAP" in p.stderr, p.stderr
