@@ -17,6 +17,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "param": ("agents.runtime.paramcli:cli", "read or change an agent's parameters at run time"),
     "emulate-rig": ("agents.rig.emulator:cli", "emulate the Arduino rig on a pseudo-terminal"),
     "calibrate": ("agents.rig.calibrate:cli", "record raw sensor readings at known levels, write the calibration"),
+    "identify": ("agents.identify.cli:cli", "fit a rig's physical parameters to its recordings, write a model file"),
     "replay": ("agents.recorder.replay:cli", "republish an MCAP archive on Zenoh"),
     "export": ("agents.recorder.export:cli", "rebuild a Rerun .rrd from an MCAP archive"),
     "view": ("agents.recorder.view:cli", "open a recording in the Rerun viewer, or serve it to browsers (--web)"),
@@ -36,6 +37,7 @@ AGENT_KINDS: dict[str, str] = {
     "recorder": "agents.recorder.agent:main",
     "rig": "agents.rig.agent:main",
     "emulator": "agents.rig.emulator:main",
+    "boardsim": "agents.rig.boardsim:main",
 }
 
 
