@@ -1,10 +1,11 @@
 """Screenshots of a recording as a person sees it: the real Rerun viewer (software-rendered, Vulkan on
 llvmpipe) in a virtual X display, opened on the recording's own blueprint.
 
-    python bench/viewer_screenshot.py [RUN.rrd] [--out docs/img/viewer-compare.png] [--tab N]
+    python bench/viewer_screenshot.py [RUN.rrd] [--out docs/img/viewer-compare.png] [--tab N] [--browser]
 
 Without RUN.rrd it runs ``twotank demo`` into a temporary directory first (≈ 30 s) and shoots its
-recording. ``--tab N`` clicks the N-th tab (0: compare, as it opens) before the shot. Prints the timings and the
+recording. ``--tab N`` clicks the N-th tab (0: compare, as it opens) before the shot. ``--browser`` shoots the
+browser path instead: ``twotank view --web`` and the page in headless Chromium (package ``chromium``). Prints the timings and the
 file written; the README's screenshot is ``docs/img/viewer-compare.png``, made by this script.
 
 Needs the Debian packages ``xvfb``, ``mesa-vulkan-drivers``, ``xdotool`` and ``imagemagick``
@@ -133,6 +134,46 @@ def screenshot(rrd: Path, png: Path, *, tab: int = 0, settle_s: float = 12.0, ti
         return png
 
 
+def browser_screenshot(rrd: Path, png: Path, *, budget_ms: int = 60000) -> Path:
+    """The browser path: ``twotank view RRD --web 127.0.0.1:PORT`` serves the web viewer and the
+    recording, headless Chromium (software WebGL through SwiftShader) opens the printed address and
+    writes the page to ``png`` after ``budget_ms`` of virtual time. Needs the ``chromium`` package."""
+    png = png.resolve()
+    port = _free_port()
+    grpc = _free_port()
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, XDG_CONFIG_HOME=f"{tmp}/c", XDG_DATA_HOME=f"{tmp}/d", XDG_CACHE_HOME=f"{tmp}/k")
+        view = subprocess.Popen([sys.executable, "-m", "agents.cli", "view", str(rrd), "--web", f"127.0.0.1:{port}",
+                                 "--grpc-port", str(grpc)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+        try:
+            url = ""
+            while not url:
+                line = view.stdout.readline()
+                if not line:
+                    raise RuntimeError(f"twotank view --web exited with code {view.wait()}")
+                if line.strip().startswith("open "):
+                    url = line.split("open", 1)[1].strip()
+            # Twice, one profile: the first load fills the cache with the viewer's wasm bundle (the
+            # shot of a cold load catches its "Loading Application Bundle" screen), the second draws.
+            for _ in range(2):
+                p = subprocess.run(["chromium", "--headless=new", "--no-sandbox", "--disable-gpu-sandbox",
+                                    "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                                    f"--window-size={WINDOW[0]},{WINDOW[1]}", f"--virtual-time-budget={budget_ms}",
+                                    f"--screenshot={png}", f"--user-data-dir={tmp}/chromium", url], env=env,
+                                   capture_output=True, text=True, timeout=budget_ms / 1000 + 120)
+            if p.returncode != 0 or not png.exists():
+                raise RuntimeError(f"chromium failed ({p.returncode}): {p.stderr[-2000:]}")
+        finally:
+            view.send_signal(signal.SIGINT)
+            try:
+                view.wait(10)
+            except subprocess.TimeoutExpired:
+                view.kill()
+                view.wait()
+    return png
+
+
 def shrink(src: Path, dst: Path, width: int = 1400, colors: int = 256) -> Path:
     """A README-sized copy: ``width`` px wide, a palette of ``colors`` (≈ 1 MB → < 200 KB)."""
     from PIL import Image
@@ -150,8 +191,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("rrd", nargs="?", type=Path, help="a recording (default: run `twotank demo` first)")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "img" / "viewer-compare.png")
     ap.add_argument("--tab", type=int, default=0, help="click this tab first (0: compare, as it opens)")
+    ap.add_argument("--browser", action="store_true",
+                    help="the web viewer in headless Chromium instead (twotank view --web), not the native one")
     args = ap.parse_args(argv)
-    miss = missing_tools()
+    miss = ["chromium"] if args.browser and shutil.which("chromium") is None else ([] if args.browser else missing_tools())
     if miss:
         print(f"viewer_screenshot: missing: {', '.join(miss)} (apt-get install xvfb mesa-vulkan-drivers xdotool)",
               file=sys.stderr)
@@ -166,7 +209,10 @@ def main(argv: list[str] | None = None) -> int:
             rrd = Path(tmp) / "demo" / "paper-demo.rrd"
             print(f"twotank demo: {time.monotonic() - t0:.1f} s")
         t0 = time.monotonic()
-        full = screenshot(rrd, Path(tmp) / "full.png", tab=args.tab)
+        if args.browser:
+            full = browser_screenshot(rrd, Path(tmp) / "full.png")
+        else:
+            full = screenshot(rrd, Path(tmp) / "full.png", tab=args.tab)
         print(f"viewer open → screenshot: {time.monotonic() - t0:.1f} s")
         out = shrink(full, args.out)
     print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KB)")
