@@ -43,7 +43,7 @@ def cli(argv: list[str]) -> int:
              f"traces:   {', '.join(str(p) for p in sorted(out.glob('*.npz')))}"]
     rrd = sorted(out.glob("*.rrd"))
     if rrd:
-        lines.append(f"recording: {rrd[0]}   (open it: rerun {rrd[0]})")
+        lines.append(f"recording: {rrd[0]}   (open it: twotank view {out}; in a browser: --web 127.0.0.1:9090)")
     from agents.recorder.report import cli as report_cli
 
     if report_cli([str(out)]) == 0:  # tables always; figures when matplotlib (the `report` extra) is there

@@ -57,11 +57,12 @@ def test_replay_without_a_router_says_so_in_one_line(env, tmp_path):
     w.close()
     port = free_port()  # nothing listens there
     t0 = time.monotonic()
-    p = twotank("replay", str(mcap), "--speed", "10", "--connect", f"127.0.0.1:{port}", env=env)
+    p = twotank("replay", str(mcap), "--speed", "10", "--connect", f"127.0.0.1:{port}", "--connect-timeout-s", "1",
+                env=env)
     assert p.returncode == 2
     assert f"no Zenoh router is listening at tcp/127.0.0.1:{port}." in p.stderr and "twotank run" in p.stderr
     assert "orchestrator" not in p.stderr and "Json5" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
-    assert time.monotonic() - t0 < 40
+    assert time.monotonic() - t0 < 30
 
 
 def test_wait_reachable_sees_a_listener_that_comes_up_late():
@@ -139,22 +140,17 @@ def test_run_refuses_a_non_empty_out(env, tmp_path):
 
 
 def test_run_prints_the_comparison_table_and_a_rig_run_is_not_simulated(env, tmp_path):
-    p = twotank("run", "deploy/paper-nominal.toml", "--out", str(tmp_path / "sim"), "--no-progress",
-                "--set", "duration_s=20", env=env, timeout=120)
+    # Run from another directory with a relative --out, as a user does: the recording goes there too
+    # (the agents run in the repository's root: they get it absolute).
+    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", str(ROOT / "deploy" / "paper-nominal.toml"),
+                        "--out", "sim", "--no-progress", "--set", "duration_s=20"],
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert "IAE (cm·s)" in p.stdout and "nominal" in p.stdout  # the table, on stdout
     assert "20 s simulated in" in p.stderr
-    assert list((tmp_path / "sim").glob("*.rrd"))  # a relative or absolute --out: the recording is in it
+    assert list((tmp_path / "sim").glob("*.rrd")) and list((tmp_path / "sim").glob("*.mcap"))
     p = twotank("run", "deploy/rig-emulated.toml", "--out", str(tmp_path / "rig"), "--no-progress", "--no-table",
                 "--set", "duration_s=3", env=env, timeout=120)
     assert p.returncode == 0, p.stderr
     assert "3 s run on the rig (nominal) in" in p.stderr and "simulated" not in p.stderr
     assert "IAE (cm·s)" not in p.stdout
-
-
-def test_relative_out_puts_the_recording_there(env, tmp_path):
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", str(ROOT / "deploy" / "paper-nominal.toml"),
-                        "--out", "rel", "--no-progress", "--no-table", "--set", "duration_s=5"],
-                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0, p.stderr
-    assert list((tmp_path / "rel").glob("*.rrd")) and list((tmp_path / "rel").glob("*.mcap"))

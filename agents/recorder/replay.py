@@ -87,6 +87,8 @@ def cli(argv: list[str]) -> int:
                     help="router endpoint (repeatable; default tcp/127.0.0.1:7447)")
     add_session_args(ap, "operator")
     ap.add_argument("--wait-s", type=float, default=5.0, help="wait this long for subscribers (s, default 5)")
+    ap.add_argument("--connect-timeout-s", type=float, default=10.0,
+                    help="give up reaching the router after this (s, default 10)")
     ap.add_argument("--liveliness", action="store_true", help="also replay the agents' liveliness tokens")
     args = ap.parse_args(argv)
     if not args.mcap.is_file():
@@ -102,7 +104,7 @@ def cli(argv: list[str]) -> int:
         return 2
     args.connect = args.connect or ["tcp/127.0.0.1:7447"]
     try:
-        session = open_tool_session(tool_zenoh(args, connect_timeout_s=10.0), "operator")
+        session = open_tool_session(tool_zenoh(args, connect_timeout_s=args.connect_timeout_s), "operator")
     except ConfigError as e:
         print(f"twotank replay: {e}", file=sys.stderr)
         return 2
