@@ -1,0 +1,52 @@
+"""Identification from a recording of the emulated rig (10-bit ADC, sensor noise, 0.5 V pump dead
+zone), through the rig bridge in realtime: the shortened run of bench/bench_identify_rig.py.
+
+To fit in a test, the emulated tanks are made 40 times faster (outlet areas and pump constant × 40:
+the same levels at rest, time constants / 40) and the staircase has 4 steps of 5 s at Ts = 0.05 s;
+the recording is the recorder's .mcap archive (the input is what the board applied). The full
+36-minute staircase on the real-speed emulated rig is the bench script; its figures are in
+docs/identification.md."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from agents.identify.kernel import physical_of
+from agents.scenario import load_model_file, load_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+SPEEDUP = 40.0
+
+
+def twotank(*args, timeout=120):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_identify_from_a_short_realtime_staircase_of_the_emulated_rig(tmp_path):
+    twin = tmp_path / "fast-twin.toml"
+    twin.write_text(f'preset = "paper-fit"\norifice_area_scale = {3.443 * SPEEDUP!r}\n'
+                    f"Kp_cm3_s_V = {7.687 * SPEEDUP!r}\n")
+    link = tmp_path / "rig"
+    sets = [f"plant.file={twin}", "controllers.staircase.levels_v=[4.0, 10.0, 6.0, 3.9]",
+            "controllers.staircase.step_s=5.0", "duration_s=20.0", "ts_s=0.05",
+            f"rigs.0.agents.plant.port={link}", f"rigs.0.agents.board.link={link}"]
+    p = twotank("run", "deploy/identify-rig-emulated.toml", "--out", str(tmp_path / "run"), "--no-progress",
+                *[a for s in sets for a in ("--set", s)])
+    assert p.returncode == 0, p.stderr[-3000:]
+    model = tmp_path / "model.toml"
+    q = twotank("identify", str(tmp_path / "run" / "identify-rig-emulated.mcap"), "--prior", str(twin),
+                "--out", str(model))
+    assert q.returncode == 0, q.stdout + q.stderr
+    truth = physical_of(load_scenario("identify-staircase", sets[:1]).plant_params())  # Kp -10 %, s1 +10 %
+    got = physical_of(load_model_file(model))
+    errs = {n: getattr(got, n) / getattr(truth, n) - 1.0 for n in ("Kp", "s1", "s2")}
+    print(f"emulated rig, {SPEEDUP:g}x, 20 s realtime: identified vs truth {errs}")
+    # a realtime run on a shared machine sees late ticks and, rarely, a pump stopped by the board's
+    # watchdog for part of a sample: 5 % here; the 36-minute bench run at real speed is the 1 % proof
+    assert all(abs(e) < 0.05 for e in errs.values()), errs
+    assert "held-out fit" in q.stdout
