@@ -94,11 +94,14 @@ def _xdotool(env: dict, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run(["xdotool", *args], env=env, capture_output=True, text=True, timeout=10)
 
 
-def screenshot(rrd: Path, png: Path, *, tab: int = 0, settle_s: float = 12.0, timeout_s: float = 60.0) -> Path:
+def screenshot(rrd: Path, png: Path, *, tab: int = 0, settle_s: float = 12.0, timeout_s: float = 60.0,
+               until=None, until_s: float = 30.0) -> Path:
     """Open ``rrd`` in the Rerun viewer in a virtual display and write the screen to ``png``
     (WINDOW px). ``tab``: click that tab first (0: the first, as it opens). The pointer is parked in
     a corner (no hover tooltip in the picture); ``settle_s``: time for the software rasteriser to
-    load and draw once the window is up. The viewer's own server is bound to 127.0.0.1, free port."""
+    load and draw once the window is up. ``until(png) -> bool``: grab again every second, up to
+    ``until_s`` more, until it holds (a loaded machine draws late). The viewer's own server is bound
+    to 127.0.0.1, free port."""
     png = png.resolve()
     with tempfile.TemporaryDirectory() as tmp, Xvfb() as display:
         env = _env(display, Path(tmp))
@@ -123,6 +126,11 @@ def screenshot(rrd: Path, png: Path, *, tab: int = 0, settle_s: float = 12.0, ti
             time.sleep(settle_s if tab else 3.0)  # a tab's views load when first shown
             subprocess.run(["import", "-window", "root", str(png)], env=env, check=True, timeout=30,
                            capture_output=True)
+            give_up = time.monotonic() + until_s
+            while until is not None and not until(png) and time.monotonic() < give_up:
+                time.sleep(1.0)
+                subprocess.run(["import", "-window", "root", str(png)], env=env, check=True, timeout=30,
+                               capture_output=True)
         finally:
             viewer.send_signal(signal.SIGTERM)
             try:

@@ -62,7 +62,10 @@ def test_the_viewer_opens_a_finished_recording_on_the_whole_run(tmp_path):
 
     rrd = tmp_path / "two.rrd"
     _recording(rrd)
-    png = vs.screenshot(rrd, tmp_path / "shot.png", settle_s=10.0)
+    def drawn(p) -> bool:  # the plots are drawn (a loaded machine takes longer to get there)
+        return _near(np.asarray(Image.open(p).convert("RGB")), mapping.REFERENCE_COLOR).sum() > 300
+
+    png = vs.screenshot(rrd, tmp_path / "shot.png", settle_s=6.0, until=drawn, until_s=30.0)
     img = np.asarray(Image.open(png).convert("RGB"))
     h, w, _ = img.shape
     assert (w, h) == vs.WINDOW
