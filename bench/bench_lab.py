@@ -237,6 +237,11 @@ def lab(deploy: str, n: int, peer: bool, port: int | None = None) -> dict:
     r.update(loop_s=end["wall_s"], whole_s=r["wall_s"], samples=end["samples"],
              up_s=(r["t_up"] - t0) if r["t_up"] else float("nan"))
     r["down_s"] = r["whole_s"] - r["up_s"] - r["loop_s"]
+    # CPU spent by every process of the run until "agents up" (schedstat, interpolated at that
+    # instant; a process's time before its first 0.1 s sample is missed: a lower bound). Unlike
+    # the wall time, it hardly depends on what else the machine runs.
+    at = [bench_bus._at(ser, r["t_up"]) for ser in r["cpu"].values()] if r["t_up"] else []
+    r["up_cpu_s"] = sum(a[0] for a in at if a is not None) / 1e9
     return r
 
 
@@ -325,6 +330,9 @@ def main() -> int:
               f"(target <= 1.5 s)")
         print(f"   last sample -> exit: median {statistics.median(down):.2f} s, min {min(down):.2f}, max {max(down):.2f} "
               f"(target <= 1 s)")
+        cpu = [u["up_cpu_s"] for u in ups]
+        print(f"   CPU of all processes until 'agents up': median {statistics.median(cpu):.2f} s (at least; on "
+              f"{os.cpu_count()} idle cores the start-up cannot take less than about {statistics.median(cpu) / (os.cpu_count() or 1):.2f} s)")
         lx = [r for k, v in runs.items() if k[1] == "full" for r in v]
         if lx:
             print("   full-lab runs above, start-up / teardown: " + ", ".join(f"{r['up_s']:.2f} / {r['down_s']:.2f}" for r in lx))
