@@ -23,6 +23,7 @@ from pathlib import Path
 
 import zenoh
 
+from agents.cli import describe
 from agents.recorder import archive
 from agents.runtime.config import ConfigError
 from agents.runtime.toolsession import add_session_args, open_tool_session, tool_zenoh
@@ -77,7 +78,7 @@ def replay(path: str | Path, session: zenoh.Session, *, speed: float | None = 1.
 
 
 def cli(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="twotank replay", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="twotank replay", description=describe(__doc__))
     ap.add_argument("mcap", type=Path, help="the archive (DIR/<run>.mcap)")
     pace = ap.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=1.0, help="times the original pace (default 1)")
