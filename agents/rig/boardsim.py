@@ -324,135 +324,171 @@ def split_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
     return board, scen
 
 
+class Harness:
+    """The harness process (deploy/arduino/boardsim) and its pipe: ``send`` a command line,
+    ``lines`` the complete lines it wrote, ``close`` it and keep its last ``end`` line."""
+
+    def __init__(self, cfg: BoardSimConfig, firmware: Path, harness: Path, link: str | None):
+        args = [str(harness), "--elf", str(firmware), "--mcu", cfg.mcu, "--freq-hz", str(cfg.freq_hz),
+                "--avcc-mv", str(int(round(cfg.avcc_v * 1000))), "--tick-us", str(int(round(cfg.tick_ms * 1000))),
+                "--speed", repr(cfg.speed)] + (["--link", link] if link else [])
+        self.proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0,
+                                     start_new_session=True)  # a Ctrl-C reaches us; we stop it in order
+        os.set_blocking(self.proc.stdout.fileno(), False)
+        self.pending = b""
+        self.end_line = ""  #: the harness's last words: "end T WALL CPU SLIP"
+
+    def send(self, data: bytes) -> None:
+        try:
+            self.proc.stdin.write(data)
+        except (BrokenPipeError, OSError):
+            pass  # it ended: the loop sees its stdout close
+
+    def lines(self) -> list[str] | None:
+        """The complete lines available now ([] if none), None once the harness has ended."""
+        try:
+            chunk = self.proc.stdout.read(1 << 16)
+        except BlockingIOError:
+            return []
+        if chunk is None:
+            return []
+        if not chunk:
+            return None
+        lines = (self.pending + chunk).split(b"\n")
+        self.pending = lines.pop()
+        out = [raw.decode("ascii", "replace") for raw in lines]
+        for line in out:
+            if line.startswith("end "):
+                self.end_line = line
+        return out
+
+    def close(self) -> list[str]:
+        """Stop it ("q", end of input; killed after 5 s); the lines it wrote meanwhile."""
+        self.send(b"q\n")
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        os.set_blocking(self.proc.stdout.fileno(), True)
+        rest = self.pending + (self.proc.stdout.read() or b"")
+        self.proc.stdout.close()
+        out = [raw.decode("ascii", "replace") for raw in rest.split(b"\n")]
+        self.end_line = next((x for x in reversed(out) if x.startswith("end ")), self.end_line)
+        return out
+
+
+class _Signals:
+    """SIGUSR1 (cable), SIGUSR2 (reset button) and, when we own them, SIGTERM/SIGINT, counted by
+    handlers and woken up through a self-pipe (``fd``) the loop selects on."""
+
+    def __init__(self, own_stop: bool):
+        self.counts = {"usr1": 0, "usr2": 0, "stop": 0}
+        self.fd, self._wfd = os.pipe()
+        os.set_blocking(self.fd, False)
+        os.set_blocking(self._wfd, False)
+        self._old_wakeup = signal.set_wakeup_fd(self._wfd)
+        bump = lambda name: lambda *_: self.counts.__setitem__(name, self.counts[name] + 1)  # noqa: E731
+        handlers = {signal.SIGUSR1: bump("usr1"), signal.SIGUSR2: bump("usr2")}
+        if own_stop:
+            handlers.update({signal.SIGTERM: bump("stop"), signal.SIGINT: bump("stop")})
+        self._prev = {sig: signal.signal(sig, h) for sig, h in handlers.items()}
+
+    def take(self, name: str) -> bool:
+        if self.counts[name]:
+            self.counts[name] -= 1
+            return True
+        return False
+
+    def drain(self) -> None:
+        try:
+            os.read(self.fd, 64)
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        signal.set_wakeup_fd(self._old_wakeup)
+        for sig in (signal.SIGUSR1, signal.SIGUSR2):  # SIGTERM/SIGINT stay handled: a second one while
+            signal.signal(sig, self._prev[sig])       # closing must not kill us with a non-zero status
+        os.close(self.fd)
+        os.close(self._wfd)
+
+
+def _figures_line(fig: dict) -> str:
+    return ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in fig.items())
+
+
 def serve(cfg: BoardSimConfig, cal: Calibration, scenario: Scenario, link: str | None, firmware: Path,
           harness: Path, log=print, should_stop=None, trace_path: str | None = None, on_ready=None) -> dict:
     """Run the harness with the firmware and the rig around it until SIGTERM/SIGINT (or, when
     ``should_stop`` is given, until it returns True), or the harness ends. Returns the figures
     (:meth:`Rig.figures`). ``on_ready(path)`` is called when the pty first exists. Raises
-    RuntimeError if the harness fails (it names the exit status and its last words)."""
-    stop = {"stop": False, "usr1": 0, "usr2": 0}
-    rfd, wfd = os.pipe()
-    os.set_blocking(rfd, False)
-    os.set_blocking(wfd, False)
-    old_wakeup = signal.set_wakeup_fd(wfd)
-    handlers = [(signal.SIGUSR1, lambda *_: stop.__setitem__("usr1", stop["usr1"] + 1)),
-                (signal.SIGUSR2, lambda *_: stop.__setitem__("usr2", stop["usr2"] + 1))]
-    if should_stop is None:
-        handlers += [(signal.SIGTERM, lambda *_: stop.__setitem__("stop", True)),
-                     (signal.SIGINT, lambda *_: stop.__setitem__("stop", True))]
-        should_stop = lambda: stop["stop"]  # noqa: E731
-    prev = {s: signal.signal(s, h) for s, h in handlers}
+    RuntimeError if the harness fails (naming its exit status; its own message is on stderr)."""
+    sig = _Signals(own_stop=should_stop is None)
+    stopped = should_stop or (lambda: sig.counts["stop"] > 0)
     trace = open(trace_path, "w", buffering=1) if trace_path else None  # line by line: readable while running
     rig = Rig(cfg, cal, scenario, trace)
-    args = [str(harness), "--elf", str(firmware), "--mcu", cfg.mcu, "--freq-hz", str(cfg.freq_hz),
-            "--avcc-mv", str(int(round(cfg.avcc_v * 1000))), "--tick-us", str(int(round(cfg.tick_ms * 1000))),
-            "--speed", repr(cfg.speed)]
-    if link:
-        args += ["--link", link]
-    proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0,
-                            start_new_session=True)  # a Ctrl-C reaches us, and we stop it in order
-    os.set_blocking(proc.stdout.fileno(), False)
+    h = Harness(cfg, firmware, harness, link)
     log(f"boardsim: {firmware.name} on {cfg.mcu} @ {cfg.freq_hz / 1e6:g} MHz (AVCC {cfg.avcc_v:g} V) in {harness} "
-        f"(pid {proc.pid}){f', linked at {link}' if link else ''}")
-    plugged, pending, ended, last_words = True, b"", False, b""
-    cpu0 = time.process_time()
-
-    def send(data: bytes) -> None:
-        try:
-            proc.stdin.write(data)
-        except (BrokenPipeError, OSError):
-            pass
-
+        f"(pid {h.proc.pid}){f', linked at {link}' if link else ''}")
+    plugged, cpu0 = True, time.process_time()
     try:
-        while not ended:
-            if should_stop():
-                break
-            if stop["usr1"]:
-                stop["usr1"] -= 1
-                if plugged:
-                    send(b"u\n")
-                    log("boardsim: unplugged (pty closed)")
-                else:
-                    send(b"g\n" + (b"r\n" if cfg.reset_on_replug else b""))
-                    log(f"boardsim: plugged in again{' (the MCU reboots)' if cfg.reset_on_replug else ''}")
+        while not stopped():
+            if sig.take("usr1"):
+                h.send(b"u\n" if plugged else b"g\n" + (b"r\n" if cfg.reset_on_replug else b""))
+                log("boardsim: unplugged (pty closed)" if plugged else
+                    f"boardsim: plugged in again{' (the MCU reboots)' if cfg.reset_on_replug else ''}")
                 plugged = not plugged
-            if stop["usr2"]:
-                stop["usr2"] -= 1
-                send(b"r\n")
+            if sig.take("usr2"):
+                h.send(b"r\n")
                 log("boardsim: reset button")
-            r, _, _ = select.select([proc.stdout, rfd], [], [], 0.5)
-            if rfd in r:
-                try:
-                    os.read(rfd, 64)
-                except OSError:
-                    pass
-            if proc.stdout not in r:
-                if proc.poll() is not None:
-                    break
-                continue
-            chunk = proc.stdout.read(1 << 16)
-            if not chunk:  # the harness ended
+            r, _, _ = select.select([h.proc.stdout, sig.fd], [], [], 0.5)
+            if sig.fd in r:
+                sig.drain()
+            lines = h.lines() if h.proc.stdout in r else []
+            if lines is None or h.end_line:
                 break
-            pending += chunk
-            lines = pending.split(b"\n")
-            pending = lines.pop()
             answer = b""
-            for raw in lines:
-                line = raw.decode("ascii", "replace")
-                if line.startswith("end "):
-                    ended = True
-                    last_words = raw
-                    continue
-                try:
-                    reply = rig.on_line(line)
-                except (ValueError, IndexError):
-                    log(f"boardsim: unreadable line from the harness: {line[:120]!r}")
-                    continue
-                if line.startswith("pty "):
-                    print(rig.pty_path, flush=True)
-                    log(f"boardsim: board on {rig.pty_path}")
-                    if on_ready is not None:
-                        on_ready(rig.pty_path)
-                        on_ready = None
-                if reply:
-                    answer = reply  # only the newest ADC values matter
+            for line in lines:
+                answer = _on_line(rig, line, log, on_ready) or answer  # only the newest ADC values matter
+                if rig.pty_path and on_ready is not None:
+                    on_ready(rig.pty_path)
+                    on_ready = None
             if answer:
-                send(answer)
+                h.send(answer)
     finally:
-        send(b"q\n")
-        try:
-            proc.stdin.close()
-        except OSError:
-            pass
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        os.set_blocking(proc.stdout.fileno(), True)
-        rest = proc.stdout.read() or b""
-        proc.stdout.close()
-        for raw in (pending + rest).split(b"\n"):
-            if raw.startswith(b"end "):
-                last_words = raw
-            elif raw.startswith(b"t "):
-                rig.on_line(raw.decode("ascii", "replace"))
+        for line in h.close():
+            if line.startswith("t "):
+                rig.on_line(line)
         if trace is not None:
             trace.close()
-        signal.set_wakeup_fd(old_wakeup)
-        for s in (signal.SIGUSR1, signal.SIGUSR2):  # SIGTERM/SIGINT stay handled: a second one while
-            signal.signal(s, prev[s])               # closing must not kill us with a non-zero status
-        os.close(rfd)
-        os.close(wfd)
-    if last_words:
-        f = last_words.split()
+        sig.close()
+    if h.end_line:
+        f = h.end_line.split()
         rig.tick = (int(f[1]) / 1e6, int(f[2]) / 1e6, int(f[3]) / 1e6, int(f[4]) / 1e6)
     fig = rig.figures()
     fig["plant_cpu_s"] = time.process_time() - cpu0  # this process: the plant, the pipe, the trace
-    if proc.returncode not in (0, None) and not should_stop() and not stop["stop"]:
-        raise RuntimeError(f"boardsim: the harness exited with status {proc.returncode} (see its message above)")
-    log("boardsim: stopped: " + ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in fig.items()))
+    if h.proc.returncode not in (0, None) and not stopped():
+        raise RuntimeError(f"boardsim: the harness exited with status {h.proc.returncode} (see its message above)")
+    log("boardsim: stopped: " + _figures_line(fig))
     return fig
+
+
+def _on_line(rig: Rig, line: str, log, on_ready) -> bytes | None:
+    """One line of the harness into the rig; a new pty's path goes to stdout (one line per plug)."""
+    try:
+        reply = rig.on_line(line)
+    except (ValueError, IndexError):
+        log(f"boardsim: unreadable line from the harness: {line[:120]!r}")
+        return None
+    if line.startswith("pty "):
+        print(rig.pty_path, flush=True)
+        log(f"boardsim: board on {rig.pty_path}")
+    return reply
 
 
 def cli_serve(args) -> int:
@@ -503,8 +539,7 @@ def _agent_body(agent) -> None:
     fig = serve(board, cal, agent.scenario, link, firmware, harness, log=agent.log.info,
                 should_stop=lambda: agent.stopping, trace_path=cfg.trace or None,
                 on_ready=lambda _p: agent.ready())  # the token says: the board is powered, its port is there
-    agent.event("boardsim.stats", "board simulator: " + ", ".join(
-        f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in fig.items()), data=fig)
+    agent.event("boardsim.stats", "board simulator: " + _figures_line(fig), data=fig)
 
 
 def main(argv: list[str]) -> int:
