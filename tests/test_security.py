@@ -39,6 +39,7 @@ ALLOWED_PUTS = {
     "metrics": {Stream.METRICS, Stream.EVENTS},
     "recorder": {Stream.EVENTS},
     "emulator": {Stream.EVENTS},
+    "boardsim": {Stream.EVENTS},
     "operator": set(),
     "monitor": set(),
 }
@@ -335,7 +336,8 @@ def test_only_agents_declare_liveliness_tokens(lab):
 #: The params keys (agent names) each role may serve on the lab router: its own agents' only.
 OWN_PARAMS = {"plant": {"plant", "plant-2", "rig"}, "rig": {"plant", "plant-2", "rig"}, "controller": {"controller", "controller_b"},
               "scheduler": {"scheduler"}, "metrics": {"metrics"}, "recorder": {"recorder"},
-              "emulator": {"board", "emulator"}, "operator": set(), "monitor": set()}
+              "emulator": {"board", "emulator"}, "boardsim": {"board", "emulator"}, "operator": set(),
+              "monitor": set()}
 NAMES = sorted(set().union(*OWN_PARAMS.values()))
 
 

@@ -30,7 +30,7 @@ from .config import ConfigError, load
 #: Every role the lab router knows (its ACL names them): one per agent kind, ``operator`` for
 #: ``twotank param`` and the launcher, ``monitor`` for ``twotank monitor`` (read only).
 ROLES: tuple[str, ...] = (
-    "plant", "rig", "controller", "scheduler", "metrics", "recorder", "emulator", "monitor", "operator")
+    "plant", "rig", "controller", "scheduler", "metrics", "recorder", "emulator", "boardsim", "monitor", "operator")
 DEFAULT_DIR = Path("secrets/zenoh")
 DICTIONARY = "router-users.txt"
 #: Random bytes per password (base64url text of 32 characters).
