@@ -14,6 +14,9 @@ pump; plugged back, a new pty is opened and linked at the same path (its path pr
 SIGTERM / SIGINT close the pty, remove the link and exit 0.
 
 stdout carries one line per (re)plug: the pty's path. Everything else goes to stderr.
+
+``--firmware ELF`` runs the rig's compiled firmware in an AVR simulator instead of this Python
+board (:mod:`agents.rig.boardsim`), with the same plant (:class:`Tanks`) behind it.
 """
 
 from __future__ import annotations
