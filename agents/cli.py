@@ -23,18 +23,6 @@ VERBS: dict[str, tuple[str, str]] = {
     "secrets": ("agents.runtime.secrets:cli", "write per-role credentials for the lab router"),
 }
 
-#: agent kind -> "module:function" taking argv; what ``twotank agent KIND`` runs.
-AGENT_KINDS: dict[str, str] = {
-    "plant": "agents.plant.agent:main",
-    "controller": "agents.controller.agent:main",
-    "scheduler": "agents.scheduler.agent:main",
-    "metrics": "agents.metrics.agent:main",
-    "recorder": "agents.recorder.agent:main",
-    "rig": "agents.rig.agent:main",
-    "emulator": "agents.rig.emulator:main",
-}
-
-
 def resolve(target: str):
     """The function named by "module:function"."""
     mod, _, fn = target.partition(":")

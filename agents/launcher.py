@@ -40,7 +40,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.runtime.deploy import Loaded, load_deploy
 from agents.summary import default_out_dir
 
@@ -290,7 +290,7 @@ def agent_argv(loaded: Loaded, entry, connect: list[str], listen: list[str], ove
         argv += ["--mode", mode]
     for s in overrides:
         argv += ["--set", s]
-    if entry.kind in ("plant", "rig"):  # the plant side (sim plant or rig bridge) is the clock
+    if entry.spec.clock:  # the plant side (sim plant or rig bridge) is the clock
         argv += ["--wait-for", LAUNCHER]
     return argv
 
@@ -377,7 +377,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             key = (a.rig, a.name)
             argv = agent_argv(loaded, a, connect_of[key], agent_listen.get(key, []), overrides,
                               "peer" if peer else None)
-            if a.kind == "recorder":  # the recorder writes its .rrd/.mcap next to summary.json
+            if a.spec.outputs:  # e.g. the recorder: its .rrd/.mcap go next to summary.json
                 argv += ["--out", str(out)]
             n = restarts.get(key, 0)
             log = out / "logs" / (f"{a.rig}.{a.name}.log" if n == 0 else f"{a.rig}.{a.name}.{n}.log")
@@ -415,7 +415,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         # -- the run ---------------------------------------------------------------------------
         n_of = {r: loaded.scenarios[r].n_samples for r in rigs}
         ts_of = {r: loaded.scenarios[r].ts_s for r in rigs}
-        metrics_rigs = {r for r in rigs if loaded.find_kind(r, "metrics") is not None}
+        metrics_rigs = {a.rig for a in loaded.agents if a.spec.final_metrics}
         total = max(n_of[r] * ts_of[r] for r in rigs)
         bar = Progress(total) if progress else None
         t_run = time.monotonic()

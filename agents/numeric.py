@@ -73,3 +73,11 @@ def isfinite(x):
     if type(x) in _SCALARS:
         return math.isfinite(x)
     return np.isfinite(x)
+
+
+def percentiles(values: list[float], qs=(50, 99)) -> dict[str, float]:
+    """Nearest-rank percentiles of ``values`` (empty: {}), keyed "p50", "p99", ... (the values' unit)."""
+    if not values:
+        return {}
+    s = sorted(values)
+    return {f"p{q}": s[min(len(s) - 1, max(0, math.ceil(q / 100 * len(s)) - 1))] for q in qs}

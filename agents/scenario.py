@@ -2,7 +2,7 @@
 
 A scenario names the plant (a preset plus overrides), the controller's model of it (which may
 differ: the real rig never matches its model), the sample period, duration, initial levels, the
-reference profile and the disturbance events. Decoded by :mod:`agents.runtime.config`, so a
+reference profile and the disturbance events. Decoded by :mod:`agents.core.config`, so a
 misspelled or missing field is an error naming the field and the file.
 """
 
@@ -16,7 +16,7 @@ import msgspec
 from msgspec import Meta
 
 from agents.plant.model import PlantParams, preset
-from agents.runtime.config import ConfigError, decode, load
+from agents.core.config import ConfigError, decode, load
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
 

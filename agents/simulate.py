@@ -53,13 +53,14 @@ from typing import Any, Mapping, Sequence
 import msgspec
 import numpy as np
 
+from agents.core.config import ConfigError
+from agents.core.limits import PUMP_MAX_V, PUMP_MIN_V
 from agents.plant import model as plant_model
-from agents.runtime.config import ConfigError
 from agents.scenario import Inflow, Outlet, Scenario, load_scenario
 from agents.scheduler import kernel as sched
 
-#: Pump limits the plant side enforces whatever the law commands, V.
-U_MIN_V, U_MAX_V = 0.0, 12.0
+#: Pump limits the plant side enforces whatever the law commands, V (agents.core.limits).
+U_MIN_V, U_MAX_V = PUMP_MIN_V, PUMP_MAX_V
 
 #: Values (samples × variants) buffered per signal before a batch feeds its metrics kernels.
 METRICS_CHUNK_VALUES = 2_000_000

@@ -20,7 +20,7 @@ from agents.controller.constant import ConstantGains
 from agents.controller.ntsmc import NTSMCGains, NTSMCSmoothGains, approach_rate_cap, f_g
 from agents.controller.pid import PIDGains
 from agents.plant import model as pm
-from agents.runtime.config import ConfigError, decode
+from agents.core.config import ConfigError, decode
 
 TS = 0.1
 PAPER_FIT = pm.preset("paper-fit")

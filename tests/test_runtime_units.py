@@ -11,7 +11,7 @@ import zenoh
 
 from agents.launcher import free_port
 from agents.runtime.agent import Inbox, ParamStore, drain_batched
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.runtime.deploy import SafetyLimits, ZenohConfig, load_deploy
 from agents.runtime.session import open_session
 from twotank_msgs import keys

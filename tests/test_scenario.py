@@ -1,4 +1,4 @@
-"""Scenario files and their loader (agents.scenario, agents.runtime.config) and the scheduler kernel."""
+"""Scenario files and their loader (agents.scenario, agents.core.config) and the scheduler kernel."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from agents.plant.model import coefficients, preset, steady_state
-from agents.runtime.config import ConfigError, apply_overrides, parse_value
+from agents.core.config import ConfigError, apply_overrides, parse_value
 from agents.scenario import SCENARIO_DIR, Inflow, Outlet, ReferenceProfile, find, load_scenario
 from agents.scheduler.kernel import Plateau, disturbance, plateaus, reference, table
 

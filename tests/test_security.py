@@ -20,7 +20,7 @@ import pytest
 import zenoh
 
 from agents.runtime import secrets
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from labnet import ROUTER_LAB, Router, client_config, free_port, lab_router_overrides, make_certs, wait_for
 from twotank_msgs import keys
 from twotank_msgs.codec import encode

@@ -16,7 +16,7 @@ import pytest
 from agents import simulate as S
 from agents.controller import LAWS
 from agents.plant import model as plant_model
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.scenario import SCENARIO_DIR, load_scenario
 from agents.scheduler import kernel as sched
 from agents.summary import build_run_entry, format_table, read_summary, write_summary

@@ -26,12 +26,44 @@ from __future__ import annotations
 
 import collections
 import time
+from typing import Any, Literal
 
+import msgspec
+
+from agents.controller import get as get_law
 from agents.plant.model import coefficients
-from agents.runtime.agent import ALIVE, WAKE, Agent, run_agent
+from agents.runtime.agent import ALIVE, WAKE, Agent
+from agents.runtime.registry import AgentKind
 from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Controller, Pump
+
+
+class ControllerAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The controller: ``law`` by name (agents.controller.LAWS), ``gains`` overriding its defaults
+    (the law's gains fields, checked by the law)."""
+
+    kind: Literal["controller"] = "controller"
+    law: str = "ntsmc"
+    gains: dict[str, Any] = {}
+    host: str = ""
+
+    def law_gains(self, scenario):
+        """(LawSpec, gains Struct): the scenario's gains of ``law`` (its ``[controllers.<law>]``
+        table, else the law's defaults) with this table's ``gains`` applied; ValueError naming a
+        bad law, field or value."""
+        spec = get_law(self.law)
+        base = msgspec.to_builtins(scenario.gains(self.law))
+        try:
+            gains = msgspec.convert({**base, **self.gains, "law": spec.name}, spec.gains)
+        except msgspec.ValidationError as e:
+            raise ValueError(f"gains: {e}") from None
+        return spec, gains
+
+    def check_deploy(self, scenario) -> None:
+        """Fail at load time on a bad law or gains (the law's own prepare checks included)."""
+        spec, gains = self.law_gains(scenario)
+        spec.prepare(gains, coefficients(scenario.model_params()), scenario.ts_s)
 
 
 def body(agent: Agent) -> None:
@@ -124,5 +156,4 @@ def body(agent: Agent) -> None:
         agent.log.warning("%d undecodable messages", bad)
 
 
-def main(argv: list[str]) -> int:
-    return run_agent("controller", argv, body)
+AGENT = AgentKind("controller", ControllerAgentConfig, body, critical=True)

@@ -1,7 +1,7 @@
 """What every control law shares: the gains base struct (pump limits, level floor) and the
 named-error checks used by the laws' ``prepare``.
 
-Pure: msgspec and math only.
+Pure: msgspec, math and the core's pump limits only.
 """
 
 from __future__ import annotations
@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 
 import msgspec
+
+from agents.core.limits import PUMP_MAX_V, PUMP_MIN_V
 
 
 class LawGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -19,8 +21,8 @@ class LawGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
       tank (tank 2 empties on the 16 → 8 cm descent) gives finite f, g and u, so the pump restarts.
     """
 
-    u_min_v: float = 0.0
-    u_max_v: float = 12.0
+    u_min_v: float = PUMP_MIN_V
+    u_max_v: float = PUMP_MAX_V
     h_floor_cm: float = 0.1
 
     def __post_init__(self):

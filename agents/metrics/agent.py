@@ -16,12 +16,25 @@ scheduler republishes its window when this agent's token appears) and says so: i
 
 from __future__ import annotations
 
+from typing import Annotated, Literal
+
 import msgspec
+from msgspec import Meta
 
 from agents.metrics.kernel import MetricsKernel
-from agents.runtime.agent import Agent, run_agent
+from agents.runtime.agent import Agent
+from agents.runtime.registry import AgentKind
 from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
+
+
+class MetricsAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The metrics agent: publishes running metrics every ``period_s`` of experiment time and the
+    final ones at the end of the run."""
+
+    kind: Literal["metrics"] = "metrics"
+    period_s: Annotated[float, Meta(gt=0.0)] = 10.0
+    host: str = ""
 
 
 def body(agent: Agent) -> None:
@@ -93,5 +106,4 @@ def body(agent: Agent) -> None:
             done = True
 
 
-def main(argv: list[str]) -> int:
-    return run_agent("metrics", argv, body)
+AGENT = AgentKind("metrics", MetricsAgentConfig, body, final_metrics=True)

@@ -43,14 +43,17 @@ future, or older than the last accepted one) are ignored and counted (``stale_se
 
 from __future__ import annotations
 
-import math
 import time
+from typing import Literal
 
+import msgspec
+
+from agents.numeric import percentiles
 from agents.plant import model
 from agents.plant.presence import Presence
-from agents.plant.safety import Safety, SafetyRules
-from agents.runtime.agent import ALIVE, WAKE, Agent, run_agent
-from agents.runtime.deploy import SafetyLimits
+from agents.plant.safety import Safety, rules_of
+from agents.runtime.agent import ALIVE, WAKE, Agent
+from agents.runtime.registry import AgentKind
 from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Levels
@@ -58,19 +61,13 @@ from twotank_msgs.messages import Levels
 LAUNCHER = "launcher"  #: the agent name the launcher's liveliness token uses on each rig
 
 
-def rules_of(limits: SafetyLimits, ts_s: float) -> SafetyRules:
-    """The safety kernel's rules from the deploy file's limits (watchdog in s: periods × Ts)."""
-    return SafetyRules(u_min_v=limits.u_min_v, u_max_v=limits.u_max_v, overflow_cm=limits.overflow_cm,
-                       overflow_release_cm=limits.overflow_release_cm, watchdog_s=limits.watchdog_periods * ts_s,
-                       seq_window=math.ceil(limits.watchdog_periods))
+class PlantAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The sim plant. wait_for: agents of the rig to wait for (by liveliness) before sample 0
+    (None: every other agent of the rig in the deploy file)."""
 
-
-def percentiles(values: list[float], qs=(50, 99)) -> dict[str, float]:
-    """Nearest-rank percentiles of ``values`` (empty: {})."""
-    if not values:
-        return {}
-    s = sorted(values)
-    return {f"p{q}": s[min(len(s) - 1, max(0, math.ceil(q / 100 * len(s)) - 1))] for q in qs}
+    kind: Literal["plant"] = "plant"
+    wait_for: list[str] | None = None
+    host: str = ""  #: informative: the host it runs on in a lab layout
 
 
 class PlantLoop:
@@ -315,5 +312,4 @@ def body(agent: Agent) -> None:
             loop.handle(item, loop.n, loop.n * loop.ts, realtime=True)
 
 
-def main(argv: list[str]) -> int:
-    return run_agent("plant", argv, body)
+AGENT = AgentKind("plant", PlantAgentConfig, body, clock=True, critical=True)

@@ -2,7 +2,7 @@
 
 Pure kernel: no I/O, no clock of its own — the caller passes ``now_s`` (experiment time in
 lock-step, wall time in realtime) and the levels, and gets back the voltage to apply and the events
-to publish. Rules (DESIGN.md "Safety"):
+to publish. Rules (docs/agents.md, "Pump safety kernel"):
 
 1. A command is clamped to [u_min_v, u_max_v] V (counted in ``clamped``).
 2. A NaN / ±inf / undecodable command is rejected: the pump is held at 0 V until the next valid
@@ -37,19 +37,29 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+from agents.core.limits import PUMP_MAX_V, PUMP_MIN_V, SafetyLimits
+
 
 class SafetyRules(NamedTuple):
     """Limits: pump range (V), interlock levels (cm), watchdog time (s, of the caller's clock),
     how many samples old a command may be (``seq_window``, samples; the watchdog's periods), and
     the shortest interval between two ``safety.stale_seq`` events (s, of the caller's clock)."""
 
-    u_min_v: float = 0.0
-    u_max_v: float = 12.0
+    u_min_v: float = PUMP_MIN_V
+    u_max_v: float = PUMP_MAX_V
     overflow_cm: float = 29.0
     overflow_release_cm: float = 28.0
     watchdog_s: float = 0.3
     seq_window: int = 3
     event_interval_s: float = 1.0
+
+
+def rules_of(limits: SafetyLimits, ts_s: float) -> SafetyRules:
+    """The kernel's rules from the deploy file's ``[safety]`` limits and the sample period ``ts_s``
+    (s): the watchdog in s is ``watchdog_periods`` × Ts, the seq window that many samples (rounded up)."""
+    return SafetyRules(u_min_v=limits.u_min_v, u_max_v=limits.u_max_v, overflow_cm=limits.overflow_cm,
+                       overflow_release_cm=limits.overflow_release_cm, watchdog_s=limits.watchdog_periods * ts_s,
+                       seq_window=math.ceil(limits.watchdog_periods))
 
 
 class SafetyEvent(NamedTuple):

@@ -36,7 +36,8 @@ from msgspec import Meta
 
 from agents.recorder import archive
 from agents.recorder.rrd import RrdWriter
-from agents.runtime.agent import WAKE, Agent, run_agent
+from agents.runtime.agent import WAKE, Agent
+from agents.runtime.registry import AgentKind
 from twotank_msgs import keys
 
 _DATA, _LIVE = "d", "l"
@@ -97,10 +98,13 @@ def recording_id(out_dir: Path, run: str) -> str:
 
 
 def make_body(out: str | None, run: str | None):
+    """A body writing into ``out`` (else the config's ``out_dir``) under the stem ``run`` (else the
+    config's ``run``, else the deploy file's stem); the ``--out``/``--run`` options win."""
     def body(agent: Agent) -> None:
         cfg: RecorderConfig = agent.config
-        out_dir = Path(out or cfg.out_dir)
-        name = run or cfg.run or Path(agent.loaded.path).stem
+        opts = agent.args
+        out_dir = Path(getattr(opts, "out", None) or out or cfg.out_dir)
+        name = getattr(opts, "run", None) or run or cfg.run or Path(agent.loaded.path).stem
         keys.check_name("run", name.replace(".", "_"))
         rigs = [r.name for r in agent.deploy.rigs]
         rrd_path, mcap_path = output_paths(out_dir, name)
@@ -201,11 +205,10 @@ def make_body(out: str | None, run: str | None):
     return body
 
 
-def main(argv: list[str]) -> int:
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--out", default=None, metavar="DIR", help="directory of the .rrd/.mcap (overrides out_dir)")
-    pre.add_argument("--run", default=None, metavar="NAME", help="file stem (overrides run)")
-    ns, rest = pre.parse_known_args(argv)
-    if any(a in ("-h", "--help") for a in rest):
-        pre.print_help()
-    return run_agent("recorder", rest, make_body(ns.out, ns.run))
+def options(p: argparse.ArgumentParser) -> None:
+    """The recorder's own options (``twotank run`` passes ``--out`` the run's directory)."""
+    p.add_argument("--out", default=None, metavar="DIR", help="directory of the .rrd/.mcap (overrides out_dir)")
+    p.add_argument("--run", default=None, metavar="NAME", help="file stem (overrides run)")
+
+
+AGENT = AgentKind("recorder", RecorderConfig, make_body(None, None), outputs=True, options=options)

@@ -24,7 +24,7 @@ from pathlib import Path
 import zenoh
 
 from agents.recorder import archive
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.runtime.toolsession import add_session_args, open_tool_session, tool_zenoh
 
 

@@ -13,14 +13,15 @@ import argparse
 import re
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import serial
 
 from agents.rig import protocol as proto
-from agents.rig.agent import RigFile
+from agents.rig.config import RigFile
 from agents.rig.calibration import SensorCal, fit
-from agents.runtime.config import ConfigError, decode, read_toml
+from agents.core.config import ConfigError, decode, read_toml
 
 
 def parse_levels(text: str) -> tuple[float, float]:
@@ -134,7 +135,7 @@ def cli(argv: list[str]) -> int:
               f"(rms {f.rms_cm:.3f} cm over {f.n} points)")
         text = replace_table(text, f"calibration.{name}", {"gain_cm_per_v": f.cal.gain_cm_per_v,
                                                            "offset_cm": f.cal.offset_cm})
-    decode(__import__("tomllib").loads(text), RigFile, str(path))  # never write a file the bridge cannot read
+    decode(tomllib.loads(text), RigFile, str(path))  # never write a file the bridge cannot read
     if not args.dry_run:
         path.write_text(text, encoding="utf-8")
         print(f"wrote [calibration.h1] and [calibration.h2] of {path}")

@@ -33,57 +33,15 @@ from typing import Annotated, Literal
 import msgspec
 from msgspec import Meta
 
+from agents.core.config import ConfigError, apply_overrides, decode, read_toml
 from agents.plant.model import PlantParams, coefficients, step
 from agents.rig import protocol as proto
-from agents.rig.calibration import A1_CM_PER_V, A2_CM_PER_V
-from agents.runtime.config import ConfigError, apply_overrides, decode, read_toml
+from agents.rig.config import EmulatorConfig, SensorSim
+from agents.runtime.registry import AgentKind
 from agents.scenario import Scenario, load_scenario
 from agents.scheduler.kernel import disturbance
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
-
-
-class SensorSim(msgspec.Struct, **_Cfg):
-    """One emulated sensor: V = h / gain_cm_per_v + offset_v + N(0, noise_v²), then the ADC."""
-
-    gain_cm_per_v: Annotated[float, Meta(gt=0.0, le=1000.0)]
-    offset_v: Annotated[float, Meta(ge=-5.0, le=5.0)] = 0.0
-    noise_v: Annotated[float, Meta(ge=0.0, le=5.0)] = 0.002
-
-
-class EmulatorConfig(msgspec.Struct, **_Cfg):
-    """The emulated rig.
-
-    period_ms, watchdog_ms: the board's settings at boot (the host may change them by frames).
-    adc_bits: ADC resolution (10 on a Mega; 24 makes quantisation negligible); vref_v its reference.
-    h1, h2: the two sensors (true gain, offset, noise). seed: of the noise.
-    pump_dead_zone_v: below this voltage the pump does not move water.
-    pump_max_v: the pump voltage at 100 % duty.
-    plant: PlantParams fields overriding the scenario's plant (model mismatch: the real rig is not
-      its model), e.g. ``{Kp_scale = 0.9, s1_scale = 1.05}``.
-    reset_on_replug: the board reboots when plugged back (a Mega with auto-reset: seq restarts at 0).
-    fw: firmware version reported in the hello (major*10000 + minor*100 + patch).
-    """
-
-    period_ms: Annotated[int, Meta(ge=proto.PERIOD_MS[0], le=proto.PERIOD_MS[1])] = 100
-    watchdog_ms: Annotated[int, Meta(ge=proto.WATCHDOG_MS[0], le=proto.WATCHDOG_MS[1])] = 500
-    adc_bits: Annotated[int, Meta(ge=8, le=24)] = 10
-    vref_v: Annotated[float, Meta(gt=0.0, le=10.0)] = 5.0
-    h1: SensorSim = SensorSim(A1_CM_PER_V)
-    h2: SensorSim = SensorSim(A2_CM_PER_V)
-    seed: int = 0
-    pump_dead_zone_v: Annotated[float, Meta(ge=0.0, le=12.0)] = 0.5
-    pump_max_v: Annotated[float, Meta(gt=0.0, le=48.0)] = 12.0
-    plant: dict[str, float] = {}
-    reset_on_replug: bool = False
-    fw: Annotated[int, Meta(ge=0, le=999999)] = 10000
-
-    def __post_init__(self):
-        unknown = set(self.plant) - set(PlantParams.__struct_fields__)
-        if unknown:
-            raise ValueError(f"plant: unknown field(s) {sorted(unknown)}; known: {', '.join(PlantParams.__struct_fields__)}")
-        if self.plant:
-            msgspec.structs.replace(PlantParams(), **self.plant)  # a bad value fails here, named
 
 
 def plant_of(cfg: EmulatorConfig, scenario: Scenario) -> PlantParams:
@@ -405,12 +363,9 @@ def _agent_body(agent) -> None:
     serve(emu, agent.scenario, link, log=agent.log.info, should_stop=lambda: agent.stopping)
 
 
-def main(argv: list[str]) -> int:
-    """``twotank agent emulator --config DEPLOY.toml``: the emulator of a deploy file, with that
-    deploy's scenario (and its ``--set`` overrides)."""
-    from agents.runtime.agent import run_agent
-
-    return run_agent("emulator", argv, _agent_body)
+#: ``twotank agent emulator --config DEPLOY.toml``: the emulator of a deploy file, with that
+#: deploy's scenario (and its ``--set`` overrides). On the critical path: it is the rig's board.
+AGENT = AgentKind("emulator", EmulatorAgentConfig, _agent_body, critical=True)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """The agent runtime: what every agent process shares (the guide: docs/agents.md).
 
-An agent module is a ``main(argv)`` that calls :func:`run_agent` with a ``body(agent)`` function.
-:class:`Agent` gives the body:
+An agent module declares itself once, ``AGENT = AgentKind(kind, ConfigStruct, body, ...)``
+(:mod:`agents.runtime.registry`); ``twotank agent KIND`` runs :func:`run_agent` with it, which
+calls ``body(agent)`` with the session open. :class:`Agent` gives the body:
 
 - ``agent.loaded`` / ``agent.entry.config`` / ``agent.scenario``: the deploy file, this agent's
   table (decoded by its kind's config Struct) and its rig's scenario;
@@ -36,11 +37,12 @@ from typing import Any, Callable
 import msgspec
 import zenoh
 
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.runtime.deploy import AgentEntry, Loaded, load_deploy
+from agents.runtime.registry import AgentKind, lookup
 from agents.runtime.session import open_session
 from twotank_msgs import keys
-from twotank_msgs.codec import encode
+from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Event
 
@@ -193,7 +195,8 @@ class ParamStore:
 class Agent:
     """One agent process's runtime state (see the module docstring)."""
 
-    def __init__(self, kind: str, args: argparse.Namespace, loaded: Loaded, entry: AgentEntry):
+    def __init__(self, kind: str, args: argparse.Namespace, loaded: Loaded, entry: AgentEntry,
+                 role: str | None = None):
         self.kind, self.args, self.loaded, self.entry = kind, args, loaded, entry
         self.rig, self.name = entry.rig, entry.name
         self.config = entry.config
@@ -207,9 +210,13 @@ class Agent:
         self._polled: list[tuple[str, Any]] = []
         self._pubs: dict[Stream, zenoh.Publisher] = {}
         self._token = None
+        self._handlers: dict[str, Callable[..., Any]] = {}  # inbox tag -> handler(a, b)
+        self._alive: dict[str | None, Callable[[str, bool], Any]] = {}  # agent name (None: any) -> handler
+        self.bad_messages = 0  #: undecodable samples the handlers of on() did not get
         mode = args.mode or self.deploy.zenoh.mode
         self.session = open_session(self.deploy.zenoh, mode=mode, connect=args.connect or None,
-                                    listen=args.listen or None, kind=kind, name=self.name)
+                                    listen=args.listen or None, kind=kind, name=self.name,
+                                    role=role or (entry.spec.role if entry.spec is not None else None))
         self._events = self.publisher(Stream.EVENTS)
         self.log.info("session open (%s mode, connect %s)", mode, args.connect or self.deploy.zenoh.connect)
 
@@ -337,6 +344,65 @@ class Agent:
         self.event("param.set", f"parameters changed from sample {seq}: {changes}", seq=seq, t=t, data=data)
         return new
 
+    # -- declarative handlers (the shell of an agent: what to do on which stream) -------------
+    def on(self, stream: Stream, handler: Callable[[Any], Any], *, batched: bool = False, rig: str | None = None,
+           on_bad: Callable[[BadMessage], Any] | None = None) -> None:
+        """On each sample of ``stream`` (of ``rig``, default this one): ``handler(msg)``, decoded,
+        called from :meth:`serve` on the agent's thread (the Zenoh callback only hands the bytes
+        off). ``batched``: through :meth:`subscribe_batched` (listeners off the critical path).
+        A sample that does not decode goes to ``on_bad(error)``, by default an event
+        ``<kind>.bad_message`` (warning); it is counted in ``bad_messages`` and never raises."""
+        tag = stream.value if rig is None else f"{rig}/{stream.value}"
+        (self.subscribe_batched if batched else self.subscribe)(stream, tag=tag, rig=rig)
+        dec = Decoder(stream)
+
+        def on_bytes(data: bytes, _b, _dec=dec.decode, _h=handler) -> Any:
+            try:
+                msg = _dec(data)
+            except BadMessage as e:
+                self.bad_messages += 1
+                return on_bad(e) if on_bad is not None else self.event(f"{self.kind}.bad_message", str(e),
+                                                                       severity="warning")
+            return _h(msg)
+
+        self._handlers[tag] = on_bytes
+
+    def on_item(self, tag: str, handler: Callable[[Any, Any], Any]) -> None:
+        """``handler(a, b)`` for the inbox items ``(tag, a, b)`` the agent puts there itself (e.g.
+        the rig bridge's serial thread)."""
+        self._handlers[tag] = handler
+
+    def on_alive(self, name: str | None, handler: Callable[[str, bool], Any], rig: str | None = None) -> None:
+        """Follow agent ``name``'s liveliness (:meth:`watch`): ``handler(name, up)`` on each change.
+        ``name`` None: the handler of every watched agent that has none of its own (watch them
+        with :meth:`watch`)."""
+        if name is not None:
+            self.watch(name, rig)
+        self._alive[name] = handler
+
+    def dispatch(self, item: tuple | None) -> Any:
+        """Hand one inbox item to its handler (None, a wake-up or an unhandled tag: nothing);
+        returns what the handler returned."""
+        if item is None:
+            return None
+        tag = item[0]
+        if tag == ALIVE:
+            h = self._alive.get(item[1]) or self._alive.get(None)
+            return h(item[1], item[2]) if h is not None else None
+        h = self._handlers.get(tag)
+        return h(item[1], item[2]) if h is not None else None
+
+    def serve(self, timeout: float = 0.5, idle: Callable[[], Any] | None = None,
+              until: Callable[[], bool] | None = None) -> None:
+        """The agent's loop: every inbox item to its handler, until stopped (or ``until()`` is
+        true, checked after each item); ``idle()`` after each item and each ``timeout`` (s)
+        without one (deadlines, periodic work)."""
+        get, dispatch = self.get, self.dispatch
+        while not self.stopping and not (until is not None and until()):
+            dispatch(get(timeout))
+            if idle is not None:
+                idle()
+
     def ready(self) -> None:
         """Declare the liveliness token (after every subscriber and queryable).
 
@@ -379,8 +445,10 @@ class Agent:
             pass
 
 
-def agent_parser(kind: str) -> argparse.ArgumentParser:
-    """The command line every agent takes (``twotank agent KIND ...``)."""
+def agent_parser(kind: str, options: Callable[[argparse.ArgumentParser], None] | None = None
+                 ) -> argparse.ArgumentParser:
+    """The command line every agent takes (``twotank agent KIND ...``), plus the kind's own
+    ``options`` (its descriptor's)."""
     p = argparse.ArgumentParser(prog=f"twotank agent {kind}", description=f"Run the {kind} agent of a deploy file.")
     p.add_argument("--config", required=True, metavar="DEPLOY.toml", help="the deploy file")
     p.add_argument("--name", default=None, help=f"agent name in the deploy file (default: the only {kind} agent)")
@@ -395,6 +463,8 @@ def agent_parser(kind: str) -> argparse.ArgumentParser:
     p.add_argument("--wait-for", action="append", default=[], metavar="AGENT",
                    help="(plant) also wait for this agent's liveliness token before sample 0")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    if options is not None:
+        options(p)
     return p
 
 
@@ -412,15 +482,24 @@ def resolve_entry(loaded: Loaded, kind: str, name: str | None, rig: str | None) 
     return cands[0]
 
 
-def run_agent(kind: str, argv: list[str], body: Callable[[Agent], Any]) -> int:
-    """Parse ``argv``, load the deploy file, open the session, run ``body(agent)``, clean up.
+def run_agent(spec: AgentKind | str, argv: list[str], body: Callable[[Agent], Any] | None = None) -> int:
+    """Parse ``argv``, load the deploy file, open the session, run the kind's body, clean up.
+
+    ``spec``: the kind's descriptor (or its registered name, then ``body`` may replace its body).
 
     Returns the exit code: 0 after a normal end or SIGINT/SIGTERM, 2 on a configuration error
     (deploy file, credentials file), 1 if the session cannot open or the body raised (an OSError
     — a port in use, a file it cannot write — is logged as one line, anything else with its
     traceback).
     """
-    args = agent_parser(kind).parse_args(argv)
+    if isinstance(spec, str):
+        try:
+            spec = lookup(spec)
+        except ConfigError as e:
+            print(f"twotank agent: {e}", file=sys.stderr)
+            return 2
+    kind, body = spec.kind, body or spec.body
+    args = agent_parser(kind, spec.options).parse_args(argv)
     try:
         loaded = load_deploy(args.config, args.overrides)
         entry = resolve_entry(loaded, kind, args.name, args.rig)
@@ -428,7 +507,7 @@ def run_agent(kind: str, argv: list[str], body: Callable[[Agent], Any]) -> int:
         print(f"twotank agent {kind}: {e}", file=sys.stderr)
         return 2
     try:  # the session opens here: a bad credentials file is a configuration error, not a crash
-        agent = Agent(kind, args, loaded, entry)
+        agent = Agent(kind, args, loaded, entry, role=spec.role)
     except ConfigError as e:
         print(f"twotank agent {kind}: {e}", file=sys.stderr)
         return 2

@@ -15,10 +15,10 @@ the plant side, and one ``[[rigs]]`` entry per rig with its agents::
     kind = "controller"
     law = "ntsmc"
 
-Every table is decoded by :mod:`agents.runtime.config` into Structs with
+Every table is decoded by :mod:`agents.core.config` into Structs with
 ``forbid_unknown_fields``, so a misspelled field fails before anything starts, naming the file and
-the field. Each agent table is decoded with the config type its ``kind`` registers in
-:data:`AGENT_CONFIGS` (a new agent kind adds one line there and one Struct in its module).
+the field. Each agent table is decoded with the config Struct its ``kind``'s module declares
+(:mod:`agents.runtime.registry`: a new agent kind is one module and one line there).
 
 ``--set KEY=VALUE`` overrides (launcher and agents get the same list): a KEY whose first part is
 a field of :class:`Deploy` changes the deploy file (``mode=realtime``,
@@ -28,14 +28,15 @@ a field of :class:`Deploy` changes the deploy file (``mode=realtime``,
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import msgspec
 from msgspec import Meta
 
-from agents.runtime.config import ConfigError, apply_overrides, decode, read_toml
+from agents.core.config import ConfigError, apply_overrides, decode, read_toml
+from agents.core.limits import SafetyLimits
+from agents.runtime.registry import KINDS, AgentKind, lookup
 from twotank_msgs.keys import check_name
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
@@ -114,104 +115,6 @@ class LockstepConfig(msgspec.Struct, **_Cfg):
     start_timeout_s: Annotated[float, Meta(gt=0.0, le=3600.0)] = 60.0
 
 
-class SafetyLimits(msgspec.Struct, **_Cfg):
-    """The plant side's safety rules (see :mod:`agents.plant.safety`).
-
-    u_min_v, u_max_v: the pump's range, V (commands are clamped into it).
-    overflow_cm: interlock level: above it (either tank) the pump is held at 0 ...
-    overflow_release_cm: ... until both tanks are back below this level, cm.
-    watchdog_periods: no fresh pump command for this many sample periods → pump 0.
-    """
-
-    # Bounds a safety rule may not leave: the pump is rated 12 V; the tanks are about 30 cm
-    # tall (load_deploy also checks overflow_cm against each rig's h_max_cm, or the interlock
-    # could never fire); a watchdog of more than 100 periods is no watchdog.
-    u_min_v: Annotated[float, Meta(ge=0.0, le=12.0)] = 0.0
-    u_max_v: Annotated[float, Meta(gt=0.0, le=12.0)] = 12.0
-    overflow_cm: Annotated[float, Meta(gt=0.0, le=30.0)] = 29.0
-    overflow_release_cm: Annotated[float, Meta(gt=0.0, le=30.0)] = 28.0
-    watchdog_periods: Annotated[float, Meta(gt=0.0, le=100.0)] = 3.0
-
-    def __post_init__(self):
-        if not self.u_min_v < self.u_max_v:
-            raise ValueError(f"safety: u_min_v ({self.u_min_v}) must be < u_max_v ({self.u_max_v})")
-        if not self.overflow_release_cm <= self.overflow_cm:
-            raise ValueError(f"safety: overflow_release_cm ({self.overflow_release_cm}) must be <= "
-                             f"overflow_cm ({self.overflow_cm})")
-
-
-# --- per-kind agent configs (the table under rigs.agents.<name>) ------------------------------
-
-
-class PlantAgentConfig(msgspec.Struct, **_Cfg):
-    """The sim plant. wait_for: agents of the rig to wait for (by liveliness) before sample 0
-    (None: every other agent of the rig in the deploy file)."""
-
-    kind: Literal["plant"] = "plant"
-    wait_for: list[str] | None = None
-    host: str = ""  #: informative: the host it runs on in a lab layout
-
-
-class ControllerAgentConfig(msgspec.Struct, **_Cfg):
-    """The controller: ``law`` by name (agents.controller.LAWS), ``gains`` overriding its defaults
-    (the law's gains fields, checked by the law)."""
-
-    kind: Literal["controller"] = "controller"
-    law: str = "ntsmc"
-    gains: dict[str, Any] = {}
-    host: str = ""
-
-    def law_gains(self, scenario):
-        """(LawSpec, gains Struct): the scenario's gains of ``law`` (its ``[controllers.<law>]``
-        table, else the law's defaults) with this table's ``gains`` applied; ValueError naming a
-        bad law, field or value."""
-        from agents.controller import get
-
-        spec = get(self.law)
-        base = msgspec.to_builtins(scenario.gains(self.law))
-        try:
-            gains = msgspec.convert({**base, **self.gains, "law": spec.name}, spec.gains)
-        except msgspec.ValidationError as e:
-            raise ValueError(f"gains: {e}") from None
-        return spec, gains
-
-    def check_deploy(self, scenario) -> None:
-        """Fail at load time on a bad law or gains (the law's own prepare checks included)."""
-        from agents.plant.model import coefficients
-
-        spec, gains = self.law_gains(scenario)
-        spec.prepare(gains, coefficients(scenario.model_params()), scenario.ts_s)
-
-
-class SchedulerAgentConfig(msgspec.Struct, **_Cfg):
-    """The scheduler (reference, disturbance, events of the scenario)."""
-
-    kind: Literal["scheduler"] = "scheduler"
-    host: str = ""
-
-
-class MetricsAgentConfig(msgspec.Struct, **_Cfg):
-    """The metrics agent: publishes running metrics every ``period_s`` of experiment time and the
-    final ones at the end of the run."""
-
-    kind: Literal["metrics"] = "metrics"
-    period_s: Annotated[float, Meta(gt=0.0)] = 10.0
-    host: str = ""
-
-
-#: agent kind -> "module:Struct" of its deploy table. Imported on use (a kind whose module is not
-#: in this build is an error naming it).
-AGENT_CONFIGS: dict[str, str] = {
-    "plant": "agents.runtime.deploy:PlantAgentConfig",
-    "controller": "agents.runtime.deploy:ControllerAgentConfig",
-    "scheduler": "agents.runtime.deploy:SchedulerAgentConfig",
-    "metrics": "agents.runtime.deploy:MetricsAgentConfig",
-    "recorder": "agents.recorder.agent:RecorderConfig",
-    "rig": "agents.rig.agent:RigConfig",
-    "emulator": "agents.rig.emulator:EmulatorAgentConfig",
-}
-
-
 class RigConfig(msgspec.Struct, **_Cfg):
     """One rig: its name (the ``<rig>`` of the keys) and its agents, by agent name.
 
@@ -265,6 +168,7 @@ class AgentEntry(msgspec.Struct, frozen=True):
     kind: str
     config: Any
     restart: str = "never"
+    spec: AgentKind | None = None  #: the kind's descriptor (agents.runtime.registry)
 
 
 class Loaded(msgspec.Struct, frozen=True):
@@ -290,17 +194,14 @@ class Loaded(msgspec.Struct, frozen=True):
         """The first agent of ``kind`` on ``rig`` (None if there is none)."""
         return next((a for a in self.agents if a.rig == rig and a.kind == kind), None)
 
+    def clock(self, rig: str) -> AgentEntry | None:
+        """The plant side of ``rig`` (the agent whose kind is its rig's clock), or None."""
+        return next((a for a in self.agents if a.rig == rig and a.spec is not None and a.spec.clock), None)
+
 
 def config_type(kind: str, where: str):
     """The config Struct registered for agent ``kind``; ConfigError naming ``where`` otherwise."""
-    target = AGENT_CONFIGS.get(kind)
-    if target is None:
-        raise ConfigError(f"{where}: unknown agent kind {kind!r}; known: {', '.join(AGENT_CONFIGS)}")
-    mod, _, cls = target.partition(":")
-    try:
-        return getattr(importlib.import_module(mod), cls)
-    except (ModuleNotFoundError, AttributeError) as e:
-        raise ConfigError(f"{where}: agent kind {kind!r} is not available in this build ({e})") from None
+    return lookup(kind, where).config
 
 
 def split_overrides(overrides: list[str] | tuple[str, ...]) -> tuple[list[str], list[str]]:
@@ -350,14 +251,14 @@ def load_deploy(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
         for name, table in rig.agents.items():
             where = f"{path}: rigs[{i}].agents.{name}"
             if not isinstance(table, dict) or "kind" not in table:
-                raise ConfigError(f"{where}: needs a `kind` field (one of {', '.join(AGENT_CONFIGS)})")
-            typ = config_type(str(table["kind"]), where)
+                raise ConfigError(f"{where}: needs a `kind` field (one of {', '.join(KINDS)})")
+            spec = lookup(str(table["kind"]), where)
             table = dict(table)
             restart = table.pop("restart", "never")  # the launcher's, not the agent's: any kind has it
             if restart not in RESTART_POLICIES:
                 raise ConfigError(f"{where}.restart: {restart!r} is not one of {', '.join(RESTART_POLICIES)}")
-            cfg = decode(table, typ, where)
-            agents.append(AgentEntry(rig=rig.name, name=name, kind=cfg.kind, config=cfg, restart=restart))
+            cfg = decode(table, spec.config, where)
+            agents.append(AgentEntry(rig=rig.name, name=name, kind=spec.kind, config=cfg, restart=restart, spec=spec))
             check = getattr(cfg, "check_deploy", None)
             if check is not None:  # cross-checks that need the scenario (e.g. the law's gains)
                 try:

@@ -16,7 +16,7 @@ import argparse
 import json
 import sys
 
-from agents.runtime.config import ConfigError, parse_value
+from agents.core.config import ConfigError, parse_value
 from agents.runtime.toolsession import add_session_args, open_tool_session, tool_zenoh
 from twotank_msgs import keys
 

@@ -5,9 +5,9 @@ scouting and gossip off (nothing is discovered, everything is named), a client w
 that is still starting (``connect/timeout_ms`` -1), optional usrpwd credentials.
 
 CPU placement (:func:`place_threads`, applied by :func:`open_session` before Zenoh starts its
-threads, which inherit it): the processes on a lock-step step's critical path (the router, the
-plant or rig bridge, the controller, the board emulator) share ONE core, the listeners (recorder,
-metrics, scheduler) get the others. Why: a message between threads on two different cores costs
+threads, which inherit it): the processes on a lock-step step's critical path (the router and the
+agent kinds whose descriptor says ``critical``: the plant or rig bridge, the controller, the board
+emulator) share ONE core, the listeners (recorder, metrics, scheduler) get the others. Why: a message between threads on two different cores costs
 a cross-core wake-up, expensive here (2-core VM: the bare router round trip is ~290 us spread over
 both cores, ~80 us with the three processes on one), and a listener woken by every sample must not
 take the core the next hop needs. The core is picked from the session's endpoints, so every process
@@ -87,11 +87,6 @@ def _secure(conf: zenoh.Config, zc: ZenohConfig, kind: str, name: str) -> None:
         conf.insert_json5("transport/link/tls/enable_mtls", "true")
 
 
-#: Agent kinds on the critical path of a step (sample -> command -> next sample) and kinds that only listen.
-CRITICAL_KINDS = frozenset({"plant", "controller", "rig", "emulator"})
-LISTENER_KINDS = frozenset({"recorder", "metrics", "scheduler"})
-
-
 def _cpus() -> list[int]:
     """The CPUs this machine (or cgroup) offers, whatever mask the parent process left us."""
     try:
@@ -129,18 +124,14 @@ def place_threads(role: str, endpoints: list[str] | tuple[str, ...] = ()) -> set
     return mask if done else None
 
 
-def session_role(kind: str, mode: str) -> str | None:
-    """The CPU placement role of a process opening a session: "critical", "listener" or None (tools)."""
-    if mode == "router" or kind in CRITICAL_KINDS:
-        return "critical"
-    return "listener" if kind in LISTENER_KINDS else None
-
-
-def open_session(zc: ZenohConfig, **overrides) -> zenoh.Session:
-    """zenoh.open(zenoh_config(zc, **overrides)), after :func:`place_threads` for the process's role
-    (the router, agents; other tools are left where they are)."""
+def open_session(zc: ZenohConfig, role: str | None = None, **overrides) -> zenoh.Session:
+    """zenoh.open(zenoh_config(zc, **overrides)), after :func:`place_threads` for the process's
+    ``role``: "critical" or "listener" (an agent: its kind's descriptor says which,
+    :attr:`agents.runtime.registry.AgentKind.role`); a router is critical; None leaves other
+    tools where they are."""
     mode = overrides.get("mode") or zc.mode
-    role = session_role(overrides.get("kind", "operator"), mode)
+    if mode == "router":
+        role = "critical"
     if role is not None and zc.cpu_placement:
         listen = list(overrides.get("listen") or [])
         place_threads(role, listen if mode == "router" else list(overrides.get("connect") or zc.connect) + listen)

@@ -18,12 +18,24 @@ waiting up to W samples for the next refill. Values come from :mod:`agents.sched
 
 from __future__ import annotations
 
-from agents.runtime.agent import ALIVE, Agent, run_agent
+from typing import Literal
+
+import msgspec
+
+from agents.runtime.agent import ALIVE, Agent
+from agents.runtime.registry import AgentKind
 from agents.scenario import Inflow
 from agents.scheduler import kernel
 from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Disturbance, Reference
+
+
+class SchedulerAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The scheduler (reference, disturbance, events of the scenario)."""
+
+    kind: Literal["scheduler"] = "scheduler"
+    host: str = ""
 
 
 def disturbance_edges(scenario) -> list[tuple[int, str, str, dict]]:
@@ -48,7 +60,7 @@ def first_window_waits_for(agent: Agent) -> set[str]:
     """The agents whose tokens the first window waits for: those the plant side waits for (its
     ``wait_for``, default every agent of the rig) and the plant side itself, minus this one."""
     rig = agent.loaded.rig_agents(agent.rig)
-    plant = next((e for e in rig if e.kind in ("plant", "rig")), None)
+    plant = agent.loaded.clock(agent.rig)
     names = {e.name for e in rig}
     if plant is not None and getattr(plant.config, "wait_for", None) is not None:
         names = set(plant.config.wait_for) | {plant.name}
@@ -118,5 +130,4 @@ def body(agent: Agent) -> None:
             agent.event(kind, msg, seq=seq, t=seq * ts, data=data)
 
 
-def main(argv: list[str]) -> int:
-    return run_agent("scheduler", argv, body)
+AGENT = AgentKind("scheduler", SchedulerAgentConfig, body)

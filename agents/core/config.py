@@ -1,0 +1,106 @@
+"""One typed loader for every configuration file (scenarios, deploy files, rig configs).
+
+TOML is decoded straight into msgspec Structs declared with ``forbid_unknown_fields=True``, so a
+misspelled or missing field fails at load time with an error naming the field and the file.
+``--set a.b=VALUE`` overrides are applied to the raw document before decoding, so they get the same
+checks. Nothing here reads environment variables or globals.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+from typing import Any, TypeVar
+
+import msgspec
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A configuration file (or override) that does not match its schema."""
+
+
+def _dotted(msg: str) -> str:
+    """msgspec's "... - at `$.a.b[0]`" as "... (at a.b[0])", and `x` field names kept."""
+    m = re.search(r" - at `\$\.?(.*)`$", msg)
+    if not m:
+        return msg
+    where = m.group(1)
+    return f"{msg[: m.start()]} (at `{where}`)" if where else msg[: m.start()]
+
+
+def decode(doc: dict[str, Any], typ: type[T], source: str) -> T:
+    """Decode a raw TOML document into ``typ``; raise ConfigError naming ``source`` and the field."""
+    try:
+        return msgspec.convert(doc, typ, strict=True)
+    except msgspec.ValidationError as e:
+        raise ConfigError(f"{source}: {_dotted(str(e))}") from None
+    except (ValueError, TypeError) as e:  # raised by a Struct's __post_init__ check
+        raise ConfigError(f"{source}: {e}") from None
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The raw TOML document at ``path``; ConfigError if missing or not TOML."""
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: a TOML literal (number, bool, string in quotes, array, inline table),
+    else the bare text as a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def _child(node: Any, part: str, path: str, item: str, create: bool) -> Any:
+    """node[part] for a table or a list (``part`` an index); create missing tables if asked."""
+    if isinstance(node, list):
+        if not part.isdigit() or int(part) >= len(node):
+            raise ConfigError(f"--set {item!r}: {path} has no element {part!r} (it has {len(node)})")
+        return node[int(part)]
+    if not isinstance(node, dict):
+        raise ConfigError(f"--set {item!r}: {path} is a value, not a table")
+    if part not in node and create:
+        node[part] = {}
+    return node.get(part)
+
+
+def apply_overrides(doc: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """Apply ``KEY=VALUE`` overrides (dotted keys, numbers index lists) to a raw document, in place.
+
+    Missing tables are created; whether the key exists in the schema is checked when the document
+    is decoded into its type (an unknown key fails there, named).
+    """
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or not all(parts):
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE with a dotted KEY")
+        node: Any = doc
+        for i, part in enumerate(parts[:-1]):
+            node = _child(node, part, ".".join(parts[:i]) or "the document", item, create=True)
+        last, where = parts[-1], ".".join(parts[:-1]) or "the document"
+        if isinstance(node, list):
+            _child(node, last, where, item, create=False)
+            node[int(last)] = parse_value(value.strip())
+        elif isinstance(node, dict):
+            node[last] = parse_value(value.strip())
+        else:
+            raise ConfigError(f"--set {item!r}: {where} is a value, not a table")
+    return doc
+
+
+def load(path: str | Path, typ: type[T], overrides: list[str] | tuple[str, ...] = ()) -> T:
+    """Read the TOML file at ``path``, apply ``overrides``, decode into ``typ`` (errors name both)."""
+    doc = read_toml(path)
+    apply_overrides(doc, overrides)
+    return decode(doc, typ, str(path))

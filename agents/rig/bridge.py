@@ -1,0 +1,157 @@
+"""The rig bridge's logic, on the agent's thread: board samples → calibrated ``levels``; ``pump``
+commands → the plant side's safety kernel (:mod:`agents.plant.safety`) → ``P`` frames on the link
+(:mod:`agents.rig.link`). No I/O of its own but the link and the agent's publisher."""
+
+from __future__ import annotations
+
+from agents.core.config import ConfigError
+from agents.core.limits import PUMP_MAX_MV
+from agents.numeric import percentiles
+from agents.plant.safety import Safety, rules_of
+from agents.rig import protocol as proto
+from agents.rig.calibration import Calibration, level_cm
+from agents.rig.config import RigFile
+from twotank_msgs.codec import BadMessage, Decoder, encode
+from twotank_msgs.keys import Stream
+from twotank_msgs.messages import Levels
+
+LEVEL_MIN_CM, LEVEL_MAX_CM = -10.0, 200.0  # the wire bounds of twotank_msgs Level
+
+
+class Bridge:
+    """The bridge's logic on the agent's thread: samples → levels, pump → safety → P frames."""
+
+    def __init__(self, agent, rf: RigFile):
+        self.agent, self.rf = agent, rf
+        sc = agent.scenario
+        self.ts_s = sc.ts_s
+        self.period_ms = int(round(sc.ts_s * 1000))
+        if abs(self.period_ms - sc.ts_s * 1000) > 1e-6 or not proto.PERIOD_MS[0] <= self.period_ms <= proto.PERIOD_MS[1]:
+            raise ConfigError(f"ts_s = {sc.ts_s} s: the rig's board samples at whole milliseconds in "
+                              f"{proto.PERIOD_MS} ms")
+        self.n_last = sc.n_samples
+        self.h_max_cm = sc.plant_params().h_max_cm
+        self.safety = Safety(rules_of(agent.deploy.safety, sc.ts_s))
+        self.cal: Calibration = rf.calibration
+        self.hello: proto.Hello | None = None
+        self.k = -1  # experiment sample index of the last published sample
+        self.seq_offset: int | None = None  # k = board seq + offset (None: anchor on the next sample)
+        self.last_board_seq: int | None = None
+        self.last_sample_wall = 0.0
+        self.u_written: float | None = None
+        self.last_status = 0
+        self.started = False  # sample 0 published: the experiment runs
+        self.ended = False  # end() ran: the last sample is out and the pump is off for good
+        self.lat: list[float] = []  # sample received -> pump frame written, s (bench figures)
+        self.t_rx = 0.0
+        self.dec = Decoder(Stream.PUMP)
+        self.pub = agent.publisher(Stream.LEVELS, express=True)
+
+    # -- safety events -----------------------------------------------------------------------
+    def _events(self, evs):
+        for e in evs:
+            self.agent.event(e.kind, e.message, severity=e.severity, seq=max(self.k, 0),
+                             t=max(self.k, 0) * self.ts_s, data=e.data)
+
+    def _write_pump(self, u_v: float, t_rx: float | None = None):
+        mv = proto.volts_to_mv(u_v, self.hello.pump_max_mv if self.hello else PUMP_MAX_MV)
+        t = self.link.send(lambda s: proto.PumpCmd(s, mv))
+        if t is not None:
+            self.u_written = mv / 1000.0
+            if t_rx is not None:
+                self.lat.append(t - t_rx)
+
+    # -- inbox handlers ----------------------------------------------------------------------
+    def on_hello(self, h: proto.Hello, now: float):
+        self.hello = h
+        if self.last_board_seq is None or (h.seq - self.last_board_seq - 1) % proto.U32 >= proto.HALF:
+            self.seq_offset = None  # first connection, or the board rebooted: re-anchor
+        self.agent.event("serial.connected",
+                         f"board on {self.rf.port}: protocol {h.proto}, firmware {h.fw // 10000}.{h.fw // 100 % 100}."
+                         f"{h.fw % 100}, ADC 0..{h.adc_max} on {h.vref_mv} mV, pump {h.pump_max_mv} mV",
+                         seq=max(self.k, 0), t=max(self.k, 0) * self.ts_s,
+                         data={"port": self.rf.port, "fw": h.fw, "proto": h.proto, "adc_max": h.adc_max})
+        self.u_written = None  # the board's pump is off after V; the safety decides what comes next
+
+    def on_sample(self, s: proto.Sample, now: float) -> bool:
+        """Publish the levels of a board sample; False once the run's last sample is out (then
+        nothing more is published and the pump is held at 0)."""
+        h = self.hello
+        if h is None:
+            return True
+        if self.k >= self.n_last:
+            self._write_pump(0.0)
+            return False
+        if self.seq_offset is None:
+            if self.k < 0:
+                k = 0
+            else:  # resume: experiment time ran on while the link was away
+                k = self.k + max(1, round((now - self.last_sample_wall) / self.ts_s))
+            self.seq_offset = k - s.seq
+        k = s.seq + self.seq_offset
+        if k <= self.k:
+            return True  # not newer than what was published (cannot happen with an in-order parser)
+        self.k, self.last_board_seq, self.last_sample_wall = k, s.seq, now
+        vref = h.vref_mv / 1000.0
+        h1 = min(max(level_cm(s.adc1, self.cal.h1, h.adc_max, vref), LEVEL_MIN_CM), LEVEL_MAX_CM)
+        h2 = min(max(level_cm(s.adc2, self.cal.h2, h.adc_max, vref), LEVEL_MIN_CM), LEVEL_MAX_CM)
+        self._status(s, k)
+        self.pub.put(encode(Levels(t=k * self.ts_s, seq=k, h1=h1, h2=h2, u_applied=s.pump_mv / 1000.0,
+                                   overflow=max(h1, h2) >= self.h_max_cm, u_cmd_last=self.safety.u_last)))
+        u, evs = self.safety.output(now, h1, h2)
+        self._events(evs)
+        if u == 0.0:  # the safety holds the pump off: say so at once (also keeps the board fed)
+            self._write_pump(0.0)
+        self.t_rx = now
+        self.h = (h1, h2)
+        return k < self.n_last
+
+    def _status(self, s: proto.Sample, k: int):
+        changed = s.status ^ self.last_status
+        self.last_status = s.status
+        for bit, kind in ((proto.ADC1_RAIL, "sensor.rail"), (proto.ADC2_RAIL, "sensor.rail"),
+                          (proto.WATCHDOG, "board.watchdog")):
+            if changed & bit and s.status & bit and not (bit == proto.WATCHDOG and k == 0):
+                self.agent.event(kind, f"board status: {', '.join(proto.status_names(s.status))}",
+                                 severity="warning", seq=k, t=k * self.ts_s, data={"status": s.status})
+
+    def on_pump(self, payload: bytes, now: float):
+        if self.ended:  # a late answer to the last levels must not restart the pump after the run
+            self._write_pump(0.0)
+            return
+        try:
+            msg = self.dec.decode(payload)
+        except BadMessage as e:
+            self._events(self.safety.reject(str(e), now))
+            self._write_pump(0.0)
+            return
+        ok, evs = self.safety.check_seq(msg.seq, self.k, now)  # an old or future seq is no fresh command
+        self._events(evs)
+        if not ok:
+            return
+        self._events(self.safety.command(msg.u, now))
+        u, evs = self.safety.output(now, *getattr(self, "h", (0.0, 0.0)))
+        self._events(evs)
+        self._write_pump(u, self.t_rx if msg.seq == self.k else None)
+
+    def end(self, wall_s: float):
+        """The ``run.end`` event (as the sim plant's): samples, wall time, serial round trip.
+        From here on the pump stays at 0 V whatever pump commands still arrive."""
+        self.ended = True
+        self._write_pump(0.0)
+        c = self.link.parser.counters()
+        data = {"samples": self.n_last, "sim_s": self.n_last * self.ts_s, "wall_s": wall_s,
+                **self.safety.counters(), **c._asdict(), **self.latency_ms()}
+        self.agent.event("run.end", f"rig run finished at sample {self.k} ({wall_s:.1f} s wall)",
+                         seq=self.k, t=self.k * self.ts_s, data=data)
+
+    def latency_ms(self) -> dict[str, float]:
+        """Sample frame received -> pump frame written, p50/p99 in ms (as the plant's latency_*)."""
+        return {f"latency_{q}_ms": v * 1e3 for q, v in percentiles(self.lat).items()}
+
+    def stats(self, final: bool = False):
+        c = self.link.parser.counters()
+        data = {**c._asdict(), **self.safety.counters(), "samples": self.k + 1}
+        data.update(self.latency_ms())
+        self.agent.event("serial.stats", f"serial link{' (final)' if final else ''}: {data}",
+                         seq=max(self.k, 0), t=max(self.k, 0) * self.ts_s, data=data)

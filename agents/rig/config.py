@@ -1,0 +1,114 @@
+"""The rig's configuration: the rig file (``deploy/rig/*.toml``: port, link, calibration, and the
+emulated rig behind it) and the rig bridge's table in a deploy file. Pure data and loading: the
+bridge (:mod:`agents.rig.bridge`), the emulator (:mod:`agents.rig.emulator`) and
+``twotank calibrate`` read it; it imports neither of them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+from msgspec import Meta
+
+from agents.core.config import decode, read_toml
+from agents.core.limits import PUMP_MAX_V
+from agents.plant.model import PlantParams
+from agents.rig import protocol as proto
+from agents.rig.calibration import A1_CM_PER_V, A2_CM_PER_V, Calibration
+
+_Cfg = dict(frozen=True, forbid_unknown_fields=True)
+
+
+class SensorSim(msgspec.Struct, **_Cfg):
+    """One emulated sensor: V = h / gain_cm_per_v + offset_v + N(0, noise_v²), then the ADC."""
+
+    gain_cm_per_v: Annotated[float, Meta(gt=0.0, le=1000.0)]
+    offset_v: Annotated[float, Meta(ge=-5.0, le=5.0)] = 0.0
+    noise_v: Annotated[float, Meta(ge=0.0, le=5.0)] = 0.002
+
+
+class EmulatorConfig(msgspec.Struct, **_Cfg):
+    """The emulated rig.
+
+    period_ms, watchdog_ms: the board's settings at boot (the host may change them by frames).
+    adc_bits: ADC resolution (10 on a Mega; 24 makes quantisation negligible); vref_v its reference.
+    h1, h2: the two sensors (true gain, offset, noise). seed: of the noise.
+    pump_dead_zone_v: below this voltage the pump does not move water.
+    pump_max_v: the pump voltage at 100 % duty.
+    plant: PlantParams fields overriding the scenario's plant (model mismatch: the real rig is not
+      its model), e.g. ``{Kp_scale = 0.9, s1_scale = 1.05}``.
+    reset_on_replug: the board reboots when plugged back (a Mega with auto-reset: seq restarts at 0).
+    fw: firmware version reported in the hello (major*10000 + minor*100 + patch).
+    """
+
+    period_ms: Annotated[int, Meta(ge=proto.PERIOD_MS[0], le=proto.PERIOD_MS[1])] = 100
+    watchdog_ms: Annotated[int, Meta(ge=proto.WATCHDOG_MS[0], le=proto.WATCHDOG_MS[1])] = 500
+    adc_bits: Annotated[int, Meta(ge=8, le=24)] = 10
+    vref_v: Annotated[float, Meta(gt=0.0, le=10.0)] = 5.0
+    h1: SensorSim = SensorSim(A1_CM_PER_V)
+    h2: SensorSim = SensorSim(A2_CM_PER_V)
+    seed: int = 0
+    pump_dead_zone_v: Annotated[float, Meta(ge=0.0, le=PUMP_MAX_V)] = 0.5
+    pump_max_v: Annotated[float, Meta(gt=0.0, le=48.0)] = PUMP_MAX_V
+    plant: dict[str, float] = {}
+    reset_on_replug: bool = False
+    fw: Annotated[int, Meta(ge=0, le=999999)] = 10000
+
+    def __post_init__(self):
+        unknown = set(self.plant) - set(PlantParams.__struct_fields__)
+        if unknown:
+            raise ValueError(f"plant: unknown field(s) {sorted(unknown)}; known: {', '.join(PlantParams.__struct_fields__)}")
+        if self.plant:
+            msgspec.structs.replace(PlantParams(), **self.plant)  # a bad value fails here, named
+
+
+class RigFile(msgspec.Struct, **_Cfg):
+    """A rig file (deploy/rig/*.toml): one physical rig's port, link and calibration.
+
+    port, baud: the board's serial port. calibration: gain/offset per sensor (``twotank calibrate``
+    writes it). board_watchdog_ms: the board's pump watchdog, set at each connection.
+    hello_timeout_s: wait for the board's hello after opening (a Mega with auto-reset boots in
+    ~1.5 s). reconnect_s: retry period while the port is away. stats_period_s: how often the
+    protocol counters are published (event ``serial.stats``).
+    emulator: the emulated rig behind this file (``twotank emulate-rig --config``); ignored here.
+    """
+
+    port: str = "/dev/ttyACM0"
+    baud: Annotated[int, Meta(ge=1200, le=4_000_000)] = 115200
+    description: str = ""
+    calibration: Calibration = Calibration()
+    board_watchdog_ms: Annotated[int, Meta(ge=proto.WATCHDOG_MS[0], le=proto.WATCHDOG_MS[1])] = 500
+    hello_timeout_s: Annotated[float, Meta(gt=0.0, le=60.0)] = 3.0
+    reconnect_s: Annotated[float, Meta(gt=0.0, le=60.0)] = 0.5
+    stats_period_s: Annotated[float, Meta(gt=0.0)] = 30.0
+    emulator: EmulatorConfig | None = None
+
+
+class RigConfig(msgspec.Struct, **_Cfg):
+    """The rig bridge's table in a deploy file (``kind = "rig"``).
+
+    config: the rig file, relative to the deploy file ("" = defaults: /dev/ttyACM0, the paper's
+      calibration). port: overrides the rig file's port. wait_for: agents of the rig whose
+      liveliness the bridge waits for before sample 0 (None: every other agent of the rig).
+    """
+
+    kind: Literal["rig"] = "rig"
+    config: str = ""
+    port: str = ""
+    wait_for: list[str] | None = None
+    host: str = ""
+
+
+def load_rig_file(cfg: RigConfig, deploy_path: str) -> RigFile:
+    """The RigFile a bridge entry names (resolved relative to the deploy file), port override applied."""
+    rf = RigFile()
+    if cfg.config:
+        p = Path(cfg.config)
+        if not p.is_absolute():
+            p = Path(deploy_path).parent / p
+        rf = decode(read_toml(p), RigFile, str(p))
+    if cfg.port:
+        rf = msgspec.structs.replace(rf, port=cfg.port)
+    return rf
