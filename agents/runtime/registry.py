@@ -49,6 +49,8 @@ class AgentKind:
       its last sample, and the launcher makes it wait for the launcher's token before sample 0.
     critical: on a step's critical path (sample -> command -> next sample): its threads share the
       critical core (:func:`agents.runtime.session.place_threads`); otherwise it is a listener.
+    wait_for_launcher: starts only once the launcher's token is up (the launcher passes
+      ``--wait-for launcher``; the clock kinds always do): the scheduler's first window.
     outputs: writes files of the run: the launcher passes ``--out DIR`` (the run's directory).
     final_metrics: publishes final Metrics at the end of the run: the launcher waits for them.
     options: adds this kind's own command-line options to the agent parser (read in
@@ -60,6 +62,7 @@ class AgentKind:
     body: Callable[[Any], Any]
     clock: bool = False
     critical: bool = False
+    wait_for_launcher: bool = False
     outputs: bool = False
     final_metrics: bool = False
     options: Callable[[argparse.ArgumentParser], None] | None = None
