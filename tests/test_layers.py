@@ -39,6 +39,8 @@ EXPLICIT = {
     "agents.echo": "kernels",
     "agents.simulate": "closed loop", "agents.summary": "closed loop", "agents.trace": "closed loop",
     "agents.loop": "closed loop",
+    "agents.sweep": "closed loop", "agents.sweep.kernel": "closed loop", "agents.sweep.metrics": "closed loop",
+    "agents.sweep.spec": "closed loop", "agents.sweep.tune": "apps", "agents.sweep.app": "apps",
     "agents.rig.bridge": "agents", "agents.rig.link": "agents", "agents.rig.emulator": "agents",
     "agents.recorder.rrd": "agents", "agents.recorder.archive": "agents",
     "agents.cli": "apps", "agents.launcher": "apps", "agents.monitor": "apps", "agents.demo": "apps",

@@ -30,7 +30,7 @@ from typing import Any, Literal
 
 import msgspec
 
-from agents.controller import get as get_law
+from agents.controller import get as get_law, spec_of
 from agents.plant.model import coefficients
 from agents.runtime.agent import ALIVE, WAKE, Agent
 from agents.runtime.registry import AgentKind
@@ -58,7 +58,7 @@ class ControllerAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=T
             gains = msgspec.convert({**base, **self.gains, "law": spec.name}, spec.gains)
         except msgspec.ValidationError as e:
             raise ValueError(f"gains: {e}") from None
-        return spec, gains
+        return spec_of(gains), gains  # h2_from = "observer": the law with the observer
 
     def check_deploy(self, scenario) -> None:
         """Fail at load time on a bad law or gains (the law's own prepare checks included)."""
