@@ -31,7 +31,7 @@ EXPLICIT = {
     "agents.numeric": "core",  # the numeric helpers (kept at agents/numeric.py)
     "agents.scenario": "kernels",
     "agents.plant": "kernels", "agents.plant.model": "kernels", "agents.plant.safety": "kernels",
-    "agents.plant.presence": "kernels",
+    "agents.plant.presence": "kernels", "agents.plant.sensors": "kernels",
     "agents.scheduler": "kernels", "agents.metrics": "kernels",
     "agents.rig": "kernels", "agents.rig.protocol": "kernels", "agents.rig.calibration": "kernels",
     "agents.rig.config": "kernels",
