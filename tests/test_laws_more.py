@@ -26,7 +26,7 @@ from agents.controller.lqi import LQIGains
 from agents.controller.ntsmc import NTSMCSmoothGains
 from agents.controller.stsmc import STSMCGains
 from agents.plant import model as pm
-from agents.runtime.config import ConfigError, decode
+from agents.core.config import ConfigError, decode
 
 TS = 0.1
 PAPER_FIT = pm.preset("paper-fit")

@@ -42,6 +42,7 @@ EXPLICIT = {
     "agents.sweep": "closed loop", "agents.sweep.kernel": "closed loop", "agents.sweep.metrics": "closed loop",
     "agents.sweep.spec": "closed loop", "agents.sweep.tune": "apps", "agents.sweep.app": "apps",
     "agents.rig.bridge": "agents", "agents.rig.link": "agents", "agents.rig.emulator": "agents",
+    "agents.rig.boardsim": "agents",
     "agents.recorder.rrd": "agents", "agents.recorder.archive": "agents",
     "agents.cli": "apps", "agents.launcher": "apps", "agents.monitor": "apps", "agents.demo": "apps",
     "agents.recorder.report": "apps", "agents.recorder.replay": "apps", "agents.recorder.export": "apps",

@@ -64,6 +64,43 @@ class EmulatorConfig(msgspec.Struct, **_Cfg):
             msgspec.structs.replace(PlantParams(), **self.plant)  # a bad value fails here, named
 
 
+class BoardSimConfig(msgspec.Struct, **_Cfg):
+    """The simulated board (the ``[boardsim]`` table of a rig file).
+
+    firmware: the firmware's .elf ("" = build deploy/arduino/build.sh into the build cache, again
+      whenever the sketch is newer). harness: the simulator binary ("" = build
+      deploy/arduino/build-boardsim.sh likewise). mcu, freq_hz, avcc_v: the MCU, its clock and its
+      analog supply (the ADC reference of the Mega: 5 V). pump_max_v: the pump voltage at 100 %
+      duty (the motor driver's supply). pump_dead_zone_v: below it the pump moves no water.
+      noise_v: rms noise on each sensor voltage (seeded by ``seed``). plant: PlantParams fields
+      overriding the scenario's plant (model mismatch). tick_ms: how often (board time) the plant
+      is advanced and the ADC inputs updated. speed: simulated seconds per wall second (1 =
+      realtime, as a rig is; 0 = as fast as the host allows). reset_on_replug: the MCU reboots when
+      the cable is plugged back (a USB-powered Mega).
+    """
+
+    firmware: str = ""
+    harness: str = ""
+    mcu: str = "atmega2560"
+    freq_hz: Annotated[int, Meta(ge=1_000_000, le=32_000_000, multiple_of=1_000_000)] = 16_000_000
+    avcc_v: Annotated[float, Meta(ge=1.0, le=6.0)] = 5.0
+    pump_max_v: Annotated[float, Meta(gt=0.0, le=48.0)] = 12.0
+    pump_dead_zone_v: Annotated[float, Meta(ge=0.0, le=12.0)] = 0.0
+    noise_v: Annotated[float, Meta(ge=0.0, le=5.0)] = 0.0
+    seed: int = 0
+    plant: dict[str, float] = {}
+    tick_ms: Annotated[float, Meta(ge=0.1, le=100.0)] = 10.0
+    speed: Annotated[float, Meta(ge=0.0, le=100.0)] = 1.0
+    reset_on_replug: bool = True
+
+    def __post_init__(self):
+        unknown = set(self.plant) - set(PlantParams.__struct_fields__)
+        if unknown:
+            raise ValueError(f"plant: unknown field(s) {sorted(unknown)}; known: {', '.join(PlantParams.__struct_fields__)}")
+        if self.plant:
+            msgspec.structs.replace(PlantParams(), **self.plant)  # a bad value fails here, named
+
+
 class RigFile(msgspec.Struct, **_Cfg):
     """A rig file (deploy/rig/*.toml): one physical rig's port, link and calibration.
 
@@ -73,6 +110,7 @@ class RigFile(msgspec.Struct, **_Cfg):
     ~1.5 s). reconnect_s: retry period while the port is away. stats_period_s: how often the
     protocol counters are published (event ``serial.stats``).
     emulator: the emulated rig behind this file (``twotank emulate-rig --config``); ignored here.
+    boardsim: the simulated board behind this file (``twotank emulate-rig --firmware``); ignored here.
     """
 
     port: str = "/dev/ttyACM0"
@@ -84,6 +122,7 @@ class RigFile(msgspec.Struct, **_Cfg):
     reconnect_s: Annotated[float, Meta(gt=0.0, le=60.0)] = 0.5
     stats_period_s: Annotated[float, Meta(gt=0.0)] = 30.0
     emulator: EmulatorConfig | None = None
+    boardsim: BoardSimConfig | None = None
 
 
 class RigConfig(msgspec.Struct, **_Cfg):

@@ -34,6 +34,7 @@ KINDS: dict[str, str] = {
     "recorder": "agents.recorder.agent",
     "rig": "agents.rig.agent",
     "emulator": "agents.rig.emulator",
+    "boardsim": "agents.rig.boardsim",
     "echo": "agents.echo.agent",
 }
 
@@ -49,6 +50,7 @@ class AgentKind:
       its last sample, and the launcher makes it wait for the launcher's token before sample 0.
     critical: on a step's critical path (sample -> command -> next sample): its threads share the
       critical core (:func:`agents.runtime.session.place_threads`); otherwise it is a listener.
+    placed: False leaves its threads where the OS puts them (no CPU placement at all).
     wait_for_launcher: starts only once the launcher's token is up (the launcher passes
       ``--wait-for launcher``; the clock kinds always do): the scheduler's first window.
     outputs: writes files of the run: the launcher passes ``--out DIR`` (the run's directory).
@@ -62,14 +64,17 @@ class AgentKind:
     body: Callable[[Any], Any]
     clock: bool = False
     critical: bool = False
+    placed: bool = True
     wait_for_launcher: bool = False
     outputs: bool = False
     final_metrics: bool = False
     options: Callable[[argparse.ArgumentParser], None] | None = None
 
     @property
-    def role(self) -> str:
-        """The CPU placement role: "critical" or "listener"."""
+    def role(self) -> str | None:
+        """The CPU placement role: "critical", "listener" or None (not placed)."""
+        if not self.placed:
+            return None
         return "critical" if self.critical else "listener"
 
 
