@@ -159,7 +159,7 @@ def cli(argv: list[str]) -> int:
     from agents.identify.fit import FitError, fit
     from agents.identify.recording import RecordingError, read
     from agents.plant.model import preset
-    from agents.runtime.config import ConfigError
+    from agents.core.config import ConfigError
 
     try:
         if not 0.0 <= args.holdout < 0.9:
