@@ -18,7 +18,7 @@ from agents.controller import get as get_law
 from agents.metrics.kernel import MetricsKernel
 from agents.plant import model as plant_model
 from agents.plant.safety import Safety, SafetyRules
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.scenario import load_scenario
 from agents.scheduler.kernel import plateaus
 from agents.sweep import app, spec as S

@@ -61,50 +61,15 @@ from msgspec import Meta
 from agents.plant.model import PlantParams
 from agents.rig import protocol as proto
 from agents.rig.calibration import Calibration, SensorCal
+from agents.rig.config import BoardSimConfig
 from agents.rig.emulator import Tanks
-from agents.runtime.config import ConfigError, apply_overrides, decode, read_toml
+from agents.runtime.registry import AgentKind
+from agents.core.config import ConfigError, apply_overrides, decode, read_toml
 from agents.scenario import Scenario, load_scenario
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
 
 ARDUINO_DIR = Path(__file__).resolve().parent.parent.parent / "deploy" / "arduino"
-
-
-class BoardSimConfig(msgspec.Struct, **_Cfg):
-    """The simulated board (the ``[boardsim]`` table of a rig file).
-
-    firmware: the firmware's .elf ("" = build deploy/arduino/build.sh into the build cache, again
-      whenever the sketch is newer). harness: the simulator binary ("" = build
-      deploy/arduino/build-boardsim.sh likewise). mcu, freq_hz, avcc_v: the MCU, its clock and its
-      analog supply (the ADC reference of the Mega: 5 V). pump_max_v: the pump voltage at 100 %
-      duty (the motor driver's supply). pump_dead_zone_v: below it the pump moves no water.
-      noise_v: rms noise on each sensor voltage (seeded by ``seed``). plant: PlantParams fields
-      overriding the scenario's plant (model mismatch). tick_ms: how often (board time) the plant
-      is advanced and the ADC inputs updated. speed: simulated seconds per wall second (1 =
-      realtime, as a rig is; 0 = as fast as the host allows). reset_on_replug: the MCU reboots when
-      the cable is plugged back (a USB-powered Mega).
-    """
-
-    firmware: str = ""
-    harness: str = ""
-    mcu: str = "atmega2560"
-    freq_hz: Annotated[int, Meta(ge=1_000_000, le=32_000_000, multiple_of=1_000_000)] = 16_000_000
-    avcc_v: Annotated[float, Meta(ge=1.0, le=6.0)] = 5.0
-    pump_max_v: Annotated[float, Meta(gt=0.0, le=48.0)] = 12.0
-    pump_dead_zone_v: Annotated[float, Meta(ge=0.0, le=12.0)] = 0.0
-    noise_v: Annotated[float, Meta(ge=0.0, le=5.0)] = 0.0
-    seed: int = 0
-    plant: dict[str, float] = {}
-    tick_ms: Annotated[float, Meta(ge=0.1, le=100.0)] = 10.0
-    speed: Annotated[float, Meta(ge=0.0, le=100.0)] = 1.0
-    reset_on_replug: bool = True
-
-    def __post_init__(self):
-        unknown = set(self.plant) - set(PlantParams.__struct_fields__)
-        if unknown:
-            raise ValueError(f"plant: unknown field(s) {sorted(unknown)}; known: {', '.join(PlantParams.__struct_fields__)}")
-        if self.plant:
-            msgspec.structs.replace(PlantParams(), **self.plant)  # a bad value fails here, named
 
 
 # --- building the firmware and the harness --------------------------------------------------------
@@ -507,12 +472,10 @@ def _agent_body(agent) -> None:
         f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in fig.items()), data=fig)
 
 
-def main(argv: list[str]) -> int:
-    """``twotank agent boardsim --config DEPLOY.toml``: the board simulator of a deploy file, with
-    that deploy's scenario (and its ``--set`` overrides)."""
-    from agents.runtime.agent import run_agent
-
-    return run_agent("boardsim", argv, _agent_body)
+#: ``twotank agent boardsim --config DEPLOY.toml``: the board simulator of a deploy file, with that
+#: deploy's scenario (and its ``--set`` overrides). Not placed on the critical core (simavr is a
+#: busy process of its own; before the registry no CPU role was given to it either).
+AGENT = AgentKind("boardsim", BoardSimAgentConfig, _agent_body, placed=False)
 
 
 def cli(argv: list[str]) -> int:
