@@ -45,9 +45,10 @@ EXPLICIT = {
     "agents.identify.recording": "apps", "agents.identify.report": "apps", "agents.identify.cli": "apps", "agents.sweep.tune": "apps", "agents.sweep.app": "apps",
     "agents.rig.bridge": "agents", "agents.rig.link": "agents", "agents.rig.emulator": "agents",
     "agents.rig.boardsim": "agents",
-    "agents.recorder.rrd": "agents", "agents.recorder.archive": "agents",
+    "agents.recorder.rrd": "agents", "agents.recorder.archive": "agents", "agents.recorder.webviewer": "agents",
     "agents.cli": "apps", "agents.launcher": "apps", "agents.monitor": "apps", "agents.demo": "apps",
     "agents.recorder.report": "apps", "agents.recorder.replay": "apps", "agents.recorder.export": "apps",
+    "agents.recorder.view": "apps", "agents.recorder.traces": "apps",
     "agents.rig.calibrate": "apps",
 }
 #: Third-party packages of I/O that no module below the runtime may import.

@@ -181,7 +181,7 @@ def make_body(out: str | None, run: str | None):
         web = web_log = None
         try:
             if cfg.web:  # the web viewer: a `rerun --serve-web --bind HOST` child showing our gRPC stream
-                from agents.recorder.view import WebViewer, browser_host, check_bindable, page_url
+                from agents.recorder.webviewer import WebViewer, browser_host, check_bindable, page_url
 
                 (whost, wport), (ghost, gport) = grpc_bind(cfg.web), grpc_bind(cfg.grpc)
                 check_bindable(whost, wport, "recorder web")
