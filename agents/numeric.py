@@ -95,3 +95,11 @@ def fmt_figure(x, sig: int = 4, max_decimals: int = 6) -> str:
     d = min(max_decimals, max(0, sig - 1 - math.floor(math.log10(abs(x)))))
     s = f"{x:,.{d}f}"
     return "0" if s in ("-0", "-0." + "0" * d) else s
+
+
+def percentiles(values: list[float], qs=(50, 99)) -> dict[str, float]:
+    """Nearest-rank percentiles of ``values`` (empty: {}), keyed "p50", "p99", ... (the values' unit)."""
+    if not values:
+        return {}
+    s = sorted(values)
+    return {f"p{q}": s[min(len(s) - 1, max(0, math.ceil(q / 100 * len(s)) - 1))] for q in qs}
