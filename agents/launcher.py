@@ -41,7 +41,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.runtime.deploy import Loaded, load_deploy
 from agents.summary import default_out_dir
 
@@ -79,8 +79,9 @@ def connectable(ep: str) -> str:
 class Proc:
     """A child process of the launcher: what it is, its Popen, its log file."""
 
-    def __init__(self, label: str, argv: list[str], log_path: Path, env: dict):
+    def __init__(self, label: str, argv: list[str], log_path: Path, env: dict, stop_phase: int = 0):
         self.label = label
+        self.stop_phase = stop_phase  # stop_all stops lower phases first (STOP_* below)
         self.log_path = log_path
         self._log = open(log_path, "wb")
         self.popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
@@ -128,23 +129,32 @@ def wait_listening(router: Proc, timeout_s: float, stop: threading.Event | None 
     return False
 
 
+#: stop_all's order: the agents, then those that record the others (they see them go), then the router.
+STOP_AGENT, STOP_RECORDER, STOP_ROUTER = 0, 1, 2
+
+
 def stop_all(procs: list[Proc], grace_s: float = 5.0) -> None:
-    """SIGTERM every live process, wait up to ``grace_s``, SIGKILL what is left (by pid), reap all."""
-    for p in procs:
-        if p.poll() is None:
+    """SIGTERM every live process, wait up to ``grace_s``, SIGKILL what is left (by pid), reap all;
+    phase by phase (:data:`STOP_AGENT`, then :data:`STOP_RECORDER`, then :data:`STOP_ROUTER`): a
+    recorder stopped after the agents has already seen every other token go away, so it need not
+    linger for them (its teardown was a fixed 0.5 s wait), and the router goes last."""
+    for phase in sorted({p.stop_phase for p in procs}):
+        group = [p for p in procs if p.stop_phase == phase]
+        for p in group:
+            if p.poll() is None:
+                try:
+                    p.popen.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + grace_s
+        for p in group:
             try:
-                p.popen.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-    deadline = time.monotonic() + grace_s
-    for p in procs:
-        try:
-            p.popen.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            print(f"twotank run: {p.label} (pid {p.pid}) ignored SIGTERM: killing it", file=sys.stderr)
-            p.popen.kill()
-            p.popen.wait()
-        p.close_log()
+                p.popen.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                print(f"twotank run: {p.label} (pid {p.pid}) ignored SIGTERM: killing it", file=sys.stderr)
+                p.popen.kill()
+                p.popen.wait()
+            p.close_log()
 
 
 class Collector:
@@ -312,7 +322,7 @@ def agent_argv(loaded: Loaded, entry, connect: list[str], listen: list[str], ove
         argv += ["--mode", mode]
     for s in overrides:
         argv += ["--set", s]
-    if entry.kind in ("plant", "rig", "scheduler"):
+    if entry.spec.clock or entry.spec.wait_for_launcher:
         # the plant side (sim plant or rig bridge) is the clock: it starts once the launcher's
         # trace listens; so does the scheduler's first window (the trace has every reference)
         argv += ["--wait-for", LAUNCHER]
@@ -381,7 +391,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                     argv.append("--cpu-placement")
                 if dep.router.config:
                     argv += ["--config", str((Path(loaded.path).parent / dep.router.config).resolve())]
-                router = Proc("router", argv, out / "logs" / "router.log", env)
+                router = Proc("router", argv, out / "logs" / "router.log", env, stop_phase=STOP_ROUTER)
                 procs.append(router)
                 if not wait_listening(router, dep.lockstep.start_timeout_s, stop):
                     if stop.is_set():
@@ -422,11 +432,12 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             key = (a.rig, a.name)
             argv = agent_argv(loaded, a, connect_of[key], agent_listen.get(key, []), overrides,
                               "peer" if peer else None)
-            if a.kind == "recorder":  # the recorder writes its .rrd/.mcap next to summary.json
-                argv += ["--out", str(out)]
+            if a.spec.outputs:  # e.g. the recorder: its .rrd/.mcap go next to summary.json
+                argv += ["--out", str(out.resolve())]  # absolute: whatever the agent's working directory
             n = restarts.get(key, 0)
             log = out / "logs" / (f"{a.rig}.{a.name}.log" if n == 0 else f"{a.rig}.{a.name}.{n}.log")
-            p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, log, env)
+            p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, log, env,
+                     stop_phase=STOP_RECORDER if a.kind == "recorder" else STOP_AGENT)
             procs.append(p)
             agent_procs[key] = p
             return p
@@ -465,7 +476,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         # -- the run ---------------------------------------------------------------------------
         n_of = {r: loaded.scenarios[r].n_samples for r in rigs}
         ts_of = {r: loaded.scenarios[r].ts_s for r in rigs}
-        metrics_rigs = {r for r in rigs if loaded.find_kind(r, "metrics") is not None}
+        metrics_rigs = {a.rig for a in loaded.agents if a.spec.final_metrics}
         total = max(n_of[r] * ts_of[r] for r in rigs)
         bar = Progress(total) if progress else None
         t_run = time.monotonic()
@@ -601,7 +612,12 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         first = loaded.scenarios[rigs[0]]
         write_summary(out, first.name, entries, duration_s=first.duration_s, ts_s=first.ts_s,
                       substeps=first.substeps, source="twotank run", deploy=str(loaded.path), mode=dep.mode)
-        print(f"twotank run: {total:g} s simulated in {wall:.2f} s ({total / wall:.1f}x real time); wrote "
+        on_rig = [r for r in rigs if loaded.find_kind(r, "rig") is not None]
+        what = ("simulated" if not on_rig else
+                f"run on the rig{'s' if len(on_rig) > 1 else ''} ({', '.join(on_rig)})" if len(on_rig) == len(rigs)
+                else f"run (on the rig: {', '.join(on_rig)}; simulated: "
+                     f"{', '.join(r for r in rigs if r not in on_rig)})")
+        print(f"twotank run: {total:g} s {what} in {wall:.2f} s ({total / wall:.1f}x real time); wrote "
               f"{out / 'summary.json'}, {', '.join(f'{r}.npz' for r in rigs)}, events.jsonl", file=sys.stderr)
         rc = 0
         return 0
@@ -642,15 +658,47 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("--host", metavar="HOST", default=None,
                     help="a lab across hosts: start only the agents whose `host` is HOST and supervise every "
                          "agent of the deploy file (tokens, trace, summary.json); default: start them all here")
+    ap.add_argument("--no-table", action="store_true", help="do not print the comparison table at the end")
     args = ap.parse_args(argv)
     from agents.scenario import absolute_file_overrides
 
     # model files given on the command line are relative to this directory; the agents run elsewhere
     args.overrides = absolute_file_overrides(args.overrides)
     try:
+        not_a_scenario(args.deploy)
         loaded = load_deploy(args.deploy, args.overrides)
+        if args.out:
+            check_out_dir(Path(args.out))
     except ConfigError as e:
         print(f"twotank run: error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_out_dir(Path(args.deploy).stem)
-    return run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host)
+    rc = run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host)
+    if rc == 0 and not args.no_table and (out / "summary.json").is_file():
+        from agents.summary import format_table, read_summary
+
+        print(format_table(read_summary(out / "summary.json")))
+    return rc
+
+
+def not_a_scenario(path: str) -> None:
+    """ConfigError saying so when ``path`` is a scenario file (what ``twotank simulate`` takes), not
+    a deploy file: it has a scenario's fields and no ``rigs``."""
+    from agents.runtime.config import read_toml
+
+    doc = read_toml(path)
+    if "rigs" not in doc and ({"reference", "plant", "controllers"} & set(doc) or "name" in doc):
+        raise ConfigError(f"{path} is a scenario file, not a deploy file: run it in one process with "
+                          f"`twotank simulate {path}`, or distributed with a deploy file that names it "
+                          f"(scenario = \"{Path(path).stem}\"; e.g. deploy/paper-nominal.toml)")
+
+
+def check_out_dir(out: Path) -> None:
+    """ConfigError when ``--out`` already holds files: a second run would mix its files with the
+    first's (recordings get .1 names, the summary is overwritten). An empty directory is fine."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        held = sorted(p.name for p in out.iterdir())[:4]
+        raise ConfigError(f"--out {out} is not empty (it holds {', '.join(held)}{', ...' if len(held) == 4 else ''}): "
+                          f"give a new directory, or leave --out out for a fresh runs/<deploy>-<time>/")

@@ -25,7 +25,6 @@ recording with a gap where the recorder was down.
 from __future__ import annotations
 
 import argparse
-import gc
 import time
 import uuid
 from pathlib import Path
@@ -35,10 +34,12 @@ import msgspec
 import zenoh
 from msgspec import Meta
 
-from agents.runtime.agent import WAKE, Agent, run_agent
+from agents.runtime.agent import WAKE, Agent
+from agents.runtime.registry import AgentKind
 from twotank_msgs import keys
 
 _DATA, _LIVE = "d", "l"
+LINGER_QUIET_S = 0.2  #: the stop linger ends after this long without a sample or token change, s
 
 
 class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -48,18 +49,23 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     run: file stem (default: the deploy file's stem).
     grpc: ``HOST:PORT`` to serve the live stream on (``0.0.0.0:9876``: every interface of the lab
       host; empty: no live stream).
+    web: ``HOST:PORT`` to serve Rerun's web viewer on (HTTP), bound to HOST only, showing the live
+      stream of ``grpc`` (which it needs): a colleague opens the printed address in a browser,
+      nothing to install. Empty: no web viewer.
     grpc_memory_limit: what the gRPC server keeps for viewers that connect late (Rerun syntax).
     batch_rows, batch_ms: Rerun batching (rows over all entities, ms), whichever comes first.
     flush_s: the archive is flushed (its chunk closed and written) at least this often, s.
     inbox: capacity of the callback → worker queue, items.
-    linger_s: after SIGTERM/SIGINT, keep recording this long (s) before closing: samples in flight
-      and the other agents' tokens going away (a launcher stops everyone at once) still get in.
+    linger_s: after SIGTERM/SIGINT, keep recording up to this long (s) before closing, and stop
+      earlier once nothing has come for LINGER_QUIET_S: samples in flight and the other agents'
+      tokens going away (stopped together with the recorder) still get in.
     """
 
     kind: Literal["recorder"] = "recorder"
     out_dir: str = "runs"
     run: str = ""
     grpc: Annotated[str, Meta(pattern=r"^$|^[^:\s]+:\d{1,5}$")] = ""
+    web: Annotated[str, Meta(pattern=r"^$|^[^:\s]+:\d{1,5}$")] = ""
     grpc_memory_limit: str = "1GiB"
     batch_rows: Annotated[int, Meta(ge=1, le=10_000_000)] = 4096
     batch_ms: Annotated[float, Meta(gt=0.0, le=60_000.0)] = 200.0
@@ -67,6 +73,14 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     inbox: Annotated[int, Meta(ge=1000, le=100_000_000)] = 1_000_000
     linger_s: Annotated[float, Meta(ge=0.0, le=60.0)] = 0.5
     host: str = ""
+
+    def __post_init__(self):
+        if self.web and not self.grpc:
+            raise ValueError(f"recorder web = {self.web!r} needs grpc = \"HOST:PORT\" too: the web viewer "
+                             f"reads the live stream from the recorder's gRPC server")
+        if self.web and self.grpc and grpc_bind(self.web)[1] == grpc_bind(self.grpc)[1] \
+                and grpc_bind(self.web)[0] == grpc_bind(self.grpc)[0]:
+            raise ValueError(f"recorder web = {self.web!r} and grpc = {self.grpc!r}: two servers, two ports")
 
 
 def grpc_bind(spec: str) -> tuple[str, int] | None:
@@ -96,10 +110,13 @@ def recording_id(out_dir: Path, run: str) -> str:
 
 
 def make_body(out: str | None, run: str | None):
+    """A body writing into ``out`` (else the config's ``out_dir``) under the stem ``run`` (else the
+    config's ``run``, else the deploy file's stem); the ``--out``/``--run`` options win."""
     def body(agent: Agent) -> None:
         cfg: RecorderConfig = agent.config
-        out_dir = Path(out or cfg.out_dir)
-        name = run or cfg.run or Path(agent.loaded.path).stem
+        opts = agent.args
+        out_dir = Path(getattr(opts, "out", None) or out or cfg.out_dir)
+        name = getattr(opts, "run", None) or run or cfg.run or Path(agent.loaded.path).stem
         keys.check_name("run", name.replace(".", "_"))
         rigs = [r.name for r in agent.deploy.rigs]
         rrd_path, mcap_path = output_paths(out_dir, name)
@@ -117,33 +134,21 @@ def make_body(out: str | None, run: str | None):
         subs = [sess.declare_subscriber(keys.ALL, on_sample),
                 sess.liveliness().declare_subscriber(keys.alive_all("*"), on_token, history=True)]
 
-        def open_writers():
-            # Rerun and mcap are imported here, not at the top: every process that loads a deploy
-            # file naming a recorder imports this module (for RecorderConfig), and `import rerun`
-            # costs 0.3-0.7 s of CPU (mcap 0.03-0.05 s; python -X importtime).
-            from agents.recorder import archive
-            from agents.recorder.rrd import RrdWriter
+        # Rerun and mcap are imported here, not at the top: every process that loads a deploy file
+        # naming a recorder imports this module (for RecorderConfig), and `import rerun` costs
+        # 0.3-0.7 s of CPU (mcap 0.03-0.05 s; python -X importtime) in each. The files are open
+        # before the token goes up: what the recorder has received is on disk by its next flush.
+        from agents.recorder import archive
+        from agents.recorder.rrd import RrdWriter
 
-            rrdw = RrdWriter(rrd_path, rigs=rigs, grpc_bind=grpc_bind(cfg.grpc), recording_id=rid,
-                             batch_rows=cfg.batch_rows, batch_ms=cfg.batch_ms, grpc_memory_limit=cfg.grpc_memory_limit)
-            arch = archive.ArchiveWriter(mcap_path, metadata={
-                "run": name, "rigs": ",".join(rigs), "recording_id": rid, "deploy": agent.loaded.path,
-                "mode": agent.deploy.mode, "started_ns": str(time.time_ns())})
-            gc.freeze()  # Rerun's module objects too, as ready() does for the rest: no collection walks them
-            agent.log.info("writing %s and %s%s", rrd_path, mcap_path,
-                           f"; live stream at {rrdw.grpc_uri}" if rrdw.grpc_uri else "")
-            return archive, rrdw, arch
-
-        # Without a live stream, the token goes up as soon as the subscribers are declared and
-        # what arrives waits in the inbox while Rerun loads: the whole lab waited for that import
-        # at start-up (the plant starts once every token is up). With one, its port is bound
-        # first, so a port in use fails before the token (the launcher names the recorder).
-        if cfg.grpc:
-            archive, rrdw, arch = open_writers()
-            agent.ready()
-        else:
-            agent.ready()
-            archive, rrdw, arch = open_writers()
+        rrdw = RrdWriter(rrd_path, rigs=rigs, grpc_bind=grpc_bind(cfg.grpc), recording_id=rid,
+                         batch_rows=cfg.batch_rows, batch_ms=cfg.batch_ms, grpc_memory_limit=cfg.grpc_memory_limit)
+        arch = archive.ArchiveWriter(mcap_path, metadata={
+            "run": name, "rigs": ",".join(rigs), "recording_id": rid, "deploy": agent.loaded.path,
+            "mode": agent.deploy.mode, "started_ns": str(time.time_ns())})
+        agent.log.info("writing %s and %s%s", rrd_path, mcap_path,
+                       f"; live stream at {rrdw.grpc_uri}" if rrdw.grpc_uri else "")
+        agent.ready()
 
         stats = {"messages": 0, "liveliness": 0, "foreign": 0}
         reported_drops = 0
@@ -173,9 +178,19 @@ def make_body(out: str | None, run: str | None):
                 arch.write_liveliness(key, payload, archive.seconds_to_ns(t), recv_ns, seq)
                 stats["liveliness"] += 1
 
-        get, get_nowait = agent.inbox.get, agent.inbox.get_nowait
-        next_flush = time.monotonic() + cfg.flush_s
+        web = web_log = None
         try:
+            if cfg.web:  # the web viewer: a `rerun --serve-web --bind HOST` child showing our gRPC stream
+                from agents.recorder.webviewer import WebViewer, browser_host, check_bindable, page_url
+
+                (whost, wport), (ghost, gport) = grpc_bind(cfg.web), grpc_bind(cfg.grpc)
+                check_bindable(whost, wport, "recorder web")
+                web_log = open(out_dir / f"{rrd_path.stem}.web.log", "wb")
+                web = WebViewer(whost, wport, [f"rerun+http://{browser_host(ghost)}:{gport}/proxy"], log=web_log)
+                web.wait_up()
+                agent.log.info("web viewer on %s:%d: open %s", whost, wport, page_url(whost, wport, ghost, gport))
+            get, get_nowait = agent.inbox.get, agent.inbox.get_nowait
+            next_flush = time.monotonic() + cfg.flush_s
             while not agent.stopping:
                 item = get(0.05)
                 n = 0
@@ -194,12 +209,16 @@ def make_body(out: str | None, run: str | None):
                         reported_drops = agent.inbox.dropped
                         agent.event("recorder.dropped", f"inbox full: {reported_drops} samples dropped so far",
                                     severity="warning", data={"dropped": reported_drops})
-            # Stop: linger (in-flight samples, the others' tokens going), then write what is queued.
+            # Stop: linger (in-flight samples, the others' tokens going), then write what is queued;
+            # the linger ends early once nothing has come for LINGER_QUIET_S (twotank run stops
+            # the recorder after the other agents: by then their tokens are gone already).
             t_end = time.monotonic() + cfg.linger_s
-            while time.monotonic() < t_end:
+            quiet_until = time.monotonic() + LINGER_QUIET_S
+            while (now_s := time.monotonic()) < t_end and now_s < quiet_until:
                 item = get(0.02)
                 if item is not None and item[0] != WAKE:
                     handle(item)
+                    quiet_until = time.monotonic() + LINGER_QUIET_S
             for s in subs:
                 s.undeclare()
             item = get_nowait()
@@ -212,6 +231,10 @@ def make_body(out: str | None, run: str | None):
                                                        rows=rrdw.n_rows))
             arch.close()
             rrdw.close()
+            if web is not None:
+                web.stop()
+            if web_log is not None:
+                web_log.close()
             agent.log.info("closed %s and %s: %d messages, %d liveliness changes, %d undecodable, %d dropped",
                            rrd_path.name, mcap_path.name, stats["messages"], stats["liveliness"], rrdw.n_bad,
                            agent.inbox.dropped)
@@ -219,11 +242,10 @@ def make_body(out: str | None, run: str | None):
     return body
 
 
-def main(argv: list[str]) -> int:
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--out", default=None, metavar="DIR", help="directory of the .rrd/.mcap (overrides out_dir)")
-    pre.add_argument("--run", default=None, metavar="NAME", help="file stem (overrides run)")
-    ns, rest = pre.parse_known_args(argv)
-    if any(a in ("-h", "--help") for a in rest):
-        pre.print_help()
-    return run_agent("recorder", rest, make_body(ns.out, ns.run))
+def options(p: argparse.ArgumentParser) -> None:
+    """The recorder's own options (``twotank run`` passes ``--out`` the run's directory)."""
+    p.add_argument("--out", default=None, metavar="DIR", help="directory of the .rrd/.mcap (overrides out_dir)")
+    p.add_argument("--run", default=None, metavar="NAME", help="file stem (overrides run)")
+
+
+AGENT = AgentKind("recorder", RecorderConfig, make_body(None, None), outputs=True, options=options)

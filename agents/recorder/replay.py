@@ -23,8 +23,9 @@ from pathlib import Path
 
 import zenoh
 
+from agents.cli import describe
 from agents.recorder import archive
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.runtime.toolsession import add_session_args, open_tool_session, tool_zenoh
 
 
@@ -77,7 +78,7 @@ def replay(path: str | Path, session: zenoh.Session, *, speed: float | None = 1.
 
 
 def cli(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="twotank replay", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="twotank replay", description=describe(__doc__))
     ap.add_argument("mcap", type=Path, help="the archive (DIR/<run>.mcap)")
     pace = ap.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=1.0, help="times the original pace (default 1)")
@@ -86,6 +87,8 @@ def cli(argv: list[str]) -> int:
                     help="router endpoint (repeatable; default tcp/127.0.0.1:7447)")
     add_session_args(ap, "operator")
     ap.add_argument("--wait-s", type=float, default=5.0, help="wait this long for subscribers (s, default 5)")
+    ap.add_argument("--connect-timeout-s", type=float, default=10.0,
+                    help="give up reaching the router after this (s, default 10)")
     ap.add_argument("--liveliness", action="store_true", help="also replay the agents' liveliness tokens")
     args = ap.parse_args(argv)
     if not args.mcap.is_file():
@@ -101,7 +104,7 @@ def cli(argv: list[str]) -> int:
         return 2
     args.connect = args.connect or ["tcp/127.0.0.1:7447"]
     try:
-        session = open_tool_session(tool_zenoh(args, connect_timeout_s=10.0), "operator")
+        session = open_tool_session(tool_zenoh(args, connect_timeout_s=args.connect_timeout_s), "operator")
     except ConfigError as e:
         print(f"twotank replay: {e}", file=sys.stderr)
         return 2

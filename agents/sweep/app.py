@@ -29,7 +29,7 @@ from typing import Any, Callable
 import msgspec
 import numpy as np
 
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.sweep import spec as S
 from agents.sweep.kernel import FAILURE_COLUMNS, run_block
 

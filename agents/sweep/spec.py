@@ -44,7 +44,7 @@ import msgspec
 import numpy as np
 from msgspec import Meta
 
-from agents.runtime.config import ConfigError, read_toml
+from agents.core.config import ConfigError, read_toml
 from agents.sweep.kernel import SafetyLimits
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
@@ -232,7 +232,7 @@ def classify(key: str, scenario) -> Key:
 
 def load_spec(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> SweepSpec:
     """A sweep spec from TOML, with ``--set`` overrides of its own fields (errors name the field)."""
-    from agents.runtime.config import load
+    from agents.core.config import load
 
     return load(path, SweepSpec, overrides)
 
