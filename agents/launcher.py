@@ -48,6 +48,7 @@ from agents.summary import default_out_dir
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCHER = "launcher"
 MAX_RESTARTS = 3  #: restarts per agent with restart = "on-failure"
+FINAL_METRICS_WAIT_S = 3.0  #: after the last sample, how long to wait for the metrics agents' final figures
 RESTART_BACKOFF_S = 0.5  #: wait before the first restart, doubled at each next one
 
 
@@ -481,6 +482,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         bar = Progress(total) if progress else None
         t_run = time.monotonic()
         last_prog, last_change = None, time.monotonic()
+        all_in_at: float | None = None  # when every rig's last sample was in
         stall_s = dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else 10.0
         n_gone = 0
         pending: dict[tuple[str, str], tuple[float, int]] = {}  # agent -> (restart at, exit code)
@@ -561,7 +563,13 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                 return 1
             col.drain()
             prog = dict(col.progress)
-            done = all(prog[r] >= n_of[r] for r in rigs) and metrics_rigs <= set(col.final_metrics)
+            all_in = all(prog[r] >= n_of[r] for r in rigs)
+            if all_in and all_in_at is None:
+                all_in_at = time.monotonic()
+            # The metrics agents' final figures normally follow the last sample at once; one that
+            # missed samples (a realtime link or router lost) may never send them: the trace has it all.
+            done = all_in and (metrics_rigs <= set(col.final_metrics)
+                               or time.monotonic() - all_in_at > FINAL_METRICS_WAIT_S)
             sim = min(max(prog[r], 0) * ts_of[r] for r in rigs)
             if bar:
                 bar.update(sim, final=done)
@@ -603,6 +611,10 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                     print(f"twotank run: rig {rig}: the metrics agent's figures start at sample "
                           f"{metrics.from_seq} (partial); the summary's are computed from the trace", file=sys.stderr)
                     metrics = None
+            elif rig in metrics_rigs:
+                print(f"twotank run: rig {rig}: no final metrics from its metrics agent within "
+                      f"{FINAL_METRICS_WAIT_S:g} s of the last sample; the summary's are computed from the trace",
+                      file=sys.stderr)
             if metrics is None:
                 from agents.simulate import compute_metrics
 

@@ -12,6 +12,10 @@ It starts from the first sample it can feed: sample 0 at a normal start; a metri
 (or restarted) mid-run starts from the first sample whose levels and reference it has (the
 scheduler republishes its window when this agent's token appears) and says so: its Metrics carry
 ``from_seq`` > 0 (partial figures, over samples from_seq..), and it publishes as usual.
+
+A realtime sample can be lost on the way (a router restarted, a cable pulled between hosts): one
+still missing when a sample ``GAP_WAIT_S`` later has arrived, or when the run's last sample has, is
+skipped (a ``metrics.gap`` event per gap; ``n_samples`` of the figures counts the samples in them).
 """
 
 from __future__ import annotations
@@ -26,6 +30,9 @@ from agents.runtime.agent import Agent
 from agents.runtime.registry import AgentKind
 from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
+
+#: A sample still missing when one this much later (experiment time, s) has arrived is taken as lost.
+GAP_WAIT_S = 2.0
 
 
 class MetricsAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -52,6 +59,10 @@ def body(agent: Agent) -> None:
     k: int | None = None  # next sample to feed (None: not started yet)
     k0 = 0  # first sample fed (> 0: joined mid-run, partial figures)
     done = False
+
+    gap_wait = max(10, int(round(GAP_WAIT_S / scen.ts_s)))  # samples
+    newest = newest_ref = -1  # newest levels / reference seq seen (both must have moved past a gap)
+    gap_from = None  # first sample of a gap being skipped
 
     def snapshot(final: bool = False):
         m = kern.snapshot(seq=k - 1, final=final)
@@ -94,13 +105,28 @@ def body(agent: Agent) -> None:
             if k0:
                 agent.event("metrics.partial", f"joined mid-run: metrics from sample {k0} on (partial)",
                             severity="warning", seq=k0, t=levels[k0].t, data={"from_seq": k0})
-        # Feed every sample whose levels, next levels (u applied) and reference are in.
-        while k < n and k in levels and (k + 1) in levels and k in refs:
-            lv, nxt = levels.pop(k), levels[k + 1]
-            try:
-                kern.update(lv.t, lv.h1, lv.h2, refs.pop(k), nxt.u_applied)
-            except ValueError as e:  # a sample the kernel cannot take (out of order): skipped, reported
-                agent.event("metrics.bad_sample", f"sample {k} skipped: {e}", severity="warning", seq=k, t=lv.t)
+        # Feed every sample whose levels, next levels (u applied) and reference are in. A realtime
+        # sample lost on the way (a router restart, a pulled cable) never comes: once a sample
+        # GAP_WAIT_S later is in, or the run's last one, the missing ones are skipped and reported.
+        newest = max(newest, max(levels, default=-1))
+        newest_ref = max(newest_ref, max(refs, default=-1))
+        while k < n:
+            if k in levels and (k + 1) in levels and k in refs:
+                if gap_from is not None:
+                    agent.event("metrics.gap", f"samples {gap_from}..{k - 1} never came: not in the figures",
+                                severity="warning", seq=k, t=levels[k].t, data={"from_seq": gap_from, "to_seq": k - 1})
+                    gap_from = None
+                lv, nxt = levels.pop(k), levels[k + 1]
+                try:
+                    kern.update(lv.t, lv.h1, lv.h2, refs.pop(k), nxt.u_applied)
+                except ValueError as e:  # a sample the kernel cannot take (out of order): skipped, reported
+                    agent.event("metrics.bad_sample", f"sample {k} skipped: {e}", severity="warning", seq=k, t=lv.t)
+            elif (newest > k + gap_wait or n in levels) and (newest_ref > k + gap_wait or newest_ref >= n - 1):
+                levels.pop(k, None)
+                refs.pop(k, None)
+                gap_from = k if gap_from is None else gap_from
+            else:
+                break
             k += 1
             if k % every == 0 and k < n:
                 pub.put(encode(snapshot()))
