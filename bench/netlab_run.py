@@ -237,6 +237,18 @@ def pump_gap(levels: list[tuple[int, object]], cut_ns: int, back_ns: int, ts_s: 
                                 and m.u_applied == 0.0)}
 
 
+def ranges(seqs: list[int]) -> str:
+    """[3, 4, 5, 9] -> "3..5,9" (short enough to print)."""
+    out, start = [], None
+    for i, k in enumerate(seqs):
+        if start is None:
+            start = k
+        if i + 1 == len(seqs) or seqs[i + 1] != k + 1:
+            out.append(f"{start}..{k}" if k > start else f"{k}")
+            start = None
+    return ",".join(out) or "-"
+
+
 def missing_between(levels: list[tuple[int, object]], t0_ns: int, t1_ns: int) -> int:
     """How many seqs are missing between the first and the last sample received in [t0, t1]."""
     seqs = sorted({m.seq for w, m in levels if t0_ns <= w <= t1_ns})
@@ -337,6 +349,7 @@ def analyse(run: LabRun, marks: dict[str, int], faults: list[str]) -> dict:
     lost = samples_lost(levels, n)
     fig["samples"] = n
     fig["lost_at_recorder"] = len(lost)
+    fig["lost_seqs"] = ranges(lost)
     ends = [m for m in events_of(bus, "run.end") if m.source == "plant"]
     if ends:
         d = ends[-1].data
@@ -354,6 +367,7 @@ def analyse(run: LabRun, marks: dict[str, int], faults: list[str]) -> dict:
         down = [k for k in lost]  # samples the recorder missed: only while the router was away
         fig["router_down_samples_missed"] = len(down)
         seq_at = lambda ns: max([m.seq for w, m in levels if w <= ns], default=-1)  # noqa: E731
+        fig["router_outage_seqs"] = f"{seq_at(marks['router_kill'])}..{seq_at(marks['router_back'] + 10 * 10**9)}"
         fig["router_missed_outside_outage"] = len([k for k in lost if not seq_at(marks["router_kill"]) < k
                                                    <= seq_at(marks["router_back"] + 10 * 10**9)])
         back = [w for w, m in levels if w >= marks["router_back"]]
