@@ -38,11 +38,16 @@ import zenoh
 
 from agents.runtime.config import ConfigError
 from agents.runtime.deploy import AgentEntry, Loaded, load_deploy
+from agents.runtime.events import EventLimiter
 from agents.runtime.session import open_session
 from twotank_msgs import keys
 from twotank_msgs.codec import encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Event
+
+#: Events of one kind an agent publishes at once, then a second (the rest are counted; see event()).
+EVENT_BURST = 10
+EVENT_RATE_PER_S = 1.0
 
 #: Inbox item tags the runtime itself produces.
 ALIVE = "alive"  # ("alive", agent_name, is_alive)
@@ -211,6 +216,10 @@ class Agent:
         self.session = open_session(self.deploy.zenoh, mode=mode, connect=args.connect or None,
                                     listen=args.listen or None, kind=kind, name=self.name)
         self._events = self.publisher(Stream.EVENTS)
+        self.events = EventLimiter(EVENT_BURST, EVENT_RATE_PER_S)  #: per-kind rate limit and counts
+        self._ev_lock = threading.Lock()
+        self._ev_thread: threading.Thread | None = None
+        self._closing = threading.Event()
         self.log.info("session open (%s mode, connect %s)", mode, args.connect or self.deploy.zenoh.connect)
 
     # -- properties ------------------------------------------------------------------------
@@ -352,19 +361,53 @@ class Agent:
     # -- publishing ------------------------------------------------------------------------
     def event(self, kind: str, message: str = "", *, severity: str = "info", seq: int = 0, t: float = 0.0,
               data: dict[str, Any] | None = None) -> None:
-        """Publish an Event (and log it: warnings and errors at their level)."""
+        """Publish an Event (and log it: warnings and errors at their level), rate-limited per kind
+        (:mod:`agents.runtime.events`: EVENT_BURST at once, then EVENT_RATE_PER_S a second; the
+        latest suppressed one goes out once a token is back, with ``data["suppressed"]``, the count
+        of its kind dropped since the previous one)."""
         ev = Event(t=max(0.0, float(t)), seq=max(0, int(seq)), source=self.name, kind=kind, severity=severity,
                    message=message, data=data or {})
-        level = {"info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}[severity]
-        self.log.log(level, "event %s: %s", kind, message)
+        with self._ev_lock:
+            n = self.events.offer(kind, ev, time.monotonic())
+        if n is None:
+            if self._ev_thread is None and not self._closing.is_set():
+                self._ev_thread = threading.Thread(target=self._event_pump, name="events", daemon=True)
+                self._ev_thread.start()
+            return
+        self._publish_event(ev, n)
+
+    def _publish_event(self, ev: Event, suppressed: int) -> None:
+        if suppressed:
+            ev = msgspec.structs.replace(ev, data={**ev.data, "suppressed": suppressed})
+        level = {"info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}[ev.severity]
+        self.log.log(level, "event %s: %s%s", ev.kind, ev.message,
+                     f" ({suppressed} more of its kind suppressed)" if suppressed else "")
         try:
             self._events.put(encode(ev))
         except Exception as e:  # a closing session must not turn an event into a crash
-            self.log.warning("could not publish event %s: %s", kind, e)
+            self.log.warning("could not publish event %s: %s", ev.kind, e)
+
+    def flush_events(self, force: bool = False) -> None:
+        """Publish the held (suppressed) events whose kind has a token again (``force``: all)."""
+        with self._ev_lock:
+            due = self.events.due(time.monotonic(), force)
+        for _kind, ev, n in due:
+            self._publish_event(ev, n)
+
+    def _event_pump(self) -> None:
+        while not self._closing.wait(0.2):
+            if self.events.held:
+                self.flush_events()
 
     # -- teardown --------------------------------------------------------------------------
     def close(self) -> None:
-        """Undeclare the token, subscribers, queryable and publishers, close the session."""
+        """Publish the held events, undeclare the token, subscribers, queryable and publishers, close
+        the session."""
+        self._closing.set()
+        try:
+            self.flush_events(force=True)
+        except Exception:
+            pass
         for obj in ([self._token] if self._token is not None else []) + self._decls + list(self._pubs.values()):
             try:
                 obj.undeclare()

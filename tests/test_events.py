@@ -1,0 +1,71 @@
+"""Events are rate-limited per kind, with counts: the pure limiter, and a running plant under a flood
+of 10,000 undecodable pump commands (real processes, `twotank run`, realtime)."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from agents.runtime.events import EventLimiter
+from test_agents_safety import REALTIME, Lab
+from twotank_msgs import keys
+from twotank_msgs.keys import Stream
+
+
+def test_limiter_burst_then_rate_and_counts():
+    lim = EventLimiter(burst=3, per_s=1.0)
+    out = [lim.offer("safety.rejected", i, now=i * 0.001) for i in range(1000)]  # 1000 in one second
+    assert out[:3] == [0, 0, 0]  # the burst
+    assert all(o is None for o in out[3:])  # the bucket refilled by < 1 token within the second
+    assert lim.held["safety.rejected"] == 999  # the latest suppressed one is held
+    assert lim.offer("other", "x", now=0.5) == 0  # kinds are independent
+    assert lim.due(now=0.9) == []  # no token yet
+    (kind, ev, n), = lim.due(now=1.1)
+    assert (kind, ev, n) == ("safety.rejected", 999, 996)  # 997 suppressed, the latest goes out
+    assert lim.counts()["safety.rejected"] == {"raised": 1000, "published": 4, "suppressed": 996}
+    assert lim.due(now=5.0) == []
+    assert lim.offer("safety.rejected", "next", now=5.0) == 0  # nothing pending any more
+    lim.offer("k", 1, 0.0), lim.offer("k", 2, 0.0), lim.offer("k", 3, 0.0), lim.offer("k", 4, 0.0)
+    assert lim.offer("k", 5, 0.0) is None and lim.due(0.0, force=True)[-1] == ("k", 5, 1)  # at the end
+    c = lim.counts()["k"]
+    assert c["raised"] == c["published"] + c["suppressed"] == 5
+
+
+def test_limiter_refuses_bad_settings():
+    with pytest.raises(ValueError, match="burst"):
+        EventLimiter(burst=0)
+    with pytest.raises(ValueError, match="per_s"):
+        EventLimiter(per_s=0.0)
+
+
+FLOOD = 10_000
+
+
+def test_a_10000_message_flood_writes_a_few_events_and_counts_them_all(tmp_path):
+    """10,000 garbage pump commands as fast as the fuzzer can put them: the plant rejects what
+    reaches it (counted), publishes ~10 + 1/s safety.rejected events, each with the count of those
+    suppressed before it; together they account for every rejection."""
+    lab = Lab(tmp_path, *REALTIME, "duration_s=4")
+    try:
+        lab.wait_seq(5)
+        pub = lab.session.declare_publisher(keys.stream("nominal", Stream.PUMP))
+        t0 = time.monotonic()
+        for i in range(FLOOD):
+            pub.put(b"\xc1flood %d" % i)
+        flood_s = time.monotonic() - t0
+        rc, err = lab.finish()
+    finally:
+        lab.close()
+    assert rc == 0, err
+    events = [json.loads(x) for x in (lab.out / "events.jsonl").read_text().splitlines()]
+    rejected = [e for e in events if e["kind"] == "safety.rejected"]
+    end = next(e for e in events if e["kind"] == "run.end")
+    n_rejected = end["data"]["rejected"]
+    print(f"flood of {FLOOD} undecodable pump commands in {flood_s:.2f} s: the plant rejected {n_rejected}, "
+          f"wrote {len(rejected)} safety.rejected events ({len(events)} events in all)")
+    assert n_rejected > 0.5 * FLOOD  # most of the flood reached the plant and was counted
+    assert len(rejected) <= 10 + 4 + 3  # burst + ~1 a second over the run + the last held one
+    assert sum(1 + e["data"].get("suppressed", 0) for e in rejected) == n_rejected
+    assert max(e["data"]["rejected"] for e in rejected) == n_rejected  # the last count got out
