@@ -17,7 +17,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "emulate-rig": ("agents.rig.emulator:cli", "emulate the Arduino rig on a pseudo-terminal"),
     "calibrate": ("agents.rig.calibrate:cli", "record raw sensor readings at known levels, write the calibration"),
     "replay": ("agents.recorder.replay:cli", "republish an MCAP archive on Zenoh"),
-    "export": ("agents.recorder.export:cli", "rebuild a Rerun .rrd from an MCAP archive"),
+    "export": ("agents.recorder.export:cli", "rebuild a run's .rrd and .mcap from its archive (also one cut short)"),
     "report": ("agents.recorder.report:cli", "turn run directories into a Markdown report with figures"),
     "monitor": ("agents.monitor:cli", "read-only terminal dashboard of a running lab"),
     "secrets": ("agents.runtime.secrets:cli", "write per-role credentials for the lab router"),

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -52,6 +53,8 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     batch_rows, batch_ms: Rerun batching (rows over all entities, ms), whichever comes first.
     flush_s: the archive is flushed (its chunk closed and written) at least this often, s.
     inbox: capacity of the callback → worker queue, items.
+    inbox_bytes: and in payload bytes: what does not fit is dropped and counted (a flood of large
+      payloads cannot grow the recorder without bound).
     linger_s: after SIGTERM/SIGINT, keep recording this long (s) before closing: samples in flight
       and the other agents' tokens going away (a launcher stops everyone at once) still get in.
     """
@@ -65,6 +68,7 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     batch_ms: Annotated[float, Meta(gt=0.0, le=60_000.0)] = 200.0
     flush_s: Annotated[float, Meta(gt=0.0, le=3600.0)] = 1.0
     inbox: Annotated[int, Meta(ge=1000, le=100_000_000)] = 1_000_000
+    inbox_bytes: Annotated[int, Meta(ge=1 << 20, le=1 << 36)] = 256 << 20
     linger_s: Annotated[float, Meta(ge=0.0, le=60.0)] = 0.5
     host: str = ""
 
@@ -95,6 +99,28 @@ def recording_id(out_dir: Path, run: str) -> str:
     return str(uuid.uuid5(uuid.NAMESPACE_URL, f"twotank:{out_dir.resolve()}/{run}"))
 
 
+class ByteBudget:
+    """Payload bytes waiting between the Zenoh callbacks and the worker, bounded: ``take(n)`` is
+    False (and counted in ``dropped``) when ``n`` more would exceed ``limit``; ``give(n)`` once
+    written. Thread-safe (callbacks take, the worker gives)."""
+
+    def __init__(self, limit: int):
+        self.limit, self.used, self.dropped = int(limit), 0, 0
+        self._lock = threading.Lock()
+
+    def take(self, n: int) -> bool:
+        with self._lock:
+            if self.used + n > self.limit:
+                self.dropped += 1
+                return False
+            self.used += n
+            return True
+
+    def give(self, n: int) -> None:
+        with self._lock:
+            self.used -= n
+
+
 def make_body(out: str | None, run: str | None):
     def body(agent: Agent) -> None:
         cfg: RecorderConfig = agent.config
@@ -106,9 +132,13 @@ def make_body(out: str | None, run: str | None):
         rid = recording_id(out_dir, name)
         agent.inbox.capacity = cfg.inbox
         put, now = agent.inbox.put, time.time_ns
+        budget = ByteBudget(cfg.inbox_bytes)
+        take = budget.take
 
         def on_sample(s: zenoh.Sample) -> None:  # never blocks: stamp and hand off
-            put((_DATA, str(s.key_expr), s.payload.to_bytes(), now()))
+            b = s.payload.to_bytes()
+            if take(len(b)):
+                put((_DATA, str(s.key_expr), b, now()))
 
         def on_token(s: zenoh.Sample) -> None:
             put((_LIVE, str(s.key_expr), s.kind == zenoh.SampleKind.PUT, now()))
@@ -148,9 +178,12 @@ def make_body(out: str | None, run: str | None):
         stats = {"messages": 0, "liveliness": 0, "foreign": 0}
         reported_drops = 0
 
+        give = budget.give
+
         def handle(item) -> None:
             tag, key, payload, recv_ns = item
             if tag == _DATA:
+                give(len(payload))
                 try:
                     rig, kind, _ = keys.parse(key)
                 except ValueError:
@@ -190,11 +223,14 @@ def make_body(out: str | None, run: str | None):
                 if time.monotonic() >= next_flush:
                     arch.flush()
                     next_flush = time.monotonic() + cfg.flush_s
-                    if agent.inbox.dropped > reported_drops:
-                        reported_drops = agent.inbox.dropped
+                    if agent.inbox.dropped + budget.dropped > reported_drops:
+                        reported_drops = agent.inbox.dropped + budget.dropped
                         agent.event("recorder.dropped", f"inbox full: {reported_drops} samples dropped so far",
                                     severity="warning", data={"dropped": reported_drops})
             # Stop: linger (in-flight samples, the others' tokens going), then write what is queued.
+            t_stop = time.monotonic()
+            backlog = agent.inbox.pending()
+            agent.log.info("stopping: %d items (%d bytes) still to write", backlog, budget.used)
             t_end = time.monotonic() + cfg.linger_s
             while time.monotonic() < t_end:
                 item = get(0.02)
@@ -207,14 +243,28 @@ def make_body(out: str | None, run: str | None):
                 if item[0] != WAKE:
                     handle(item)
                 item = get_nowait()
+            t_drained = time.monotonic()
         finally:
-            arch.add_metadata("twotank.recorder", dict(stats, dropped=agent.inbox.dropped, undecodable=rrdw.n_bad,
+            dropped = agent.inbox.dropped + budget.dropped
+            arch.add_metadata("twotank.recorder", dict(stats, dropped=dropped, undecodable=rrdw.n_bad,
                                                        rows=rrdw.n_rows))
-            arch.close()
+            t_close = time.monotonic()
+            arch.close()  # the data is in the files already (flushed as it came): footers only
             rrdw.close()
-            agent.log.info("closed %s and %s: %d messages, %d liveliness changes, %d undecodable, %d dropped",
-                           rrd_path.name, mcap_path.name, stats["messages"], stats["liveliness"], rrdw.n_bad,
-                           agent.inbox.dropped)
+            close_s = time.monotonic() - t_close
+            agent.log.info("closed %s and %s: %d messages, %d liveliness changes, %d undecodable, %d dropped; "
+                           "footers written in %.3f s", rrd_path.name, mcap_path.name, stats["messages"],
+                           stats["liveliness"], rrdw.n_bad, dropped, close_s)
+        # What the launcher waits for (then it checks the footers itself): the files are complete.
+        from agents.recorder.recover import mcap_complete, rrd_complete
+
+        complete = {"rrd": rrd_complete(rrd_path), "mcap": mcap_complete(mcap_path)}
+        agent.event("recorder.finished", f"wrote {rrd_path.name} and {mcap_path.name}"
+                    f"{'' if all(complete.values()) else ' (INCOMPLETE: ' + ', '.join(k for k, v in complete.items() if not v) + ')'}",
+                    severity="info" if all(complete.values()) else "error",
+                    data={"rrd": str(rrd_path), "mcap": str(mcap_path), "rrd_complete": complete["rrd"],
+                          "mcap_complete": complete["mcap"], "messages": stats["messages"], "dropped": dropped,
+                          "backlog_at_stop": backlog, "drain_s": t_drained - t_stop, "close_s": close_s})
 
     return body
 

@@ -1,4 +1,9 @@
-"""``twotank export FILE.mcap --rrd OUT.rrd``: rebuild the Rerun recording from the MCAP archive alone.
+"""``twotank export SOURCE --rrd OUT | --mcap OUT``: rebuild a run's Rerun recording and archive.
+
+SOURCE is a run directory (its ``.mcap``, else its ``.rrd``), an ``.mcap`` archive or an ``.rrd``,
+complete or cut short by a killed recorder: ``--rrd`` writes a valid recording of everything up to
+the source's last flush, ``--mcap`` a complete, indexed archive of it (:mod:`.recover`). An ``.rrd``
+source gives an ``.rrd`` only (it does not keep the raw bus); the archive is preferred when both exist.
 
 Every archived record goes through the same path as in the live recorder (decode with the
 any-message decoder, map, batch), with the archived receive time as ``wall_time``; the recording id
@@ -47,21 +52,64 @@ def export(mcap_path: str | Path, rrd_path: str | Path, *, recording_id: str | N
     return {"records": n, "rows": w.n_rows, "bad": w.n_bad, "complete": complete, "rigs": rigs}
 
 
+def source_files(source: Path) -> tuple[Path | None, Path | None]:
+    """(archive, recording) of SOURCE: a run directory's ``.mcap`` and ``.rrd`` (the first by name
+    when a restarted recorder left several), or the file itself (an ``.rrd`` also finds the
+    ``.mcap`` of the same stem beside it). ValueError naming SOURCE if it has neither."""
+    if source.is_dir():
+        mcaps, rrds = sorted(source.glob("*.mcap")), sorted(source.glob("*.rrd"))
+        if not mcaps and not rrds:
+            raise ValueError(f"{source}: no .mcap archive or .rrd recording in this directory")
+        return (mcaps[0] if mcaps else None), (rrds[0] if rrds else None)
+    if not source.is_file():
+        raise ValueError(f"{source}: no such file or directory")
+    if source.suffix == ".rrd":
+        sib = source.with_suffix(".mcap")
+        return (sib if sib.is_file() else None), source
+    return source, None
+
+
 def cli(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="twotank export", description=__doc__.splitlines()[0])
-    ap.add_argument("mcap", type=Path, help="the archive (DIR/<run>.mcap)")
-    ap.add_argument("--rrd", type=Path, required=True, help="the .rrd to write (overwritten)")
+    ap = argparse.ArgumentParser(prog="twotank export", description=__doc__.split("\n\n")[0])
+    ap.add_argument("source", type=Path, metavar="SOURCE",
+                    help="a run directory, an .mcap archive or an .rrd (also one cut short by a kill -9)")
+    ap.add_argument("--rrd", type=Path, help="write the Rerun recording here (overwritten)")
+    ap.add_argument("--mcap", type=Path, help="write a complete, indexed MCAP archive here (overwritten)")
     ap.add_argument("--recording-id", default=None, help="recording id (default: the archive's)")
     args = ap.parse_args(argv)
-    if not args.mcap.is_file():
-        print(f"twotank export: {args.mcap}: no such file", file=sys.stderr)
-        return 2
+    if not (args.rrd or args.mcap):
+        ap.error("nothing to write: give --rrd OUT and/or --mcap OUT")
     try:
-        r = export(args.mcap, args.rrd, recording_id=args.recording_id)
-    except ValueError as e:  # not an MCAP archive
+        mcap, rrd = source_files(args.source)
+        if mcap is not None:
+            archive.check(mcap)
+        elif args.mcap:
+            raise ValueError(f"{rrd}: an .rrd does not keep the raw bus: --mcap needs the run's .mcap archive")
+        for out in (args.rrd, args.mcap):
+            if out is not None and out.resolve() in {p.resolve() for p in (mcap, rrd) if p is not None}:
+                raise ValueError(f"{out}: is the source itself; write elsewhere")
+    except ValueError as e:
         print(f"twotank export: {e}", file=sys.stderr)
         return 2
-    cut = "" if r["complete"] else " (archive cut short: exported up to its last flush)"
-    print(f"{args.rrd}: {r['records']} records, {r['rows']} rows, {r['bad']} undecodable, "
-          f"rigs {','.join(r['rigs'])}{cut}")
+    try:
+        if args.mcap:
+            from .recover import rewrite_mcap
+
+            r = rewrite_mcap(mcap, args.mcap)
+            cut = "" if r["complete"] else f" (source {mcap.name} cut short: recovered up to its last flush)"
+            print(f"{args.mcap}: {r['records']} records{cut}")
+        if args.rrd and mcap is not None:
+            r = export(mcap, args.rrd, recording_id=args.recording_id)
+            cut = "" if r["complete"] else " (archive cut short: exported up to its last flush)"
+            print(f"{args.rrd}: {r['records']} records, {r['rows']} rows, {r['bad']} undecodable, "
+                  f"rigs {','.join(r['rigs'])}{cut}")
+        elif args.rrd:
+            from .recover import repair_rrd
+
+            r = repair_rrd(rrd, args.rrd)
+            cut = "" if r["complete"] else f" (source cut short: {r['cut_bytes']} bytes of a torn frame left out)"
+            print(f"{args.rrd}: {r['chunks']} chunks from {rrd.name}{cut}")
+    except ValueError as e:  # not an MCAP archive, an unreadable .rrd
+        print(f"twotank export: {e}", file=sys.stderr)
+        return 2
     return 0

@@ -1,0 +1,113 @@
+"""kill -9 of the recorder mid-run (realtime, real processes on 127.0.0.1), then `twotank export
+RUN_DIR --rrd OUT --mcap OUT`: a valid .rrd (`rerun rrd verify`) and a complete, indexed .mcap
+(what an indexed reader needs: summary, statistics) holding every sample up to the last flush.
+The seconds and bytes lost are measured in bench/bench_recorder.py (--kill9)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from mcap.reader import make_reader
+
+from agents.recorder import archive
+from agents.recorder.recover import mcap_complete, rrd_complete
+from labnet import REPO, Observer, RigProcs, wait_for
+from twotank_msgs import Decoder, keys
+from twotank_msgs.keys import Stream
+
+RIG = "nominal"
+AGENTS = {"plant": "plant", "controller": "controller", "scheduler": "scheduler", "recorder": "recorder"}
+OVERRIDES = ["mode=realtime", "duration_s=300", "lockstep.window=20",
+             'rigs.0.agents.plant.wait_for=["controller", "scheduler", "recorder"]']
+
+
+def start_rig(tmp, out, run="killed"):
+    lab = RigProcs(REPO / "deploy" / "paper-nominal.toml", RIG, AGENTS, OVERRIDES, tmp)
+    lab.start_router()
+    obs = Observer(lab.endpoint, RIG, token=True)
+    lab.extra = {"plant": ["--wait-for", Observer.NAME], "recorder": ["--out", str(out), "--run", run]}
+    for name in AGENTS:
+        lab.start(name)
+    return lab, obs
+
+
+def last_seq(obs) -> int:
+    lv = obs.decoded(Stream.LEVELS)
+    return lv[-1][0].seq if lv else -1
+
+
+def test_kill9_recorder_then_export_rebuilds_valid_rrd_and_mcap(tmp_path, env):
+    out = tmp_path / "run"
+    lab, obs = start_rig(tmp_path, out)
+    try:
+        assert wait_for(lambda: last_seq(obs) >= 30 and (out / "killed.mcap").exists(), timeout_s=90), \
+            {n: lab.log(n)[-1500:] for n in AGENTS}
+        time.sleep(1.5)  # at least one flush of the archive after the first samples
+        k_kill = last_seq(obs)
+        lab.kill9("recorder")
+    finally:
+        obs.close()
+        lab.stop_all()
+    assert not mcap_complete(out / "killed.mcap")  # cut short: what the recovery is for
+    assert not rrd_complete(out / "killed.rrd")
+    cut = subprocess.run([sys.executable, "-m", "agents.cli", "export", str(out), "--rrd", str(tmp_path / "r.rrd"),
+                          "--mcap", str(tmp_path / "r.mcap")], cwd=REPO, env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert cut.returncode == 0, cut.stderr
+    assert "cut short" in cut.stdout
+    assert mcap_complete(tmp_path / "r.mcap") and rrd_complete(tmp_path / "r.rrd")
+    verify = subprocess.run(["rerun", "rrd", "verify", str(tmp_path / "r.rrd")], capture_output=True, text=True,
+                            timeout=120, env=env)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    with open(tmp_path / "r.mcap", "rb") as f:  # the indexed reader: summary, statistics, chunk indexes
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count > 0
+        n_indexed = sum(1 for _ in reader.iter_messages())
+    recs = archive.read(tmp_path / "r.mcap")
+    assert recs.complete and len(recs.records) == n_indexed == summary.statistics.message_count
+    assert recs.metadata["run"] == "killed"
+    # Every record of the cut archive, in order, and its levels a contiguous run of samples from 0.
+    assert [r[:4] for r in recs.records] == [r[:4] for r in archive.read(out / "killed.mcap").records]
+    dec, key = Decoder(Stream.LEVELS), keys.stream(RIG, Stream.LEVELS)
+    seqs = [dec.decode(r.data).seq for r in recs.records if r.key == key]
+    assert seqs and seqs == list(range(seqs[-1] + 1))
+    print(f"kill -9 of the recorder at sample {k_kill}: recovered samples 0..{seqs[-1]} "
+          f"({(k_kill - seqs[-1]) * 0.1:.1f} s of samples behind the kill)")
+    # An .rrd alone (its archive gone) is repaired too, cut at its last whole frame.
+    os.remove(out / "killed.mcap")
+    alone = subprocess.run([sys.executable, "-m", "agents.cli", "export", str(out / "killed.rrd"),
+                            "--rrd", str(tmp_path / "alone.rrd")], cwd=REPO, env=env, capture_output=True,
+                           text=True, timeout=120)
+    assert alone.returncode == 0, alone.stderr
+    assert subprocess.run(["rerun", "rrd", "verify", str(tmp_path / "alone.rrd")], capture_output=True,
+                          timeout=120, env=env).returncode == 0
+    no_mcap = subprocess.run([sys.executable, "-m", "agents.cli", "export", str(out / "killed.rrd"),
+                              "--mcap", str(tmp_path / "x.mcap")], cwd=REPO, env=env, capture_output=True,
+                             text=True, timeout=60)
+    assert no_mcap.returncode == 2 and "raw bus" in no_mcap.stderr
+
+
+def test_sigterm_recorder_finishes_with_footers_and_says_so(tmp_path, env):
+    """A stopped recorder has written everything as it came: closing costs the footers only, and it
+    publishes recorder.finished naming both files complete (what the launcher waits for)."""
+    out = tmp_path / "run"
+    lab, obs = start_rig(tmp_path, out, run="stopped")
+    try:
+        assert wait_for(lambda: last_seq(obs) >= 20, timeout_s=90), {n: lab.log(n)[-1500:] for n in AGENTS}
+        lab.procs["recorder"].send_signal(signal.SIGTERM)
+        assert lab.procs["recorder"].wait(60) == 0
+        assert wait_for(lambda: any(ev.kind == "recorder.finished" for ev, _ in obs.decoded(Stream.EVENTS)),
+                        timeout_s=10)
+    finally:
+        obs.close()
+        lab.stop_all()
+    fin = next(ev for ev, _ in obs.decoded(Stream.EVENTS) if ev.kind == "recorder.finished")
+    assert fin.severity == "info" and fin.data["rrd_complete"] and fin.data["mcap_complete"]
+    assert fin.data["messages"] > 0 and fin.data["dropped"] == 0
+    assert mcap_complete(out / "stopped.mcap") and rrd_complete(out / "stopped.rrd")
+    assert "footers written in" in lab.log("recorder")
