@@ -111,3 +111,37 @@ def test_sigterm_recorder_finishes_with_footers_and_says_so(tmp_path, env):
     assert fin.data["messages"] > 0 and fin.data["dropped"] == 0
     assert mcap_complete(out / "stopped.mcap") and rrd_complete(out / "stopped.rrd")
     assert "footers written in" in lab.log("recorder")
+
+
+def test_a_recorder_on_another_rig_gets_this_rigs_reference_from_t0(tmp_path, env):
+    """The demo's layout: the recorder lives on rig ntsmc and records every rig. Rig bc's agents
+    start first (realtime); the recorder a few seconds later. bc's plant and scheduler wait for that
+    recorder too, so the recording has bc's levels and reference from sample 0."""
+    from agents.recorder.rrd import read_series
+
+    deploy = REPO / "deploy" / "paper-demo.toml"
+    sets = ["mode=realtime", "duration_s=300"]
+    bc = {"plant": "plant", "controller": "controller", "scheduler": "scheduler", "metrics": "metrics"}
+    lab = RigProcs(deploy, "bc", bc, sets, tmp_path)
+    lab.start_router()
+    obs = Observer(lab.endpoint, "bc")
+    out = tmp_path / "run"
+    try:
+        for name in bc:
+            lab.start(name)
+        time.sleep(3.0)  # bc's agents are up; its plant waits for the recorder of rig ntsmc
+        lab.rig, lab.agents = "ntsmc", {"recorder": "recorder"}
+        lab.extra = {"recorder": ["--out", str(out), "--run", "late"]}
+        lab.start("recorder")
+        assert wait_for(lambda: (out / "late.mcap").exists(), timeout_s=60), lab.log("recorder")[-2000:]
+        k = last_seq(obs)
+        assert wait_for(lambda: last_seq(obs) >= max(k, 0) + 20, timeout_s=60), lab.log("plant")[-2000:]
+        lab.procs["recorder"].send_signal(signal.SIGTERM)
+        assert lab.procs["recorder"].wait(60) == 0
+    finally:
+        obs.close()
+        lab.stop_all()
+    ref = read_series(out / "late.rrd", "/bc/reference/r")
+    lv = read_series(out / "late.rrd", "/bc/levels/h1")
+    assert len(lv["seq"]) > 10 and lv["seq"][0] == 0, lv["seq"][:5]
+    assert len(ref["seq"]) and ref["seq"][0] == 0, ref["seq"][:5]

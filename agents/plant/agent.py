@@ -310,6 +310,10 @@ def body(agent: Agent) -> None:
     wait_for = list(cfg.wait_for) if cfg.wait_for is not None else \
         [e.name for e in agent.loaded.rig_agents(agent.rig) if e.name != agent.name]
     wait_for += [w for w in agent.args.wait_for if w not in wait_for]
+    if cfg.wait_for is None:  # a recorder on another rig records this one too: sample 0 waits for it
+        for rig, name in agent.loaded.recorders_elsewhere(agent.rig):
+            agent.watch(name, rig)
+            wait_for += [name] if name not in wait_for else []
     for name in set(wait_for) | loop.presence.names:  # every agent of the rig: agent.lost / agent.up
         agent.watch(name)
     agent.ready()

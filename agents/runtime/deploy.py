@@ -290,6 +290,11 @@ class Loaded(msgspec.Struct, frozen=True):
     def rig_agents(self, rig: str) -> list[AgentEntry]:
         return [a for a in self.agents if a.rig == rig]
 
+    def recorders_elsewhere(self, rig: str) -> list[tuple[str, str]]:
+        """(rig, name) of the recorders on other rigs than ``rig``: they record every rig, so the
+        plant and the scheduler of ``rig`` wait for their tokens too before sample 0."""
+        return [(a.rig, a.name) for a in self.agents if a.kind == "recorder" and a.rig != rig]
+
     def find_kind(self, rig: str, kind: str) -> AgentEntry | None:
         """The first agent of ``kind`` on ``rig`` (None if there is none)."""
         return next((a for a in self.agents if a.rig == rig and a.kind == kind), None)

@@ -68,6 +68,11 @@ def body(agent: Agent) -> None:
     for name in {e.name for e in agent.loaded.rig_agents(agent.rig)} | first:
         if name != agent.name:
             agent.watch(name)
+    # A recorder on another rig records this one: the first window waits for it too (the plant's
+    # sample 0 does), and if it comes back, it gets the window in force at once.
+    for rig, name in agent.loaded.recorders_elsewhere(agent.rig):
+        agent.watch(name, rig)
+        first.add(name)
     agent.ready()
     edges = disturbance_edges(scen)
     dec = Decoder(Stream.LEVELS)
