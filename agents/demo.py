@@ -44,9 +44,13 @@ def cli(argv: list[str]) -> int:
     print(format_table(read_summary(out / "summary.json")))
     lines = [f"\nsummary:  {out / 'summary.json'}",
              f"traces:   {', '.join(str(p) for p in sorted(out.glob('*.npz')))}"]
+    rec = read_summary(out / "summary.json").get("recording", {})
     rrd = sorted(out.glob("*.rrd"))
-    if rrd:
+    if rrd and rec.get("complete", True):
         lines.append(f"recording: {rrd[0]}   (open it: rerun {rrd[0]})")
+    elif rrd:  # the launcher said so loudly already; do not pretend the recording is there
+        lines.append(f"recording: INCOMPLETE ({', '.join(f for f, ok in rec.get('files', {}).items() if not ok)}): "
+                     f"twotank export {out} --rrd OUT.rrd --mcap OUT.mcap rebuilds it")
     from agents.recorder.report import cli as report_cli
 
     if report_cli([str(out)]) == 0:  # tables always; figures when matplotlib (the `report` extra) is there

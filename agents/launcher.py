@@ -13,9 +13,21 @@
 4. Waits until every agent's liveliness token is up, runs to the end (every plant has published
    its last sample, every metrics agent its final metrics) with a progress bar on stderr (sim
    time, × real time, ETA; plain lines when stderr is not a tty).
-5. Stops everything (SIGTERM, wait, SIGKILL as a last resort, by pid), writes ``DIR/summary.json``
-   (:mod:`agents.summary`, the file ``twotank simulate`` writes), ``DIR/<rig>.npz`` (the trace, in
-   :func:`agents.simulate.save_trace`'s format) and ``DIR/events.jsonl``; exits 0.
+5. Stops everything (SIGTERM, wait, SIGKILL as a last resort, by pid): the agents, then the
+   recorders — waited for as long as they need to finish their files (they report it with the event
+   ``recorder.finished``; the launcher checks the footers itself and says loudly if a file is
+   incomplete, with the ``twotank export`` line that rebuilds it) — then the router. Writes
+   ``DIR/summary.json`` (:mod:`agents.summary`, the file ``twotank simulate`` writes),
+   ``DIR/<rig>.npz`` (the trace, in :func:`agents.simulate.save_trace`'s format) and
+   ``DIR/events.jsonl``; exits 0.
+
+Every end writes them — a normal end, Ctrl-C, an agent lost, a stall — with a ``status``
+("completed", "interrupted", "aborted: controller lost at t = 12.3 s", "aborted: stalled at t = …")
+and what was captured (samples per rig, whether the recording is complete). The trace's ``u`` is what
+the plant applied (``u_applied``), its ``u_cmd`` the rig's controller's commands; commands from any
+other source are counted in the summary, never stored as the law's output. The trace is kept as raw
+bytes up to MAX_TRACE_BYTES (events: MAX_EVENT_BYTES); beyond, samples are dropped and counted.
+``--out`` is resolved against the caller's working directory (the agents run from the install root).
 
 An agent that dies or never comes up: a message naming it, everything else stopped, exit 1 —
 unless its deploy table says ``restart = "on-failure"``: then a death with a non-zero exit code
@@ -48,6 +60,9 @@ from agents.summary import default_out_dir
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCHER = "launcher"
 MAX_RESTARTS = 3  #: restarts per agent with restart = "on-failure"
+RECORDER_MAX_WAIT_S = 600.0  #: the longest the launcher waits for a recorder to finish its files, s
+MAX_TRACE_BYTES = 512 << 20  #: raw payload bytes of the trace the launcher keeps (every rig, every stream)
+MAX_EVENT_BYTES = 32 << 20  #: and of the events
 RESTART_BACKOFF_S = 0.5  #: wait before the first restart, doubled at each next one
 
 
@@ -133,11 +148,13 @@ def wait_listening(router: Proc, timeout_s: float, stop: threading.Event | None 
 STOP_AGENT, STOP_RECORDER, STOP_ROUTER = 0, 1, 2
 
 
-def stop_all(procs: list[Proc], grace_s: float = 5.0) -> None:
+def stop_all(procs: list[Proc], grace_s: float = 5.0, recorder_wait_s: float = RECORDER_MAX_WAIT_S) -> None:
     """SIGTERM every live process, wait up to ``grace_s``, SIGKILL what is left (by pid), reap all;
     phase by phase (:data:`STOP_AGENT`, then :data:`STOP_RECORDER`, then :data:`STOP_ROUTER`): a
     recorder stopped after the agents has already seen every other token go away, so it need not
-    linger for them (its teardown was a fixed 0.5 s wait), and the router goes last."""
+    linger for them (its teardown was a fixed 0.5 s wait), and the router goes last. A recorder is
+    not given a fixed grace: it is waited for while it writes what it has (saying so every 5 s), up
+    to ``recorder_wait_s``; the router stays up meanwhile, so its ``recorder.finished`` gets out."""
     for phase in sorted({p.stop_phase for p in procs}):
         group = [p for p in procs if p.stop_phase == phase]
         for p in group:
@@ -146,15 +163,27 @@ def stop_all(procs: list[Proc], grace_s: float = 5.0) -> None:
                     p.popen.send_signal(signal.SIGTERM)
                 except ProcessLookupError:
                     pass
-        deadline = time.monotonic() + grace_s
+        patient = phase == STOP_RECORDER
+        t0 = time.monotonic()
+        deadline = t0 + (recorder_wait_s if patient else grace_s)
         for p in group:
-            try:
-                p.popen.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                print(f"twotank run: {p.label} (pid {p.pid}) ignored SIGTERM: killing it", file=sys.stderr)
-                p.popen.kill()
-                p.popen.wait()
+            while True:
+                rem = max(0.0, deadline - time.monotonic())
+                try:
+                    p.popen.wait(min(rem, 5.0) if patient else rem)
+                    break
+                except subprocess.TimeoutExpired:
+                    if patient and time.monotonic() < deadline:
+                        print(f"twotank run: waiting for {p.label} to finish its files "
+                              f"({time.monotonic() - t0:.0f} s)", file=sys.stderr)
+                        continue
+                    print(f"twotank run: {p.label} (pid {p.pid}) ignored SIGTERM: killing it", file=sys.stderr)
+                    p.popen.kill()
+                    p.popen.wait()
+                    break
             p.close_log()
+        if patient and group:
+            time.sleep(0.2)  # its last event (recorder.finished) through the router before the router stops
 
 
 class Collector:
@@ -170,19 +199,33 @@ class Collector:
         self.final_metrics: dict[str, bytes] = {}
         self.channels: list = []
         self.lock = threading.Lock()
+        self.bytes = {"trace": 0, "events": 0}  #: raw payload bytes kept
+        self.limit = {"trace": MAX_TRACE_BYTES, "events": MAX_EVENT_BYTES}
+        self.dropped: dict[str, int] = {}  #: "<rig>/<stream>" -> samples not kept (bound reached, oversized)
 
     def drain(self) -> None:
-        """Move what the channels hold into the raw lists; update progress and final metrics."""
-        from twotank_msgs.codec import BadMessage, Decoder
+        """Move what the channels hold into the raw lists (within the byte bounds: what does not fit,
+        or is larger than its stream's decoder accepts, is dropped and counted); update progress and
+        final metrics."""
+        from twotank_msgs.codec import MAX_BYTES_OF, BadMessage, Decoder
 
         for rig, stream, sub in self.channels:
             lst = self.events if stream == "events" else self.raw.setdefault((rig, stream), [])
-            got = []
+            pool = "events" if stream == "events" else "trace"
+            cap, limit = MAX_BYTES_OF[stream], self.limit[pool]
+            got, lost = [], 0
             while True:
                 smp = sub.try_recv()
                 if smp is None:
                     break
-                got.append(smp.payload.to_bytes())
+                b = smp.payload.to_bytes()
+                if len(b) > cap or self.bytes[pool] + len(b) > limit:
+                    lost += 1
+                    continue
+                self.bytes[pool] += len(b)
+                got.append(b)
+            if lost:
+                self.dropped[f"{rig}/{stream}"] = self.dropped.get(f"{rig}/{stream}", 0) + lost
             if not got:
                 continue
             lst.extend(got)
@@ -287,14 +330,22 @@ def _decode_all(raw: list[bytes], stream: str) -> list:
     return out
 
 
-def build_trace(col: Collector, rig: str, n: int):
-    """(RunResult-like arrays, law name, missing) from the collected samples of ``rig``: t, h1, h2,
-    r over k = 0..N, u and internals over k = 0..N-1 (by seq; the last copy of a seq wins)."""
+def build_trace(col: Collector, rig: str, n: int, controller: str | None = None):
+    """(RunResult-like arrays, missing, commands) from the collected samples of ``rig``: t, h1, h2,
+    r over k = 0..N; u over k = 0..N-1, what the plant applied over [t_k, t_k+1) (``u_applied`` of
+    levels k+1); internals, and in ``commands["u_cmd"]`` the commands of ``controller`` (the rig's
+    controller agent: a pump message's ``source``), over k = 0..N-1 (by seq; the last copy of a seq
+    wins). ``commands``: {"u_cmd", "source", "by_source" (count per source), "unexpected" (commands
+    from any other source: counted, never taken as the law's output)}."""
     from agents.simulate import RunResult
 
     lv = {m.seq: m for m in _decode_all(col.raw.get((rig, "levels"), []), "levels")}
     rf = {m.seq: m for m in _decode_all(col.raw.get((rig, "reference"), []), "reference")}
-    pu = {m.seq: m for m in _decode_all(col.raw.get((rig, "pump"), []), "pump")}
+    pumps = _decode_all(col.raw.get((rig, "pump"), []), "pump")
+    by_source: dict[str, int] = {}
+    for m in pumps:
+        by_source[m.source] = by_source.get(m.source, 0) + 1
+    pu = {m.seq: m for m in pumps if controller is None or m.source == controller}
     ct = {m.seq: m for m in _decode_all(col.raw.get((rig, "controller"), []), "controller")}
     missing = {"levels": [k for k in range(n + 1) if k not in lv], "reference": [k for k in range(n + 1) if k not in rf],
                "pump": [k for k in range(n) if k not in pu]}
@@ -303,11 +354,14 @@ def build_trace(col: Collector, rig: str, n: int):
     h1 = np.array([lv[k].h1 if k in lv else nan for k in range(n + 1)])
     h2 = np.array([lv[k].h2 if k in lv else nan for k in range(n + 1)])
     r = np.array([rf[k].r if k in rf else nan for k in range(n + 1)])
-    u = np.array([pu[k].u if k in pu else nan for k in range(n)])
+    u = np.array([lv[k + 1].u_applied if k + 1 in lv else nan for k in range(n)])
+    u_cmd = np.array([pu[k].u if k in pu else nan for k in range(n)])
+    commands = {"u_cmd": u_cmd, "source": controller or "", "by_source": by_source,
+                "unexpected": sum(c for s, c in by_source.items() if controller is not None and s != controller)}
     law = next(iter(ct.values())).law if ct else ""
     names = list(ct[0].internals) if 0 in ct else (list(next(iter(ct.values())).internals) if ct else [])
     internals = {nm: np.array([ct[k].internals.get(nm, nan) if k in ct else nan for k in range(n)]) for nm in names}
-    return RunResult(scenario="", law=law, t=t, h1=h1, h2=h2, r=r, u=u, internals=internals), missing
+    return RunResult(scenario="", law=law, t=t, h1=h1, h2=h2, r=r, u=u, internals=internals), missing, commands
 
 
 def agent_argv(loaded: Loaded, entry, connect: list[str], listen: list[str], overrides: list[str],
@@ -339,17 +393,121 @@ def _grace(seconds: float) -> None:
     time.sleep(seconds)
 
 
+def event_counts(raw: list[bytes]) -> dict[str, dict[str, int]]:
+    """Per event kind: how many were published, and how many their sources suppressed (the
+    ``suppressed`` counts of the per-kind rate limit, agents.runtime.events)."""
+    out: dict[str, dict[str, int]] = {}
+    for ev in _decode_all(list(raw), "events"):
+        c = out.setdefault(ev.kind, {"published": 0, "suppressed": 0})
+        c["published"] += 1
+        s = ev.data.get("suppressed", 0)
+        c["suppressed"] += s if isinstance(s, int) and not isinstance(s, bool) else 0
+    return dict(sorted(out.items()))
+
+
+def recording_files(out: Path, since: float) -> dict[str, bool]:
+    """The .rrd / .mcap files the run's recorders wrote under ``out`` (modified after ``since``,
+    a time.time()), and whether each has its footer."""
+    from agents.recorder.recover import mcap_complete, rrd_complete
+
+    files = {}
+    for f in sorted(out.glob("*.rrd")) + sorted(out.glob("*.mcap")):
+        try:
+            if f.stat().st_mtime < since:
+                continue
+        except OSError:
+            continue
+        files[f.name] = rrd_complete(f) if f.suffix == ".rrd" else mcap_complete(f)
+    return files
+
+
+def captured_prefix(res, n: int) -> int:
+    """How many samples k = 0.. have their levels k and k+1 and reference k in the trace: the span
+    metrics can be computed over (n for a complete run)."""
+    ok = np.isfinite(res.h1[1:n + 1]) & np.isfinite(res.h1[:n]) & np.isfinite(res.r[:n]) & np.isfinite(res.u[:n])
+    bad = np.flatnonzero(~ok)
+    return int(bad[0]) if bad.size else n
+
+
+def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: float, since: float) -> None:
+    """DIR/summary.json and DIR/<rig>.npz from what was collected, whatever the end (``status``).
+    Metrics: the final ones of the rig's metrics agent when the run completed, else computed from
+    the captured prefix of the trace (samples 0..m-1 with their levels and reference)."""
+    from agents.simulate import compute_metrics, save_trace
+    from agents.summary import build_run_entry, write_summary
+    from twotank_msgs.codec import Decoder
+    from twotank_msgs.messages import Metrics
+
+    dep, rigs = loaded.deploy, [r.name for r in loaded.deploy.rigs]
+    entries, captured = [], {}
+    for rig in rigs:
+        scen = loaded.scenarios[rig]
+        n = scen.n_samples
+        ctrl = loaded.find_kind(rig, "controller")
+        res, missing, commands = build_trace(col, rig, n, ctrl.name if ctrl else None)
+        res.scenario = scen.name
+        res.law = res.law or (getattr(ctrl.config, "law", "") if ctrl else "")
+        m = captured_prefix(res, n)
+        captured[rig] = {"samples": int(np.isfinite(res.h1).sum()), "complete_span": m,
+                         "t_s": m * scen.ts_s, "commands_by_source": commands["by_source"],
+                         "unexpected_commands": commands["unexpected"]}
+        lost = {k: len(v) for k, v in missing.items() if v}
+        if lost and status == "completed":
+            print(f"twotank run: rig {rig}: samples missing from the trace: {lost}", file=sys.stderr)
+        if commands["unexpected"]:
+            print(f"twotank run: rig {rig}: {commands['unexpected']} pump command(s) from other sources than "
+                  f"{commands['source']!r} ({commands['by_source']}): counted, not in the trace", file=sys.stderr)
+        save_trace(out / f"{rig}.npz", res, extra={"u_cmd": commands["u_cmd"], "status": np.array(status),
+                                                    "complete_span": np.array(m)})
+        metrics = None
+        if rig in col.final_metrics and status == "completed":
+            metrics = Decoder("metrics").decode(col.final_metrics[rig])
+            if metrics.from_seq:  # a metrics agent that joined mid-run: the trace has it all
+                print(f"twotank run: rig {rig}: the metrics agent's figures start at sample "
+                      f"{metrics.from_seq} (partial); the summary's are computed from the trace", file=sys.stderr)
+                metrics = None
+        if metrics is None:
+            metrics = Metrics(t=m * scen.ts_s, seq=m) if m < 2 else \
+                compute_metrics(scen, res.t[:m], res.h1[:m], res.h2[:m], res.r[:m], res.u[:m])
+        last = max(0, min(m, n))
+        entries.append(build_run_entry(rig, res.law, res.h1[last], res.h2[last], metrics, wall_s=wall,
+                                       real_time_factor=m * scen.ts_s / wall if wall > 0 else None,
+                                       status=status, unexpected_commands=commands["unexpected"]))
+    files = recording_files(out, since)
+    if any(not ok for ok in files.values()):
+        bad = ", ".join(f for f, ok in files.items() if not ok)
+        stem = next(iter(files)).rsplit(".", 1)[0]
+        print(f"\ntwotank run: *** THE RECORDING IS INCOMPLETE: {bad} has no footer (its recorder was "
+              f"killed or failed). Rebuild it up to its last flush with:\n    twotank export {out} "
+              f"--rrd {out / (stem + '.recovered.rrd')} --mcap {out / (stem + '.recovered.mcap')}\n",
+              file=sys.stderr)
+    first = loaded.scenarios[rigs[0]]
+    write_summary(out, first.name, entries, status=status, duration_s=first.duration_s, ts_s=first.ts_s,
+                  substeps=first.substeps, source="twotank run", deploy=str(loaded.path), mode=dep.mode,
+                  captured=captured, recording={"files": files, "complete": all(files.values())},
+                  events=event_counts(col.events), trace_dropped=col.dropped)
+    total = max(loaded.scenarios[r].n_samples * loaded.scenarios[r].ts_s for r in rigs)
+    if status == "completed":
+        print(f"twotank run: {total:g} s simulated in {wall:.2f} s ({total / wall if wall > 0 else 0:.1f}x real "
+              f"time); wrote {out / 'summary.json'}, {', '.join(f'{r}.npz' for r in rigs)}, events.jsonl",
+              file=sys.stderr)
+    else:
+        print(f"twotank run: {status}; wrote what was captured: {out / 'summary.json'}, "
+              f"{', '.join(f'{r}.npz' for r in rigs)}, events.jsonl", file=sys.stderr)
+
+
 def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True) -> int:
     import zenoh
 
     from agents.runtime.session import open_session, place_threads
-    from agents.summary import build_run_entry, write_summary
     from twotank_msgs import keys
     from twotank_msgs.keys import Stream
 
     dep = loaded.deploy
+    out = Path(out).resolve()  # the caller's working directory: the agents run from the install root
     out.mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(exist_ok=True)
+    t_started = time.time() - 1.0
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env["PYTHONUNBUFFERED"] = "1"
@@ -362,6 +520,20 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
     rigs = [r.name for r in dep.rigs]
     col = Collector(rigs)
     rc = 1
+    status = "aborted: the launcher failed"  # what summary.json says, whatever the end
+    t_run: float | None = None
+    n_of = {r: loaded.scenarios[r].n_samples for r in rigs}
+    ts_of = {r: loaded.scenarios[r].ts_s for r in rigs}
+
+    def lost_at(rig: str, name: str) -> str:
+        try:
+            col.drain()  # the rig's progress as of now
+        except Exception:
+            pass
+        k = max(col.progress.get(rig, 0), 0)
+        who = name if len(rigs) == 1 else f"{rig}/{name}"
+        return f"aborted: {who} lost at t = {k * ts_of[rig]:.1f} s"
+
     try:
         # -- the Zenoh layout ------------------------------------------------------------------
         peer = dep.zenoh.mode == "peer"
@@ -391,7 +563,9 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                 if not wait_listening(router, dep.lockstep.start_timeout_s, stop):
                     if stop.is_set():
                         print("twotank run: interrupted while starting", file=sys.stderr)
+                        status = "interrupted"
                         return 130
+                    status = "aborted: the router did not start"
                     code = router.poll()
                     print(f"twotank run: the router {'exited with code %s' % code if code is not None else 'did not listen'}"
                           f" {'before listening' if code is not None else f'after {dep.lockstep.start_timeout_s} s'}; "
@@ -448,14 +622,17 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         while not want <= col.alive:
             if stop.is_set():
                 print("twotank run: interrupted while starting", file=sys.stderr)
+                status = "interrupted"
                 return 130
             d = dead()
             if d is not None:
                 print(f"twotank run: {d.label} exited with code {d.poll()} before coming up; its log "
                       f"({d.log_path}):\n{d.tail()}", file=sys.stderr)
+                status = f"aborted: {d.label} exited with code {d.poll()} before coming up"
                 return 1
             if time.monotonic() > deadline:
                 missing = ", ".join(f"{r}/{n}" for r, n in sorted(want - col.alive))
+                status = f"aborted: {missing} not up after {dep.lockstep.start_timeout_s} s"
                 print(f"twotank run: agent(s) {missing} not up after {dep.lockstep.start_timeout_s} s "
                       f"(no liveliness token); logs in {out / 'logs'}", file=sys.stderr)
                 return 1
@@ -464,8 +641,6 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
               f"({'peer links' if peer else 'via ' + ', '.join(own_connect)}); {dep.mode}", file=sys.stderr)
 
         # -- the run ---------------------------------------------------------------------------
-        n_of = {r: loaded.scenarios[r].n_samples for r in rigs}
-        ts_of = {r: loaded.scenarios[r].ts_s for r in rigs}
         metrics_rigs = {r for r in rigs if loaded.find_kind(r, "metrics") is not None}
         total = max(n_of[r] * ts_of[r] for r in rigs)
         bar = Progress(total) if progress else None
@@ -490,6 +665,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         while True:
             if stop.is_set():
                 print("\ntwotank run: interrupted", file=sys.stderr)
+                status = "interrupted"
                 return 130
             with col.lock:
                 gone = col.gone[n_gone:]
@@ -502,6 +678,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                     print(f"\ntwotank run: agent {rig}/{name} went away (liveliness token lost"
                           f"{'' if code is None else f', exit code {code}'}); stopping everything. "
                           f"Log ({p.log_path}):\n{p.tail()}", file=sys.stderr)
+                    status = lost_at(rig, name)
                     _grace(grace_s)
                     return 1
             now = time.monotonic()
@@ -540,6 +717,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             if d is not None:
                 print(f"\ntwotank run: {d.label} died (exit code {d.poll()}); stopping everything. "
                       f"Log ({d.log_path}):\n{d.tail()}", file=sys.stderr)
+                who = next(((r, nm) for (r, nm), q in agent_procs.items() if q is d), None)
+                status = lost_at(*who) if who else f"aborted: {d.label} died"
                 _grace(grace_s)
                 return 1
             col.drain()
@@ -555,59 +734,31 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             elif time.monotonic() - last_change > stall_s:
                 print(f"\ntwotank run: no progress for {stall_s:g} s (samples reached: {prog}); stopping",
                       file=sys.stderr)
+                status = f"aborted: stalled at t = {sim:.1f} s (no progress for {stall_s:g} s)"
                 return 1
             time.sleep(0.05)
-        wall = time.monotonic() - t_run
-        stop_all(procs)
-        procs.clear()
-        time.sleep(0.05)
-        col.drain()
-
-        # -- outputs -------------------------------------------------------------------------------
-        from agents.simulate import save_trace
-
-        entries = []
-        for rig in rigs:
-            scen, n = loaded.scenarios[rig], n_of[rig]
-            res, missing = build_trace(col, rig, n)
-            res.scenario = scen.name
-            ctrl = loaded.find_kind(rig, "controller")
-            res.law = res.law or (ctrl.config.law if ctrl else "")
-            lost = {k: len(v) for k, v in missing.items() if v}
-            if lost:
-                print(f"twotank run: rig {rig}: samples missing from the trace: {lost}", file=sys.stderr)
-            save_trace(out / f"{rig}.npz", res)
-            metrics = None
-            if rig in col.final_metrics:
-                from twotank_msgs.codec import Decoder
-
-                metrics = Decoder("metrics").decode(col.final_metrics[rig])
-                if metrics.from_seq:  # a metrics agent that joined mid-run: the trace has it all
-                    print(f"twotank run: rig {rig}: the metrics agent's figures start at sample "
-                          f"{metrics.from_seq} (partial); the summary's are computed from the trace", file=sys.stderr)
-                    metrics = None
-            if metrics is None:
-                from agents.simulate import compute_metrics
-
-                metrics = compute_metrics(scen, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u)
-            entries.append(build_run_entry(rig, res.law, res.h1[-1], res.h2[-1], metrics, wall_s=wall,
-                                           real_time_factor=n * ts_of[rig] / wall if wall > 0 else None))
-        first = loaded.scenarios[rigs[0]]
-        write_summary(out, first.name, entries, duration_s=first.duration_s, ts_s=first.ts_s,
-                      substeps=first.substeps, source="twotank run", deploy=str(loaded.path), mode=dep.mode)
-        print(f"twotank run: {total:g} s simulated in {wall:.2f} s ({total / wall:.1f}x real time); wrote "
-              f"{out / 'summary.json'}, {', '.join(f'{r}.npz' for r in rigs)}, events.jsonl", file=sys.stderr)
+        status = "completed"
         rc = 0
         return 0
     except ConfigError as e:
         print(f"twotank run: {e}", file=sys.stderr)
+        status = f"aborted: {e}"
         return 2
     finally:
+        wall = time.monotonic() - t_run if t_run is not None else 0.0
         stop_all(procs)
+        procs.clear()
         try:
+            time.sleep(0.05)
             col.drain()
         except Exception:
             pass
+        try:  # every end: the summary, the traces (what was captured) and the state of the recording
+            write_outputs(loaded, col, out, status, wall, t_started)
+        except Exception as e:  # never lose events.jsonl to a failing summary
+            import traceback
+
+            print(f"twotank run: could not write the summary: {e}\n{traceback.format_exc()}", file=sys.stderr)
         _write_events(out / "events.jsonl", col.events)  # also after a failure: what happened
         for d in decls:
             try:

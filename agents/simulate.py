@@ -546,14 +546,16 @@ def simulate_batch(scenario: Scenario, law_cfg, *, plant: Mapping[str, Sequence[
 # Files.
 
 
-def save_trace(path: str | Path, res: RunResult) -> Path:
+def save_trace(path: str | Path, res: RunResult, extra: dict | None = None) -> Path:
     """Write a run's trace as a compressed .npz: t, h1, h2, r (N+1 samples, s / cm), u (N, V: u[k]
     held over [t_k, t_k+1)), one array per law internal named ``internal.<name>`` (N), and the
-    scalars ``scenario``, ``law``."""
+    scalars ``scenario``, ``law``; plus the arrays of ``extra`` (``twotank run``: ``u_cmd``, the
+    controller's commands, V; ``status``; ``complete_span``, samples)."""
     p = Path(path)
     arrays = {"t": res.t, "h1": res.h1, "h2": res.h2, "r": res.r, "u": res.u,
               "scenario": np.array(res.scenario), "law": np.array(res.law)}
     arrays.update({f"internal.{k}": v for k, v in res.internals.items()})
+    arrays.update(extra or {})
     np.savez_compressed(p, **arrays)
     return p
 

@@ -69,3 +69,5 @@ def test_a_10000_message_flood_writes_a_few_events_and_counts_them_all(tmp_path)
     assert len(rejected) <= 10 + 4 + 3  # burst + ~1 a second over the run + the last held one
     assert sum(1 + e["data"].get("suppressed", 0) for e in rejected) == n_rejected
     assert max(e["data"]["rejected"] for e in rejected) == n_rejected  # the last count got out
+    counts = json.loads((lab.out / "summary.json").read_text())["events"]["safety.rejected"]
+    assert counts["published"] == len(rejected) and counts["published"] + counts["suppressed"] == n_rejected

@@ -150,5 +150,7 @@ def test_agent_that_dies_before_coming_up_is_named_and_everything_stops(tmp_path
     assert p.returncode != 0
     assert "nominal/recorder" in p.stderr and "before coming up" in p.stderr, p.stderr
     assert f"127.0.0.1:{port}" in p.stderr  # the recorder's log tail says what was wrong
-    assert not (out / "summary.json").exists()
+    # Every end writes a summary (issue "Nothing crashes, nothing is lost"), saying how it ended.
+    status = json.loads((out / "summary.json").read_text())["status"]
+    assert status.startswith("aborted: agent nominal/recorder") and "before coming up" in status, status
     assert _lab_processes(str(out)) == []  # no orphan: router and agents are gone

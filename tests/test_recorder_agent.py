@@ -67,7 +67,11 @@ def test_run_with_recorder_records_every_sample(tmp_path, env):
         assert seqs[keys.stream(RIG, stream)] == list(range(n)), stream  # every message, in order
     # The events and metrics the launcher collected are all in the archive too.
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
-    assert len(seqs[keys.stream(RIG, "events")]) == sum(e.get("source") != "launcher" for e in events) >= 1
+    # (but recorder.finished, which the recorder publishes once its files are closed)
+    assert len(seqs[keys.stream(RIG, "events")]) == sum(e.get("source") != "launcher" and e["kind"] != "recorder.finished"
+                                                         for e in events) >= 1
+    assert [e["data"]["rrd_complete"] and e["data"]["mcap_complete"] for e in events
+            if e["kind"] == "recorder.finished"] == [True]
     dec = Decoder("metrics")
     final = [dec.decode(r.data) for r in a.records if r.key == keys.stream(RIG, "metrics")][-1]
     summary = json.loads((out / "summary.json").read_text())["runs"][0]["metrics"]
