@@ -1,4 +1,6 @@
-"""``twotank export SOURCE --rrd OUT | --mcap OUT``: rebuild a run's Rerun recording and archive.
+"""``twotank export SOURCE --rrd OUT | --mcap OUT | --csv DIR | --foxglove OUT``: rebuild a run's
+Rerun recording and archive, or export the archive's traces as CSV or as an MCAP that Foxglove opens
+(JSON channels with JSON schemas: :mod:`.traces`).
 
 SOURCE is a run directory (its ``.mcap``, else its ``.rrd``), an ``.mcap`` archive or an ``.rrd``,
 complete or cut short by a killed recorder: ``--rrd`` writes a valid recording of everything up to
@@ -16,6 +18,8 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+
+from agents.cli import describe
 
 from . import archive
 from .rrd import RrdWriter
@@ -69,23 +73,38 @@ def source_files(source: Path) -> tuple[Path | None, Path | None]:
     return source, None
 
 
+def source_archive(source: Path) -> Path:
+    """The MCAP archive of SOURCE: the file itself, or the one .mcap of a run directory (the first
+    by name when a restarted recorder left several). ValueError naming SOURCE otherwise."""
+    mcap, _ = source_files(source)
+    if mcap is None:
+        raise ValueError(f"{source}: no .mcap archive here")
+    return mcap
+
+
 def cli(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="twotank export", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="twotank export", description=describe(__doc__))
     ap.add_argument("source", type=Path, metavar="SOURCE",
                     help="a run directory, an .mcap archive or an .rrd (also one cut short by a kill -9)")
     ap.add_argument("--rrd", type=Path, help="write the Rerun recording here (overwritten)")
     ap.add_argument("--mcap", type=Path, help="write a complete, indexed MCAP archive here (overwritten)")
+    ap.add_argument("--csv", type=Path, metavar="DIR", help="write the traces as CSV: DIR/<rig>.<stream>.csv")
+    ap.add_argument("--foxglove", type=Path, metavar="OUT",
+                    help="write an MCAP for Foxglove: JSON-encoded channels with JSON schemas")
+    ap.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
+                    help="chunk compression of the --foxglove MCAP (default zstd)")
     ap.add_argument("--recording-id", default=None, help="recording id (default: the archive's)")
     args = ap.parse_args(argv)
-    if not (args.rrd or args.mcap):
-        ap.error("nothing to write: give --rrd OUT and/or --mcap OUT")
+    if not (args.rrd or args.mcap or args.csv or args.foxglove):
+        ap.error("nothing to write: give --rrd OUT, --mcap OUT, --csv DIR and/or --foxglove OUT")
     try:
         mcap, rrd = source_files(args.source)
         if mcap is not None:
             archive.check(mcap)
-        elif args.mcap:
-            raise ValueError(f"{rrd}: an .rrd does not keep the raw bus: --mcap needs the run's .mcap archive")
-        for out in (args.rrd, args.mcap):
+        elif args.mcap or args.csv or args.foxglove:
+            raise ValueError(f"{rrd}: an .rrd does not keep the raw bus: --mcap, --csv and --foxglove need the "
+                             f"run's .mcap archive")
+        for out in (args.rrd, args.mcap, args.foxglove):
             if out is not None and out.resolve() in {p.resolve() for p in (mcap, rrd) if p is not None}:
                 raise ValueError(f"{out}: is the source itself; write elsewhere")
     except ValueError as e:
@@ -109,6 +128,16 @@ def cli(argv: list[str]) -> int:
             r = repair_rrd(rrd, args.rrd)
             cut = "" if r["complete"] else f" (source cut short: {r['cut_bytes']} bytes of a torn frame left out)"
             print(f"{args.rrd}: {r['chunks']} chunks from {rrd.name}{cut}")
+        if args.csv:
+            from .traces import to_csv
+
+            r = to_csv(mcap, args.csv)
+            print(f"{args.csv}: {len(r['files'])} CSV files, {r['rows']} rows, {r['bad']} undecodable")
+        if args.foxglove:
+            from .traces import to_foxglove
+
+            r = to_foxglove(mcap, args.foxglove, compression=args.compression)
+            print(f"{args.foxglove}: {r['messages']} JSON messages for Foxglove, {r['bad']} undecodable")
     except ValueError as e:  # not an MCAP archive, an unreadable .rrd
         print(f"twotank export: {e}", file=sys.stderr)
         return 2
