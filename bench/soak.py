@@ -2,6 +2,7 @@
 
     PYTHONPATH=. python bench/soak.py                       # 1 h simulated lock-step + 10 min realtime
     PYTHONPATH=. python bench/soak.py --lockstep-s 300 --realtime-s 60   # shorter
+    PYTHONPATH=. python bench/soak.py --lockstep-s 0 --realtime-s 0 --flood-s 5   # the plant's clock under a flood
 
 Each run is deploy/paper-nominal.toml with its router and agents as separate processes (as in
 tests/test_faults.py), watched by an independent observer session that checks every ``levels``
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import math
 import random
+import subprocess
 import sys
 import tempfile
 import time
@@ -198,11 +200,62 @@ def realtime(duration_s: float, tmp: Path, router_fault: bool) -> dict:
         lab.stop_all()
 
 
+def flood_clock(phase_s: float, tmp: Path) -> dict:
+    """A flood on one key from a broken client (realtime, the plain router `twotank run` starts, with
+    its size filter): ``phase_s`` s quiet, then 1 MiB puts on pump as fast as the client can, then
+    small garbage on pump as fast as it can. Per phase: the plant's sample period at the observer
+    (p50 / p99 / max, ms), samples published against the expected, and the plant's events."""
+    lab = RigProcs(REPO / "deploy" / "paper-nominal.toml", RIG, AGENTS,
+                   BASE + ["mode=realtime", "duration_s=3600", "lockstep.window=20"], tmp)
+    obs = lab.start_all(observer=True)
+    res: dict = {}
+    try:
+        wait_for(lambda: len(obs.decoded(Stream.LEVELS)) > 20, timeout_s=90)
+        marks = {}
+        phases = (("quiet", 0, 0.0), ("1 MiB puts, flat out", 1 << 20, 0.0), ("small garbage, 2,000/s", 6, 0.0005),
+                  ("small garbage, flat out", 6, 0.0))
+        for name, size, pause in phases:
+            t0, n = time.time(), 0
+            if size:  # the flooder is its own process (its GIL is not the observer's)
+                code = (f"import sys, time, zenoh, json\nsys.path.insert(0, {str(REPO / 'tests')!r})\n"
+                        f"from labnet import client_config\ns = zenoh.open(client_config({lab.endpoint!r}))\n"
+                        f"pub = s.declare_publisher({keys.stream(RIG, Stream.PUMP)!r})\n"
+                        f"b = b'\\xc1' * {size}\nt0, n = time.time(), 0\n"
+                        f"while time.time() - t0 < {phase_s}:\n    pub.put(b)\n    n += 1\n"
+                        f"    time.sleep({pause}) if {pause} else None\nprint(n)\ns.close()\n")
+                out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=phase_s + 60)
+                n = int(out.stdout.strip() or 0)
+            else:
+                time.sleep(phase_s)
+            marks[name] = (t0, time.time(), n)
+        time.sleep(1.5)
+        lv = [(m.seq, w) for m, w in obs.decoded(Stream.LEVELS)]
+        evs = [(e, w) for e, w in obs.decoded(Stream.EVENTS) if e.source == "plant"]
+        for name, (t0, t1, n) in marks.items():
+            ws = sorted(w for _, w in lv if t0 <= w <= t1)
+            d = sorted((b - a) * 1e3 for a, b in zip(ws, ws[1:]))
+            q = (lambda f: d[min(len(d) - 1, int(f * len(d)))]) if d else (lambda f: float("nan"))
+            rej = [e for e, w in evs if t0 <= w <= t1 and e.kind == "safety.rejected"]
+            res[name] = {"puts": n, "samples": len(ws), "expected": int((t1 - t0) / 0.1),
+                         "period_p50_ms": q(0.5), "period_p99_ms": q(0.99), "period_max_ms": d[-1] if d else None,
+                         "rejected_events": len(rej),
+                         "rejected": max([e.data.get("rejected", 0) for e in rej], default=0)}
+        res["alive"] = all(lab.alive(x) for x in lab.procs)
+    finally:
+        obs.close()
+        lab.stop_all()
+    for name, r in res.items():
+        print(f"  {name}: {r}")
+    return res
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--lockstep-s", type=float, default=3600.0, help="simulated seconds of the lock-step run (0: skip)")
     ap.add_argument("--realtime-s", type=float, default=600.0, help="seconds of the realtime run (0: skip)")
     ap.add_argument("--router-fault", action="store_true", help="also kill -9 and restart the router (realtime)")
+    ap.add_argument("--flood-s", type=float, default=0.0,
+                    help="measure the plant's clock under a flood on pump, this long per phase (0: skip)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         res = {}
@@ -212,6 +265,10 @@ def main() -> int:
         if a.realtime_s > 0:
             (Path(d) / "rt").mkdir()
             res["realtime"] = realtime(a.realtime_s, Path(d) / "rt", a.router_fault)
+        if a.flood_s > 0:
+            (Path(d) / "fl").mkdir()
+            print("flood on one key (realtime, Ts = 100 ms):")
+            res["flood"] = flood_clock(a.flood_s, Path(d) / "fl")
     print("summary:", res)
     return 0
 
