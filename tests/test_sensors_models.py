@@ -18,7 +18,7 @@ from agents.controller import get
 from agents.controller import staircase as st
 from agents.plant import sensors
 from agents.plant.model import PlantParams, coefficients, preset
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.runtime.deploy import load_deploy
 from agents.scenario import Sensors, load_model_file, load_scenario
 from agents.simulate import load_trace, simulate, simulate_batch
