@@ -54,6 +54,8 @@ class AgentKind:
     wait_for_launcher: starts only once the launcher's token is up (the launcher passes
       ``--wait-for launcher``; the clock kinds always do): the scheduler's first window.
     outputs: writes files of the run: the launcher passes ``--out DIR`` (the run's directory).
+    stops_last: the launcher stops it after every other agent (the recorder: it records their last
+      messages and their tokens going away).
     final_metrics: publishes final Metrics at the end of the run: the launcher waits for them.
     options: adds this kind's own command-line options to the agent parser (read in
       ``agent.args``), e.g. the recorder's ``--out`` and ``--run``.
@@ -67,6 +69,7 @@ class AgentKind:
     placed: bool = True
     wait_for_launcher: bool = False
     outputs: bool = False
+    stops_last: bool = False
     final_metrics: bool = False
     options: Callable[[argparse.ArgumentParser], None] | None = None
 
