@@ -4,8 +4,9 @@
 from __future__ import annotations
 
 import importlib
-import re
 import sys
+
+from agents.core.doc import describe  # noqa: F401  (verbs import it from here too)
 
 #: verb -> ("module:function", one-line help). The function takes argv (after the verb), returns the exit code.
 VERBS: dict[str, tuple[str, str]] = {
@@ -32,16 +33,6 @@ def resolve(target: str):
     """The function named by "module:function"."""
     mod, _, fn = target.partition(":")
     return getattr(importlib.import_module(mod), fn)
-
-
-def describe(doc: str | None) -> str:
-    """A verb's ``--help`` description from its module docstring: the first paragraph, whole, without
-    its leading ````usage````: and RST quotes ("``twotank report DIR...``: run directories → ..." →
-    "Run directories → ...")."""
-    para = " ".join((doc or "").strip().split("\n\n")[0].split())
-    para = re.sub(r"^``[^`]*``:\s*", "", para)
-    para = re.sub(r":\w+:`([^`]*)`", r"\1", para).replace("``", "")
-    return para[:1].upper() + para[1:] if para else ""
 
 
 def version() -> str:

@@ -22,7 +22,7 @@ import time
 import urllib.parse
 from pathlib import Path
 
-from agents.cli import describe
+from agents.core.doc import describe
 
 
 def rerun_binary() -> Path:
