@@ -428,11 +428,11 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             argv = agent_argv(loaded, a, connect_of[key], agent_listen.get(key, []), overrides,
                               "peer" if peer else None)
             if a.spec.outputs:  # e.g. the recorder: its .rrd/.mcap go next to summary.json
-                argv += ["--out", str(out.resolve())]  # absolute: the agents run in the repository's root
+                argv += ["--out", str(out.resolve())]  # absolute: whatever the agent's working directory
             n = restarts.get(key, 0)
             log = out / "logs" / (f"{a.rig}.{a.name}.log" if n == 0 else f"{a.rig}.{a.name}.{n}.log")
             p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, log, env,
-                     stop_phase=STOP_RECORDER if a.spec.stops_last else STOP_AGENT)
+                     stop_phase=STOP_RECORDER if a.kind == "recorder" else STOP_AGENT)
             procs.append(p)
             agent_procs[key] = p
             return p
