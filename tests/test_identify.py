@@ -145,3 +145,18 @@ def test_a_file_that_is_not_a_recording_is_named(tmp_path):
     bad.write_text("hello")
     p = twotank("identify", str(bad))
     assert p.returncode == 2 and "notes.mcap" in p.stderr and "not an MCAP" in p.stderr, p.stderr
+
+
+def test_several_recordings_are_fitted_together():
+    """Two short staircases (different steps and noise seeds): one set of parameters, each its own start."""
+    recs = []
+    for seed, levels in ((1, "[4.0, 8.0, 11.0]"), (2, "[10.0, 6.0, 3.9]")):
+        scen = load_scenario("identify-staircase", ["controllers.staircase.step_s=90", "duration_s=270",
+                                                    f"sensors.seed={seed}", f"controllers.staircase.levels_v={levels}"])
+        res = simulate(scen, scen.gains("staircase"), metrics=False)
+        recs.append(recording.Recording(f"sim{seed}", "staircase", 0.1, res.t, res.h1, res.h2, res.u))
+    out = fit(recs, preset("paper-fit"))
+    assert len(out.fits) == 2 and not out.not_identified
+    for name in ("Kp", "s1", "s2"):
+        assert abs(out.value(name) / getattr(TRUTH, name) - 1.0) < 0.01, name
+    assert all(f.rms_holdout_cm[0] < 0.07 for f in out.fits)  # the noise (0.05 cm), nothing left

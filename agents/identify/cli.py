@@ -134,7 +134,9 @@ def _parse_fixed(items: list[str]) -> dict[str, float]:
 def cli(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(
         prog="twotank identify", formatter_class=argparse.RawDescriptionHelpFormatter,
-        description=__doc__.split("\n\n")[0].split(": ", 1)[1],
+        description="Fit a rig's physical parameters (pump constant, outlet areas; optionally a pump dead "
+                    "zone and sensor offsets) to its recordings; print them with their 95 % intervals and "
+                    "the held-out fit; write a model file and a fit report.",
         epilog="parameters (--fit): " + "; ".join(f"{n}: {i.what} ({i.unit})" for n, i in PARAMS.items())
         + f"\ndefault --fit {','.join(DEFAULT_FIT)}. Method and choices: docs/identification.md.")
     ap.add_argument("recordings", nargs="+", metavar="RECORDING",

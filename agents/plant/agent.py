@@ -31,6 +31,11 @@ periods → 0 V), steps the model over Ts and publishes the next sample. It meas
 (deadline → publish) and the sample → pump-command latency, reported in the ``run.end`` event's
 data (p50/p99, ms).
 
+Sensors: with the scenario's ``[sensors]`` (noise, quantisation; :mod:`agents.plant.sensors`) the
+plant publishes readings of its true levels — row k of the seeded noise at sample k, drawn in
+blocks, the rows the in-process loop uses — so a distributed run stays the in-process one, bit for
+bit; the safety kernel's overflow interlock sees the readings, as on a rig.
+
 Liveliness: the plant follows every agent of its rig and publishes ``agent.lost`` / ``agent.up``
 when one goes away / comes back (:mod:`agents.plant.presence`).
 
