@@ -113,6 +113,15 @@ def table(res) -> list[str]:
                 if f.rms_holdout_cm else "no held-out part (--holdout 0)")
         out.append(f"  {rec.label()}: {rec.duration_s:g} s; fitted part h1 {f.rms_fit_cm[0]:.4f} cm, "
                    f"h2 {f.rms_fit_cm[1]:.4f} cm; {held}")
+    for f in res.fits:
+        u = f.recording.u
+        stops = int(((u[1:] == 0.0) & (u[:-1] > 0.0)).sum())
+        if stops:
+            out.append(f"  warning: {f.recording.label()}: the pump was stopped {stops} time(s) during the run "
+                       f"(the plant side's watchdog or interlock: a late controller, a stalled host); the fit "
+                       f"takes the input as applied, sample by sample, but a stop shorter or longer than a "
+                       f"sample, or a host stall that stretched the board's clock, is model error: record "
+                       f"again on a quieter host if the residuals show it")
     if res.correlations:
         out.append("correlations of the estimates: " + ", ".join(f"{k} {v:+.3f}" for k, v in res.correlations.items()))
     return out
