@@ -41,7 +41,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.runtime.deploy import Loaded, load_deploy
 from agents.summary import default_out_dir
 
@@ -322,7 +322,7 @@ def agent_argv(loaded: Loaded, entry, connect: list[str], listen: list[str], ove
         argv += ["--mode", mode]
     for s in overrides:
         argv += ["--set", s]
-    if entry.kind in ("plant", "rig", "scheduler"):
+    if entry.spec.clock or entry.spec.wait_for_launcher:
         # the plant side (sim plant or rig bridge) is the clock: it starts once the launcher's
         # trace listens; so does the scheduler's first window (the trace has every reference)
         argv += ["--wait-for", LAUNCHER]
@@ -427,8 +427,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             key = (a.rig, a.name)
             argv = agent_argv(loaded, a, connect_of[key], agent_listen.get(key, []), overrides,
                               "peer" if peer else None)
-            if a.kind == "recorder":  # the recorder writes its .rrd/.mcap next to summary.json
-                argv += ["--out", str(out.resolve())]  # absolute: the agents run in the repository's root
+            if a.spec.outputs:  # e.g. the recorder: its .rrd/.mcap go next to summary.json
+                argv += ["--out", str(out.resolve())]  # absolute: whatever the agent's working directory
             n = restarts.get(key, 0)
             log = out / "logs" / (f"{a.rig}.{a.name}.log" if n == 0 else f"{a.rig}.{a.name}.{n}.log")
             p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, log, env,
@@ -466,7 +466,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         # -- the run ---------------------------------------------------------------------------
         n_of = {r: loaded.scenarios[r].n_samples for r in rigs}
         ts_of = {r: loaded.scenarios[r].ts_s for r in rigs}
-        metrics_rigs = {r for r in rigs if loaded.find_kind(r, "metrics") is not None}
+        metrics_rigs = {a.rig for a in loaded.agents if a.spec.final_metrics}
         total = max(n_of[r] * ts_of[r] for r in rigs)
         bar = Progress(total) if progress else None
         t_run = time.monotonic()
