@@ -432,7 +432,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             n = restarts.get(key, 0)
             log = out / "logs" / (f"{a.rig}.{a.name}.log" if n == 0 else f"{a.rig}.{a.name}.{n}.log")
             p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, log, env,
-                     stop_phase=STOP_RECORDER if a.kind == "recorder" else STOP_AGENT)
+                     stop_phase=STOP_RECORDER if a.spec.stops_last else STOP_AGENT)
             procs.append(p)
             agent_procs[key] = p
             return p
