@@ -298,4 +298,4 @@ def options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default=None, metavar="NAME", help="file stem (overrides run)")
 
 
-AGENT = AgentKind("recorder", RecorderConfig, make_body(None, None), outputs=True, options=options)
+AGENT = AgentKind("recorder", RecorderConfig, make_body(None, None), outputs=True, stops_last=True, options=options)
