@@ -25,6 +25,7 @@ recording with a gap where the recorder was down.
 from __future__ import annotations
 
 import argparse
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -56,6 +57,8 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     batch_rows, batch_ms: Rerun batching (rows over all entities, ms), whichever comes first.
     flush_s: the archive is flushed (its chunk closed and written) at least this often, s.
     inbox: capacity of the callback → worker queue, items.
+    inbox_bytes: and in payload bytes: what does not fit is dropped and counted (a flood of large
+      payloads cannot grow the recorder without bound).
     linger_s: after SIGTERM/SIGINT, keep recording up to this long (s) before closing, and stop
       earlier once nothing has come for LINGER_QUIET_S: samples in flight and the other agents'
       tokens going away (stopped together with the recorder) still get in.
@@ -71,6 +74,7 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     batch_ms: Annotated[float, Meta(gt=0.0, le=60_000.0)] = 200.0
     flush_s: Annotated[float, Meta(gt=0.0, le=3600.0)] = 1.0
     inbox: Annotated[int, Meta(ge=1000, le=100_000_000)] = 1_000_000
+    inbox_bytes: Annotated[int, Meta(ge=1 << 20, le=1 << 36)] = 256 << 20
     linger_s: Annotated[float, Meta(ge=0.0, le=60.0)] = 0.5
     host: str = ""
 
@@ -109,6 +113,28 @@ def recording_id(out_dir: Path, run: str) -> str:
     return str(uuid.uuid5(uuid.NAMESPACE_URL, f"twotank:{out_dir.resolve()}/{run}"))
 
 
+class ByteBudget:
+    """Payload bytes waiting between the Zenoh callbacks and the worker, bounded: ``take(n)`` is
+    False (and counted in ``dropped``) when ``n`` more would exceed ``limit``; ``give(n)`` once
+    written. Thread-safe (callbacks take, the worker gives)."""
+
+    def __init__(self, limit: int):
+        self.limit, self.used, self.dropped = int(limit), 0, 0
+        self._lock = threading.Lock()
+
+    def take(self, n: int) -> bool:
+        with self._lock:
+            if self.used + n > self.limit:
+                self.dropped += 1
+                return False
+            self.used += n
+            return True
+
+    def give(self, n: int) -> None:
+        with self._lock:
+            self.used -= n
+
+
 def make_body(out: str | None, run: str | None):
     """A body writing into ``out`` (else the config's ``out_dir``) under the stem ``run`` (else the
     config's ``run``, else the deploy file's stem); the ``--out``/``--run`` options win."""
@@ -123,9 +149,13 @@ def make_body(out: str | None, run: str | None):
         rid = recording_id(out_dir, name)
         agent.inbox.capacity = cfg.inbox
         put, now = agent.inbox.put, time.time_ns
+        budget = ByteBudget(cfg.inbox_bytes)
+        take = budget.take
 
         def on_sample(s: zenoh.Sample) -> None:  # never blocks: stamp and hand off
-            put((_DATA, str(s.key_expr), s.payload.to_bytes(), now()))
+            b = s.payload.to_bytes()
+            if take(len(b)):
+                put((_DATA, str(s.key_expr), b, now()))
 
         def on_token(s: zenoh.Sample) -> None:
             put((_LIVE, str(s.key_expr), s.kind == zenoh.SampleKind.PUT, now()))
@@ -153,9 +183,12 @@ def make_body(out: str | None, run: str | None):
         stats = {"messages": 0, "liveliness": 0, "foreign": 0}
         reported_drops = 0
 
+        give = budget.give
+
         def handle(item) -> None:
             tag, key, payload, recv_ns = item
             if tag == _DATA:
+                give(len(payload))
                 try:
                     rig, kind, _ = keys.parse(key)
                 except ValueError:
@@ -205,10 +238,13 @@ def make_body(out: str | None, run: str | None):
                 if time.monotonic() >= next_flush:
                     arch.flush()
                     next_flush = time.monotonic() + cfg.flush_s
-                    if agent.inbox.dropped > reported_drops:
-                        reported_drops = agent.inbox.dropped
+                    if agent.inbox.dropped + budget.dropped > reported_drops:
+                        reported_drops = agent.inbox.dropped + budget.dropped
                         agent.event("recorder.dropped", f"inbox full: {reported_drops} samples dropped so far",
                                     severity="warning", data={"dropped": reported_drops})
+            t_stop = time.monotonic()
+            backlog = agent.inbox.pending()
+            agent.log.info("stopping: %d items (%d bytes) still to write", backlog, budget.used)
             # Stop: linger (in-flight samples, the others' tokens going), then write what is queued;
             # the linger ends early once nothing has come for LINGER_QUIET_S (twotank run stops
             # the recorder after the other agents: by then their tokens are gone already).
@@ -226,18 +262,32 @@ def make_body(out: str | None, run: str | None):
                 if item[0] != WAKE:
                     handle(item)
                 item = get_nowait()
+            t_drained = time.monotonic()
         finally:
-            arch.add_metadata("twotank.recorder", dict(stats, dropped=agent.inbox.dropped, undecodable=rrdw.n_bad,
+            dropped = agent.inbox.dropped + budget.dropped
+            arch.add_metadata("twotank.recorder", dict(stats, dropped=dropped, undecodable=rrdw.n_bad,
                                                        rows=rrdw.n_rows))
-            arch.close()
+            t_close = time.monotonic()
+            arch.close()  # the data is in the files already (flushed as it came): footers only
             rrdw.close()
             if web is not None:
                 web.stop()
             if web_log is not None:
                 web_log.close()
-            agent.log.info("closed %s and %s: %d messages, %d liveliness changes, %d undecodable, %d dropped",
-                           rrd_path.name, mcap_path.name, stats["messages"], stats["liveliness"], rrdw.n_bad,
-                           agent.inbox.dropped)
+            close_s = time.monotonic() - t_close
+            agent.log.info("closed %s and %s: %d messages, %d liveliness changes, %d undecodable, %d dropped; "
+                           "footers written in %.3f s", rrd_path.name, mcap_path.name, stats["messages"],
+                           stats["liveliness"], rrdw.n_bad, dropped, close_s)
+        # What the launcher waits for (then it checks the footers itself): the files are complete.
+        from agents.recorder.recover import mcap_complete, rrd_complete
+
+        complete = {"rrd": rrd_complete(rrd_path), "mcap": mcap_complete(mcap_path)}
+        agent.event("recorder.finished", f"wrote {rrd_path.name} and {mcap_path.name}"
+                    f"{'' if all(complete.values()) else ' (INCOMPLETE: ' + ', '.join(k for k, v in complete.items() if not v) + ')'}",
+                    severity="info" if all(complete.values()) else "error",
+                    data={"rrd": str(rrd_path), "mcap": str(mcap_path), "rrd_complete": complete["rrd"],
+                          "mcap_complete": complete["mcap"], "messages": stats["messages"], "dropped": dropped,
+                          "backlog_at_stop": backlog, "drain_s": t_drained - t_stop, "close_s": close_s})
 
     return body
 
@@ -248,4 +298,4 @@ def options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default=None, metavar="NAME", help="file stem (overrides run)")
 
 
-AGENT = AgentKind("recorder", RecorderConfig, make_body(None, None), outputs=True, options=options)
+AGENT = AgentKind("recorder", RecorderConfig, make_body(None, None), outputs=True, stops_last=True, options=options)
