@@ -21,7 +21,7 @@ CONSTANT = ('rigs.0.agents.controller.law="constant"', "rigs.0.agents.controller
 
 
 def test_agents_up_params_get_set_and_mid_run_change(tmp_path):
-    lab = Lab(tmp_path, *CONSTANT, "duration_s=600")
+    lab = Lab(tmp_path, *CONSTANT, "duration_s=3000")
     try:
         lab.wait_seq(100)
         # every agent (and the launcher) is found by liveliness
@@ -56,7 +56,7 @@ def test_agents_up_params_get_set_and_mid_run_change(tmp_path):
         good = subprocess.run(param + ["u_v=2.5"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
         assert good.returncode == 0, good.stderr
         assert json.loads(good.stdout)["u_v"] == 2.5
-        assert lab.levels[-1].seq < 6000, "the run ended before the change: make it longer"
+        assert lab.levels[-1].seq < 30000, "the run ended before the change: make it longer"
         rc, err = lab.finish()
     finally:
         lab.close()
@@ -65,7 +65,7 @@ def test_agents_up_params_get_set_and_mid_run_change(tmp_path):
     sets = [e for e in lab.events if e.kind == "param.set"]
     assert len(sets) == 1 and sets[0].source == "controller" and sets[0].data == {"u_v": 2.5}
     k0 = sets[0].seq
-    assert seq_before <= k0 < 6000
+    assert seq_before <= k0 < 30000
     assert np.all(u[:k0] == 6.0) and np.all(u[k0:] == 2.5)
     events = [json.loads(x) for x in (lab.out / "events.jsonl").read_text().splitlines()]
     assert any(e["kind"] == "param.set" for e in events)
