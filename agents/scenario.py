@@ -16,7 +16,7 @@ import msgspec
 from msgspec import Meta
 
 from agents.plant.model import PlantParams, preset
-from agents.runtime.config import ConfigError, decode, load
+from agents.runtime.config import ConfigError, apply_overrides, decode, include_file, read_toml
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
 
@@ -180,8 +180,16 @@ def find(name_or_path: str | Path) -> Path:
 
 
 def load_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
-    """Load a scenario by path or name, with ``--set`` overrides."""
-    return load(find(name_or_path), Scenario, overrides)
+    """Load a scenario by path or name, with ``--set`` overrides. A ``[controllers.<law>]`` table
+    may name a gains file (``file = "gains/ibc.toml"``, relative to the scenario file, as
+    ``twotank tune`` writes them); the table's own fields override the file's."""
+    path = find(name_or_path)
+    doc = apply_overrides(read_toml(path), overrides)
+    ctl = doc.get("controllers")
+    if isinstance(ctl, dict):
+        for law, table in list(ctl.items()):
+            ctl[law] = include_file(table, path.parent, f"{path}: controllers.{law}", tag=("law", law))
+    return decode(doc, Scenario, str(path))
 
 
 __all__ = ["ConfigError", "Controllers", "DisturbanceEvent", "Inflow", "Initial", "Outlet", "PlantSpec",

@@ -294,3 +294,29 @@ def test_twotank_sweep_bad_spec_exits_2_naming_the_field(tmp_path):
     p = subprocess.run([sys.executable, "-m", "agents.cli", "sweep", str(spec), "--out", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=60, cwd=ROOT, env=_env(tmp_path))
     assert p.returncode == 2 and "block" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_twotank_sweep_on_a_dask_cluster_gives_the_local_table(tmp_path):
+    """A distributed LocalCluster of 2 worker processes on 127.0.0.1 (no dashboard) runs the
+    blocks of `twotank sweep --scheduler`; the rows and the table are those of a local run."""
+    import distributed  # the test extra has it: missing is a failure, not a skip
+
+    spec = write_spec(tmp_path, SPEC)
+    local = tmp_path / "local"
+    app.run_sweep(spec, local, figs=False, progress=False, log=lambda s: None)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        addr = cluster.scheduler_address
+        assert addr.startswith("tcp://127.0.0.1:")
+        remote = tmp_path / "dask"
+        p = subprocess.run([sys.executable, "-m", "agents.cli", "sweep", str(spec), "--out", str(remote),
+                            "--no-figures", "--scheduler", addr], capture_output=True, text=True, timeout=120,
+                           cwd=ROOT, env=_env(tmp_path))
+        assert p.returncode == 0, p.stderr
+        with distributed.Client(addr) as c:
+            assert len(c.scheduler_info()["workers"]) == 2
+    assert f"Dask at {addr}" in p.stdout
+    assert (local / "table.txt").read_text() == (remote / "table.txt").read_text()
+    t1, t2 = app.read_table(local / "runs.parquet"), app.read_table(remote / "runs.parquet")
+    for k in t1:
+        assert (list(t1[k]) == list(t2[k])) if t1[k].dtype == object else same(t1[k], t2[k]), k

@@ -99,6 +99,31 @@ def apply_overrides(doc: dict[str, Any], overrides: list[str] | tuple[str, ...])
     return doc
 
 
+def include_file(table: dict[str, Any], base_dir: str | Path, where: str, *, tag: tuple[str, str] | None = None) -> dict[str, Any]:
+    """A table with ``file = "…"`` (CONVENTIONS.md: relative to the file that names it, here
+    ``base_dir``) replaced by that TOML file's fields, the table's own fields over them; a table
+    without ``file`` is returned as it is. ``tag = (field, value)``: the included file may carry
+    that field (e.g. ``law = "ibc"`` in a gains file) and must then have that value; it is dropped.
+    ConfigError naming ``where`` and the file on a missing file, bad TOML or a wrong tag."""
+    if not isinstance(table, dict) or "file" not in table:
+        return table
+    ref = table["file"]
+    if not isinstance(ref, str) or not ref:
+        raise ConfigError(f"{where}.file: expected a path (str), got {ref!r}")
+    p = Path(ref)
+    p = p if p.is_absolute() else Path(base_dir) / p
+    try:
+        inc = read_toml(p)
+    except ConfigError as e:
+        raise ConfigError(f"{where}.file: {e}") from None
+    if tag is not None and tag[0] in inc:
+        got = inc.pop(tag[0])
+        if got != tag[1]:
+            raise ConfigError(f"{where}.file: {p} has {tag[0]} = {got!r}, expected {tag[1]!r}")
+    own = {k: v for k, v in table.items() if k != "file"}
+    return {**inc, **own}
+
+
 def load(path: str | Path, typ: type[T], overrides: list[str] | tuple[str, ...] = ()) -> T:
     """Read the TOML file at ``path``, apply ``overrides``, decode into ``typ`` (errors name both)."""
     doc = read_toml(path)

@@ -35,7 +35,7 @@ from typing import Annotated, Any, Literal
 import msgspec
 from msgspec import Meta
 
-from agents.runtime.config import ConfigError, apply_overrides, decode, read_toml
+from agents.runtime.config import ConfigError, apply_overrides, decode, include_file, read_toml
 from twotank_msgs.keys import check_name
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
@@ -354,6 +354,9 @@ def load_deploy(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
             typ = config_type(str(table["kind"]), where)
             table = dict(table)
             restart = table.pop("restart", "never")  # the launcher's, not the agent's: any kind has it
+            if isinstance(table.get("gains"), dict):  # gains = { file = "gains/ibc.toml" }, relative to this file
+                table["gains"] = include_file(table["gains"], path.parent, f"{where}.gains",
+                                              tag=("law", table.get("law", "ntsmc")))
             if restart not in RESTART_POLICIES:
                 raise ConfigError(f"{where}.restart: {restart!r} is not one of {', '.join(RESTART_POLICIES)}")
             cfg = decode(table, typ, where)

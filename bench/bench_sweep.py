@@ -1,0 +1,119 @@
+"""Benchmark of `twotank sweep` (agents.sweep). Prints figures, asserts nothing.
+
+    python bench/bench_sweep.py [--variants 10000] [--workers 2] [--block 2048]
+
+1. The headline: deploy/sweeps/paper-robustness.toml as shipped — NTSMC, BC and IBC on 10,000
+   plants of paper-external (1000 s at Ts = 0.1 s: 10,000 samples; pump and both outlets ±15 %,
+   sensor noise 0..0.1 cm), every metric, 30,000 (variant, law) runs — on ``--workers`` worker
+   processes: wall time, runs/s, CPU seconds of the workers, their peak RSS. Target: ≤ 60 s on
+   2 cores.
+2. The floor, in the same run: the path a sweep had before (``simulate_batch(metrics=True)``,
+   one scalar MetricsKernel per variant, ~190 runs/s on an idle machine) on 300 variants of the
+   same scenario in this process; and the new kernel on the same 300 variants in this process:
+   the speed-up is their ratio (both measured under the same load).
+3. Memory bounded by the block: peak RSS of one process running 1 block of 512 and 1 of 2048
+   variants (the table of results is the only thing that grows with N: ~0.6 kB a run).
+
+The machine is shared: the load average is printed before and after; the CPU seconds of (1) are
+what the run would need on an idle machine (wall ≈ CPU / workers there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from agents import simulate as SIM  # noqa: E402
+from agents.scenario import load_scenario  # noqa: E402
+from agents.sweep.kernel import run_block  # noqa: E402
+
+
+def load() -> str:
+    return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def headline(variants: int, workers: int, block: int) -> None:
+    spec = ROOT / "deploy" / "sweeps" / "paper-robustness.toml"
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, XDG_CONFIG_HOME=f"{tmp}/c", XDG_DATA_HOME=f"{tmp}/d", XDG_CACHE_HOME=f"{tmp}/k")
+        cmd = [sys.executable, "-m", "agents.cli", "sweep", str(spec), "--out", f"{tmp}/out", "--workers",
+               str(workers), "--no-figures", "--quiet", "--set", f"variants={variants}", "--set", f"block={block}"]
+        c0, t0 = children_cpu(), time.perf_counter()
+        p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
+        wall, cpu = time.perf_counter() - t0, children_cpu() - c0
+        if p.returncode != 0:
+            print(p.stderr)
+            raise SystemExit(1)
+        rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        runs = variants * 3
+        inner = [ln for ln in p.stdout.splitlines() if " runs in " in ln]
+    print(f"\n1. {spec.name}: {variants:,} variants x 3 laws = {runs:,} runs of 1000 s (10,000 samples each), "
+          f"every metric, {workers} worker(s), block {block}")
+    print(f"   whole command (start-up, planning, Parquet + CSV): {wall:.1f} s wall, {runs / wall:,.0f} runs/s")
+    if inner:
+        print(f"   the sweep itself: {inner[0].strip()}")
+    print(f"   CPU of the command and its workers: {cpu:.1f} s ({cpu / runs * 1e3:.2f} ms a run) -> "
+          f"{cpu / workers:.1f} s on {workers} idle cores; peak RSS of a process {rss:.0f} MB")
+    print(f"   target: <= 60 s on 2 cores")
+
+
+def floor(n: int) -> None:
+    sc = load_scenario("paper-external")
+    rng = np.random.default_rng(0)
+    kp, s1 = rng.uniform(0.85, 1.15, n), rng.uniform(0.85, 1.15, n)
+    t0 = time.perf_counter()
+    SIM.simulate_batch(sc, sc.gains("ibc"), plant={"Kp_scale": kp, "s1_scale": s1}, metrics=True)
+    old = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    run_block(sc, sc.gains("ibc"), {"plant": {"Kp_scale": kp, "s1_scale": s1}}, n)
+    new = time.perf_counter() - t0
+    print(f"\n2. floor, same scenario, {n} variants of ibc in one process:")
+    print(f"   simulate_batch(metrics=True) (scalar metrics per variant): {old:.2f} s, {n / old:,.0f} runs/s")
+    print(f"   sweep kernel (metrics vectorised across variants):        {new:.2f} s, {n / new:,.0f} runs/s")
+    print(f"   speed-up {old / new:.1f}x")
+
+
+def memory() -> None:
+    print("\n3. peak RSS of one process running one block (ibc, paper-external, 1000 s):")
+    for b in (512, 2048):
+        code = ("import numpy as np, resource; from agents.scenario import load_scenario; "
+                "from agents.sweep.kernel import run_block; sc = load_scenario('paper-external'); "
+                f"run_block(sc, sc.gains('ibc'), {{'plant': {{'Kp_scale': np.linspace(0.85, 1.15, {b})}}}}, {b}); "
+                "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)")
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+        print(f"   block {b:>5}: {float(out):.0f} MB")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--variants", type=int, default=10000)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--block", type=int, default=2048)
+    ap.add_argument("--floor-variants", type=int, default=300)
+    a = ap.parse_args()
+    print(f"bench_sweep: {os.cpu_count()} cores, {load()} (the machine may be shared: see the CPU figures)")
+    floor(a.floor_variants)
+    headline(a.variants, a.workers, a.block)
+    memory()
+    print(f"\n{load()}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
