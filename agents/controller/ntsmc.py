@@ -63,7 +63,11 @@ class NTSMCGains(ModelGains, tag="ntsmc", tag_field="law"):
     """The paper's NTSMC gains (section 6.2), in ``length_unit`` (s for time).
 
     L: disturbance bound (length/s²); mu: reaching margin (length/s²); beta: surface gain;
-    p, q: positive odd integers, 1 < p/q < 2; phi_boundary: boundary layer of sat(S/φ) (length);
+    p, q: positive odd integers, 1 < p/q < 2; phi_boundary: boundary layer of sat(S/φ) (length;
+    the paper gives none: 0.003 m, chosen by the sweep of docs/sweeps.md — the median-best steady
+    error over 200 uncertain plants of experiment-external (1.2 % against 3.1 % at 0.01 m), the
+    paper's "≤ 2 %" on its own plant (0.69 / 1.57 / 0.82 %), 22 % less TV(u) than 0.01 m, for
+    more overshoot on the 8 cm step (11.4 % against 6.4 %; the paper reports 10 %));
     length_unit: "m" (what the paper's gains imply) or "cm".
     """
 
@@ -72,7 +76,7 @@ class NTSMCGains(ModelGains, tag="ntsmc", tag_field="law"):
     beta: float = 17.0
     p: int = 5
     q: int = 3
-    phi_boundary: float = 0.01
+    phi_boundary: float = 0.003
     length_unit: Literal["m", "cm"] = "m"
 
     def check(self) -> None:

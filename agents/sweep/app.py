@@ -458,9 +458,8 @@ def figures(p: Plan, table: dict[str, np.ndarray], summary: dict[str, Any], out:
         a1.plot(t["t"], t["h1"][:, 0], lw=1, label="h1")
         a1.plot(t["t"], t["h2"][:, 0], lw=0.8, alpha=0.6, label="h2")
         a1.set_ylabel("cm")
-        a1.set_title(f"{name}: worst variant by {p.spec.rank_by} (variant {v}: "
-                     + ", ".join(f"{k}={table[k][table['variant'] == v][0]:.4g}" for k in p.design.keys) + ")",
-                     fontsize=8)
+        vals = ", ".join(f"{k}={table[k][table['variant'] == v][0]:.4g}" for k in p.design.keys)
+        a1.set_title(f"{name}: worst variant by {p.spec.rank_by} (variant {v})\n{vals}", fontsize=8, loc="left")
         a1.legend(fontsize=7)
         a2.plot(t["t"][:-1], t["u"][:, 0], lw=0.6)
         a2.set_ylabel("u (V)")
