@@ -406,7 +406,9 @@ def worst_traces(p: Plan, table: dict[str, np.ndarray]) -> list[tuple[str, int, 
 
 def figures(p: Plan, table: dict[str, np.ndarray], summary: dict[str, Any], out: Path) -> list[Path]:
     """ECDF and box plots of each report metric per law (and design point), and each law's worst
-    variant's trace: PNG files in out/ (matplotlib, Agg)."""
+    variant's trace: PNG files in out/ (matplotlib, Agg). ECDFs count a "never" (+inf) in their
+    denominator, so the curve of a law that sometimes never settles ends below 1; box plots show
+    the finite values, whiskers at 5 / 95 %."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -428,11 +430,12 @@ def figures(p: Plan, table: dict[str, np.ndarray], summary: dict[str, Any], out:
             data = []
             for lab, sel in series:
                 x = table[m][sel]
+                total = int(np.count_nonzero(~np.isnan(x)))  # "never" (+inf) counts: the curve ends below 1
                 x = x[np.isfinite(x)]
                 data.append(x)
                 if kind == "ecdf" and x.size:
                     xs = np.sort(x)
-                    ax.step(xs, np.arange(1, xs.size + 1) / xs.size, where="post", label=lab)
+                    ax.step(xs, np.arange(1, xs.size + 1) / total, where="post", label=lab)
             if kind == "box":
                 ax.boxplot(data, whis=(5, 95), showfliers=False)
                 ax.set_xticks(range(1, len(series) + 1), [lab for lab, _ in series], rotation=30, ha="right",
@@ -443,8 +446,8 @@ def figures(p: Plan, table: dict[str, np.ndarray], summary: dict[str, Any], out:
             ax.grid(alpha=0.3)
         for ax in list(axs.flat)[len(metrics):]:
             ax.axis("off")
-        if kind == "ecdf" and len(series) <= 12:
-            axs.flat[0].legend(fontsize=7)
+        if kind == "ecdf" and len(series) <= 16:
+            axs.flat[0].legend(fontsize=6)
         fig.suptitle(f"{p.spec_path.name}: {p.design.n:,} variants" + ("" if labels == [""] else f", {len(labels)} points"))
         fig.tight_layout()
         path = out / f"{kind}.png"
