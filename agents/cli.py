@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import importlib
+import re
 import sys
 
 #: verb -> ("module:function", one-line help). The function takes argv (after the verb), returns the exit code.
@@ -19,6 +20,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "identify": ("agents.identify.cli:cli", "fit a rig's physical parameters to its recordings, write a model file"),
     "replay": ("agents.recorder.replay:cli", "republish an MCAP archive on Zenoh"),
     "export": ("agents.recorder.export:cli", "rebuild a Rerun .rrd from an MCAP archive"),
+    "view": ("agents.recorder.view:cli", "open a recording in the Rerun viewer, or serve it to browsers (--web)"),
     "report": ("agents.recorder.report:cli", "turn run directories into a Markdown report with figures"),
     "monitor": ("agents.monitor:cli", "read-only terminal dashboard of a running lab"),
     "secrets": ("agents.runtime.secrets:cli", "write per-role credentials for the lab router"),
@@ -26,28 +28,40 @@ VERBS: dict[str, tuple[str, str]] = {
     "tune": ("agents.sweep.tune:cli", "tune a law's gains for a robust objective over a sample of plants"),
 }
 
-#: agent kind -> "module:function" taking argv; what ``twotank agent KIND`` runs.
-AGENT_KINDS: dict[str, str] = {
-    "plant": "agents.plant.agent:main",
-    "controller": "agents.controller.agent:main",
-    "scheduler": "agents.scheduler.agent:main",
-    "metrics": "agents.metrics.agent:main",
-    "recorder": "agents.recorder.agent:main",
-    "rig": "agents.rig.agent:main",
-    "emulator": "agents.rig.emulator:main",
-    "boardsim": "agents.rig.boardsim:main",
-}
-
-
 def resolve(target: str):
     """The function named by "module:function"."""
     mod, _, fn = target.partition(":")
     return getattr(importlib.import_module(mod), fn)
 
 
+def describe(doc: str | None) -> str:
+    """A verb's ``--help`` description from its module docstring: the first paragraph, whole, without
+    its leading ````usage````: and RST quotes ("``twotank report DIR...``: run directories → ..." →
+    "Run directories → ...")."""
+    para = " ".join((doc or "").strip().split("\n\n")[0].split())
+    para = re.sub(r"^``[^`]*``:\s*", "", para)
+    para = re.sub(r":\w+:`([^`]*)`", r"\1", para).replace("``", "")
+    return para[:1].upper() + para[1:] if para else ""
+
+
+def version() -> str:
+    """``twotank-lab X.Y.Z (wire schema vN)``: the installed distribution and the message contract."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    from twotank_msgs import SCHEMA_VERSION
+
+    try:
+        v = dist_version("twotank-lab")
+    except PackageNotFoundError:  # run from a source tree that was not installed
+        v = "(not installed)"
+    return f"twotank-lab {v} (wire schema v{SCHEMA_VERSION})"
+
+
 def _usage() -> str:
     w = max(len(v) for v in VERBS)
-    lines = ["usage: twotank VERB [ARGS...]   (twotank VERB --help for a verb's options)", "", "verbs:"]
+    lines = ["usage: twotank VERB [ARGS...]   (twotank VERB --help for a verb's options; twotank --version)", "",
+             "verbs:"]
     for verb, (target, help_) in VERBS.items():
         lines.append(f"  {verb:<{w}}  {help_}")
     return "\n".join(lines)
@@ -58,6 +72,9 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0 if argv else 2
+    if argv[0] in ("--version", "-V", "version"):
+        print(version())
+        return 0
     verb, rest = argv[0], argv[1:]
     if verb not in VERBS:
         print(f"twotank: unknown verb {verb!r}\n\n{_usage()}", file=sys.stderr)

@@ -2,7 +2,7 @@
 
 A scenario names the plant (a preset plus overrides), the controller's model of it (which may
 differ: the real rig never matches its model), the sample period, duration, initial levels, the
-reference profile and the disturbance events. Decoded by :mod:`agents.runtime.config`, so a
+reference profile and the disturbance events. Decoded by :mod:`agents.core.config`, so a
 misspelled or missing field is an error naming the field and the file.
 """
 
@@ -17,7 +17,7 @@ import msgspec
 from msgspec import Meta
 
 from agents.plant.model import PlantParams, preset
-from agents.runtime.config import ConfigError, apply_overrides, decode, include_file, load, read_toml
+from agents.core.config import ConfigError, apply_overrides, decode, include_file, load, read_toml
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
 
@@ -265,7 +265,7 @@ def absolute_file_overrides(overrides, cwd: str | Path | None = None) -> list[st
     """``--set`` items with a model-file path (``plant.file=``, ``model.file=``) made absolute
     against ``cwd`` (default: the working directory), so that processes started elsewhere (the
     launcher's agents) read the file the user meant. Other items are kept as they are."""
-    from agents.runtime.config import parse_value
+    from agents.core.config import parse_value
 
     base = Path(cwd) if cwd is not None else Path.cwd()
     out = []

@@ -13,7 +13,7 @@ import pytest
 
 from agents.controller.backstepping import ki_bound
 from agents.plant.model import coefficients
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.runtime.deploy import load_deploy
 from agents.scenario import load_scenario
 from agents.sweep import spec as S

@@ -40,7 +40,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.sweep import spec as S
 from agents.sweep.kernel import run_block
 
@@ -187,6 +187,7 @@ def tune(law: str, scenario, *, uncertainty: S.SweepSpec | None = None, budget: 
     import cma
 
     from agents.controller import get
+    from agents.plant.model import coefficients
 
     spec = get(law)
     base = scenario.gains(law)
@@ -230,8 +231,7 @@ def tune(law: str, scenario, *, uncertainty: S.SweepSpec | None = None, budget: 
         if best[1] is None or best[0] >= j0[0]:
             best = (float(j0[0]), sp.gains(sp.x0))
         tuned = msgspec.structs.replace(base, **best[1])
-        spec.prepare(tuned, __import__("agents.plant.model", fromlist=["coefficients"]).coefficients(
-            scenario.model_params()), scenario.ts_s)  # the law's own checks
+        spec.prepare(tuned, coefficients(scenario.model_params()), scenario.ts_s)  # the law's own checks
         jd, pd = evaluate(scenario, base, [{}], test, holdout, weights, seed + 7919, pool=pool)
         jt, pt = evaluate(scenario, base, [best[1]], test, holdout, weights, seed + 7919, pool=pool)
     finally:
