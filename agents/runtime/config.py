@@ -2,4 +2,4 @@
 keeps old imports working for now; new code imports ``agents.core.config``."""
 
 from agents.core.config import *  # noqa: F401,F403
-from agents.core.config import ConfigError, apply_overrides, decode, load, parse_value, read_toml  # noqa: F401
+from agents.core.config import ConfigError, apply_overrides, decode, include_file, load, parse_value, read_toml  # noqa: F401

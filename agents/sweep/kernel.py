@@ -13,11 +13,15 @@ Step order (that of :mod:`agents.simulate`, with the sweep's additions marked +)
         u_k   = law.step((t_k, y'_k), ref_k, state, P)
         u_app = 0 if u_k is not finite or the interlock is on, else clip(u_k, u_min, u_max)
         h_k+1 = plant.step(h_k, u_app, dist_k, ...)               (the TRUE plant)
-    interlock: on when max(h1, h2) >= overflow_cm, off when both < overflow_release_cm
-    (agents.plant.safety, rule 4, evaluated on the true levels of sample k before u_app)
+    interlock: on when max(y1, y2) >= overflow_cm, off when both < overflow_release_cm
+    (agents.plant.safety, rule 4, on the readings of sample k, as the plant agent applies it)
 
-Metrics are those of the true levels (the tracking the plant really had), with u_k as
-commanded, as ``simulate`` feeds them. With no noise, no delay and no interlock trip, a variant's
+The metrics see the readings y_k (what the plant side publishes, as in ``simulate`` and the
+metrics agent) and u_k as commanded; ``dry1_s`` / ``dry2_s`` count the true levels. Sensor
+noise: each variant has its own stream (keyed by the sweep's seed and the variant's draw index,
+the same for every law: a paired comparison), not the scenario's one ``[sensors] seed`` stream
+that ``simulate`` gives every variant of a batch; a scenario's ``[sensors]`` σ and quantum are
+the defaults the sweep's ``sensors.*`` keys replace. With no noise, no delay and no interlock trip, a variant's
 figures equal ``simulate``'s for bc/ibc/pid/constant bit for bit (see agents.simulate about
 ntsmc's fractional powers). Every operation is elementwise along B and each variant's noise
 comes from its own generator keyed by (seed, variant index), so a variant's row does not depend
@@ -146,7 +150,9 @@ def run_block(scenario, law_cfg, cols: Mapping[str, Mapping[Any, np.ndarray]], b
 
     mb = BatchMetrics.from_scenario(b, scenario, h_high_cm=29.0)
     c = max(1, min(n, chunk_values // max(b, 1)))
-    C1, C2, CU = np.empty((c, b)), np.empty((c, b)), np.empty((c, b))
+    C1, C2, CU = np.empty((c, b)), np.empty((c, b)), np.empty((c, b))  # true levels, u
+    sensed = noisy or quantised
+    M1, M2 = (np.empty((c, b)), np.empty((c, b))) if sensed else (C1, C2)  # the readings
     if noisy:
         NZ = np.empty((2, c, b))  # σ·n per sensor, sample, variant
     if trace:
@@ -175,6 +181,9 @@ def run_block(scenario, law_cfg, cols: Mapping[str, Mapping[Any, np.ndarray]], b
             if quantised:
                 y1 = where(quant > 0, np.round(y1 / qsafe) * qsafe, y1)
                 y2 = where(quant > 0, np.round(y2 / qsafe) * qsafe, y2)
+            if sensed:
+                M1[j], M2[j] = y1, y2
+            top = maximum(y1, y2)  # what the plant side publishes and its interlock reads
             if dmax:
                 slot = k % ring
                 B1[slot], B2[slot] = y1, y2
@@ -188,8 +197,7 @@ def run_block(scenario, law_cfg, cols: Mapping[str, Mapping[Any, np.ndarray]], b
             ref.r, ref.r_dot, ref.r_ddot = R[k], RD[k], RDD[k]
             u, state, _ = law_step(smp, ref, state, P)
             CU[j] = u
-            # the plant side: non-finite → 0 V, clamp, overflow interlock on the true levels
-            top = maximum(h1, h2)
+            # the plant side: non-finite → 0 V, clamp, overflow interlock on the readings
             if latch_on or top.max() >= ovf:
                 new = where(top >= ovf, True, where(top < rel, False, latch))
                 trips += new & ~latch
@@ -215,7 +223,7 @@ def run_block(scenario, law_cfg, cols: Mapping[str, Mapping[Any, np.ndarray]], b
             if trace:
                 U[k], H1[k + 1], H2[k + 1] = u, h1, h2
         a1, a2, au = C1[:m], C2[:m], CU[:m]
-        mb.update(sch.t[k0:k0 + m], a1, a2, sch.r[k0:k0 + m], au)
+        mb.update(sch.t[k0:k0 + m], M1[:m], M2[:m], sch.r[k0:k0 + m], au)
         n_dry1 += np.count_nonzero(a1 < DRY_CM, axis=0)
         n_dry2 += np.count_nonzero(a2 < DRY_CM, axis=0)
         n_sat += np.count_nonzero((au <= lo) | (au >= hi), axis=0)
