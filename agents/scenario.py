@@ -17,7 +17,7 @@ import msgspec
 from msgspec import Meta
 
 from agents.plant.model import PlantParams, preset
-from agents.core.config import ConfigError, apply_overrides, decode, load, read_toml
+from agents.core.config import ConfigError, apply_overrides, decode, include_file, load, read_toml
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
 
@@ -271,7 +271,8 @@ def absolute_file_overrides(overrides, cwd: str | Path | None = None) -> list[st
     out = []
     for item in overrides:
         key, sep, value = item.partition("=")
-        if sep and key.strip() in FILE_KEYS:
+        k = key.strip()
+        if sep and (k in FILE_KEYS or (k.startswith("controllers.") and k.endswith(".file") and k.count(".") == 2)):
             v = parse_value(value.strip())
             if isinstance(v, str) and v and not Path(v).is_absolute():
                 item = f"{key.strip()}={json.dumps(str((base / v).resolve()))}"
@@ -283,14 +284,25 @@ def load_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ..
     """Load a scenario by path or name, with ``--set`` overrides.
 
     ``plant.file`` / ``model.file`` in the scenario file are relative to the scenario file; in an
-    override, relative to the working directory. Both are stored absolute."""
+    override, relative to the working directory. Both are stored absolute. A
+    ``[controllers.<law>]`` table may name a gains file the same way (``file = "gains/ibc.toml"``,
+    as ``twotank tune`` writes them): its fields are read in, the table's own fields over them."""
     path = find(name_or_path)
     doc = read_toml(path)
     for section in ("plant", "model"):
         table = doc.get(section)
         if isinstance(table, dict) and isinstance(table.get("file"), str) and table["file"]:
             table["file"] = str((path.parent / table["file"]).resolve())
+    ctl = doc.get("controllers")
+    if isinstance(ctl, dict):
+        for table in ctl.values():
+            if isinstance(table, dict) and isinstance(table.get("file"), str) and table["file"]:
+                table["file"] = str((path.parent / table["file"]).resolve())
     apply_overrides(doc, absolute_file_overrides(overrides))
+    ctl = doc.get("controllers")
+    if isinstance(ctl, dict):
+        for law, table in list(ctl.items()):
+            ctl[law] = include_file(table, path.parent, f"{path}: controllers.{law}", tag=("law", law))
     return decode(doc, Scenario, str(path))
 
 

@@ -35,7 +35,7 @@ from typing import Annotated, Any, Literal
 import msgspec
 from msgspec import Meta
 
-from agents.core.config import ConfigError, apply_overrides, decode, read_toml
+from agents.core.config import ConfigError, apply_overrides, decode, include_file, read_toml
 from agents.core.limits import SafetyLimits
 from agents.runtime.registry import KINDS, AgentKind, lookup
 from twotank_msgs.keys import check_name
@@ -267,6 +267,9 @@ def load_deploy(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
             spec = lookup(str(table["kind"]), where)
             table = dict(table)
             restart = table.pop("restart", "never")  # the launcher's, not the agent's: any kind has it
+            if isinstance(table.get("gains"), dict):  # gains = { file = "gains/ibc.toml" }, relative to this file
+                table["gains"] = include_file(table["gains"], path.parent, f"{where}.gains",
+                                              tag=("law", table.get("law", "ntsmc")))
             if restart not in RESTART_POLICIES:
                 raise ConfigError(f"{where}.restart: {restart!r} is not one of {', '.join(RESTART_POLICIES)}")
             cfg = decode(table, spec.config, where)
