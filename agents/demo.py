@@ -35,18 +35,21 @@ def cli(argv: list[str]) -> int:
         from agents.summary import default_out_dir
 
         args.out = str(default_out_dir(DEPLOY.stem))
-    rc = run_cli([str(DEPLOY), "--out", args.out, *(x for s in args.set for x in ("--set", s))])
+    rc = run_cli([str(DEPLOY), "--out", args.out, *(x for s in args.set for x in ("--set", s))])  # prints the table
     if rc != 0:
         return rc
     out = Path(args.out)
-    from agents.summary import format_table, read_summary
-
-    print(format_table(read_summary(out / "summary.json")))
     lines = [f"\nsummary:  {out / 'summary.json'}",
              f"traces:   {', '.join(str(p) for p in sorted(out.glob('*.npz')))}"]
+    from agents.summary import read_summary
+
+    rec = read_summary(out / "summary.json").get("recording", {})
     rrd = sorted(out.glob("*.rrd"))
-    if rrd:
-        lines.append(f"recording: {rrd[0]}   (open it: rerun {rrd[0]})")
+    if rrd and rec.get("complete", True):
+        lines.append(f"recording: {rrd[0]}   (open it: twotank view {out}; in a browser: --web 127.0.0.1:9090)")
+    elif rrd:  # the launcher said so loudly already; do not pretend the recording is there
+        lines.append(f"recording: INCOMPLETE ({', '.join(f for f, ok in rec.get('files', {}).items() if not ok)}): "
+                     f"twotank export {out} --rrd OUT.rrd --mcap OUT.mcap rebuilds it")
     from agents.recorder.report import cli as report_cli
 
     if report_cli([str(out)]) == 0:  # tables always; figures when matplotlib (the `report` extra) is there

@@ -52,18 +52,22 @@ from __future__ import annotations
 
 from typing import Literal, NamedTuple
 
-from agents.controller.base import LawGains, check_context, nonnegative, positive
+from agents.controller.base import ModelGains, check_context, nonnegative, positive, require_h2_from
 from agents.numeric import clip, sat, spow, sqrt_floor, where
 
 #: metres (or cm) per cm: the factor from the lab's cm to the law's length unit.
 UNIT_SCALE = {"m": 0.01, "cm": 1.0}
 
 
-class NTSMCGains(LawGains, tag="ntsmc", tag_field="law"):
+class NTSMCGains(ModelGains, tag="ntsmc", tag_field="law"):
     """The paper's NTSMC gains (section 6.2), in ``length_unit`` (s for time).
 
     L: disturbance bound (length/s²); mu: reaching margin (length/s²); beta: surface gain;
-    p, q: positive odd integers, 1 < p/q < 2; phi_boundary: boundary layer of sat(S/φ) (length);
+    p, q: positive odd integers, 1 < p/q < 2; phi_boundary: boundary layer of sat(S/φ) (length;
+    the paper gives none: 0.003 m, chosen by the sweep of docs/sweeps.md — the median-best steady
+    error over 200 uncertain plants of experiment-external (1.2 % against 3.1 % at 0.01 m), the
+    paper's "≤ 2 %" on its own plant (0.69 / 1.57 / 0.82 %), 22 % less TV(u) than 0.01 m, for
+    more overshoot on the 8 cm step (11.4 % against 6.4 %; the paper reports 10 %));
     length_unit: "m" (what the paper's gains imply) or "cm".
     """
 
@@ -72,7 +76,7 @@ class NTSMCGains(LawGains, tag="ntsmc", tag_field="law"):
     beta: float = 17.0
     p: int = 5
     q: int = 3
-    phi_boundary: float = 0.01
+    phi_boundary: float = 0.003
     length_unit: Literal["m", "cm"] = "m"
 
     def check(self) -> None:
@@ -145,6 +149,7 @@ def approach_rate_cap(gains: NTSMCGains) -> float:
 def prepare(gains: NTSMCGains, model, ts_s: float) -> NTSMCP:
     """Constants of ntsmc / ntsmc-smooth from the gains and the controller's model Coeffs."""
     gains.check()
+    require_h2_from(gains, "sensor")
     check_context(model, ts_s)
     lam = UNIT_SCALE[gains.length_unit]
     pq = gains.p / gains.q

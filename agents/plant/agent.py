@@ -31,6 +31,11 @@ periods → 0 V), steps the model over Ts and publishes the next sample. It meas
 (deadline → publish) and the sample → pump-command latency, reported in the ``run.end`` event's
 data (p50/p99, ms).
 
+Sensors: with the scenario's ``[sensors]`` (noise, quantisation; :mod:`agents.plant.sensors`) the
+plant publishes readings of its true levels — row k of the seeded noise at sample k, drawn in
+blocks, the rows the in-process loop uses — so a distributed run stays the in-process one, bit for
+bit; the safety kernel's overflow interlock sees the readings, as on a rig.
+
 Liveliness: the plant follows every agent of its rig and publishes ``agent.lost`` / ``agent.up``
 when one goes away / comes back (:mod:`agents.plant.presence`).
 
@@ -43,14 +48,17 @@ future, or older than the last accepted one) are ignored and counted (``stale_se
 
 from __future__ import annotations
 
-import math
 import time
+from typing import Literal
 
-from agents.plant import model
+import msgspec
+
+from agents.numeric import percentiles
+from agents.plant import model, sensors
 from agents.plant.presence import Presence
-from agents.plant.safety import Safety, SafetyRules
-from agents.runtime.agent import ALIVE, WAKE, Agent, run_agent
-from agents.runtime.deploy import SafetyLimits
+from agents.plant.safety import Safety, rules_of
+from agents.runtime.agent import ALIVE, WAKE, Agent
+from agents.runtime.registry import AgentKind
 from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Levels
@@ -58,19 +66,13 @@ from twotank_msgs.messages import Levels
 LAUNCHER = "launcher"  #: the agent name the launcher's liveliness token uses on each rig
 
 
-def rules_of(limits: SafetyLimits, ts_s: float) -> SafetyRules:
-    """The safety kernel's rules from the deploy file's limits (watchdog in s: periods × Ts)."""
-    return SafetyRules(u_min_v=limits.u_min_v, u_max_v=limits.u_max_v, overflow_cm=limits.overflow_cm,
-                       overflow_release_cm=limits.overflow_release_cm, watchdog_s=limits.watchdog_periods * ts_s,
-                       seq_window=math.ceil(limits.watchdog_periods))
+class PlantAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The sim plant. wait_for: agents of the rig to wait for (by liveliness) before sample 0
+    (None: every other agent of the rig in the deploy file)."""
 
-
-def percentiles(values: list[float], qs=(50, 99)) -> dict[str, float]:
-    """Nearest-rank percentiles of ``values`` (empty: {})."""
-    if not values:
-        return {}
-    s = sorted(values)
-    return {f"p{q}": s[min(len(s) - 1, max(0, math.ceil(q / 100 * len(s)) - 1))] for q in qs}
+    kind: Literal["plant"] = "plant"
+    wait_for: list[str] | None = None
+    host: str = ""  #: informative: the host it runs on in a lab layout
 
 
 class PlantLoop:
@@ -81,7 +83,12 @@ class PlantLoop:
         scen = agent.scenario
         self.ts, self.n, self.sub = float(scen.ts_s), scen.n_samples, int(scen.substeps)
         self.k_true = model.coefficients(scen.plant_params())
-        self.h1, self.h2 = float(scen.initial.h1_cm), float(scen.initial.h2_cm)
+        self.h1, self.h2 = float(scen.initial.h1_cm), float(scen.initial.h2_cm)  # the true levels, cm
+        # the readings published (and seen by the safety kernel, as on a rig): the true levels, or
+        # with the scenario's [sensors] + seeded noise, quantised, row k at sample k (as simulate does)
+        self.noise = sensors.NoiseStream(scen.sensors) if sensors.active(scen.sensors) else None
+        self.quantum = float(scen.sensors.quantum_cm)
+        self.m1, self.m2 = self.h1, self.h2
         self.safety = Safety(rules_of(agent.deploy.safety, self.ts))
         ctrl = agent.loaded.find_kind(agent.rig, "controller")
         self.controller = ctrl.name if ctrl else None
@@ -141,7 +148,14 @@ class PlantLoop:
                 self.publish_events(self.safety.controller_alive(up, self.now), seq, t)
 
     def levels(self, seq: int, t: float, u_applied: float) -> None:
-        self.lv_pub.put(encode(Levels(t=t, seq=seq, h1=self.h1, h2=self.h2, u_applied=u_applied,
+        """Publish sample ``seq``: the readings of the true levels (set self.m1, self.m2)."""
+        if self.noise is not None:
+            e1, e2 = self.noise.row(seq)
+            self.m1 = sensors.measure(self.h1, e1, self.quantum)
+            self.m2 = sensors.measure(self.h2, e2, self.quantum)
+        else:
+            self.m1, self.m2 = self.h1, self.h2
+        self.lv_pub.put(encode(Levels(t=t, seq=seq, h1=self.m1, h2=self.m2, u_applied=u_applied,
                                       overflow=bool(model.overflowing(self.h1, self.h2, self.k_true)),
                                       u_cmd_last=self.safety.u_last)))
 
@@ -214,7 +228,7 @@ class PlantLoop:
             else:
                 self.publish_events(safety.reject(f"no pump command for sample {k}", t), k, t) \
                     if ctrl in self.alive else None
-            u, evs = safety.output(t, self.h1, self.h2)
+            u, evs = safety.output(t, self.m1, self.m2)
             if evs:
                 self.publish_events(evs, k, t)
             q, o = dists.pop(k, (0.0, 1.0))
@@ -268,7 +282,7 @@ class PlantLoop:
             self.apply_params(k, t)
             for s in [s for s in self.pump_rx if s in pub_at]:
                 latency.append(self.pump_rx.pop(s) - pub_at[s])
-            u, evs = safety.output(self.now, self.h1, self.h2)
+            u, evs = safety.output(self.now, self.m1, self.m2)
             if evs:
                 self.publish_events(evs, k, t)
             dist = self.dists.pop(k, dist)  # a late disturbance keeps the last one in force
@@ -298,6 +312,10 @@ def body(agent: Agent) -> None:
     wait_for = list(cfg.wait_for) if cfg.wait_for is not None else \
         [e.name for e in agent.loaded.rig_agents(agent.rig) if e.name != agent.name]
     wait_for += [w for w in agent.args.wait_for if w not in wait_for]
+    if cfg.wait_for is None:  # a recorder on another rig records this one too: sample 0 waits for it
+        for rig, name in agent.loaded.recorders_elsewhere(agent.rig):
+            agent.watch(name, rig)
+            wait_for += [name] if name not in wait_for else []
     for name in set(wait_for) | loop.presence.names:  # every agent of the rig: agent.lost / agent.up
         agent.watch(name)
     agent.ready()
@@ -315,5 +333,4 @@ def body(agent: Agent) -> None:
             loop.handle(item, loop.n, loop.n * loop.ts, realtime=True)
 
 
-def main(argv: list[str]) -> int:
-    return run_agent("plant", argv, body)
+AGENT = AgentKind("plant", PlantAgentConfig, body, clock=True, critical=True)

@@ -14,6 +14,9 @@ pump; plugged back, a new pty is opened and linked at the same path (its path pr
 SIGTERM / SIGINT close the pty, remove the link and exit 0.
 
 stdout carries one line per (re)plug: the pty's path. Everything else goes to stderr.
+
+``--firmware ELF`` runs the rig's compiled firmware in an AVR simulator instead of this Python
+board (:mod:`agents.rig.boardsim`), with the same plant (:class:`Tanks`) behind it.
 """
 
 from __future__ import annotations
@@ -33,62 +36,60 @@ from typing import Annotated, Literal
 import msgspec
 from msgspec import Meta
 
+from agents.core.config import ConfigError, apply_overrides, decode, read_toml
 from agents.plant.model import PlantParams, coefficients, step
 from agents.rig import protocol as proto
-from agents.rig.calibration import A1_CM_PER_V, A2_CM_PER_V
-from agents.runtime.config import ConfigError, apply_overrides, decode, read_toml
+from agents.rig.config import EmulatorConfig, SensorSim
+from agents.runtime.registry import AgentKind
 from agents.scenario import Scenario, load_scenario
 from agents.scheduler.kernel import disturbance
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
 
 
-class SensorSim(msgspec.Struct, **_Cfg):
-    """One emulated sensor: V = h / gain_cm_per_v + offset_v + N(0, noise_v²), then the ADC."""
-
-    gain_cm_per_v: Annotated[float, Meta(gt=0.0, le=1000.0)]
-    offset_v: Annotated[float, Meta(ge=-5.0, le=5.0)] = 0.0
-    noise_v: Annotated[float, Meta(ge=0.0, le=5.0)] = 0.002
-
-
-class EmulatorConfig(msgspec.Struct, **_Cfg):
-    """The emulated rig.
-
-    period_ms, watchdog_ms: the board's settings at boot (the host may change them by frames).
-    adc_bits: ADC resolution (10 on a Mega; 24 makes quantisation negligible); vref_v its reference.
-    h1, h2: the two sensors (true gain, offset, noise). seed: of the noise.
-    pump_dead_zone_v: below this voltage the pump does not move water.
-    pump_max_v: the pump voltage at 100 % duty.
-    plant: PlantParams fields overriding the scenario's plant (model mismatch: the real rig is not
-      its model), e.g. ``{Kp_scale = 0.9, s1_scale = 1.05}``.
-    reset_on_replug: the board reboots when plugged back (a Mega with auto-reset: seq restarts at 0).
-    fw: firmware version reported in the hello (major*10000 + minor*100 + patch).
-    """
-
-    period_ms: Annotated[int, Meta(ge=proto.PERIOD_MS[0], le=proto.PERIOD_MS[1])] = 100
-    watchdog_ms: Annotated[int, Meta(ge=proto.WATCHDOG_MS[0], le=proto.WATCHDOG_MS[1])] = 500
-    adc_bits: Annotated[int, Meta(ge=8, le=24)] = 10
-    vref_v: Annotated[float, Meta(gt=0.0, le=10.0)] = 5.0
-    h1: SensorSim = SensorSim(A1_CM_PER_V)
-    h2: SensorSim = SensorSim(A2_CM_PER_V)
-    seed: int = 0
-    pump_dead_zone_v: Annotated[float, Meta(ge=0.0, le=12.0)] = 0.5
-    pump_max_v: Annotated[float, Meta(gt=0.0, le=48.0)] = 12.0
-    plant: dict[str, float] = {}
-    reset_on_replug: bool = False
-    fw: Annotated[int, Meta(ge=0, le=999999)] = 10000
-
-    def __post_init__(self):
-        unknown = set(self.plant) - set(PlantParams.__struct_fields__)
-        if unknown:
-            raise ValueError(f"plant: unknown field(s) {sorted(unknown)}; known: {', '.join(PlantParams.__struct_fields__)}")
-        if self.plant:
-            msgspec.structs.replace(PlantParams(), **self.plant)  # a bad value fails here, named
-
-
 def plant_of(cfg: EmulatorConfig, scenario: Scenario) -> PlantParams:
     """The emulated tanks' PlantParams: the scenario's plant with the emulator's ``plant`` overrides."""
     return msgspec.structs.replace(scenario.plant_params(), **cfg.plant) if cfg.plant else scenario.plant_params()
+
+
+class Tanks:
+    """The rig's two tanks behind an emulated board: the plant kernel (:func:`agents.plant.model.step`,
+    the sim plant's integration step) advanced in the caller's time (s) under the pump voltage in
+    force, with the scenario's disturbances on the experiment clock.
+
+    The experiment clock starts at ``start(now)`` (the first valid pump command). Until then the
+    tanks are held at the scenario's initial levels: the host's startup time must not drain them
+    (the sim plant starts at those levels at sample 0 however long its peers take to come up).
+    Below ``dead_zone_v`` the pump moves no water.
+    """
+
+    def __init__(self, plant: PlantParams, scenario: Scenario, now: float, dead_zone_v: float = 0.0):
+        self.scenario = scenario
+        self.k = coefficients(plant)
+        self.h_step_s = scenario.ts_s / scenario.substeps  # the integration step the sim plant uses
+        self.h1, self.h2 = scenario.initial.h1_cm, scenario.initial.h2_cm
+        self.dead_zone_v = dead_zone_v
+        self.t_plant = now
+        self.t_exp0: float | None = None  #: the caller's time of the experiment's start
+
+    def start(self, now: float) -> None:
+        """Start the experiment clock at ``now`` (no-op once started)."""
+        if self.t_exp0 is None:
+            self.t_exp0 = now
+
+    def advance(self, now: float, u_v: float) -> None:
+        """Integrate from ``t_plant`` to ``now`` (s) under a pump voltage ``u_v`` (V) held constant."""
+        dt = now - self.t_plant
+        if dt <= 0:
+            return
+        if self.t_exp0 is None:
+            self.t_plant = now
+            return
+        u = 0.0 if u_v < self.dead_zone_v else u_v
+        q, outlet = disturbance(self.t_plant - self.t_exp0, self.scenario.disturbances)
+        n = max(1, math.ceil(dt / self.h_step_s - 1e-9))
+        self.h1, self.h2 = step(self.h1, self.h2, u, q, outlet, self.k, dt, n)
+        self.t_plant = now
 
 
 class Board:
@@ -100,11 +101,7 @@ class Board:
 
     def __init__(self, cfg: EmulatorConfig, scenario: Scenario, now: float):
         self.cfg, self.scenario = cfg, scenario
-        self.k = coefficients(plant_of(cfg, scenario))
-        self.h_step_s = scenario.ts_s / scenario.substeps  # the integration step the sim plant uses
-        self.h1, self.h2 = scenario.initial.h1_cm, scenario.initial.h2_cm
-        self.t_plant = now
-        self.t_exp0: float | None = None  # wall time of the first valid pump command
+        self.tanks = Tanks(plant_of(cfg, scenario), scenario, now, cfg.pump_dead_zone_v)
         self.rng = random.Random(cfg.seed)
         self.adc_max = (1 << cfg.adc_bits) - 1
         self.pump_max_mv = int(round(cfg.pump_max_v * 1000))
@@ -124,24 +121,19 @@ class Board:
         self.watchdog_trips = 0
 
     # -- the tanks ---------------------------------------------------------------------------
+    @property
+    def h1(self) -> float:
+        return self.tanks.h1
+
+    @property
+    def h2(self) -> float:
+        return self.tanks.h2
+
     def advance(self, now: float) -> None:
-        """Integrate the tanks from ``t_plant`` to ``now`` under the pump voltage in force."""
-        dt = now - self.t_plant
-        if dt <= 0:
-            return
-        if self.t_exp0 is None:
-            # Before the experiment starts (no valid pump command yet) the tanks are held at the
-            # scenario's initial levels: the host's startup time must not drain them (the sim plant
-            # starts at those levels at sample 0 however long its peers take to come up).
-            self.t_plant = now
-            return
-        u = self.pump_mv / 1000.0
-        if u < self.cfg.pump_dead_zone_v:
-            u = 0.0
-        q, outlet = disturbance(self.t_plant - self.t_exp0, self.scenario.disturbances)
-        n = max(1, math.ceil(dt / self.h_step_s - 1e-9))
-        self.h1, self.h2 = step(self.h1, self.h2, u, q, outlet, self.k, dt, n)
-        self.t_plant = now
+        """Integrate the tanks to ``now`` under the pump voltage in force."""
+        # the 8-bit PWM of the firmware: the pump gets the command to the nearest duty step
+        duty = proto.pwm_duty(self.pump_mv, self.pump_max_mv)
+        self.tanks.advance(now, duty / 255.0 * self.pump_max_mv / 1000.0)
 
     def _watchdog(self, now: float) -> None:
         t_trip = self.t_cmd + self.watchdog_ms / 1000.0
@@ -176,8 +168,7 @@ class Board:
                 self.pump_mv = min(f.mv, self.pump_max_mv)
                 self.tripped = False
                 self.t_cmd = now
-                if self.t_exp0 is None:
-                    self.t_exp0 = now
+                self.tanks.start(now)
             elif typ is proto.SetWatchdog:
                 self.watchdog_ms = f.ms
             elif typ is proto.SetPeriod:
@@ -367,8 +358,19 @@ def cli(argv: list[str]) -> int:
                     help="scenario (name under deploy/scenarios or a path): plant, initial levels, disturbances")
     ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                     help="override an emulator field (adc_bits=24, h1.noise_v=0, plant.Kp_scale=0.9, ...) "
-                         "or a scenario field (initial.h1_cm=10)")
+                         "or a scenario field (initial.h1_cm=10); with --firmware, a [boardsim] field")
+    ap.add_argument("--firmware", default=None, metavar="ELF",
+                    help="run the compiled firmware (build.sh's .elf) in the AVR simulator instead of this "
+                         "Python emulation (agents.rig.boardsim; the rig file's [boardsim] table); "
+                         "`--firmware build` builds it first")
+    ap.add_argument("--trace", default=None, metavar="FILE",
+                    help="with --firmware: write the board's frames, duty changes and ticks (board time) "
+                         "to FILE as JSON lines")
     args = ap.parse_args(argv)
+    if args.firmware is not None:
+        from agents.rig.boardsim import cli_serve
+
+        return cli_serve(args)
     emu_over, scen_over = split_overrides(args.overrides)
     try:
         cfg, port = load_config(args.config, emu_over)
@@ -405,12 +407,9 @@ def _agent_body(agent) -> None:
     serve(emu, agent.scenario, link, log=agent.log.info, should_stop=lambda: agent.stopping)
 
 
-def main(argv: list[str]) -> int:
-    """``twotank agent emulator --config DEPLOY.toml``: the emulator of a deploy file, with that
-    deploy's scenario (and its ``--set`` overrides)."""
-    from agents.runtime.agent import run_agent
-
-    return run_agent("emulator", argv, _agent_body)
+#: ``twotank agent emulator --config DEPLOY.toml``: the emulator of a deploy file, with that
+#: deploy's scenario (and its ``--set`` overrides). On the critical path: it is the rig's board.
+AGENT = AgentKind("emulator", EmulatorAgentConfig, _agent_body, critical=True)
 
 
 if __name__ == "__main__":

@@ -2,12 +2,13 @@
 
 Defaults are the lab's rules: client mode around a router, every endpoint explicit, multicast
 scouting and gossip off (nothing is discovered, everything is named), a client waits for a router
-that is still starting (``connect/timeout_ms`` -1), optional usrpwd credentials.
+that is still starting (``connect/timeout_ms`` -1) and retries every 0.1-1 s (:data:`CONNECT_RETRY`,
+not Zenoh's 1-4 s backoff), optional usrpwd credentials.
 
 CPU placement (:func:`place_threads`, applied by :func:`open_session` before Zenoh starts its
-threads, which inherit it): the processes on a lock-step step's critical path (the router, the
-plant or rig bridge, the controller, the board emulator) share ONE core, the listeners (recorder,
-metrics, scheduler) get the others. Why: a message between threads on two different cores costs
+threads, which inherit it): the processes on a lock-step step's critical path (the router and the
+agent kinds whose descriptor says ``critical``: the plant or rig bridge, the controller, the board
+emulator) share ONE core, the listeners (recorder, metrics, scheduler) get the others. Why: a message between threads on two different cores costs
 a cross-core wake-up, expensive here (2-core VM: the bare router round trip is ~290 us spread over
 both cores, ~80 us with the three processes on one), and a listener woken by every sample must not
 take the core the next hop needs. The core is picked from the session's endpoints, so every process
@@ -26,6 +27,18 @@ from pathlib import Path
 import zenoh
 
 from agents.runtime.deploy import ZenohConfig
+from twotank_msgs import MAX_BYTES
+
+#: What a router without a config file (the one ``twotank run`` starts) gets, as deploy/zenoh/*.json5
+#: have it: payloads above twotank_msgs.MAX_BYTES on the lab's keys are dropped at the router, and no
+#: transport message above RX_MAX_MESSAGE_BYTES is read.
+SIZE_FILTER = [{"id": "message-size", "flows": ["ingress", "egress"], "messages": ["put", "delete", "query", "reply"],
+                "key_exprs": ["twotank/**"], "size_limit": MAX_BYTES}]
+RX_MAX_MESSAGE_BYTES = 1 << 20
+
+
+#: connect/retry of clients and peers (ms; see zenoh_config).
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 def zenoh_config(
@@ -49,6 +62,9 @@ def zenoh_config(
     """
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     mode = mode or zc.mode
+    if mode == "router" and not config_file:  # a config file says its own limits (deploy/zenoh/*.json5 do)
+        conf.insert_json5("low_pass_filter", json.dumps(SIZE_FILTER))
+        conf.insert_json5("transport/link/rx/max_message_size", json.dumps(RX_MAX_MESSAGE_BYTES))
     conf.insert_json5("mode", json.dumps(mode))
     endpoints = list(connect if connect is not None else zc.connect)
     conf.insert_json5("connect/endpoints", json.dumps(endpoints))
@@ -58,12 +74,19 @@ def zenoh_config(
         conf.insert_json5("listen/endpoints", "[]")  # clients and peers listen only when told to
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    # With scouting off there is nothing to wait for: a router's zenoh.open would otherwise sleep
+    # scouting/delay (500 ms by default, measured) before returning, though it already listens.
+    conf.insert_json5("scouting/delay", "0")
     if mode != "router":
         t = zc.connect_timeout_ms if connect_timeout_ms is None else connect_timeout_ms
         conf.insert_json5("connect/timeout_ms", json.dumps(t))
         if mode == "client":
             # A client whose router restarts keeps retrying instead of exiting.
             conf.insert_json5("connect/exit_on_failure", "false")
+        # Zenoh's default retry backs off 1 s, 2 s, 4 s: a client started a moment before its router
+        # (or a peer before the peer it dials) would sit idle for seconds after it listens. Retry
+        # fast instead (every 0.1 s at first, at most every 1 s: cheap, all on 127.0.0.1 or a LAN).
+        conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     if zc.user:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(zc.user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(zc.password))
@@ -85,11 +108,6 @@ def _secure(conf: zenoh.Config, zc: ZenohConfig, kind: str, name: str) -> None:
         conf.insert_json5("transport/link/tls/connect_certificate", json.dumps(fill(zc.tls_cert)))
         conf.insert_json5("transport/link/tls/connect_private_key", json.dumps(fill(zc.tls_key)))
         conf.insert_json5("transport/link/tls/enable_mtls", "true")
-
-
-#: Agent kinds on the critical path of a step (sample -> command -> next sample) and kinds that only listen.
-CRITICAL_KINDS = frozenset({"plant", "controller", "rig", "emulator"})
-LISTENER_KINDS = frozenset({"recorder", "metrics", "scheduler"})
 
 
 def _cpus() -> list[int]:
@@ -129,18 +147,14 @@ def place_threads(role: str, endpoints: list[str] | tuple[str, ...] = ()) -> set
     return mask if done else None
 
 
-def session_role(kind: str, mode: str) -> str | None:
-    """The CPU placement role of a process opening a session: "critical", "listener" or None (tools)."""
-    if mode == "router" or kind in CRITICAL_KINDS:
-        return "critical"
-    return "listener" if kind in LISTENER_KINDS else None
-
-
-def open_session(zc: ZenohConfig, **overrides) -> zenoh.Session:
-    """zenoh.open(zenoh_config(zc, **overrides)), after :func:`place_threads` for the process's role
-    (the router, agents; other tools are left where they are)."""
+def open_session(zc: ZenohConfig, role: str | None = None, **overrides) -> zenoh.Session:
+    """zenoh.open(zenoh_config(zc, **overrides)), after :func:`place_threads` for the process's
+    ``role``: "critical" or "listener" (an agent: its kind's descriptor says which,
+    :attr:`agents.runtime.registry.AgentKind.role`); a router is critical; None leaves other
+    tools where they are."""
     mode = overrides.get("mode") or zc.mode
-    role = session_role(overrides.get("kind", "operator"), mode)
+    if mode == "router":
+        role = "critical"
     if role is not None and zc.cpu_placement:
         listen = list(overrides.get("listen") or [])
         place_threads(role, listen if mode == "router" else list(overrides.get("connect") or zc.connect) + listen)

@@ -8,7 +8,8 @@ the ``levels`` it sees, the scheduler keeps samples up to k + W published (W =
 
 Who receives a window: the scheduler follows the liveliness of every other agent of its rig (a
 token is declared after the agent's subscribers, so whoever shows one receives). The first window
-(samples 0..W) goes out as soon as the agents the plant waits for are up — before the plant's
+(samples 0..W) goes out as soon as the agents the plant waits for are up (and those of
+``--wait-for``: ``twotank run`` names its own trace, ``launcher``) — before the plant's
 sample 0, so the controller has reference 0 when levels 0 comes. After that, any agent whose token
 appears (a restarted controller or metrics agent, a late recorder) gets the window in force
 republished at once (samples from the current one up to the end of the window), instead of
@@ -18,12 +19,24 @@ waiting up to W samples for the next refill. Values come from :mod:`agents.sched
 
 from __future__ import annotations
 
-from agents.runtime.agent import ALIVE, Agent, run_agent
+from typing import Literal
+
+import msgspec
+
+from agents.runtime.agent import ALIVE, Agent
+from agents.runtime.registry import AgentKind
 from agents.scenario import Inflow
 from agents.scheduler import kernel
 from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Disturbance, Reference
+
+
+class SchedulerAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The scheduler (reference, disturbance, events of the scenario)."""
+
+    kind: Literal["scheduler"] = "scheduler"
+    host: str = ""
 
 
 def disturbance_edges(scenario) -> list[tuple[int, str, str, dict]]:
@@ -48,7 +61,7 @@ def first_window_waits_for(agent: Agent) -> set[str]:
     """The agents whose tokens the first window waits for: those the plant side waits for (its
     ``wait_for``, default every agent of the rig) and the plant side itself, minus this one."""
     rig = agent.loaded.rig_agents(agent.rig)
-    plant = next((e for e in rig if e.kind in ("plant", "rig")), None)
+    plant = agent.loaded.clock(agent.rig)
     names = {e.name for e in rig}
     if plant is not None and getattr(plant.config, "wait_for", None) is not None:
         names = set(plant.config.wait_for) | {plant.name}
@@ -63,13 +76,18 @@ def body(agent: Agent) -> None:
     agent.subscribe_batched(Stream.LEVELS)
     ref_pub = agent.publisher(Stream.REFERENCE)
     dist_pub = agent.publisher(Stream.DISTURBANCE)
-    for e in agent.loaded.rig_agents(agent.rig):
-        if e.name != agent.name:
-            agent.watch(e.name)
+    first = first_window_waits_for(agent) | set(agent.args.wait_for)  # --wait-for: the launcher's trace
+    for name in {e.name for e in agent.loaded.rig_agents(agent.rig)} | first:
+        if name != agent.name:
+            agent.watch(name)
+    # A recorder on another rig records this one: the first window waits for it too (the plant's
+    # sample 0 does), and if it comes back, it gets the window in force at once.
+    for rig, name in agent.loaded.recorders_elsewhere(agent.rig):
+        agent.watch(name, rig)
+        first.add(name)
     agent.ready()
     edges = disturbance_edges(scen)
     dec = Decoder(Stream.LEVELS)
-    first = first_window_waits_for(agent)
     up: set[str] = set()
     next_seq = 0  # first sample not yet published
     seen = -1  # newest levels seq seen
@@ -118,5 +136,4 @@ def body(agent: Agent) -> None:
             agent.event(kind, msg, seq=seq, t=seq * ts, data=data)
 
 
-def main(argv: list[str]) -> int:
-    return run_agent("scheduler", argv, body)
+AGENT = AgentKind("scheduler", SchedulerAgentConfig, body, wait_for_launcher=True)
