@@ -51,7 +51,8 @@ def good(stream: Stream, k: int = 10) -> msgspec.Struct:
             Stream.DISTURBANCE: Disturbance(t=t, seq=k),
             Stream.CONTROLLER: Controller(t=t, seq=k, law="bc", u=5.0, internals={"e1": 0.1}),
             Stream.METRICS: Metrics(t=t, seq=k),
-            Stream.EVENTS: Event(t=t, seq=k, source="fuzz", kind="fuzz.test")}[stream]
+            Stream.EVENTS: Event(t=t, seq=k, source="fuzz", kind="fuzz.test"),
+            Stream.OPERATOR: Event(t=t, seq=k, source="fuzz", kind="operator.start", data={"index": 0})}[stream]
 
 
 def with_extra(msg: msgspec.Struct, name: str, raw: bytes) -> bytes:

@@ -44,6 +44,7 @@ MAX_BYTES_OF: dict[Stream, int] = {
     Stream.CONTROLLER: 16384,
     Stream.METRICS: 65536,
     Stream.EVENTS: 16384,
+    Stream.OPERATOR: 16384,  # Event messages, as on events
 }
 #: The largest of them: the any-message decoder's bound (recorder, replay) and the routers' limit.
 MAX_BYTES = max(MAX_BYTES_OF.values())
