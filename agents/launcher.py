@@ -304,10 +304,12 @@ def build_trace(col: Collector, rig: str, n: int):
     h2 = np.array([lv[k].h2 if k in lv else nan for k in range(n + 1)])
     r = np.array([rf[k].r if k in rf else nan for k in range(n + 1)])
     u = np.array([pu[k].u if k in pu else nan for k in range(n)])
+    u_applied = np.array([lv[k + 1].u_applied if k + 1 in lv else nan for k in range(n)])  # levels k+1 carries it
     law = next(iter(ct.values())).law if ct else ""
     names = list(ct[0].internals) if 0 in ct else (list(next(iter(ct.values())).internals) if ct else [])
     internals = {nm: np.array([ct[k].internals.get(nm, nan) if k in ct else nan for k in range(n)]) for nm in names}
-    return RunResult(scenario="", law=law, t=t, h1=h1, h2=h2, r=r, u=u, internals=internals), missing
+    return RunResult(scenario="", law=law, t=t, h1=h1, h2=h2, r=r, u=u, internals=internals,
+                     u_applied=u_applied), missing
 
 
 def agent_argv(loaded: Loaded, entry, connect: list[str], listen: list[str], overrides: list[str],
@@ -589,7 +591,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             if metrics is None:
                 from agents.simulate import compute_metrics
 
-                metrics = compute_metrics(scen, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u)
+                metrics = compute_metrics(scen, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u_applied)
             entries.append(build_run_entry(rig, res.law, res.h1[-1], res.h2[-1], metrics, wall_s=wall,
                                            real_time_factor=n * ts_of[rig] / wall if wall > 0 else None))
         first = loaded.scenarios[rigs[0]]

@@ -13,16 +13,19 @@ follow it exactly, so a lockstep run over Zenoh gives the same trace as this one
         ref_k    = reference(t_k, table)            # agents.scheduler.kernel
         dist_k   = disturbance(t_k, events)         # held over [t_k, t_k+1)
         u_k, state, internals_k = law.step(levels_k, ref_k, state, P)
-        u_applied = clamp(u_k, 0, 12)               # the plant side's safety (a no-op for a good law)
+        safety.command(u_k, t_k)                    # the plant side's Safety kernel ([safety] limits):
+        u_applied, _ = safety.output(t_k, m1, m2)   # clamp, non-finite -> 0 V, overflow interlock
         h1, h2 = plant.step(h1, h2, u_applied, dist_k.q_in, dist_k.outlet1_scale,
                             coefficients(scenario.plant_params()), Ts, scenario.substeps)  # the TRUE plant
+        # (the last three lines are agents.loop.step, which the lock-step plant agent runs too)
     # the plant publishes its last sample N at t_N = N * Ts
 
 m(h) is the sensor reading (``[sensors]`` of the scenario, :mod:`agents.plant.sensors`): h itself
 by default, else h + seeded noise row k, quantised. The plant integrates the true levels; the law,
 the metrics and the trace see the readings.
 
-The metrics kernel sees ``(t_k, h1_k, h2_k, r_k, u_k)`` for k = 0..N-1 (fed once, after the loop, as
+The metrics kernel sees ``(t_k, h1_k, h2_k, r_k, u_applied_k)`` for k = 0..N-1 (the voltage the
+pump got, as the metrics agent sees it in ``Levels.u_applied``) (fed once, after the loop, as
 array chunks: the kernel is chunk-invariant, so this equals feeding it sample by sample).
 
 Speed. :func:`simulate` runs one experiment on plain Python floats: r, ṙ, r̈, q_in and the outlet
@@ -58,9 +61,11 @@ import msgspec
 import numpy as np
 
 from agents.core.config import ConfigError
-from agents.core.limits import PUMP_MAX_V, PUMP_MIN_V
+from agents.core.limits import PUMP_MAX_V, PUMP_MIN_V, SafetyLimits
+from agents.loop import step as closed_step
 from agents.plant import model as plant_model
 from agents.plant import sensors
+from agents.plant.safety import Safety, SafetyBatch, rules_of
 from agents.scenario import Inflow, Outlet, Scenario, load_scenario
 from agents.scheduler import kernel as sched
 
@@ -212,6 +217,7 @@ class RunResult:
     internals: dict[str, np.ndarray]
     metrics: Any = None  # twotank_msgs.Metrics, or None when not computed
     wall_s: float = 0.0
+    u_applied: np.ndarray | None = None  #: (N,) V: what the pump got over [t_k, t_k+1), after safety
 
     @property
     def final_h1(self) -> float:
@@ -227,9 +233,12 @@ class RunResult:
         return float(self.t[-1]) / self.wall_s if self.wall_s > 0 else math.inf
 
 
-def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True) -> RunResult:
+def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True, safety: SafetyLimits | None = None) -> RunResult:
     """Run ``scenario`` in closed loop with the law of gains struct ``law_cfg`` (one of the
-    registry's LawConfig structs), on plain floats, in the documented step order."""
+    registry's LawConfig structs), on plain floats, in the documented step order, through the
+    plant side's safety kernel with the limits ``safety`` (a deploy file's ``[safety]``; default
+    its defaults): the step of :mod:`agents.loop`, which the lock-step plant agent runs too.
+    Metrics are those of the voltage applied (as the metrics agent computes them)."""
     spec = law_spec(law_cfg)
     sch = schedule(scenario)
     n, ts, sub = scenario.n_samples, float(scenario.ts_s), int(scenario.substeps)
@@ -251,11 +260,12 @@ def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True) -> RunResult:
     Q, O = sch.q_in.tolist(), sch.outlet1.tolist()
     H1, H2 = [m1] * (n + 1), [m2] * (n + 1)
     U: list[float] = [0.0] * n
+    UA: list[float] = [0.0] * n
     I: list[Any] = [None] * n
+    guard = Safety(rules_of(safety or SafetyLimits(), ts))
 
     # The loop: every name it uses is a local (no global or attribute lookups but the slots).
-    law_step, plant_step = spec.step, plant_model.step
-    lo, hi = U_MIN_V, U_MAX_V
+    law_step, one_step = spec.step, closed_step
     t0 = time.perf_counter()
     state = spec.init(P, smp)
     for k in range(n):
@@ -269,9 +279,8 @@ def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True) -> RunResult:
         ref.r = R[k]
         ref.r_dot = RD[k]
         ref.r_ddot = RDD[k]
-        u, state, I[k] = law_step(smp, ref, state, P)
-        U[k] = u
-        h1, h2 = plant_step(h1, h2, lo if u < lo else (hi if u > hi else u), Q[k], O[k], k_true, ts, sub)
+        U[k], state, I[k], h1, h2, UA[k] = one_step(law_step, P, state, smp, ref, guard, h1, h2, Q[k], O[k],
+                                                    k_true, ts, sub)
         if noisy:
             m1, m2 = measure(h1, E1[k + 1], qc), measure(h2, E2[k + 1], qc)
         else:
@@ -282,9 +291,10 @@ def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True) -> RunResult:
 
     res = RunResult(
         scenario=scenario.name, law=spec.name, t=sch.t, h1=np.array(H1), h2=np.array(H2),
-        r=sch.r, u=np.array(U, dtype=np.float64), internals=_stack_internals(I), wall_s=wall)
+        r=sch.r, u=np.array(U, dtype=np.float64), internals=_stack_internals(I), wall_s=wall,
+        u_applied=np.array(UA, dtype=np.float64))
     if metrics:
-        res.metrics = compute_metrics(scenario, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u)
+        res.metrics = compute_metrics(scenario, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u_applied)
     return res
 
 
@@ -425,7 +435,8 @@ def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarr
         c = max(1, min(n, METRICS_CHUNK_VALUES // b))
         C1, C2, CU = np.empty((c, b)), np.empty((c, b)), np.empty((c, b))
         j = k0 = 0
-    law_step, plant_step, clip = spec.step, plant_model.step, np.clip
+    law_step, one_step = spec.step, closed_step
+    guard = SafetyBatch(rules_of(SafetyLimits(), ts), b)
     t0 = time.perf_counter()
     state = spec.init(P, smp)
     for k in range(n):
@@ -433,14 +444,14 @@ def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarr
         smp.seq = ref.seq = k
         smp.h1, smp.h2 = m1, m2
         ref.r, ref.r_dot, ref.r_ddot = R[k], RD[k], RDD[k]
-        u, state, internals = law_step(smp, ref, state, P)
+        u, state, internals, h1, h2, ua = one_step(law_step, P, state, smp, ref, guard, h1, h2, Q[k], O[k],
+                                                   k_true, ts, sub)
         if metrics:
-            C1[j], C2[j], CU[j] = m1, m2, u
+            C1[j], C2[j], CU[j] = m1, m2, ua
             j += 1
             if j == c:
                 mb.update(sch.t[k0:k0 + j], C1[:j].T, C2[:j].T, sch.r[k0:k0 + j], CU[:j].T)
                 k0, j = k0 + j, 0
-        h1, h2 = plant_step(h1, h2, clip(u, U_MIN_V, U_MAX_V), Q[k], O[k], k_true, ts, sub)
         if noisy:
             m1, m2 = measure(h1, E1[k + 1], qc), measure(h2, E2[k + 1], qc)
         else:
@@ -554,6 +565,8 @@ def save_trace(path: str | Path, res: RunResult) -> Path:
     p = Path(path)
     arrays = {"t": res.t, "h1": res.h1, "h2": res.h2, "r": res.r, "u": res.u,
               "scenario": np.array(res.scenario), "law": np.array(res.law)}
+    if res.u_applied is not None:  # (N,) V after the plant side's safety
+        arrays["u_applied"] = res.u_applied
     arrays.update({f"internal.{k}": v for k, v in res.internals.items()})
     np.savez_compressed(p, **arrays)
     return p

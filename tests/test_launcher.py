@@ -152,3 +152,38 @@ def test_agent_that_dies_before_coming_up_is_named_and_everything_stops(tmp_path
     assert f"127.0.0.1:{port}" in p.stderr  # the recorder's log tail says what was wrong
     assert not (out / "summary.json").exists()
     assert _lab_processes(str(out)) == []  # no orphan: router and agents are gone
+
+
+@pytest.mark.parametrize("sets, limits, law", [
+    # ntsmc chatters between 0 and 12 V: with u_max_v = 10 the plant side clamps every high command
+    (["safety.u_max_v=10"], {"u_max_v": 10.0}, "ntsmc"),
+    # 12 V held: tank 2 passes 6 cm within the run, the interlock holds the pump at 0 until both
+    # levels are back below 5.5 cm, then lets it run again (it trips several times)
+    (["safety.overflow_cm=6", "safety.overflow_release_cm=5.5", 'rigs.0.agents.controller.law="constant"',
+      "controllers.constant.u_v=12"], {"overflow_cm": 6.0, "overflow_release_cm": 5.5}, "constant"),
+], ids=["u_max_v=10", "overflow-trip"])
+def test_lockstep_equals_simulate_with_safety_limits(tmp_path, sets, limits, law):
+    """The closed-loop step exists once (agents.loop): the distributed plant and the in-process
+    loop apply the same Safety kernel, so non-default limits and an interlock trip stay bit for bit."""
+    from agents.core.limits import SafetyLimits
+
+    args = ["run", "deploy/paper-nominal.toml", "--out", str(tmp_path), "--no-progress", "--set", f"duration_s={DURATION}"]
+    for s in sets:
+        args += ["--set", s]
+    p = twotank(*args)
+    assert p.returncode == 0, p.stderr
+    scen = load_scenario("paper-nominal", [f"duration_s={DURATION}"] + [s for s in sets if s.startswith("controllers.")])
+    ref = simulate(scen, scen.gains(law), safety=SafetyLimits(**limits))
+    tr = load_trace(tmp_path / "nominal.npz")
+    for name in ("t", "h1", "h2", "r", "u", "u_applied"):
+        assert np.array_equal(tr[name], getattr(ref, name)), name
+    assert not np.array_equal(ref.u_applied, ref.u)  # the limits did act
+    if "u_max_v" in limits:
+        assert ref.u.max() > 10.0 and ref.u_applied.max() == 10.0
+    else:
+        events = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
+        trips = [e for e in events if e["kind"] == "interlock.overflow"]
+        assert len(trips) >= 1 and (ref.u_applied == 0.0).any() and (ref.u == 12.0).all()
+    run = json.loads((tmp_path / "summary.json").read_text())["runs"][0]
+    assert run["metrics"] == json.loads(json.dumps(metrics_dict(ref.metrics)))
+    assert run["final"] == {"h1_cm": ref.final_h1, "h2_cm": ref.final_h2}

@@ -253,3 +253,30 @@ def test_step_with_numpy_scalars_equals_the_float_result(h1):
     got = step(np.float64(h1), np.float64(9.0), np.asarray(6.5), np.float64(0.0), 1, FIT, 0.1, 3)
     assert got == want
     assert all(type(x) is float for x in got)
+
+
+def test_safety_batch_is_safety_elementwise():
+    """SafetyBatch (the batch loop's plant side) gives, variant by variant, the bits of a Safety fed
+    the same commands and levels: clamp, non-finite -> 0 V, the interlock and its hysteresis."""
+    import numpy as np
+
+    from agents.plant.safety import Safety, SafetyBatch, SafetyRules
+
+    rules = SafetyRules(u_min_v=0.5, u_max_v=10.0, overflow_cm=20.0, overflow_release_cm=18.0, watchdog_s=0.3)
+    rng = np.random.default_rng(7)
+    b, n = 16, 400
+    u = rng.uniform(-3.0, 15.0, (n, b))
+    u[rng.random((n, b)) < 0.05] = np.nan
+    u[rng.random((n, b)) < 0.02] = np.inf
+    h = np.cumsum(rng.normal(0.0, 0.8, (n, b, 2)), axis=0) + 15.0
+    batch, singles = SafetyBatch(rules, b), [Safety(rules) for _ in range(b)]
+    for k in range(n):
+        t = k * 0.1
+        batch.command(u[k], t)
+        got, _ = batch.output(t, h[k, :, 0], h[k, :, 1])
+        for i, s in enumerate(singles):
+            s.command(float(u[k, i]), t)
+            want, _ = s.output(t, float(h[k, i, 0]), float(h[k, i, 1]))
+            assert got[i] == want, (k, i)
+    assert [s.interlock_trips for s in singles] == batch.interlock_trips.tolist()
+    assert sum(s.interlock_trips for s in singles) > 0 and [s.clamped for s in singles] == batch.clamped.tolist()

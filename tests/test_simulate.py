@@ -255,7 +255,7 @@ def test_batch_rejects_bad_variants():
 
 
 def test_exact_model_bc_has_no_static_error():
-    """DESIGN.md: with an exact model the printed BC has no static error (the paper's 27/20/45 %
+    """docs/laws.md: with an exact model the printed BC has no static error (the paper's 27/20/45 %
     is lag at the ramp ends)."""
     sc = load_scenario("paper-nominal")
     m = S.simulate(sc, sc.gains("bc")).metrics

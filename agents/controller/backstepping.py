@@ -1,6 +1,6 @@
 """``bc`` and ``ibc``: backstepping (paper, section 4, eq. 29-32) and integral backstepping.
 
-Derivation (levels cm, time s, u V). The model (DESIGN.md; eq. 7 corrected: the tank-2 → 1 term
+Derivation (levels cm, time s, u V). The model (docs/laws.md; eq. 7 corrected: the tank-2 → 1 term
 is a·√h2, not c1·√h2):
 
     ḣ1 = -c2·√h1 + a·√h2,        ḣ2 = -c·√h2 + c1·u

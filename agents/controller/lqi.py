@@ -1,7 +1,7 @@
 """``lqi``: linear-quadratic state feedback with integral action on the model linearised at the
 reference, gain-scheduled along r — the linear baseline.
 
-Linearisation (levels cm, time s, u V). At rest at h1 = r the model (DESIGN.md) has
+Linearisation (levels cm, time s, u V). At rest at h1 = r the model (docs/laws.md) has
 h2s(r) = (c2/a)²·r and us(r) = c·√h2s/c1 = c·c2·√r/(a·c1). With δ1 = h1 - r, δ2 = h2 - h2s,
 δu = u - us and the integrator ζ̇ = δ1·√(r_d/r) (cm·s; r_d the design level, see below):
 

@@ -1,7 +1,7 @@
 """One-sensor operation: an extended-Kalman observer of h2 from h1 and u, wrapped around any
 model-based law (``controllers.<law>.h2_from = "observer"``).
 
-Model (the controller's, DESIGN.md; levels cm, time s, u V):
+Model (the controller's, docs/laws.md; levels cm, time s, u V):
 
     ḣ1 = -c2·√h1 + a·√h2,        ḣ2 = -c·√h2 + c1·u,        y = h1 (+ noise of variance R)
 

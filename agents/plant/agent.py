@@ -53,6 +53,7 @@ from typing import Literal
 
 import msgspec
 
+from agents.loop import plant_side
 from agents.numeric import percentiles
 from agents.plant import model, sensors
 from agents.plant.presence import Presence
@@ -228,11 +229,11 @@ class PlantLoop:
             else:
                 self.publish_events(safety.reject(f"no pump command for sample {k}", t), k, t) \
                     if ctrl in self.alive else None
-            u, evs = safety.output(t, self.m1, self.m2)
+            q, o = dists.pop(k, (0.0, 1.0))
+            # the plant side of the closed-loop step, as the in-process loop runs it (agents.loop)
+            self.h1, self.h2, u, evs = plant_side(safety, t, self.m1, self.m2, self.h1, self.h2, q, o, kt, ts, sub)
             if evs:
                 self.publish_events(evs, k, t)
-            q, o = dists.pop(k, (0.0, 1.0))
-            self.h1, self.h2 = step(self.h1, self.h2, u, q, o, kt, ts, sub)
             u_applied = u
         self.end(time.perf_counter() - t_start, {})
 

@@ -37,6 +37,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
+
 from agents.core.limits import PUMP_MAX_V, PUMP_MIN_V, SafetyLimits
 
 
@@ -196,3 +198,45 @@ class Safety:
         """rejected, clamped, watchdog_trips, interlock_trips, stale_seq (for events and the run's summary)."""
         return {"rejected": self.rejected, "clamped": self.clamped, "watchdog_trips": self.watchdog_trips,
                 "interlock_trips": self.interlock_trips, "stale_seq": self.stale_seq}
+
+
+class SafetyBatch:
+    """Rules 1, 2 and 4 of :class:`Safety` elementwise on arrays of B variants (the batch loop).
+
+    In an in-process loop every sample has a fresh command answering it, so the watchdog and the
+    seq check never act; what remains is exactly Safety's: a non-finite command → 0 V, a finite
+    one clamped to [u_min_v, u_max_v], and the overflow interlock with its hysteresis (on when
+    max(h1, h2) >= overflow_cm, off when both < overflow_release_cm). Variant i gives the bits of a
+    Safety fed the same commands and levels. Counters are arrays of B counts."""
+
+    def __init__(self, rules: SafetyRules, b: int):
+        if not rules.u_min_v < rules.u_max_v:
+            raise ValueError(f"u_min_v ({rules.u_min_v}) must be < u_max_v ({rules.u_max_v})")
+        self.rules = rules
+        self.u_cmd = np.zeros(b)
+        self.interlocked = np.zeros(b, dtype=bool)
+        self.rejected = np.zeros(b, dtype=np.int64)
+        self.clamped = np.zeros(b, dtype=np.int64)
+        self.interlock_trips = np.zeros(b, dtype=np.int64)
+
+    def command(self, u_v, now_s: float) -> list[SafetyEvent]:
+        """The commands of the B variants (V): clamped, or 0 V where not finite."""
+        r = self.rules
+        u = np.asarray(u_v, dtype=np.float64)
+        finite = np.isfinite(u)
+        self.rejected += ~finite
+        self.clamped += finite & ((u < r.u_min_v) | (u > r.u_max_v))
+        self.u_cmd = np.where(finite, np.clip(u, r.u_min_v, r.u_max_v), 0.0)
+        return []
+
+    def output(self, now_s: float, h1_cm, h2_cm) -> tuple[np.ndarray, list[SafetyEvent]]:
+        """The voltages to apply (V, shape (B,)) given the levels (cm)."""
+        r = self.rules
+        hi = np.where(h1_cm > h2_cm, h1_cm, h2_cm)  # as Safety.output picks it (NaN included)
+        on = np.where(self.interlocked, ~(hi < r.overflow_release_cm), hi >= r.overflow_cm)
+        self.interlock_trips += on & ~self.interlocked
+        self.interlocked = on
+        return np.where(on, 0.0, self.u_cmd), []
+
+    def counters(self) -> dict[str, np.ndarray]:
+        return {"rejected": self.rejected, "clamped": self.clamped, "interlock_trips": self.interlock_trips}
