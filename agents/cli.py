@@ -20,7 +20,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "calibrate": ("agents.rig.calibrate:cli", "record raw sensor readings at known levels, write the calibration"),
     "identify": ("agents.identify.cli:cli", "fit a rig's physical parameters to its recordings, write a model file"),
     "replay": ("agents.recorder.replay:cli", "republish an MCAP archive on Zenoh"),
-    "export": ("agents.recorder.export:cli", "rebuild a Rerun .rrd from an MCAP archive"),
+    "export": ("agents.recorder.export:cli", "rebuild a run's .rrd and .mcap from its archive (also one cut short)"),
     "view": ("agents.recorder.view:cli", "open a recording in the Rerun viewer, or serve it to browsers (--web)"),
     "report": ("agents.recorder.report:cli", "turn run directories into a Markdown report with figures"),
     "monitor": ("agents.monitor:cli", "read-only terminal dashboard of a running lab"),

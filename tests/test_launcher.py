@@ -150,7 +150,9 @@ def test_agent_that_dies_before_coming_up_is_named_and_everything_stops(tmp_path
     assert p.returncode != 0
     assert "nominal/recorder" in p.stderr and "before coming up" in p.stderr, p.stderr
     assert f"127.0.0.1:{port}" in p.stderr  # the recorder's log tail says what was wrong
-    assert not (out / "summary.json").exists()
+    # Every end writes a summary (issue "Nothing crashes, nothing is lost"), saying how it ended.
+    status = json.loads((out / "summary.json").read_text())["status"]
+    assert status.startswith("aborted: agent nominal/recorder") and "before coming up" in status, status
     assert _lab_processes(str(out)) == []  # no orphan: router and agents are gone
 
 
@@ -175,8 +177,10 @@ def test_lockstep_equals_simulate_with_safety_limits(tmp_path, sets, limits, law
     scen = load_scenario("paper-nominal", [f"duration_s={DURATION}"] + [s for s in sets if s.startswith("controllers.")])
     ref = simulate(scen, scen.gains(law), safety=SafetyLimits(**limits))
     tr = load_trace(tmp_path / "nominal.npz")
-    for name in ("t", "h1", "h2", "r", "u", "u_applied"):
+    for name in ("t", "h1", "h2", "r"):
         assert np.array_equal(tr[name], getattr(ref, name)), name
+    # the launcher's trace: u as the plant applied it, u_cmd as the controller commanded it
+    assert np.array_equal(tr["u"], ref.u_applied) and np.array_equal(tr["u_cmd"], ref.u)
     assert not np.array_equal(ref.u_applied, ref.u)  # the limits did act
     if "u_max_v" in limits:
         assert ref.u.max() > 10.0 and ref.u_applied.max() == 10.0

@@ -35,7 +35,7 @@ from typing import Annotated, Any, Literal
 import msgspec
 from msgspec import Meta
 
-from agents.core.config import ConfigError, apply_overrides, decode, read_toml
+from agents.core.config import ConfigError, apply_overrides, decode, include_file, read_toml
 from agents.core.limits import SafetyLimits
 from agents.runtime.registry import KINDS, AgentKind, lookup
 from twotank_msgs.keys import check_name
@@ -194,6 +194,11 @@ class Loaded(msgspec.Struct, frozen=True):
     def rig_agents(self, rig: str) -> list[AgentEntry]:
         return [a for a in self.agents if a.rig == rig]
 
+    def recorders_elsewhere(self, rig: str) -> list[tuple[str, str]]:
+        """(rig, name) of the recorders on other rigs than ``rig``: they record every rig, so the
+        plant and the scheduler of ``rig`` wait for their tokens too before sample 0."""
+        return [(a.rig, a.name) for a in self.agents if a.kind == "recorder" and a.rig != rig]
+
     def find_kind(self, rig: str, kind: str) -> AgentEntry | None:
         """The first agent of ``kind`` on ``rig`` (None if there is none)."""
         return next((a for a in self.agents if a.rig == rig and a.kind == kind), None)
@@ -262,6 +267,9 @@ def load_deploy(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
             spec = lookup(str(table["kind"]), where)
             table = dict(table)
             restart = table.pop("restart", "never")  # the launcher's, not the agent's: any kind has it
+            if isinstance(table.get("gains"), dict):  # gains = { file = "gains/ibc.toml" }, relative to this file
+                table["gains"] = include_file(table["gains"], path.parent, f"{where}.gains",
+                                              tag=("law", table.get("law", "ntsmc")))
             if restart not in RESTART_POLICIES:
                 raise ConfigError(f"{where}.restart: {restart!r} is not one of {', '.join(RESTART_POLICIES)}")
             cfg = decode(table, spec.config, where)
