@@ -60,6 +60,7 @@ from agents.summary import default_out_dir
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCHER = "launcher"
 MAX_RESTARTS = 3  #: restarts per agent with restart = "on-failure"
+FINAL_METRICS_WAIT_S = 3.0  #: after the last sample, how long to wait for the metrics agents' final figures
 RECORDER_MAX_WAIT_S = 600.0  #: the longest the launcher waits for a recorder to finish its files, s
 MAX_TRACE_BYTES = 512 << 20  #: raw payload bytes of the trace the launcher keeps (every rig, every stream)
 MAX_EVENT_BYTES = 32 << 20  #: and of the events
@@ -100,7 +101,7 @@ class Proc:
         self.log_path = log_path
         self._log = open(log_path, "wb")
         self.popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-                                      env=env, cwd=str(ROOT))
+                                      env=env)  # the caller's cwd: relative paths mean what they said
 
     @property
     def pid(self) -> int:
@@ -389,6 +390,11 @@ def _write_events(path: Path, raw: list[bytes]) -> None:
             f.write(msgspec.json.encode(ev) + b"\n")
 
 
+def _host_of(entry) -> str:
+    """The deploy file's ``host`` of an agent entry ("" if its table names none)."""
+    return getattr(entry.config, "host", "")
+
+
 def _grace(seconds: float) -> None:
     time.sleep(seconds)
 
@@ -466,6 +472,10 @@ def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: 
                 print(f"twotank run: rig {rig}: the metrics agent's figures start at sample "
                       f"{metrics.from_seq} (partial); the summary's are computed from the trace", file=sys.stderr)
                 metrics = None
+        elif status == "completed" and loaded.find_kind(rig, "metrics") is not None:
+            print(f"twotank run: rig {rig}: no final metrics from its metrics agent within "
+                  f"{FINAL_METRICS_WAIT_S:g} s of the last sample; the summary's are computed from the trace",
+                  file=sys.stderr)
         if metrics is None:
             metrics = Metrics(t=m * scen.ts_s, seq=m) if m < 2 else \
                 compute_metrics(scen, res.t[:m], res.h1[:m], res.h2[:m], res.r[:m], res.u[:m])
@@ -501,7 +511,7 @@ def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: 
               f"{', '.join(f'{r}.npz' for r in rigs)}, events.jsonl", file=sys.stderr)
 
 
-def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True) -> int:
+def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True, host: str | None = None) -> int:
     import zenoh
 
     from agents.runtime.session import open_session, place_threads
@@ -616,13 +626,18 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             agent_procs[key] = p
             return p
 
-        for a in loaded.agents:
+        local = [a for a in loaded.agents if host is None or _host_of(a) == host]
+        if host is not None:  # a lab across hosts: this host's agents, the others are someone else's
+            remote = [f"{a.rig}/{a.name} ({_host_of(a) or 'no host'})" for a in loaded.agents if a not in local]
+            print(f"twotank run: host {host!r}: starting {', '.join(f'{a.rig}/{a.name}' for a in local) or 'no agent'}"
+                  f"; supervising {', '.join(remote) or 'no other agent'}", file=sys.stderr)
+        for a in local:
             spawn(a)
 
         def dead() -> Proc | None:
             return next((p for p in procs if p.poll() is not None), None)
 
-        want = set(agent_procs)
+        want = {(a.rig, a.name) for a in loaded.agents}  # local and remote: every token
         deadline = time.monotonic() + dep.lockstep.start_timeout_s
         while not want <= col.alive:
             if stop.is_set():
@@ -651,6 +666,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         bar = Progress(total) if progress else None
         t_run = time.monotonic()
         last_prog, last_change = None, time.monotonic()
+        all_in_at: float | None = None  # when every rig's last sample was in
         stall_s = dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else 10.0
         n_gone = 0
         pending: dict[tuple[str, str], tuple[float, int]] = {}  # agent -> (restart at, exit code)
@@ -676,6 +692,13 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                 gone = col.gone[n_gone:]
                 n_gone = len(col.gone)
             for rig, name in gone:
+                if host is not None and (rig, name) in entries_of and (
+                        (rig, name) not in agent_procs or agent_procs[(rig, name)].poll() is None):
+                    # Across hosts a lost token is a cable or a router as often as a dead agent: the
+                    # plant side's safety acts on it; the run ends only if the clock stalls (below).
+                    print(f"\ntwotank run: agent {rig}/{name} (host {_host_of(entries_of[(rig, name)])!r}) went away "
+                          f"(liveliness token lost); the run goes on", file=sys.stderr)
+                    continue
                 if (rig, name) in agent_procs and entries_of[(rig, name)].restart == "never":
                     p = agent_procs[(rig, name)]
                     time.sleep(0.2)  # let the exit code land
@@ -728,7 +751,13 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                 return 1
             col.drain()
             prog = dict(col.progress)
-            done = all(prog[r] >= n_of[r] for r in rigs) and metrics_rigs <= set(col.final_metrics)
+            all_in = all(prog[r] >= n_of[r] for r in rigs)
+            if all_in and all_in_at is None:
+                all_in_at = time.monotonic()
+            # The metrics agents' final figures normally follow the last sample at once; one that
+            # missed samples (a realtime link or router lost) may never send them: the trace has it all.
+            done = all_in and (metrics_rigs <= set(col.final_metrics)
+                               or time.monotonic() - all_in_at > FINAL_METRICS_WAIT_S)
             sim = min(max(prog[r], 0) * ts_of[r] for r in rigs)
             if bar:
                 bar.update(sim, final=done)
@@ -789,6 +818,9 @@ def cli(argv: list[str]) -> int:
                     help="override a deploy field (mode=realtime, rigs.0.agents.controller.law=\"bc\") or, "
                          "for any other key, a scenario field (duration_s=20); repeatable")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--host", metavar="HOST", default=None,
+                    help="a lab across hosts: start only the agents whose `host` is HOST and supervise every "
+                         "agent of the deploy file (tokens, trace, summary.json); default: start them all here")
     ap.add_argument("--no-table", action="store_true", help="do not print the comparison table at the end")
     args = ap.parse_args(argv)
     from agents.scenario import absolute_file_overrides
@@ -804,7 +836,7 @@ def cli(argv: list[str]) -> int:
         print(f"twotank run: error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_out_dir(Path(args.deploy).stem)
-    rc = run(loaded, args.overrides, out, progress=not args.no_progress)
+    rc = run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host)
     if rc == 0 and not args.no_table and (out / "summary.json").is_file():
         from agents.summary import format_table, read_summary
 
