@@ -34,7 +34,8 @@ import msgspec
 import zenoh
 from msgspec import Meta
 
-from agents.runtime.agent import WAKE, Agent, run_agent
+from agents.runtime.agent import WAKE, Agent
+from agents.runtime.registry import AgentKind
 from twotank_msgs import keys
 
 _DATA, _LIVE = "d", "l"
@@ -109,10 +110,13 @@ def recording_id(out_dir: Path, run: str) -> str:
 
 
 def make_body(out: str | None, run: str | None):
+    """A body writing into ``out`` (else the config's ``out_dir``) under the stem ``run`` (else the
+    config's ``run``, else the deploy file's stem); the ``--out``/``--run`` options win."""
     def body(agent: Agent) -> None:
         cfg: RecorderConfig = agent.config
-        out_dir = Path(out or cfg.out_dir)
-        name = run or cfg.run or Path(agent.loaded.path).stem
+        opts = agent.args
+        out_dir = Path(getattr(opts, "out", None) or out or cfg.out_dir)
+        name = getattr(opts, "run", None) or run or cfg.run or Path(agent.loaded.path).stem
         keys.check_name("run", name.replace(".", "_"))
         rigs = [r.name for r in agent.deploy.rigs]
         rrd_path, mcap_path = output_paths(out_dir, name)
@@ -177,7 +181,7 @@ def make_body(out: str | None, run: str | None):
         web = web_log = None
         try:
             if cfg.web:  # the web viewer: a `rerun --serve-web --bind HOST` child showing our gRPC stream
-                from agents.recorder.view import WebViewer, browser_host, check_bindable, page_url
+                from agents.recorder.webviewer import WebViewer, browser_host, check_bindable, page_url
 
                 (whost, wport), (ghost, gport) = grpc_bind(cfg.web), grpc_bind(cfg.grpc)
                 check_bindable(whost, wport, "recorder web")
@@ -238,11 +242,10 @@ def make_body(out: str | None, run: str | None):
     return body
 
 
-def main(argv: list[str]) -> int:
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--out", default=None, metavar="DIR", help="directory of the .rrd/.mcap (overrides out_dir)")
-    pre.add_argument("--run", default=None, metavar="NAME", help="file stem (overrides run)")
-    ns, rest = pre.parse_known_args(argv)
-    if any(a in ("-h", "--help") for a in rest):
-        pre.print_help()
-    return run_agent("recorder", rest, make_body(ns.out, ns.run))
+def options(p: argparse.ArgumentParser) -> None:
+    """The recorder's own options (``twotank run`` passes ``--out`` the run's directory)."""
+    p.add_argument("--out", default=None, metavar="DIR", help="directory of the .rrd/.mcap (overrides out_dir)")
+    p.add_argument("--run", default=None, metavar="NAME", help="file stem (overrides run)")
+
+
+AGENT = AgentKind("recorder", RecorderConfig, make_body(None, None), outputs=True, options=options)
