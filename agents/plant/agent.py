@@ -31,6 +31,11 @@ periods → 0 V), steps the model over Ts and publishes the next sample. It meas
 (deadline → publish) and the sample → pump-command latency, reported in the ``run.end`` event's
 data (p50/p99, ms).
 
+Sensors: with the scenario's ``[sensors]`` (noise, quantisation; :mod:`agents.plant.sensors`) the
+plant publishes readings of its true levels — row k of the seeded noise at sample k, drawn in
+blocks, the rows the in-process loop uses — so a distributed run stays the in-process one, bit for
+bit; the safety kernel's overflow interlock sees the readings, as on a rig.
+
 Liveliness: the plant follows every agent of its rig and publishes ``agent.lost`` / ``agent.up``
 when one goes away / comes back (:mod:`agents.plant.presence`).
 
@@ -307,6 +312,10 @@ def body(agent: Agent) -> None:
     wait_for = list(cfg.wait_for) if cfg.wait_for is not None else \
         [e.name for e in agent.loaded.rig_agents(agent.rig) if e.name != agent.name]
     wait_for += [w for w in agent.args.wait_for if w not in wait_for]
+    if cfg.wait_for is None:  # a recorder on another rig records this one too: sample 0 waits for it
+        for rig, name in agent.loaded.recorders_elsewhere(agent.rig):
+            agent.watch(name, rig)
+            wait_for += [name] if name not in wait_for else []
     for name in set(wait_for) | loop.presence.names:  # every agent of the rig: agent.lost / agent.up
         agent.watch(name)
     agent.ready()
