@@ -130,7 +130,8 @@ def fuzz_payloads(rng: random.Random, stream: Stream, k: int) -> list[bytes]:
             Stream.DISTURBANCE: Disturbance(t=k * 0.1, seq=k),
             Stream.CONTROLLER: Pump(t=0.0, seq=0, u=0.0),  # wrong message type for the key
             Stream.METRICS: Metrics(t=k * 0.1, seq=k),
-            Stream.EVENTS: Event(t=0.0, seq=0, source="fuzz", kind="x")}[stream]
+            Stream.EVENTS: Event(t=0.0, seq=0, source="fuzz", kind="x"),
+            Stream.OPERATOR: Event(t=0.0, seq=0, source="fuzz", kind="operator.start")}[stream]
     enc = encode(good)
     raw = msgspec.to_builtins(good)
     out = [bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 64))) for _ in range(10)]

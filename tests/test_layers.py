@@ -47,7 +47,7 @@ EXPLICIT = {
     "agents.rig.boardsim": "agents",
     "agents.recorder.rrd": "agents", "agents.recorder.archive": "agents", "agents.recorder.webviewer": "agents",
     "agents.recorder.recover": "agents",
-    "agents.cli": "apps", "agents.launcher": "apps", "agents.monitor": "apps", "agents.demo": "apps",
+    "agents.cli": "apps", "agents.launcher": "apps", "agents.monitor": "apps", "agents.operator": "apps", "agents.demo": "apps",
     "agents.recorder.report": "apps", "agents.recorder.replay": "apps", "agents.recorder.export": "apps",
     "agents.recorder.view": "apps", "agents.recorder.traces": "apps",
     "agents.rig.calibrate": "apps",
