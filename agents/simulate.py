@@ -233,6 +233,16 @@ class RunResult:
         return float(self.t[-1]) / self.wall_s if self.wall_s > 0 else math.inf
 
 
+def _readings(scenario, n: int):
+    """(noisy, E1, E2, quantum_cm, measure): whether ``[sensors]`` adds noise, and then the seeded
+    noise of h1 and h2 for samples 0..n (cm, lists) and the measuring function
+    (agents.plant.sensors); the same rows for the float and the batch loop."""
+    if not sensors.active(scenario.sensors):
+        return False, None, None, 0.0, None
+    E = sensors.noise_table(scenario.sensors, n + 1)
+    return True, E[:, 0].tolist(), E[:, 1].tolist(), float(scenario.sensors.quantum_cm), sensors.measure
+
+
 def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True, safety: SafetyLimits | None = None) -> RunResult:
     """Run ``scenario`` in closed loop with the law of gains struct ``law_cfg`` (one of the
     registry's LawConfig structs), on plain floats, in the documented step order, through the
@@ -248,13 +258,8 @@ def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True, safety: Safet
     h1, h2 = float(scenario.initial.h1_cm), float(scenario.initial.h2_cm)
     # the readings (what the plant side publishes, the law sees and the trace keeps): the true
     # levels, or with [sensors] the true levels + seeded noise, quantised (agents.plant.sensors)
-    noisy = sensors.active(scenario.sensors)
-    if noisy:
-        E = sensors.noise_table(scenario.sensors, n + 1)
-        E1, E2, qc, measure = E[:, 0].tolist(), E[:, 1].tolist(), float(scenario.sensors.quantum_cm), sensors.measure
-        m1, m2 = measure(h1, E1[0], qc), measure(h2, E2[0], qc)
-    else:
-        m1, m2 = h1, h2
+    noisy, E1, E2, qc, measure = _readings(scenario, n)
+    m1, m2 = (measure(h1, E1[0], qc), measure(h2, E2[0], qc)) if noisy else (h1, h2)
     smp, ref = LevelsSample(0.0, 0, m1, m2), ReferenceSample()
     T, R, RD, RDD = sch.t.tolist(), sch.r.tolist(), sch.r_dot.tolist(), sch.r_ddot.tolist()
     Q, O = sch.q_in.tolist(), sch.outlet1.tolist()
@@ -414,13 +419,8 @@ def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarr
     h2 = init["h2_cm"] if "h2_cm" in init else np.full(b, float(scenario.initial.h2_cm))
 
     # readings as in simulate(): the same noise rows for every variant (common random numbers)
-    noisy = sensors.active(scenario.sensors)
-    if noisy:
-        E = sensors.noise_table(scenario.sensors, n + 1)
-        E1, E2, qc, measure = E[:, 0].tolist(), E[:, 1].tolist(), float(scenario.sensors.quantum_cm), sensors.measure
-        m1, m2 = measure(h1, E1[0], qc), measure(h2, E2[0], qc)
-    else:
-        m1, m2 = h1, h2
+    noisy, E1, E2, qc, measure = _readings(scenario, n)
+    m1, m2 = (measure(h1, E1[0], qc), measure(h2, E2[0], qc)) if noisy else (h1, h2)
     smp, ref = LevelsSample(0.0, 0, m1, m2), ReferenceSample()
     T, R, RD, RDD = sch.t.tolist(), sch.r.tolist(), sch.r_dot.tolist(), sch.r_ddot.tolist()
     Q, O = sch.q_in.tolist(), sch.outlet1.tolist()
