@@ -38,9 +38,10 @@ def resolve(target: str):
 
 def version() -> str:
     """``twotank-lab X.Y.Z (wire schema vN)``: the installed distribution and the message contract."""
+    # lazy: only --version reads them, and every verb (each agent process too) starts here:
+    # importlib.metadata ~25 ms, twotank_msgs ~20 ms of start-up (python -X importtime, shared machine)
     from importlib.metadata import PackageNotFoundError
     from importlib.metadata import version as dist_version
-
     from twotank_msgs import SCHEMA_VERSION
 
     try:

@@ -15,6 +15,9 @@ from pathlib import Path
 
 from agents.launcher import ROOT
 from agents.launcher import cli as run_cli
+from agents.recorder.report import cli as report_cli
+from agents.simulate import cli as simulate_cli
+from agents.summary import default_out_dir, read_summary
 
 DEPLOY = ROOT / "deploy" / "paper-demo.toml"
 SCENARIO = "paper-external"
@@ -27,13 +30,9 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="as for twotank run")
     args = ap.parse_args(argv)
     if args.in_process:
-        from agents.simulate import cli as simulate_cli
-
         extra = ["--out", args.out] if args.out else []
         return simulate_cli([SCENARIO, *extra, *(x for s in args.set for x in ("--set", s))])
     if args.out is None:
-        from agents.summary import default_out_dir
-
         args.out = str(default_out_dir(DEPLOY.stem))
     rc = run_cli([str(DEPLOY), "--out", args.out, *(x for s in args.set for x in ("--set", s))])  # prints the table
     if rc != 0:
@@ -41,8 +40,6 @@ def cli(argv: list[str]) -> int:
     out = Path(args.out)
     lines = [f"\nsummary:  {out / 'summary.json'}",
              f"traces:   {', '.join(str(p) for p in sorted(out.glob('*.npz')))}"]
-    from agents.summary import read_summary
-
     rec = read_summary(out / "summary.json").get("recording", {})
     rrd = sorted(out.glob("*.rrd"))
     if rrd and rec.get("complete", True):
@@ -50,8 +47,6 @@ def cli(argv: list[str]) -> int:
     elif rrd:  # the launcher said so loudly already; do not pretend the recording is there
         lines.append(f"recording: INCOMPLETE ({', '.join(f for f, ok in rec.get('files', {}).items() if not ok)}): "
                      f"twotank export {out} --rrd OUT.rrd --mcap OUT.mcap rebuilds it")
-    from agents.recorder.report import cli as report_cli
-
     if report_cli([str(out)]) == 0:  # tables always; figures when matplotlib (the `report` extra) is there
         lines.append(f"report:    {out / 'report.md'}")
     print("\n".join(lines))

@@ -31,11 +31,15 @@ def plant_side(safety, now, m1, m2, h1, h2, q, o, k_true, ts, sub):
     return h1, h2, u, events
 
 
-def step(law_step, P, state, smp, ref, safety, h1, h2, q, o, k_true, ts, sub):
+def step(law_step, P, state, smp, ref, safety, h1, h2, q, o, k_true, ts, sub, m1=None, m2=None):
     """One closed-loop sample: the law on ``smp`` (the readings at t = smp.t) and ``ref``, its
-    command through ``safety``, the plant over ``ts``. Returns (u commanded (V), the law's new
-    state, its internals, h1, h2 (cm, true levels at t + ts), u applied (V))."""
+    command through ``safety``, the plant over ``ts``. ``m1``, ``m2``: the readings the plant side
+    has (cm) when the law saw others (a sweep's delayed controller input); default ``smp``'s.
+    Returns (u commanded (V), the law's new state, its internals, h1, h2 (cm, true levels at
+    t + ts), u applied (V))."""
     u, state, internals = law_step(smp, ref, state, P)
     safety.command(u, smp.t)
-    h1, h2, u_applied, _ = plant_side(safety, smp.t, smp.h1, smp.h2, h1, h2, q, o, k_true, ts, sub)
+    if m1 is None:
+        m1, m2 = smp.h1, smp.h2
+    h1, h2, u_applied, _ = plant_side(safety, smp.t, m1, m2, h1, h2, q, o, k_true, ts, sub)
     return u, state, internals, h1, h2, u_applied

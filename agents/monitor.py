@@ -33,6 +33,9 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import zenoh
+
+from agents.runtime.toolsession import add_session_args, open_tool_session, tool_zenoh
 from twotank_msgs import keys
 from twotank_msgs.codec import BadMessage, Decoder
 from twotank_msgs.keys import Stream
@@ -51,8 +54,6 @@ class Tap:
     """
 
     def __init__(self, session, rig: str, maxsize: int = 20000):
-        import zenoh
-
         put_kind = zenoh.SampleKind.PUT
         self._session = session
         self.queue: queue.Queue = queue.Queue(maxsize=maxsize)
@@ -235,10 +236,19 @@ def render_ansi(lines: list[str], width: int, height: int) -> str:
     return HOME + "\n".join(body) + "\n" + EOS
 
 
+def write_frame(lines: list[str], ansi: bool) -> None:
+    """Show one frame on stdout: redrawn in place (ANSI, the terminal's size) or appended as plain
+    text with a blank line after it."""
+    if ansi:
+        size = shutil.get_terminal_size((100, 40))
+        sys.stdout.write(render_ansi(lines, size.columns, size.lines))
+    else:
+        sys.stdout.write("\n".join(lines) + "\n\n")
+    sys.stdout.flush()
+
+
 def open_tap(args) -> tuple[Tap, str]:
     """The monitor's session (client, explicit endpoint, scouting off, credentials/TLS) and Tap."""
-    from agents.runtime.toolsession import open_tool_session, tool_zenoh
-
     session = open_tool_session(tool_zenoh(args, args.connect_timeout_s), "monitor")
     return Tap(session, args.rig), ", ".join(args.connect)
 
@@ -253,8 +263,6 @@ def drain(tap: Tap, dash: Dashboard, budget: int = 100000) -> None:
 
 
 def cli(argv: list[str]) -> int:
-    from agents.runtime.toolsession import add_session_args
-
     p = argparse.ArgumentParser(prog="twotank monitor", description="Read-only terminal dashboard of a running lab.")
     p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
                    help="the lab router, e.g. tls/10.0.0.2:7447 (repeatable)")
@@ -296,13 +304,7 @@ def cli(argv: list[str]) -> int:
         next_t = time.monotonic()
         while not stop.is_set():
             drain(tap, dash)
-            lines = dash.frame(time.time(), tap.dropped)
-            if ansi:
-                size = shutil.get_terminal_size((100, 40))
-                sys.stdout.write(render_ansi(lines, size.columns, size.lines))
-            else:
-                sys.stdout.write("\n".join(lines) + "\n\n")
-            sys.stdout.flush()
+            write_frame(dash.frame(time.time(), tap.dropped), ansi)
             next_t += period
             stop.wait(max(0.0, next_t - time.monotonic()))
             if time.monotonic() - next_t > 1.0:  # fell far behind (suspended): do not race to catch up

@@ -23,14 +23,18 @@ import argparse
 import os
 import queue
 import select
-import shutil
 import signal
 import sys
+import termios
 import threading
 import time
+import tty
 from dataclasses import dataclass, field
 
-from agents.monitor import ALT_OFF, ALT_ON, HIDE, SHOW, render_ansi
+from agents.monitor import ALT_OFF, ALT_ON, HIDE, SHOW, write_frame
+from agents.runtime.deploy import load_deploy
+from agents.runtime.toolsession import add_session_args, open_tool_session, tool_zenoh
+from agents.scenario import load_scenario
 from twotank_msgs import keys
 from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
@@ -179,9 +183,6 @@ class Keys:
         self.fd = stream.fileno() if stream.isatty() else None
         self._old = None
         if self.fd is not None:
-            import termios
-            import tty
-
             self._old = termios.tcgetattr(self.fd)
             tty.setcbreak(self.fd)
 
@@ -194,28 +195,20 @@ class Keys:
 
     def close(self) -> None:
         if self._old is not None:
-            import termios
-
             termios.tcsetattr(self.fd, termios.TCSADRAIN, self._old)
 
 
 def scenario_of(args):
     """The rig's scenario from ``--config`` (with ``--set``) or ``--scenario``."""
     if args.config:
-        from agents.runtime.deploy import load_deploy
-
         loaded = load_deploy(args.config, args.overrides)
         if args.rig not in loaded.scenarios:
             raise ValueError(f"{args.config}: no rig {args.rig!r} (rigs: {', '.join(loaded.scenarios)})")
         return loaded.scenarios[args.rig]
-    from agents.scenario import load_scenario
-
     return load_scenario(args.scenario, args.overrides)
 
 
 def parser() -> argparse.ArgumentParser:
-    from agents.runtime.toolsession import add_session_args
-
     p = argparse.ArgumentParser(prog="twotank operator", description="The console of the person at the rig: "
                                 "coming disturbances with a countdown and what to do, marks of when they really happened.")
     p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", help="the lab router (repeatable)")
@@ -244,8 +237,6 @@ def cli(argv: list[str]) -> int:
     except Exception as e:  # ConfigError, ValueError: a bad option or file, named
         print(f"twotank operator: {e}", file=sys.stderr)
         return 2
-    from agents.runtime.toolsession import open_tool_session, tool_zenoh
-
     try:
         session = open_tool_session(tool_zenoh(args, args.connect_timeout_s), "operator")
     except Exception as e:
@@ -309,13 +300,7 @@ def _loop(session, con: Console, script: list[tuple[float, str]], args) -> int:
                     pub.put(encode(ev))  # echoed to this session too: on_mark logs it
             if time.monotonic() >= next_draw:
                 next_draw = time.monotonic() + period
-                lines = con.frame()
-                if ansi:
-                    size = shutil.get_terminal_size((100, 40))
-                    sys.stdout.write(render_ansi(lines, size.columns, size.lines))
-                else:
-                    sys.stdout.write("\n".join(lines) + "\n\n")
-                sys.stdout.flush()
+                write_frame(con.frame(), ansi)
         if not ansi:
             print("\n".join(con.frame()), flush=True)
         return 0

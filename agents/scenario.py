@@ -16,8 +16,10 @@ from typing import Annotated, Any
 import msgspec
 from msgspec import Meta
 
+from agents.controller import LAWS
+from agents.controller import get as law_of
+from agents.core.config import ConfigError, apply_overrides, decode, include_file, load, parse_value, read_toml
 from agents.plant.model import PlantParams, preset
-from agents.core.config import ConfigError, apply_overrides, decode, include_file, load, read_toml
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
 
@@ -164,8 +166,6 @@ class Sensors(msgspec.Struct, **_Cfg):
 def _controllers_struct():
     """``[controllers.<law>]`` tables: one optional gains table per law of the registry, decoded
     into that law's gains struct (the ``law`` tag is implied by the table's name)."""
-    from agents.controller import LAWS  # the registry's gains structs validate each table
-
     ident = {name: name.replace("-", "_") for name in LAWS}
     fields = [(ident[name], spec.gains | None, None) for name, spec in LAWS.items()]
     return msgspec.defstruct("Controllers", fields, rename={v: k for k, v in ident.items()},
@@ -210,11 +210,8 @@ class Scenario(msgspec.Struct, **_Cfg):
                 resolve_plant(spec)
             except ValueError as e:
                 raise ValueError(f"{where}: {e}") from None
-        if self.laws:
-            from agents.controller import get
-
-            for law in self.laws:
-                get(law)  # ValueError naming the law and the known ones
+        for law in self.laws:
+            law_of(law)  # ValueError naming the law and the known ones
 
     @property
     def n_samples(self) -> int:
@@ -228,9 +225,7 @@ class Scenario(msgspec.Struct, **_Cfg):
     def gains(self, law: str):
         """The gains struct of control law ``law`` (a registry name): the scenario's
         ``[controllers.<law>]`` table, else the law's defaults. ValueError on an unknown law."""
-        from agents.controller import get
-
-        spec = get(law)
+        spec = law_of(law)
         table = getattr(self.controllers, law.replace("-", "_"))
         return table if table is not None else spec.gains()
 
@@ -265,8 +260,6 @@ def absolute_file_overrides(overrides, cwd: str | Path | None = None) -> list[st
     """``--set`` items with a model-file path (``plant.file=``, ``model.file=``) made absolute
     against ``cwd`` (default: the working directory), so that processes started elsewhere (the
     launcher's agents) read the file the user meant. Other items are kept as they are."""
-    from agents.core.config import parse_value
-
     base = Path(cwd) if cwd is not None else Path.cwd()
     out = []
     for item in overrides:

@@ -49,7 +49,9 @@ CLI: ``twotank simulate SCENARIO [--controller NAME]... [--set KEY=VALUE]... [--
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
 import math
+import multiprocessing as mp
 import sys
 import time
 from dataclasses import dataclass, field
@@ -60,14 +62,17 @@ from typing import Any, Mapping, Sequence
 import msgspec
 import numpy as np
 
-from agents.core.config import ConfigError
+import agents.controller as registry
+from agents.core.config import ConfigError, read_toml
 from agents.core.limits import PUMP_MAX_V, PUMP_MIN_V, SafetyLimits
 from agents.loop import step as closed_step
 from agents.plant import model as plant_model
 from agents.plant import sensors
+from agents.metrics.kernel import MetricsBatch, MetricsKernel
 from agents.plant.safety import Safety, SafetyBatch, rules_of
-from agents.scenario import Inflow, Outlet, Scenario, load_scenario
+from agents.scenario import SCENARIO_DIR, Inflow, Outlet, Scenario, find, load_scenario
 from agents.scheduler import kernel as sched
+from agents.summary import build_run_entry, default_out_dir, format_table, write_summary
 
 #: Pump limits the plant side enforces whatever the law commands, V (agents.core.limits).
 U_MIN_V, U_MAX_V = PUMP_MIN_V, PUMP_MAX_V
@@ -119,6 +124,12 @@ class Schedule:
     q_in: np.ndarray
     outlet1: np.ndarray
 
+    def lists(self) -> tuple[list, list, list, list, list, list]:
+        """t, r, ṙ, r̈, q_in, outlet1 as lists of Python floats (what a loop indexes sample by sample:
+        a list item is the fastest to read, and the same value as the array's)."""
+        return (self.t.tolist(), self.r.tolist(), self.r_dot.tolist(), self.r_ddot.tolist(),
+                self.q_in.tolist(), self.outlet1.tolist())
+
 
 def sample_times(n_samples: int, ts_s: float) -> np.ndarray:
     """t_k = k·Ts for k = 0..n (s): each a product k·Ts, exactly what the plant stamps (seq·Ts)."""
@@ -169,26 +180,14 @@ def schedule(scenario: Scenario) -> Schedule:
 # Laws and metrics: thin adapters over the registry and the metrics kernel.
 
 
-def _registry():
-    import agents.controller as registry  # imported on use: `twotank simulate --help` stays fast
-
-    return registry
-
-
 def law_spec(law_cfg):
     """The registry's LawSpec of a gains struct (its ``law`` tag names the law)."""
-    return _registry().spec_of(law_cfg)
-
-
-def _metrics_kernel(scenario: Scenario):
-    from agents.metrics.kernel import MetricsKernel
-
-    return MetricsKernel.from_scenario(scenario)
+    return registry.spec_of(law_cfg)
 
 
 def compute_metrics(scenario: Scenario, t, h1, h2, r, u):
     """The run's ``twotank_msgs.Metrics`` from samples k = 0..N-1 (1-D arrays, lab units)."""
-    kern = _metrics_kernel(scenario)
+    kern = MetricsKernel.from_scenario(scenario)
     kern.update(t, h1, h2, r, u)
     return kern.snapshot(**_final_stamp(t))
 
@@ -261,8 +260,7 @@ def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True, safety: Safet
     noisy, E1, E2, qc, measure = _readings(scenario, n)
     m1, m2 = (measure(h1, E1[0], qc), measure(h2, E2[0], qc)) if noisy else (h1, h2)
     smp, ref = LevelsSample(0.0, 0, m1, m2), ReferenceSample()
-    T, R, RD, RDD = sch.t.tolist(), sch.r.tolist(), sch.r_dot.tolist(), sch.r_ddot.tolist()
-    Q, O = sch.q_in.tolist(), sch.outlet1.tolist()
+    T, R, RD, RDD, Q, O = sch.lists()
     H1, H2 = [m1] * (n + 1), [m2] * (n + 1)
     U: list[float] = [0.0] * n
     UA: list[float] = [0.0] * n
@@ -395,25 +393,43 @@ def _check_fields(struct_type, cols: Mapping[str, Any], what: str):
             raise ValueError(f"simulate_batch: {what} has no field {f!r} (fields: {', '.join(struct_type.__struct_fields__)})")
 
 
+def variant_params(scenario: Scenario, law_cfg, spec, plant: Mapping[str, np.ndarray],
+                   model: Mapping[str, np.ndarray], gains: Mapping[str, np.ndarray], b: int):
+    """(the true plant's coefficients, the law's prepared parameters) of B variants: ``plant`` /
+    ``model`` / ``gains`` map a PlantParams field (of the true plant / the controller's model) or
+    a field of ``law_cfg`` to B values. Each variant's are computed exactly as a single run
+    computes them (scalar code), then stacked along B: the same bits as the single runs; with
+    nothing varied, the single run's own."""
+    ts = float(scenario.ts_s)
+    base_plant, base_model = scenario.plant_params(), scenario.model_params()
+    if plant:
+        k_true = _stack([plant_model.coefficients(_replaced(base_plant, plant, i)) for i in range(b)], "Coeffs")
+    else:
+        k_true = plant_model.coefficients(base_plant)
+    if model or gains:
+        P = _stack([spec.prepare(_replaced(law_cfg, gains, i), plant_model.coefficients(_replaced(base_model, model, i)), ts)
+                    for i in range(b)], "prepared law params")
+    else:
+        P = spec.prepare(law_cfg, plant_model.coefficients(base_model), ts)
+    return k_true, P
+
+
+def command_range(law_cfg, gains: Mapping[str, np.ndarray]) -> tuple[float, float]:
+    """The range (V) every variant's law keeps its finite commands in: its gains' [u_min_v,
+    u_max_v] (a registry law clamps to them: the step contract of :mod:`agents.controller`), the
+    widest over the variants where ``gains`` varies them. For SafetyBatch's fast path."""
+    lo = float(np.min(gains["u_min_v"])) if "u_min_v" in gains else float(law_cfg.u_min_v)
+    hi = float(np.max(gains["u_max_v"])) if "u_max_v" in gains else float(law_cfg.u_max_v)
+    return lo, hi
+
+
 def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarray]], b: int,
                  trace: bool, metrics: bool) -> dict[str, Any]:
     """The closed loop of B variants in the documented step order (one block, numpy along B)."""
     spec = law_spec(law_cfg)
     sch = schedule(scenario)
     n, ts, sub = scenario.n_samples, float(scenario.ts_s), int(scenario.substeps)
-    # Each variant's plant coefficients and law parameters are computed exactly as a single run
-    # computes them (scalar code), then stacked along B: the same bits as the single runs.
-    base_plant, base_model = scenario.plant_params(), scenario.model_params()
-    if cols["plant"]:
-        k_true = _stack([plant_model.coefficients(_replaced(base_plant, cols["plant"], i)) for i in range(b)], "Coeffs")
-    else:
-        k_true = plant_model.coefficients(base_plant)
-    if cols["model"] or cols["gains"]:
-        P = _stack([spec.prepare(_replaced(law_cfg, cols["gains"], i),
-                                 plant_model.coefficients(_replaced(base_model, cols["model"], i)), ts)
-                    for i in range(b)], "prepared law params")
-    else:
-        P = spec.prepare(law_cfg, plant_model.coefficients(base_model), ts)
+    k_true, P = variant_params(scenario, law_cfg, spec, cols["plant"], cols["model"], cols["gains"], b)
     init = cols["initial"]
     h1 = init["h1_cm"] if "h1_cm" in init else np.full(b, float(scenario.initial.h1_cm))
     h2 = init["h2_cm"] if "h2_cm" in init else np.full(b, float(scenario.initial.h2_cm))
@@ -422,21 +438,18 @@ def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarr
     noisy, E1, E2, qc, measure = _readings(scenario, n)
     m1, m2 = (measure(h1, E1[0], qc), measure(h2, E2[0], qc)) if noisy else (h1, h2)
     smp, ref = LevelsSample(0.0, 0, m1, m2), ReferenceSample()
-    T, R, RD, RDD = sch.t.tolist(), sch.r.tolist(), sch.r_dot.tolist(), sch.r_ddot.tolist()
-    Q, O = sch.q_in.tolist(), sch.outlet1.tolist()
+    T, R, RD, RDD, Q, O = sch.lists()
     if trace:
         H1, H2, U = np.empty((n + 1, b)), np.empty((n + 1, b)), np.empty((n, b))
         H1[0], H2[0] = m1, m2
         I: list[Any] = [None] * n
     if metrics:  # streamed to one kernel per variant in chunks of c samples (chunk-invariant figures)
-        from agents.metrics.kernel import MetricsBatch
-
         mb = MetricsBatch.from_scenario(b, scenario)
         c = max(1, min(n, METRICS_CHUNK_VALUES // b))
         C1, C2, CU = np.empty((c, b)), np.empty((c, b)), np.empty((c, b))
         j = k0 = 0
     law_step, one_step = spec.step, closed_step
-    guard = SafetyBatch(rules_of(SafetyLimits(), ts), b)
+    guard = SafetyBatch(rules_of(SafetyLimits(), ts), b, command_range(law_cfg, cols["gains"]))
     t0 = time.perf_counter()
     state = spec.init(P, smp)
     for k in range(n):
@@ -536,9 +549,6 @@ def simulate_batch(scenario: Scenario, law_cfg, *, plant: Mapping[str, Sequence[
     if workers == 1:
         out = _run_blocks(scenario, law_cfg, cols, b, trace, metrics, block)
     else:
-        import concurrent.futures as cf
-        import multiprocessing as mp
-
         bounds = np.linspace(0, b, workers + 1).astype(int)
         jobs = [(scenario, law_cfg, _slice_cols(cols, lo, hi), int(hi - lo), trace, metrics, block)
                 for lo, hi in zip(bounds[:-1], bounds[1:])]
@@ -596,9 +606,7 @@ VALUE is a TOML literal (5, 0.1, true, "text", [1, 2]); bare text is taken as a 
 
 
 def _epilog() -> str:
-    from agents.scenario import SCENARIO_DIR
-
-    reg = _registry()
+    reg = registry
     scen = ", ".join(sorted(f.stem for f in SCENARIO_DIR.glob("*.toml"))) or "(none)"
     laws = []
     for name, spec in reg.LAWS.items():
@@ -626,7 +634,7 @@ def route_overrides(items: Sequence[str], laws: Sequence[str]) -> list[str]:
     """Scenario overrides from ``--set`` items: ``controller.FIELD=V`` becomes
     ``controllers.<law>.FIELD=V`` for each selected law whose gains have FIELD (ConfigError naming
     FIELD and the laws' fields if none has it); every other item is kept as it is."""
-    reg = _registry()
+    reg = registry
     out: list[str] = []
     for item in items:
         key, sep, value = item.partition("=")
@@ -649,8 +657,6 @@ def run_comparison(scenario: Scenario, laws: Sequence[str], out_dir: str | Path 
                    *, log=print) -> tuple[Path | None, dict[str, Any], list[RunResult]]:
     """Simulate ``scenario`` under each law (its scenario gains), write DIR/summary.json and one
     DIR/<rig>.npz per run (when ``out_dir`` is not None); return (dir, summary document, results)."""
-    from agents.summary import build_run_entry, write_summary
-
     results, entries = [], []
     for law in laws:
         t0 = time.perf_counter()
@@ -691,26 +697,19 @@ def cli(argv: list[str]) -> int:
         if args.laws:
             laws = list(args.laws)
         else:  # the scenario's own laws (an open-loop experiment names its law), else the paper's three
-            from agents.scenario import find
-            from agents.core.config import read_toml
-
             named = read_toml(find(args.scenario)).get("laws")
             laws = list(named) if isinstance(named, list) and named else list(DEFAULT_LAWS)
         for law in laws:
-            _registry().get(law)
+            registry.get(law)
         dup = sorted({law for law in laws if laws.count(law) > 1})
         if dup:
             raise ConfigError(f"--controller {dup[0]!r} given more than once")
         scenario = load_scenario(args.scenario, route_overrides(args.overrides, laws))
-        from agents.summary import default_out_dir
-
         out = Path(args.out) if args.out else default_out_dir(scenario.name)
         out, summary, results = run_comparison(scenario, laws, out)
     except (ConfigError, ValueError) as e:
         print(f"twotank simulate: error: {e}", file=sys.stderr)
         return 2
-    from agents.summary import format_table
-
     print(format_table(summary))
     print()
     for res in results:

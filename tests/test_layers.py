@@ -56,8 +56,20 @@ EXPLICIT = {
 IO_PACKAGES = {"zenoh", "rerun", "serial", "mcap"}
 #: The only modules that import others by name (importlib.import_module).
 DYNAMIC_IMPORTERS = {"agents.runtime.registry", "agents.cli"}
-#: Longest function (def .. last line) in agents/, lines.
+#: Longest function (def .. last line) in agents/ and twotank_msgs/, lines.
 MAX_FUNCTION_LINES = 80
+#: TEMPORARY: files another helper is rewriting right now (issue 9, item 4), exempt from the
+#: function-length and the import-placement rules until that lands: file → who and why. Remove an
+#: entry when its file passes both (test_pending_files_still_need_it fails on a stale entry).
+PENDING = {
+    "agents/launcher.py": "launcher: run (293 lines) is being split into topology, supervisor, "
+                          "trace collection and outputs; its 22 in-function imports move with it",
+    "agents/controller/agent.py": "shells: body (88 lines) becomes handlers registered per stream",
+    "agents/metrics/agent.py": "shells: body (92 lines) becomes handlers registered per stream",
+    "agents/recorder/agent.py": "shells: make_body/body (155/150 lines, 2 in-function imports) become handlers",
+    "agents/rig/emulator.py": "rig: serve (84 lines) and its in-function import are being reworked",
+    "agents/rig/boardsim.py": "rig: its in-function import is being reworked",
+}
 
 
 def layer_of(mod: str) -> str | None:
@@ -204,3 +216,112 @@ def test_an_agent_importing_another_agents_shell_is_reported(tmp_path):
     fake.write_text("from agents.plant.agent import PlantAgentConfig\nfrom agents.plant.safety import Safety\n")
     bad = upward_edges([("agents.rig.agent", fake)])
     assert bad == [f"{fake}:1: agent agents.rig.agent imports another agent's module agents.plant.agent"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Functions short enough to hold in one's head; imports at the top unless a comment says why.
+
+
+def _rel(path: Path) -> str:
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
+def long_functions(mods) -> list[str]:
+    """One line per function (def .. its last line) longer than MAX_FUNCTION_LINES, in ``mods``."""
+    bad = []
+    for _, path in mods:
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    bad.append(f"{_rel(path)}:{node.lineno}: {node.name} is {n} lines (at most {MAX_FUNCTION_LINES})")
+    return bad
+
+
+def _reason(line: str) -> bool:
+    """Whether a source line carries a comment that says something (a pragma alone says nothing)."""
+    if "#" not in line:
+        return False
+    text = line.split("#", 1)[1]
+    for pragma in ("noqa", "type:", "pragma"):
+        if pragma in text:
+            text = text.split(pragma, 1)[0]
+    return sum(ch.isalpha() for ch in text) >= 10
+
+
+def _import_line(line: str) -> bool:
+    return line.lstrip().startswith(("import ", "from "))
+
+
+def late_imports(mods) -> list[str]:
+    """One line per import inside a function without a comment giving its reason: on its line or
+    on the line just above (for a group of import lines: on one of the group or the line above it)."""
+    bad = []
+    for mod, path in mods:
+        lines = path.read_text(encoding="utf-8").splitlines()
+        seen = set()
+        for line, name, in_func in imports(mod, path):
+            if not in_func or line in seen:
+                continue
+            seen.add(line)
+            i = line - 1
+            ok = _reason(lines[i])
+            while not ok and i > 0:  # up through the group of import lines, to the line above it
+                i -= 1
+                ok = _reason(lines[i])
+                if not _import_line(lines[i]):
+                    break
+            if not ok:
+                bad.append(f"{_rel(path)}:{line}: {name} imported inside a function with no comment giving "
+                           f"the reason (a measured start-up cost, an optional extra): move it to the top")
+    return bad
+
+
+def _checked():
+    return [(m, p) for m, p in MODULES if _rel(p) not in PENDING]
+
+
+def test_no_function_longer_than_the_limit():
+    bad = long_functions(_checked())
+    assert not bad, "split these functions:\n" + "\n".join(bad)
+
+
+def test_imports_at_the_top_unless_a_comment_says_why():
+    bad = late_imports(_checked())
+    assert not bad, "\n".join(bad)
+
+
+def test_pending_files_still_need_it():
+    """The PENDING allowlist is temporary: each entry names a file that exists and still breaks a rule."""
+    stale = []
+    for rel in PENDING:
+        path = ROOT / rel
+        mods = [(m, p) for m, p in MODULES if p == path]
+        if not mods:
+            stale.append(f"{rel}: no such module any more")
+        elif not long_functions(mods) and not late_imports(mods):
+            stale.append(f"{rel}: passes both rules now")
+    assert not stale, "remove these PENDING entries (tests/test_layers.py):\n" + "\n".join(stale)
+
+
+def test_the_checks_catch_a_long_function_and_a_late_import(tmp_path):
+    """The checkers themselves: a function of 81 lines and an uncommented function-level import are
+    reported by file, line and name; a commented one and a pragma-only one are told apart."""
+    fake = tmp_path / "mod.py"
+    body = "".join(f"    x{i} = {i}\n" for i in range(MAX_FUNCTION_LINES - 1))
+    fake.write_text('"""x"""\n\n\ndef short():\n' + body + "\n\ndef long():\n" + body + "    return 0\n")
+    assert long_functions([("agents.x", fake)]) == [
+        f"{fake}:{MAX_FUNCTION_LINES + 6}: long is {MAX_FUNCTION_LINES + 1} lines (at most {MAX_FUNCTION_LINES})"]
+    fake.write_text("def f():\n"
+                    "    import numpy  # lazy: numpy costs 80 ms at start-up\n"
+                    "    # lazy: the optional extra [report]\n"
+                    "    import matplotlib\n"
+                    "    import matplotlib.pyplot  # (a group: the comment above covers it)\n"
+                    "    x = 1\n"
+                    "    import json  # noqa: F401\n"
+                    "    from os import path\n")
+    bad = late_imports([("agents.x", fake)])
+    assert [b.split(": ")[0:2] for b in bad] == [[f"{fake}:7", "json imported inside a function with no comment giving "
+                                                 "the reason (a measured start-up cost, an optional extra)"],
+                                                [f"{fake}:8", "os.path imported inside a function with no comment "
+                                                 "giving the reason (a measured start-up cost, an optional extra)"]], bad

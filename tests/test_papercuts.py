@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from agents import monitor
-from agents.runtime.config import ConfigError
+from agents.core.config import ConfigError
 from agents.runtime.paramcli import clamp_warnings, read_password
 from agents.runtime.toolsession import normalize_endpoint, wait_reachable
 from agents.launcher import free_port

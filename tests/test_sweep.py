@@ -72,6 +72,41 @@ def test_sweep_block_equals_simulate_bit_for_bit(law):
         assert out["interlock_trips"][i] == 0
 
 
+@pytest.mark.parametrize("case", ["u_max_v", "overflow"])
+def test_sweep_block_equals_simulate_with_safety_limits_and_an_overflow_trip(case):
+    """The sweep's plant side is the Safety kernel through agents.loop's step, as simulate's: with a
+    non-default [safety] pump range (commands clamped to [0.5, 7.5] V), and when the overflow
+    interlock trips (11-12 V open loop past a 25 cm interlock), a variant equals simulate with the
+    same limits, bit for bit."""
+    from agents.core.limits import SafetyLimits
+
+    if case == "u_max_v":
+        name, sets, law, cols, vals = "experiment-external", ["duration_s=400"], "ibc", "plant", [0.85, 1.1]
+        limits = SafetyLimits(u_max_v=7.5, u_min_v=0.5)
+    else:
+        name, sets, law, cols, vals = "step-10cm", ["duration_s=400", "plant.preset=table1"], "constant", "gains", [12.0, 11.0]
+        limits = SafetyLimits(overflow_cm=25.0, overflow_release_cm=24.0)
+    sc = load_scenario(name, sets)
+    key = "Kp_scale" if cols == "plant" else "u_v"
+    out = run_block(sc, sc.gains(law), {cols: {key: np.array(vals)}}, 2, limits=limits)
+    for i, v in enumerate(vals):
+        over = f"plant.Kp_scale={v!r}" if cols == "plant" else f"controllers.constant.u_v={v!r}"
+        one = load_scenario(name, [*sets, over])
+        res = SIM.simulate(one, one.gains(law), safety=limits)
+        # the sweep's metrics see u as commanded (simulate's the voltage applied): the same kernel
+        # on simulate's readings and commands
+        n = one.n_samples
+        want = from_metrics(SIM.compute_metrics(one, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u))
+        bad = [k for k, x in want.items() if not same(out[k][i], x)]
+        assert not bad, (case, i, bad[:5])
+        assert not same(res.u, res.u_applied)
+        assert out["final_h1_cm"][i] == res.final_h1 and out["final_h2_cm"][i] == res.final_h2
+        if case == "u_max_v":
+            assert res.u_applied.max() <= 7.5 and (res.u > 7.5).any()  # the limit is what bit
+        else:
+            assert out["interlock_trips"][i] >= 1 and (res.u_applied == 0.0).any() and (res.u > 0).all()
+
+
 def _variant_cols(lo, hi, n=23):
     rng = np.random.default_rng(7)
     kp, s1 = rng.uniform(0.85, 1.15, n), rng.uniform(0.85, 1.15, n)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import msgspec
+import msgspec.inspect as mi
 
 T = TypeVar("T")
 
@@ -33,8 +34,6 @@ def _dotted(msg: str) -> str:
 
 def _candidates(t, part: str) -> list:
     """The types one path step (a field name or an index) leads to from the msgspec type info ``t``."""
-    import msgspec.inspect as mi
-
     if isinstance(t, mi.UnionType):
         return [x for m in t.types for x in _candidates(m, part)]
     if isinstance(t, (mi.StructType, mi.DataclassType)):
@@ -47,8 +46,6 @@ def _candidates(t, part: str) -> list:
 
 
 def _literals(t) -> list:
-    import msgspec.inspect as mi
-
     if isinstance(t, mi.LiteralType):
         return list(t.values)
     if isinstance(t, mi.EnumType):
@@ -60,8 +57,6 @@ def _literals(t) -> list:
 
 def enum_choices(typ: type, where: str) -> list:
     """The values a Literal/Enum field at the dotted path ``where`` (``rigs[0].mode``) of ``typ`` takes."""
-    import msgspec.inspect as mi
-
     types = [mi.type_info(typ)]
     for part in re.findall(r"[^.\[\]]+", where):
         types = [x for t in types for x in _candidates(t, part)]

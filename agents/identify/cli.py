@@ -21,7 +21,15 @@ import math
 import sys
 from pathlib import Path
 
-from agents.identify.kernel import DEFAULT_FIT, PARAMS, Physical, plant_of
+import msgspec
+
+from agents.core.config import ConfigError
+from agents.identify import report
+from agents.identify.fit import FitError, fit
+from agents.identify.kernel import DEFAULT_FIT, PARAMS, Physical, physical_of, plant_of
+from agents.identify.recording import RecordingError, read
+from agents.plant.model import preset
+from agents.scenario import load_model_file
 
 EXIT_NOT_IDENTIFIED = 3
 
@@ -45,8 +53,6 @@ def _toml_value(v) -> str:
 def model_file_text(res, sources: list[str]) -> str:
     """The model file of a fit: the identified plant (every PlantParams field, written plainly: the
     effective outlet diameters, scale factors 1) and an ``[identification]`` table with the figures."""
-    import msgspec
-
     p = plant_of(res.identified, res.prior_params)
     ph = res.identified
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
@@ -167,25 +173,16 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("--force", action="store_true", help="write the model file even if a parameter is not identified")
     args = ap.parse_args(argv)
 
-    from agents.identify.fit import FitError, fit
-    from agents.identify.recording import RecordingError, read
-    from agents.plant.model import preset
-    from agents.core.config import ConfigError
-
     try:
         if not 0.0 <= args.holdout < 0.9:
             raise FitError(f"--holdout must be in [0, 0.9), got {args.holdout!r}")
         if args.prior.endswith(".toml") or Path(args.prior).exists():
-            from agents.scenario import load_model_file
-
             prior = load_model_file(args.prior)
         else:
             prior = preset(args.prior)
         fixed = _parse_fixed(args.start)
         recs = read(args.recordings, args.rig)
         names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
-        from agents.identify.kernel import physical_of
-
         start = Physical(**{**physical_of(prior)._asdict(), **fixed})
         print(f"twotank identify: {len(recs)} recording(s), fitting {', '.join(names)} "
               f"(simulation error; last {100 * args.holdout:g} % of each held out)", file=sys.stderr, flush=True)
@@ -203,8 +200,6 @@ def cli(argv: list[str]) -> int:
     print("\n".join(table(res)))
     if not res.success:
         print(f"twotank identify: warning: the optimiser stopped without converging: {res.message}", file=sys.stderr)
-    from agents.identify import report
-
     written = report.write(res, report_dir, stem=out.stem)
     print(f"fit report: {', '.join(str(p) for p in written)}")
     if res.not_identified:

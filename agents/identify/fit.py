@@ -96,18 +96,12 @@ def fit(recordings: list[Recording], prior: PlantParams, names=DEFAULT_FIT, *, h
         start: Physical | None = None, max_rel_ci: float = 0.05, substeps: int = 1) -> FitResult:
     """Fit ``names`` (of :data:`PARAMS`) to ``recordings`` starting from ``prior`` (the parameters
     not fitted stay at ``start``, default the prior's: no dead zone, no offsets)."""
+    # lazy: scipy.optimize costs ~0.3 s to import, and scipy is an optional extra ([test]): the
+    # module (and `twotank identify --help`) loads without it
     from scipy.optimize import least_squares
 
     names = tuple(names)
-    bad = [n for n in names if n not in PARAMS]
-    if bad or not names:
-        raise FitError(f"--fit: unknown parameter(s) {', '.join(bad) or '(none given)'}; known: {', '.join(PARAMS)}")
-    if len(set(names)) != len(names):
-        raise FitError(f"--fit: a parameter is named twice in {', '.join(names)}")
-    if not 0.0 <= holdout < 0.9:
-        raise FitError(f"--holdout must be in [0, 0.9), got {holdout!r}")
-    if not recordings:
-        raise FitError("no recording to fit")
+    _check(recordings, names, holdout)
     p0 = physical_of(prior)
     base = start or p0
     U = [r.u.tolist() for r in recordings]
@@ -149,6 +143,32 @@ def fit(recordings: list[Recording], prior: PlantParams, names=DEFAULT_FIT, *, h
     sol = least_squares(residuals, x_init, bounds=(lo, hi), method="trf", x_scale="jac",
                         xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=30 * (len(x_init) + 1))
     ph, x0s = unpack(sol.x)
+    m = sol.fun.size
+    ci95, notid, corr = _intervals(sol, names, p0, ph, max_rel_ci)
+    fits = [_recording_fit(rec, ph, base, prior, U[i], x0s[i], kh[i], M1[i], M2[i], substeps)
+            for i, rec in enumerate(recordings)]
+    return FitResult(names=names, prior=base, identified=ph, ci95=ci95, not_identified=notid, fits=fits,
+                     prior_params=prior, holdout=holdout, n_residuals=m, rms_cm=math.sqrt(float(sol.fun @ sol.fun) / m),
+                     success=bool(sol.success), message=str(sol.message), nfev=int(sol.nfev), correlations=corr)
+
+
+def _check(recordings, names: tuple, holdout: float) -> None:
+    """FitError naming what is wrong with the arguments of :func:`fit`."""
+    bad = [n for n in names if n not in PARAMS]
+    if bad or not names:
+        raise FitError(f"--fit: unknown parameter(s) {', '.join(bad) or '(none given)'}; known: {', '.join(PARAMS)}")
+    if len(set(names)) != len(names):
+        raise FitError(f"--fit: a parameter is named twice in {', '.join(names)}")
+    if not 0.0 <= holdout < 0.9:
+        raise FitError(f"--holdout must be in [0, 0.9), got {holdout!r}")
+    if not recordings:
+        raise FitError("no recording to fit")
+
+
+def _intervals(sol, names: tuple, p0: Physical, ph: Physical, max_rel_ci: float):
+    """(95 % half-widths in each parameter's unit, the not-identified ones with the reason, the
+    correlations of the estimates) from the least-squares solution ``sol`` (see the module docstring)."""
+    n_theta = len(names)
     m, p = sol.fun.size, sol.x.size
     s2 = float(sol.fun @ sol.fun) / max(1, m - p)
     # covariance through the SVD of J (in the fitted coordinates)
@@ -183,18 +203,18 @@ def fit(recordings: list[Recording], prior: PlantParams, names=DEFAULT_FIT, *, h
             for b in range(a + 1, n_theta):
                 if sd[a] > 0 and sd[b] > 0 and not (undetermined[a] or undetermined[b]):
                     corr[f"{names[a]}/{names[b]}"] = float(cov[a, b] / (sd[a] * sd[b]))
-    fits = []
-    for i, rec in enumerate(recordings):
-        y1, y2 = (np.asarray(v) for v in simulate(ph, prior, U[i], rec.ts_s, x0s[i], substeps))
-        q1, q2 = simulate(base, prior, U[i], rec.ts_s, (float(rec.h1[0]), float(rec.h2[0])), substeps)
-        k = kh[i]
-        rf = (_rms(y1[:k] - M1[i][:k]), _rms(y2[:k] - M2[i][:k]))
-        rh = (_rms(y1[k:] - M1[i][k:]), _rms(y2[k:] - M2[i][k:])) if k < rec.n + 1 else None
-        fits.append(RecordingFit(rec, y1, y2, (float(x0s[i][0]), float(x0s[i][1])), k, rf, rh,
-                                 np.asarray(q1), np.asarray(q2)))
-    return FitResult(names=names, prior=base, identified=ph, ci95=ci95, not_identified=notid, fits=fits,
-                     prior_params=prior, holdout=holdout, n_residuals=m, rms_cm=math.sqrt(float(sol.fun @ sol.fun) / m),
-                     success=bool(sol.success), message=str(sol.message), nfev=int(sol.nfev), correlations=corr)
+    return ci95, notid, corr
+
+
+def _recording_fit(rec, ph: Physical, base: Physical, prior: PlantParams, u: list, x0, k: int, m1, m2,
+                   substeps: int) -> RecordingFit:
+    """One recording's simulation under the identified ``ph`` from its fitted x0 (cm) and under the
+    start ``base``, with the residual RMS (cm) of the fitted part (samples < k) and of the held-out rest."""
+    y1, y2 = (np.asarray(v) for v in simulate(ph, prior, u, rec.ts_s, x0, substeps))
+    q1, q2 = simulate(base, prior, u, rec.ts_s, (float(rec.h1[0]), float(rec.h2[0])), substeps)
+    rf = (_rms(y1[:k] - m1[:k]), _rms(y2[:k] - m2[:k]))
+    rh = (_rms(y1[k:] - m1[k:]), _rms(y2[k:] - m2[k:])) if k < rec.n + 1 else None
+    return RecordingFit(rec, y1, y2, (float(x0[0]), float(x0[1])), k, rf, rh, np.asarray(q1), np.asarray(q2))
 
 
 __all__ = ["ABS_CI_LIMIT", "FitError", "FitResult", "METHOD", "RecordingFit", "fit"]

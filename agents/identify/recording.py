@@ -25,6 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.recorder import archive
+from agents.simulate import load_trace
+from agents.summary import read_summary
+from twotank_msgs.codec import BadMessage, Decoder
+
 
 class RecordingError(ValueError):
     """A recording that cannot be read or used, naming the file and what is wrong."""
@@ -84,9 +89,6 @@ def _check(rec: Recording) -> Recording:
 
 def read_run_dir(d: Path, rig: str | None = None) -> list[Recording]:
     """The recordings of a run directory (one per rig, or only ``rig``)."""
-    from agents.simulate import load_trace
-    from agents.summary import read_summary
-
     if not (d / "summary.json").is_file():
         arch = sorted(d.glob("*.mcap"))
         if not arch:
@@ -122,9 +124,6 @@ def read_run_dir(d: Path, rig: str | None = None) -> list[Recording]:
 
 def read_mcap(path: Path, rig: str | None = None) -> list[Recording]:
     """The recordings of an MCAP archive (one per rig that has levels, or only ``rig``)."""
-    from agents.recorder import archive
-    from twotank_msgs.codec import BadMessage, Decoder
-
     dec_lv, dec_pu = Decoder("levels"), Decoder("pump")
     levels: dict[str, dict[int, object]] = {}
     pumps: dict[str, dict[int, float]] = {}

@@ -53,11 +53,11 @@ def write(res, out_dir: str | Path, stem: str = "model") -> list[Path]:
 
 
 def _figure(res, path: Path) -> Path | None:
-    try:
+    try:  # lazy: matplotlib is the optional extra [report] (and ~0.1 s of import): no PNG without it
         import matplotlib
 
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # (after use("Agg"): the same optional extra)
     except ImportError:
         return None
     n = len(res.fits)

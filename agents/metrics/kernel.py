@@ -68,6 +68,7 @@ import math
 
 import numpy as np
 
+from agents.scheduler.kernel import plateaus
 from twotank_msgs.messages import DisturbanceMetrics, Metrics, PlateauMetrics
 
 _SCALARS = (float, int)
@@ -87,8 +88,27 @@ def _cross(t0: float, y0: float, t1: float, y1: float, level: float) -> float:
     return t0 + (level - y0) / (y1 - y0) * (t1 - t0)
 
 
-class _Plateau:
-    """Accumulators of one plateau."""
+def windows(plateaus, disturbances):
+    """The plateaus in time order, each with the end of its response window (s: its end, or the
+    start of the first disturbance that begins inside [t_ramp, t_end)); and the disturbances in
+    time order, each with the end of its window (s: that of the plateau whose [t_ramp, t_end) holds
+    its start, else inf) and that plateau's level (cm, None if none). Shared with the batch
+    metrics (:mod:`agents.sweep.metrics`)."""
+    plats = sorted(plateaus, key=lambda p: p.t_start_s)
+    events = sorted(disturbances, key=lambda e: e.t_start_s)
+    out_p = [(p, min([p.t_end_s, *[e.t_start_s for e in events if p.t_ramp_s <= e.t_start_s < p.t_end_s]]))
+             for p in plats]
+    out_d = []
+    for e in events:
+        home = [p for p in plats if p.t_ramp_s <= e.t_start_s < p.t_end_s]
+        out_d.append((e, home[0].t_end_s if home else math.inf, float(home[0].r_cm) if home else None))
+    return out_p, out_d
+
+
+class PlateauWindows:
+    """One plateau: its step's levels and its windows on the sample time t (a sample is in [a, b)
+    when its midpoint t + Ts/2 is, i.e. t in [a - Ts/2, b - Ts/2)); ``half`` = Ts/2 (s). The base
+    of the accumulators here and of the batch ones (:mod:`agents.sweep.metrics`)."""
 
     def __init__(self, p, t_resp_end: float, half: float, window_s: float, band_pct: float):
         self.r, self.r_prev = float(p.r_cm), float(p.r_prev_cm)
@@ -98,10 +118,38 @@ class _Plateau:
         self.l10 = self.r_prev + 0.1 * step
         self.l90 = self.r_prev + 0.9 * step
         self.band = band_pct / 100.0 * self.r
-        # window bounds on the sample time t (midpoint t + Ts/2 in [a, b) <=> t in [a - Ts/2, b - Ts/2))
         self.resp = (self.t_ramp - half, t_resp_end - half)
         self.tail = (max(self.t_start, self.t_end - window_s) - half, self.t_end - half)
         self.hold = (self.t_start - half, self.t_end - half)
+
+
+class DisturbanceWindows:
+    """One disturbance starting at ``t_start`` (s): its window up to ``t_win_end`` and the
+    ``window_s`` before it (on the sample time, as :class:`PlateauWindows`), the reference level of
+    its band (cm, None: the first window sample's r), the band's % and floor (cm)."""
+
+    def __init__(self, t_start: float, t_win_end: float, r_ref, half: float, window_s: float,
+                 band_pct: float, floor_cm: float):
+        self.t_start = t_start
+        self.win = (t_start - half, t_win_end - half)
+        self.pre = (t_start - window_s - half, t_start - half)
+        self.r_ref, self.band_pct, self.floor = r_ref, band_pct, floor_cm
+
+    def _chunk_window(self, t, e, acc):
+        """Add the chunk's samples before the start (``e``: signed error, cm) to the pre-disturbance
+        sum with ``acc``; return the index range (i0, i1) of its samples in the window."""
+        j0, j1 = np.searchsorted(t, self.pre)
+        if j1 > j0:
+            self.n_pre += int(j1 - j0)
+            self.s_pre = acc(self.s_pre, e[j0:j1])
+        return np.searchsorted(t, self.win)
+
+
+class _Plateau(PlateauWindows):
+    """Accumulators of one plateau."""
+
+    def __init__(self, p, t_resp_end: float, half: float, window_s: float, band_pct: float):
+        super().__init__(p, t_resp_end, half, window_s, band_pct)
         self.t10 = self.t90 = None
         self.prev = None  # (t, h1) of the latest response-window sample: crossing interpolation
         self.y_ext = None  # max h1 (upward step) / min h1 (downward) over response window and tail
@@ -207,15 +255,13 @@ class _Plateau:
         )
 
 
-class _Disturbance:
+class _Disturbance(DisturbanceWindows):
     """Accumulators of one disturbance event."""
 
     def __init__(self, kind: str, t_start: float, t_end: float, t_win_end: float, r_ref,
                  half: float, window_s: float, band_pct: float, floor_cm: float):
-        self.kind, self.t_start, self.t_end = kind, t_start, t_end
-        self.win = (t_start - half, t_win_end - half)
-        self.pre = (t_start - window_s - half, t_start - half)
-        self.r_ref, self.band_pct, self.floor = r_ref, band_pct, floor_cm
+        super().__init__(t_start, t_win_end, r_ref, half, window_s, band_pct, floor_cm)
+        self.kind, self.t_end = kind, t_end
         self.n_pre, self.s_pre = 0, 0.0  # signed e before the start: the pre-disturbance error
         self.e_pre = None  # its mean, fixed (with the band) at the first window sample
         self.band = None
@@ -252,11 +298,7 @@ class _Disturbance:
         self.seen = True
 
     def chunk(self, t, e, ae, r):
-        j0, j1 = np.searchsorted(t, self.pre)
-        if j1 > j0:
-            self.n_pre += int(j1 - j0)
-            self.s_pre = _acc(self.s_pre, e[j0:j1])
-        i0, i1 = np.searchsorted(t, self.win)
+        i0, i1 = self._chunk_window(t, e, _acc)
         if i1 <= i0:
             return
         ts, aes = t[i0:i1], ae[i0:i1]
@@ -318,19 +360,10 @@ class MetricsKernel:
         self.ts_s = float(ts_s)
         self.h_high_cm = float(h_high_cm)
         half = 0.5 * self.ts_s
-        plats = sorted(plateaus, key=lambda p: p.t_start_s)
-        events = sorted(disturbances, key=lambda e: e.t_start_s)
-        self._plateaus = []
-        for p in plats:
-            cut = [e.t_start_s for e in events if p.t_ramp_s <= e.t_start_s < p.t_end_s]
-            self._plateaus.append(_Plateau(p, min([p.t_end_s, *cut]), half, window_s, band_pct))
-        self._dists = []
-        for e in events:
-            home = [p for p in plats if p.t_ramp_s <= e.t_start_s < p.t_end_s]
-            t_win_end = home[0].t_end_s if home else math.inf
-            r_ref = float(home[0].r_cm) if home else None
-            self._dists.append(_Disturbance(_kind(e), float(e.t_start_s), float(e.t_end_s), t_win_end,
-                                            r_ref, half, window_s, band_pct, band_floor_cm))
+        plats, dists = windows(plateaus, disturbances)
+        self._plateaus = [_Plateau(p, t_resp_end, half, window_s, band_pct) for p, t_resp_end in plats]
+        self._dists = [_Disturbance(_kind(e), float(e.t_start_s), float(e.t_end_s), t_win_end, r_ref, half,
+                                    window_s, band_pct, band_floor_cm) for e, t_win_end, r_ref in dists]
         self.n = 0
         self._s_ae = self._s_e2 = self._s_u = self._s_u2 = self._s_tv = 0.0
         self._n_high = 0
@@ -340,8 +373,6 @@ class MetricsKernel:
     @classmethod
     def from_scenario(cls, scenario, **kw) -> "MetricsKernel":
         """The kernel of an ``agents.scenario.Scenario``: its plateaus, disturbances and Ts."""
-        from agents.scheduler.kernel import plateaus  # pure too; imported here to keep this module's deps minimal
-
         return cls(plateaus(scenario.reference, scenario.duration_s), scenario.disturbances,
                    scenario.ts_s, **kw)
 
@@ -479,8 +510,6 @@ class MetricsBatch:
     @classmethod
     def from_scenario(cls, n_variants: int, scenario, **kw) -> "MetricsBatch":
         """A batch for ``n_variants`` runs of an ``agents.scenario.Scenario``."""
-        from agents.scheduler.kernel import plateaus
-
         return cls(n_variants, plateaus(scenario.reference, scenario.duration_s), scenario.disturbances,
                    scenario.ts_s, **kw)
 
@@ -504,4 +533,4 @@ class MetricsBatch:
         return [k.snapshot(t, seq, final) for k in self.kernels]
 
 
-__all__ = ["MetricsBatch", "MetricsKernel"]
+__all__ = ["DisturbanceWindows", "MetricsBatch", "MetricsKernel", "PlateauWindows", "windows"]

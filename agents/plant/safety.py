@@ -207,14 +207,23 @@ class SafetyBatch:
     seq check never act; what remains is exactly Safety's: a non-finite command → 0 V, a finite
     one clamped to [u_min_v, u_max_v], and the overflow interlock with its hysteresis (on when
     max(h1, h2) >= overflow_cm, off when both < overflow_release_cm). Variant i gives the bits of a
-    Safety fed the same commands and levels. Counters are arrays of B counts."""
+    Safety fed the same commands and levels. Counters are arrays of B counts.
 
-    def __init__(self, rules: SafetyRules, b: int):
+    Speed: a sample whose commands are all finite and in range, with no interlock on and every
+    level below ``overflow_cm``, costs a few passes over B (the range check: min and max of u, or
+    with ``law_range`` inside the rules' range — the law's promise that its finite commands are
+    within that range, V — one sum; max(h1, h2) and its max); any other sample takes the
+    elementwise path (the same values either way)."""
+
+    def __init__(self, rules: SafetyRules, b: int, law_range: tuple[float, float] | None = None):
         if not rules.u_min_v < rules.u_max_v:
             raise ValueError(f"u_min_v ({rules.u_min_v}) must be < u_max_v ({rules.u_max_v})")
         self.rules = rules
+        self.b = b
+        self._law_inside = law_range is not None and rules.u_min_v <= law_range[0] and law_range[1] <= rules.u_max_v
         self.u_cmd = np.zeros(b)
         self.interlocked = np.zeros(b, dtype=bool)
+        self.any_interlocked = False  #: interlocked.any(), kept current by output
         self.rejected = np.zeros(b, dtype=np.int64)
         self.clamped = np.zeros(b, dtype=np.int64)
         self.interlock_trips = np.zeros(b, dtype=np.int64)
@@ -223,6 +232,10 @@ class SafetyBatch:
         """The commands of the B variants (V): clamped, or 0 V where not finite."""
         r = self.rules
         u = np.asarray(u_v, dtype=np.float64)
+        if (math.isfinite(u.sum()) if self._law_inside  # finite, so inside the law's range
+                else r.u_min_v <= u.min() and u.max() <= r.u_max_v):  # in range, so finite (NaN fails)
+            self.u_cmd = u
+            return []
         finite = np.isfinite(u)
         self.rejected += ~finite
         self.clamped += finite & ((u < r.u_min_v) | (u > r.u_max_v))
@@ -232,10 +245,14 @@ class SafetyBatch:
     def output(self, now_s: float, h1_cm, h2_cm) -> tuple[np.ndarray, list[SafetyEvent]]:
         """The voltages to apply (V, shape (B,)) given the levels (cm)."""
         r = self.rules
+        if not self.any_interlocked and np.maximum(h1_cm, h2_cm).max() < r.overflow_cm:
+            u = self.u_cmd  # nothing trips (a NaN level fails the test above: the full path decides)
+            return (u if u.ndim else np.full(self.b, u)), []
         hi = np.where(h1_cm > h2_cm, h1_cm, h2_cm)  # as Safety.output picks it (NaN included)
         on = np.where(self.interlocked, ~(hi < r.overflow_release_cm), hi >= r.overflow_cm)
         self.interlock_trips += on & ~self.interlocked
         self.interlocked = on
+        self.any_interlocked = bool(on.any())
         return np.where(on, 0.0, self.u_cmd), []
 
     def counters(self) -> dict[str, np.ndarray]:

@@ -22,7 +22,9 @@ from pathlib import Path
 from agents.cli import describe
 
 from . import archive
+from .recover import repair_rrd, rewrite_mcap
 from .rrd import RrdWriter
+from .traces import to_csv, to_foxglove
 
 
 def rigs_of(path: str | Path) -> tuple[list[str], dict[str, str], bool]:
@@ -112,8 +114,6 @@ def cli(argv: list[str]) -> int:
         return 2
     try:
         if args.mcap:
-            from .recover import rewrite_mcap
-
             r = rewrite_mcap(mcap, args.mcap)
             cut = "" if r["complete"] else f" (source {mcap.name} cut short: recovered up to its last flush)"
             print(f"{args.mcap}: {r['records']} records{cut}")
@@ -123,19 +123,13 @@ def cli(argv: list[str]) -> int:
             print(f"{args.rrd}: {r['records']} records, {r['rows']} rows, {r['bad']} undecodable, "
                   f"rigs {','.join(r['rigs'])}{cut}")
         elif args.rrd:
-            from .recover import repair_rrd
-
             r = repair_rrd(rrd, args.rrd)
             cut = "" if r["complete"] else f" (source cut short: {r['cut_bytes']} bytes of a torn frame left out)"
             print(f"{args.rrd}: {r['chunks']} chunks from {rrd.name}{cut}")
         if args.csv:
-            from .traces import to_csv
-
             r = to_csv(mcap, args.csv)
             print(f"{args.csv}: {len(r['files'])} CSV files, {r['rows']} rows, {r['bad']} undecodable")
         if args.foxglove:
-            from .traces import to_foxglove
-
             r = to_foxglove(mcap, args.foxglove, compression=args.compression)
             print(f"{args.foxglove}: {r['messages']} JSON messages for Foxglove, {r['bad']} undecodable")
     except ValueError as e:  # not an MCAP archive, an unreadable .rrd

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import re
 import tempfile
+import warnings
 from pathlib import Path
 
 from . import archive
@@ -86,8 +87,8 @@ def repair_rrd(source: str | Path, out: str | Path) -> dict:
     """Write ``out``, a valid ``.rrd`` with every whole chunk of ``source`` (a file cut short is cut
     at its last whole frame first); returns {"chunks", "complete" (of the source), "cut_bytes"}.
     ValueError naming ``source`` if nothing of it can be read."""
-    import warnings
-
+    # lazy: rerun costs ~0.4 s to import and only an .rrd repair needs it (the recorder's MCAP
+    # recovery and `twotank export --mcap/--csv/--foxglove` do not)
     from rerun.chunk import LazyChunkStream, RrdReader
 
     source, out = Path(source), Path(out)

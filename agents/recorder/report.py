@@ -17,6 +17,7 @@ significant digits in fixed point ("—": not defined, e.g. no rise time for a p
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import sys
 from pathlib import Path
@@ -98,8 +99,6 @@ def label_of(run: dict) -> str:
 def write_csv(path: Path, runs: list[dict], traces: dict) -> Path:
     """The figures' data, one row per sample k: t (s), r (cm), then per run h1, h2 (cm), u (V, held
     over [t_k, t_k+1): empty on the last sample) and error % (eq. 47)."""
-    import csv
-
     t = traces[runs[0]["rig"]]["t"]
     cols = {"t_s": t, "r_cm": traces[runs[0]["rig"]]["r"]}
     for r in runs:
@@ -126,108 +125,134 @@ FIG_FORMATS = ("png", "pdf", "svg")
 def figures(d: Path, summary: dict, traces: dict) -> list[Path]:
     """Write the figures of a run directory (PNG, PDF, SVG each) and their data as CSV; returns the
     PNG paths (the report links them). Raises ImportError without matplotlib."""
+    # lazy: matplotlib is the optional extra [report] (~0.1 s of import): the tables need none of it
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # (after use("Agg"): the same optional extra)
 
     runs = [r for r in summary.get("runs", []) if r["rig"] in traces]
     if not runs:
         return []
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    color = {r["rig"]: colors[i % len(colors)] for i, r in enumerate(runs)}
-    dists = runs[0]["metrics"].get("disturbances", [])
-    ref = traces[runs[0]["rig"]]
-    scen = summary.get("scenario", d.name)
-    paths: list[Path] = []
+    fig = _Figures(plt, d, summary, runs, traces)
     write_csv(d / "fig_data.csv", runs, traces)
+    _levels(fig)
+    _pump(fig)
+    _error(fig)
+    for i, dist in enumerate(fig.dists):
+        _disturbance(fig, i, dist)
+    return fig.paths
 
-    def save(fig, stem: str) -> None:
+
+class _Figures:
+    """What the figures of one run directory share: pyplot, the runs and their colours, the
+    reference, the disturbances, the scenario's name, and the PNGs written so far."""
+
+    def __init__(self, plt, d: Path, summary: dict, runs: list[dict], traces: dict):
+        self.plt, self.d, self.runs, self.traces = plt, d, runs, traces
+        colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+        self.color = {r["rig"]: colors[i % len(colors)] for i, r in enumerate(runs)}
+        self.dists = runs[0]["metrics"].get("disturbances", [])
+        self.ref = traces[runs[0]["rig"]]
+        self.scen = summary.get("scenario", d.name)
+        self.paths: list[Path] = []
+
+    def save(self, fig, stem: str) -> None:
         for ext in FIG_FORMATS:
-            fig.savefig(d / f"{stem}.{ext}", dpi=200, bbox_inches="tight")
-        plt.close(fig)
-        paths.append(d / f"{stem}.png")
+            fig.savefig(self.d / f"{stem}.{ext}", dpi=200, bbox_inches="tight")
+        self.plt.close(fig)
+        self.paths.append(self.d / f"{stem}.png")
 
-    def shade(ax, with_label: bool) -> None:
-        for i, dist in enumerate(dists):
+    def shade(self, ax, with_label: bool) -> None:
+        for i, dist in enumerate(self.dists):
             ax.axvspan(dist["t_start_s"], dist["t_end_s"], color="0.6", alpha=0.25, lw=0,
                        label="disturbance" if with_label and i == 0 else None)
 
-    def finish(ax, ylabel: str, legend: bool = True) -> None:
-        ax.set_ylabel(ylabel)
-        ax.grid(True, alpha=0.3)
-        ax.margins(x=0)
-        if legend:  # outside the data, right of the axes
-            ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    def overlay(self, height_in: float, draw, title: str, ylabel: str, stem: str) -> None:
+        """One axes over the whole run (``draw(ax)`` plots the laws), the disturbances shaded."""
+        fig, ax = self.plt.subplots(figsize=(9, height_in))
+        self.shade(ax, True)
+        draw(ax)
+        ax.set_xlabel("t (s)")
+        ax.set_title(f"{self.scen}: {title}", fontsize=10, loc="left")
+        _finish(ax, ylabel)
+        self.save(fig, stem)
 
-    def pump_line(ax, tr, run, lw=0.8):
+    def pump_line(self, ax, tr, run, lw=0.8):
         u = tr["u"]
-        ax.step(tr["t"][: len(u)], u, where="post", lw=lw, color=color[run["rig"]], alpha=0.75, label=label_of(run))
+        ax.step(tr["t"][: len(u)], u, where="post", lw=lw, color=self.color[run["rig"]], alpha=0.75,
+                label=label_of(run))
 
-    # --- one axes per quantity, the laws overlaid ---------------------------------------------------
-    fig, ax = plt.subplots(figsize=(9, 3.6))
-    shade(ax, True)
-    ax.plot(ref["t"], ref["r"], "k--", lw=1.2, label="reference r", zorder=5)  # on top of the h1s
-    for run in runs:
-        tr = traces[run["rig"]]
-        ax.plot(tr["t"], tr["h1"], lw=1.4, color=color[run["rig"]], label=f"h1, {label_of(run)}")
-    ax.set_xlabel("t (s)")
-    ax.set_title(f"{scen}: level h1 of tank 1", fontsize=10, loc="left")
-    finish(ax, "h1 (cm)")
-    save(fig, "fig_levels")
 
-    fig, ax = plt.subplots(figsize=(9, 3.2))
-    shade(ax, True)
-    for run in runs:
-        pump_line(ax, traces[run["rig"]], run)
-    ax.set_ylim(-0.5, 12.5)
-    ax.set_xlabel("t (s)")
-    ax.set_title(f"{scen}: pump voltage u (0..12 V)", fontsize=10, loc="left")
-    finish(ax, "u (V)")
-    save(fig, "fig_pump")
+def _finish(ax, ylabel: str, legend: bool = True) -> None:
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3)
+    ax.margins(x=0)
+    if legend:  # outside the data, right of the axes
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
 
-    fig, ax = plt.subplots(figsize=(9, 3.2))
-    shade(ax, True)
-    hi = 1.0
-    for run in runs:
-        tr = traces[run["rig"]]
-        e = error_pct(tr["h1"], tr["r"])
-        ax.plot(tr["t"], e, lw=1.0, color=color[run["rig"]], label=label_of(run))
-        if np.isfinite(e).any():
-            hi = max(hi, float(np.nanpercentile(e, 99)))
-    ax.set_ylim(0, 1.1 * hi)
-    ax.set_xlabel("t (s)")
-    ax.set_title(f"{scen}: tracking error |h1 − r| / r · 100 (eq. 47)", fontsize=10, loc="left")
-    finish(ax, "error (%)")
-    save(fig, "fig_error")
 
-    # --- zoomed around each disturbance: h1 − r, u, error on a shared time window ------------------
-    for i, dist in enumerate(dists):
-        t0, t1 = dist["t_start_s"], dist["t_end_s"]
-        lo, hi_t = t0 - max(20.0, 0.5 * (t1 - t0)), t1 + max(60.0, 2.0 * (t1 - t0))
-        fig, axes = plt.subplots(3, 1, figsize=(9, 6.4), sharex=True)
-        for ax in axes:
-            ax.axvspan(t0, t1, color="0.6", alpha=0.25, lw=0, label=f"{dist['kind']} ({t0:g}–{t1:g} s)")
-        for run in runs:
-            tr = traces[run["rig"]]
-            m = (tr["t"] >= lo) & (tr["t"] <= hi_t)
-            axes[0].plot(tr["t"][m], (tr["h1"] - tr["r"])[m], lw=1.3, color=color[run["rig"]], label=label_of(run))
-            mu = m[: len(tr["u"])]
-            axes[1].step(tr["t"][: len(tr["u"])][mu], tr["u"][mu], where="post", lw=0.9, color=color[run["rig"]],
-                         alpha=0.8, label=label_of(run))
-            axes[2].plot(tr["t"][m], error_pct(tr["h1"], tr["r"])[m], lw=1.1, color=color[run["rig"]],
-                         label=label_of(run))
-        axes[0].axhline(0.0, color="k", lw=0.8, ls="--")
-        axes[0].set_title(f"{scen}: disturbance {i + 1}, {dist['kind']} from {t0:g} to {t1:g} s (zoomed)",
-                          fontsize=10, loc="left")
-        finish(axes[0], "h1 − r (cm)")
-        finish(axes[1], "u (V)", legend=False)
-        finish(axes[2], "error (%)", legend=False)
-        axes[1].set_ylim(-0.5, 12.5)
-        axes[2].set_xlabel("t (s)")
-        axes[2].set_xlim(lo, hi_t)
-        save(fig, f"fig_disturbance_{i + 1}")
-    return paths
+# --- one axes per quantity, the laws overlaid -------------------------------------------------------
+
+
+def _levels(f: _Figures) -> None:
+    def draw(ax):
+        ax.plot(f.ref["t"], f.ref["r"], "k--", lw=1.2, label="reference r", zorder=5)  # on top of the h1s
+        for run in f.runs:
+            tr = f.traces[run["rig"]]
+            ax.plot(tr["t"], tr["h1"], lw=1.4, color=f.color[run["rig"]], label=f"h1, {label_of(run)}")
+
+    f.overlay(3.6, draw, "level h1 of tank 1", "h1 (cm)", "fig_levels")
+
+
+def _pump(f: _Figures) -> None:
+    def draw(ax):
+        for run in f.runs:
+            f.pump_line(ax, f.traces[run["rig"]], run)
+        ax.set_ylim(-0.5, 12.5)
+
+    f.overlay(3.2, draw, "pump voltage u (0..12 V)", "u (V)", "fig_pump")
+
+
+def _error(f: _Figures) -> None:
+    def draw(ax):
+        hi = 1.0
+        for run in f.runs:
+            tr = f.traces[run["rig"]]
+            e = error_pct(tr["h1"], tr["r"])
+            ax.plot(tr["t"], e, lw=1.0, color=f.color[run["rig"]], label=label_of(run))
+            if np.isfinite(e).any():
+                hi = max(hi, float(np.nanpercentile(e, 99)))
+        ax.set_ylim(0, 1.1 * hi)
+
+    f.overlay(3.2, draw, "tracking error |h1 − r| / r · 100 (eq. 47)", "error (%)", "fig_error")
+
+
+def _disturbance(f: _Figures, i: int, dist: dict) -> None:
+    """Zoomed around disturbance ``i``: h1 − r, u, error on a shared time window."""
+    t0, t1 = dist["t_start_s"], dist["t_end_s"]
+    lo, hi_t = t0 - max(20.0, 0.5 * (t1 - t0)), t1 + max(60.0, 2.0 * (t1 - t0))
+    fig, axes = f.plt.subplots(3, 1, figsize=(9, 6.4), sharex=True)
+    for ax in axes:
+        ax.axvspan(t0, t1, color="0.6", alpha=0.25, lw=0, label=f"{dist['kind']} ({t0:g}–{t1:g} s)")
+    for run in f.runs:
+        tr, c = f.traces[run["rig"]], f.color[run["rig"]]
+        m = (tr["t"] >= lo) & (tr["t"] <= hi_t)
+        axes[0].plot(tr["t"][m], (tr["h1"] - tr["r"])[m], lw=1.3, color=c, label=label_of(run))
+        mu = m[: len(tr["u"])]
+        axes[1].step(tr["t"][: len(tr["u"])][mu], tr["u"][mu], where="post", lw=0.9, color=c,
+                     alpha=0.8, label=label_of(run))
+        axes[2].plot(tr["t"][m], error_pct(tr["h1"], tr["r"])[m], lw=1.1, color=c, label=label_of(run))
+    axes[0].axhline(0.0, color="k", lw=0.8, ls="--")
+    axes[0].set_title(f"{f.scen}: disturbance {i + 1}, {dist['kind']} from {t0:g} to {t1:g} s (zoomed)",
+                      fontsize=10, loc="left")
+    _finish(axes[0], "h1 − r (cm)")
+    _finish(axes[1], "u (V)", legend=False)
+    _finish(axes[2], "error (%)", legend=False)
+    axes[1].set_ylim(-0.5, 12.5)
+    axes[2].set_xlabel("t (s)")
+    axes[2].set_xlim(lo, hi_t)
+    f.save(fig, f"fig_disturbance_{i + 1}")
 
 
 def report_dir(d: Path, with_figures: bool = True) -> tuple[Path, list[str]]:
@@ -269,7 +294,7 @@ def cli(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     combined = ["# Comparison", ""]
     try:
-        import matplotlib  # noqa: F401
+        import matplotlib  # probe: is the optional extra [report] installed?  # noqa: F401
     except ImportError:
         if not args.no_figures:
             print("twotank report: matplotlib is not installed (the `report` extra): writing tables only",

@@ -289,7 +289,7 @@ def read_series(path: str | Path, entity: str) -> dict[str, np.ndarray]:
     """Read one scalar entity back from a ``.rrd`` (``rerun.chunk.RrdReader``), sorted by ``seq``:
     arrays ``seq``, ``t_ns`` (duration, ns), ``wall_ns`` and ``value``, plus ``timelines`` (the set of
     timeline names its chunks carry). For tests, benchmarks and quick checks."""
-    from rerun.chunk import RrdReader
+    from rerun.chunk import RrdReader  # lazy: only tests and benches read back; ~7 ms of the recorder's start-up
 
     seq, t, wall, val = [], [], [], []
     timelines: set[str] = set()

@@ -23,6 +23,7 @@ import json
 from pathlib import Path
 
 import msgspec
+from mcap.writer import CompressionType, Writer
 
 from twotank_msgs import STREAM_TYPES, BadMessage, Decoder, Stream, keys
 
@@ -128,8 +129,6 @@ def inline_schema(typ) -> dict:
 
 def to_foxglove(mcap_path: str | Path, out_path: str | Path, *, compression: str = "zstd") -> dict:
     """Write the Foxglove MCAP ``out_path`` from the archive; returns {messages, bad, complete}."""
-    from mcap.writer import CompressionType, Writer
-
     comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
     dec = Decoder(None)
     status: dict = {}

@@ -11,11 +11,11 @@ import time
 import urllib.parse
 from pathlib import Path
 
+import rerun_cli
+
 
 def rerun_binary() -> Path:
     """The ``rerun`` executable of the installed rerun-sdk (the viewer and its servers)."""
-    import rerun_cli
-
     return Path(rerun_cli.__file__).parent / "rerun"
 
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import msgspec
 
-from .config import ConfigError, load
+from agents.core.config import ConfigError, load
 
 #: Every role the lab router knows (its ACL names them): one per agent kind, ``operator`` for
 #: ``twotank param`` and the launcher, ``monitor`` for ``twotank monitor`` (read only).

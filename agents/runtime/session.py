@@ -27,6 +27,7 @@ from pathlib import Path
 import zenoh
 
 from agents.runtime.deploy import ZenohConfig
+from agents.runtime.secrets import load_credentials, zenoh_auth_json
 from twotank_msgs import MAX_BYTES
 
 #: What a router without a config file (the one ``twotank run`` starts) gets, as deploy/zenoh/*.json5
@@ -99,8 +100,6 @@ def _secure(conf: zenoh.Config, zc: ZenohConfig, kind: str, name: str) -> None:
     """Credentials file and TLS files of ``zc`` (``{kind}``/``{name}`` filled in) into ``conf``."""
     fill = lambda s: s.replace("{kind}", kind).replace("{name}", name)  # noqa: E731
     if zc.credentials:
-        from agents.runtime.secrets import load_credentials, zenoh_auth_json
-
         conf.insert_json5("transport/auth/usrpwd", zenoh_auth_json(load_credentials(fill(zc.credentials))))
     if zc.tls_ca:
         conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(fill(zc.tls_ca)))

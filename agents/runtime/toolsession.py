@@ -10,8 +10,11 @@ import argparse
 import socket
 import time
 
-from agents.runtime.config import ConfigError
+import zenoh
+
+from agents.core.config import ConfigError
 from agents.runtime.deploy import ZenohConfig
+from agents.runtime.session import zenoh_config
 
 #: Zenoh's endpoint protocols (``PROTO/ADDRESS``).
 PROTOCOLS = ("tcp", "tls", "udp", "quic", "ws", "unixsock-stream", "unixpipe", "vsock", "serial")
@@ -82,10 +85,6 @@ def tool_zenoh(args: argparse.Namespace, connect_timeout_s: float, user: str = "
 def open_tool_session(zc: ZenohConfig, role: str):
     """A client session for ``zc`` as ``role``. Raises ConfigError (credentials file; nothing
     listening at any endpoint once Zenoh gave up, with what to do) or zenoh's error (refused)."""
-    import zenoh
-
-    from agents.runtime.session import zenoh_config
-
     try:
         return zenoh.open(zenoh_config(zc, mode="client", kind=role, name=role))
     except Exception:

@@ -18,8 +18,11 @@ variant's trace per law; matplotlib, the ``report`` extra).
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
+import csv
 import json
 import math
+import multiprocessing as mp
 import sys
 import time
 from dataclasses import dataclass
@@ -30,8 +33,11 @@ import msgspec
 import numpy as np
 
 from agents.core.config import ConfigError
+from agents.scenario import load_scenario
+from agents.scheduler.kernel import plateaus
 from agents.sweep import spec as S
 from agents.sweep.kernel import FAILURE_COLUMNS, run_block
+from agents.sweep.metrics import columns
 
 #: Derived columns: the worst over a scenario's plateaus / disturbances (NaN → inf for times a
 #: response never settled or a disturbance was never rejected).
@@ -72,8 +78,6 @@ def _lit(v: float) -> str:
 def plan(spec: S.SweepSpec, spec_path: str | Path, *, workers: int = 1, scenario_overrides=()) -> Plan:
     """Check the spec against its scenario and cut the sweep into blocks (ConfigError naming the
     file and field of anything wrong: a key, a law, a sampled value out of its range)."""
-    from agents.scenario import load_scenario
-
     spec_path = Path(spec_path)
     ref = S.scenario_ref(spec, spec_path)
     fixed = [*spec.set, *scenario_overrides]
@@ -121,9 +125,6 @@ def plan(spec: S.SweepSpec, spec_path: str | Path, *, workers: int = 1, scenario
 
 
 def _check_metric(name: str, scenario, spec_path) -> None:
-    from agents.scheduler.kernel import plateaus
-    from agents.sweep.metrics import columns
-
     cols = columns(len(plateaus(scenario.reference, scenario.duration_s)), len(scenario.disturbances))
     known = [*cols, *FAILURE_COLUMNS, *DERIVED]
     if name not in known:
@@ -189,7 +190,7 @@ def execute(p: Plan, *, workers: int = 1, scheduler: str | None = None,
     out: list[Any] = [None] * len(payloads)
     tick = progress.add if progress else (lambda n: None)
     if scheduler:
-        try:
+        try:  # lazy: Dask is the optional extra [dask] (and ~0.3 s of import), for --scheduler only
             from distributed import Client, as_completed
         except ImportError:
             raise ConfigError("--scheduler needs Dask distributed: pip install 'twotank-lab[dask]'") from None
@@ -201,9 +202,6 @@ def execute(p: Plan, *, workers: int = 1, scheduler: str | None = None,
                 out[i] = fut.result()
                 tick(payloads[i][3])
     elif workers > 1:
-        import concurrent.futures as cf
-        import multiprocessing as mp
-
         with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
             futs = {ex.submit(run_payload, pl): i for i, pl in enumerate(payloads)}
             for fut in cf.as_completed(futs):
@@ -357,8 +355,6 @@ def format_table(p: Plan, summary: dict[str, Any]) -> str:
 
 def write_tables(table: dict[str, np.ndarray], out: Path, *, parquet: bool = True) -> list[Path]:
     """runs.csv (always) and runs.parquet (pyarrow) of the assembled table."""
-    import csv
-
     paths = []
     names = list(table)
     n = len(table["variant"])
@@ -369,7 +365,7 @@ def write_tables(table: dict[str, np.ndarray], out: Path, *, parquet: bool = Tru
         for i in range(n):
             wr.writerow([repr(c[i]) if isinstance(c[i], float) else c[i] for c in cols])
     paths.append(out / "runs.csv")
-    if parquet:
+    if parquet:  # lazy: pyarrow is the optional extra [sweep]; --csv-only runs without it
         import pyarrow as pa
         import pyarrow.parquet as pq
 
@@ -382,7 +378,7 @@ def write_tables(table: dict[str, np.ndarray], out: Path, *, parquet: bool = Tru
 
 def read_table(path: str | Path) -> dict[str, np.ndarray]:
     """runs.parquet back as column → numpy array (law as str objects)."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # lazy: the optional extra [sweep] (a runs.parquet needs it anyway)
 
     t = pq.read_table(path)
     return {c: (np.array(t[c].to_pylist(), dtype=object) if str(t.schema.field(c).type) == "string"
@@ -409,10 +405,11 @@ def figures(p: Plan, table: dict[str, np.ndarray], summary: dict[str, Any], out:
     variant's trace: PNG files in out/ (matplotlib, Agg). ECDFs count a "never" (+inf) in their
     denominator, so the curve of a law that sometimes never settles ends below 1; box plots show
     the finite values, whiskers at 5 / 95 %."""
+    # lazy: matplotlib is the optional extra [report] (~0.1 s of import); the sweep's tables need none
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # (after use("Agg"): the same optional extra)
 
     out.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -498,7 +495,7 @@ def run_sweep(spec_path: str | Path, out: str | Path, *, overrides=(), workers: 
     spec = S.load_spec(spec_path, mine)
     if parquet:
         try:
-            import pyarrow  # noqa: F401
+            import pyarrow  # probe: is the optional extra [sweep] installed?  # noqa: F401
         except ImportError:
             raise ConfigError("Parquet output needs pyarrow: pip install 'twotank-lab[sweep]' (or give --csv-only)") from None
     p = plan(spec, spec_path, workers=max(workers, 2 if scheduler else 1), scenario_overrides=scen)

@@ -38,11 +38,12 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-import msgspec
 import numpy as np
 
-from agents.plant import model as plant_model
-from agents.simulate import LevelsSample, ReferenceSample, _replaced, _stack, law_spec, schedule
+from agents.core.limits import SafetyLimits
+from agents.loop import step as closed_step
+from agents.plant.safety import SafetyBatch, rules_of
+from agents.simulate import LevelsSample, ReferenceSample, command_range, law_spec, schedule, variant_params
 from agents.sweep.metrics import BatchMetrics
 
 #: Below this level (cm) a tank counts as dry (``dry_s``).
@@ -54,18 +55,95 @@ CHUNK_VALUES = 500_000
 FAILURE_COLUMNS = ("interlock_trips", "interlock_s", "dry1_s", "dry2_s", "sat_s", "final_h1_cm", "final_h2_cm")
 
 
-class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """The plant side's limits a sweep enforces: pump range (V), overflow interlock (cm)."""
-
-    u_min_v: float = 0.0
-    u_max_v: float = 12.0
-    overflow_cm: float = 29.0
-    overflow_release_cm: float = 28.0
-
-
 def noise_rng(seed: int, variant: int) -> np.random.Generator:
     """The sensor-noise generator of variant ``variant`` of a sweep seeded ``seed``."""
     return np.random.default_rng([int(seed), 0x5E45, int(variant)])
+
+
+class _Sensors:
+    """The readings of B variants: true level + σ·n (each variant its own stream), quantised to q
+    where q > 0 (cm); drawn a time chunk at a time (the stream does not depend on the chunk)."""
+
+    def __init__(self, scenario, cs: Mapping[str, np.ndarray], b: int, seed: int, variant_ids, c: int):
+        sens = getattr(scenario, "sensors", None)  # the scenario's [sensors] are the defaults
+        per = lambda f: np.broadcast_to(np.asarray(cs.get(f, getattr(sens, f, 0.0)), dtype=np.float64), (b,))  # noqa: E731
+        self.sigma, self.quant = per("noise_std_cm"), per("quantum_cm")
+        self.noisy, self.quantised = bool((self.sigma > 0).any()), bool((self.quant > 0).any())
+        self.active = self.noisy or self.quantised
+        ids = np.arange(b) if variant_ids is None else variant_ids
+        self.rngs = [noise_rng(seed, v) for v in ids] if self.noisy else None
+        self.qsafe = np.where(self.quant > 0, self.quant, 1.0)
+        self.NZ = np.empty((2, c, b)) if self.noisy else None  # σ·n per sensor, sample, variant
+
+    def draw(self, m: int) -> None:
+        """The noise of the next ``m`` samples."""
+        if self.noisy:
+            for i, g in enumerate(self.rngs):
+                self.NZ[:, :m, i] = g.standard_normal((m, 2)).T  # (m, 2): the stream does not depend on m
+            self.NZ[:, :m] *= self.sigma
+
+    def read(self, j: int, h1, h2):
+        """The readings (cm) of sample ``j`` of the chunk from the true levels ``h1``, ``h2`` (cm)."""
+        y1, y2 = h1, h2
+        if self.noisy:
+            y1 = y1 + self.NZ[0, j]
+            y2 = y2 + self.NZ[1, j]
+        if self.quantised:
+            q, qs = self.quant, self.qsafe
+            y1 = np.where(q > 0, np.round(y1 / qs) * qs, y1)
+            y2 = np.where(q > 0, np.round(y2 / qs) * qs, y2)
+        return y1, y2
+
+
+class _Delay:
+    """What the controller sees: the readings of sample max(k − d, 0), d ≥ 0 samples per variant."""
+
+    def __init__(self, cd: Mapping[str, np.ndarray], b: int):
+        self.delay = np.broadcast_to(np.asarray(cd.get("samples", 0), dtype=np.int64), (b,))
+        self.dmax = int(self.delay.max()) if b else 0
+        if self.dmax:
+            self.ring = self.dmax + 1
+            self.B1, self.B2 = np.empty((self.ring, b)), np.empty((self.ring, b))
+            self.arb = np.arange(b)
+
+    def seen(self, k: int, y1, y2):
+        """The readings the law gets at sample ``k`` once those of ``k`` (``y1``, ``y2``) are in."""
+        slot = k % self.ring
+        self.B1[slot], self.B2[slot] = y1, y2
+        idx = np.maximum(k - self.delay, 0) % self.ring
+        return self.B1[idx, self.arb], self.B2[idx, self.arb]
+
+
+class _Disturbances:
+    """(q_in cm³/s, outlet scale) at sample k: the scenario's per-sample values, or with per-variant
+    amplitudes the active events' summed (inflow) and multiplied (outlet) in event order."""
+
+    def __init__(self, scenario, sch, cdist: Mapping[Any, np.ndarray], b: int):
+        _, _, _, _, self.Q, self.O = sch.lists()
+        self.varied = bool(cdist)
+        if self.varied:
+            events = list(scenario.disturbances)
+            self.amps = []
+            for j, ev in enumerate(events):
+                fld = "q_cm3_s" if hasattr(ev, "q_cm3_s") else "scale"
+                self.amps.append((fld, np.broadcast_to(np.asarray(cdist.get((j, fld), getattr(ev, fld)),
+                                                                  dtype=np.float64), (b,))))
+            self.act_at: dict[int, list[int]] = {}
+            for j, ev in enumerate(events):
+                for k in np.nonzero((ev.t_start_s <= sch.t) & (sch.t < ev.t_end_s))[0].tolist():
+                    self.act_at.setdefault(k, []).append(j)
+
+    def at(self, k: int):
+        if not self.varied:
+            return self.Q[k], self.O[k]
+        q, o = 0.0, 1.0
+        for e in self.act_at.get(k, ()):
+            fld, a = self.amps[e]
+            if fld == "q_cm3_s":
+                q = q + a
+            else:
+                o = o * a
+        return q, o
 
 
 def run_block(scenario, law_cfg, cols: Mapping[str, Mapping[Any, np.ndarray]], b: int, *,
@@ -79,161 +157,106 @@ def run_block(scenario, law_cfg, cols: Mapping[str, Mapping[Any, np.ndarray]], b
     ``h1_cm`` / ``h2_cm``; ``sensors``: ``noise_std_cm`` / ``quantum_cm`` (cm); ``delay``:
     ``samples`` (ints ≥ 0); ``disturbances``: (event index, field) → values, field ``q_cm3_s``
     (inflow) or ``scale`` (outlet). variant_ids: the variants' global indices (noise keys;
-    default 0..B-1). Returns column → (B,) float64: every metric of
+    default 0..B-1). limits: the plant side's ``[safety]`` (a deploy file's: pump range, V;
+    overflow interlock, cm). Returns column → (B,) float64: every metric of
     :func:`agents.sweep.metrics.columns` and FAILURE_COLUMNS; with ``trace=True`` also ``t``
     (N+1,), ``h1``, ``h2`` (N+1, B), ``u`` (N, B), ``r`` (N+1,) and ``y1``, ``y2`` (N, B): the
     levels the law saw (noisy, quantised, delayed).
     """
     spec = law_spec(law_cfg)
-    sch = schedule(scenario)
-    n, ts, sub = scenario.n_samples, float(scenario.ts_s), int(scenario.substeps)
+    n = scenario.n_samples
     get = lambda g: dict(cols.get(g) or {})  # noqa: E731
-    cp, cm, cg, ci, cs, cd, cdist = (get(g) for g in ("plant", "model", "gains", "initial", "sensors",
-                                                       "delay", "disturbances"))
-    base_plant, base_model = scenario.plant_params(), scenario.model_params()
-    if cp:
-        k_true = _stack([plant_model.coefficients(_replaced(base_plant, cp, i)) for i in range(b)], "Coeffs")
-    else:
-        k_true = plant_model.coefficients(base_plant)
-    if cm or cg:
-        P = _stack([spec.prepare(_replaced(law_cfg, cg, i), plant_model.coefficients(_replaced(base_model, cm, i)), ts)
-                    for i in range(b)], "prepared law params")
-    else:
-        P = spec.prepare(law_cfg, plant_model.coefficients(base_model), ts)
+    ci = get("initial")
+    k_true, P = variant_params(scenario, law_cfg, spec, get("plant"), get("model"), get("gains"), b)
     h1 = np.array(np.broadcast_to(ci.get("h1_cm", float(scenario.initial.h1_cm)), (b,)), dtype=np.float64)
     h2 = np.array(np.broadcast_to(ci.get("h2_cm", float(scenario.initial.h2_cm)), (b,)), dtype=np.float64)
-
-    # sensors: scenario defaults (a [sensors] table, where the scenario has one), then the sweep's
-    sens = getattr(scenario, "sensors", None)
-    sigma = np.broadcast_to(np.asarray(cs.get("noise_std_cm", getattr(sens, "noise_std_cm", 0.0)), dtype=np.float64), (b,))
-    quant = np.broadcast_to(np.asarray(cs.get("quantum_cm", getattr(sens, "quantum_cm", 0.0)), dtype=np.float64), (b,))
-    noisy, quantised = bool((sigma > 0).any()), bool((quant > 0).any())
-    if variant_ids is None:
-        variant_ids = np.arange(b)
-    rngs = [noise_rng(seed, v) for v in variant_ids] if noisy else None
-    qsafe = np.where(quant > 0, quant, 1.0)
-    delay = np.asarray(cd.get("samples", 0), dtype=np.int64)
-    delay = np.broadcast_to(delay, (b,))
-    dmax = int(delay.max()) if b else 0
-    if dmax:
-        ring = dmax + 1
-        B1, B2 = np.empty((ring, b)), np.empty((ring, b))
-        arb = np.arange(b)
-
-    # disturbances: shared per-sample values, or per-variant amplitudes summed in event order
-    events = list(scenario.disturbances)
-    Q, O = sch.q_in.tolist(), sch.outlet1.tolist()
-    if cdist:
-        amps = []
-        for j, ev in enumerate(events):
-            fld = "q_cm3_s" if hasattr(ev, "q_cm3_s") else "scale"
-            amps.append((fld, np.broadcast_to(np.asarray(cdist.get((j, fld), getattr(ev, fld)), dtype=np.float64), (b,))))
-        t_all = sch.t
-        active = [np.nonzero((ev.t_start_s <= t_all) & (t_all < ev.t_end_s))[0] for ev in events]
-        act_at: dict[int, list[int]] = {}
-        for j, ks in enumerate(active):
-            for k in ks.tolist():
-                act_at.setdefault(k, []).append(j)
-
-    lo, hi = float(limits.u_min_v), float(limits.u_max_v)
-    # the law clamps to its own pump range: the plant side's clamp is a no-op when that is inside
-    must_clip = not (float(law_cfg.u_min_v) >= lo and float(law_cfg.u_max_v) <= hi
-                     and "u_min_v" not in cg and "u_max_v" not in cg)
-    ovf, rel = float(limits.overflow_cm), float(limits.overflow_release_cm)
-    latch = np.zeros(b, dtype=bool)
-    latch_on = False
-    trips = np.zeros(b, dtype=np.int64)
-    n_lock = np.zeros(b, dtype=np.int64)
-    n_dry1 = np.zeros(b, dtype=np.int64)
-    n_dry2 = np.zeros(b, dtype=np.int64)
-    n_sat = np.zeros(b, dtype=np.int64)
-
-    mb = BatchMetrics.from_scenario(b, scenario, h_high_cm=29.0)
     c = max(1, min(n, chunk_values // max(b, 1)))
-    C1, C2, CU = np.empty((c, b)), np.empty((c, b)), np.empty((c, b))  # true levels, u
-    sensed = noisy or quantised
-    M1, M2 = (np.empty((c, b)), np.empty((c, b))) if sensed else (C1, C2)  # the readings
-    if noisy:
-        NZ = np.empty((2, c, b))  # σ·n per sensor, sample, variant
-    if trace:
-        H1, H2, U = np.empty((n + 1, b)), np.empty((n + 1, b)), np.empty((n, b))
-        Y1, Y2 = np.empty((n, b)), np.empty((n, b))
-        H1[0], H2[0] = h1, h2
+    sch = schedule(scenario)
+    guard = SafetyBatch(rules_of(limits, float(scenario.ts_s)), b, command_range(law_cfg, get("gains")))
+    loop = _Loop(scenario, spec, P, k_true, b, c, guard, trace, sch,
+                 _Sensors(scenario, get("sensors"), b, seed, variant_ids, c), _Delay(get("delay"), b),
+                 _Disturbances(scenario, sch, get("disturbances"), b))
+    h1, h2 = loop.run(h1, h2)
+    return loop.result(h1, h2)
 
-    smp, ref = LevelsSample(0.0, 0, h1, h2), ReferenceSample()
-    T, R, RD, RDD = sch.t.tolist(), sch.r.tolist(), sch.r_dot.tolist(), sch.r_ddot.tolist()
-    law_step, plant_step = spec.step, plant_model.step
-    clip, maximum, where, isfinite = np.clip, np.maximum, np.where, np.isfinite
-    state = spec.init(P, smp)
-    for k0 in range(0, n, c):
-        m = min(c, n - k0)
-        if noisy:
-            for i, g in enumerate(rngs):
-                NZ[:, :m, i] = g.standard_normal((m, 2)).T  # (m, 2): the stream does not depend on m
-            NZ[:, :m] *= sigma
-        for j in range(m):
-            k = k0 + j
-            C1[j], C2[j] = h1, h2
-            y1, y2 = h1, h2
-            if noisy:
-                y1 = y1 + NZ[0, j]
-                y2 = y2 + NZ[1, j]
-            if quantised:
-                y1 = where(quant > 0, np.round(y1 / qsafe) * qsafe, y1)
-                y2 = where(quant > 0, np.round(y2 / qsafe) * qsafe, y2)
-            if sensed:
-                M1[j], M2[j] = y1, y2
-            top = maximum(y1, y2)  # what the plant side publishes and its interlock reads
-            if dmax:
-                slot = k % ring
-                B1[slot], B2[slot] = y1, y2
-                idx = np.maximum(k - delay, 0) % ring
-                y1, y2 = B1[idx, arb], B2[idx, arb]
-            smp.t = ref.t = T[k]
-            smp.seq = ref.seq = k
-            smp.h1, smp.h2 = y1, y2
-            if trace:
-                Y1[k], Y2[k] = y1, y2
-            ref.r, ref.r_dot, ref.r_ddot = R[k], RD[k], RDD[k]
-            u, state, _ = law_step(smp, ref, state, P)
-            CU[j] = u
-            # the plant side: non-finite → 0 V, clamp, overflow interlock on the readings
-            if latch_on or top.max() >= ovf:
-                new = where(top >= ovf, True, where(top < rel, False, latch))
-                trips += new & ~latch
-                latch = new
-                latch_on = bool(latch.any())
-                n_lock += latch
-            ua = clip(u, lo, hi) if must_clip else u
-            if latch_on:
-                ua = where(latch, 0.0, ua)
-            if not isfinite(np.sum(ua)):  # a NaN or ±inf somewhere (or a sum that overflows: exact either way)
-                ua = where(isfinite(ua), ua, 0.0)
-            if cdist:
-                q, o = 0.0, 1.0
-                for e in act_at.get(k, ()):
-                    fld, a = amps[e]
-                    if fld == "q_cm3_s":
-                        q = q + a
-                    else:
-                        o = o * a
-            else:
-                q, o = Q[k], O[k]
-            h1, h2 = plant_step(h1, h2, ua, q, o, k_true, ts, sub)
-            if trace:
-                U[k], H1[k + 1], H2[k + 1] = u, h1, h2
-        a1, a2, au = C1[:m], C2[:m], CU[:m]
-        mb.update(sch.t[k0:k0 + m], M1[:m], M2[:m], sch.r[k0:k0 + m], au)
-        n_dry1 += np.count_nonzero(a1 < DRY_CM, axis=0)
-        n_dry2 += np.count_nonzero(a2 < DRY_CM, axis=0)
-        n_sat += np.count_nonzero((au <= lo) | (au >= hi), axis=0)
-    out = mb.result()
-    out.update(interlock_trips=trips.astype(np.float64), interlock_s=n_lock * ts, dry1_s=n_dry1 * ts, dry2_s=n_dry2 * ts,
-               sat_s=n_sat * ts, final_h1_cm=np.asarray(h1, dtype=np.float64).copy(),
-               final_h2_cm=np.asarray(h2, dtype=np.float64).copy())
-    if trace:
-        out.update(t=sch.t, r=sch.r, h1=H1, h2=H2, u=U, y1=Y1, y2=Y2)
-    return out
+
+class _Loop:
+    """The closed loop of one block in time chunks of ``c`` samples: readings → (delay) → the step
+    of :mod:`agents.loop` (law → the plant side's SafetyBatch → plant), the chunk's metrics and
+    failure counts after each chunk."""
+
+    def __init__(self, scenario, spec, P, k_true, b: int, c: int, guard: SafetyBatch, trace: bool, sch,
+                 sensors: _Sensors, delay: _Delay, dist: _Disturbances):
+        self.spec, self.P, self.k_true, self.b, self.c, self.trace = spec, P, k_true, b, c, trace
+        self.sens, self.delay, self.dist, self.sch = sensors, delay, dist, sch
+        self.n, self.ts, self.sub = scenario.n_samples, float(scenario.ts_s), int(scenario.substeps)
+        self.guard = guard
+        self.lo, self.hi = guard.rules.u_min_v, guard.rules.u_max_v  # the pump limits (sat_s)
+        self.mb = BatchMetrics.from_scenario(b, scenario, h_high_cm=29.0)
+        self.n_lock, self.n_dry1, self.n_dry2, self.n_sat = (np.zeros(b, dtype=np.int64) for _ in range(4))
+        self.C1, self.C2, self.CU = np.empty((c, b)), np.empty((c, b)), np.empty((c, b))  # true levels, u
+        # the readings (what the plant side publishes, the metrics see and the interlock reads)
+        self.M1, self.M2 = (np.empty((c, b)), np.empty((c, b))) if sensors.active else (self.C1, self.C2)
+        if trace:
+            n = self.n
+            self.H1, self.H2, self.U = np.empty((n + 1, b)), np.empty((n + 1, b)), np.empty((n, b))
+            self.Y1, self.Y2 = np.empty((n, b)), np.empty((n, b))
+
+    def run(self, h1, h2):
+        """The true levels at t_N (cm) from those at t_0 (cm)."""
+        sch, n, c, trace = self.sch, self.n, self.c, self.trace
+        sens, delay, dist, guard = self.sens, self.delay, self.dist, self.guard
+        C1, C2, CU, M1, M2 = self.C1, self.C2, self.CU, self.M1, self.M2
+        smp, ref = LevelsSample(0.0, 0, h1, h2), ReferenceSample()
+        T, R, RD, RDD, _, _ = sch.lists()
+        law_step, one_step, P, k_true, ts, sub = self.spec.step, closed_step, self.P, self.k_true, self.ts, self.sub
+        if trace:
+            self.H1[0], self.H2[0] = h1, h2
+        state = self.spec.init(P, smp)
+        for k0 in range(0, n, c):
+            m = min(c, n - k0)
+            sens.draw(m)
+            for j in range(m):
+                k = k0 + j
+                C1[j], C2[j] = h1, h2
+                y1, y2 = sens.read(j, h1, h2) if sens.active else (h1, h2)
+                if sens.active:
+                    M1[j], M2[j] = y1, y2
+                smp.h1, smp.h2 = delay.seen(k, y1, y2) if delay.dmax else (y1, y2)
+                smp.t = ref.t = T[k]
+                smp.seq = ref.seq = k
+                ref.r, ref.r_dot, ref.r_ddot = R[k], RD[k], RDD[k]
+                q, o = dist.at(k)
+                u, state, _, h1, h2, _ = one_step(law_step, P, state, smp, ref, guard, h1, h2, q, o, k_true, ts, sub,
+                                                  y1, y2)
+                CU[j] = u
+                if guard.any_interlocked:
+                    self.n_lock += guard.interlocked
+                if trace:
+                    self.Y1[k], self.Y2[k] = smp.h1, smp.h2
+                    self.U[k], self.H1[k + 1], self.H2[k + 1] = u, h1, h2
+            self._chunk(k0, m)
+        return h1, h2
+
+    def _chunk(self, k0: int, m: int) -> None:
+        """Feed samples k0 .. k0+m-1 of the chunk buffers to the metrics and the failure counts."""
+        sl = slice(k0, k0 + m)
+        au = self.CU[:m]
+        self.mb.update(self.sch.t[sl], self.M1[:m], self.M2[:m], self.sch.r[sl], au)
+        self.n_dry1 += np.count_nonzero(self.C1[:m] < DRY_CM, axis=0)
+        self.n_dry2 += np.count_nonzero(self.C2[:m] < DRY_CM, axis=0)
+        self.n_sat += np.count_nonzero((au <= self.lo) | (au >= self.hi), axis=0)
+
+    def result(self, h1, h2) -> dict[str, np.ndarray]:
+        ts = self.ts
+        out = self.mb.result()
+        out.update(interlock_trips=self.guard.interlock_trips.astype(np.float64), interlock_s=self.n_lock * ts,
+                   dry1_s=self.n_dry1 * ts, dry2_s=self.n_dry2 * ts, sat_s=self.n_sat * ts,
+                   final_h1_cm=np.asarray(h1, dtype=np.float64).copy(),
+                   final_h2_cm=np.asarray(h2, dtype=np.float64).copy())
+        if self.trace:
+            out.update(t=self.sch.t, r=self.sch.r, h1=self.H1, h2=self.H2, u=self.U, y1=self.Y1, y2=self.Y2)
+        return out
 
 
 __all__ = ["DRY_CM", "FAILURE_COLUMNS", "SafetyLimits", "noise_rng", "run_block"]

@@ -28,6 +28,9 @@ import math
 
 import numpy as np
 
+from agents.metrics.kernel import DisturbanceWindows, PlateauWindows, windows
+from agents.scheduler.kernel import plateaus
+
 RUN_FIELDS = ("iae_cm_s", "ise_cm2_s", "energy_v2_s", "u_max_v", "u_min_v", "u_mean_v", "tv_u_v",
               "time_above_29_s", "error_pct")
 PLATEAU_FIELDS = ("rise_time_s", "overshoot_pct", "steady_error_pct", "ramp_end_error_pct",
@@ -66,18 +69,9 @@ def _last_true(mask: np.ndarray):
     return anyv, mask.shape[0] - 1 - mask[::-1].argmax(axis=0)
 
 
-class _Plateau:
+class _Plateau(PlateauWindows):
     def __init__(self, p, t_resp_end: float, half: float, window_s: float, band_pct: float, b: int):
-        self.r, self.r_prev = float(p.r_cm), float(p.r_prev_cm)
-        self.t_ramp, self.t_start, self.t_end = float(p.t_ramp_s), float(p.t_start_s), float(p.t_end_s)
-        step = self.r - self.r_prev
-        self.sgn = 1.0 if step > 0 else (-1.0 if step < 0 else 0.0)
-        self.l10 = self.r_prev + 0.1 * step
-        self.l90 = self.r_prev + 0.9 * step
-        self.band = band_pct / 100.0 * self.r
-        self.resp = (self.t_ramp - half, t_resp_end - half)
-        self.tail = (max(self.t_start, self.t_end - window_s) - half, self.t_end - half)
-        self.hold = (self.t_start - half, self.t_end - half)
+        super().__init__(p, t_resp_end, half, window_s, band_pct)
         nan = np.full(b, np.nan)
         self.t10, self.t90 = nan.copy(), nan.copy()
         self.prev_t = None          # time of the latest response-window sample (shared)
@@ -162,13 +156,10 @@ class _Plateau:
         out[f"{prefix}.y_final_cm"] = y_inf
 
 
-class _Disturbance:
+class _Disturbance(DisturbanceWindows):
     def __init__(self, t_start: float, t_win_end: float, r_ref, half: float, window_s: float,
                  band_pct: float, floor_cm: float, b: int):
-        self.t_start = t_start
-        self.win = (t_start - half, t_win_end - half)
-        self.pre = (t_start - window_s - half, t_start - half)
-        self.r_ref, self.band_pct, self.floor = r_ref, band_pct, floor_cm
+        super().__init__(t_start, t_win_end, r_ref, half, window_s, band_pct, floor_cm)
         self.n_pre, self.s_pre = 0, np.zeros(b)
         self.e_pre = None
         self.band = None
@@ -177,11 +168,7 @@ class _Disturbance:
         self.seen = False
 
     def chunk(self, t, e, ae, r):
-        j0, j1 = np.searchsorted(t, self.pre)
-        if j1 > j0:
-            self.n_pre += int(j1 - j0)
-            self.s_pre = _acc(self.s_pre, e[j0:j1])
-        i0, i1 = np.searchsorted(t, self.win)
+        i0, i1 = self._chunk_window(t, e, _acc)
         if i1 <= i0:
             return
         ts, aes = t[i0:i1], ae[i0:i1]
@@ -234,18 +221,10 @@ class BatchMetrics:
                 raise ValueError(f"BatchMetrics: {name} must be a finite number > 0, got {v!r}")
         self.b, self.ts_s, self.h_high_cm = b, float(ts_s), float(h_high_cm)
         half = 0.5 * self.ts_s
-        plats = sorted(plateaus, key=lambda p: p.t_start_s)
-        events = sorted(disturbances, key=lambda e: e.t_start_s)
-        self._plateaus = []
-        for p in plats:
-            cut = [e.t_start_s for e in events if p.t_ramp_s <= e.t_start_s < p.t_end_s]
-            self._plateaus.append(_Plateau(p, min([p.t_end_s, *cut]), half, window_s, band_pct, b))
-        self._dists = []
-        for e in events:
-            home = [p for p in plats if p.t_ramp_s <= e.t_start_s < p.t_end_s]
-            self._dists.append(_Disturbance(float(e.t_start_s), home[0].t_end_s if home else math.inf,
-                                            float(home[0].r_cm) if home else None, half, window_s,
-                                            band_pct, band_floor_cm, b))
+        plats, dists = windows(plateaus, disturbances)
+        self._plateaus = [_Plateau(p, t_resp_end, half, window_s, band_pct, b) for p, t_resp_end in plats]
+        self._dists = [_Disturbance(float(e.t_start_s), t_win_end, r_ref, half, window_s, band_pct, band_floor_cm, b)
+                       for e, t_win_end, r_ref in dists]
         self.n = 0
         z = np.zeros(b)
         self._s_ae, self._s_e2, self._s_u, self._s_u2, self._s_tv = z.copy(), z.copy(), z.copy(), z.copy(), z.copy()
@@ -258,8 +237,6 @@ class BatchMetrics:
     @classmethod
     def from_scenario(cls, n_variants: int, scenario, **kw) -> "BatchMetrics":
         """The batch metrics of an ``agents.scenario.Scenario``: its plateaus, disturbances, Ts."""
-        from agents.scheduler.kernel import plateaus
-
         return cls(n_variants, plateaus(scenario.reference, scenario.duration_s), scenario.disturbances,
                    scenario.ts_s, **kw)
 

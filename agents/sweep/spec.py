@@ -44,8 +44,11 @@ import msgspec
 import numpy as np
 from msgspec import Meta
 
-from agents.core.config import ConfigError, read_toml
-from agents.sweep.kernel import SafetyLimits
+from agents.controller import LAWS
+from agents.controller import get as law_of
+from agents.core.config import ConfigError, load, read_toml
+from agents.core.limits import SafetyLimits
+from agents.plant.model import PlantParams
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
 
@@ -191,9 +194,6 @@ class Key(msgspec.Struct, frozen=True):
 
 def classify(key: str, scenario) -> Key:
     """The Key of a dotted name on ``scenario`` (ConfigError naming the key when it cannot be)."""
-    from agents.controller import LAWS
-    from agents.plant.model import PlantParams
-
     parts = key.split(".")
     if key == DELAY_KEY:
         return Key(key, "delay", "samples")
@@ -232,8 +232,6 @@ def classify(key: str, scenario) -> Key:
 
 def load_spec(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> SweepSpec:
     """A sweep spec from TOML, with ``--set`` overrides of its own fields (errors name the field)."""
-    from agents.core.config import load
-
     return load(path, SweepSpec, overrides)
 
 
@@ -249,8 +247,6 @@ def scenario_ref(spec: SweepSpec, spec_path: str | Path) -> str | Path:
 def law_configs(spec: SweepSpec, scenario, spec_path: str | Path) -> list[tuple[str, Any]]:
     """(label, gains struct) per law of the spec, in order: the scenario's gains of the law, then
     its gains file, then the entry's ``gains`` (ConfigError naming the law and field)."""
-    from agents.controller import get
-
     base_dir = Path(spec_path).resolve().parent
     out, seen = [], set()
     for i, entry in enumerate(spec.laws):
@@ -259,7 +255,7 @@ def law_configs(spec: SweepSpec, scenario, spec_path: str | Path) -> list[tuple[
         name = entry.law or entry.name
         where = f"laws[{i}] ({entry.name})"
         try:
-            lspec = get(name)
+            lspec = law_of(name)
         except ValueError as e:
             raise ConfigError(f"{spec_path}: {where}: {e}") from None
         if entry.name in seen:

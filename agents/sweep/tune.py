@@ -30,7 +30,9 @@ file (``gains = { file = "…" }``) or a sweep spec (``{name = "…", law = "…
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
 import math
+import multiprocessing as mp
 import sys
 import time
 from dataclasses import dataclass
@@ -40,7 +42,10 @@ from typing import Any
 import msgspec
 import numpy as np
 
+from agents.controller import get as law_of
 from agents.core.config import ConfigError
+from agents.plant.model import coefficients
+from agents.scenario import load_scenario
 from agents.sweep import spec as S
 from agents.sweep.kernel import run_block
 
@@ -102,8 +107,6 @@ class Space:
 
 def space(law: str, base, scenario, *, fix=(), span: float = 10.0) -> Space:
     """The search space of ``law`` around the gains ``base`` (see the module docstring)."""
-    from agents.plant.model import coefficients
-
     observer = getattr(base, "h2_from", "sensor") != "sensor"
     names = [f for f in type(base).__struct_fields__
              if f not in NOT_TUNED and f not in fix and type(getattr(base, f)) is float and getattr(base, f) > 0.0
@@ -184,12 +187,9 @@ def tune(law: str, scenario, *, uncertainty: S.SweepSpec | None = None, budget: 
          popsize: int | None = None, workers: int = 1, log=print) -> dict[str, Any]:
     """Tune ``law`` on ``scenario`` (see the module docstring); returns the tuned gains struct,
     the search history and the held-out comparison."""
-    import cma
+    import cma  # lazy: cma is the optional extra [sweep], and ~1.3 s of import: only a tuning run pays
 
-    from agents.controller import get
-    from agents.plant.model import coefficients
-
-    spec = get(law)
+    spec = law_of(law)
     base = scenario.gains(law)
     sp = space(law, base, scenario, fix=fix, span=span)
     train = plant_sample(uncertainty, scenario, plants, seed * 2 + 1)
@@ -202,9 +202,6 @@ def tune(law: str, scenario, *, uncertainty: S.SweepSpec | None = None, budget: 
     es = cma.CMAEvolutionStrategy(list(z0), 0.2, opts)
     pool = None
     if workers > 1:
-        import concurrent.futures as cf
-        import multiprocessing as mp
-
         pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
     best = (math.inf, None)
     hist = []
@@ -321,16 +318,13 @@ def cli(argv: list[str]) -> int:
         ap.add_argument(f"--w-{f}", type=float, default=d, dest=f"w_{f.replace('-', '_')}")
     a = ap.parse_args(argv)
     try:
-        from agents.controller import get
-        from agents.scenario import load_scenario
-
-        get(a.law)
+        law_of(a.law)
         if a.budget < 1 or a.plants < 1 or a.holdout < 1:
             raise ConfigError("--budget, --plants and --holdout must be >= 1")
         sc = load_scenario(a.scenario, a.overrides)
         unc = S.load_spec(a.uncertainty) if a.uncertainty else None
         try:
-            import cma  # noqa: F401
+            import cma  # probe: is the optional extra [sweep] installed?  # noqa: F401
         except ImportError:
             raise ConfigError("tune needs cma: pip install 'twotank-lab[sweep]'") from None
         w = Weights(a.w_tv, a.w_overshoot, a.w_overshoot_free, a.w_overflow)
