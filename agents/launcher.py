@@ -21,6 +21,17 @@
    ``DIR/<rig>.npz`` (the trace, in :func:`agents.simulate.save_trace`'s format) and
    ``DIR/events.jsonl``; exits 0.
 
+The run's manifest (:mod:`agents.runtime.manifest`: project version and git commit, the deploy,
+scenario, gains, model and rig files with their hashes and text, rigs, firmware, calibration, the
+laws' gains, hosts, start time, ``--operator`` and ``--note``) is written to ``DIR/manifest.json``
+before any agent starts, handed to the recorders (``--manifest``: Rerun recording properties, MCAP
+metadata) and put in summary.json (``manifest``, with the firmware each board's hello reported).
+The launcher's trace includes the rig's ``operator`` stream: when the person at the rig marked a
+disturbance (``twotank operator``), the summary's metrics are computed again from the trace with
+the marked window (:mod:`agents.metrics.marks`, on the metrics kernel), and each disturbance
+says which times it used (``time_source`` "marked" / "scheduled", ``scheduled_t_start_s``...;
+the run's ``disturbance_times``).
+
 Every end writes them — a normal end, Ctrl-C, an agent lost, a stall — with a ``status``
 ("completed", "interrupted", "aborted: controller lost at t = 12.3 s", "aborted: stalled at t = …")
 and what was captured (samples per rig, whether the recording is complete). The trace's ``u`` is what
@@ -55,6 +66,7 @@ import numpy as np
 
 from agents.core.config import ConfigError
 from agents.runtime.deploy import Loaded, load_deploy
+from agents.runtime.manifest import build_manifest, write_manifest
 from agents.summary import default_out_dir
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -194,6 +206,7 @@ class Collector:
     def __init__(self, rigs: list[str]):
         self.raw: dict[tuple[str, str], list[bytes]] = {}
         self.events: list[bytes] = []
+        self.event_rigs: list[str] = []  #: the rig (key) of each of ``events``
         self.alive: set[tuple[str, str]] = set()
         self.gone: list[tuple[str, str]] = []
         self.progress: dict[str, int] = {r: -1 for r in rigs}
@@ -230,6 +243,8 @@ class Collector:
             if not got:
                 continue
             lst.extend(got)
+            if stream == "events":
+                self.event_rigs.extend([rig] * len(got))
             try:
                 if stream == "levels":
                     self.progress[rig] = max(self.progress[rig], max(Decoder("levels").decode(b).seq for b in got[-3:]))
@@ -435,10 +450,51 @@ def captured_prefix(res, n: int) -> int:
     return int(bad[0]) if bad.size else n
 
 
-def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: float, since: float) -> None:
+def rig_events(col: Collector, kind: str) -> list[tuple[str, Any]]:
+    """(rig, Event) of every collected event of ``kind``, in arrival order."""
+    from twotank_msgs.codec import BadMessage, Decoder
+
+    dec, out = Decoder("events"), []
+    for rig, b in zip(col.event_rigs, col.events):
+        try:
+            ev = dec.decode(b)
+        except BadMessage:
+            continue
+        if ev.kind == kind:
+            out.append((rig, ev))
+    return out
+
+
+def marked_times(scen, col: Collector, rig: str, res, m: int, metrics):
+    """(metrics, windows): the disturbance windows of ``rig`` from its operator's marks
+    (:mod:`agents.metrics.marks`) and, when any disturbance was marked, the metrics computed again
+    from the trace's captured prefix (samples 0..m-1) with them; else ``metrics`` as they were."""
+    from agents.metrics import marks
+
+    wins = marks.windows(scen.disturbances, _decode_all(col.raw.get((rig, "operator"), []), "operator"))
+    if marks.any_marked(wins) and m >= 2:
+        metrics = marks.metrics_with_windows(scen, wins, res.t[:m], res.h1[:m], res.h2[:m], res.r[:m], res.u[:m])
+        used = ", ".join(f"#{w.index} {w.t_start_s:g}-{w.t_end_s:g} s (scheduled {w.scheduled_t_start_s:g})"
+                         for w in wins if w.time_source == marks.MARKED)
+        print(f"twotank run: rig {rig}: disturbance metrics from the operator's marks: {used}", file=sys.stderr)
+    return metrics, wins
+
+
+def _times_of(wins) -> str:
+    marked = sum(w.time_source == "marked" for w in wins)
+    return "none" if not wins else "marked" if marked == len(wins) else "scheduled" if not marked else "partly marked"
+
+
+def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: float, since: float,
+                  manifest: dict | None = None) -> None:
     """DIR/summary.json and DIR/<rig>.npz from what was collected, whatever the end (``status``).
     Metrics: the final ones of the rig's metrics agent when the run completed, else computed from
-    the captured prefix of the trace (samples 0..m-1 with their levels and reference)."""
+    the captured prefix of the trace (samples 0..m-1 with their levels and reference); computed
+    from the trace with the operator-marked disturbance times when any was marked (each
+    disturbance says which times it used: ``time_source``). ``manifest``: the run's
+    (:mod:`agents.runtime.manifest`), with the firmware the boards reported."""
+    from agents.metrics.marks import annotate
+    from agents.runtime.manifest import firmware_of, with_firmware
     from agents.simulate import compute_metrics, save_trace
     from agents.summary import build_run_entry, write_summary
     from twotank_msgs.codec import Decoder
@@ -479,10 +535,14 @@ def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: 
         if metrics is None:
             metrics = Metrics(t=m * scen.ts_s, seq=m) if m < 2 else \
                 compute_metrics(scen, res.t[:m], res.h1[:m], res.h2[:m], res.r[:m], res.u[:m])
+        metrics, wins = marked_times(scen, col, rig, res, m, metrics)
         last = max(0, min(m, n))
-        entries.append(build_run_entry(rig, res.law, res.h1[last], res.h2[last], metrics, wall_s=wall,
-                                       real_time_factor=m * scen.ts_s / wall if wall > 0 else None,
-                                       status=status, unexpected_commands=commands["unexpected"]))
+        entry = build_run_entry(rig, res.law, res.h1[last], res.h2[last], metrics, wall_s=wall,
+                                real_time_factor=m * scen.ts_s / wall if wall > 0 else None,
+                                status=status, unexpected_commands=commands["unexpected"],
+                                disturbance_times=_times_of(wins))
+        entry["metrics"]["disturbances"] = annotate(entry["metrics"].get("disturbances") or [], wins)
+        entries.append(entry)
     files = recording_files(out, since)
     if any(not ok for ok in files.values()):
         bad = ", ".join(f for f, ok in files.items() if not ok)
@@ -495,7 +555,9 @@ def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: 
     write_summary(out, first.name, entries, status=status, duration_s=first.duration_s, ts_s=first.ts_s,
                   substeps=first.substeps, source="twotank run", deploy=str(loaded.path), mode=dep.mode,
                   captured=captured, recording={"files": files, "complete": all(files.values())},
-                  events=event_counts(col.events), trace_dropped=col.dropped)
+                  events=event_counts(col.events), trace_dropped=col.dropped,
+                  **({"manifest": with_firmware(manifest, firmware_of(rig_events(col, "serial.connected")))}
+                     if manifest is not None else {}))
     total = max(loaded.scenarios[r].n_samples * loaded.scenarios[r].ts_s for r in rigs)
     if status == "completed":
         on_rig = [r for r in rigs if loaded.find_kind(r, "rig") is not None]
@@ -511,7 +573,8 @@ def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: 
               f"{', '.join(f'{r}.npz' for r in rigs)}, events.jsonl", file=sys.stderr)
 
 
-def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True, host: str | None = None) -> int:
+def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True, host: str | None = None,
+        operator: str = "", notes: list[str] | tuple[str, ...] = (), command: list[str] | None = None) -> int:
     import zenoh
 
     from agents.runtime.session import open_session, place_threads
@@ -523,6 +586,9 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
     out.mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(exist_ok=True)
     t_started = time.time() - 1.0
+    manifest = build_manifest(loaded, overrides=overrides, operator=operator, notes=notes, started=t_started + 1.0,
+                              command=command, host=host)
+    manifest_path = write_manifest(out / "manifest.json", manifest)
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env["PYTHONUNBUFFERED"] = "1"
@@ -600,7 +666,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         # The trace waits in Zenoh FIFO channels (no Python work per sample: the launcher takes no
         # CPU from the agents on the critical path) and is drained every 50 ms by the loop below.
         for rig in rigs:
-            for s in (Stream.LEVELS, Stream.REFERENCE, Stream.PUMP, Stream.CONTROLLER, Stream.METRICS, Stream.EVENTS):
+            for s in (Stream.LEVELS, Stream.REFERENCE, Stream.PUMP, Stream.CONTROLLER, Stream.METRICS, Stream.EVENTS,
+                      Stream.OPERATOR):
                 sub = session.declare_subscriber(keys.stream(rig, s), zenoh.handlers.FifoChannel(1_000_000))
                 decls.append(sub)
                 col.channels.append((rig, s.value, sub))
@@ -618,6 +685,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                               "peer" if peer else None)
             if a.spec.outputs:  # e.g. the recorder: its .rrd/.mcap go next to summary.json
                 argv += ["--out", str(out.resolve())]  # absolute: whatever the agent's working directory
+                argv += ["--manifest", str(manifest_path)]  # what was run, into the recording
             n = restarts.get(key, 0)
             log = out / "logs" / (f"{a.rig}.{a.name}.log" if n == 0 else f"{a.rig}.{a.name}.{n}.log")
             p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", argv, log, env,
@@ -788,7 +856,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         except Exception:
             pass
         try:  # every end: the summary, the traces (what was captured) and the state of the recording
-            write_outputs(loaded, col, out, status, wall, t_started)
+            write_outputs(loaded, col, out, status, wall, t_started, manifest)
         except Exception as e:  # never lose events.jsonl to a failing summary
             import traceback
 
@@ -822,6 +890,10 @@ def cli(argv: list[str]) -> int:
                     help="a lab across hosts: start only the agents whose `host` is HOST and supervise every "
                          "agent of the deploy file (tokens, trace, summary.json); default: start them all here")
     ap.add_argument("--no-table", action="store_true", help="do not print the comparison table at the end")
+    ap.add_argument("--operator", metavar="NAME", default=default_operator(),
+                    help="who runs it, in the run's manifest (default: $USER, else the login name)")
+    ap.add_argument("--note", action="append", default=[], dest="notes", metavar="TEXT",
+                    help="a note for the run's manifest (what, why, what was special); repeatable")
     args = ap.parse_args(argv)
     from agents.scenario import absolute_file_overrides
 
@@ -836,12 +908,23 @@ def cli(argv: list[str]) -> int:
         print(f"twotank run: error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_out_dir(Path(args.deploy).stem)
-    rc = run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host)
+    rc = run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host, operator=args.operator,
+             notes=args.notes, command=["twotank", "run", *argv])
     if rc == 0 and not args.no_table and (out / "summary.json").is_file():
         from agents.summary import format_table, read_summary
 
         print(format_table(read_summary(out / "summary.json")))
     return rc
+
+
+def default_operator() -> str:
+    """$USER, else the login name of the process (``getpass``), else "unknown"."""
+    import getpass
+
+    try:
+        return os.environ.get("USER") or getpass.getuser()
+    except (OSError, KeyError):
+        return "unknown"
 
 
 def not_a_scenario(path: str) -> None:

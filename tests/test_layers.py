@@ -32,7 +32,7 @@ EXPLICIT = {
     "agents.scenario": "kernels",
     "agents.plant": "kernels", "agents.plant.model": "kernels", "agents.plant.safety": "kernels",
     "agents.plant.presence": "kernels", "agents.plant.sensors": "kernels",
-    "agents.scheduler": "kernels", "agents.metrics": "kernels",
+    "agents.scheduler": "kernels", "agents.metrics": "kernels", "agents.metrics.marks": "kernels",
     "agents.rig": "kernels", "agents.rig.protocol": "kernels", "agents.rig.calibration": "kernels",
     "agents.rig.config": "kernels",
     "agents.recorder": "kernels", "agents.recorder.mapping": "kernels",

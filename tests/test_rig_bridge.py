@@ -177,6 +177,11 @@ def test_short_realtime_run_of_the_rig_deploy_file(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary
+    # The manifest has the firmware the board said in its hello, and the rig file's calibration.
+    rig = summary["manifest"]["rigs"][0]
+    assert rig["plant_side"] == "rig" and rig["firmware"] == "1.0.0"
+    assert rig["calibration"]["path"] == str(ROOT / "deploy" / "rig" / "emulated.toml")
+    assert rig["calibration"]["h2"]["gain_cm_per_v"] == 8.5106
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     kinds = [e["kind"] for e in events]
     assert "serial.connected" in kinds and "run.end" in kinds

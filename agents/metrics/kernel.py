@@ -338,12 +338,14 @@ class MetricsKernel:
         self._last = None  # (t, h1, r, u) of the latest sample
 
     @classmethod
-    def from_scenario(cls, scenario, **kw) -> "MetricsKernel":
-        """The kernel of an ``agents.scenario.Scenario``: its plateaus, disturbances and Ts."""
+    def from_scenario(cls, scenario, disturbances=None, **kw) -> "MetricsKernel":
+        """The kernel of an ``agents.scenario.Scenario``: its plateaus, disturbances and Ts;
+        ``disturbances`` (objects with ``t_start_s``, ``t_end_s``, ``kind``) replace the
+        scenario's, e.g. the operator-marked windows of :mod:`agents.metrics.marks`."""
         from agents.scheduler.kernel import plateaus  # pure too; imported here to keep this module's deps minimal
 
-        return cls(plateaus(scenario.reference, scenario.duration_s), scenario.disturbances,
-                   scenario.ts_s, **kw)
+        return cls(plateaus(scenario.reference, scenario.duration_s),
+                   scenario.disturbances if disturbances is None else disturbances, scenario.ts_s, **kw)
 
     @property
     def n_samples(self) -> int:

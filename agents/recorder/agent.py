@@ -36,6 +36,7 @@ import zenoh
 from msgspec import Meta
 
 from agents.runtime.agent import WAKE, Agent
+from agents.runtime.manifest import build_manifest, firmware_of, flat, read_manifest
 from agents.runtime.registry import AgentKind
 from twotank_msgs import keys
 
@@ -135,6 +136,45 @@ class ByteBudget:
             self.used -= n
 
 
+class RunManifest:
+    """The run's manifest (:mod:`agents.runtime.manifest`) in the recording: the Rerun recording
+    property ``manifest`` and the MCAP metadata record ``twotank.manifest`` (both :func:`flat`:
+    str → str, the whole manifest as JSON under ``manifest_json``) at the start; each board's
+    firmware, once its hello is seen (the rig bridge's ``serial.connected`` event), as the
+    property ``firmware`` and a ``twotank.firmware`` metadata record (rig → version)."""
+
+    def __init__(self, manifest: dict, name: str, rrdw, arch):
+        self.manifest, self.name, self.rrdw, self.arch = manifest, name, rrdw, arch
+        self.firmware: dict[str, str] = {r["name"]: r["firmware"] for r in manifest.get("rigs", []) if r.get("firmware")}
+
+    def start(self) -> None:
+        props = flat(self.manifest)
+        started = self.manifest.get("started", {}).get("wall_time")
+        self.rrdw.send_run_info(self.name, int(started * 1e9) if isinstance(started, (int, float)) else None)
+        self.rrdw.send_properties("manifest", props)
+        self.arch.add_metadata("twotank.manifest", props)
+
+    def on_event(self, rig: str, ev) -> None:
+        got = firmware_of([(rig, ev)])
+        if got and self.firmware.get(rig) != got[rig]:
+            self.firmware.update(got)
+            self.rrdw.send_properties("firmware", self.firmware)
+            self.arch.add_metadata("twotank.firmware", self.firmware)
+
+
+def run_manifest(agent: Agent) -> dict:
+    """The launcher's manifest (``--manifest FILE``), else one built from this recorder's deploy
+    file (a recorder started on its own: no operator, agents' hosts as their tables say)."""
+    path = getattr(agent.args, "manifest", None)
+    if path:
+        try:
+            return read_manifest(path)
+        except ValueError as e:
+            agent.event("recorder.manifest", f"{e}: the recording's manifest is built from the deploy file instead",
+                        severity="error")
+    return build_manifest(agent.loaded, overrides=agent.args.overrides or (), host=agent.config.host or "recorder")
+
+
 def make_body(out: str | None, run: str | None):
     """A body writing into ``out`` (else the config's ``out_dir``) under the stem ``run`` (else the
     config's ``run``, else the deploy file's stem); the ``--out``/``--run`` options win."""
@@ -176,6 +216,8 @@ def make_body(out: str | None, run: str | None):
         arch = archive.ArchiveWriter(mcap_path, metadata={
             "run": name, "rigs": ",".join(rigs), "recording_id": rid, "deploy": agent.loaded.path,
             "mode": agent.deploy.mode, "started_ns": str(time.time_ns())})
+        info = RunManifest(run_manifest(agent), name, rrdw, arch)
+        info.start()
         agent.log.info("writing %s and %s%s", rrd_path, mcap_path,
                        f"; live stream at {rrdw.grpc_uri}" if rrdw.grpc_uri else "")
         agent.ready()
@@ -198,6 +240,8 @@ def make_body(out: str | None, run: str | None):
                     stats["foreign"] += 1
                     return
                 msg = rrdw.ingest(key, payload, recv_ns)
+                if kind == "events" and msg is not None:
+                    info.on_event(rig, msg)
                 if msg is not None:
                     arch.write(key, payload, archive.seconds_to_ns(msg.t), recv_ns, msg.seq)
                 else:  # undecodable: archived as is, at the rig's latest time
@@ -296,6 +340,8 @@ def options(p: argparse.ArgumentParser) -> None:
     """The recorder's own options (``twotank run`` passes ``--out`` the run's directory)."""
     p.add_argument("--out", default=None, metavar="DIR", help="directory of the .rrd/.mcap (overrides out_dir)")
     p.add_argument("--run", default=None, metavar="NAME", help="file stem (overrides run)")
+    p.add_argument("--manifest", default=None, metavar="FILE",
+                   help="the run's manifest (JSON, twotank run writes it) for the recording; default: built here")
 
 
 AGENT = AgentKind("recorder", RecorderConfig, make_body(None, None), outputs=True, stops_last=True, options=options)

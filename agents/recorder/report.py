@@ -34,7 +34,8 @@ PLATEAU_COLS = (("r_cm", "r (cm)"), ("rise_time_s", "rise (s)"), ("overshoot_pct
                 ("ramp_end_error_pct", "ramp-end error (%)"), ("u_steady_v", "u steady (V)"))
 DIST_COLS = (("kind", "disturbance"), ("t_start_s", "start (s)"), ("t_end_s", "end (s)"),
              ("peak_dev_cm", "peak deviation from the pre-disturbance error (cm)"),
-             ("peak_error_cm", "peak error of h1 from r (cm)"), ("rejection_time_s", "rejection (s)"))
+             ("peak_error_cm", "peak error of h1 from r (cm)"), ("rejection_time_s", "rejection (s)"),
+             ("time_source", "times used"), ("scheduled_t_start_s", "scheduled start (s)"))
 
 
 def fmt(x) -> str:
@@ -64,12 +65,40 @@ def tables(summary: dict, label: str = "", level: int = 2) -> list[str]:
     if prow:
         lines += ["", f"{h} Per plateau of the reference (overshoot eq. 48, errors eq. 47)", ""]
         lines += _table(lead_h + ["rig", "law"] + [h for _, h in PLATEAU_COLS], prow)
-    drow = [lead + [r["rig"], r["controller"]] + [d.get(k) for k, _ in DIST_COLS]
+    drow = [lead + [r["rig"], r["controller"]] + [_dist_cell(d, k) for k, _ in DIST_COLS]
             for r in runs for d in r["metrics"].get("disturbances", [])]
     if drow:
         lines += ["", f"{h} Disturbances", ""]
         lines += _table(lead_h + ["rig", "law"] + [h for _, h in DIST_COLS], drow)
+        lines += ["", "Times used: \"marked\" = when the operator marked the disturbance's start (and end; "
+                  "without an end mark, its scheduled duration), \"scheduled\" = the scenario's times."]
     return lines
+
+
+def _dist_cell(d: dict, key: str):
+    """A disturbance table cell: a summary without ``time_source`` (before marks existed, or
+    ``twotank simulate``) used the scheduled times."""
+    if key == "time_source":
+        src = d.get(key) or "scheduled"
+        return src if src != "marked" or d.get("end_marked", True) else "marked (start)"
+    if key == "scheduled_t_start_s":
+        return d.get(key, d.get("t_start_s"))
+    return d.get(key)
+
+
+def manifest_lines(summary: dict) -> list[str]:
+    """The run manifest of a summary (:mod:`agents.runtime.manifest`) as Markdown lines: the facts,
+    then the files with their SHA-256; [] when the summary has none (an older run)."""
+    from agents.runtime.manifest import format_lines
+
+    man = summary.get("manifest")
+    if not isinstance(man, dict):
+        return []
+    lines = ["## Run manifest", ""] + [f"{'  ' if ln.startswith('  ') else ''}- {ln.strip()}" for ln in format_lines(man)] + [""]
+    lines += _table(["file", "role", "sha256", "bytes"],
+                    [[f"`{f.get('path')}`", f.get("role"), f"`{f.get('sha256')}`", f.get("bytes")]
+                     for f in man.get("files", [])])
+    return lines + ["", "The files themselves are embedded in summary.json (manifest.files[].content)."]
 
 
 def load_traces(d: Path, summary: dict) -> dict[str, dict[str, np.ndarray]]:
@@ -242,6 +271,9 @@ def report_dir(d: Path, with_figures: bool = True) -> tuple[Path, list[str]]:
     if meta:
         lines += [", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in meta.items()), ""]
     lines += tab
+    man = manifest_lines(summary)
+    if man:
+        lines += [""] + man
     figs: list[Path] = []
     note = ""
     if with_figures:
@@ -259,6 +291,26 @@ def report_dir(d: Path, with_figures: bool = True) -> tuple[Path, list[str]]:
     out = d / "report.md"
     out.write_text("\n".join(lines) + "\n")
     return out, tab
+
+
+def _print_manifest(d: Path) -> None:
+    """The run's manifest and the disturbance times its metrics used, on stdout."""
+    from agents.runtime.manifest import format_lines
+
+    summary = json.loads((d / "summary.json").read_text())
+    man = summary.get("manifest")
+    print(f"  manifest of {d}:" if isinstance(man, dict) else f"  {d}: no manifest (a run before manifests, or simulate)")
+    for ln in format_lines(man) if isinstance(man, dict) else []:
+        print(f"    {ln}")
+    for r in summary.get("runs", []):
+        for dist in r["metrics"].get("disturbances", []):
+            src = _dist_cell(dist, "time_source")
+            print(f"  {r['rig']}: disturbance {dist.get('kind', '')} {_s(dist.get('t_start_s'))}-{_s(dist.get('t_end_s'))} s "
+                  f"({src}; scheduled {_s(_dist_cell(dist, 'scheduled_t_start_s'))} s)")
+
+
+def _s(x) -> str:
+    return f"{x:g}" if isinstance(x, (int, float)) else "—"
 
 
 def cli(argv: list[str]) -> int:
@@ -281,6 +333,7 @@ def cli(argv: list[str]) -> int:
             print(f"twotank report: {e}", file=sys.stderr)
             return 2
         print(f"twotank report: wrote {path}")
+        _print_manifest(d)
         combined += [f"## {d}", ""] + tables(json.loads((d / "summary.json").read_text()), level=3) + [""]
     if args.out is not None:
         args.out.write_text("\n".join(combined))

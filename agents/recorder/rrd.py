@@ -213,6 +213,17 @@ class RrdWriter:
         if self._pending and time.monotonic() - self._last_flush >= self.batch_s:
             self.flush()
 
+    def send_properties(self, name: str, values: dict[str, str]) -> None:
+        """A recording property ``name`` (the viewer's recording panel; static data under
+        ``/__properties/<name>``): str → str, empty values left out (Rerun drops them anyway)."""
+        self.rec.send_property(name, rr.AnyValues(**{k: v for k, v in values.items() if v}))
+
+    def send_run_info(self, name: str, started_ns: int | None = None) -> None:
+        """The recording's name and start time (ns since the Unix epoch) as the viewer shows them."""
+        self.rec.send_recording_name(name)
+        if started_ns is not None:
+            self.rec.send_recording_start_time_nanos(int(started_ns))
+
     # --- output ------------------------------------------------------------------------------------
 
     def _log_styles(self, styles: list[Style]) -> None:
