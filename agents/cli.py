@@ -16,7 +16,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "agent": ("agents.runtime.agentcli:cli", "run one agent: twotank agent KIND --config DEPLOY.toml --name NAME"),
     "router": ("agents.runtime.router:cli", "run a Zenoh router alone (for a lab host)"),
     "param": ("agents.runtime.paramcli:cli", "read or change an agent's parameters at run time"),
-    "emulate-rig": ("agents.rig.emulator:cli", "emulate the Arduino rig on a pseudo-terminal"),
+    "emulate-rig": ("agents.rig.emulate:cli", "emulate the Arduino rig on a pseudo-terminal"),
     "calibrate": ("agents.rig.calibrate:cli", "record raw sensor readings at known levels, write the calibration"),
     "identify": ("agents.identify.cli:cli", "fit a rig's physical parameters to its recordings, write a model file"),
     "replay": ("agents.recorder.replay:cli", "republish an MCAP archive on Zenoh"),

@@ -34,7 +34,7 @@ EXPLICIT = {
     "agents.plant.presence": "kernels", "agents.plant.sensors": "kernels",
     "agents.scheduler": "kernels", "agents.metrics": "kernels",
     "agents.rig": "kernels", "agents.rig.protocol": "kernels", "agents.rig.calibration": "kernels",
-    "agents.rig.config": "kernels",
+    "agents.rig.config": "kernels", "agents.rig.tanks": "kernels",
     "agents.recorder": "kernels", "agents.recorder.mapping": "kernels",
     "agents.echo": "kernels",
     "agents.simulate": "closed loop", "agents.summary": "closed loop", "agents.trace": "closed loop",
@@ -44,13 +44,13 @@ EXPLICIT = {
     "agents.identify": "kernels", "agents.identify.kernel": "kernels", "agents.identify.fit": "apps",
     "agents.identify.recording": "apps", "agents.identify.report": "apps", "agents.identify.cli": "apps", "agents.sweep.tune": "apps", "agents.sweep.app": "apps",
     "agents.rig.bridge": "agents", "agents.rig.link": "agents", "agents.rig.emulator": "agents",
-    "agents.rig.boardsim": "agents",
+    "agents.rig.boardsim": "agents", "agents.rig.signals": "agents",
     "agents.recorder.rrd": "agents", "agents.recorder.archive": "agents", "agents.recorder.webviewer": "agents",
     "agents.recorder.recover": "agents",
     "agents.cli": "apps", "agents.launcher": "apps", "agents.monitor": "apps", "agents.operator": "apps", "agents.demo": "apps",
     "agents.recorder.report": "apps", "agents.recorder.replay": "apps", "agents.recorder.export": "apps",
     "agents.recorder.view": "apps", "agents.recorder.traces": "apps",
-    "agents.rig.calibrate": "apps",
+    "agents.rig.calibrate": "apps", "agents.rig.emulate": "apps",
 }
 #: Third-party packages of I/O that no module below the runtime may import.
 IO_PACKAGES = {"zenoh", "rerun", "serial", "mcap"}

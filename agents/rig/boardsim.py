@@ -9,7 +9,7 @@ PWM scaling and ADC reads are what the bridge talks to.
 
 Where the plant runs: here, in Python, beside the harness, over a pipe (the harness's stdin and
 stdout, one line per message; the protocol is in the harness's header). The plant is
-:class:`agents.rig.emulator.Tanks`, the sim plant's own kernel (:func:`agents.plant.model.step`):
+:class:`agents.rig.tanks.Tanks`, the sim plant's own kernel (:func:`agents.plant.model.step`):
 one model of the tanks in the project, not a second one in C that could drift from it; presets,
 model files, plant overrides and disturbances all come for free. The cost is small: the harness
 reports a tick every ``tick_ms`` of board time (and each change of pin 9's duty, within 100 µs),
@@ -41,30 +41,27 @@ gives them to the plant; that method is the hook.
 
 from __future__ import annotations
 
-import argparse
 import fcntl
 import json
 import math
 import os
 import random
 import select
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import msgspec
-from msgspec import Meta
 
-from agents.plant.model import PlantParams
+from agents.core.config import ConfigError, apply_overrides, decode, read_toml
 from agents.rig import protocol as proto
 from agents.rig.calibration import Calibration, SensorCal
-from agents.rig.config import BoardSimConfig
-from agents.rig.emulator import Tanks
+from agents.rig.config import BoardSimConfig, board_link, rig_file_path, split_overrides
+from agents.rig.signals import Signals
+from agents.rig.tanks import Tanks, plant_of
 from agents.runtime.registry import AgentKind
-from agents.core.config import ConfigError, apply_overrides, decode, read_toml
 from agents.scenario import Scenario, load_scenario
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
@@ -150,9 +147,8 @@ class Rig:
     time in s): ``on_line`` returns the line to answer (the ADC inputs) or None."""
 
     def __init__(self, cfg: BoardSimConfig, cal: Calibration, scenario: Scenario, trace=None):
-        plant = msgspec.structs.replace(scenario.plant_params(), **cfg.plant) if cfg.plant else scenario.plant_params()
         self.cfg, self.cal = cfg, cal
-        self.tanks = Tanks(plant, scenario, 0.0, cfg.pump_dead_zone_v)
+        self.tanks = Tanks(plant_of(cfg.plant, scenario), scenario, 0.0, cfg.pump_dead_zone_v)
         self.rng = random.Random(cfg.seed)
         self.avcc_mv = int(round(cfg.avcc_v * 1000))
         self.duty = 0
@@ -280,15 +276,6 @@ def load_config(path: str | None, overrides: list[str]) -> tuple[BoardSimConfig,
     return cfg, cal, port, base
 
 
-def split_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
-    """(board overrides, scenario overrides): by whether the key's head is a BoardSimConfig field."""
-    board, scen = [], []
-    for item in overrides:
-        head = item.partition("=")[0].strip().split(".")[0]
-        (board if head in BoardSimConfig.__struct_fields__ else scen).append(item)
-    return board, scen
-
-
 class Harness:
     """The harness process (deploy/arduino/boardsim) and its pipe: ``send`` a command line,
     ``lines`` the complete lines it wrote, ``close`` it and keep its last ``end`` line."""
@@ -347,42 +334,6 @@ class Harness:
         return out
 
 
-class _Signals:
-    """SIGUSR1 (cable), SIGUSR2 (reset button) and, when we own them, SIGTERM/SIGINT, counted by
-    handlers and woken up through a self-pipe (``fd``) the loop selects on."""
-
-    def __init__(self, own_stop: bool):
-        self.counts = {"usr1": 0, "usr2": 0, "stop": 0}
-        self.fd, self._wfd = os.pipe()
-        os.set_blocking(self.fd, False)
-        os.set_blocking(self._wfd, False)
-        self._old_wakeup = signal.set_wakeup_fd(self._wfd)
-        bump = lambda name: lambda *_: self.counts.__setitem__(name, self.counts[name] + 1)  # noqa: E731
-        handlers = {signal.SIGUSR1: bump("usr1"), signal.SIGUSR2: bump("usr2")}
-        if own_stop:
-            handlers.update({signal.SIGTERM: bump("stop"), signal.SIGINT: bump("stop")})
-        self._prev = {sig: signal.signal(sig, h) for sig, h in handlers.items()}
-
-    def take(self, name: str) -> bool:
-        if self.counts[name]:
-            self.counts[name] -= 1
-            return True
-        return False
-
-    def drain(self) -> None:
-        try:
-            os.read(self.fd, 64)
-        except OSError:
-            pass
-
-    def close(self) -> None:
-        signal.set_wakeup_fd(self._old_wakeup)
-        for sig in (signal.SIGUSR1, signal.SIGUSR2):  # SIGTERM/SIGINT stay handled: a second one while
-            signal.signal(sig, self._prev[sig])       # closing must not kill us with a non-zero status
-        os.close(self.fd)
-        os.close(self._wfd)
-
-
 def _figures_line(fig: dict) -> str:
     return ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in fig.items())
 
@@ -393,8 +344,8 @@ def serve(cfg: BoardSimConfig, cal: Calibration, scenario: Scenario, link: str |
     ``should_stop`` is given, until it returns True), or the harness ends. Returns the figures
     (:meth:`Rig.figures`). ``on_ready(path)`` is called when the pty first exists. Raises
     RuntimeError if the harness fails (naming its exit status; its own message is on stderr)."""
-    sig = _Signals(own_stop=should_stop is None)
-    stopped = should_stop or (lambda: sig.counts["stop"] > 0)
+    sig = Signals(own_stop=should_stop is None)
+    stopped = should_stop or sig.stopped
     trace = open(trace_path, "w", buffering=1) if trace_path else None  # line by line: readable while running
     rig = Rig(cfg, cal, scenario, trace)
     h = Harness(cfg, firmware, harness, link)
@@ -458,7 +409,7 @@ def _on_line(rig: Rig, line: str, log, on_ready) -> bytes | None:
 
 def cli_serve(args) -> int:
     """``twotank emulate-rig --firmware ELF ...`` (the emulator's command line, parsed)."""
-    board_over, scen_over = split_overrides(args.overrides)
+    board_over, scen_over = split_overrides(args.overrides, BoardSimConfig)
     try:
         cfg, cal, port, base = load_config(args.config, board_over)
         scenario = load_scenario(args.scenario, scen_over)
@@ -493,13 +444,8 @@ class BoardSimAgentConfig(msgspec.Struct, **_Cfg):
 
 def _agent_body(agent) -> None:
     cfg: BoardSimAgentConfig = agent.config
-    path = cfg.config
-    if path and not os.path.isabs(path):
-        path = str(Path(agent.loaded.path).parent / path)
-    board, cal, port, base = load_config(path or None, [])
-    link = cfg.link or port
-    if not link:
-        raise ConfigError(f"{agent.loaded.path}: boardsim {agent.name}: no link path (give `link` or a rig file with a port)")
+    board, cal, port, base = load_config(rig_file_path(cfg.config, agent.loaded.path), [])
+    link = board_link(cfg.link, port, f"{agent.loaded.path}: boardsim {agent.name}")
     firmware, harness = resolve_binaries(board, cfg.firmware, base, agent.log.info)
     fig = serve(board, cal, agent.scenario, link, firmware, harness, log=agent.log.info,
                 should_stop=lambda: agent.stopping, trace_path=cfg.trace or None,
@@ -512,13 +458,3 @@ def _agent_body(agent) -> None:
 #: busy process of its own; before the registry no CPU role was given to it either).
 AGENT = AgentKind("boardsim", BoardSimAgentConfig, _agent_body, placed=False)
 
-
-def cli(argv: list[str]) -> int:
-    """``python -m agents.rig.boardsim`` = ``twotank emulate-rig --firmware``."""
-    from agents.rig.emulator import cli as emulator_cli
-
-    return emulator_cli(["--firmware", "build", *argv] if "--firmware" not in argv else argv)
-
-
-if __name__ == "__main__":
-    raise SystemExit(cli(sys.argv[1:]))

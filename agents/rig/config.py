@@ -12,13 +12,23 @@ from typing import Annotated, Literal
 import msgspec
 from msgspec import Meta
 
-from agents.core.config import decode, read_toml
+from agents.core.config import ConfigError, decode, read_toml
 from agents.core.limits import PUMP_MAX_V
 from agents.plant.model import PlantParams
 from agents.rig import protocol as proto
 from agents.rig.calibration import A1_CM_PER_V, A2_CM_PER_V, Calibration
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
+
+
+def check_plant_overrides(plant: dict[str, float]) -> None:
+    """ValueError naming an unknown PlantParams field or a bad value among an emulated rig's
+    ``plant`` overrides."""
+    unknown = set(plant) - set(PlantParams.__struct_fields__)
+    if unknown:
+        raise ValueError(f"plant: unknown field(s) {sorted(unknown)}; known: {', '.join(PlantParams.__struct_fields__)}")
+    if plant:
+        msgspec.structs.replace(PlantParams(), **plant)  # a bad value fails here, named
 
 
 class SensorSim(msgspec.Struct, **_Cfg):
@@ -57,11 +67,7 @@ class EmulatorConfig(msgspec.Struct, **_Cfg):
     fw: Annotated[int, Meta(ge=0, le=999999)] = 10000
 
     def __post_init__(self):
-        unknown = set(self.plant) - set(PlantParams.__struct_fields__)
-        if unknown:
-            raise ValueError(f"plant: unknown field(s) {sorted(unknown)}; known: {', '.join(PlantParams.__struct_fields__)}")
-        if self.plant:
-            msgspec.structs.replace(PlantParams(), **self.plant)  # a bad value fails here, named
+        check_plant_overrides(self.plant)
 
 
 class BoardSimConfig(msgspec.Struct, **_Cfg):
@@ -94,11 +100,7 @@ class BoardSimConfig(msgspec.Struct, **_Cfg):
     reset_on_replug: bool = True
 
     def __post_init__(self):
-        unknown = set(self.plant) - set(PlantParams.__struct_fields__)
-        if unknown:
-            raise ValueError(f"plant: unknown field(s) {sorted(unknown)}; known: {', '.join(PlantParams.__struct_fields__)}")
-        if self.plant:
-            msgspec.structs.replace(PlantParams(), **self.plant)  # a bad value fails here, named
+        check_plant_overrides(self.plant)
 
 
 class RigFile(msgspec.Struct, **_Cfg):
@@ -143,11 +145,35 @@ class RigConfig(msgspec.Struct, **_Cfg):
 def load_rig_file(cfg: RigConfig, deploy_path: str) -> RigFile:
     """The RigFile a bridge entry names (resolved relative to the deploy file), port override applied."""
     rf = RigFile()
-    if cfg.config:
-        p = Path(cfg.config)
-        if not p.is_absolute():
-            p = Path(deploy_path).parent / p
-        rf = decode(read_toml(p), RigFile, str(p))
+    path = rig_file_path(cfg.config, deploy_path)
+    if path is not None:
+        rf = decode(read_toml(path), RigFile, path)
     if cfg.port:
         rf = msgspec.structs.replace(rf, port=cfg.port)
     return rf
+
+
+def split_overrides(overrides: list[str], table: type[msgspec.Struct]) -> tuple[list[str], list[str]]:
+    """(overrides of the ``table`` struct, scenario overrides): by whether the key's head is one of
+    the struct's fields (``--set adc_bits=24`` vs ``--set initial.h1_cm=10``)."""
+    mine, scen = [], []
+    for item in overrides:
+        head = item.partition("=")[0].strip().split(".")[0]
+        (mine if head in table.__struct_fields__ else scen).append(item)
+    return mine, scen
+
+
+def rig_file_path(config: str, deploy_path: str) -> str | None:
+    """The rig file a deploy entry's ``config`` names, relative to the deploy file (None: none)."""
+    if not config:
+        return None
+    p = Path(config)
+    return str(p if p.is_absolute() else Path(deploy_path).parent / p)
+
+
+def board_link(link: str, port: str | None, who: str) -> str:
+    """The path an emulated board links its pty at: the entry's ``link``, else the rig file's
+    ``port``; ConfigError naming ``who`` when there is neither."""
+    if not (link or port):
+        raise ConfigError(f"{who}: no link path (give `link` or a rig file with a port)")
+    return link or port

@@ -8,88 +8,40 @@ model mismatch (plant overrides on top of the scenario's plant). The scenario's 
 the emulated tanks; their clock starts at the first valid pump command (when the experiment starts).
 Until then the tanks are held at the scenario's initial levels, as the sim plant is at sample 0.
 
-Unplugging: SIGUSR1 toggles the cable. Unplugged, the pty is closed and the ``--link`` symlink
-removed (the host sees the device vanish) while the board keeps running, so its watchdog stops the
-pump; plugged back, a new pty is opened and linked at the same path (its path printed again).
-SIGTERM / SIGINT close the pty, remove the link and exit 0.
+Signals (:mod:`agents.rig.signals`): SIGUSR1 toggles the cable. Unplugged, the pty is closed and
+the ``--link`` symlink removed (the host sees the device vanish) while the board keeps running, so
+its watchdog stops the pump; plugged back, a new pty is opened and linked at the same path (its
+path printed again). SIGUSR2 presses the reset button (the board reboots and says hello on the
+same port). SIGTERM / SIGINT close the pty, remove the link and exit 0.
 
 stdout carries one line per (re)plug: the pty's path. Everything else goes to stderr.
 
-``--firmware ELF`` runs the rig's compiled firmware in an AVR simulator instead of this Python
-board (:mod:`agents.rig.boardsim`), with the same plant (:class:`Tanks`) behind it.
+The command line is :mod:`agents.rig.emulate` (``twotank emulate-rig``; ``--firmware ELF`` runs
+the rig's compiled firmware in an AVR simulator instead of this Python board,
+:mod:`agents.rig.boardsim`, with the same tanks, :class:`agents.rig.tanks.Tanks`, behind it).
 """
 
 from __future__ import annotations
 
-import argparse
-import math
 import os
 import random
 import select
-import signal
-import sys
 import time
 import tty
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import msgspec
-from msgspec import Meta
 
-from agents.core.config import ConfigError, apply_overrides, decode, read_toml
-from agents.plant.model import PlantParams, coefficients, step
+from agents.core.config import apply_overrides, decode, read_toml
 from agents.rig import protocol as proto
-from agents.rig.config import EmulatorConfig, SensorSim
+from agents.rig.config import EmulatorConfig, SensorSim, board_link, rig_file_path
+from agents.rig.signals import Signals
+from agents.rig.tanks import Tanks, plant_of
 from agents.runtime.registry import AgentKind
-from agents.scenario import Scenario, load_scenario
-from agents.scheduler.kernel import disturbance
+from agents.scenario import Scenario
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
-
-
-def plant_of(cfg: EmulatorConfig, scenario: Scenario) -> PlantParams:
-    """The emulated tanks' PlantParams: the scenario's plant with the emulator's ``plant`` overrides."""
-    return msgspec.structs.replace(scenario.plant_params(), **cfg.plant) if cfg.plant else scenario.plant_params()
-
-
-class Tanks:
-    """The rig's two tanks behind an emulated board: the plant kernel (:func:`agents.plant.model.step`,
-    the sim plant's integration step) advanced in the caller's time (s) under the pump voltage in
-    force, with the scenario's disturbances on the experiment clock.
-
-    The experiment clock starts at ``start(now)`` (the first valid pump command). Until then the
-    tanks are held at the scenario's initial levels: the host's startup time must not drain them
-    (the sim plant starts at those levels at sample 0 however long its peers take to come up).
-    Below ``dead_zone_v`` the pump moves no water.
-    """
-
-    def __init__(self, plant: PlantParams, scenario: Scenario, now: float, dead_zone_v: float = 0.0):
-        self.scenario = scenario
-        self.k = coefficients(plant)
-        self.h_step_s = scenario.ts_s / scenario.substeps  # the integration step the sim plant uses
-        self.h1, self.h2 = scenario.initial.h1_cm, scenario.initial.h2_cm
-        self.dead_zone_v = dead_zone_v
-        self.t_plant = now
-        self.t_exp0: float | None = None  #: the caller's time of the experiment's start
-
-    def start(self, now: float) -> None:
-        """Start the experiment clock at ``now`` (no-op once started)."""
-        if self.t_exp0 is None:
-            self.t_exp0 = now
-
-    def advance(self, now: float, u_v: float) -> None:
-        """Integrate from ``t_plant`` to ``now`` (s) under a pump voltage ``u_v`` (V) held constant."""
-        dt = now - self.t_plant
-        if dt <= 0:
-            return
-        if self.t_exp0 is None:
-            self.t_plant = now
-            return
-        u = 0.0 if u_v < self.dead_zone_v else u_v
-        q, outlet = disturbance(self.t_plant - self.t_exp0, self.scenario.disturbances)
-        n = max(1, math.ceil(dt / self.h_step_s - 1e-9))
-        self.h1, self.h2 = step(self.h1, self.h2, u, q, outlet, self.k, dt, n)
-        self.t_plant = now
 
 
 class Board:
@@ -101,7 +53,7 @@ class Board:
 
     def __init__(self, cfg: EmulatorConfig, scenario: Scenario, now: float):
         self.cfg, self.scenario = cfg, scenario
-        self.tanks = Tanks(plant_of(cfg, scenario), scenario, now, cfg.pump_dead_zone_v)
+        self.tanks = Tanks(plant_of(cfg.plant, scenario), scenario, now, cfg.pump_dead_zone_v)
         self.rng = random.Random(cfg.seed)
         self.adc_max = (1 << cfg.adc_bits) - 1
         self.pump_max_mv = int(round(cfg.pump_max_v * 1000))
@@ -240,15 +192,6 @@ class Pty:
                 pass
 
 
-def split_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
-    """(emulator overrides, scenario overrides): by whether the key's head is an EmulatorConfig field."""
-    emu, scen = [], []
-    for item in overrides:
-        head = item.partition("=")[0].strip().split(".")[0]
-        (emu if head in EmulatorConfig.__struct_fields__ else scen).append(item)
-    return emu, scen
-
-
 def load_config(path: str | None, overrides: list[str]) -> tuple[EmulatorConfig, str | None]:
     """The EmulatorConfig from a rig file's ``[emulator]`` table (or defaults), with overrides; and
     the rig file's ``port`` (the default link path)."""
@@ -262,124 +205,105 @@ def load_config(path: str | None, overrides: list[str]) -> tuple[EmulatorConfig,
     return decode(doc, EmulatorConfig, source), port
 
 
-def serve(cfg: EmulatorConfig, scenario: Scenario, link: str | None, log=print, should_stop=None) -> int:
-    """Run the emulated board (the deadline loop ``next += period``) until SIGTERM/SIGINT, or, when
-    ``should_stop`` is given (the agent runtime owns those signals), until it returns True."""
-    stop = {"stop": False, "toggle": 0}
-    rfd, wfd = os.pipe()
-    os.set_blocking(rfd, False)
-    os.set_blocking(wfd, False)
-    old_wakeup = signal.set_wakeup_fd(wfd)
+class Emulation:
+    """The emulated board on its pty, one step of the deadline loop (``next += period``) at a
+    time: ``step(wake_fd)`` waits for host bytes or the next tick, ``cable()`` pulls or plugs the
+    cable, ``reset()`` presses the reset button."""
 
-    def on_stop(signum, _frame):
-        stop["stop"] = True
+    def __init__(self, cfg: EmulatorConfig, scenario: Scenario, link: str | None, log):
+        self.cfg, self.link, self.log = cfg, link, log
+        now = time.monotonic()
+        self.board = Board(cfg, scenario, now)
+        self.pty: Pty | None = Pty(link)
+        print(self.pty.path, flush=True)
+        log(f"emulate-rig: board on {self.pty.path}{f' (linked at {link})' if link else ''}, "
+            f"period {self.board.period_ms} ms")
+        self.pty.write(self.board.hello())
+        self.nxt = now + self.board.period_ms / 1000.0
+        self.late_ticks = 0
 
-    def on_usr1(signum, _frame):
-        stop["toggle"] += 1
+    def cable(self) -> None:
+        """Unplug (the pty closed, the link removed) or plug back (a new pty at the same link; the
+        board reboots if ``reset_on_replug``)."""
+        if self.pty is not None:
+            self.pty.close()
+            self.pty = None
+            self.log("emulate-rig: unplugged (pty closed)")
+            return
+        if self.cfg.reset_on_replug:
+            self._boot()
+        self.pty = Pty(self.link)
+        print(self.pty.path, flush=True)
+        self.log(f"emulate-rig: plugged in again on {self.pty.path}")
+        if self.cfg.reset_on_replug:
+            self.pty.write(self.board.hello())
 
-    handlers = [(signal.SIGUSR1, on_usr1)]
-    if should_stop is None:
-        handlers += [(signal.SIGTERM, on_stop), (signal.SIGINT, on_stop)]
-        should_stop = lambda: stop["stop"]  # noqa: E731
-    prev = {s: signal.signal(s, h) for s, h in handlers}
-    now = time.monotonic()
-    board = Board(cfg, scenario, now)
-    pty: Pty | None = Pty(link)
-    print(pty.path, flush=True)
-    log(f"emulate-rig: board on {pty.path}{f' (linked at {link})' if link else ''}, period {board.period_ms} ms")
-    pty.write(board.hello())
-    nxt = now + board.period_ms / 1000.0
-    late_ticks = 0
-    try:
-        while not should_stop():
-            if stop["toggle"]:
-                stop["toggle"] -= 1
-                if pty is not None:
-                    pty.close()
-                    pty = None
-                    log("emulate-rig: unplugged (pty closed)")
-                else:
-                    now = time.monotonic()
-                    if cfg.reset_on_replug:
-                        board.advance(now)
-                        board.boot(now)
-                    pty = Pty(link)
-                    print(pty.path, flush=True)
-                    log(f"emulate-rig: plugged in again on {pty.path}")
-                    if cfg.reset_on_replug:
-                        pty.write(board.hello())
-                continue
-            timeout = max(0.0, nxt - time.monotonic())
-            fds = [rfd] + ([pty.master] if pty is not None else [])
-            r, _, _ = select.select(fds, [], [], timeout)
-            if rfd in r:
-                try:
-                    os.read(rfd, 64)
-                except OSError:
-                    pass
-            now = time.monotonic()
-            if pty is not None and pty.master in r:
-                data = pty.read()
-                if data:
-                    reply = board.receive(data, now)
-                    if reply:
-                        pty.write(reply)
-            if now >= nxt:
-                late = now - nxt >= board.period_ms / 1000.0
-                if late:  # missed ticks are skipped (as the firmware does), not sent in a burst
-                    late_ticks += 1
-                    nxt = now
-                frame = board.tick(nxt, late)
-                nxt += board.period_ms / 1000.0
-                if pty is not None:
-                    pty.write(frame)
-            else:
-                board._watchdog(now)
-    finally:
+    def reset(self) -> None:
+        """The reset button: the board reboots on the same port and says hello."""
+        self._boot()
+        self.log("emulate-rig: reset button")
+        if self.pty is not None:
+            self.pty.write(self.board.hello())
+
+    def _boot(self) -> None:
+        now = time.monotonic()
+        self.board.advance(now)
+        self.board.boot(now)
+        self.nxt = now + self.board.period_ms / 1000.0
+
+    def step(self, wake_fd: int) -> None:
+        """Wait (select) until host bytes, a wake-up on ``wake_fd`` or the next tick; serve them."""
+        board, pty = self.board, self.pty
+        fds = [wake_fd] + ([pty.master] if pty is not None else [])
+        r, _, _ = select.select(fds, [], [], max(0.0, self.nxt - time.monotonic()))
+        now = time.monotonic()
+        if pty is not None and pty.master in r:
+            data = pty.read()
+            reply = board.receive(data, now) if data else b""
+            if reply:
+                pty.write(reply)
+        if now < self.nxt:
+            board._watchdog(now)
+            return
+        late = now - self.nxt >= board.period_ms / 1000.0
+        if late:  # missed ticks are skipped (as the firmware does), not sent in a burst
+            self.late_ticks += 1
+            self.nxt = now
+        frame = board.tick(self.nxt, late)
+        self.nxt += board.period_ms / 1000.0
         if pty is not None:
-            pty.close()
-        signal.set_wakeup_fd(old_wakeup)
-        signal.signal(signal.SIGUSR1, prev[signal.SIGUSR1])  # SIGTERM/SIGINT stay handled: a second one
-        # while closing must not kill the process with a non-zero status
-        os.close(rfd)
-        os.close(wfd)
-        log(f"emulate-rig: stopped after {board.seq} samples ({late_ticks} late, "
-            f"{board.watchdog_trips} watchdog trips, {board.rx_bad} bad host frames)")
-    return 0
+            pty.write(frame)
+
+    def close(self) -> None:
+        if self.pty is not None:
+            self.pty.close()
+            self.pty = None
+        b = self.board
+        self.log(f"emulate-rig: stopped after {b.seq} samples ({self.late_ticks} late, "
+                 f"{b.watchdog_trips} watchdog trips, {b.rx_bad} bad host frames)")
 
 
-def cli(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="twotank emulate-rig", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--link", default=None, metavar="PATH",
-                    help="also make PATH a symlink to the pty (default: the rig file's port, if --config)")
-    ap.add_argument("--config", default=None, metavar="RIG.toml",
-                    help="a rig file (deploy/rig/*.toml): its [emulator] table and its port")
-    ap.add_argument("--scenario", default="paper-nominal", metavar="NAME",
-                    help="scenario (name under deploy/scenarios or a path): plant, initial levels, disturbances")
-    ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
-                    help="override an emulator field (adc_bits=24, h1.noise_v=0, plant.Kp_scale=0.9, ...) "
-                         "or a scenario field (initial.h1_cm=10); with --firmware, a [boardsim] field")
-    ap.add_argument("--firmware", default=None, metavar="ELF",
-                    help="run the compiled firmware (build.sh's .elf) in the AVR simulator instead of this "
-                         "Python emulation (agents.rig.boardsim; the rig file's [boardsim] table); "
-                         "`--firmware build` builds it first")
-    ap.add_argument("--trace", default=None, metavar="FILE",
-                    help="with --firmware: write the board's frames, duty changes and ticks (board time) "
-                         "to FILE as JSON lines")
-    args = ap.parse_args(argv)
-    if args.firmware is not None:
-        from agents.rig.boardsim import cli_serve
-
-        return cli_serve(args)
-    emu_over, scen_over = split_overrides(args.overrides)
+def serve(cfg: EmulatorConfig, scenario: Scenario, link: str | None, log=print, should_stop=None) -> int:
+    """Run the emulated board until SIGTERM/SIGINT, or, when ``should_stop`` is given (the agent
+    runtime owns those signals), until it returns True. SIGUSR1: the cable; SIGUSR2: reset."""
+    sig = Signals(own_stop=should_stop is None)
+    stopped = should_stop or sig.stopped
+    em = None
     try:
-        cfg, port = load_config(args.config, emu_over)
-        scenario = load_scenario(args.scenario, scen_over)
-    except ConfigError as e:
-        print(f"twotank emulate-rig: {e}", file=sys.stderr)
-        return 2
-    link = args.link or port
-    return serve(cfg, scenario, link, log=lambda m: print(m, file=sys.stderr, flush=True))
+        em = Emulation(cfg, scenario, link, log)
+        while not stopped():
+            if sig.take("usr1"):
+                em.cable()
+            elif sig.take("usr2"):
+                em.reset()
+            else:
+                em.step(sig.fd)
+                sig.drain()
+    finally:
+        if em is not None:
+            em.close()
+        sig.close()
+    return 0
 
 
 class EmulatorAgentConfig(msgspec.Struct, **_Cfg):
@@ -396,13 +320,8 @@ class EmulatorAgentConfig(msgspec.Struct, **_Cfg):
 
 def _agent_body(agent) -> None:
     cfg: EmulatorAgentConfig = agent.config
-    path = cfg.config
-    if path and not os.path.isabs(path):
-        path = str(Path(agent.loaded.path).parent / path)
-    emu, port = load_config(path or None, [])
-    link = cfg.link or port
-    if not link:
-        raise ConfigError(f"{agent.loaded.path}: emulator {agent.name}: no link path (give `link` or a rig file with a port)")
+    emu, port = load_config(rig_file_path(cfg.config, agent.loaded.path), [])
+    link = board_link(cfg.link, port, f"{agent.loaded.path}: emulator {agent.name}")
     agent.ready()  # no bus traffic: the token only tells the launcher the board is powered
     serve(emu, agent.scenario, link, log=agent.log.info, should_stop=lambda: agent.stopping)
 
@@ -411,6 +330,3 @@ def _agent_body(agent) -> None:
 #: deploy's scenario (and its ``--set`` overrides). On the critical path: it is the rig's board.
 AGENT = AgentKind("emulator", EmulatorAgentConfig, _agent_body, critical=True)
 
-
-if __name__ == "__main__":
-    raise SystemExit(cli(sys.argv[1:]))
