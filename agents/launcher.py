@@ -67,6 +67,12 @@ MAX_EVENT_BYTES = 32 << 20  #: and of the events
 RESTART_BACKOFF_S = 0.5  #: wait before the first restart, doubled at each next one
 
 
+#: A realtime run whose clock has not moved for this long (and this many sample periods) while its
+#: agents still hold their tokens is stalled (a frozen plant or rig bridge): the run is aborted,
+#: its outputs written. Shorter than Zenoh's 10 s lease, so a frozen process is seen as what it is.
+STALL_REALTIME_S, STALL_REALTIME_SAMPLES = 5.0, 20
+
+
 def free_port() -> int:
     """A TCP port free on 127.0.0.1 right now (bind to 0, read it, close)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -514,7 +520,7 @@ def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: 
 def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True, host: str | None = None) -> int:
     import zenoh
 
-    from agents.runtime.session import open_session, place_threads
+    from agents.runtime.session import open_session, place_threads, run_rate_limits
     from twotank_msgs import keys
     from twotank_msgs.keys import Stream
 
@@ -571,6 +577,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                 argv = [sys.executable, "-m", "agents.cli", "router"] + [x for ep in listen for x in ("--listen", ep)]
                 if dep.zenoh.cpu_placement:
                     argv.append("--cpu-placement")
+                for name, hz in run_rate_limits(dep.mode).items():
+                    argv += ["--rate-limit", f"{name}={hz:g}"]
                 if dep.router.config:
                     argv += ["--config", str((Path(loaded.path).parent / dep.router.config).resolve())]
                 router = Proc("router", argv, out / "logs" / "router.log", env, stop_phase=STOP_ROUTER)
@@ -667,7 +675,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         t_run = time.monotonic()
         last_prog, last_change = None, time.monotonic()
         all_in_at: float | None = None  # when every rig's last sample was in
-        stall_s = dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else 10.0
+        stall_s = dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else \
+            max(STALL_REALTIME_S, STALL_REALTIME_SAMPLES * max(ts_of.values()))
         n_gone = 0
         pending: dict[tuple[str, str], tuple[float, int]] = {}  # agent -> (restart at, exit code)
         pubs: dict[str, Any] = {}

@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import zenoh  # noqa: E402
 
 from labnet import REPO, Observer, RigProcs, client_config, rss_kb, wait_for  # noqa: E402
+from agents.runtime.session import run_rate_limits  # noqa: E402
 from twotank_msgs import keys  # noqa: E402
 from twotank_msgs.codec import BadMessage, Decoder  # noqa: E402
 from twotank_msgs.keys import Stream  # noqa: E402
@@ -205,8 +206,10 @@ def flood_clock(phase_s: float, tmp: Path) -> dict:
     its size filter): ``phase_s`` s quiet, then 1 MiB puts on pump as fast as the client can, then
     small garbage on pump as fast as it can. Per phase: the plant's sample period at the observer
     (p50 / p99 / max, ms), samples published against the expected, and the plant's events."""
+    limits = run_rate_limits("realtime")  # the router twotank run starts for a realtime run
     lab = RigProcs(REPO / "deploy" / "paper-nominal.toml", RIG, AGENTS,
-                   BASE + ["mode=realtime", "duration_s=3600", "lockstep.window=20"], tmp)
+                   BASE + ["mode=realtime", "duration_s=3600", "lockstep.window=20"], tmp,
+                   router_args=[x for k, hz in limits.items() for x in ("--rate-limit", f"{k}={hz:g}")])
     obs = lab.start_all(observer=True)
     res: dict = {}
     try:

@@ -151,8 +151,9 @@ class RigProcs:
     kill -9 and restart any of them. Logs in ``logdir``."""
 
     def __init__(self, deploy: Path, rig: str, agents: dict[str, str], overrides: list[str], logdir: Path,
-                 port: int | None = None):
+                 port: int | None = None, router_args: list[str] | None = None):
         self.deploy, self.rig, self.agents, self.overrides = deploy, rig, agents, overrides
+        self.router_args = list(router_args or [])
         self.logdir = logdir
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
@@ -170,7 +171,7 @@ class RigProcs:
         return p
 
     def start_router(self) -> None:
-        self._spawn("router", ["router", "--listen", self.endpoint])
+        self._spawn("router", ["router", "--listen", self.endpoint, *self.router_args])
 
     def start(self, name: str) -> None:
         kind = self.agents[name]

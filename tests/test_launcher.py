@@ -118,6 +118,8 @@ def test_realtime_run_loses_no_sample_at_start(tmp_path):
     assert not [e for e in events if e["kind"] == "controller.no_reference"]
     tr = load_trace(tmp_path / "nominal.npz")
     assert tr["u"].shape == (30,) and np.isfinite(tr["u"]).all() and np.isfinite(tr["r"]).all()
+    # a realtime run's router cuts each client's pump puts at 1 kHz (tests/test_flood.py)
+    assert "pump at most 1000 Hz per client" in (tmp_path / "logs" / "router.log").read_text()
 
 
 def _lab_processes(marker: str) -> list[int]:

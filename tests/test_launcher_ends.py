@@ -1,7 +1,8 @@
 """Every way a `twotank run` ends writes summary.json and the traces, with a status, and says what
 was captured (real processes on 127.0.0.1): an agent lost (kill -9 of the recorder in lock-step:
 the recording is then incomplete, said loudly, and `twotank export` rebuilds it), Ctrl-C (SIGINT),
-and the trace's u is what the plant applied while a stranger sends pump commands (counted by
+and a stall (the plant frozen by SIGSTOP in realtime), and
+the trace's u is what the plant applied while a stranger sends pump commands (counted by
 source, not stored as the law's output). ``--out`` is resolved against the caller's directory."""
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from agents.recorder.recover import mcap_complete, rrd_complete
 from test_agents_safety import REALTIME, ROOT, Lab, _pid_of
@@ -105,3 +107,36 @@ def test_out_is_resolved_against_the_callers_directory(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["recording"]["complete"] is True
     assert set(summary["recording"]["files"]) == {"paper-nominal.rrd", "paper-nominal.mcap"}
+
+
+def test_a_frozen_plant_is_a_stall_with_summary_and_trace(tmp_path):
+    """SIGSTOP of the plant in a realtime run: every token is still there, but the clock stops; the
+    launcher aborts with "stalled at t = ..." (before Zenoh's 10 s lease would call the plant lost),
+    stops every agent (the frozen one with SIGKILL) and writes summary.json and the trace."""
+    lab = Lab(tmp_path, *REALTIME, "duration_s=120")
+    pid = None
+    try:
+        lab.wait_seq(15)
+        pid = _pid_of("agent plant", f"router.listen=[\"tcp/127.0.0.1:{lab.port}\"]")
+        os.kill(pid, signal.SIGSTOP)
+        k_frozen = lab.levels[-1].seq
+        rc, err = lab.finish(timeout_s=90)
+    finally:
+        if pid is not None:
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+        lab.close()
+    assert rc == 1, err
+    summary = json.loads((lab.out / "summary.json").read_text())
+    assert re.fullmatch(r"aborted: stalled at t = \d+\.\d s \(no progress for 5 s\)", summary["status"]), summary["status"]
+    assert "no progress for 5 s" in err
+    cap = summary["captured"]["nominal"]
+    assert k_frozen - 2 <= cap["complete_span"] <= k_frozen + 2, (cap, k_frozen)
+    tr = np.load(lab.out / "nominal.npz")
+    assert str(tr["status"]) == summary["status"]
+    m = cap["complete_span"]
+    assert np.isfinite(tr["h1"][:m]).all() and tr["u"][:m].min() >= 0.0 and tr["u"][:m].max() <= 12.0
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # the frozen plant was stopped too

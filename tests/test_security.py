@@ -15,6 +15,7 @@ from __future__ import annotations
 import stat
 import subprocess
 import threading
+import time
 
 import pytest
 import zenoh
@@ -218,6 +219,7 @@ def test_monitor_and_plant_cannot_command_the_pump(lab):
     try:
         plant_side.declare_subscriber(pump, lambda s: got.append(s.payload.to_bytes().decode()))
         assert wait_for(lambda: ctl.put(pump, "probe") or "probe" in got)
+        time.sleep(0.05)  # the lab router drops a client's pump put within 1 ms of its previous one
         for s, who in [(mon, "monitor"), (plant2, "rig"), (ctl, "controller")]:
             # A well-formed, plausible command: only the sender's role tells it apart.
             s.put(pump, encode(Pump(t=1.0, seq=10, u=12.0, source=who)).hex())
@@ -438,6 +440,7 @@ def test_router_drops_payloads_above_the_size_bound(lab, tmp_path, config):
         receiver.declare_subscriber(pump, lambda s: got.append(len(s.payload.to_bytes())))
         assert wait_for(lambda: sender.put(pump, b"probe") or 5 in got)
         for n in (MAX_BYTES + 1, 1 << 20, 4 << 20, MAX_BYTES, 100):
+            time.sleep(0.01)  # the lab router drops a client's pump put within 1 ms of its previous one
             sender.put(pump, b"\x00" * n)
         assert wait_for(lambda: 100 in got)
         wait_for(lambda: False, timeout_s=0.5)

@@ -50,6 +50,11 @@ def alive_all(rig: str = "*") -> str:
     return f"{PREFIX}/{rig}/alive/*"
 
 
+def stream_all(s: Stream | str) -> str:
+    """Key expression matching stream ``s`` of every rig: ``twotank/*/<stream>``."""
+    return f"{PREFIX}/*/{Stream(s).value}"
+
+
 def everything(rig: str = "*") -> str:
     """Key expression matching every stream of ``rig`` (``*``: every rig)."""
     return f"{PREFIX}/{rig}/*"

@@ -64,6 +64,10 @@ from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Levels
 
+# Realtime pump commands: a ring of this many samples, polled every PUMP_POLL_S (arrival times,
+# hence the watchdog's ages and the latency figures, are exact to that); 64 per 2 ms is 30x what
+# 13 agents could legitimately send, and a flood's excess is dropped in Zenoh's threads.
+PUMP_RING, PUMP_POLL_S = 64, 0.002
 LAUNCHER = "launcher"  #: the agent name the launcher's liveliness token uses on each rig
 
 
@@ -240,7 +244,7 @@ class PlantLoop:
     # -- realtime ------------------------------------------------------------------------------
     def run_realtime(self) -> None:
         a = self.agent
-        get, get_nowait, handle, safety = a.inbox.get, a.inbox.get_nowait, self.handle, self.safety
+        get, get_nowait, handle, safety = a.get, a.inbox.get_nowait, self.handle, self.safety
         ts, n, sub, kt, step = self.ts, self.n, self.sub, self.k_true, model.step
         lateness, latency, pub_at = [], [], {}
         u_applied = 0.0
@@ -263,9 +267,10 @@ class PlantLoop:
             while True:
                 rem = nxt - time.perf_counter()
                 if rem > 0:
-                    item = get(rem)
+                    item = get(rem, poll_s=PUMP_POLL_S)
                 else:
                     if backlog is None:
+                        a.drain()
                         backlog = min(a.inbox.pending(), 1000)
                     if backlog <= 0:
                         break
@@ -307,7 +312,10 @@ def body(agent: Agent) -> None:
             raise ValueError(f"overflow_cm = {lim.overflow_cm} cm must be below h_max_cm = {h_max_cm} cm")
 
     agent.serve_params(agent.deploy.safety, validate=below_brim)
-    agent.subscribe(Stream.PUMP)
+    if agent.deploy.mode == "lockstep":  # every step waits for its command: a callback, no polling
+        agent.subscribe(Stream.PUMP)
+    else:  # realtime: a flood on pump must not hold the clock (bench/soak.py --flood-s)
+        agent.subscribe_ring(Stream.PUMP, capacity=PUMP_RING)
     agent.subscribe(Stream.DISTURBANCE)
     cfg = agent.config
     wait_for = list(cfg.wait_for) if cfg.wait_for is not None else \

@@ -188,7 +188,7 @@ class Safety:
             self.stale = True
             self.watchdog_trips += 1
             events.append(SafetyEvent("watchdog.stale", "error",
-                                      f"no fresh pump command for {now_s - self.t_cmd:.3f} s (> {r.watchdog_s} s): pump held at 0 V",
+                                      f"no fresh pump command for {now_s - self.t_cmd:.3f} s (> {r.watchdog_s:g} s): pump held at 0 V",
                                       {"age_s": now_s - self.t_cmd, "t_s": now_s}))
         if self.interlocked or self.stale or not self.alive or self.t_cmd is None:
             return 0.0, events

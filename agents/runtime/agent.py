@@ -279,6 +279,20 @@ class Agent:
         self._decls.append(sub)
         self._polled.append((tag or stream.value, sub))
 
+    def subscribe_ring(self, stream: Stream, capacity: int, tag: str | None = None, rig: str | None = None) -> None:
+        """Like :meth:`subscribe_batched`, through a Zenoh ring channel of ``capacity`` samples:
+        what arrives while it is full pushes out the oldest, in Zenoh's own threads, without the
+        GIL. For a key a broken client may flood (the plant's ``pump`` in realtime): the flood
+        costs this process at most ``capacity`` decodes per poll, and the link never stalls."""
+        sub = self.session.declare_subscriber(keys.stream(rig or self.rig, stream), zenoh.handlers.RingChannel(capacity))
+        self._decls.append(sub)
+        self._polled.append((tag or stream.value, sub))
+
+    def drain(self) -> int:
+        """Move what the batched and ring subscribers hold into the inbox (as far as it has room);
+        returns how many samples moved."""
+        return drain_batched(self._polled, self.inbox)
+
     def get(self, timeout: float | None = 0.5, poll_s: float = 0.01) -> tuple | None:
         """The next inbox item (None after ``timeout``), draining the batched subscribers first."""
         if not self._polled:

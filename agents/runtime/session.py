@@ -20,6 +20,7 @@ starts follows it through ``twotank router --cpu-placement``).
 from __future__ import annotations
 
 import json
+import math
 import os
 import zlib
 from pathlib import Path
@@ -27,7 +28,8 @@ from pathlib import Path
 import zenoh
 
 from agents.runtime.deploy import ZenohConfig
-from twotank_msgs import MAX_BYTES
+from twotank_msgs import MAX_BYTES, keys
+from twotank_msgs.keys import Stream
 
 #: What a router without a config file (the one ``twotank run`` starts) gets, as deploy/zenoh/*.json5
 #: have it: payloads above twotank_msgs.MAX_BYTES on the lab's keys are dropped at the router, and no
@@ -35,6 +37,35 @@ from twotank_msgs import MAX_BYTES
 SIZE_FILTER = [{"id": "message-size", "flows": ["ingress", "egress"], "messages": ["put", "delete", "query", "reply"],
                 "key_exprs": ["twotank/**"], "size_limit": MAX_BYTES}]
 RX_MAX_MESSAGE_BYTES = 1 << 20
+
+
+def rate_limits(per_client_hz: dict[str, float]) -> list[dict]:
+    """A router's Zenoh ``downsampling`` for ``{stream: Hz}``: each client's puts on that stream of
+    any rig, at most Hz a second, the excess dropped in the router (ingress: per client, so one
+    broken client's flood is cut at the router and does not crowd out the others' commands).
+    For realtime runs only: the transport batches messages sent close together, so a lock-step
+    stream even at a tenth of the limit loses samples (measured: 300 us apart, 10 kHz, 11 % lost)."""
+    for name, hz in per_client_hz.items():
+        Stream(name)
+        if not (isinstance(hz, (int, float)) and math.isfinite(hz) and hz > 0):
+            raise ValueError(f"rate limit of {name!r} must be > 0 Hz, got {hz!r}")
+    return [{"id": "rate-limit", "flows": ["ingress"], "messages": ["put"],
+             "rules": [{"key_expr": keys.stream_all(name), "freq": float(hz)} for name, hz in per_client_hz.items()]}]
+
+
+#: Realtime runs: a client's pump puts closer than 1/PUMP_RATE_LIMIT_HZ to its previous one are
+#: dropped at the router. Zenoh's downsampling keeps a minimum spacing (not a token bucket), so
+#: the limit is far above a law's one command per sample (Ts >= 10 ms here): two commands of one
+#: client within 1 ms (a catch-up after a stall) lose the second, which the plant's watchdog
+#: covers; a flat-out flood (~10^6 puts/s) reaches the plant as at most 1,000/s.
+PUMP_RATE_LIMIT_HZ = 1000.0
+
+
+def run_rate_limits(mode: str) -> dict[str, float]:
+    """The router rate limits (:func:`rate_limits`) of a run in ``mode``: pump at
+    PUMP_RATE_LIMIT_HZ per client in realtime; none in lock-step (its pace is the loop's own,
+    thousands of steps a second, and the transport batches)."""
+    return {Stream.PUMP.value: PUMP_RATE_LIMIT_HZ} if mode == "realtime" else {}
 
 
 #: connect/retry of clients and peers (ms; see zenoh_config).
@@ -51,20 +82,23 @@ def zenoh_config(
     config_file: str = "",
     kind: str = "operator",
     name: str = "",
+    rate_limit_hz: dict[str, float] | None = None,
 ) -> zenoh.Config:
     """A zenoh.Config: ``zc`` with the given overrides (None: keep the deploy file's value).
 
     mode: "client", "peer" or "router"; connect/listen: endpoint lists; config_file: a JSON5 Zenoh
     config to start from (router configs with authentication / access control); kind, name: the
     agent's, for the ``{kind}``/``{name}`` of ``zc.credentials``/``zc.tls_cert``/``zc.tls_key``
-    (tools that are not agents are ``operator``). Raises ConfigError on an unreadable or
-    non-private credentials file.
+    (tools that are not agents are ``operator``); rate_limit_hz: a router's per-client rate limits
+    (:func:`rate_limits`). Raises ConfigError on an unreadable or non-private credentials file.
     """
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     mode = mode or zc.mode
     if mode == "router" and not config_file:  # a config file says its own limits (deploy/zenoh/*.json5 do)
         conf.insert_json5("low_pass_filter", json.dumps(SIZE_FILTER))
         conf.insert_json5("transport/link/rx/max_message_size", json.dumps(RX_MAX_MESSAGE_BYTES))
+    if mode == "router" and rate_limit_hz:
+        conf.insert_json5("downsampling", json.dumps(rate_limits(rate_limit_hz)))
     conf.insert_json5("mode", json.dumps(mode))
     endpoints = list(connect if connect is not None else zc.connect)
     conf.insert_json5("connect/endpoints", json.dumps(endpoints))
