@@ -577,7 +577,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                 argv = [sys.executable, "-m", "agents.cli", "router"] + [x for ep in listen for x in ("--listen", ep)]
                 if dep.zenoh.cpu_placement:
                     argv.append("--cpu-placement")
-                for name, hz in run_rate_limits(dep.mode).items():
+                for name, hz in run_rate_limits(dep.mode, dep.router.pump_rate_limit_hz).items():
                     argv += ["--rate-limit", f"{name}={hz:g}"]
                 if dep.router.config:
                     argv += ["--config", str((Path(loaded.path).parent / dep.router.config).resolve())]

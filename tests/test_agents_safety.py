@@ -194,7 +194,8 @@ REALTIME = ("mode=realtime", 'rigs.0.agents.controller.law="constant"', "rigs.0.
 
 
 def test_garbage_and_nan_on_pump_are_rejected_counted_and_survived(tmp_path):
-    lab = Lab(tmp_path, *REALTIME, "duration_s=3")
+    # four puts within a millisecond: the plant's own checks, with the router's rate limit off
+    lab = Lab(tmp_path, *REALTIME, "duration_s=3", "router.pump_rate_limit_hz=0")
     try:
         lab.wait_seq(5)
         key = keys.stream("nominal", Stream.PUMP)

@@ -47,7 +47,8 @@ def test_a_10000_message_flood_writes_a_few_events_and_counts_them_all(tmp_path)
     """10,000 garbage pump commands as fast as the fuzzer can put them: the plant rejects what
     reaches it (counted), publishes ~10 + 1/s safety.rejected events, each with the count of those
     suppressed before it; together they account for every rejection."""
-    lab = Lab(tmp_path, *REALTIME, "duration_s=4")
+    # the plant's own limiter: with the router's pump rate limit off (tests/test_flood.py has it on)
+    lab = Lab(tmp_path, *REALTIME, "duration_s=4", "router.pump_rate_limit_hz=0")
     try:
         lab.wait_seq(5)
         pub = lab.session.declare_publisher(keys.stream("nominal", Stream.PUMP))

@@ -26,6 +26,7 @@ RIG = "nominal"
 def test_rate_limits_are_per_stream_and_realtime_only():
     assert run_rate_limits("lockstep") == {}
     assert run_rate_limits("realtime") == {"pump": PUMP_RATE_LIMIT_HZ}
+    assert run_rate_limits("realtime", 0.0) == {} and run_rate_limits("lockstep", 50.0) == {"pump": 50.0}
     (rule,) = rate_limits({"pump": 200.0})
     assert rule["flows"] == ["ingress"] and rule["rules"] == [{"key_expr": "twotank/*/pump", "freq": 200.0}]
     with pytest.raises(ValueError, match="'pmp' is not a valid Stream"):

@@ -64,10 +64,11 @@ from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Levels
 
-# Realtime pump commands: a ring of this many samples, polled every PUMP_POLL_S (arrival times,
-# hence the watchdog's ages and the latency figures, are exact to that); 64 per 2 ms is 30x what
-# 13 agents could legitimately send, and a flood's excess is dropped in Zenoh's threads.
-PUMP_RING, PUMP_POLL_S = 64, 0.002
+# Realtime pump commands wait in a Zenoh ring of PUMP_RING samples (beyond it a flood's oldest are
+# dropped in Zenoh's threads, not by Python callbacks contending for the GIL) that the loop polls
+# every PUMP_POLL_S: arrival times, hence the watchdog's ages and the latency figures, are exact to
+# that. The router of a realtime run cuts a flood per client long before (tests/test_flood.py).
+PUMP_RING, PUMP_POLL_S = 100_000, 0.002
 LAUNCHER = "launcher"  #: the agent name the launcher's liveliness token uses on each rig
 
 

@@ -95,11 +95,15 @@ class RouterConfig(msgspec.Struct, **_Cfg):
     listen: endpoints the router listens on; port 0 means a free port picked by the launcher.
     config: a Zenoh JSON5 config file for the router (relative to the deploy file), e.g. with
       usrpwd authentication and access control (``deploy/zenoh/``); ``listen`` still applies.
+    pump_rate_limit_hz: each client's pump puts closer than 1/this (s) to its previous one are
+      dropped at the router (a broken client's flood never reaches the plant). Unset: 1000 Hz in
+      realtime, none in lock-step (:func:`agents.runtime.session.run_rate_limits`); 0: none.
     """
 
     start: bool = True
     listen: list[Endpoint] = msgspec.field(default_factory=lambda: ["tcp/127.0.0.1:0"])
     config: str = ""
+    pump_rate_limit_hz: Annotated[float, Meta(ge=0.0, le=1e6)] | None = None
 
 
 class LockstepConfig(msgspec.Struct, **_Cfg):

@@ -61,11 +61,14 @@ def rate_limits(per_client_hz: dict[str, float]) -> list[dict]:
 PUMP_RATE_LIMIT_HZ = 1000.0
 
 
-def run_rate_limits(mode: str) -> dict[str, float]:
-    """The router rate limits (:func:`rate_limits`) of a run in ``mode``: pump at
-    PUMP_RATE_LIMIT_HZ per client in realtime; none in lock-step (its pace is the loop's own,
-    thousands of steps a second, and the transport batches)."""
-    return {Stream.PUMP.value: PUMP_RATE_LIMIT_HZ} if mode == "realtime" else {}
+def run_rate_limits(mode: str, pump_hz: float | None = None) -> dict[str, float]:
+    """The router rate limits (:func:`rate_limits`) of a run in ``mode``: pump at ``pump_hz`` per
+    client (the deploy file's ``router.pump_rate_limit_hz``; 0: none); unset, PUMP_RATE_LIMIT_HZ in
+    realtime and none in lock-step (its pace is the loop's own, thousands of steps a second, and
+    the transport batches)."""
+    if pump_hz is None:
+        pump_hz = PUMP_RATE_LIMIT_HZ if mode == "realtime" else 0.0
+    return {Stream.PUMP.value: pump_hz} if pump_hz > 0 else {}
 
 
 #: connect/retry of clients and peers (ms; see zenoh_config).
