@@ -69,8 +69,8 @@ RESTART_BACKOFF_S = 0.5  #: wait before the first restart, doubled at each next 
 
 #: A realtime run whose clock has not moved for this long (and this many sample periods) while its
 #: agents still hold their tokens is stalled (a frozen plant or rig bridge): the run is aborted,
-#: its outputs written. Shorter than Zenoh's 10 s lease, so a frozen process is seen as what it is.
-STALL_REALTIME_S, STALL_REALTIME_SAMPLES = 5.0, 20
+#: its outputs written (the deploy file's ``stall_s`` overrides it).
+STALL_REALTIME_S, STALL_REALTIME_SAMPLES = 10.0, 20
 
 
 def free_port() -> int:
@@ -675,8 +675,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         t_run = time.monotonic()
         last_prog, last_change = None, time.monotonic()
         all_in_at: float | None = None  # when every rig's last sample was in
-        stall_s = dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else \
-            max(STALL_REALTIME_S, STALL_REALTIME_SAMPLES * max(ts_of.values()))
+        stall_s = dep.stall_s or (dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else
+                                  max(STALL_REALTIME_S, STALL_REALTIME_SAMPLES * max(ts_of.values())))
         n_gone = 0
         pending: dict[tuple[str, str], tuple[float, int]] = {}  # agent -> (restart at, exit code)
         pubs: dict[str, Any] = {}

@@ -111,9 +111,10 @@ def test_out_is_resolved_against_the_callers_directory(tmp_path):
 
 def test_a_frozen_plant_is_a_stall_with_summary_and_trace(tmp_path):
     """SIGSTOP of the plant in a realtime run: every token is still there, but the clock stops; the
-    launcher aborts with "stalled at t = ..." (before Zenoh's 10 s lease would call the plant lost),
-    stops every agent (the frozen one with SIGKILL) and writes summary.json and the trace."""
-    lab = Lab(tmp_path, *REALTIME, "duration_s=120")
+    launcher aborts with "stalled at t = ..." (stall_s = 4 s: before Zenoh's 10 s lease would call
+    the plant lost), stops every agent (the frozen one with SIGKILL) and writes summary.json and
+    the trace."""
+    lab = Lab(tmp_path, *REALTIME, "duration_s=120", "stall_s=4")
     pid = None
     try:
         lab.wait_seq(15)
@@ -130,8 +131,8 @@ def test_a_frozen_plant_is_a_stall_with_summary_and_trace(tmp_path):
         lab.close()
     assert rc == 1, err
     summary = json.loads((lab.out / "summary.json").read_text())
-    assert re.fullmatch(r"aborted: stalled at t = \d+\.\d s \(no progress for 5 s\)", summary["status"]), summary["status"]
-    assert "no progress for 5 s" in err
+    assert re.fullmatch(r"aborted: stalled at t = \d+\.\d s \(no progress for 4 s\)", summary["status"]), summary["status"]
+    assert "no progress for 4 s" in err
     cap = summary["captured"]["nominal"]
     assert k_frozen - 2 <= cap["complete_span"] <= k_frozen + 2, (cap, k_frozen)
     tr = np.load(lab.out / "nominal.npz")

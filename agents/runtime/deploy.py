@@ -142,12 +142,16 @@ class RigConfig(msgspec.Struct, **_Cfg):
 
 class Deploy(msgspec.Struct, **_Cfg):
     """A deploy file. ``scenario`` is a scenario name (deploy/scenarios) or a path relative to the
-    deploy file. ``mode``: lockstep (simulation only, deterministic) or realtime (wall clock)."""
+    deploy file. ``mode``: lockstep (simulation only, deterministic) or realtime (wall clock).
+    ``stall_s``: ``twotank run`` aborts a run whose clock has not moved for this long (s) while its
+    agents still hold their tokens (a frozen plant or rig bridge); unset: 3 × lockstep.timeout_s +
+    10 s in lock-step, max(10 s, 20 Ts) in realtime."""
 
     scenario: str
     rigs: list[RigConfig]
     description: str = ""
     mode: Literal["lockstep", "realtime"] = "lockstep"
+    stall_s: Annotated[float, Meta(gt=0.0, le=86400.0)] | None = None
     zenoh: ZenohConfig = ZenohConfig()
     router: RouterConfig = RouterConfig()
     lockstep: LockstepConfig = LockstepConfig()
