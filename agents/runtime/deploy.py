@@ -95,11 +95,15 @@ class RouterConfig(msgspec.Struct, **_Cfg):
     listen: endpoints the router listens on; port 0 means a free port picked by the launcher.
     config: a Zenoh JSON5 config file for the router (relative to the deploy file), e.g. with
       usrpwd authentication and access control (``deploy/zenoh/``); ``listen`` still applies.
+    pump_rate_limit_hz: each client's pump puts closer than 1/this (s) to its previous one are
+      dropped at the router (a broken client's flood never reaches the plant). Unset: 1000 Hz in
+      realtime, none in lock-step (:func:`agents.runtime.session.run_rate_limits`); 0: none.
     """
 
     start: bool = True
     listen: list[Endpoint] = msgspec.field(default_factory=lambda: ["tcp/127.0.0.1:0"])
     config: str = ""
+    pump_rate_limit_hz: Annotated[float, Meta(ge=0.0, le=1e6)] | None = None
 
 
 class LockstepConfig(msgspec.Struct, **_Cfg):
@@ -138,12 +142,16 @@ class RigConfig(msgspec.Struct, **_Cfg):
 
 class Deploy(msgspec.Struct, **_Cfg):
     """A deploy file. ``scenario`` is a scenario name (deploy/scenarios) or a path relative to the
-    deploy file. ``mode``: lockstep (simulation only, deterministic) or realtime (wall clock)."""
+    deploy file. ``mode``: lockstep (simulation only, deterministic) or realtime (wall clock).
+    ``stall_s``: ``twotank run`` aborts a run whose clock has not moved for this long (s) while its
+    agents still hold their tokens (a frozen plant or rig bridge); unset: 3 × lockstep.timeout_s +
+    10 s in lock-step, max(10 s, 20 Ts) in realtime."""
 
     scenario: str
     rigs: list[RigConfig]
     description: str = ""
     mode: Literal["lockstep", "realtime"] = "lockstep"
+    stall_s: Annotated[float, Meta(gt=0.0, le=86400.0)] | None = None
     zenoh: ZenohConfig = ZenohConfig()
     router: RouterConfig = RouterConfig()
     lockstep: LockstepConfig = LockstepConfig()
