@@ -575,7 +575,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             if dep.router.start:
                 listen = [resolve_endpoint(ep) for ep in dep.router.listen]
                 argv = [sys.executable, "-m", "agents.cli", "router"] + [x for ep in listen for x in ("--listen", ep)]
-                if dep.zenoh.cpu_placement:
+                if dep.zenoh.cpu_placement and dep.mode == "lockstep":
                     argv.append("--cpu-placement")
                 for name, hz in run_rate_limits(dep.mode, dep.router.pump_rate_limit_hz).items():
                     argv += ["--rate-limit", f"{name}={hz:g}"]
@@ -601,7 +601,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                     raise ConfigError(f"{loaded.path}: router.start is false but zenoh.connect is empty")
             connect_of = {(a.rig, a.name): connect for a in loaded.agents}
             own_connect = connect
-        if dep.zenoh.cpu_placement:  # the trace is a listener: off the critical path's core
+        if dep.zenoh.cpu_placement and dep.mode == "lockstep":  # the trace is a listener: off the critical path's core
             place_threads("listener", own_connect + own_listen + [ep for eps in agent_listen.values() for ep in eps])
         session = open_session(dep.zenoh, mode="peer" if peer else "client", connect=own_connect,
                                listen=own_listen if peer else None, connect_timeout_ms=-1 if peer else 15000)

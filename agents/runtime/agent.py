@@ -221,9 +221,12 @@ class Agent:
         self._alive: dict[str | None, Callable[[str, bool], Any]] = {}  # agent name (None: any) -> handler
         self.bad_messages = 0  #: undecodable samples the handlers of on() did not get
         mode = args.mode or self.deploy.zenoh.mode
+        if self.deploy.mode == "lockstep":  # CPU placement serves the lock-step step's latency only
+            role = role or (entry.spec.role if entry.spec is not None else None)
+        else:
+            role = None
         self.session = open_session(self.deploy.zenoh, mode=mode, connect=args.connect or None,
-                                    listen=args.listen or None, kind=kind, name=self.name,
-                                    role=role or (entry.spec.role if entry.spec is not None else None))
+                                    listen=args.listen or None, kind=kind, name=self.name, role=role)
         self._events = self.publisher(Stream.EVENTS)
         self.events = EventLimiter(EVENT_BURST, EVENT_RATE_PER_S)  #: per-kind rate limit and counts
         self._ev_lock = threading.Lock()

@@ -66,7 +66,9 @@ class ZenohConfig(msgspec.Struct, **_Cfg):
     cpu_placement: pin the processes of a step's critical path (router, plant or rig bridge,
       controller, emulator) to one core and the listeners to the others
       (:func:`agents.runtime.session.place_threads`): on a one-host lab a cross-core wake-up per hop
-      costs more than the work. Turn it off when the machine is shared with other busy work.
+      costs more than the work. Lock-step runs only: a realtime loop waits on the clock, and pinned
+      to one core its processes would lose half the machine when it is loaded. Turn it off when
+      the machine is shared with other busy work.
     """
 
     mode: Literal["client", "peer"] = "client"

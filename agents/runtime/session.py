@@ -13,7 +13,8 @@ a cross-core wake-up, expensive here (2-core VM: the bare router round trip is ~
 both cores, ~80 us with the three processes on one), and a listener woken by every sample must not
 take the core the next hop needs. The core is picked from the session's endpoints, so every process
 of one run (same router, or same peer endpoints) lands on the same core and concurrent runs spread.
-``cpu_placement = false`` in the deploy file's ``[zenoh]`` table turns it off (the router the launcher
+Lock-step runs only (a realtime loop waits on the clock: pinned to one core, its processes would
+lose half the machine when it is loaded). ``cpu_placement = false`` in the deploy file's ``[zenoh]`` table turns it off (the router the launcher
 starts follows it through ``twotank router --cpu-placement``).
 """
 
