@@ -79,6 +79,12 @@ MAX_EVENT_BYTES = 32 << 20  #: and of the events
 RESTART_BACKOFF_S = 0.5  #: wait before the first restart, doubled at each next one
 
 
+#: A realtime run whose clock has not moved for this long (and this many sample periods) while its
+#: agents still hold their tokens is stalled (a frozen plant or rig bridge): the run is aborted,
+#: its outputs written (the deploy file's ``stall_s`` overrides it).
+STALL_REALTIME_S, STALL_REALTIME_SAMPLES = 10.0, 20
+
+
 def free_port() -> int:
     """A TCP port free on 127.0.0.1 right now (bind to 0, read it, close)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -577,7 +583,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         operator: str = "", notes: list[str] | tuple[str, ...] = (), command: list[str] | None = None) -> int:
     import zenoh
 
-    from agents.runtime.session import open_session, place_threads
+    from agents.runtime.session import open_session, place_threads, run_rate_limits
     from twotank_msgs import keys
     from twotank_msgs.keys import Stream
 
@@ -635,8 +641,10 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             if dep.router.start:
                 listen = [resolve_endpoint(ep) for ep in dep.router.listen]
                 argv = [sys.executable, "-m", "agents.cli", "router"] + [x for ep in listen for x in ("--listen", ep)]
-                if dep.zenoh.cpu_placement:
+                if dep.zenoh.cpu_placement and dep.mode == "lockstep":
                     argv.append("--cpu-placement")
+                for name, hz in run_rate_limits(dep.mode, dep.router.pump_rate_limit_hz).items():
+                    argv += ["--rate-limit", f"{name}={hz:g}"]
                 if dep.router.config:
                     argv += ["--config", str((Path(loaded.path).parent / dep.router.config).resolve())]
                 router = Proc("router", argv, out / "logs" / "router.log", env, stop_phase=STOP_ROUTER)
@@ -659,7 +667,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
                     raise ConfigError(f"{loaded.path}: router.start is false but zenoh.connect is empty")
             connect_of = {(a.rig, a.name): connect for a in loaded.agents}
             own_connect = connect
-        if dep.zenoh.cpu_placement:  # the trace is a listener: off the critical path's core
+        if dep.zenoh.cpu_placement and dep.mode == "lockstep":  # the trace is a listener: off the critical path's core
             place_threads("listener", own_connect + own_listen + [ep for eps in agent_listen.values() for ep in eps])
         session = open_session(dep.zenoh, mode="peer" if peer else "client", connect=own_connect,
                                listen=own_listen if peer else None, connect_timeout_ms=-1 if peer else 15000)
@@ -735,7 +743,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         t_run = time.monotonic()
         last_prog, last_change = None, time.monotonic()
         all_in_at: float | None = None  # when every rig's last sample was in
-        stall_s = dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else 10.0
+        stall_s = dep.stall_s or (dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else
+                                  max(STALL_REALTIME_S, STALL_REALTIME_SAMPLES * max(ts_of.values())))
         n_gone = 0
         pending: dict[tuple[str, str], tuple[float, int]] = {}  # agent -> (restart at, exit code)
         pubs: dict[str, Any] = {}
