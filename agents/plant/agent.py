@@ -64,6 +64,11 @@ from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Levels
 
+# Realtime pump commands wait in a Zenoh ring of PUMP_RING samples (beyond it a flood's oldest are
+# dropped in Zenoh's threads, not by Python callbacks contending for the GIL) that the loop polls
+# every PUMP_POLL_S: arrival times, hence the watchdog's ages and the latency figures, are exact to
+# that. The router of a realtime run cuts a flood per client long before (tests/test_flood.py).
+PUMP_RING, PUMP_POLL_S = 100_000, 0.002
 LAUNCHER = "launcher"  #: the agent name the launcher's liveliness token uses on each rig
 
 
@@ -240,7 +245,7 @@ class PlantLoop:
     # -- realtime ------------------------------------------------------------------------------
     def run_realtime(self) -> None:
         a = self.agent
-        get, get_nowait, handle, safety = a.inbox.get, a.inbox.get_nowait, self.handle, self.safety
+        get, get_nowait, handle, safety = a.get, a.inbox.get_nowait, self.handle, self.safety
         ts, n, sub, kt, step = self.ts, self.n, self.sub, self.k_true, model.step
         lateness, latency, pub_at = [], [], {}
         u_applied = 0.0
@@ -263,9 +268,10 @@ class PlantLoop:
             while True:
                 rem = nxt - time.perf_counter()
                 if rem > 0:
-                    item = get(rem)
+                    item = get(rem, poll_s=PUMP_POLL_S)
                 else:
                     if backlog is None:
+                        a.drain()
                         backlog = min(a.inbox.pending(), 1000)
                     if backlog <= 0:
                         break
@@ -307,7 +313,10 @@ def body(agent: Agent) -> None:
             raise ValueError(f"overflow_cm = {lim.overflow_cm} cm must be below h_max_cm = {h_max_cm} cm")
 
     agent.serve_params(agent.deploy.safety, validate=below_brim)
-    agent.subscribe(Stream.PUMP)
+    if agent.deploy.mode == "lockstep":  # every step waits for its command: a callback, no polling
+        agent.subscribe(Stream.PUMP)
+    else:  # realtime: a flood on pump must not hold the clock (bench/soak.py --flood-s)
+        agent.subscribe_ring(Stream.PUMP, capacity=PUMP_RING)
     agent.subscribe(Stream.DISTURBANCE)
     cfg = agent.config
     wait_for = list(cfg.wait_for) if cfg.wait_for is not None else \

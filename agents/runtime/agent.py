@@ -221,9 +221,12 @@ class Agent:
         self._alive: dict[str | None, Callable[[str, bool], Any]] = {}  # agent name (None: any) -> handler
         self.bad_messages = 0  #: undecodable samples the handlers of on() did not get
         mode = args.mode or self.deploy.zenoh.mode
+        if self.deploy.mode == "lockstep":  # CPU placement serves the lock-step step's latency only
+            role = role or (entry.spec.role if entry.spec is not None else None)
+        else:
+            role = None
         self.session = open_session(self.deploy.zenoh, mode=mode, connect=args.connect or None,
-                                    listen=args.listen or None, kind=kind, name=self.name,
-                                    role=role or (entry.spec.role if entry.spec is not None else None))
+                                    listen=args.listen or None, kind=kind, name=self.name, role=role)
         self._events = self.publisher(Stream.EVENTS)
         self.events = EventLimiter(EVENT_BURST, EVENT_RATE_PER_S)  #: per-kind rate limit and counts
         self._ev_lock = threading.Lock()
@@ -278,6 +281,20 @@ class Agent:
         sub = self.session.declare_subscriber(keys.stream(rig or self.rig, stream), zenoh.handlers.FifoChannel(capacity))
         self._decls.append(sub)
         self._polled.append((tag or stream.value, sub))
+
+    def subscribe_ring(self, stream: Stream, capacity: int, tag: str | None = None, rig: str | None = None) -> None:
+        """Like :meth:`subscribe_batched`, through a Zenoh ring channel of ``capacity`` samples:
+        what arrives while it is full pushes out the oldest, in Zenoh's own threads, without the
+        GIL. For a key a broken client may flood (the plant's ``pump`` in realtime): the flood
+        costs this process at most ``capacity`` decodes per poll, and the link never stalls."""
+        sub = self.session.declare_subscriber(keys.stream(rig or self.rig, stream), zenoh.handlers.RingChannel(capacity))
+        self._decls.append(sub)
+        self._polled.append((tag or stream.value, sub))
+
+    def drain(self) -> int:
+        """Move what the batched and ring subscribers hold into the inbox (as far as it has room);
+        returns how many samples moved."""
+        return drain_batched(self._polled, self.inbox)
 
     def get(self, timeout: float | None = 0.5, poll_s: float = 0.01) -> tuple | None:
         """The next inbox item (None after ``timeout``), draining the batched subscribers first."""

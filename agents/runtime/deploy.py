@@ -66,7 +66,9 @@ class ZenohConfig(msgspec.Struct, **_Cfg):
     cpu_placement: pin the processes of a step's critical path (router, plant or rig bridge,
       controller, emulator) to one core and the listeners to the others
       (:func:`agents.runtime.session.place_threads`): on a one-host lab a cross-core wake-up per hop
-      costs more than the work. Turn it off when the machine is shared with other busy work.
+      costs more than the work. Lock-step runs only: a realtime loop waits on the clock, and pinned
+      to one core its processes would lose half the machine when it is loaded. Turn it off when
+      the machine is shared with other busy work.
     """
 
     mode: Literal["client", "peer"] = "client"
@@ -95,11 +97,15 @@ class RouterConfig(msgspec.Struct, **_Cfg):
     listen: endpoints the router listens on; port 0 means a free port picked by the launcher.
     config: a Zenoh JSON5 config file for the router (relative to the deploy file), e.g. with
       usrpwd authentication and access control (``deploy/zenoh/``); ``listen`` still applies.
+    pump_rate_limit_hz: each client's pump puts closer than 1/this (s) to its previous one are
+      dropped at the router (a broken client's flood never reaches the plant). Unset: 1000 Hz in
+      realtime, none in lock-step (:func:`agents.runtime.session.run_rate_limits`); 0: none.
     """
 
     start: bool = True
     listen: list[Endpoint] = msgspec.field(default_factory=lambda: ["tcp/127.0.0.1:0"])
     config: str = ""
+    pump_rate_limit_hz: Annotated[float, Meta(ge=0.0, le=1e6)] | None = None
 
 
 class LockstepConfig(msgspec.Struct, **_Cfg):
@@ -138,12 +144,16 @@ class RigConfig(msgspec.Struct, **_Cfg):
 
 class Deploy(msgspec.Struct, **_Cfg):
     """A deploy file. ``scenario`` is a scenario name (deploy/scenarios) or a path relative to the
-    deploy file. ``mode``: lockstep (simulation only, deterministic) or realtime (wall clock)."""
+    deploy file. ``mode``: lockstep (simulation only, deterministic) or realtime (wall clock).
+    ``stall_s``: ``twotank run`` aborts a run whose clock has not moved for this long (s) while its
+    agents still hold their tokens (a frozen plant or rig bridge); unset: 3 × lockstep.timeout_s +
+    10 s in lock-step, max(10 s, 20 Ts) in realtime."""
 
     scenario: str
     rigs: list[RigConfig]
     description: str = ""
     mode: Literal["lockstep", "realtime"] = "lockstep"
+    stall_s: Annotated[float, Meta(gt=0.0, le=86400.0)] | None = None
     zenoh: ZenohConfig = ZenohConfig()
     router: RouterConfig = RouterConfig()
     lockstep: LockstepConfig = LockstepConfig()

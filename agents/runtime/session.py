@@ -13,13 +13,15 @@ a cross-core wake-up, expensive here (2-core VM: the bare router round trip is ~
 both cores, ~80 us with the three processes on one), and a listener woken by every sample must not
 take the core the next hop needs. The core is picked from the session's endpoints, so every process
 of one run (same router, or same peer endpoints) lands on the same core and concurrent runs spread.
-``cpu_placement = false`` in the deploy file's ``[zenoh]`` table turns it off (the router the launcher
+Lock-step runs only (a realtime loop waits on the clock: pinned to one core, its processes would
+lose half the machine when it is loaded). ``cpu_placement = false`` in the deploy file's ``[zenoh]`` table turns it off (the router the launcher
 starts follows it through ``twotank router --cpu-placement``).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import zlib
 from pathlib import Path
@@ -28,7 +30,8 @@ import zenoh
 
 from agents.runtime.deploy import ZenohConfig
 from agents.runtime.secrets import load_credentials, zenoh_auth_json
-from twotank_msgs import MAX_BYTES
+from twotank_msgs import MAX_BYTES, keys
+from twotank_msgs.keys import Stream
 
 #: What a router without a config file (the one ``twotank run`` starts) gets, as deploy/zenoh/*.json5
 #: have it: payloads above twotank_msgs.MAX_BYTES on the lab's keys are dropped at the router, and no
@@ -36,6 +39,38 @@ from twotank_msgs import MAX_BYTES
 SIZE_FILTER = [{"id": "message-size", "flows": ["ingress", "egress"], "messages": ["put", "delete", "query", "reply"],
                 "key_exprs": ["twotank/**"], "size_limit": MAX_BYTES}]
 RX_MAX_MESSAGE_BYTES = 1 << 20
+
+
+def rate_limits(per_client_hz: dict[str, float]) -> list[dict]:
+    """A router's Zenoh ``downsampling`` for ``{stream: Hz}``: each client's puts on that stream of
+    any rig, at most Hz a second, the excess dropped in the router (ingress: per client, so one
+    broken client's flood is cut at the router and does not crowd out the others' commands).
+    For realtime runs only: the transport batches messages sent close together, so a lock-step
+    stream even at a tenth of the limit loses samples (measured: 300 us apart, 10 kHz, 11 % lost)."""
+    for name, hz in per_client_hz.items():
+        Stream(name)
+        if not (isinstance(hz, (int, float)) and math.isfinite(hz) and hz > 0):
+            raise ValueError(f"rate limit of {name!r} must be > 0 Hz, got {hz!r}")
+    return [{"id": "rate-limit", "flows": ["ingress"], "messages": ["put"],
+             "rules": [{"key_expr": keys.stream_all(name), "freq": float(hz)} for name, hz in per_client_hz.items()]}]
+
+
+#: Realtime runs: a client's pump puts closer than 1/PUMP_RATE_LIMIT_HZ to its previous one are
+#: dropped at the router. Zenoh's downsampling keeps a minimum spacing (not a token bucket), so
+#: the limit is far above a law's one command per sample (Ts >= 10 ms here): two commands of one
+#: client within 1 ms (a catch-up after a stall) lose the second, which the plant's watchdog
+#: covers; a flat-out flood (~10^6 puts/s) reaches the plant as at most 1,000/s.
+PUMP_RATE_LIMIT_HZ = 1000.0
+
+
+def run_rate_limits(mode: str, pump_hz: float | None = None) -> dict[str, float]:
+    """The router rate limits (:func:`rate_limits`) of a run in ``mode``: pump at ``pump_hz`` per
+    client (the deploy file's ``router.pump_rate_limit_hz``; 0: none); unset, PUMP_RATE_LIMIT_HZ in
+    realtime and none in lock-step (its pace is the loop's own, thousands of steps a second, and
+    the transport batches)."""
+    if pump_hz is None:
+        pump_hz = PUMP_RATE_LIMIT_HZ if mode == "realtime" else 0.0
+    return {Stream.PUMP.value: pump_hz} if pump_hz > 0 else {}
 
 
 #: connect/retry of clients and peers (ms; see zenoh_config).
@@ -52,20 +87,23 @@ def zenoh_config(
     config_file: str = "",
     kind: str = "operator",
     name: str = "",
+    rate_limit_hz: dict[str, float] | None = None,
 ) -> zenoh.Config:
     """A zenoh.Config: ``zc`` with the given overrides (None: keep the deploy file's value).
 
     mode: "client", "peer" or "router"; connect/listen: endpoint lists; config_file: a JSON5 Zenoh
     config to start from (router configs with authentication / access control); kind, name: the
     agent's, for the ``{kind}``/``{name}`` of ``zc.credentials``/``zc.tls_cert``/``zc.tls_key``
-    (tools that are not agents are ``operator``). Raises ConfigError on an unreadable or
-    non-private credentials file.
+    (tools that are not agents are ``operator``); rate_limit_hz: a router's per-client rate limits
+    (:func:`rate_limits`). Raises ConfigError on an unreadable or non-private credentials file.
     """
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     mode = mode or zc.mode
     if mode == "router" and not config_file:  # a config file says its own limits (deploy/zenoh/*.json5 do)
         conf.insert_json5("low_pass_filter", json.dumps(SIZE_FILTER))
         conf.insert_json5("transport/link/rx/max_message_size", json.dumps(RX_MAX_MESSAGE_BYTES))
+    if mode == "router" and rate_limit_hz:
+        conf.insert_json5("downsampling", json.dumps(rate_limits(rate_limit_hz)))
     conf.insert_json5("mode", json.dumps(mode))
     endpoints = list(connect if connect is not None else zc.connect)
     conf.insert_json5("connect/endpoints", json.dumps(endpoints))
