@@ -70,27 +70,38 @@ def _row(msg) -> dict:
     return out
 
 
-def to_csv(mcap_path: str | Path, out_dir: str | Path) -> dict:
-    """Write ``out_dir/<rig>.<stream>.csv`` from the archive; returns {files, rows, bad, complete}."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+def _records(mcap_path: str | Path, status: dict, bad: list[int]):
+    """The archive's records as (record, rig, stream, agent, message): a liveliness record with
+    stream and message None, a message record decoded. An undecodable message is left out and
+    counted in ``bad[0]``; ``status`` gets the archive's ``complete``."""
     dec = Decoder(None)
-    tables: dict[tuple[str, str], tuple[list[str], list[dict]]] = {}
-    status: dict = {}
-    bad = 0
     for rec in archive.iter_records(mcap_path, status):
         if rec.is_liveliness:
             rig, _, agent = keys.parse(rec.key)
-            cols, rows = tables.setdefault((rig, "alive"), (["agent", "alive"], []))
-            rows.append({"t_s": rec.sample_ns / 1e9, "seq": rec.seq, "receive_ns": rec.receive_ns,
-                         "agent": agent, "alive": rec.alive})
+            yield rec, rig, None, agent, None
             continue
         try:
             msg = dec.decode(rec.data)
         except BadMessage:
-            bad += 1
+            bad[0] += 1
             continue
-        rig, stream, _ = keys.parse(rec.key)
+        rig, stream, agent = keys.parse(rec.key)
+        yield rec, rig, stream, agent, msg
+
+
+def to_csv(mcap_path: str | Path, out_dir: str | Path) -> dict:
+    """Write ``out_dir/<rig>.<stream>.csv`` from the archive; returns {files, rows, bad, complete}."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tables: dict[tuple[str, str], tuple[list[str], list[dict]]] = {}
+    status: dict = {}
+    bad = [0]
+    for rec, rig, stream, agent, msg in _records(mcap_path, status, bad):
+        if stream is None:
+            cols, rows = tables.setdefault((rig, "alive"), (["agent", "alive"], []))
+            rows.append({"t_s": rec.sample_ns / 1e9, "seq": rec.seq, "receive_ns": rec.receive_ns,
+                         "agent": agent, "alive": rec.alive})
+            continue
         cells = _row(msg)
         cols, rows = tables.setdefault((rig, stream), ([], []))
         cols += [c for c in cells if c not in cols]
@@ -104,7 +115,7 @@ def to_csv(mcap_path: str | Path, out_dir: str | Path) -> dict:
             w.writeheader()
             w.writerows(rows)
         files.append(p)
-    return {"files": files, "rows": sum(len(r) for _, r in tables.values()), "bad": bad,
+    return {"files": files, "rows": sum(len(r) for _, r in tables.values()), "bad": bad[0],
             "complete": status.get("complete", False)}
 
 
@@ -130,9 +141,8 @@ def inline_schema(typ) -> dict:
 def to_foxglove(mcap_path: str | Path, out_path: str | Path, *, compression: str = "zstd") -> dict:
     """Write the Foxglove MCAP ``out_path`` from the archive; returns {messages, bad, complete}."""
     comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
-    dec = Decoder(None)
     status: dict = {}
-    n = bad = 0
+    n, bad = 0, [0]
     with open(out_path, "wb") as f:
         w = Writer(f, compression=comp)
         w.start(profile="", library="twotank-lab export --foxglove")
@@ -149,20 +159,13 @@ def to_foxglove(mcap_path: str | Path, out_path: str | Path, *, compression: str
                 cid = channels[topic] = w.register_channel(topic, "json", sid, md)
             return cid
 
-        for rec in archive.iter_records(mcap_path, status):
-            if rec.is_liveliness:
-                rig, _, agent = keys.parse(rec.key)
+        for rec, rig, stream, agent, msg in _records(mcap_path, status, bad):
+            if stream is None:
                 cid = channel(f"/{rec.key}", "twotank.Liveliness", archive.LIVELINESS_SCHEMA,
                               {"rig": rig, "agent": agent or ""})
                 w.add_message(cid, rec.receive_ns, rec.data, rec.sample_ns, rec.seq & 0xFFFFFFFF)
                 n += 1
                 continue
-            try:
-                msg = dec.decode(rec.data)
-            except BadMessage:
-                bad += 1
-                continue
-            rig, stream, _ = keys.parse(rec.key)
             typ = STREAM_TYPES[Stream(stream)]
             cid = channel(f"/{rec.key}", f"twotank_msgs.{typ.__name__}", inline_schema(typ),
                           {"rig": rig, "stream": stream})
@@ -177,4 +180,4 @@ def to_foxglove(mcap_path: str | Path, out_path: str | Path, *, compression: str
                 w.add_message(lid, rec.receive_ns, json.dumps(log).encode(), rec.sample_ns, rec.seq & 0xFFFFFFFF)
                 n += 1
         w.finish()
-    return {"messages": n, "bad": bad, "complete": status.get("complete", False)}
+    return {"messages": n, "bad": bad[0], "complete": status.get("complete", False)}
