@@ -24,19 +24,17 @@ published as a ``param.set`` event stamped with that sample.
 
 from __future__ import annotations
 
-import collections
-import time
 from typing import Any, Literal
 
 import msgspec
 
 from agents.controller import get as get_law, spec_of
 from agents.plant.model import coefficients
-from agents.runtime.agent import ALIVE, WAKE, Agent
+from agents.runtime.agent import Agent
 from agents.runtime.registry import AgentKind
-from twotank_msgs.codec import BadMessage, Decoder, encode
+from twotank_msgs.codec import encode
 from twotank_msgs.keys import Stream
-from twotank_msgs.messages import Controller, Pump
+from twotank_msgs.messages import Controller, Levels, Pump, Reference
 
 
 class ControllerAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -66,94 +64,78 @@ class ControllerAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=T
         spec.prepare(gains, coefficients(scenario.model_params()), scenario.ts_s)
 
 
-def body(agent: Agent) -> None:
-    cfg, scen = agent.config, agent.scenario
-    spec, gains = cfg.law_gains(scen)
-    model = coefficients(scen.model_params())
-    ts = float(scen.ts_s)
-    P = spec.prepare(gains, model, ts)
-    agent.serve_params(gains, validate=lambda g: spec.prepare(g, model, ts))
-    agent.subscribe(Stream.LEVELS)
-    agent.subscribe(Stream.REFERENCE)
-    pump_pub = agent.publisher(Stream.PUMP, express=True)
-    ctrl_pub = agent.publisher(Stream.CONTROLLER)
-    agent.ready()
-    agent.log.info("law %s, gains %s", spec.name, gains)
+class LawShell:
+    """The law on the bus: its prepared parameters, its state, its publishers."""
 
-    lockstep = agent.deploy.mode == "lockstep"
+    def __init__(self, agent: Agent):
+        cfg, scen = agent.config, agent.scenario
+        self.agent = agent
+        self.spec, gains = cfg.law_gains(scen)
+        self.model, self.ts = coefficients(scen.model_params()), float(scen.ts_s)
+        self.P = self.spec.prepare(gains, self.model, self.ts)
+        agent.serve_params(gains, validate=lambda g: self.spec.prepare(g, self.model, self.ts))
+        self.gains = gains
+        self.state = None
+        self.last_ref = None
+        self._step, self._name, self._law = self.spec.step, agent.name, self.spec.name
+        self._pump = self._ctrl = None
+
+    def declare_publishers(self) -> None:
+        self._pump = self.agent.publisher(Stream.PUMP, express=True)  # on the plant's critical path
+        self._ctrl = self.agent.publisher(Stream.CONTROLLER)
+
+    def answer(self, lv: Levels, ref: Reference) -> None:
+        """Levels k with reference k: a parameter set queued applies from here, the law steps,
+        ``pump`` k goes out (first), then the ``controller`` internals."""
+        k = lv.seq
+        new = self.agent.take_params(k, lv.t)
+        if new is not None:
+            self.P = self.spec.prepare(new, self.model, self.ts)
+        if self.state is None:
+            self.start(lv, ref)
+        u, self.state, internals = self._step(lv, ref, self.state, self.P)
+        u = float(u)
+        self._pump.put(encode(Pump(t=lv.t, seq=k, u=u, source=self._name)))
+        self._ctrl.put(encode(Controller(t=lv.t, seq=k, law=self._law, u=u,
+                                         internals={key: float(v) for key, v in internals.items()})))
+        self.last_ref = ref
+
+    def start(self, lv: Levels, ref: Reference) -> None:
+        """The law's state at the first sample answered; started mid-run (k > 0), a law with
+        ``bumpless`` takes over where the pump was (``Levels.u_cmd_last``)."""
+        spec, k = self.spec, lv.seq
+        self.state = spec.init(self.P, lv)
+        if k > 0 and spec.bumpless is not None:
+            self.state = spec.bumpless(self.P, lv, ref, lv.u_cmd_last)
+            self.agent.event("controller.bumpless", f"started at sample {k}: state set so that u = "
+                             f"{lv.u_cmd_last:.3f} V (the plant's last valid command)", seq=k, t=lv.t,
+                             data={"u_target_v": lv.u_cmd_last})
+
+    def no_reference(self, lv: Levels, _found: tuple) -> tuple | None:
+        """Reference k did not come in time: hold the last one (or skip sample k if none yet)."""
+        k = lv.seq
+        if self.last_ref is None:
+            self.agent.event("controller.no_reference", f"no reference for sample {k}: sample skipped",
+                             severity="warning", seq=k, t=lv.t)
+            return None
+        self.agent.event("controller.no_reference", f"no reference for sample {k}: holding r = {self.last_ref.r} cm",
+                         severity="warning", seq=k, t=lv.t)
+        return (self.last_ref,)
+
+
+def body(agent: Agent) -> None:
+    law = LawShell(agent)
     # s: wait for reference k. Lockstep: half the plant's timeout, since the plant counts its own
     # from before levels k reached us; waiting the whole of it, the held-reference answer would
     # always come after the plant had given up on sample k and be discarded.
-    timeout = 0.5 * agent.deploy.lockstep.timeout_s if lockstep else 0.5 * ts
-    dec_lv, dec_ref = Decoder(Stream.LEVELS), Decoder(Stream.REFERENCE)
-    refs: dict[int, object] = {}
-    pending: collections.deque = collections.deque()  # (levels, arrival time)
-    last_ref = None
-    state = None
-    bad = 0
-    law_step, name, law = spec.step, agent.name, spec.name
-    inbox_get = agent.inbox.get
-
-    while not agent.stopping:
-        wait = 0.5
-        if pending:
-            wait = max(0.0, pending[0][1] + timeout - time.monotonic())
-        item = inbox_get(wait if wait > 0 else 0)
-        if item is not None:
-            tag, data = item[0], item[1]
-            if tag == "levels":
-                try:
-                    pending.append((dec_lv.decode(data), time.monotonic()))
-                except BadMessage as e:
-                    bad += 1
-                    agent.event("controller.bad_message", str(e), severity="warning")
-            elif tag == "reference":
-                try:
-                    r = dec_ref.decode(data)
-                    refs[r.seq] = r
-                except BadMessage as e:
-                    bad += 1
-                    agent.event("controller.bad_message", str(e), severity="warning")
-            elif tag in (ALIVE, WAKE):
-                pass
-        # Answer every pending sample whose reference is known (or whose wait is over).
-        while pending:
-            lv, arrived = pending[0]
-            k = lv.seq
-            ref = refs.pop(k, None)
-            if ref is None:
-                if time.monotonic() - arrived < timeout:
-                    break  # wait for reference k
-                if last_ref is None:
-                    agent.event("controller.no_reference", f"no reference for sample {k}: sample skipped",
-                                severity="warning", seq=k, t=lv.t)
-                    pending.popleft()
-                    continue
-                agent.event("controller.no_reference", f"no reference for sample {k}: holding r = {last_ref.r} cm",
-                            severity="warning", seq=k, t=lv.t)
-                ref = last_ref
-            pending.popleft()
-            new = agent.take_params(k, lv.t)
-            if new is not None:
-                P = spec.prepare(new, model, ts)
-            if state is None:
-                state = spec.init(P, lv)
-                if k > 0 and spec.bumpless is not None:  # started mid-run: take over where the pump was
-                    state = spec.bumpless(P, lv, ref, lv.u_cmd_last)
-                    agent.event("controller.bumpless", f"started at sample {k}: state set so that u = "
-                                f"{lv.u_cmd_last:.3f} V (the plant's last valid command)", seq=k, t=lv.t,
-                                data={"u_target_v": lv.u_cmd_last})
-            u, state, internals = law_step(lv, ref, state, P)
-            u = float(u)
-            pump_pub.put(encode(Pump(t=lv.t, seq=k, u=u, source=name)))
-            ctrl_pub.put(encode(Controller(t=lv.t, seq=k, law=law, u=u,
-                                           internals={key: float(v) for key, v in internals.items()})))
-            last_ref = ref
-            if len(refs) > 100_000:  # references of samples the plant will never reach (a restart)
-                for s in [s for s in refs if s < k]:
-                    del refs[s]
-    if bad:
-        agent.log.warning("%d undecodable messages", bad)
+    wait_s = 0.5 * (agent.deploy.lockstep.timeout_s if agent.deploy.mode == "lockstep" else law.ts)
+    agent.on_pair(Stream.LEVELS, Stream.REFERENCE, law.answer, wait_s=wait_s, on_missing=law.no_reference)
+    law.declare_publishers()
+    agent.ready()
+    agent.log.info("law %s, gains %s", law.spec.name, law.gains)
+    agent.serve()
+    if agent.bad_messages:
+        agent.log.warning("%d undecodable messages", agent.bad_messages)
 
 
 AGENT = AgentKind("controller", ControllerAgentConfig, body, critical=True)

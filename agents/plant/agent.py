@@ -58,11 +58,12 @@ from agents.numeric import percentiles
 from agents.plant import model, sensors
 from agents.plant.presence import Presence
 from agents.plant.safety import Safety, rules_of
-from agents.runtime.agent import ALIVE, WAKE, Agent
+from agents.core.pairing import SeqJoin
+from agents.runtime.agent import Agent
 from agents.runtime.registry import AgentKind
-from twotank_msgs.codec import BadMessage, Decoder, encode
+from twotank_msgs.codec import BadMessage, encode
 from twotank_msgs.keys import Stream
-from twotank_msgs.messages import Levels
+from twotank_msgs.messages import Disturbance, Levels, Pump
 
 LAUNCHER = "launcher"  #: the agent name the launcher's liveliness token uses on each rig
 
@@ -97,56 +98,65 @@ class PlantLoop:
         self.scheduler = sched.name if sched else None
         self.has_scheduler = sched is not None
         self.presence = Presence(e.name for e in agent.loaded.rig_agents(agent.rig) if e.name != agent.name)
-        self.pumps: dict[int, float] = {}
+        # pump and disturbance of each sample by seq, from the current sample on (the floor)
+        self.join = SeqJoin(("pump", "disturbance"), limit=None)
+        self.pumps: dict[int, float] = self.join.buffers["pump"]
+        self.dists: dict[int, tuple[float, float]] = self.join.buffers["disturbance"]
         self.pump_rx: dict[int, float] = {}  # seq -> wall time of arrival (latency figures)
-        self.dists: dict[int, tuple[float, float]] = {}
         self.alive: set[str] = set()
         self.latest_u: float | None = None  # realtime: newest command not yet handed to safety
-        self.dec_pump, self.dec_dist = Decoder(Stream.PUMP), Decoder(Stream.DISTURBANCE)
         self.lv_pub = agent.publisher(Stream.LEVELS, express=True)
         self.now = 0.0  # the safety kernel's clock: t_k in lock-step, wall time since start in realtime
+        self.k, self.t, self.realtime = 0, 0.0, False  # the sample the handlers act for (at())
 
     def publish_events(self, events, seq: int, t: float) -> None:
         for ev in events:
             self.agent.event(ev.kind, ev.message, severity=ev.severity, seq=seq, t=t,
                              data={**ev.data, **self.safety.counters()})
 
-    def handle(self, item: tuple, seq: int, t: float, realtime: bool) -> None:
-        """One inbox item at current sample ``seq``: a pump command, a disturbance or a liveliness
-        change. A pump command whose seq answers no recent sample is ignored (safety rule 5)."""
-        tag = item[0]
-        if tag == "pump":
-            try:
-                p = self.dec_pump.decode(item[1])
-            except BadMessage as e:
-                self.publish_events(self.safety.reject(e.reason[:200], self.now), seq, t)
-                return
-            ok, evs = self.safety.check_seq(p.seq, seq, self.now)
-            if evs:
-                self.publish_events(evs, seq, t)
-            if not ok:
-                return
-            if realtime:
-                self.latest_u = p.u
-                self.pump_rx.setdefault(p.seq, time.perf_counter())
-            elif p.seq >= seq:
-                self.pumps[p.seq] = p.u
-        elif tag == "disturbance":
-            try:
-                d = self.dec_dist.decode(item[1])
-            except BadMessage as e:
-                self.agent.event("plant.bad_message", str(e), severity="warning", seq=seq, t=t)
-                return
-            if d.seq >= seq:
-                self.dists[d.seq] = (d.q_in, d.outlet1_scale)
-        elif tag == ALIVE:
-            name, up = item[1], item[2]
-            (self.alive.add if up else self.alive.discard)(name)
-            ev = self.presence.change(name, up)
-            if ev is not None:
-                self.agent.event(ev.kind, ev.message, severity=ev.severity, seq=seq, t=t, data=ev.data)
-            if name == self.controller:
-                self.publish_events(self.safety.controller_alive(up, self.now), seq, t)
+    # -- the handlers (declared in body(); self.k, self.t: the current sample) --------------------
+    def declare(self) -> None:
+        """On pump, on disturbance (by seq, for the current sample on), on every watched agent's
+        liveliness."""
+        a = self.agent
+        a.on(Stream.PUMP, self.on_pump, on_bad=self.on_bad_pump)
+        a.on(Stream.DISTURBANCE, self.on_disturbance, on_bad=self.on_bad_disturbance)
+        a.on_alive(None, self.on_alive)
+
+    def on_pump(self, p: Pump) -> None:
+        """A command whose seq answers no recent sample is ignored (safety rule 5); lock-step: kept
+        for its sample; realtime: the newest, handed to safety by the loop."""
+        ok, evs = self.safety.check_seq(p.seq, self.k, self.now)
+        if evs:
+            self.publish_events(evs, self.k, self.t)
+        if not ok:
+            return
+        if self.realtime:
+            self.latest_u = p.u
+            self.pump_rx.setdefault(p.seq, time.perf_counter())
+        else:
+            self.join.add("pump", p.seq, p.u)  # below the current sample: dropped
+
+    def on_bad_pump(self, e: BadMessage) -> None:
+        self.publish_events(self.safety.reject(e.reason[:200], self.now), self.k, self.t)
+
+    def on_disturbance(self, d: Disturbance) -> None:
+        self.join.add("disturbance", d.seq, (d.q_in, d.outlet1_scale))
+
+    def on_bad_disturbance(self, e: BadMessage) -> None:
+        self.agent.event("plant.bad_message", str(e), severity="warning", seq=self.k, t=self.t)
+
+    def on_alive(self, name: str, up: bool) -> None:
+        (self.alive.add if up else self.alive.discard)(name)
+        ev = self.presence.change(name, up)
+        if ev is not None:
+            self.agent.event(ev.kind, ev.message, severity=ev.severity, seq=self.k, t=self.t, data=ev.data)
+        if name == self.controller:
+            self.publish_events(self.safety.controller_alive(up, self.now), self.k, self.t)
+
+    def at(self, k: int, t: float, realtime: bool) -> None:
+        """The sample the handlers act for: ``k`` at ``t`` (s); realtime: commands go to the loop."""
+        self.k, self.t, self.realtime = k, t, realtime
 
     def levels(self, seq: int, t: float, u_applied: float) -> None:
         """Publish sample ``seq``: the readings of the true levels (set self.m1, self.m2)."""
@@ -164,10 +174,9 @@ class PlantLoop:
         """Block until every agent of ``wait_for`` shows its liveliness token (or time out)."""
         a = self.agent
         deadline = time.monotonic() + a.deploy.lockstep.start_timeout_s
+        self.at(0, 0.0, realtime=False)
         while not a.stopping and not set(wait_for) <= self.alive:
-            item = a.inbox.get(max(0.01, min(0.5, deadline - time.monotonic())))
-            if item is not None:
-                self.handle(item, 0, 0.0, realtime=False)
+            a.dispatch(a.inbox.get(max(0.01, min(0.5, deadline - time.monotonic()))))
             if time.monotonic() > deadline:
                 missing = sorted(set(wait_for) - self.alive)
                 raise TimeoutError(f"agents {missing} of rig {a.rig} not up after "
@@ -189,15 +198,15 @@ class PlantLoop:
     # -- lock-step ---------------------------------------------------------------------------
     def run_lockstep(self) -> None:
         a = self.agent
-        get, handle, timeout = a.inbox.get, self.handle, a.deploy.lockstep.timeout_s
+        get, dispatch, timeout = a.inbox.get, a.dispatch, a.deploy.lockstep.timeout_s
         ts, n, sub, kt, safety = self.ts, self.n, self.sub, self.k_true, self.safety
-        pumps, dists, step = self.pumps, self.dists, model.step
+        pumps, dists, done = self.pumps, self.dists, self.join.done
         ctrl, sched = self.controller, self.scheduler
         u_applied = 0.0
         t_start = time.perf_counter()
         for k in range(n + 1):
             t = k * ts
-            self.now = t
+            self.now, self.k, self.t = t, k, t
             self.levels(k, t, u_applied)
             if k == n or a.stopping:
                 break
@@ -219,17 +228,18 @@ class PlantLoop:
                             f"pump 0 V{' and no disturbance' if 'disturbance' in missing else ''} for this step",
                             severity="error", seq=k, t=t)
                     break
-                handle(item, k, t, False)
+                dispatch(item)
                 need_pump = need_pump and ctrl in self.alive
                 need_dist = need_dist and sched in self.alive
             self.apply_params(k, t)
-            u_cmd = pumps.pop(k, None)
+            u_cmd = pumps.get(k)
             if u_cmd is not None:
                 self.publish_events(safety.command(u_cmd, t), k, t)
             else:
                 self.publish_events(safety.reject(f"no pump command for sample {k}", t), k, t) \
                     if ctrl in self.alive else None
-            q, o = dists.pop(k, (0.0, 1.0))
+            q, o = dists.get(k, (0.0, 1.0))
+            done(k)  # sample k's pump and disturbance are used: forgotten, and dropped if they still come
             # the plant side of the closed-loop step, as the in-process loop runs it (agents.loop)
             self.h1, self.h2, u, evs = plant_side(safety, t, self.m1, self.m2, self.h1, self.h2, q, o, kt, ts, sub)
             if evs:
@@ -240,7 +250,7 @@ class PlantLoop:
     # -- realtime ------------------------------------------------------------------------------
     def run_realtime(self) -> None:
         a = self.agent
-        get, get_nowait, handle, safety = a.inbox.get, a.inbox.get_nowait, self.handle, self.safety
+        get, get_nowait, dispatch, safety = a.inbox.get, a.inbox.get_nowait, a.dispatch, self.safety
         ts, n, sub, kt, step = self.ts, self.n, self.sub, self.k_true, model.step
         lateness, latency, pub_at = [], [], {}
         u_applied = 0.0
@@ -250,6 +260,7 @@ class PlantLoop:
         for k in range(n + 1):
             t = k * ts
             self.now = time.perf_counter() - t0
+            self.at(k, t, realtime=True)
             pub_at[k] = time.perf_counter()
             self.levels(k, t, u_applied)
             lateness.append(pub_at[k] - nxt)
@@ -273,7 +284,7 @@ class PlantLoop:
                     item = get_nowait()
                 if item is not None:
                     self.now = time.perf_counter() - t0
-                    handle(item, k, t, True)
+                    dispatch(item)
                     if self.latest_u is not None:
                         self.publish_events(safety.command(self.latest_u, self.now), k, t)
                         self.latest_u = None
@@ -286,9 +297,8 @@ class PlantLoop:
             u, evs = safety.output(self.now, self.m1, self.m2)
             if evs:
                 self.publish_events(evs, k, t)
-            dist = self.dists.pop(k, dist)  # a late disturbance keeps the last one in force
-            for s in [s for s in self.dists if s < k]:
-                del self.dists[s]
+            dist = self.dists.get(k, dist)  # a late disturbance keeps the last one in force
+            self.join.done(k)
             self.h1, self.h2 = step(self.h1, self.h2, u, dist[0], dist[1], kt, ts, sub)
             u_applied = u
             pub_at.pop(k - 10, None)
@@ -307,8 +317,7 @@ def body(agent: Agent) -> None:
             raise ValueError(f"overflow_cm = {lim.overflow_cm} cm must be below h_max_cm = {h_max_cm} cm")
 
     agent.serve_params(agent.deploy.safety, validate=below_brim)
-    agent.subscribe(Stream.PUMP)
-    agent.subscribe(Stream.DISTURBANCE)
+    loop.declare()
     cfg = agent.config
     wait_for = list(cfg.wait_for) if cfg.wait_for is not None else \
         [e.name for e in agent.loaded.rig_agents(agent.rig) if e.name != agent.name]
@@ -328,10 +337,8 @@ def body(agent: Agent) -> None:
         loop.run_lockstep()
     else:
         loop.run_realtime()
-    while not agent.stopping:  # the run is over: stay up (token, params) until stopped
-        item = agent.inbox.get(0.5)
-        if item is not None and item[0] not in (WAKE,):
-            loop.handle(item, loop.n, loop.n * loop.ts, realtime=True)
+    loop.at(loop.n, loop.n * loop.ts, realtime=True)
+    agent.serve()  # the run is over: stay up (token, params, liveliness events) until stopped
 
 
 AGENT = AgentKind("plant", PlantAgentConfig, body, clock=True, critical=True)

@@ -135,22 +135,37 @@ class ByteBudget:
             self.used -= n
 
 
-def make_body(out: str | None, run: str | None):
-    """A body writing into ``out`` (else the config's ``out_dir``) under the stem ``run`` (else the
-    config's ``run``, else the deploy file's stem); the ``--out``/``--run`` options win."""
-    def body(agent: Agent) -> None:
+class Recorder:
+    """One recorder run: the files, the counts, and what to do on each sample and token change.
+
+    ``subscribe`` declares the callbacks (they stamp the receive time and hand off:
+    ``(_DATA, key, payload, recv_ns)`` and ``(_LIVE, key, up, recv_ns)``, to :meth:`on_data` and
+    :meth:`on_liveliness`); ``open`` opens the files (before the token goes up: what the recorder
+    has received is on disk by its next flush); ``record`` is the loop until stopped, ``drain``
+    the linger and the last items, ``close`` the footers, ``finish`` the ``recorder.finished``
+    event."""
+
+    def __init__(self, agent: Agent, out: str | None, run: str | None):
         cfg: RecorderConfig = agent.config
         opts = agent.args
-        out_dir = Path(getattr(opts, "out", None) or out or cfg.out_dir)
-        name = getattr(opts, "run", None) or run or cfg.run or Path(agent.loaded.path).stem
-        keys.check_name("run", name.replace(".", "_"))
-        rigs = [r.name for r in agent.deploy.rigs]
-        rrd_path, mcap_path = output_paths(out_dir, name)
-        rid = recording_id(out_dir, name)
+        self.agent, self.cfg = agent, cfg
+        self.out_dir = Path(getattr(opts, "out", None) or out or cfg.out_dir)
+        self.name = getattr(opts, "run", None) or run or cfg.run or Path(agent.loaded.path).stem
+        keys.check_name("run", self.name.replace(".", "_"))
+        self.rigs = [r.name for r in agent.deploy.rigs]
+        self.rrd_path, self.mcap_path = output_paths(self.out_dir, self.name)
+        self.rid = recording_id(self.out_dir, self.name)
         agent.inbox.capacity = cfg.inbox
-        put, now = agent.inbox.put, time.time_ns
-        budget = ByteBudget(cfg.inbox_bytes)
-        take = budget.take
+        self.budget = ByteBudget(cfg.inbox_bytes)
+        self.stats = {"messages": 0, "liveliness": 0, "foreign": 0}
+        self.reported_drops = 0
+        self.subs: list = []
+        self.rrdw = self.arch = self.web = self.web_log = None
+        self.timing: dict[str, float] = {}  # backlog_at_stop, drain_s, close_s
+
+    def subscribe(self) -> None:
+        """Everything under ``twotank/**`` and every liveliness token (history on)."""
+        put, now, take = self.agent.inbox.put, time.time_ns, self.budget.take
 
         def on_sample(s: zenoh.Sample) -> None:  # never blocks: stamp and hand off
             b = s.payload.to_bytes()
@@ -160,134 +175,181 @@ def make_body(out: str | None, run: str | None):
         def on_token(s: zenoh.Sample) -> None:
             put((_LIVE, str(s.key_expr), s.kind == zenoh.SampleKind.PUT, now()))
 
-        sess = agent.session
-        subs = [sess.declare_subscriber(keys.ALL, on_sample),
-                sess.liveliness().declare_subscriber(keys.alive_all("*"), on_token, history=True)]
+        sess = self.agent.session
+        self.subs = [sess.declare_subscriber(keys.ALL, on_sample),
+                     sess.liveliness().declare_subscriber(keys.alive_all("*"), on_token, history=True)]
+        self.agent.on_item(_DATA, self.on_data)
+        self.agent.on_item(_LIVE, self.on_liveliness)
 
-        # Rerun and mcap are imported here, not at the top: every process that loads a deploy file
-        # naming a recorder imports this module (for RecorderConfig), and `import rerun` costs
-        # 0.3-0.7 s of CPU (mcap 0.03-0.05 s; python -X importtime) in each. The files are open
-        # before the token goes up: what the recorder has received is on disk by its next flush.
-        from agents.recorder import archive
-        from agents.recorder.rrd import RrdWriter
+    def open(self) -> None:
+        """The .rrd writer (and its live stream) and the .mcap archive."""
+        archive, _, RrdWriter = _writers()
+        cfg, rigs, rid = self.cfg, self.rigs, self.rid
+        self.rrdw = RrdWriter(self.rrd_path, rigs=rigs, grpc_bind=grpc_bind(cfg.grpc), recording_id=rid,
+                              batch_rows=cfg.batch_rows, batch_ms=cfg.batch_ms,
+                              grpc_memory_limit=cfg.grpc_memory_limit)
+        self.arch = archive.ArchiveWriter(self.mcap_path, metadata={
+            "run": self.name, "rigs": ",".join(rigs), "recording_id": rid, "deploy": self.agent.loaded.path,
+            "mode": self.agent.deploy.mode, "started_ns": str(time.time_ns())})
+        self._to_ns = archive.seconds_to_ns
+        self.agent.log.info("writing %s and %s%s", self.rrd_path, self.mcap_path,
+                            f"; live stream at {self.rrdw.grpc_uri}" if self.rrdw.grpc_uri else "")
 
-        rrdw = RrdWriter(rrd_path, rigs=rigs, grpc_bind=grpc_bind(cfg.grpc), recording_id=rid,
-                         batch_rows=cfg.batch_rows, batch_ms=cfg.batch_ms, grpc_memory_limit=cfg.grpc_memory_limit)
-        arch = archive.ArchiveWriter(mcap_path, metadata={
-            "run": name, "rigs": ",".join(rigs), "recording_id": rid, "deploy": agent.loaded.path,
-            "mode": agent.deploy.mode, "started_ns": str(time.time_ns())})
-        agent.log.info("writing %s and %s%s", rrd_path, mcap_path,
-                       f"; live stream at {rrdw.grpc_uri}" if rrdw.grpc_uri else "")
-        agent.ready()
+    def start_web(self) -> None:
+        """The web viewer, if asked for: a ``rerun --serve-web --bind HOST`` child showing our
+        gRPC stream."""
+        if not self.cfg.web:
+            return
+        # imported here: socket + subprocess cost every agent process ~10 ms of start-up
+        # (python -X importtime; they all import this module for RecorderConfig), for an option
+        from agents.recorder.webviewer import WebViewer, browser_host, check_bindable, page_url
 
-        stats = {"messages": 0, "liveliness": 0, "foreign": 0}
-        reported_drops = 0
+        (whost, wport), (ghost, gport) = grpc_bind(self.cfg.web), grpc_bind(self.cfg.grpc)
+        check_bindable(whost, wport, "recorder web")
+        self.web_log = open(self.out_dir / f"{self.rrd_path.stem}.web.log", "wb")
+        self.web = WebViewer(whost, wport, [f"rerun+http://{browser_host(ghost)}:{gport}/proxy"], log=self.web_log)
+        self.web.wait_up()
+        self.agent.log.info("web viewer on %s:%d: open %s", whost, wport, page_url(whost, wport, ghost, gport))
 
-        give = budget.give
-
-        def handle(item) -> None:
-            tag, key, payload, recv_ns = item
-            if tag == _DATA:
-                give(len(payload))
-                try:
-                    rig, kind, _ = keys.parse(key)
-                except ValueError:
-                    stats["foreign"] += 1  # under twotank/ but not the lab's layout: not ours to record
-                    return
-                if kind in ("alive", "params"):
-                    stats["foreign"] += 1
-                    return
-                msg = rrdw.ingest(key, payload, recv_ns)
-                if msg is not None:
-                    arch.write(key, payload, archive.seconds_to_ns(msg.t), recv_ns, msg.seq)
-                else:  # undecodable: archived as is, at the rig's latest time
-                    t, seq = rrdw.mapper.latest(rig)
-                    arch.write(key, payload, archive.seconds_to_ns(t), recv_ns, seq)
-                stats["messages"] += 1
-            elif tag == _LIVE:
-                rig = keys.parse(key)[0]
-                rrdw.log_liveliness(key, payload, recv_ns)
-                t, seq = rrdw.mapper.latest(rig)
-                arch.write_liveliness(key, payload, archive.seconds_to_ns(t), recv_ns, seq)
-                stats["liveliness"] += 1
-
-        web = web_log = None
+    # -- the handlers -------------------------------------------------------------------------------
+    def on_data(self, key: str, payload: bytes, recv_ns: int) -> None:
+        """A sample: mapped into the .rrd and archived at its experiment time (an undecodable one:
+        archived as is, at its rig's latest time). Not the lab's layout, tokens, params: counted."""
+        self.budget.give(len(payload))
         try:
-            if cfg.web:  # the web viewer: a `rerun --serve-web --bind HOST` child showing our gRPC stream
-                from agents.recorder.webviewer import WebViewer, browser_host, check_bindable, page_url
+            rig, kind, _ = keys.parse(key)
+        except ValueError:
+            self.stats["foreign"] += 1  # under twotank/ but not the lab's layout: not ours to record
+            return
+        if kind in ("alive", "params"):
+            self.stats["foreign"] += 1
+            return
+        msg = self.rrdw.ingest(key, payload, recv_ns)
+        if msg is not None:
+            self.arch.write(key, payload, self._to_ns(msg.t), recv_ns, msg.seq)
+        else:
+            t, seq = self.rrdw.mapper.latest(rig)
+            self.arch.write(key, payload, self._to_ns(t), recv_ns, seq)
+        self.stats["messages"] += 1
 
-                (whost, wport), (ghost, gport) = grpc_bind(cfg.web), grpc_bind(cfg.grpc)
-                check_bindable(whost, wport, "recorder web")
-                web_log = open(out_dir / f"{rrd_path.stem}.web.log", "wb")
-                web = WebViewer(whost, wport, [f"rerun+http://{browser_host(ghost)}:{gport}/proxy"], log=web_log)
-                web.wait_up()
-                agent.log.info("web viewer on %s:%d: open %s", whost, wport, page_url(whost, wport, ghost, gport))
-            get, get_nowait = agent.inbox.get, agent.inbox.get_nowait
-            next_flush = time.monotonic() + cfg.flush_s
-            while not agent.stopping:
-                item = get(0.05)
-                n = 0
-                while item is not None and n < 5000:  # a burst, then look at the clock
-                    if item[0] != WAKE:
-                        handle(item)
-                    n += 1
-                    item = get_nowait()
-                if item is not None and item[0] != WAKE:
-                    handle(item)
-                rrdw.tick()
-                if time.monotonic() >= next_flush:
-                    arch.flush()
-                    next_flush = time.monotonic() + cfg.flush_s
-                    if agent.inbox.dropped + budget.dropped > reported_drops:
-                        reported_drops = agent.inbox.dropped + budget.dropped
-                        agent.event("recorder.dropped", f"inbox full: {reported_drops} samples dropped so far",
-                                    severity="warning", data={"dropped": reported_drops})
-            t_stop = time.monotonic()
-            backlog = agent.inbox.pending()
-            agent.log.info("stopping: %d items (%d bytes) still to write", backlog, budget.used)
-            # Stop: linger (in-flight samples, the others' tokens going), then write what is queued;
-            # the linger ends early once nothing has come for LINGER_QUIET_S (twotank run stops
-            # the recorder after the other agents: by then their tokens are gone already).
-            t_end = time.monotonic() + cfg.linger_s
-            quiet_until = time.monotonic() + LINGER_QUIET_S
-            while (now_s := time.monotonic()) < t_end and now_s < quiet_until:
-                item = get(0.02)
-                if item is not None and item[0] != WAKE:
-                    handle(item)
-                    quiet_until = time.monotonic() + LINGER_QUIET_S
-            for s in subs:
-                s.undeclare()
-            item = get_nowait()
-            while item is not None:
-                if item[0] != WAKE:
-                    handle(item)
+    def on_liveliness(self, key: str, up: bool, recv_ns: int) -> None:
+        """A token came or went: logged and archived at its rig's latest time."""
+        rig = keys.parse(key)[0]
+        self.rrdw.log_liveliness(key, up, recv_ns)
+        t, seq = self.rrdw.mapper.latest(rig)
+        self.arch.write_liveliness(key, up, self._to_ns(t), recv_ns, seq)
+        self.stats["liveliness"] += 1
+
+    # -- the loop -----------------------------------------------------------------------------------
+    def record(self) -> None:
+        """Until stopped: the inbox in bursts (then a look at the clock: Rerun batches, the
+        archive's flush, the drop count)."""
+        agent, flush_s = self.agent, self.cfg.flush_s
+        get, get_nowait, dispatch = agent.inbox.get, agent.inbox.get_nowait, agent.dispatch
+        next_flush = time.monotonic() + flush_s
+        while not agent.stopping:
+            item = get(0.05)
+            n = 0
+            while item is not None and n < 5000:  # a burst, then look at the clock
+                dispatch(item)
+                n += 1
                 item = get_nowait()
-            t_drained = time.monotonic()
-        finally:
-            dropped = agent.inbox.dropped + budget.dropped
-            arch.add_metadata("twotank.recorder", dict(stats, dropped=dropped, undecodable=rrdw.n_bad,
-                                                       rows=rrdw.n_rows))
-            t_close = time.monotonic()
-            arch.close()  # the data is in the files already (flushed as it came): footers only
-            rrdw.close()
-            if web is not None:
-                web.stop()
-            if web_log is not None:
-                web_log.close()
-            close_s = time.monotonic() - t_close
-            agent.log.info("closed %s and %s: %d messages, %d liveliness changes, %d undecodable, %d dropped; "
-                           "footers written in %.3f s", rrd_path.name, mcap_path.name, stats["messages"],
-                           stats["liveliness"], rrdw.n_bad, dropped, close_s)
-        # What the launcher waits for (then it checks the footers itself): the files are complete.
-        from agents.recorder.recover import mcap_complete, rrd_complete
+            dispatch(item)
+            self.rrdw.tick()
+            if time.monotonic() >= next_flush:
+                self.arch.flush()
+                next_flush = time.monotonic() + flush_s
+                self.report_drops()
 
-        complete = {"rrd": rrd_complete(rrd_path), "mcap": mcap_complete(mcap_path)}
-        agent.event("recorder.finished", f"wrote {rrd_path.name} and {mcap_path.name}"
-                    f"{'' if all(complete.values()) else ' (INCOMPLETE: ' + ', '.join(k for k, v in complete.items() if not v) + ')'}",
-                    severity="info" if all(complete.values()) else "error",
-                    data={"rrd": str(rrd_path), "mcap": str(mcap_path), "rrd_complete": complete["rrd"],
-                          "mcap_complete": complete["mcap"], "messages": stats["messages"], "dropped": dropped,
-                          "backlog_at_stop": backlog, "drain_s": t_drained - t_stop, "close_s": close_s})
+    def report_drops(self) -> None:
+        dropped = self.agent.inbox.dropped + self.budget.dropped
+        if dropped > self.reported_drops:
+            self.reported_drops = dropped
+            self.agent.event("recorder.dropped", f"inbox full: {dropped} samples dropped so far",
+                             severity="warning", data={"dropped": dropped})
+
+    def drain(self) -> None:
+        """Stop: linger (in-flight samples, the others' tokens going), then write what is queued;
+        the linger ends early once nothing has come for LINGER_QUIET_S (twotank run stops the
+        recorder after the other agents: by then their tokens are gone already)."""
+        agent = self.agent
+        get, get_nowait, dispatch = agent.inbox.get, agent.inbox.get_nowait, agent.dispatch
+        t_stop = time.monotonic()
+        self.timing["backlog_at_stop"] = backlog = agent.inbox.pending()
+        agent.log.info("stopping: %d items (%d bytes) still to write", backlog, self.budget.used)
+        t_end = time.monotonic() + self.cfg.linger_s
+        quiet_until = time.monotonic() + LINGER_QUIET_S
+        while (now_s := time.monotonic()) < t_end and now_s < quiet_until:
+            item = get(0.02)
+            if item is not None and item[0] != WAKE:
+                dispatch(item)
+                quiet_until = time.monotonic() + LINGER_QUIET_S
+        for s in self.subs:
+            s.undeclare()
+        while (item := get_nowait()) is not None:
+            dispatch(item)
+        self.timing["drain_s"] = time.monotonic() - t_stop
+
+    def close(self) -> None:
+        """The archive's metadata and both files' footers (the data is in them already: flushed as
+        it came); the web viewer stopped."""
+        stats, rrdw = self.stats, self.rrdw
+        dropped = self.agent.inbox.dropped + self.budget.dropped
+        self.arch.add_metadata("twotank.recorder", dict(stats, dropped=dropped, undecodable=rrdw.n_bad,
+                                                        rows=rrdw.n_rows))
+        t_close = time.monotonic()
+        self.arch.close()
+        rrdw.close()
+        if self.web is not None:
+            self.web.stop()
+        if self.web_log is not None:
+            self.web_log.close()
+        self.timing["close_s"] = close_s = time.monotonic() - t_close
+        self.agent.log.info("closed %s and %s: %d messages, %d liveliness changes, %d undecodable, %d dropped; "
+                            "footers written in %.3f s", self.rrd_path.name, self.mcap_path.name, stats["messages"],
+                            stats["liveliness"], rrdw.n_bad, dropped, close_s)
+
+    def finish(self) -> None:
+        """What the launcher waits for (then it checks the footers itself): the files are complete."""
+        _, recover, _ = _writers()
+        rrd, mcap = self.rrd_path, self.mcap_path
+        complete = {"rrd": recover.rrd_complete(rrd), "mcap": recover.mcap_complete(mcap)}
+        ok = all(complete.values())
+        incomplete = ", ".join(k for k, v in complete.items() if not v)
+        self.agent.event("recorder.finished", f"wrote {rrd.name} and {mcap.name}"
+                         f"{'' if ok else ' (INCOMPLETE: ' + incomplete + ')'}",
+                         severity="info" if ok else "error",
+                         data={"rrd": str(rrd), "mcap": str(mcap), "rrd_complete": complete["rrd"],
+                               "mcap_complete": complete["mcap"], "messages": self.stats["messages"],
+                               "dropped": self.agent.inbox.dropped + self.budget.dropped, **self.timing})
+
+
+def _writers():
+    """(archive, recover, RrdWriter): the modules that import Rerun and mcap."""
+    # Rerun and mcap are imported here, not at the top: every process that loads a deploy file
+    # naming a recorder imports this module (for RecorderConfig), and `import rerun` costs
+    # 0.3-0.7 s of CPU (mcap 0.03-0.05 s; python -X importtime) in each.
+    from agents.recorder import archive, recover
+    from agents.recorder.rrd import RrdWriter
+
+    return archive, recover, RrdWriter
+
+
+def make_body(out: str | None, run: str | None):
+    """A body writing into ``out`` (else the config's ``out_dir``) under the stem ``run`` (else the
+    config's ``run``, else the deploy file's stem); the ``--out``/``--run`` options win."""
+    def body(agent: Agent) -> None:
+        rec = Recorder(agent, out, run)
+        rec.subscribe()
+        rec.open()  # the files are open before the token goes up
+        agent.ready()
+        try:
+            rec.start_web()
+            rec.record()
+            rec.drain()
+        finally:
+            rec.close()
+        rec.finish()
 
     return body
 

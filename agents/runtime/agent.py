@@ -24,6 +24,7 @@ calls ``body(agent)`` with the session open. :class:`Agent` gives the body:
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import json
 import logging
@@ -38,6 +39,7 @@ import msgspec
 import zenoh
 
 from agents.core.config import ConfigError
+from agents.core.pairing import LeadJoin
 from agents.runtime.deploy import AgentEntry, Loaded, load_deploy
 from agents.runtime.events import EventLimiter
 from agents.runtime.registry import AgentKind, lookup
@@ -219,6 +221,7 @@ class Agent:
         self._token = None
         self._handlers: dict[str, Callable[..., Any]] = {}  # inbox tag -> handler(a, b)
         self._alive: dict[str | None, Callable[[str, bool], Any]] = {}  # agent name (None: any) -> handler
+        self._joins: list[LeadJoin] = []  # on_pair's, answered by serve()
         self.bad_messages = 0  #: undecodable samples the handlers of on() did not get
         mode = args.mode or self.deploy.zenoh.mode
         self.session = open_session(self.deploy.zenoh, mode=mode, connect=args.connect or None,
@@ -357,30 +360,56 @@ class Agent:
 
     # -- declarative handlers (the shell of an agent: what to do on which stream) -------------
     def on(self, stream: Stream, handler: Callable[[Any], Any], *, batched: bool = False, rig: str | None = None,
-           on_bad: Callable[[BadMessage], Any] | None = None) -> None:
+           on_bad: Callable[[BadMessage], Any] | None = None, check: Callable[[Any], str | None] | None = None
+           ) -> None:
         """On each sample of ``stream`` (of ``rig``, default this one): ``handler(msg)``, decoded,
         called from :meth:`serve` on the agent's thread (the Zenoh callback only hands the bytes
         off). ``batched``: through :meth:`subscribe_batched` (listeners off the critical path).
         A sample that does not decode goes to ``on_bad(error)``, by default an event
-        ``<kind>.bad_message`` (warning); it is counted in ``bad_messages`` and never raises."""
+        ``<kind>.bad_message`` (warning); it is counted in ``bad_messages`` and never raises.
+        ``check(msg)``: a further test of a decoded sample, returning why it is bad (it then goes
+        to ``on_bad`` as a BadMessage) or None."""
         tag = stream.value if rig is None else f"{rig}/{stream.value}"
         (self.subscribe_batched if batched else self.subscribe)(stream, tag=tag, rig=rig)
         dec = Decoder(stream)
+
+        def bad(e: BadMessage) -> Any:
+            self.bad_messages += 1
+            return on_bad(e) if on_bad is not None else self.event(f"{self.kind}.bad_message", str(e),
+                                                                   severity="warning")
 
         def on_bytes(data: bytes, _b, _dec=dec.decode, _h=handler) -> Any:
             try:
                 msg = _dec(data)
             except BadMessage as e:
-                self.bad_messages += 1
-                return on_bad(e) if on_bad is not None else self.event(f"{self.kind}.bad_message", str(e),
-                                                                       severity="warning")
+                return bad(e)
+            if check is not None and (why := check(msg)) is not None:
+                return bad(BadMessage(stream.value, why, len(data)))
             return _h(msg)
 
         self._handlers[tag] = on_bytes
 
-    def on_item(self, tag: str, handler: Callable[[Any, Any], Any]) -> None:
-        """``handler(a, b)`` for the inbox items ``(tag, a, b)`` the agent puts there itself (e.g.
-        the rig bridge's serial thread)."""
+    def on_pair(self, lead: Stream, others: Stream | tuple[Stream, ...], handler: Callable[..., Any], *,
+                wait_s: float, on_missing: Callable[[Any, tuple], tuple | None] | None = None,
+                batched: bool = False) -> LeadJoin:
+        """On each sample k of ``lead`` with sample k of each of ``others``: ``handler(lead_k,
+        *others_k)``, in the lead's order ("on levels k with reference k"). The others may come
+        first (kept by seq); a lead waits at most ``wait_s`` (s) for them, then goes to
+        ``on_missing(lead_k, found)`` (found: the others' samples, None where missing), which
+        returns the samples to use instead or None (skip it). Subscribes with :meth:`on`;
+        :meth:`serve` answers the leads and wakes up when a wait is over. Returns the
+        :class:`~agents.core.pairing.LeadJoin`."""
+        others = (others,) if isinstance(others, Stream) else tuple(others)
+        join = LeadJoin([s.value for s in others], handler, wait_s, on_missing)
+        self.on(lead, join.lead, batched=batched)
+        for s in others:
+            self.on(s, functools.partial(join.add, s.value), batched=batched)
+        self._joins.append(join)
+        return join
+
+    def on_item(self, tag: str, handler: Callable[..., Any]) -> None:
+        """``handler(a, b, ...)`` for the inbox items ``(tag, a, b, ...)`` the agent puts there
+        itself (e.g. the rig bridge's serial thread, the recorder's callbacks)."""
         self._handlers[tag] = handler
 
     def on_alive(self, name: str | None, handler: Callable[[str, bool], Any], rig: str | None = None) -> None:
@@ -401,16 +430,29 @@ class Agent:
             h = self._alive.get(item[1]) or self._alive.get(None)
             return h(item[1], item[2]) if h is not None else None
         h = self._handlers.get(tag)
-        return h(item[1], item[2]) if h is not None else None
+        return h(*item[1:]) if h is not None else None
 
     def serve(self, timeout: float = 0.5, idle: Callable[[], Any] | None = None,
               until: Callable[[], bool] | None = None) -> None:
         """The agent's loop: every inbox item to its handler, until stopped (or ``until()`` is
-        true, checked after each item); ``idle()`` after each item and each ``timeout`` (s)
+        true, checked after each item); then the pairs of :meth:`on_pair` that are complete (or
+        whose wait is over) to theirs; ``idle()`` after each item and each ``timeout`` (s)
         without one (deadlines, periodic work)."""
         get, dispatch = self.get, self.dispatch
+        joins = tuple(self._joins)
+        if len(joins) == 1:  # the controller's case, on the critical path: no loop over joins
+            join = joins[0]
+            wait, flush = join.wait, join.flush
+            while not self.stopping and not (until is not None and until()):
+                dispatch(get(wait(timeout)))
+                flush()
+                if idle is not None:
+                    idle()
+            return
         while not self.stopping and not (until is not None and until()):
-            dispatch(get(timeout))
+            dispatch(get(min(timeout, *[j.wait(timeout) for j in joins]) if joins else timeout))
+            for j in joins:
+                j.flush()
             if idle is not None:
                 idle()
 

@@ -23,13 +23,13 @@ from typing import Literal
 
 import msgspec
 
-from agents.runtime.agent import ALIVE, Agent
+from agents.runtime.agent import Agent
 from agents.runtime.registry import AgentKind
 from agents.scenario import Inflow
 from agents.scheduler import kernel
-from twotank_msgs.codec import BadMessage, Decoder, encode
+from twotank_msgs.codec import encode
 from twotank_msgs.keys import Stream
-from twotank_msgs.messages import Disturbance, Reference
+from twotank_msgs.messages import Disturbance, Levels, Reference
 
 
 class SchedulerAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -68,15 +68,66 @@ def first_window_waits_for(agent: Agent) -> set[str]:
     return {n for n in names if n != agent.name and n in {e.name for e in rig}}
 
 
+class Schedule:
+    """The scheduler's state on the bus: which agents are up, how far the window is published."""
+
+    def __init__(self, agent: Agent, first: set[str]):
+        scen = agent.scenario
+        self.agent, self.first = agent, first
+        self.ts, self.n = float(scen.ts_s), scen.n_samples
+        self.window = agent.deploy.lockstep.window
+        self.tab, self.events = kernel.table(scen.reference), scen.disturbances
+        self.edges = disturbance_edges(scen)
+        self.up: set[str] = set()
+        self.next_seq = 0  # first sample not yet published
+        self.seen = -1  # newest levels seq seen
+        self.ref_pub = agent.publisher(Stream.REFERENCE)
+        self.dist_pub = agent.publisher(Stream.DISTURBANCE)
+
+    def publish(self, j0: int, j1: int) -> None:
+        """Reference and disturbance of samples j0..j1."""
+        ts, tab, events = self.ts, self.tab, self.events
+        for j in range(j0, j1 + 1):
+            t = j * ts
+            r = kernel.reference(t, tab)
+            d = kernel.disturbance(t, events)
+            self.ref_pub.put(encode(Reference(t=t, seq=j, r=r.r, r_dot=r.r_dot, r_ddot=r.r_ddot)))
+            self.dist_pub.put(encode(Disturbance(t=t, seq=j, q_in=d.q_in, outlet1_scale=d.outlet1_scale)))
+
+    def on_alive(self, name: str, alive: bool) -> None:
+        """The first window once every agent of ``first`` is up; afterwards, to a newcomer, the
+        window in force at once."""
+        if not alive:
+            self.up.discard(name)
+            return
+        self.up.add(name)
+        if self.next_seq > 0:
+            self.agent.log.info("%s is up: republishing samples %d..%d", name, max(self.seen, 0), self.next_seq - 1)
+            self.publish(max(self.seen, 0), self.next_seq - 1)
+        elif self.first <= self.up:
+            self.next_seq = min(self.n, self.window) + 1
+            self.publish(0, self.next_seq - 1)
+
+    def on_levels(self, lv: Levels) -> None:
+        """Levels k: keep samples up to k + W published (refilled by half windows), and the
+        events of the disturbance edges reached."""
+        k, n = lv.seq, self.n
+        if k <= self.seen:
+            return
+        self.seen = k
+        if self.next_seq <= min(n, k + self.window // 2):
+            until = min(n, k + self.window)
+            self.publish(max(self.next_seq, k), until)
+            self.next_seq = until + 1
+        while self.edges and self.edges[0][0] <= k:
+            seq, kind, msg, data = self.edges.pop(0)
+            self.agent.event(kind, msg, seq=seq, t=seq * self.ts, data=data)
+
+
 def body(agent: Agent) -> None:
-    scen = agent.scenario
-    ts, n = float(scen.ts_s), scen.n_samples
-    window = agent.deploy.lockstep.window
-    tab, events = kernel.table(scen.reference), scen.disturbances
-    agent.subscribe_batched(Stream.LEVELS)
-    ref_pub = agent.publisher(Stream.REFERENCE)
-    dist_pub = agent.publisher(Stream.DISTURBANCE)
     first = first_window_waits_for(agent) | set(agent.args.wait_for)  # --wait-for: the launcher's trace
+    sched = Schedule(agent, first)
+    agent.on(Stream.LEVELS, sched.on_levels, batched=True)
     for name in {e.name for e in agent.loaded.rig_agents(agent.rig)} | first:
         if name != agent.name:
             agent.watch(name)
@@ -85,55 +136,9 @@ def body(agent: Agent) -> None:
     for rig, name in agent.loaded.recorders_elsewhere(agent.rig):
         agent.watch(name, rig)
         first.add(name)
+    agent.on_alive(None, sched.on_alive)  # every agent watched above
     agent.ready()
-    edges = disturbance_edges(scen)
-    dec = Decoder(Stream.LEVELS)
-    up: set[str] = set()
-    next_seq = 0  # first sample not yet published
-    seen = -1  # newest levels seq seen
-
-    def publish(j0: int, j1: int) -> None:
-        for j in range(j0, j1 + 1):
-            t = j * ts
-            r = kernel.reference(t, tab)
-            d = kernel.disturbance(t, events)
-            ref_pub.put(encode(Reference(t=t, seq=j, r=r.r, r_dot=r.r_dot, r_ddot=r.r_ddot)))
-            dist_pub.put(encode(Disturbance(t=t, seq=j, q_in=d.q_in, outlet1_scale=d.outlet1_scale)))
-
-    while not agent.stopping:
-        item = agent.get(0.5)
-        if item is None:
-            continue
-        if item[0] == ALIVE:
-            name, alive = item[1], item[2]
-            if not alive:
-                up.discard(name)
-                continue
-            up.add(name)
-            if next_seq > 0:  # a newcomer: the window in force, at once
-                agent.log.info("%s is up: republishing samples %d..%d", name, max(seen, 0), next_seq - 1)
-                publish(max(seen, 0), next_seq - 1)
-            elif first <= up:
-                next_seq = min(n, window) + 1
-                publish(0, next_seq - 1)
-            continue
-        if item[0] != "levels":
-            continue
-        try:
-            k = dec.decode(item[1]).seq
-        except BadMessage as e:
-            agent.event("scheduler.bad_message", str(e), severity="warning")
-            continue
-        if k <= seen:
-            continue
-        seen = k
-        if next_seq <= min(n, k + window // 2):
-            until = min(n, k + window)
-            publish(max(next_seq, k), until)
-            next_seq = until + 1
-        while edges and edges[0][0] <= k:
-            seq, kind, msg, data = edges.pop(0)
-            agent.event(kind, msg, seq=seq, t=seq * ts, data=data)
+    agent.serve()
 
 
 AGENT = AgentKind("scheduler", SchedulerAgentConfig, body, wait_for_launcher=True)
