@@ -65,6 +65,11 @@ from twotank_msgs.codec import BadMessage, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Disturbance, Levels, Pump
 
+# Realtime pump commands wait in a Zenoh ring of PUMP_RING samples (beyond it a flood's oldest are
+# dropped in Zenoh's threads, not by Python callbacks contending for the GIL) that the loop polls
+# every PUMP_POLL_S: arrival times, hence the watchdog's ages and the latency figures, are exact to
+# that. The router of a realtime run cuts a flood per client long before (tests/test_flood.py).
+PUMP_RING, PUMP_POLL_S = 100_000, 0.002
 LAUNCHER = "launcher"  #: the agent name the launcher's liveliness token uses on each rig
 
 
@@ -119,7 +124,10 @@ class PlantLoop:
         """On pump, on disturbance (by seq, for the current sample on), on every watched agent's
         liveliness."""
         a = self.agent
-        a.on(Stream.PUMP, self.on_pump, on_bad=self.on_bad_pump)
+        # lock-step: every step waits for its command: a callback, no polling; realtime: a flood on
+        # pump must not hold the clock (bench/soak.py --flood-s): a ring the loop polls
+        ring = None if a.deploy.mode == "lockstep" else PUMP_RING
+        a.on(Stream.PUMP, self.on_pump, on_bad=self.on_bad_pump, ring=ring)
         a.on(Stream.DISTURBANCE, self.on_disturbance, on_bad=self.on_bad_disturbance)
         a.on_alive(None, self.on_alive)
 
@@ -250,7 +258,7 @@ class PlantLoop:
     # -- realtime ------------------------------------------------------------------------------
     def run_realtime(self) -> None:
         a = self.agent
-        get, get_nowait, dispatch, safety = a.inbox.get, a.inbox.get_nowait, a.dispatch, self.safety
+        get, get_nowait, dispatch, safety = a.get, a.inbox.get_nowait, a.dispatch, self.safety
         ts, n, sub, kt, step = self.ts, self.n, self.sub, self.k_true, model.step
         lateness, latency, pub_at = [], [], {}
         u_applied = 0.0
@@ -274,9 +282,10 @@ class PlantLoop:
             while True:
                 rem = nxt - time.perf_counter()
                 if rem > 0:
-                    item = get(rem)
+                    item = get(rem, poll_s=PUMP_POLL_S)
                 else:
                     if backlog is None:
+                        a.drain()
                         backlog = min(a.inbox.pending(), 1000)
                     if backlog <= 0:
                         break
@@ -338,7 +347,8 @@ def body(agent: Agent) -> None:
     else:
         loop.run_realtime()
     loop.at(loop.n, loop.n * loop.ts, realtime=True)
-    agent.serve()  # the run is over: stay up (token, params, liveliness events) until stopped
+    while not agent.stopping:  # the run is over: stay up (token, params, liveliness events) until stopped
+        agent.dispatch(agent.inbox.get(0.5))  # (not agent.get: a realtime pump ring stays undrained)
 
 
 AGENT = AgentKind("plant", PlantAgentConfig, body, clock=True, critical=True)
