@@ -36,6 +36,7 @@ import zenoh
 from msgspec import Meta
 
 from agents.runtime.agent import WAKE, Agent
+from agents.runtime.manifest import build_manifest, firmware_of, flat, read_manifest
 from agents.runtime.registry import AgentKind
 from twotank_msgs import keys
 
@@ -135,6 +136,45 @@ class ByteBudget:
             self.used -= n
 
 
+class RunManifest:
+    """The run's manifest (:mod:`agents.runtime.manifest`) in the recording: the Rerun recording
+    property ``manifest`` and the MCAP metadata record ``twotank.manifest`` (both :func:`flat`:
+    str → str, the whole manifest as JSON under ``manifest_json``) at the start; each board's
+    firmware, once its hello is seen (the rig bridge's ``serial.connected`` event), as the
+    property ``firmware`` and a ``twotank.firmware`` metadata record (rig → version)."""
+
+    def __init__(self, manifest: dict, name: str, rrdw, arch):
+        self.manifest, self.name, self.rrdw, self.arch = manifest, name, rrdw, arch
+        self.firmware: dict[str, str] = {r["name"]: r["firmware"] for r in manifest.get("rigs", []) if r.get("firmware")}
+
+    def start(self) -> None:
+        props = flat(self.manifest)
+        started = self.manifest.get("started", {}).get("wall_time")
+        self.rrdw.send_run_info(self.name, int(started * 1e9) if isinstance(started, (int, float)) else None)
+        self.rrdw.send_properties("manifest", props)
+        self.arch.add_metadata("twotank.manifest", props)
+
+    def on_event(self, rig: str, ev) -> None:
+        got = firmware_of([(rig, ev)])
+        if got and self.firmware.get(rig) != got[rig]:
+            self.firmware.update(got)
+            self.rrdw.send_properties("firmware", self.firmware)
+            self.arch.add_metadata("twotank.firmware", self.firmware)
+
+
+def run_manifest(agent: Agent) -> dict:
+    """The launcher's manifest (``--manifest FILE``), else one built from this recorder's deploy
+    file (a recorder started on its own: no operator, agents' hosts as their tables say)."""
+    path = getattr(agent.args, "manifest", None)
+    if path:
+        try:
+            return read_manifest(path)
+        except ValueError as e:
+            agent.event("recorder.manifest", f"{e}: the recording's manifest is built from the deploy file instead",
+                        severity="error")
+    return build_manifest(agent.loaded, overrides=agent.args.overrides or (), host=agent.config.host or "recorder")
+
+
 class Recorder:
     """One recorder run: the files, the counts, and what to do on each sample and token change.
 
@@ -160,7 +200,7 @@ class Recorder:
         self.stats = {"messages": 0, "liveliness": 0, "foreign": 0}
         self.reported_drops = 0
         self.subs: list = []
-        self.rrdw = self.arch = self.web = self.web_log = None
+        self.rrdw = self.arch = self.web = self.web_log = self.info = None
         self.timing: dict[str, float] = {}  # backlog_at_stop, drain_s, close_s
 
     def subscribe(self) -> None:
@@ -192,6 +232,8 @@ class Recorder:
             "run": self.name, "rigs": ",".join(rigs), "recording_id": rid, "deploy": self.agent.loaded.path,
             "mode": self.agent.deploy.mode, "started_ns": str(time.time_ns())})
         self._to_ns = archive.seconds_to_ns
+        self.info = RunManifest(run_manifest(self.agent), self.name, self.rrdw, self.arch)
+        self.info.start()
         self.agent.log.info("writing %s and %s%s", self.rrd_path, self.mcap_path,
                             f"; live stream at {self.rrdw.grpc_uri}" if self.rrdw.grpc_uri else "")
 
@@ -225,6 +267,8 @@ class Recorder:
             self.stats["foreign"] += 1
             return
         msg = self.rrdw.ingest(key, payload, recv_ns)
+        if kind == "events" and msg is not None:
+            self.info.on_event(rig, msg)  # a board's firmware, from the bridge's serial.connected
         if msg is not None:
             self.arch.write(key, payload, self._to_ns(msg.t), recv_ns, msg.seq)
         else:
@@ -358,6 +402,8 @@ def options(p: argparse.ArgumentParser) -> None:
     """The recorder's own options (``twotank run`` passes ``--out`` the run's directory)."""
     p.add_argument("--out", default=None, metavar="DIR", help="directory of the .rrd/.mcap (overrides out_dir)")
     p.add_argument("--run", default=None, metavar="NAME", help="file stem (overrides run)")
+    p.add_argument("--manifest", default=None, metavar="FILE",
+                   help="the run's manifest (JSON, twotank run writes it) for the recording; default: built here")
 
 
 AGENT = AgentKind("recorder", RecorderConfig, make_body(None, None), outputs=True, stops_last=True, options=options)
