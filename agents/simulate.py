@@ -49,7 +49,6 @@ CLI: ``twotank simulate SCENARIO [--controller NAME]... [--set KEY=VALUE]... [--
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -68,6 +67,7 @@ from agents.plant import sensors
 from agents.plant.safety import Safety, SafetyBatch, rules_of
 from agents.scenario import Inflow, Outlet, Scenario, load_scenario
 from agents.scheduler import kernel as sched
+from agents.trace import RunResult, load_trace, save_trace  # noqa: F401 (load_trace: this module's API too)
 
 #: Pump limits the plant side enforces whatever the law commands, V (agents.core.limits).
 U_MIN_V, U_MAX_V = PUMP_MIN_V, PUMP_MAX_V
@@ -202,37 +202,6 @@ def _final_stamp(t) -> dict[str, Any]:
 # One run on plain floats.
 
 
-@dataclass
-class RunResult:
-    """One closed-loop run. Arrays over samples k = 0..N (t, h1, h2, r: N+1 values) or k = 0..N-1
-    (u and every internal: N values, u_k held over [t_k, t_k+1)). Units: s, cm, V."""
-
-    scenario: str
-    law: str
-    t: np.ndarray
-    h1: np.ndarray
-    h2: np.ndarray
-    r: np.ndarray
-    u: np.ndarray
-    internals: dict[str, np.ndarray]
-    metrics: Any = None  # twotank_msgs.Metrics, or None when not computed
-    wall_s: float = 0.0
-    u_applied: np.ndarray | None = None  #: (N,) V: what the pump got over [t_k, t_k+1), after safety
-
-    @property
-    def final_h1(self) -> float:
-        return float(self.h1[-1])
-
-    @property
-    def final_h2(self) -> float:
-        return float(self.h2[-1])
-
-    @property
-    def real_time_factor(self) -> float:
-        """Simulated seconds per wall-clock second of the loop."""
-        return float(self.t[-1]) / self.wall_s if self.wall_s > 0 else math.inf
-
-
 def _readings(scenario, n: int):
     """(noisy, E1, E2, quantum_cm, measure): whether ``[sensors]`` adds noise, and then the seeded
     noise of h1 and h2 for samples 0..n (cm, lists) and the measuring function
@@ -318,7 +287,8 @@ def _stack_internals(records: list) -> dict[str, np.ndarray]:
 @dataclass
 class BatchResult:
     """B variants of one run. final_h1, final_h2: levels at t_N (cm), shape (B,); t, r: (N+1,).
-    With ``trace=True``: h1, h2 of shape (N+1, B), u of shape (N, B) and internals (N, B) per name.
+    With ``trace=True``: h1, h2 of shape (N+1, B), u and u_applied of shape (N, B) and internals
+    (N, B) per name; :meth:`run` gives variant i as a :class:`agents.trace.RunResult`.
     wall_s: the whole call (worker start-up included)."""
 
     scenario: str
@@ -334,13 +304,17 @@ class BatchResult:
     internals: dict[str, np.ndarray] = field(default_factory=dict)
     metrics: list | None = None  # one twotank_msgs.Metrics per variant (metrics=True)
     wall_s: float = 0.0
+    u_applied: np.ndarray | None = None  #: (N, B) V after the plant side's safety (trace=True)
 
     def run(self, i: int) -> RunResult:
-        """Variant i as a RunResult (needs trace=True; no metrics)."""
+        """Variant i as the RunResult :func:`simulate` gives for it (needs trace=True; its metrics
+        when the batch computed them; wall_s is the whole batch's)."""
         if self.h1 is None:
             raise ValueError("BatchResult.run needs a batch simulated with trace=True")
         return RunResult(self.scenario, self.law, self.t, self.h1[:, i].copy(), self.h2[:, i].copy(),
-                         self.r, self.u[:, i].copy(), {k: v[:, i].copy() for k, v in self.internals.items()})
+                         self.r, self.u[:, i].copy(), {k: v[:, i].copy() for k, v in self.internals.items()},
+                         metrics=self.metrics[i] if self.metrics else None, wall_s=self.wall_s,
+                         u_applied=self.u_applied[:, i].copy())
 
 
 def _columns(b_hint: int | None, groups: Mapping[str, Mapping[str, Any] | None],
@@ -425,7 +399,7 @@ def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarr
     T, R, RD, RDD = sch.t.tolist(), sch.r.tolist(), sch.r_dot.tolist(), sch.r_ddot.tolist()
     Q, O = sch.q_in.tolist(), sch.outlet1.tolist()
     if trace:
-        H1, H2, U = np.empty((n + 1, b)), np.empty((n + 1, b)), np.empty((n, b))
+        H1, H2, U, UA = np.empty((n + 1, b)), np.empty((n + 1, b)), np.empty((n, b)), np.empty((n, b))
         H1[0], H2[0] = m1, m2
         I: list[Any] = [None] * n
     if metrics:  # streamed to one kernel per variant in chunks of c samples (chunk-invariant figures)
@@ -457,13 +431,13 @@ def _batch_block(scenario: Scenario, law_cfg, cols: dict[str, dict[str, np.ndarr
         else:
             m1, m2 = h1, h2
         if trace:
-            U[k], H1[k + 1], H2[k + 1], I[k] = u, m1, m2, internals
+            U[k], UA[k], H1[k + 1], H2[k + 1], I[k] = u, ua, m1, m2, internals
     if metrics and j:
         mb.update(sch.t[k0:k0 + j], C1[:j].T, C2[:j].T, sch.r[k0:k0 + j], CU[:j].T)
     out = {"final_h1": np.asarray(m1, dtype=np.float64), "final_h2": np.asarray(m2, dtype=np.float64),
            "wall_s": time.perf_counter() - t0, "law": spec.name}
     if trace:
-        out.update(h1=H1, h2=H2, u=U, internals={
+        out.update(h1=H1, h2=H2, u=U, u_applied=UA, internals={
             name: np.stack([np.broadcast_to(d[name], (b,)) for d in I]) for name in (I[0] if I else ())})
     if metrics:
         out["metrics"] = mb.snapshot(**_final_stamp(sch.t[:n]))
@@ -489,7 +463,7 @@ def _concat(parts: list[dict[str, Any]]) -> dict[str, Any]:
     if "metrics" in parts[0]:
         out["metrics"] = [m for p in parts for m in p["metrics"]]
     if "h1" in parts[0]:
-        for key in ("h1", "h2", "u"):
+        for key in ("h1", "h2", "u", "u_applied"):
             out[key] = np.concatenate([p[key] for p in parts], axis=1)
         out["internals"] = {name: np.concatenate([p["internals"][name] for p in parts], axis=1)
                             for name in parts[0]["internals"]}
@@ -518,8 +492,8 @@ def simulate_batch(scenario: Scenario, law_cfg, *, plant: Mapping[str, Sequence[
 
     block: variants per numpy pass (≈2k keeps the arrays in cache; the result does not depend on
     it). workers: processes (spawned) sharing the blocks; 1 runs in this process.
-    trace=True keeps the full traces, (N+1, B) for h1, h2 and (N, B) for u and each internal:
-    8·B·N·(3 + internals) bytes — 10,000 variants of a 1000 s run at 0.1 s need ~8 GB, so keep
+    trace=True keeps the full traces, (N+1, B) for h1, h2 and (N, B) for u, u_applied and each
+    internal: 8·B·N·(4 + internals) bytes — 10,000 variants of a 1000 s run at 0.1 s need ~8 GB, so keep
     it for small batches; otherwise only the final levels are returned. metrics=True: one
     ``twotank_msgs.Metrics`` per variant (``BatchResult.metrics``), equal to the single run's, from
     the samples streamed in chunks (no full trace needed; costs ≈ 1 ms per variant per 1000 s run).
@@ -550,34 +524,9 @@ def simulate_batch(scenario: Scenario, law_cfg, *, plant: Mapping[str, Sequence[
                       wall_s=time.perf_counter() - t0)
     if trace:
         res.h1, res.h2, res.u, res.internals = out["h1"], out["h2"], out["u"], out["internals"]
+        res.u_applied = out["u_applied"]
     res.metrics = out.get("metrics")
     return res
-
-
-# ---------------------------------------------------------------------------------------------
-# Files.
-
-
-def save_trace(path: str | Path, res: RunResult, extra: dict | None = None) -> Path:
-    """Write a run's trace as a compressed .npz: t, h1, h2, r (N+1 samples, s / cm), u (N, V: u[k]
-    held over [t_k, t_k+1)), one array per law internal named ``internal.<name>`` (N), and the
-    scalars ``scenario``, ``law``; plus the arrays of ``extra`` (``twotank run``: ``u_cmd``, the
-    controller's commands, V; ``status``; ``complete_span``, samples)."""
-    p = Path(path)
-    arrays = {"t": res.t, "h1": res.h1, "h2": res.h2, "r": res.r, "u": res.u,
-              "scenario": np.array(res.scenario), "law": np.array(res.law)}
-    if res.u_applied is not None:  # (N,) V after the plant side's safety
-        arrays["u_applied"] = res.u_applied
-    arrays.update({f"internal.{k}": v for k, v in res.internals.items()})
-    arrays.update(extra or {})
-    np.savez_compressed(p, **arrays)
-    return p
-
-
-def load_trace(path: str | Path) -> dict[str, np.ndarray]:
-    """A trace written by :func:`save_trace`, as a dict of arrays."""
-    with np.load(Path(path)) as z:
-        return {k: z[k] for k in z.files}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -200,6 +200,25 @@ def test_batch_equals_single_runs(law):
             assert set(single.internals) == set(one.internals)
 
 
+def test_batch_variant_is_the_single_runs_result_and_trace_file(tmp_path):
+    """One result type for a run (agents.trace.RunResult): variant i of a batch with trace and
+    metrics is the RunResult simulate gives for it — u, u_applied and metrics included — and both
+    write the same trace file."""
+    sc = load_scenario("paper-nominal", ["duration_s=100"])
+    cfg = sc.gains("bc")
+    br = S.simulate_batch(sc, cfg, plant={"Kp_scale": [0.9, 1.0]}, trace=True, metrics=True)
+    single = S.simulate(with_variant(sc, 1.0, sc.initial.h1_cm), cfg)
+    one = br.run(1)
+    assert isinstance(one, S.RunResult) and one.u_applied is not None
+    assert np.array_equal(one.u, single.u) and np.array_equal(one.u_applied, single.u_applied)
+    assert one.metrics == single.metrics
+    a, b = S.save_trace(tmp_path / "a.npz", single), S.save_trace(tmp_path / "b.npz", one)
+    ta, tb = S.load_trace(a), S.load_trace(b)
+    assert sorted(ta) == sorted(tb) and "u_applied" in ta
+    for k in ta:
+        assert np.array_equal(ta[k], tb[k]), k
+
+
 def test_batch_of_ntsmc_smooth_eps_variants_equals_single_runs():
     """A batch whose ntsmc-smooth variants differ in eps_e2 (eps an array, so the choice of the
     linear region is made per variant) runs, and each variant equals its single run (to 1e-2 cm,

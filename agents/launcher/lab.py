@@ -1,0 +1,108 @@
+"""One ``twotank run``, start to end: plan the topology, start the router, open the launcher's
+session (the trace and the tokens), start the agents, supervise the run, stop everything and write
+the outputs — whatever the end."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+from agents.core.config import ConfigError
+from agents.launcher.collector import Collector
+from agents.launcher.outputs import write_events, write_outputs
+from agents.launcher.supervisor import RunEnded, Supervisor
+from agents.launcher.topology import Topology, local_agents, plan
+from agents.runtime.deploy import Loaded
+from agents.runtime.session import open_session, place_threads
+
+
+def open_trace_session(loaded: Loaded, topo: Topology):
+    """The launcher's own Zenoh session: a client of the router, or a peer listening on its port."""
+    zc = loaded.deploy.zenoh
+    if zc.cpu_placement:  # the trace is a listener: off the critical path's core
+        place_threads("listener", topo.endpoints())
+    return open_session(zc, mode="peer" if topo.peer else "client", connect=topo.own_connect,
+                        listen=topo.own_listen if topo.peer else None,
+                        connect_timeout_ms=-1 if topo.peer else 15000)
+
+
+class Run:
+    """The state of one run that every end needs: where it writes, what it collected, its processes."""
+
+    def __init__(self, loaded: Loaded, overrides: list[str], out: Path, host: str | None):
+        self.loaded, self.overrides, self.host = loaded, overrides, host
+        self.out = Path(out).resolve()  # the caller's working directory: the agents run from the install root
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "logs").mkdir(exist_ok=True)
+        self.t_started = time.time() - 1.0  # recording files modified after this are the run's
+        self.stop = threading.Event()
+        self.col = Collector([r.name for r in loaded.deploy.rigs])
+        self.sup: Supervisor | None = None
+        self.session = None
+        self.decls: list[Any] = []
+        self.t_run: float | None = None  # when every agent was up
+
+    def go(self, progress: bool) -> None:
+        """Start everything and run to the end (raises RunEnded / ConfigError on another end)."""
+        topo = plan(self.loaded)
+        self.sup = Supervisor(self.loaded, topo, self.overrides, self.out, self.col, self.stop, self.host)
+        self.sup.start_router()
+        self.session = self.sup.session = open_trace_session(self.loaded, topo)
+        self.decls = self.col.listen(self.session, self.sup.rigs)
+        for a in local_agents(self.loaded, self.host):
+            self.sup.spawn(a)
+        self.sup.wait_up()
+        print(f"twotank run: {len(self.sup.entries)} agents up on {len(self.sup.rigs)} rig(s) "
+              f"({topo.describe()}); {self.loaded.deploy.mode}", file=sys.stderr)
+        self.t_run = time.monotonic()
+        self.sup.watch(progress)
+
+    def finish(self, status: str) -> None:
+        """Stop every process, write summary.json, the traces and events.jsonl, close the session."""
+        wall = time.monotonic() - self.t_run if self.t_run is not None else 0.0
+        if self.sup is not None:
+            self.sup.stop()
+        try:
+            time.sleep(0.05)
+            self.col.drain()
+        except Exception:  # noqa: BLE001 (a session already gone: write what was collected)
+            pass
+        try:  # every end: the summary, the traces (what was captured) and the state of the recording
+            write_outputs(self.loaded, self.col, self.out, status, wall, self.t_started)
+        except Exception as e:  # noqa: BLE001 (never lose events.jsonl to a failing summary)
+            print(f"twotank run: could not write the summary: {e}\n{traceback.format_exc()}", file=sys.stderr)
+        write_events(self.out / "events.jsonl", self.col.events)  # also after a failure: what happened
+        for d in self.decls + (list(self.sup.pubs.values()) if self.sup else []):
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        if self.session is not None:
+            self.session.close()
+
+
+def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True, host: str | None = None) -> int:
+    """Run the lab of ``loaded`` (its ``--set`` ``overrides`` passed to every agent), writing into
+    ``out``; ``host``: start only that host's agents, supervise all. The exit code: 0 completed,
+    1 aborted (an agent lost or not up, a stall, the router), 2 a configuration error, 130 interrupted."""
+    r = Run(loaded, overrides, out, host)
+    old = {s: signal.signal(s, lambda *_: r.stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    status, rc = "aborted: the launcher failed", 1  # what summary.json says, whatever the end
+    try:
+        r.go(progress)
+        status, rc = "completed", 0
+    except RunEnded as e:
+        status, rc = e.status, e.rc
+    except ConfigError as e:
+        print(f"twotank run: {e}", file=sys.stderr)
+        status, rc = f"aborted: {e}", 2
+    finally:
+        r.finish(status)
+        for s, h in old.items():
+            signal.signal(s, h)
+    return rc
