@@ -36,6 +36,10 @@ from twotank_msgs.messages import Event
 MAX_RESTARTS = 3  #: restarts per agent with restart = "on-failure"
 RESTART_BACKOFF_S = 0.5  #: wait before the first restart, doubled at each next one
 POLL_S = 0.05  #: the watch loop's period (drain the trace, check tokens and processes), s
+#: A realtime run whose clock has not moved for this long (and this many sample periods) while its
+#: agents still hold their tokens is stalled (a frozen plant or rig bridge): the run is aborted,
+#: its outputs written. Shorter than Zenoh's 10 s lease, so a frozen process is seen as what it is.
+STALL_REALTIME_S, STALL_REALTIME_SAMPLES = 5.0, 20
 
 
 class RunEnded(Exception):
@@ -241,7 +245,8 @@ class EndWatch:
         dep = sup.loaded.deploy
         self.sup, self.bar = sup, bar
         self.metrics_rigs = {a.rig for a in sup.loaded.agents if a.spec.final_metrics}
-        self.stall_s = dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else 10.0
+        self.stall_s = dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else \
+            max(STALL_REALTIME_S, STALL_REALTIME_SAMPLES * max(sup.ts_of.values()))
         self.last_prog: dict[str, int] | None = None
         self.last_change = time.monotonic()
         self.all_in_at: float | None = None  # when every rig's last sample was in

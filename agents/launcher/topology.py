@@ -20,6 +20,7 @@ from pathlib import Path
 
 from agents.core.config import ConfigError
 from agents.runtime.deploy import AgentEntry, Loaded
+from agents.runtime.session import run_rate_limits
 
 ROOT = Path(__file__).resolve().parents[2]  #: the install root (holds agents/ and twotank_msgs/)
 LAUNCHER = "launcher"  #: the launcher's name on the bus (its liveliness token, its events' source)
@@ -100,12 +101,15 @@ def plan(loaded: Loaded) -> Topology:
 
 
 def router_argv(loaded: Loaded, listen: list[str]) -> list[str]:
-    """The command line of ``twotank router`` listening on ``listen`` (its config file, if the
-    deploy file names one, relative to the deploy file)."""
+    """The command line of ``twotank router`` listening on ``listen``, with the run's rate limits
+    (:func:`agents.runtime.session.run_rate_limits`) and its config file, if the deploy file names
+    one, relative to the deploy file."""
     dep = loaded.deploy
     argv = [sys.executable, "-m", "agents.cli", "router"] + [x for ep in listen for x in ("--listen", ep)]
     if dep.zenoh.cpu_placement:
         argv.append("--cpu-placement")
+    for name, hz in run_rate_limits(dep.mode, dep.router.pump_rate_limit_hz).items():
+        argv += ["--rate-limit", f"{name}={hz:g}"]
     if dep.router.config:
         argv += ["--config", str((Path(loaded.path).parent / dep.router.config).resolve())]
     return argv
