@@ -22,6 +22,17 @@
    ``DIR/<rig>.npz`` (the trace, :mod:`agents.trace`) and ``DIR/events.jsonl`` (:mod:`.outputs`);
    exits 0.
 
+The run's manifest (:mod:`agents.runtime.manifest`: project version and git commit, the deploy,
+scenario, gains, model and rig files with their hashes and text, rigs, firmware, calibration, the
+laws' gains, hosts, start time, ``--operator`` and ``--note``) is written to ``DIR/manifest.json``
+before any agent starts, handed to the recorders (``--manifest``: Rerun recording properties, MCAP
+metadata) and put in summary.json (``manifest``, with the firmware each board's hello reported).
+The launcher's trace includes the rig's ``operator`` stream: when the person at the rig marked a
+disturbance (``twotank operator``), the summary's metrics are computed again from the trace with
+the marked window (:mod:`agents.metrics.marks`, on the metrics kernel), and each disturbance
+says which times it used (``time_source`` "marked" / "scheduled", ``scheduled_t_start_s``...;
+the run's ``disturbance_times``).
+
 Every end writes them — a normal end, Ctrl-C, an agent lost, a stall — with a ``status``
 ("completed", "interrupted", "aborted: controller lost at t = 12.3 s", "aborted: stalled at t = …")
 and what was captured (samples per rig, whether the recording is complete). The trace's ``u`` is what

@@ -25,7 +25,8 @@ MAX_EVENT_BYTES = 32 << 20  #: and of the events
 CHANNEL_DEPTH = 1_000_000  #: samples a stream's FIFO channel holds between two drains
 
 #: The streams of each rig the launcher collects.
-STREAMS = (Stream.LEVELS, Stream.REFERENCE, Stream.PUMP, Stream.CONTROLLER, Stream.METRICS, Stream.EVENTS)
+STREAMS = (Stream.LEVELS, Stream.REFERENCE, Stream.PUMP, Stream.CONTROLLER, Stream.METRICS, Stream.EVENTS,
+           Stream.OPERATOR)
 
 
 def decode_all(raw: list[bytes], stream: str) -> list:
@@ -42,11 +43,13 @@ def decode_all(raw: list[bytes], stream: str) -> list:
 class Collector:
     """Raw samples of every rig's streams (``raw[(rig, stream)]``, ``events``), kept as bytes;
     liveliness (``alive``: agents up now, ``gone``: tokens lost, in order); ``progress``: the
-    highest levels seq per rig (-1: none yet); ``final_metrics``: each rig's final Metrics payload."""
+    highest levels seq per rig (-1: none yet); ``final_metrics``: each rig's final Metrics payload;
+    ``event_rigs``: the rig of each of ``events``."""
 
     def __init__(self, rigs: list[str]):
         self.raw: dict[tuple[str, str], list[bytes]] = {}
         self.events: list[bytes] = []
+        self.event_rigs: list[str] = []  #: the rig (key) of each of ``events``
         self.alive: set[Key] = set()
         self.gone: list[Key] = []
         self.progress: dict[str, int] = {r: -1 for r in rigs}
@@ -80,6 +83,8 @@ class Collector:
             if not got:
                 continue
             (self.events if stream == "events" else self.raw.setdefault((rig, stream), [])).extend(got)
+            if stream == "events":
+                self.event_rigs.extend([rig] * len(got))
             try:
                 self._note(rig, stream, got)
             except BadMessage:

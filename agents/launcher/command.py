@@ -4,6 +4,8 @@ starts (exit 2 naming what is wrong), run, print the comparison table."""
 from __future__ import annotations
 
 import argparse
+import getpass
+import os
 import sys
 from pathlib import Path
 
@@ -30,6 +32,10 @@ def parser() -> argparse.ArgumentParser:
                     help="a lab across hosts: start only the agents whose `host` is HOST and supervise every "
                          "agent of the deploy file (tokens, trace, summary.json); default: start them all here")
     ap.add_argument("--no-table", action="store_true", help="do not print the comparison table at the end")
+    ap.add_argument("--operator", metavar="NAME", default=default_operator(),
+                    help="who runs it, in the run's manifest (default: $USER, else the login name)")
+    ap.add_argument("--note", action="append", default=[], dest="notes", metavar="TEXT",
+                    help="a note for the run's manifest (what, why, what was special); repeatable")
     return ap
 
 
@@ -47,10 +53,19 @@ def cli(argv: list[str]) -> int:
         print(f"twotank run: error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_out_dir(Path(args.deploy).stem)
-    rc = run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host)
+    rc = run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host, operator=args.operator,
+             notes=args.notes, command=["twotank", "run", *argv])
     if rc == 0 and not args.no_table and (out / "summary.json").is_file():
         print(format_table(read_summary(out / "summary.json")))
     return rc
+
+
+def default_operator() -> str:
+    """$USER, else the login name of the process (``getpass``), else "unknown"."""
+    try:
+        return os.environ.get("USER") or getpass.getuser()
+    except (OSError, KeyError):
+        return "unknown"
 
 
 def not_a_scenario(path: str) -> None:

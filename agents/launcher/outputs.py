@@ -5,7 +5,10 @@
 The trace's ``u`` is what the plant applied (``u_applied`` of the levels), its ``u_cmd`` the rig's
 controller's commands; commands from any other source are counted in the summary, never stored as
 the law's output. Metrics: the final ones of the rig's metrics agent when the run completed, else
-computed from the captured prefix of the trace (samples 0..m-1 with their levels and reference).
+computed from the captured prefix of the trace (samples 0..m-1 with their levels and reference);
+computed from the trace with the operator-marked disturbance times when any was marked (each
+disturbance says which times it used: ``time_source``, :mod:`agents.metrics.marks`). The run's
+manifest (:mod:`agents.runtime.manifest`) goes into summary.json with the firmware the boards reported.
 """
 
 from __future__ import annotations
@@ -19,12 +22,14 @@ import msgspec
 import numpy as np
 
 from agents.launcher.collector import Collector, decode_all
+from agents.metrics import marks
 from agents.recorder.recover import mcap_complete, rrd_complete
 from agents.runtime.deploy import Loaded
+from agents.runtime.manifest import firmware_of, with_firmware
 from agents.simulate import compute_metrics
 from agents.summary import build_run_entry, write_summary
 from agents.trace import RunResult, save_trace
-from twotank_msgs.codec import Decoder
+from twotank_msgs.codec import BadMessage, Decoder
 from twotank_msgs.messages import Metrics
 
 FINAL_METRICS_WAIT_S = 3.0  #: after the last sample, how long to wait for the metrics agents' final figures
@@ -136,6 +141,37 @@ def _rig_metrics(loaded: Loaded, col: Collector, rig: str, res: RunResult, m: in
     return metrics
 
 
+def rig_events(col: Collector, kind: str) -> list[tuple[str, Any]]:
+    """(rig, Event) of every collected event of ``kind``, in arrival order."""
+    dec, out = Decoder("events"), []
+    for rig, b in zip(col.event_rigs, col.events):
+        try:
+            ev = dec.decode(b)
+        except BadMessage:
+            continue
+        if ev.kind == kind:
+            out.append((rig, ev))
+    return out
+
+
+def marked_times(scen, col: Collector, rig: str, res: RunResult, m: int, metrics):
+    """(metrics, windows): the disturbance windows of ``rig`` from its operator's marks
+    (:mod:`agents.metrics.marks`) and, when any disturbance was marked, the metrics computed again
+    from the trace's captured prefix (samples 0..m-1) with them; else ``metrics`` as they were."""
+    wins = marks.windows(scen.disturbances, decode_all(col.raw_of(rig, "operator"), "operator"))
+    if marks.any_marked(wins) and m >= 2:
+        metrics = marks.metrics_with_windows(scen, wins, res.t[:m], res.h1[:m], res.h2[:m], res.r[:m], res.u[:m])
+        used = ", ".join(f"#{w.index} {w.t_start_s:g}-{w.t_end_s:g} s (scheduled {w.scheduled_t_start_s:g})"
+                         for w in wins if w.time_source == marks.MARKED)
+        print(f"twotank run: rig {rig}: disturbance metrics from the operator's marks: {used}", file=sys.stderr)
+    return metrics, wins
+
+
+def _times_of(wins) -> str:
+    marked = sum(w.time_source == marks.MARKED for w in wins)
+    return "none" if not wins else "marked" if marked == len(wins) else "scheduled" if not marked else "partly marked"
+
+
 def rig_outputs(loaded: Loaded, col: Collector, out: Path, rig: str, status: str, wall: float) -> tuple[dict, dict]:
     """Write ``out/<rig>.npz``; return (the rig's ``runs`` entry, its ``captured`` section)."""
     scen = loaded.scenarios[rig]
@@ -154,11 +190,13 @@ def rig_outputs(loaded: Loaded, col: Collector, out: Path, rig: str, status: str
         print(f"twotank run: rig {rig}: {cmds.unexpected} pump command(s) from other sources than "
               f"{cmds.source!r} ({cmds.by_source}): counted, not in the trace", file=sys.stderr)
     save_trace(out / f"{rig}.npz", res, extra={"status": np.array(status), "complete_span": np.array(m)})
-    res.metrics, res.wall_s = _rig_metrics(loaded, col, rig, res, m, status), wall
+    res.metrics, wins = marked_times(scen, col, rig, res, m, _rig_metrics(loaded, col, rig, res, m, status))
+    res.wall_s = wall
     last = max(0, min(m, n))
     entry = build_run_entry(rig, res.law, res.h1[last], res.h2[last], res.metrics, wall_s=wall,
                             real_time_factor=m * scen.ts_s / wall if wall > 0 else None,
-                            status=status, unexpected_commands=cmds.unexpected)
+                            status=status, unexpected_commands=cmds.unexpected, disturbance_times=_times_of(wins))
+    entry["metrics"]["disturbances"] = marks.annotate(entry["metrics"].get("disturbances") or [], wins)
     return entry, captured
 
 
@@ -203,9 +241,10 @@ def say_end(loaded: Loaded, out: Path, status: str, wall: float) -> None:
 
 
 def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: float, since: float,
-                  sections: Mapping[str, Any] | None = None) -> None:
+                  manifest: dict | None = None, sections: Mapping[str, Any] | None = None) -> None:
     """Every ``<rig>.npz`` and ``summary.json`` from what was collected, whatever the end
     (``status``); ``since``: the run's start (time.time()), to find its recording files;
+    ``manifest``: the run's, with the firmware the boards reported (``serial.connected`` events);
     ``sections``: more top-level sections of summary.json."""
     entries, captured = [], {}
     for rig in (r.name for r in loaded.deploy.rigs):
@@ -215,5 +254,8 @@ def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: 
     warn_if_incomplete(out, files)
     write_run_summary(loaded, out, entries, status, {
         "captured": captured, "recording": {"files": files, "complete": all(files.values())},
-        "events": event_counts(col.events), "trace_dropped": col.dropped, **(sections or {})})
+        "events": event_counts(col.events), "trace_dropped": col.dropped,
+        **({"manifest": with_firmware(manifest, firmware_of(rig_events(col, "serial.connected")))}
+           if manifest is not None else {}),
+        **(sections or {})})
     say_end(loaded, out, status, wall)

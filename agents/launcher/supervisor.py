@@ -38,8 +38,8 @@ RESTART_BACKOFF_S = 0.5  #: wait before the first restart, doubled at each next 
 POLL_S = 0.05  #: the watch loop's period (drain the trace, check tokens and processes), s
 #: A realtime run whose clock has not moved for this long (and this many sample periods) while its
 #: agents still hold their tokens is stalled (a frozen plant or rig bridge): the run is aborted,
-#: its outputs written. Shorter than Zenoh's 10 s lease, so a frozen process is seen as what it is.
-STALL_REALTIME_S, STALL_REALTIME_SAMPLES = 5.0, 20
+#: its outputs written (the deploy file's ``stall_s`` overrides it).
+STALL_REALTIME_S, STALL_REALTIME_SAMPLES = 10.0, 20
 
 
 class RunEnded(Exception):
@@ -59,8 +59,8 @@ class Supervisor:
     the rules that end it. ``session``: the launcher's, set once open (for ``agent.restarted``)."""
 
     def __init__(self, loaded: Loaded, topo: Topology, overrides: list[str], out: Path, col: Collector,
-                 stop: threading.Event, host: str | None = None):
-        self.loaded, self.topo, self.overrides, self.out = loaded, topo, overrides, out
+                 stop: threading.Event, host: str | None = None, manifest: Path | None = None):
+        self.loaded, self.topo, self.overrides, self.out, self.manifest = loaded, topo, overrides, out, manifest
         self.col, self.stop_requested, self.host = col, stop, host
         self.env = child_env()
         self.procs: list[Proc] = []
@@ -106,7 +106,7 @@ class Supervisor:
         key = (a.rig, a.name)
         n = self.restarts.get(key, 0)
         log = self.out / "logs" / (f"{a.rig}.{a.name}.log" if n == 0 else f"{a.rig}.{a.name}.{n}.log")
-        p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", agent_argv(self.loaded, a, self.topo, self.overrides, self.out),
+        p = Proc(f"agent {a.rig}/{a.name} ({a.kind})", agent_argv(self.loaded, a, self.topo, self.overrides, self.out, self.manifest),
                  log, self.env, stop_phase=STOP_RECORDER if a.spec.stops_last else STOP_AGENT)
         self.procs.append(p)
         self.agent_procs[key] = p
@@ -245,8 +245,8 @@ class EndWatch:
         dep = sup.loaded.deploy
         self.sup, self.bar = sup, bar
         self.metrics_rigs = {a.rig for a in sup.loaded.agents if a.spec.final_metrics}
-        self.stall_s = dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else \
-            max(STALL_REALTIME_S, STALL_REALTIME_SAMPLES * max(sup.ts_of.values()))
+        self.stall_s = dep.stall_s or (dep.lockstep.timeout_s * 3 + 10.0 if dep.mode == "lockstep" else
+                                       max(STALL_REALTIME_S, STALL_REALTIME_SAMPLES * max(sup.ts_of.values())))
         self.last_prog: dict[str, int] | None = None
         self.last_change = time.monotonic()
         self.all_in_at: float | None = None  # when every rig's last sample was in

@@ -106,7 +106,7 @@ def router_argv(loaded: Loaded, listen: list[str]) -> list[str]:
     one, relative to the deploy file."""
     dep = loaded.deploy
     argv = [sys.executable, "-m", "agents.cli", "router"] + [x for ep in listen for x in ("--listen", ep)]
-    if dep.zenoh.cpu_placement:
+    if dep.zenoh.cpu_placement and dep.mode == "lockstep":
         argv.append("--cpu-placement")
     for name, hz in run_rate_limits(dep.mode, dep.router.pump_rate_limit_hz).items():
         argv += ["--rate-limit", f"{name}={hz:g}"]
@@ -115,11 +115,13 @@ def router_argv(loaded: Loaded, listen: list[str]) -> list[str]:
     return argv
 
 
-def agent_argv(loaded: Loaded, entry: AgentEntry, topo: Topology, overrides: list[str], out: Path) -> list[str]:
+def agent_argv(loaded: Loaded, entry: AgentEntry, topo: Topology, overrides: list[str], out: Path,
+               manifest: Path | None = None) -> list[str]:
     """``python -m agents.cli agent KIND --config DEPLOY --rig RIG --name NAME`` with its endpoints,
     the run's ``--set`` overrides, ``--wait-for launcher`` for the plant side (the clock: it starts
     once the launcher's trace listens) and kinds that ask for it (the scheduler's first window), and
-    ``--out`` (absolute) for kinds that write files of the run (the recorder)."""
+    ``--out`` (absolute) and the run's ``--manifest`` file for kinds that write files of the run
+    (the recorder: what was run goes into the recording)."""
     key = (entry.rig, entry.name)
     argv = [sys.executable, "-m", "agents.cli", "agent", entry.kind, "--config", str(Path(loaded.path).resolve()),
             "--rig", entry.rig, "--name", entry.name]
@@ -135,6 +137,8 @@ def agent_argv(loaded: Loaded, entry: AgentEntry, topo: Topology, overrides: lis
         argv += ["--wait-for", LAUNCHER]
     if entry.spec.outputs:  # e.g. the recorder: its .rrd/.mcap go next to summary.json
         argv += ["--out", str(Path(out).resolve())]
+        if manifest is not None:
+            argv += ["--manifest", str(manifest)]
     return argv
 
 

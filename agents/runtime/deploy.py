@@ -66,7 +66,9 @@ class ZenohConfig(msgspec.Struct, **_Cfg):
     cpu_placement: pin the processes of a step's critical path (router, plant or rig bridge,
       controller, emulator) to one core and the listeners to the others
       (:func:`agents.runtime.session.place_threads`): on a one-host lab a cross-core wake-up per hop
-      costs more than the work. Turn it off when the machine is shared with other busy work.
+      costs more than the work. Lock-step runs only: a realtime loop waits on the clock, and pinned
+      to one core its processes would lose half the machine when it is loaded. Turn it off when
+      the machine is shared with other busy work.
     """
 
     mode: Literal["client", "peer"] = "client"
@@ -142,12 +144,16 @@ class RigConfig(msgspec.Struct, **_Cfg):
 
 class Deploy(msgspec.Struct, **_Cfg):
     """A deploy file. ``scenario`` is a scenario name (deploy/scenarios) or a path relative to the
-    deploy file. ``mode``: lockstep (simulation only, deterministic) or realtime (wall clock)."""
+    deploy file. ``mode``: lockstep (simulation only, deterministic) or realtime (wall clock).
+    ``stall_s``: ``twotank run`` aborts a run whose clock has not moved for this long (s) while its
+    agents still hold their tokens (a frozen plant or rig bridge); unset: 3 × lockstep.timeout_s +
+    10 s in lock-step, max(10 s, 20 Ts) in realtime."""
 
     scenario: str
     rigs: list[RigConfig]
     description: str = ""
     mode: Literal["lockstep", "realtime"] = "lockstep"
+    stall_s: Annotated[float, Meta(gt=0.0, le=86400.0)] | None = None
     zenoh: ZenohConfig = ZenohConfig()
     router: RouterConfig = RouterConfig()
     lockstep: LockstepConfig = LockstepConfig()
