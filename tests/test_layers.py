@@ -47,7 +47,10 @@ EXPLICIT = {
     "agents.rig.boardsim": "agents", "agents.rig.signals": "agents",
     "agents.recorder.rrd": "agents", "agents.recorder.archive": "agents", "agents.recorder.webviewer": "agents",
     "agents.recorder.recover": "agents",
-    "agents.cli": "apps", "agents.launcher": "apps", "agents.monitor": "apps", "agents.operator": "apps", "agents.demo": "apps",
+    "agents.cli": "apps", "agents.launcher": "apps", "agents.launcher.command": "apps",
+    "agents.launcher.lab": "apps", "agents.launcher.topology": "apps", "agents.launcher.procs": "apps",
+    "agents.launcher.supervisor": "apps", "agents.launcher.collector": "apps", "agents.launcher.outputs": "apps",
+    "agents.launcher.progress": "apps", "agents.monitor": "apps", "agents.operator": "apps", "agents.demo": "apps",
     "agents.recorder.report": "apps", "agents.recorder.replay": "apps", "agents.recorder.export": "apps",
     "agents.recorder.view": "apps", "agents.recorder.traces": "apps",
     "agents.rig.calibrate": "apps", "agents.rig.emulate": "apps",
@@ -61,13 +64,7 @@ MAX_FUNCTION_LINES = 80
 #: TEMPORARY: files another helper is rewriting right now (issue 9, item 4), exempt from the
 #: function-length and the import-placement rules until that lands: file → who and why. Remove an
 #: entry when its file passes both (test_pending_files_still_need_it fails on a stale entry).
-PENDING = {
-    "agents/launcher.py": "launcher: run (293 lines) is being split into topology, supervisor, "
-                          "trace collection and outputs; its 22 in-function imports move with it",
-    "agents/controller/agent.py": "shells: body (88 lines) becomes handlers registered per stream",
-    "agents/metrics/agent.py": "shells: body (92 lines) becomes handlers registered per stream",
-    "agents/recorder/agent.py": "shells: make_body/body (155/150 lines, 2 in-function imports) become handlers",
-}
+PENDING: dict[str, str] = {}
 
 
 def layer_of(mod: str) -> str | None:
