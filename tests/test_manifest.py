@@ -83,6 +83,8 @@ def test_manifest_of_a_rig_deploy_file():
     assert rig["controllers"][0]["law"] == "ntsmc-smooth" and rig["controllers"][0]["gains"]["phi_boundary"] == 0.5
     hello = Event(t=0.0, seq=0, source="plant", kind="serial.connected", data={"fw": 10203, "proto": 1})
     assert with_firmware(m, firmware_of([("nominal", hello)]))["rigs"][0]["firmware"] == "1.2.3"
+    newer = Event(t=9.0, seq=90, source="plant", kind="serial.connected", data={"fw": 10100, "fw_version": "1.1.0"})
+    assert firmware_of([("nominal", hello), ("nominal", newer)]) == {"nominal": "1.1.0"}  # the latest hello
     assert flat(m)["calibration"].startswith(f"nominal: {rf} sha256:")
     # A gains file named by a deploy table is in the files too, and the gains it gave are the laws'.
     gains = build_manifest(load_deploy(ROOT / "deploy" / "paper-nominal.toml",

@@ -229,11 +229,16 @@ def fw_version(code: int) -> str:
 
 def firmware_of(events) -> dict[str, str]:
     """rig → the firmware its board reported, from the rig bridges' ``serial.connected`` events
-    (``(rig, Event)`` pairs; the latest hello wins: a board swapped mid-run shows as its last)."""
+    (``(rig, Event)`` pairs: ``data.fw_version``, else ``data.fw`` formatted; the latest hello
+    wins: a board swapped mid-run shows as its last)."""
     out = {}
     for rig, ev in events:
-        fw = ev.data.get("fw") if ev.kind == "serial.connected" else None
-        if isinstance(fw, int) and not isinstance(fw, bool) and fw >= 0:
+        if ev.kind != "serial.connected":
+            continue
+        given, fw = ev.data.get("fw_version"), ev.data.get("fw")
+        if isinstance(given, str) and given:
+            out[rig] = given
+        elif isinstance(fw, int) and not isinstance(fw, bool) and fw >= 0:
             out[rig] = fw_version(fw)
     return out
 
