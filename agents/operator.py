@@ -11,6 +11,12 @@ seen, and in ``data`` the disturbance's ``index`` in the scenario, its ``schedul
 ``wall_time`` (Unix s) and the ``operator``'s name. The recorder, the launcher's trace and the
 metrics read them from there.
 
+Disturbances the rig applies itself — a valve or an auxiliary inflow driven by the rig bridge
+(protocol v2 outputs, the rig file's ``outputs``) — are shown as "by the rig (OUTPUT)" and need
+no marks: the console learns which from the bridge's ``serial.connected`` event (``data.outputs``,
+the outputs applied on the board connected, comma-separated), and the bridge's ``output.on``/``output.off``
+events say when they happened.
+
 ``--script "start@150,end@155"`` makes the marks by itself when experiment time reaches each
 offset (tests, rehearsals); ``--plain`` prints plain frames (pipes); the console ends after the
 plant's ``run.end`` once nothing is left to mark, or on ``q``/Ctrl-C. It works over SSH and in
@@ -31,6 +37,7 @@ import time
 from dataclasses import dataclass, field
 
 from agents.monitor import ALT_OFF, ALT_ON, HIDE, SHOW, render_ansi
+from agents.rig.outputs import output_for
 from twotank_msgs import keys
 from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
@@ -65,6 +72,8 @@ class Planned:
     what: str
     marked_start: float | None = None  # experiment time of the marks, s
     marked_end: float | None = None
+    event: object = None  #: the scenario's disturbance
+    by: str | None = None  #: the rig output that applies it (no marks then), None: the operator
 
 
 @dataclass
@@ -84,6 +93,16 @@ class Console:
         if self.t is None or lv.seq >= self.seq:
             self.t, self.seq, self.h1 = lv.t, lv.seq, lv.h1
 
+    def on_rig(self, ev: Event) -> None:
+        """The bridge's ``serial.connected`` event: the outputs it applies decide which
+        disturbances are the rig's (and which stay the operator's, e.g. on a protocol-1 board)."""
+        outputs = ev.data.get("outputs")
+        if ev.kind != "serial.connected" or not isinstance(outputs, str):
+            return
+        outputs = [o for o in outputs.split(",") if o]
+        for p in self.plan:
+            p.by = output_for(p.event, outputs) if p.event is not None else None
+
     def on_mark(self, ev: Event) -> None:
         """A mark seen on the bus (ours echoed, or another console's)."""
         i = ev.data.get("index")
@@ -100,6 +119,8 @@ class Console:
         """The disturbance a ``mark`` key press is about: the first not started (start), the first
         started and not ended (end)."""
         for p in self.plan:
+            if p.by is not None:
+                continue  # the rig applies it
             if mark == "start" and p.marked_start is None:
                 return p
             if mark == "end" and p.marked_start is not None and p.marked_end is None:
@@ -141,8 +162,9 @@ class Console:
                 when = "  past"
             ms = f"{p.marked_start:8.1f} s" if p.marked_start is not None else "       -  "
             me = f"{p.marked_end:8.1f} s" if p.marked_end is not None else "       -  "
+            what = f"by the rig ({p.by}): {p.what}" if p.by else p.what
             out.append(f"  {p.index:<2d} {p.kind:<8s} {p.start_s:6.1f}-{p.end_s:<6.1f} s {when:>9s}   "
-                       f"{ms}    {me}  {p.what}")
+                       f"{ms}    {me}  {what}")
         nxt = self.next_to("end") or self.next_to("start")
         out += ["", f"  next: {'[e] end' if self.next_to('end') else '[s] start'} of #{nxt.index}: {nxt.what}"
                 if nxt else "  nothing left to mark", "  keys: s start   e end   q quit", "", "  marks"]
@@ -153,7 +175,8 @@ class Console:
 def plan_of(scenario) -> list[Planned]:
     """The scenario's disturbances, in time order, as the console's plan."""
     evs = sorted(enumerate(scenario.disturbances), key=lambda ie: ie[1].t_start_s)
-    return [Planned(i, type(ev).__name__.lower(), ev.t_start_s, ev.t_end_s, instruction(ev)) for i, ev in evs]
+    return [Planned(i, type(ev).__name__.lower(), ev.t_start_s, ev.t_end_s, instruction(ev), event=ev)
+            for i, ev in evs]
 
 
 def parse_script(spec: str) -> list[tuple[float, str]]:
@@ -297,6 +320,8 @@ def _loop(session, con: Console, script: list[tuple[float, str]], args) -> int:
                     con.on_mark(msg)
                 elif msg.kind == "run.end":
                     con.ended = True
+                elif msg.kind == "serial.connected":
+                    con.on_rig(msg)
             presses = [m for t, m in script if con.t is not None and con.t >= t]
             script[:] = [(t, m) for t, m in script if not (con.t is not None and con.t >= t)]
             ch = kb.read(0.05) if kb else (time.sleep(0.05) or "")

@@ -34,7 +34,7 @@ EXPLICIT = {
     "agents.plant.presence": "kernels", "agents.plant.sensors": "kernels",
     "agents.scheduler": "kernels", "agents.metrics": "kernels",
     "agents.rig": "kernels", "agents.rig.protocol": "kernels", "agents.rig.calibration": "kernels",
-    "agents.rig.config": "kernels", "agents.rig.tanks": "kernels",
+    "agents.rig.config": "kernels", "agents.rig.tanks": "kernels", "agents.rig.outputs": "kernels",
     "agents.recorder": "kernels", "agents.recorder.mapping": "kernels",
     "agents.echo": "kernels",
     "agents.simulate": "closed loop", "agents.summary": "closed loop", "agents.trace": "closed loop",

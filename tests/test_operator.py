@@ -106,3 +106,24 @@ def test_scripted_console_marks_a_realtime_run_and_the_recording_has_the_marks(t
                 marks.append(dec.decode(m.data))
     assert [m.kind for m in marks] == ["operator.start", "operator.end"]
     assert all(m.source == "tester" and m.data["index"] == 0 and m.data["wall_time"] > time.time() - 300 for m in marks)
+
+
+def test_disturbances_the_rig_applies_are_shown_as_such_and_need_no_marks():
+    """The bridge's serial.connected names the outputs it applies: an outlet closure becomes the
+    rig's (its valve), the pours stay the operator's when the rig has no inflow output; a board
+    without outputs (protocol 1) gives them all back to the operator."""
+    from agents.scenario import Inflow, Outlet, load_scenario as load
+
+    scen = load("experiment-parametric", [])
+    scen = type(scen)(**{**{f: getattr(scen, f) for f in scen.__struct_fields__},
+                         "disturbances": [Outlet(t_start_s=150.0, t_end_s=170.0, scale=0.0),
+                                          Inflow(t_start_s=500.0, t_end_s=505.0, q_cm3_s=50.0)]})
+    con = Console("r1", "ana", plan_of(scen))
+    con.on_levels(Levels(t=140.0, seq=1400, h1=10.0, h2=12.0))
+    con.on_rig(Event(t=0.0, seq=0, source="plant", kind="serial.connected", data={"outputs": "outlet1_valve"}))
+    assert [p.by for p in con.plan] == ["outlet1_valve", None]
+    assert any("by the rig (outlet1_valve): close tank 1's outlet" in ln for ln in con.frame())
+    ev = con.mark("start", 1.0)
+    assert ev.data["index"] == 1  # the key marks the pour, the valve is the rig's
+    con.on_rig(Event(t=0.0, seq=0, source="plant", kind="serial.connected", data={"outputs": ""}))
+    assert [p.by for p in con.plan] == [None, None] and con.next_to("start").index == 0

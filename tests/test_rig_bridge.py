@@ -183,3 +183,56 @@ def test_short_realtime_run_of_the_rig_deploy_file(tmp_path):
     end = next(e for e in events if e["kind"] == "run.end" and e["source"] == "plant")
     assert end["data"]["corrupted"] == 0 and end["data"]["samples"] == 200
     assert not os.path.lexists(link)                    # the emulator removed its link
+
+
+RIG_WITH_OUTPUTS = """
+port = "{link}"
+outputs = ["outlet1_valve", "inflow2"]
+[emulator]
+proto = {proto}
+"""
+DISTURBANCES = ('disturbances=[{kind="outlet", t_start_s=2.0, t_end_s=4.0, scale=0.0}, '
+                '{kind="inflow", t_start_s=5.0, t_end_s=6.0, q_cm3_s=50.0}]')
+
+
+def _rig_run(tmp_path, name: str, proto: int, duration_s: float) -> list[dict]:
+    """A `twotank run deploy/rig-emulated.toml` with both outputs in the rig file, the emulated board
+    of protocol ``proto``; its events."""
+    link, out = str(tmp_path / f"{name}-link"), tmp_path / name
+    rig = tmp_path / f"{name}.toml"
+    rig.write_text(RIG_WITH_OUTPUTS.format(link=link, proto=proto))
+    proc = subprocess.Popen(PY + ["run", "deploy/rig-emulated.toml", "--out", str(out), "--set", f"duration_s={duration_s}",
+                                  "--set", DISTURBANCES, "--set", f"rigs.0.agents.plant.config={rig}",
+                                  "--set", f"rigs.0.agents.board.config={rig}"],
+                            cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = proc.communicate(timeout=60)
+    finally:
+        stop([proc])
+    assert proc.returncode == 0, err[-3000:]
+    return [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
+
+
+def test_the_bridge_applies_the_disturbances_its_outputs_can_and_a_v1_board_leaves_them_to_the_operator(tmp_path):
+    """deploy/rig-emulated.toml with a rig file listing both outputs: on a protocol-2 board the
+    bridge closes tank 1's outlet valve over [2, 4) s and runs the inflow into tank 2 over [5, 6) s
+    (the board confirms each change: output.on / output.off at those samples), and publishes the
+    firmware version; on a protocol-1 board it says the outputs are unavailable and drives none."""
+    ev2 = _rig_run(tmp_path, "v2", 2, 8.0)
+    hello = next(e for e in ev2 if e["kind"] == "serial.connected")
+    assert hello["data"]["fw_version"] == "1.1.0" and hello["data"]["proto"] == 2
+    assert hello["data"]["outputs"] == "outlet1_valve,inflow2"
+    outs = [(e["kind"], e["data"]["output"], e["t"]) for e in ev2 if e["kind"] in ("output.on", "output.off")]
+    assert [(k, o) for k, o, _ in outs] == [("output.on", "outlet1_valve"), ("output.off", "outlet1_valve"),
+                                            ("output.on", "inflow2"), ("output.off", "inflow2")], outs
+    # confirmed by the board's next sample after the one the disturbance starts or ends at
+    for (_, _, t), want in zip(outs, (2.0, 4.0, 5.0, 6.0)):
+        assert want < t <= want + 0.3, outs
+    assert not [e for e in ev2 if e["kind"] == "outputs.unavailable"]
+    ev1 = _rig_run(tmp_path, "v1", 1, 3.0)  # the valve's disturbance starts at 2 s: not applied
+    hello1 = next(e for e in ev1 if e["kind"] == "serial.connected")
+    assert hello1["data"]["proto"] == 1 and hello1["data"]["outputs"] == ""
+    un = [e for e in ev1 if e["kind"] == "outputs.unavailable"]
+    assert un and un[0]["data"]["outputs"] == "outlet1_valve,inflow2" and "operator" in un[0]["message"]
+    assert not [e for e in ev1 if e["kind"].startswith("output.")]
+    assert next(e for e in ev1 if e["kind"] == "run.end" and e["source"] == "plant")["data"]["corrupted"] == 0

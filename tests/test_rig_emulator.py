@@ -1,5 +1,6 @@
 """The emulated board through a real pseudo-terminal with pyserial: protocol, plant, watchdog, unplug."""
 
+import math
 import os
 import signal
 import subprocess
@@ -78,7 +79,8 @@ def test_hello_settings_and_pump_round_trip(emulator):
     try:
         h.send(p.VersionReq)
         hello = next(f for f in h.frames(1.0) if type(f) is p.Hello)
-        assert (hello.proto, hello.adc_max, hello.vref_mv, hello.pump_max_mv, hello.period_ms) == (1, 1023, 5000, 12000, 100)
+        assert (hello.proto, hello.adc_max, hello.vref_mv, hello.pump_max_mv, hello.period_ms) == (2, 1023, 5000, 12000, 100)
+        assert hello.outputs == p.OUTPUTS_ALL                 # protocol 2: the valve and the inflow
         h.send(lambda s: p.SetPeriod(s, 20))
         h.send(lambda s: p.SetWatchdog(s, 300))
         got = samples(h.frames(0.6, pump_mv=6500))
@@ -214,3 +216,128 @@ def test_calibrate_fits_the_emulated_sensors_and_rewrites_the_rig_file(emulator,
     assert doc["calibration"] == {"h1": {"gain_cm_per_v": 9.0, "offset_cm": -0.5},
                                   "h2": {"gain_cm_per_v": 8.0, "offset_cm": 0.25}}
     assert doc["baud"] == 115200
+
+
+def _level(frames, tank):
+    """Mean level (cm) of the samples' tank-1 or tank-2 reading (16-bit ADC, the paper's gains)."""
+    c = Calibration()
+    got = samples(frames)
+    return sum(level_cm(x.adc1 if tank == 1 else x.adc2, c.h1 if tank == 1 else c.h2, 65535) for x in got) / len(got)
+
+
+def test_outputs_close_the_valve_pour_into_tank_2_and_the_watchdog_makes_them_safe(emulator):
+    """Protocol v2 on the emulated board: valve closed -> no outflow from tank 1; inflow on -> the
+    pour rate into tank 2; no pump command for watchdog_ms -> outputs safe, also an O sent while
+    tripped is undone."""
+    _, link = emulator("period_ms=20", "watchdog_ms=300", "adc_bits=16", "h1={gain_cm_per_v=9.3458, noise_v=0}",
+                       "h2={gain_cm_per_v=8.5106, noise_v=0}",
+                       "pump_dead_zone_v=0", "inflow2_cm3_s=50", "plant.s2_scale=0", "initial.h1_cm=10",
+                       "initial.h2_cm=0")  # tank 2's outlet shut: what is poured in stays
+    h = Host(link)
+    try:
+        h.send(p.VersionReq)
+        h.frames(0.1, pump_mv=0)                          # the experiment clock starts, pump off
+        h.send(lambda q: p.OutputsCmd(q, p.OUTLET1_VALVE))
+        closed = samples(h.frames(1.0, pump_mv=0))[5:]
+        assert all(x.outputs == p.OUTLET1_VALVE for x in closed)
+        c1 = [level_cm(x.adc1, Calibration().h1, 65535) for x in closed]
+        assert max(c1) - min(c1) < 0.002                  # tank 1 holds: its outlet is closed, no inflow
+        h.send(lambda q: p.OutputsCmd(q, 0))
+        opened = samples(h.frames(1.0, pump_mv=0))[3:]
+        o1 = [level_cm(x.adc1, Calibration().h1, 65535) for x in opened]
+        assert opened[-1].outputs == 0 and o1[0] - o1[-1] > 0.02   # ~0.045 cm/s out of tank 1 at 10 cm
+        h.send(lambda q: p.OutputsCmd(q, p.INFLOW2))
+        poured = samples(h.frames(1.5, pump_mv=0))[3:]
+        assert all(x.outputs == p.INFLOW2 for x in poured)
+        c = Calibration()
+        dh2 = level_cm(poured[-1].adc2, c.h2, 65535) - level_cm(poured[0].adc2, c.h2, 65535)
+        dt = (poured[-1].seq - poured[0].seq) * 0.020
+        s2 = math.pi * (15 * math.sqrt(2)) ** 2 / 4       # tank 2's section, cm²
+        # 50 cm³/s in (a late tick under load makes the seq span shorter than the time: up to +25 %)
+        assert 0.97 * 50 / s2 * dt < dh2 < 1.25 * 50 / s2 * dt, (dh2, dt)
+        # the host goes silent: the board's watchdog puts the pump and the outputs in their safe state
+        h.send(lambda q: p.OutputsCmd(q, p.OUTLET1_VALVE | p.INFLOW2))
+        after = samples(h.frames(0.8))
+        assert after[0].outputs == p.OUTPUTS_ALL and after[-1].outputs == 0 and after[-1].status & p.WATCHDOG
+        tripped = [x for x in after if x.status & p.WATCHDOG]
+        assert tripped and all(x.outputs == 0 for x in tripped)
+        h.send(lambda q: p.OutputsCmd(q, p.INFLOW2))     # while tripped: undone at once
+        assert all(x.outputs == 0 for x in samples(h.frames(0.3))[1:])
+        assert samples(h.frames(0.2))[-1].rx_bad == 0
+    finally:
+        h.close()
+
+
+def test_a_protocol_1_board_has_no_outputs(emulator):
+    _, link = emulator("proto=1", "period_ms=20", "fw=10000")
+    h = Host(link)
+    try:
+        raw = bytearray()
+        h.send(p.VersionReq)
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            raw += h.port.read(512)
+        hello_line = next(x for x in bytes(raw).split(b"\n") if x.startswith(b"$H,"))
+        assert hello_line.count(b",") == 8                # v1: 8 fields, no outputs
+        assert p.decode(hello_line).proto == 1 and p.decode(hello_line).outputs == 0
+        sample_line = next(x for x in bytes(raw).split(b"\n") if x.startswith(b"$S,"))
+        assert sample_line.count(b",") == 7               # v1 sample: 7 fields
+        h.send(lambda q: p.OutputsCmd(q, p.OUTLET1_VALVE))  # unknown to a v1 board: rejected, counted
+        got = samples(h.frames(0.3, pump_mv=1000))
+        assert got[-1].rx_bad == 1 and got[-1].outputs == 0 and got[-1].pump_mv == 1000
+    finally:
+        h.close()
+
+
+def test_calibration_rehearsal_end_to_end_on_the_emulated_rig(tmp_path):
+    """`twotank emulate-rig --control FIFO` and `twotank calibrate --rehearse FIFO`, as a user runs
+    them: the emulator is told each level, the readings follow, the fit finds the emulated sensors'
+    true lines and the rig file is rewritten. Without the levels told, the readings do not change,
+    and calibrate says exactly that (issue 14), leaving the file as it was."""
+    import tomllib
+
+    link, fifo, rig = str(tmp_path / "rig"), str(tmp_path / "rig.control"), tmp_path / "rig.toml"
+    text = (f'port = "{link}"\nbaud = 115200\n\n[calibration.h1]\ngain_cm_per_v = 1.0\n\n'
+            "[emulator]\nperiod_ms = 20\nseed = 4\n\n[emulator.h1]\ngain_cm_per_v = 9.3458\noffset_v = 0.1\n\n"
+            "[emulator.h2]\ngain_cm_per_v = 8.5106\n")
+    rig.write_text(text)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    emu = subprocess.Popen([sys.executable, "-m", "agents.cli", "emulate-rig", "--config", str(rig), "--control", fifo],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+    try:
+        assert emu.stdout.readline().startswith("/dev/")
+        calibrate = [sys.executable, "-m", "agents.cli", "calibrate", "--config", str(rig), "--samples", "10",
+                     "--level", "6,7", "--level", "14,16", "--level", "24,26"]
+        same = subprocess.run(calibrate, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+        assert same.returncode == 1
+        assert "readings did not change between points: is the sensor connected?" in same.stderr, same.stderr
+        assert "wrong order" not in same.stderr and rig.read_text() == text
+        done = subprocess.run(calibrate + ["--rehearse", fifo], cwd=ROOT, env=env, capture_output=True, text=True,
+                              timeout=60)
+        assert done.returncode == 0, done.stderr
+        with open(fifo, "w") as f:                       # a bad command: named, the emulator goes on
+            f.write("level 3 10\n")
+        time.sleep(0.3)
+        assert emu.poll() is None
+    finally:
+        emu.terminate()
+        _, err = emu.communicate(timeout=10)
+    assert emu.returncode == 0 and "tank 1 set to 24 cm" in err and not os.path.exists(fifo)
+    assert "control: 'level 3 10': expected `level 1|2 CM`" in err
+    cal = tomllib.loads(rig.read_text())["calibration"]
+    # 10-bit ADC, 2 mV noise averaged over 10 samples: the gains within 1 %, offsets within 0.1 cm
+    assert cal["h1"]["gain_cm_per_v"] == pytest.approx(9.3458, rel=0.01)
+    assert cal["h1"]["offset_cm"] == pytest.approx(-0.1 * 9.3458, abs=0.1)
+    assert cal["h2"]["gain_cm_per_v"] == pytest.approx(8.5106, rel=0.01)
+    assert cal["h2"]["offset_cm"] == pytest.approx(0.0, abs=0.1)
+    assert tomllib.loads(rig.read_text())["emulator"]["period_ms"] == 20  # the rest of the file is kept
+
+
+def test_control_commands_are_checked_and_a_bad_one_is_named():
+    from agents.rig.emulator import parse_command
+
+    assert parse_command("level 1 12.5") == [(1, 12.5)]
+    assert parse_command("  levels 6 7\n") == [(1, 6.0), (2, 7.0)]
+    for bad in ("level 3 10", "level 1", "lvl 1 2", "levels a b", "level 2 nan"):
+        with pytest.raises(ValueError, match="control: "):
+            parse_command(bad)

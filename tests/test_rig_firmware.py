@@ -51,7 +51,7 @@ def test_hello_and_samples_at_the_configured_period(board):
     try:
         hello = h.hello()
         assert (hello.proto, hello.fw, hello.period_ms, hello.watchdog_ms, hello.adc_max, hello.vref_mv,
-                hello.pump_max_mv) == (1, 10000, 100, 500, 1023, 5000, 12000)
+                hello.pump_max_mv, hello.outputs) == (2, 10100, 100, 500, 1023, 5000, 12000, p.OUTPUTS_ALL)
         s = h.next_sample()
         # the ADC path: the initial levels through the calibration, the 10-bit ADC, the firmware's average
         assert (s.adc1, s.adc2) == (adc_count(H0, A1_CM_PER_V), adc_count(H0, A2_CM_PER_V))
@@ -163,6 +163,8 @@ def _bad_frames(s: int) -> list[tuple[str, bytes]]:
         ("watchdog above 60000 ms", frame(b"W,%d,60001" % s)),
         ("period below 5 ms", frame(b"T,%d,4" % s)),
         ("period above 1000 ms", frame(b"T,%d,1001" % s)),
+        ("an output bit the board does not have", frame(b"O,%d,4" % s)),
+        ("outputs without their bits", frame(b"O,%d" % s)),
         ("a board frame (sample)", p.encode(p.Sample(s, 1, 2, 9000, 0, 0, 0))),
         ("a board frame (hello)", p.encode(p.Hello(s, 1, 10000, 100, 500, 1023, 5000, 12000))),
         ("cut short by a new '$'", b"$P,%d,90" % s),  # the next frame's '$' cuts it
@@ -224,3 +226,46 @@ def test_every_malformed_frame_is_rejected_and_counted(board):
         assert not [r for r in b.trace() if r["ev"] == "reset"]  # no frame crashed the firmware
     finally:
         h.close()
+
+
+def test_outputs_drive_pins_22_23_and_the_watchdog_returns_them_to_safe(board):
+    """Protocol v2 in the firmware: O sets pins 22 (valve) and 23 (inflow) — the harness reads them
+    back — and the sample reports them; the tanks follow (valve closed: tank 1 no longer drains);
+    no P for watchdog_ms: pump and outputs safe, in board time; an O while tripped is undone."""
+    b = board("plant.s2_scale=0", "initial.h1_cm=10", "initial.h2_cm=0", "inflow2_cm3_s=50")
+    h = Host(b.link)
+    try:
+        h.hello()
+        h.send(lambda q: p.SetPeriod(q, 20))
+        h.send(lambda q: p.SetWatchdog(q, 200))
+        h.samples_n(10, pump_mv=0)
+        h.send(lambda q: p.OutputsCmd(q, p.OUTLET1_VALVE))
+        closed = h.samples_n(40, pump_mv=0)[3:]
+        assert all(s.outputs == p.OUTLET1_VALVE for s in closed) and closed[-1].rx_bad == 0
+        h.send(lambda q: p.OutputsCmd(q, p.INFLOW2))
+        poured = h.samples_n(100, pump_mv=0)[3:]
+        assert all(s.outputs == p.INFLOW2 for s in poured)
+        assert poured[-1].adc2 >= poured[0].adc2 + 4         # 50 cm³/s into tank 2: ~0.27 cm in 1.9 s
+        h.send(lambda q: p.OutputsCmd(q, p.OUTPUTS_ALL))
+        h.samples_n(10, pump_mv=3000)
+        after = h.samples_n(30)                              # the host goes silent
+        assert after[-1].outputs == 0 and after[-1].pump_mv == 0 and after[-1].status & p.WATCHDOG
+        h.send(lambda q: p.OutputsCmd(q, p.INFLOW2))         # while tripped: undone at once
+        assert all(s.outputs == 0 for s in h.samples_n(10)[2:])
+    finally:
+        h.close()
+    tr = b.trace()
+    outs = [r for r in tr if r["ev"] == "outputs"]
+    assert [r["outputs"] for r in outs][1:4] == [p.OUTLET1_VALVE, p.INFLOW2, p.OUTPUTS_ALL], outs
+    # valve closed: tank 1 holds (no inflow from an empty tank 2, no outflow)
+    t_close, t_pour = outs[1]["t"], outs[2]["t"]
+    h1 = [r["h1"] for r in tr if r["ev"] == "tick" and t_close < r["t"] < t_pour]
+    assert h1 and max(h1) - min(h1) < 1e-9
+    # inflow on: tank 2 rises at 50 cm³/s over its section (its outlet shut by plant.s2_scale=0)
+    ticks = [r for r in tr if r["ev"] == "tick" and t_pour < r["t"] < outs[3]["t"]]
+    rate = (ticks[-1]["h2"] - ticks[0]["h2"]) / (ticks[-1]["t"] - ticks[0]["t"])
+    assert rate == pytest.approx(50.0 / (math.pi * (15 * math.sqrt(2)) ** 2 / 4), rel=0.01), rate
+    # the watchdog: outputs off 200 ms (board time) after the last pump command reached the board
+    i_off = next(i for i, r in enumerate(tr) if r["ev"] == "outputs" and r["outputs"] == 0 and r["t"] > outs[3]["t"])
+    t_last_p = [r["t"] for r in tr[:i_off] if r["ev"] == "PumpCmd"][-1]
+    assert 0.198 <= tr[i_off]["t"] - t_last_p <= 0.203, tr[i_off]["t"] - t_last_p

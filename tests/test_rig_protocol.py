@@ -2,6 +2,9 @@
 
 import math
 import random
+import subprocess
+import sys
+from pathlib import Path
 
 import msgspec
 import pytest
@@ -82,6 +85,10 @@ def _line(body: bytes) -> bytes:
     (b"P,1,99999999999", "not an unsigned"),
     (b"W,1,5", "watchdog"),
     (b"T,1,5000", "period"),
+    (b"O,1,4", "bits outside 3"),                                        # v2: outputs
+    (b"O,1", "OutputsCmd needs 2 fields"),
+    (b"H,0,2,10100,100,500,1023,5000", r"Hello needs 8 \(v1\) or 9 fields, got 7"),
+    (b"S,0,1,2,3,4,5,6,7,8", r"Sample needs 7 \(v1\) or 8 fields, got 9"),
 ])
 def test_decode_rejects_valid_crc_bad_content(body, why):
     with pytest.raises(p.ProtocolError, match=why):
@@ -210,3 +217,63 @@ def test_frame_length_limit_is_80_bytes_from_dollar_to_newline():
         p = P.Parser()
         p.feed(line(total))
         assert len(line(total)) == total and p.counters().truncated == truncated, total
+
+
+# --- protocol v2: digital outputs, and v1 boards ---------------------------------------------------
+
+def test_v2_frames_round_trip_and_v1_frames_still_decode():
+    h2 = p.Hello(3, 2, 10100, 100, 500, 1023, 5000, 12000, p.OUTPUTS_ALL)
+    s2 = p.Sample(9, 87, 95, 7100, 4, 0, 0, p.OUTLET1_VALVE)
+    o = p.OutputsCmd(5, p.OUTLET1_VALVE | p.INFLOW2)
+    for fr in (h2, s2, o):
+        assert p.decode(p.encode(fr)[:-1]) == fr
+    # a v1 board's hello and sample: one field fewer, read with outputs = 0
+    h1 = p.encode(p.Hello(0, 1, 10000, 100, 500, 1023, 5000, 12000), version=1)
+    assert h1 == b"$H,0,1,10000,100,500,1023,5000,12000*ABCC\n"  # PROTOCOL.md's v1 example, unchanged
+    assert p.decode(h1[:-1]) == p.Hello(0, 1, 10000, 100, 500, 1023, 5000, 12000, 0)
+    s1 = p.encode(p.Sample(0, 87, 95, 0, 0, 0, p.WATCHDOG), version=1)
+    assert s1.count(b",") == 7 and p.decode(s1[:-1]).outputs == 0
+    par = p.Parser(p.BOARD_FRAMES)
+    assert par.feed(h1 + s1 + p.encode(p.Sample(1, 87, 95, 0, 0, 0, 0, p.INFLOW2))) == [
+        p.Hello(0, 1, 10000, 100, 500, 1023, 5000, 12000), p.Sample(0, 87, 95, 0, 0, 0, p.WATCHDOG),
+        p.Sample(1, 87, 95, 0, 0, 0, 0, p.INFLOW2)]
+    with pytest.raises(ValueError, match="protocol-2 frame"):
+        p.encode(o, version=1)
+
+
+def test_protocol_md_examples_are_the_encoder_s():
+    """The examples of PROTOCOL.md are what `python -m agents.rig.protocol` prints (real CRCs)."""
+    doc = (Path(__file__).resolve().parent.parent / "deploy" / "arduino" / "PROTOCOL.md").read_text()
+    out = subprocess.run([sys.executable, "-m", "agents.rig.protocol"], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parent.parent, check=True).stdout.split()
+    assert len(out) == 6 and all(f"    {line}\n" in doc for line in out), out
+    assert "# twotank rig serial protocol, version 2" in doc
+
+
+def test_outputs_kernel_says_which_disturbance_an_output_applies():
+    from agents.rig import outputs as o
+    from agents.scenario import Inflow, Outlet
+
+    close = Outlet(t_start_s=1.0, t_end_s=2.0, scale=0.0)
+    half = Outlet(t_start_s=1.0, t_end_s=2.0, scale=0.5)
+    pour = Inflow(t_start_s=1.0, t_end_s=2.0, q_cm3_s=50.0)
+    leak = Inflow(t_start_s=1.0, t_end_s=2.0, q_cm3_s=-5.0)
+    both = ["outlet1_valve", "inflow2"]
+    assert [o.output_for(ev, both) for ev in (close, half, pour, leak)] == ["outlet1_valve", None, "inflow2", None]
+    assert o.output_for(close, ["inflow2"]) is None and o.output_for(pour, []) is None
+    assert o.manual([close, half, pour, leak], ["inflow2"]) == [close, half, leak]
+    assert o.wanted_bits(50.0, 0.0, both) == p.OUTLET1_VALVE | p.INFLOW2
+    assert o.wanted_bits(50.0, 0.5, ["outlet1_valve"]) == 0 and o.wanted_bits(0.0, 0.0, ["inflow2"]) == 0
+    assert o.pour_rate_cm3_s([half, leak, pour]) == 50.0 and o.pour_rate_cm3_s([close]) == 0.0
+    assert o.names_of(3) == both and o.bits_of(["inflow2"]) == p.INFLOW2
+
+
+def test_calibration_fit_says_when_the_readings_did_not_change():
+    """The emulated rig's readings without a level change (issue 14: 87.5 / 87.7 / 87.5 at 6, 14 and
+    24 cm): not "levels in the wrong order" but what it is."""
+    with pytest.raises(ValueError, match=r"h1: readings did not change between points: is the sensor connected\?"):
+        cal.fit([(87.5, 6.0), (87.7, 14.0), (87.5, 24.0)], sensor="h1")
+    # readings that do change, backwards, are still the wrong order; one point is still a gain
+    with pytest.raises(ValueError, match="wrong order"):
+        cal.fit([(300.0, 6.0), (100.0, 24.0)])
+    assert cal.fit([(87.5, 4.0)]).cal.gain_cm_per_v == pytest.approx(4.0 / (87.5 * 5 / 1023))

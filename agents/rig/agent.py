@@ -12,6 +12,13 @@ retries every ``reconnect_s`` and resumes with ``serial.connected``; experiment 
 (re-anchored on the wall clock if the board rebooted). Corrupted, truncated, out-of-order frames
 are dropped and counted (``serial.stats`` events), never acted on.
 
+Protocol v2 boards drive digital outputs (tank 1's outlet valve, the inflow into tank 2): the
+bridge subscribes ``disturbance`` when the rig file lists ``outputs`` and applies the disturbances
+those outputs can make (events ``output.on`` / ``output.off`` when the board confirms them); the
+others, and all of them on a v1 board (event ``outputs.unavailable``), stay the operator's.
+``serial.connected`` carries the board's hello: ``data.fw`` / ``data.fw_version`` (the firmware's
+version), ``data.proto``, ``data.outputs`` (the outputs applied, comma-separated).
+
 Modules: :mod:`agents.rig.config` (rig file, deploy table), :mod:`agents.rig.link` (the serial
 link: a reader thread owns the port's lifecycle — open, handshake, read, reconnect — and hands
 frames to the agent's inbox), :mod:`agents.rig.bridge` (samples → levels, pump → safety → frames,
@@ -26,7 +33,7 @@ from agents.core.config import ConfigError
 from agents.plant.presence import Presence
 from agents.rig import protocol as proto
 from agents.rig.bridge import Bridge
-from agents.rig.config import RigConfig, load_rig_file
+from agents.rig.config import RigConfig, RigFile, load_rig_file
 from agents.rig.link import Link
 from agents.runtime.registry import AgentKind
 from twotank_msgs.keys import Stream
@@ -52,6 +59,47 @@ def _wait_for(agent, names: list[str], timeout_s: float) -> bool:
     return not missing
 
 
+class _Shell:
+    """What the bridge's loop does with each inbox item (serial frames, a lost link, pump and
+    disturbance messages, liveliness); the run ends after the board's last sample (``done``)."""
+
+    def __init__(self, agent, bridge: Bridge, rf: RigFile, presence: Presence, ctl_name: str | None):
+        self.agent, self.bridge, self.rf, self.presence, self.ctl = agent, bridge, rf, presence, ctl_name
+        self.t_start = time.monotonic()
+        self.done = False  # the run's last sample is out; idle, pump 0
+
+    def on_item(self, item, now: float) -> None:
+        tag, a, b = item
+        bridge = self.bridge
+        if tag == "serial" and type(a) is proto.Sample:
+            if bridge.k >= 0 and not self.presence.started:
+                self.presence.start()
+            if not bridge.on_sample(a, b) and not self.done:
+                self.done = True
+                bridge.end(time.monotonic() - self.t_start)
+        elif tag == "serial" and type(a) is proto.Hello:
+            bridge.on_hello(a, b)
+        elif tag == "serial_lost":
+            k = max(bridge.k, 0)
+            self.agent.event("serial.lost", f"serial link to {self.rf.port} lost ({a}): pump off, retrying",
+                             severity="error", seq=k, t=k * bridge.ts_s, data={"port": self.rf.port})
+        elif tag == Stream.PUMP.value:
+            bridge.on_pump(a, now)
+        elif tag == Stream.DISTURBANCE.value:
+            bridge.on_disturbance(a)
+        elif tag == "alive":
+            self.on_alive(a, bool(b), now)
+
+    def on_alive(self, name: str, up: bool, now: float) -> None:
+        ev = self.presence.change(name, up)
+        if ev is not None:
+            self.bridge._events([ev])
+        if name == self.ctl:
+            self.bridge._events(self.bridge.safety.controller_alive(up, now))
+            if not up:
+                self.bridge._write_pump(0.0)
+
+
 def body(agent) -> None:
     cfg: RigConfig = agent.config
     rf = load_rig_file(cfg, agent.loaded.path)
@@ -61,6 +109,8 @@ def body(agent) -> None:
     wait = cfg.wait_for if cfg.wait_for is not None else others
     wait = list(dict.fromkeys(wait + list(agent.args.wait_for)))
     agent.subscribe(Stream.PUMP)
+    if rf.outputs:  # the disturbances this rig can apply by its outputs (protocol v2)
+        agent.subscribe(Stream.DISTURBANCE)
     presence = Presence(others)  # every agent of the rig: agent.lost / agent.up
     for n in set(wait) | set(others):
         agent.watch(n)
@@ -74,37 +124,14 @@ def body(agent) -> None:
     link = Link(rf, bridge.period_ms, agent.inbox.put, agent.log)
     bridge.link = link
     link.start()
+    shell = _Shell(agent, bridge, rf, presence, ctl.name if ctl is not None else None)
     next_stats = time.monotonic() + rf.stats_period_s
-    t_start, done = time.monotonic(), False  # done: the run's last sample is out; idle, pump 0
     try:
         while not agent.stopping:
             item = agent.inbox.get(timeout=0.05)
             now = time.monotonic()
             if item is not None:
-                tag, a, b = item
-                if tag == "serial":
-                    if type(a) is proto.Sample:
-                        if bridge.k >= 0 and not presence.started:
-                            presence.start()
-                        if not bridge.on_sample(a, b) and not done:
-                            done = True
-                            bridge.end(time.monotonic() - t_start)
-                    elif type(a) is proto.Hello:
-                        bridge.on_hello(a, b)
-                elif tag == "serial_lost":
-                    agent.event("serial.lost", f"serial link to {rf.port} lost ({a}): pump off, retrying",
-                                severity="error", seq=max(bridge.k, 0), t=max(bridge.k, 0) * bridge.ts_s,
-                                data={"port": rf.port})
-                elif tag == Stream.PUMP.value:
-                    bridge.on_pump(a, now)
-                elif tag == "alive":
-                    ev = presence.change(a, bool(b))
-                    if ev is not None:
-                        bridge._events([ev])
-                    if ctl is not None and a == ctl.name:
-                        bridge._events(bridge.safety.controller_alive(bool(b), now))
-                        if not b:
-                            bridge._write_pump(0.0)
+                shell.on_item(item, now)
             new = agent.take_params(max(bridge.k, 0), max(bridge.k, 0) * bridge.ts_s)
             if new is not None:
                 bridge.cal = new
@@ -112,7 +139,7 @@ def body(agent) -> None:
                 next_stats += rf.stats_period_s
                 bridge.stats()
     finally:
-        bridge._write_pump(0.0)
+        bridge.safe()
         bridge.stats(final=True)
         link.close()
 

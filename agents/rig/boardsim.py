@@ -34,9 +34,11 @@ sample leaving the board to the pump command answering it reaching the board and
 following it (all in board time). ``--trace FILE`` writes every board frame, host frame, duty
 change and tick as JSON lines (for tests and bench/bench_boardsim.py).
 
-Protocol v2 (digital outputs: a valve, an auxiliary pump) is not in the firmware yet; when it is,
-the harness reports the new output pins as it reports pin 9 (a ``do`` line) and :meth:`Rig.on_outputs`
-gives them to the plant; that method is the hook.
+Protocol v2's digital outputs (tank 1's outlet valve on pin 22, the inflow into tank 2 on pin 23):
+the harness reports them as it reports pin 9's duty (an ``o`` line on each change, within 100 µs)
+and ``Rig._on_outputs`` gives them to the tanks (:class:`agents.rig.tanks.Tanks`: valve closed, no
+outflow from tank 1; inflow on, ``inflow2_cm3_s`` into tank 2). The scenario's disturbances that
+the rig file's ``outputs`` apply come only from those pins; the others are played by hand.
 """
 
 from __future__ import annotations
@@ -51,14 +53,14 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import msgspec
 
 from agents.core.config import ConfigError, apply_overrides, decode, read_toml
 from agents.rig import protocol as proto
 from agents.rig.calibration import Calibration, SensorCal
-from agents.rig.config import BoardSimConfig, board_link, rig_file_path, split_overrides
+from agents.rig.config import BoardSimConfig, board_link, rig_file_path, rig_outputs, split_overrides
 from agents.rig.signals import Signals
 from agents.rig.tanks import Tanks, plant_of
 from agents.runtime.registry import AgentKind
@@ -146,9 +148,11 @@ class Rig:
     """The tanks, sensors and pump around the simulated board, driven by the harness's lines (board
     time in s): ``on_line`` returns the line to answer (the ADC inputs) or None."""
 
-    def __init__(self, cfg: BoardSimConfig, cal: Calibration, scenario: Scenario, trace=None):
+    def __init__(self, cfg: BoardSimConfig, cal: Calibration, scenario: Scenario, trace=None, driven=()):
         self.cfg, self.cal = cfg, cal
-        self.tanks = Tanks(plant_of(cfg.plant, scenario), scenario, 0.0, cfg.pump_dead_zone_v)
+        self.tanks = Tanks(plant_of(cfg.plant, scenario), scenario, 0.0, cfg.pump_dead_zone_v, driven,
+                           cfg.inflow2_cm3_s)
+        self.outputs = 0  #: the firmware's digital outputs (pins 22, 23) in force
         self.rng = random.Random(cfg.seed)
         self.avcc_mv = int(round(cfg.avcc_v * 1000))
         self.duty = 0
@@ -163,12 +167,17 @@ class Rig:
         self.tick = (0.0, 0.0, 0.0, 0.0)  # last (board, wall, cpu, slip) times, s
         self.resets = 0
         self.pty_path = ""
+        self._handlers = {"t": self._on_tick, "d": self._on_duty, "o": self._on_outputs, "reset": self._on_reset,
+                          "pty": self._on_pty,
+                          "tx": lambda r: self._board_bytes(int(r.split()[0]) / 1e6, bytes.fromhex(r.split()[1])),
+                          "rx": lambda r: self._host_bytes(int(r.split()[0]) / 1e6, bytes.fromhex(r.split()[1])),
+                          "unplugged": lambda r: self._trace(t=int(r.split()[0]) / 1e6, ev="unplugged")}
 
     def volts(self) -> float:
         return self.duty / 255.0 * self.cfg.pump_max_v
 
     def advance(self, t: float) -> None:
-        self.tanks.advance(t, self.volts())
+        self.tanks.advance(t, self.volts(), self.outputs)
         self.t = max(self.t, t)
 
     def adc_line(self) -> bytes:
@@ -180,49 +189,47 @@ class Rig:
         if self.trace is not None:
             self.trace.write(json.dumps(rec) + "\n")
 
-    def on_outputs(self, t: float, outputs: int) -> None:
-        """Protocol v2's digital outputs (valve, auxiliary pump) at board time t: not in the
-        firmware yet. The harness will report them (a ``do`` line) and this gives them to the plant."""
-        self._trace(t=t, ev="outputs", value=outputs)
-
     def on_line(self, line: str) -> bytes | None:
+        """One line of the harness (its protocol is in the harness's header): the answer to send
+        back (the ADC inputs, after a tick) or None. ValueError/IndexError on a malformed line."""
         tag, _, rest = line.partition(" ")
+        handler = self._handlers.get(tag)
+        return handler(rest) if handler is not None else None
+
+    def _on_tick(self, rest: str) -> bytes:  # t T DUTY WALL CPU SLIP
         f = rest.split()
-        if tag == "t":  # t T DUTY WALL CPU SLIP
-            t = int(f[0]) / 1e6
-            self.advance(t)
-            self.tick = (t, int(f[2]) / 1e6, int(f[3]) / 1e6, int(f[4]) / 1e6)
-            self._trace(t=t, ev="tick", wall=self.tick[1], cpu=self.tick[2], slip=self.tick[3],
-                        h1=self.tanks.h1, h2=self.tanks.h2, duty=self.duty)
-            return self.adc_line()
-        if tag == "d":  # d T DUTY: the duty in force until T was the old one
-            t = int(f[0]) / 1e6
-            self.advance(t)
-            self.duty = int(f[1])
-            self._trace(t=t, ev="duty", duty=self.duty, u=self.volts())
-            if self.last_p is not None:
-                self.to_duty.append(t - self.last_p)
-                self.last_p = None
-            return None
-        if tag == "tx":
-            self._board_bytes(int(f[0]) / 1e6, bytes.fromhex(f[1]))
-            return None
-        if tag == "rx":
-            self._host_bytes(int(f[0]) / 1e6, bytes.fromhex(f[1]))
-            return None
-        if tag == "reset":
-            t = int(f[0]) / 1e6
-            self.resets += 1
-            self.host.reset_sequence()
-            self.board.reset_sequence()
-            self._trace(t=t, ev="reset")
-            return None
-        if tag == "pty":
-            self.pty_path = rest.strip()
-            return None
-        if tag == "unplugged":
-            self._trace(t=int(f[0]) / 1e6, ev="unplugged")
-        return None
+        t = int(f[0]) / 1e6
+        self.advance(t)
+        self.tick = (t, int(f[2]) / 1e6, int(f[3]) / 1e6, int(f[4]) / 1e6)
+        self._trace(t=t, ev="tick", wall=self.tick[1], cpu=self.tick[2], slip=self.tick[3],
+                    h1=self.tanks.h1, h2=self.tanks.h2, duty=self.duty, outputs=self.outputs)
+        return self.adc_line()
+
+    def _on_duty(self, rest: str) -> None:  # d T DUTY: the duty in force until T was the old one
+        f = rest.split()
+        t = int(f[0]) / 1e6
+        self.advance(t)
+        self.duty = int(f[1])
+        self._trace(t=t, ev="duty", duty=self.duty, u=self.volts())
+        if self.last_p is not None:
+            self.to_duty.append(t - self.last_p)
+            self.last_p = None
+
+    def _on_outputs(self, rest: str) -> None:  # o T BITS: the outputs in force until T were the old ones
+        f = rest.split()
+        t = int(f[0]) / 1e6
+        self.advance(t)
+        self.outputs = int(f[1])
+        self._trace(t=t, ev="outputs", outputs=self.outputs)
+
+    def _on_reset(self, rest: str) -> None:
+        self.resets += 1
+        self.host.reset_sequence()
+        self.board.reset_sequence()
+        self._trace(t=int(rest.split()[0]) / 1e6, ev="reset")
+
+    def _on_pty(self, rest: str) -> None:
+        self.pty_path = rest.strip()
 
     def _board_bytes(self, t: float, data: bytes) -> None:
         if b"$" in data:
@@ -262,18 +269,28 @@ class Rig:
 
 # --- running it -------------------------------------------------------------------------------------
 
-def load_config(path: str | None, overrides: list[str]) -> tuple[BoardSimConfig, Calibration, str | None, Path | None]:
-    """(BoardSimConfig from a rig file's ``[boardsim]`` table with overrides, its calibration, its
-    ``port``, its folder); defaults without a file."""
-    doc, cal_doc, port, source, base = {}, {}, None, "boardsim config", None
+class Setup(NamedTuple):
+    """What a rig file says of its simulated board: the ``[boardsim]`` table, the calibration (the
+    sensors are its inverse), the ``port``, the file's folder, the ``outputs`` wired."""
+
+    cfg: BoardSimConfig
+    cal: Calibration
+    port: str | None
+    base: Path | None
+    outputs: list[str]
+
+
+def load_config(path: str | None, overrides: list[str]) -> Setup:
+    """The Setup of a rig file (its ``[boardsim]`` table with overrides); defaults without a file."""
+    doc, cal_doc, port, source, base, outputs = {}, {}, None, "boardsim config", None, []
     if path:
         raw = read_toml(path)
         doc, cal_doc, port = raw.get("boardsim", {}), raw.get("calibration", {}), raw.get("port")
-        source, base = f"{path} [boardsim]", Path(path).resolve().parent
+        source, base, outputs = f"{path} [boardsim]", Path(path).resolve().parent, rig_outputs(raw, path)
     apply_overrides(doc, overrides)
     cfg = decode(doc, BoardSimConfig, source)
     cal = decode(cal_doc, Calibration, f"{path} [calibration]") if cal_doc else Calibration()
-    return cfg, cal, port, base
+    return Setup(cfg, cal, port, base, outputs)
 
 
 class Harness:
@@ -339,15 +356,17 @@ def _figures_line(fig: dict) -> str:
 
 
 def serve(cfg: BoardSimConfig, cal: Calibration, scenario: Scenario, link: str | None, firmware: Path,
-          harness: Path, log=print, should_stop=None, trace_path: str | None = None, on_ready=None) -> dict:
+          harness: Path, log=print, should_stop=None, trace_path: str | None = None, on_ready=None,
+          driven=()) -> dict:
     """Run the harness with the firmware and the rig around it until SIGTERM/SIGINT (or, when
     ``should_stop`` is given, until it returns True), or the harness ends. Returns the figures
-    (:meth:`Rig.figures`). ``on_ready(path)`` is called when the pty first exists. Raises
+    (:meth:`Rig.figures`). ``on_ready(path)`` is called when the pty first exists. ``driven``: the
+    rig file's outputs (their disturbances come from the firmware's output pins). Raises
     RuntimeError if the harness fails (naming its exit status; its own message is on stderr)."""
     sig = Signals(own_stop=should_stop is None)
     stopped = should_stop or sig.stopped
     trace = open(trace_path, "w", buffering=1) if trace_path else None  # line by line: readable while running
-    rig = Rig(cfg, cal, scenario, trace)
+    rig = Rig(cfg, cal, scenario, trace, driven)
     h = Harness(cfg, firmware, harness, link)
     log(f"boardsim: {firmware.name} on {cfg.mcu} @ {cfg.freq_hz / 1e6:g} MHz (AVCC {cfg.avcc_v:g} V) in {harness} "
         f"(pid {h.proc.pid}){f', linked at {link}' if link else ''}")
@@ -411,15 +430,16 @@ def cli_serve(args) -> int:
     """``twotank emulate-rig --firmware ELF ...`` (the emulator's command line, parsed)."""
     board_over, scen_over = split_overrides(args.overrides, BoardSimConfig)
     try:
-        cfg, cal, port, base = load_config(args.config, board_over)
+        su = load_config(args.config, board_over)
         scenario = load_scenario(args.scenario, scen_over)
         log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
-        firmware, harness = resolve_binaries(cfg, "" if args.firmware == "build" else args.firmware, base, log)
+        firmware, harness = resolve_binaries(su.cfg, "" if args.firmware == "build" else args.firmware, su.base, log)
     except ConfigError as e:
         print(f"twotank emulate-rig: {e}", file=sys.stderr)
         return 2
     try:
-        serve(cfg, cal, scenario, args.link or port, firmware, harness, log=log, trace_path=args.trace)
+        serve(su.cfg, su.cal, scenario, args.link or su.port, firmware, harness, log=log, trace_path=args.trace,
+              driven=su.outputs)
     except RuntimeError as e:
         print(f"twotank emulate-rig: {e}", file=sys.stderr)
         return 1
@@ -444,11 +464,11 @@ class BoardSimAgentConfig(msgspec.Struct, **_Cfg):
 
 def _agent_body(agent) -> None:
     cfg: BoardSimAgentConfig = agent.config
-    board, cal, port, base = load_config(rig_file_path(cfg.config, agent.loaded.path), [])
-    link = board_link(cfg.link, port, f"{agent.loaded.path}: boardsim {agent.name}")
-    firmware, harness = resolve_binaries(board, cfg.firmware, base, agent.log.info)
-    fig = serve(board, cal, agent.scenario, link, firmware, harness, log=agent.log.info,
-                should_stop=lambda: agent.stopping, trace_path=cfg.trace or None,
+    su = load_config(rig_file_path(cfg.config, agent.loaded.path), [])
+    link = board_link(cfg.link, su.port, f"{agent.loaded.path}: boardsim {agent.name}")
+    firmware, harness = resolve_binaries(su.cfg, cfg.firmware, su.base, agent.log.info)
+    fig = serve(su.cfg, su.cal, agent.scenario, link, firmware, harness, log=agent.log.info,
+                should_stop=lambda: agent.stopping, trace_path=cfg.trace or None, driven=su.outputs,
                 on_ready=lambda _p: agent.ready())  # the token says: the board is powered, its port is there
     agent.event("boardsim.stats", "board simulator: " + _figures_line(fig), data=fig)
 

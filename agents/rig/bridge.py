@@ -1,6 +1,16 @@
 """The rig bridge's logic, on the agent's thread: board samples → calibrated ``levels``; ``pump``
 commands → the plant side's safety kernel (:mod:`agents.plant.safety`) → ``P`` frames on the link
-(:mod:`agents.rig.link`). No I/O of its own but the link and the agent's publisher."""
+(:mod:`agents.rig.link`); ``disturbance`` → the board's digital outputs (protocol v2, ``O`` frames)
+for the kinds the rig file's ``outputs`` apply (:mod:`agents.rig.outputs`). No I/O of its own but
+the link and the agent's publisher.
+
+Outputs: after each sample the bridge compares the outputs the board reports with those the
+disturbance in force for that sample wants (all safe when none came, while the overflow
+interlock holds, after the run's end) and sends an ``O`` when they differ (so outputs the board's
+watchdog reset are set again). Each change the board confirms is an event ``output.on`` /
+``output.off`` (``data.output``: its name) stamped with that sample: when the disturbance really
+started and ended on the rig.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +21,7 @@ from agents.plant.safety import Safety, rules_of
 from agents.rig import protocol as proto
 from agents.rig.calibration import Calibration, level_cm
 from agents.rig.config import RigFile
+from agents.rig.outputs import DESCRIPTION, bits_of, names_of, wanted_bits
 from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Levels
@@ -46,6 +57,10 @@ class Bridge:
         self.t_rx = 0.0
         self.dec = Decoder(Stream.PUMP)
         self.pub = agent.publisher(Stream.LEVELS, express=True)
+        self.applied: list[str] = []  #: outputs this bridge applies on the board connected (rig file ∩ board)
+        self.dists: dict[int, tuple[float, float]] = {}  #: seq -> (q_in, outlet1_scale), a window ahead
+        self.out_board = 0  #: the outputs the board reported in its last sample
+        self.dec_dist = Decoder(Stream.DISTURBANCE)
 
     # -- safety events -----------------------------------------------------------------------
     def _events(self, evs):
@@ -61,17 +76,67 @@ class Bridge:
             if t_rx is not None:
                 self.lat.append(t - t_rx)
 
+    def _write_outputs(self, bits: int):
+        if self.applied:
+            self.link.send(lambda s: proto.OutputsCmd(s, bits))
+
+    def safe(self):
+        """Pump at 0 V and every output in its safe state (the board's too, if the link is up)."""
+        self._write_pump(0.0)
+        self._write_outputs(0)
+
     # -- inbox handlers ----------------------------------------------------------------------
     def on_hello(self, h: proto.Hello, now: float):
         self.hello = h
         if self.last_board_seq is None or (h.seq - self.last_board_seq - 1) % proto.U32 >= proto.HALF:
             self.seq_offset = None  # first connection, or the board rebooted: re-anchor
+        have = h.outputs if h.proto >= 2 else 0
+        self.applied = [o for o in self.rf.outputs if have & bits_of([o])]
+        fw = fw_version(h.fw)
         self.agent.event("serial.connected",
-                         f"board on {self.rf.port}: protocol {h.proto}, firmware {h.fw // 10000}.{h.fw // 100 % 100}."
-                         f"{h.fw % 100}, ADC 0..{h.adc_max} on {h.vref_mv} mV, pump {h.pump_max_mv} mV",
+                         f"board on {self.rf.port}: protocol {h.proto}, firmware {fw}, ADC 0..{h.adc_max} on "
+                         f"{h.vref_mv} mV, pump {h.pump_max_mv} mV, outputs applied: {', '.join(self.applied) or 'none'}",
                          seq=max(self.k, 0), t=max(self.k, 0) * self.ts_s,
-                         data={"port": self.rf.port, "fw": h.fw, "proto": h.proto, "adc_max": h.adc_max})
+                         data={"port": self.rf.port, "fw": h.fw, "fw_version": fw, "proto": h.proto,
+                               "adc_max": h.adc_max, "outputs": ",".join(self.applied)})  # data: scalars only
+        missing = [o for o in self.rf.outputs if o not in self.applied]
+        if missing:
+            self.agent.event("outputs.unavailable",
+                             f"the rig file lists {', '.join(missing)} but the board (protocol {h.proto}, outputs "
+                             f"{names_of(have) or 'none'}) does not drive them: the operator applies those disturbances",
+                             severity="warning", seq=max(self.k, 0), t=max(self.k, 0) * self.ts_s,
+                             data={"outputs": ",".join(missing), "proto": h.proto})
         self.u_written = None  # the board's pump is off after V; the safety decides what comes next
+
+    def on_disturbance(self, payload: bytes):
+        """A ``disturbance`` message (published a window ahead): kept for its sample."""
+        try:
+            msg = self.dec_dist.decode(payload)
+        except BadMessage as e:
+            self.agent.event("disturbance.rejected", f"undecodable disturbance: {e}", severity="warning",
+                             seq=max(self.k, 0), t=max(self.k, 0) * self.ts_s)
+            return
+        if msg.seq > self.k and len(self.dists) < 100_000:
+            self.dists[msg.seq] = (msg.q_in, msg.outlet1_scale)
+
+    def _outputs(self, s: proto.Sample, k: int):
+        """After sample k: events for the outputs the board changed, an ``O`` if they are not those
+        wanted for sample k."""
+        d = self.dists.pop(k, None)
+        for old in [j for j in self.dists if j < k]:
+            del self.dists[old]
+        if s.outputs != self.out_board:
+            for name in names_of(s.outputs ^ self.out_board):
+                on = bool(s.outputs & bits_of([name]))
+                self.agent.event(f"output.{'on' if on else 'off'}",
+                                 f"{DESCRIPTION[name]} {'on' if on else 'off'} (board, sample {k})",
+                                 seq=k, t=k * self.ts_s, data={"output": name, "on": on, "bits": s.outputs})
+            self.out_board = s.outputs
+        want = 0
+        if d is not None and not self.ended and not self.safety.interlocked:
+            want = wanted_bits(d[0], d[1], self.applied)
+        if want != s.outputs:
+            self._write_outputs(want)
 
     def on_sample(self, s: proto.Sample, now: float) -> bool:
         """Publish the levels of a board sample; False once the run's last sample is out (then
@@ -80,7 +145,7 @@ class Bridge:
         if h is None:
             return True
         if self.k >= self.n_last:
-            self._write_pump(0.0)
+            self.safe()
             return False
         if self.seq_offset is None:
             if self.k < 0:
@@ -102,6 +167,8 @@ class Bridge:
         self._events(evs)
         if u == 0.0:  # the safety holds the pump off: say so at once (also keeps the board fed)
             self._write_pump(0.0)
+        if self.applied:
+            self._outputs(s, k)
         self.t_rx = now
         self.h = (h1, h2)
         return k < self.n_last
@@ -138,7 +205,7 @@ class Bridge:
         """The ``run.end`` event (as the sim plant's): samples, wall time, serial round trip.
         From here on the pump stays at 0 V whatever pump commands still arrive."""
         self.ended = True
-        self._write_pump(0.0)
+        self.safe()
         c = self.link.parser.counters()
         data = {"samples": self.n_last, "sim_s": self.n_last * self.ts_s, "wall_s": wall_s,
                 **self.safety.counters(), **c._asdict(), **self.latency_ms()}
@@ -155,3 +222,8 @@ class Bridge:
         data.update(self.latency_ms())
         self.agent.event("serial.stats", f"serial link{' (final)' if final else ''}: {data}",
                          seq=max(self.k, 0), t=max(self.k, 0) * self.ts_s, data=data)
+
+
+def fw_version(fw: int) -> str:
+    """The hello's ``fw`` (major*10000 + minor*100 + patch) as "major.minor.patch"."""
+    return f"{fw // 10000}.{fw // 100 % 100}.{fw % 100}"

@@ -5,17 +5,24 @@ tests), it averages ``--samples`` raw readings of both sensors from the board, t
 level_cm = gain·V + offset per sensor (:func:`agents.rig.calibration.fit`) and rewrites the
 ``[calibration.h1]`` / ``[calibration.h2]`` tables of the rig file (the rest of the file is kept).
 The pump is held off throughout (the board is sent ``V``, which stops it).
+
+``--rehearse FIFO`` rehearses it on the emulated rig: before each point the emulator behind the
+control FIFO (``twotank emulate-rig --control FIFO``) is told to put its tanks at the levels, so the
+readings change as a real rig's do. Readings that do not change between points (a sensor not
+connected, a level not really changed) are said as such.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 import time
 import tomllib
 from pathlib import Path
 
+import msgspec
 import serial
 
 from agents.rig import protocol as proto
@@ -76,7 +83,21 @@ class Board:
         self.port.close()
 
 
-def cli(argv: list[str]) -> int:
+def tell_emulator(fifo: str, h1: float, h2: float) -> None:
+    """Write ``levels H1 H2`` to an emulator's control FIFO (``twotank emulate-rig --control``);
+    OSError naming the FIFO when no emulator reads it (opened without blocking: never hangs)."""
+    try:
+        fd = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
+    except OSError as e:
+        raise OSError(f"rehearsal: no emulator reads the control FIFO {fifo} ({e.strerror}); start "
+                      f"`twotank emulate-rig --control {fifo}`") from None
+    try:
+        os.write(fd, f"levels {h1!r} {h2!r}\n".encode())
+    finally:
+        os.close(fd)
+
+
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="twotank calibrate", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", required=True, metavar="RIG.toml", help="the rig file to calibrate (rewritten)")
     ap.add_argument("--port", default="", help="override the rig file's port")
@@ -84,7 +105,44 @@ def cli(argv: list[str]) -> int:
                     help="known levels of tank 1 and tank 2, cm (repeatable; none: prompt for them)")
     ap.add_argument("--samples", type=int, default=20, help="raw readings averaged per point (default 20)")
     ap.add_argument("--dry-run", action="store_true", help="print the fit, do not write the file")
-    args = ap.parse_args(argv)
+    ap.add_argument("--rehearse", default=None, metavar="FIFO",
+                    help="rehearsal on the emulated rig: before each point, tell the emulator reading this "
+                         "control FIFO (`twotank emulate-rig --control FIFO`) to put the tanks at the levels")
+    return ap
+
+
+def _levels(given: list[tuple[float, float]]):
+    """The points' levels: those given, else prompted for until an empty line."""
+    if given:
+        yield from given
+        return
+    while True:
+        text = input("levels of tank 1 and tank 2 in cm (e.g. 10,12.5; empty line to finish): ")
+        if not text.strip():
+            return
+        try:
+            yield parse_levels(text)
+        except ValueError as e:
+            print(e)
+
+
+def _read_points(board: Board, levels, args) -> tuple[list, list]:
+    """(h1 points, h2 points) as (raw mean, level cm), one per level pair."""
+    pts1, pts2 = [], []
+    settle_s = 3 * board.hello.period_ms / 1000.0 + 0.05  # the emulator takes the levels within a period
+    for h1, h2 in _levels(levels):
+        if args.rehearse:
+            tell_emulator(args.rehearse, h1, h2)
+            time.sleep(settle_s)
+        a1, a2 = board.average(args.samples)
+        print(f"  h1 = {h1:g} cm: raw {a1:.1f}    h2 = {h2:g} cm: raw {a2:.1f}")
+        pts1.append((a1, h1))
+        pts2.append((a2, h2))
+    return pts1, pts2
+
+
+def cli(argv: list[str]) -> int:
+    args = parser().parse_args(argv)
     path = Path(args.config)
     try:
         rf = decode(read_toml(path), RigFile, str(path))
@@ -93,33 +151,17 @@ def cli(argv: list[str]) -> int:
         print(f"twotank calibrate: {e}", file=sys.stderr)
         return 2
     if args.port:
-        rf = type(rf)(**{**{f: getattr(rf, f) for f in rf.__struct_fields__}, "port": args.port})
+        rf = msgspec.structs.replace(rf, port=args.port)
     try:
         board = Board(rf)
     except (serial.SerialException, OSError, TimeoutError) as e:
         print(f"twotank calibrate: {rf.port}: {e}", file=sys.stderr)
         return 1
-    pts1, pts2 = [], []
     try:
-        interactive = not levels
-        while True:
-            if interactive:
-                text = input("levels of tank 1 and tank 2 in cm (e.g. 10,12.5; empty line to finish): ")
-                if not text.strip():
-                    break
-                try:
-                    h1, h2 = parse_levels(text)
-                except ValueError as e:
-                    print(e)
-                    continue
-            elif levels:
-                h1, h2 = levels.pop(0)
-            else:
-                break
-            a1, a2 = board.average(args.samples)
-            print(f"  h1 = {h1:g} cm: raw {a1:.1f}    h2 = {h2:g} cm: raw {a2:.1f}")
-            pts1.append((a1, h1))
-            pts2.append((a2, h2))
+        pts1, pts2 = _read_points(board, levels, args)
+    except (OSError, TimeoutError) as e:
+        print(f"twotank calibrate: {e}", file=sys.stderr)
+        return 1
     finally:
         board.close()
     h = board.hello

@@ -24,6 +24,9 @@ ADC_MAX = 1023
 VREF_V = 5.0
 GAIN_MAX_CM_PER_V = 1000.0  # bounds of SensorCal: beyond them a fit is a wiring / typing mistake
 OFFSET_MAX_CM = 100.0
+#: Readings within SAME_READING_V (V) of each other for levels at least SAME_LEVEL_SPAN_CM apart did
+#: not change (10 mV is 0.09 cm at the paper's 9.35 cm/V, a 1 cm step ~107 mV, 22 ADC counts).
+SAME_READING_V, SAME_LEVEL_SPAN_CM = 0.010, 1.0
 
 
 class SensorCal(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -68,7 +71,9 @@ def fit(points: Sequence[tuple[float, float]], adc_max: int = ADC_MAX, vref_v: f
     """Least-squares line level_cm = gain·V + offset through (raw adc, known level cm) points.
 
     One point (or all at one raw value): gain only, offset 0 (the paper's h = a·V). Raises
-    ValueError naming the problem (and ``sensor``, e.g. "h1"): no points, non-finite values, a
+    ValueError naming the problem (and ``sensor``, e.g. "h1"): no points, non-finite values,
+    readings that did not change between points at different levels (within SAME_READING_V for
+    levels SAME_LEVEL_SPAN_CM or more apart: a sensor not connected, or the level not changed), a
     non-positive gain (sensor wired backwards or levels typed in the wrong order), a gain above
     GAIN_MAX_CM_PER_V or an offset beyond ±OFFSET_MAX_CM (SensorCal's bounds).
     """
@@ -81,6 +86,12 @@ def fit(points: Sequence[tuple[float, float]], adc_max: int = ADC_MAX, vref_v: f
     vs = [volts(r, adc_max, vref_v) for r, _ in pts]
     hs = [h for _, h in pts]
     n = len(pts)
+    h_span, v_span = max(hs) - min(hs), max(vs) - min(vs)
+    if h_span >= SAME_LEVEL_SPAN_CM and v_span < SAME_READING_V:
+        raws = [r for r, _ in pts]
+        raise ValueError(f"calibration of {sensor}: readings did not change between points: is the sensor connected? "
+                         f"(raw {min(raws):.1f}..{max(raws):.1f}, {v_span * 1000:.2f} mV apart, for levels "
+                         f"{min(hs):g}..{max(hs):g} cm)")
     vm, hm = sum(vs) / n, sum(hs) / n
     svv = sum((v - vm) ** 2 for v in vs)
     if n == 1 or svv <= 1e-12 * max(1.0, vm * vm):

@@ -51,6 +51,12 @@ class EmulatorConfig(msgspec.Struct, **_Cfg):
       its model), e.g. ``{Kp_scale = 0.9, s1_scale = 1.05}``.
     reset_on_replug: the board reboots when plugged back (a Mega with auto-reset: seq restarts at 0).
     fw: firmware version reported in the hello (major*10000 + minor*100 + patch).
+    proto: the protocol version the board speaks: 2 (digital outputs: tank 1's outlet valve, the
+      inflow into tank 2) or 1 (an older board without them).
+    inflow2_cm3_s: the rate of the auxiliary inflow into tank 2 when its output is on, cm³/s (None:
+      the scenario's pour rate, its first inflow's).
+    control: a FIFO the emulator creates at this path and reads commands from (``level 1 12.5``:
+      tank 1 at 12.5 cm; see :mod:`agents.rig.emulator`); "" = none.
     """
 
     period_ms: Annotated[int, Meta(ge=proto.PERIOD_MS[0], le=proto.PERIOD_MS[1])] = 100
@@ -64,7 +70,10 @@ class EmulatorConfig(msgspec.Struct, **_Cfg):
     pump_max_v: Annotated[float, Meta(gt=0.0, le=48.0)] = PUMP_MAX_V
     plant: dict[str, float] = {}
     reset_on_replug: bool = False
-    fw: Annotated[int, Meta(ge=0, le=999999)] = 10000
+    fw: Annotated[int, Meta(ge=0, le=999999)] = 10100
+    proto: Literal[1, 2] = 2
+    inflow2_cm3_s: Annotated[float, Meta(ge=0.0, le=1000.0)] | None = None
+    control: str = ""
 
     def __post_init__(self):
         check_plant_overrides(self.plant)
@@ -82,7 +91,8 @@ class BoardSimConfig(msgspec.Struct, **_Cfg):
       overriding the scenario's plant (model mismatch). tick_ms: how often (board time) the plant
       is advanced and the ADC inputs updated. speed: simulated seconds per wall second (1 =
       realtime, as a rig is; 0 = as fast as the host allows). reset_on_replug: the MCU reboots when
-      the cable is plugged back (a USB-powered Mega).
+      the cable is plugged back (a USB-powered Mega). inflow2_cm3_s: the auxiliary inflow into
+      tank 2 when the firmware's pin 23 is high, cm³/s (None: the scenario's pour rate).
     """
 
     firmware: str = ""
@@ -98,6 +108,7 @@ class BoardSimConfig(msgspec.Struct, **_Cfg):
     tick_ms: Annotated[float, Meta(ge=0.1, le=100.0)] = 10.0
     speed: Annotated[float, Meta(ge=0.0, le=100.0)] = 1.0
     reset_on_replug: bool = True
+    inflow2_cm3_s: Annotated[float, Meta(ge=0.0, le=1000.0)] | None = None
 
     def __post_init__(self):
         check_plant_overrides(self.plant)
@@ -111,6 +122,9 @@ class RigFile(msgspec.Struct, **_Cfg):
     hello_timeout_s: wait for the board's hello after opening (a Mega with auto-reset boots in
     ~1.5 s). reconnect_s: retry period while the port is away. stats_period_s: how often the
     protocol counters are published (event ``serial.stats``).
+    outputs: the digital outputs wired on this rig (protocol v2), whose disturbances the bridge
+      applies: "outlet1_valve" (tank 1's outlet closed by a valve), "inflow2" (water into tank 2 by
+      an auxiliary pump or valve); the rest are the operator's (:mod:`agents.rig.outputs`).
     emulator: the emulated rig behind this file (``twotank emulate-rig --config``); ignored here.
     boardsim: the simulated board behind this file (``twotank emulate-rig --firmware``); ignored here.
     """
@@ -123,8 +137,13 @@ class RigFile(msgspec.Struct, **_Cfg):
     hello_timeout_s: Annotated[float, Meta(gt=0.0, le=60.0)] = 3.0
     reconnect_s: Annotated[float, Meta(gt=0.0, le=60.0)] = 0.5
     stats_period_s: Annotated[float, Meta(gt=0.0)] = 30.0
+    outputs: list[Literal["outlet1_valve", "inflow2"]] = []
     emulator: EmulatorConfig | None = None
     boardsim: BoardSimConfig | None = None
+
+    def __post_init__(self):
+        if len(set(self.outputs)) != len(self.outputs):
+            raise ValueError(f"outputs {self.outputs}: each output at most once")
 
 
 class RigConfig(msgspec.Struct, **_Cfg):
@@ -177,3 +196,8 @@ def board_link(link: str, port: str | None, who: str) -> str:
     if not (link or port):
         raise ConfigError(f"{who}: no link path (give `link` or a rig file with a port)")
     return link or port
+
+
+def rig_outputs(raw: dict, path: str) -> list[str]:
+    """The ``outputs`` of a rig file's TOML document (validated as the bridge validates them)."""
+    return decode({"outputs": raw.get("outputs", [])}, RigFile, path).outputs

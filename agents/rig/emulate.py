@@ -34,6 +34,10 @@ def parser() -> argparse.ArgumentParser:
                     help="run the compiled firmware (build.sh's .elf) in the AVR simulator instead of this "
                          "Python emulation (agents.rig.boardsim; the rig file's [boardsim] table); "
                          "`--firmware build` builds it first")
+    ap.add_argument("--control", default=None, metavar="FIFO",
+                    help="create a control FIFO there (default: the rig file's [emulator] control) and take "
+                         "commands from it: `level 1 12.5` puts tank 1 at 12.5 cm, `levels 12.5 8` both "
+                         "(the calibration rehearsal)")
     ap.add_argument("--trace", default=None, metavar="FILE",
                     help="with --firmware: write the board's frames, duty changes and ticks (board time) "
                          "to FILE as JSON lines")
@@ -46,13 +50,19 @@ def cli(argv: list[str]) -> int:
         return boardsim.cli_serve(args)
     emu_over, scen_over = split_overrides(args.overrides, EmulatorConfig)
     try:
-        cfg, port = emulator.load_config(args.config, emu_over)
+        if args.control is not None:
+            emu_over.append(f"control={args.control}")
+        cfg, port, outputs = emulator.load_config(args.config, emu_over)
         scenario = load_scenario(args.scenario, scen_over)
     except ConfigError as e:
         print(f"twotank emulate-rig: {e}", file=sys.stderr)
         return 2
     link = args.link or port
-    return emulator.serve(cfg, scenario, link, log=lambda m: print(m, file=sys.stderr, flush=True))
+    try:
+        return emulator.serve(cfg, scenario, link, log=lambda m: print(m, file=sys.stderr, flush=True), driven=outputs)
+    except ConfigError as e:  # the control FIFO's path is taken
+        print(f"twotank emulate-rig: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -15,7 +15,8 @@ from agents.rig.config import RigFile
 
 
 class Link:
-    """The serial link, run by a reader thread: open → handshake (V, wait H, W, T) → read frames
+    """The serial link, run by a reader thread: open → handshake (V, wait H of protocol 1 or 2, W, T)
+    → read frames
     into ``put`` as ("serial", frame, t_wall) → on loss ("serial_lost", reason, t) → retry.
 
     ``send(make)`` writes a host frame (``make(seq)`` builds it with the next command seq) if the
@@ -75,9 +76,10 @@ class Link:
             while time.monotonic() < deadline and not self.stop.is_set():
                 for f in self.parser.feed(port.read(256)):
                     if type(f) is proto.Hello:
-                        if f.proto != proto.PROTO_VERSION:
+                        if not proto.PROTO_MIN <= f.proto <= proto.PROTO_VERSION:
                             port.close()
-                            return f"board speaks protocol {f.proto}, this bridge {proto.PROTO_VERSION}"
+                            return (f"board speaks protocol {f.proto}, this bridge "
+                                    f"{proto.PROTO_MIN}..{proto.PROTO_VERSION}")
                         self._settings(port)
                         return port, f
             port.close()

@@ -4,6 +4,11 @@ Frames are ASCII lines ``$T,seq,f1,...*CRC\\n`` with a CRC-16/CCITT-FALSE over t
 ``$`` and ``*``. :class:`Parser` is fed raw bytes as they come off the wire and returns complete,
 valid, in-sequence frames; everything else is dropped and counted, never raised.
 
+Protocol version 2 adds the digital outputs (a solenoid valve on tank 1's outlet, an auxiliary
+inflow into tank 2): an ``outputs`` field at the end of the hello and of the sample, and the host's
+``O`` frame. A receiver takes the hello and the sample with or without it (a v1 board's frames:
+``outputs`` = 0), so a v2 host talks to v1 boards unchanged; :func:`encode` writes either version.
+
 Pure kernel: no I/O, standard library only.
 """
 
@@ -11,7 +16,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-PROTO_VERSION = 1
+PROTO_VERSION = 2  #: the version this host speaks (and the Python emulator's default)
+PROTO_MIN = 1  #: the oldest board version a host accepts (v1: no digital outputs)
 MAX_FRAME = 80  #: bytes from ``$`` to ``\n`` included
 U32 = 1 << 32
 HALF = 1 << 31
@@ -21,6 +27,12 @@ WATCHDOG, PUMP_ON, ADC1_RAIL, ADC2_RAIL, RX_ERROR, LATE = 1, 2, 4, 8, 16, 32
 STATUS_NAMES = {WATCHDOG: "watchdog", PUMP_ON: "pump_on", ADC1_RAIL: "adc1_rail",
                 ADC2_RAIL: "adc2_rail", RX_ERROR: "rx_error", LATE: "late"}
 
+# Digital outputs (v2), bits of the ``outputs`` fields and of the ``O`` frame. 0 is the safe state
+# of each (what the pins give at reset, unpowered, and after the watchdog): valve open, inflow off.
+OUTLET1_VALVE, INFLOW2 = 1, 2
+OUTPUT_BITS = {"outlet1_valve": OUTLET1_VALVE, "inflow2": INFLOW2}  #: rig-file name -> bit
+OUTPUTS_ALL = OUTLET1_VALVE | INFLOW2
+
 # Limits of the host's settings frames (the board rejects values outside them).
 WATCHDOG_MS = (20, 60000)
 PERIOD_MS = (5, 1000)
@@ -29,9 +41,10 @@ PERIOD_MS = (5, 1000)
 # --- frames: board -> host -------------------------------------------------------------------
 
 class Hello(NamedTuple):
-    """Board identification. seq: seq of the next sample; fw: major*10000+minor*100+patch;
-    period_ms, watchdog_ms: current settings; adc_max: ADC full-scale count; vref_mv: ADC
-    reference, mV; pump_max_mv: pump voltage at 100 % duty, mV."""
+    """Board identification. seq: seq of the next sample; proto: the board's protocol version;
+    fw: major*10000+minor*100+patch; period_ms, watchdog_ms: current settings; adc_max: ADC
+    full-scale count; vref_mv: ADC reference, mV; pump_max_mv: pump voltage at 100 % duty, mV;
+    outputs (v2): the digital outputs the board drives (bits; 0 on a v1 board)."""
 
     seq: int
     proto: int
@@ -41,11 +54,13 @@ class Hello(NamedTuple):
     adc_max: int
     vref_mv: int
     pump_max_mv: int
+    outputs: int = 0
 
 
 class Sample(NamedTuple):
     """One board sample: raw ADC counts of the two sensors, pump voltage applied (mV), seq of the
-    last accepted host command, count of rejected host frames, status bits."""
+    last accepted host command, count of rejected host frames, status bits, and (v2) the digital
+    outputs in force (bits; 0 from a v1 board)."""
 
     seq: int
     adc1: int
@@ -54,6 +69,7 @@ class Sample(NamedTuple):
     cmd_seq: int
     rx_bad: int
     status: int
+    outputs: int = 0
 
 
 # --- frames: host -> board -------------------------------------------------------------------
@@ -80,18 +96,30 @@ class SetPeriod(NamedTuple):
 
 
 class VersionReq(NamedTuple):
-    """Ask for a hello; stops the pump until the next pump command."""
+    """Ask for a hello; stops the pump (and, v2, sets the outputs safe) until the next commands."""
 
     seq: int
 
 
-Frame = Hello | Sample | PumpCmd | SetWatchdog | SetPeriod | VersionReq
+class OutputsCmd(NamedTuple):
+    """(v2) Set the digital outputs: ``bits`` of OUTLET1_VALVE (tank 1's outlet valve closed) and
+    INFLOW2 (the auxiliary inflow into tank 2 on); 0 = all safe."""
+
+    seq: int
+    bits: int
+
+
+Frame = Hello | Sample | PumpCmd | SetWatchdog | SetPeriod | VersionReq | OutputsCmd
 
 TYPE_CODE: dict[type, bytes] = {Hello: b"H", Sample: b"S", PumpCmd: b"P", SetWatchdog: b"W",
-                                SetPeriod: b"T", VersionReq: b"V"}
+                                SetPeriod: b"T", VersionReq: b"V", OutputsCmd: b"O"}
 CODE_TYPE: dict[bytes, type] = {v: k for k, v in TYPE_CODE.items()}
 BOARD_FRAMES = frozenset((Hello, Sample))
-HOST_FRAMES = frozenset((PumpCmd, SetWatchdog, SetPeriod, VersionReq))
+HOST_FRAMES = frozenset((PumpCmd, SetWatchdog, SetPeriod, VersionReq, OutputsCmd))
+#: Fields of the frames in protocol v1 where v2 has more (v2 appended ``outputs``); a receiver takes both.
+V1_FIELDS: dict[type, int] = {Hello: 8, Sample: 7}
+#: Frames a v1 board does not know.
+V2_ONLY = frozenset((OutputsCmd,))
 #: Frames that re-anchor the receiver's seq counter: value = how many numbers the frame consumes.
 RESET_FRAMES = {Hello: 0, VersionReq: 1}
 
@@ -125,12 +153,18 @@ def crc16(data: bytes) -> int:
 
 # --- encode / decode ---------------------------------------------------------------------------
 
-def encode(frame: Frame) -> bytes:
-    """The wire bytes of a frame (``$...*CRC\\n``); ValueError on a field that is not a u32."""
+def encode(frame: Frame, version: int = PROTO_VERSION) -> bytes:
+    """The wire bytes of a frame (``$...*CRC\\n``) in protocol ``version`` (1: the hello and the
+    sample without ``outputs``); ValueError on a field that is not a u32, or a frame the version
+    does not have."""
     for name, v in zip(frame._fields, frame):
         if not (isinstance(v, int) and 0 <= v < U32):
             raise ValueError(f"{type(frame).__name__}.{name} must be an integer in 0..2^32-1, got {v!r}")
-    body = TYPE_CODE[type(frame)] + b"," + b",".join(b"%d" % v for v in frame)
+    typ = type(frame)
+    if version < 2 and typ in V2_ONLY:
+        raise ValueError(f"{typ.__name__} is a protocol-2 frame (digital outputs); version {version} has none")
+    fields = frame[:V1_FIELDS[typ]] if version < 2 and typ in V1_FIELDS else frame
+    body = TYPE_CODE[typ] + b"," + b",".join(b"%d" % v for v in fields)
     return b"$%s*%04X\n" % (body, crc16(body))
 
 
@@ -140,6 +174,8 @@ def _check_range(frame: Frame) -> None:
         raise ProtocolError(f"watchdog {frame.ms} ms outside {WATCHDOG_MS}")
     if t is SetPeriod and not PERIOD_MS[0] <= frame.ms <= PERIOD_MS[1]:
         raise ProtocolError(f"period {frame.ms} ms outside {PERIOD_MS}")
+    if t is OutputsCmd and frame.bits & ~OUTPUTS_ALL:
+        raise ProtocolError(f"outputs {frame.bits} has bits outside {OUTPUTS_ALL} (valve 1, inflow 2)")
     if t is Hello and (frame.adc_max == 0 or frame.vref_mv == 0 or frame.pump_max_mv == 0 or frame.period_ms == 0):
         raise ProtocolError("hello with a zero adc_max, vref_mv, pump_max_mv or period_ms")
 
@@ -168,8 +204,10 @@ def decode(line: bytes) -> Frame:
     typ = CODE_TYPE.get(parts[0])
     if typ is None:
         raise ProtocolError(f"unknown frame type {parts[0]!r}")
-    if len(parts) - 1 != len(typ._fields):
-        raise ProtocolError(f"{typ.__name__} needs {len(typ._fields)} fields, got {len(parts) - 1}")
+    n = len(parts) - 1
+    if n != len(typ._fields) and n != V1_FIELDS.get(typ):
+        need = f"{V1_FIELDS[typ]} (v1) or {len(typ._fields)}" if typ in V1_FIELDS else f"{len(typ._fields)}"
+        raise ProtocolError(f"{typ.__name__} needs {need} fields, got {n}")
     vals = []
     for name, p in zip(typ._fields, parts[1:]):
         if not (p.isdigit() and len(p) <= 10) or int(p) >= U32:
@@ -308,6 +346,7 @@ def pwm_duty(mv: int, pump_max_mv: int) -> int:
 
 
 if __name__ == "__main__":  # the examples of PROTOCOL.md with their real checksums
-    for fr in (Hello(0, 1, 10000, 100, 500, 1023, 5000, 12000), Sample(0, 87, 95, 0, 0, 0, WATCHDOG),
-               PumpCmd(1, 7100)):
-        print(encode(fr).decode().rstrip())
+    for fr, v in ((Hello(0, 1, 10000, 100, 500, 1023, 5000, 12000), 1), (Sample(0, 87, 95, 0, 0, 0, WATCHDOG), 1),
+                  (PumpCmd(1, 7100), 1), (Hello(0, 2, 10100, 100, 500, 1023, 5000, 12000, OUTPUTS_ALL), 2),
+                  (Sample(0, 87, 95, 0, 0, 0, WATCHDOG, 0), 2), (OutputsCmd(2, OUTLET1_VALVE), 2)):
+        print(encode(fr, v).decode().rstrip())

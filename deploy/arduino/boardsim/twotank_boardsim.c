@@ -1,6 +1,7 @@
 // twotank_boardsim.c -- the rig's Arduino Mega 2560 in simavr: the compiled firmware (.elf) runs
-// unmodified, its UART0 on a pseudo-terminal, its ADC0/ADC1 fed and its pin-9 PWM duty read back by
-// the plant process that started this harness (agents/rig/boardsim.py), over stdin/stdout.
+// unmodified, its UART0 on a pseudo-terminal, its ADC0/ADC1 fed and its pin-9 PWM duty and its
+// digital outputs (pins 22 and 23: tank 1's outlet valve, the inflow into tank 2) read back by the
+// plant process that started this harness (agents/rig/boardsim.py), over stdin/stdout.
 //
 // Built by ../build-boardsim.sh against libsimavr 1.6 (Debian: simavr libsimavr-dev libelf-dev).
 //
@@ -27,6 +28,8 @@
 //                            "reset T"
 //                            "t T DUTY WALL CPU SLIP"      a tick every --tick-us (DUTY 0..255)
 //                            "d T DUTY"                    pin 9's duty changed (within 100 us)
+//                            "o T BITS"                    the digital outputs changed (within 100 us):
+//                                                          bit 0 pin 22 (valve), bit 1 pin 23 (inflow)
 //                            "tx T HEX" / "rx T HEX"       bytes out of / into the UART, hex
 //                            "end T WALL CPU SLIP"          last line
 // Errors go to stderr; exit status 0 after "q", EOF, SIGTERM or SIGINT, 1 on bad arguments or a
@@ -57,6 +60,8 @@
 // PH6 = OC2B, Timer2 channel B, which the Arduino core runs in 8-bit phase-correct PWM.
 enum { R_TCCR2A = 0xB0, R_OCR2B = 0xB4, R_DDRH = 0x101, R_PORTH = 0x102 };
 enum { PH6 = 1 << 6, COM2B_SHIFT = 4 };
+// Arduino pins 22 and 23 (the digital outputs of PROTOCOL.md v2) are PA0 and PA1.
+enum { R_DDRA = 0x21, R_PORTA = 0x22, PA_OUTPUTS = 0x03 };
 
 #define CHUNK_US 100
 #define SLIP_LIMIT_NS 20000000LL
@@ -215,6 +220,12 @@ static int duty(void) {          // 0..255: the fraction of the PWM period pin 9
   return (avr->data[R_PORTH] & PH6) ? 255 : 0;    // analogWrite 0 / 255 are digitalWrite
 }
 
+// --- pins 22, 23 ---------------------------------------------------------------------------------
+
+static int outputs(void) {       // bit i: pin 22 + i drives its output high (an input: the pull-down holds it low)
+  return avr->data[R_DDRA] & avr->data[R_PORTA] & PA_OUTPUTS;
+}
+
 // --- the plant's commands -----------------------------------------------------------------------
 
 static void do_reset(void) {
@@ -340,7 +351,7 @@ int main(int argc, char **argv) {
   const int64_t t0 = mono_ns(), c0 = cpu_ns();
   int64_t slip_ns = 0;           // wall time the board fell behind and did not make up
   uint64_t next_tick = 0;
-  int last_duty = -1, rc = 0;
+  int last_duty = -1, last_outputs = -1, rc = 0;
   while (!stop_flag) {
     avr_cycle_count_t target = avr->cycle + chunk;
     while (avr->cycle < target) {
@@ -358,6 +369,11 @@ int main(int argc, char **argv) {
     if (d != last_duty) {
       printf("d %llu %d\n", (unsigned long long)t, d);
       last_duty = d;
+    }
+    int o = outputs();
+    if (o != last_outputs) {
+      printf("o %llu %d\n", (unsigned long long)t, o);
+      last_outputs = o;
     }
     pump_io();
     int64_t wall = mono_ns() - t0;

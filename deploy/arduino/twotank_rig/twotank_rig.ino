@@ -1,10 +1,16 @@
 // twotank_rig.ino -- Arduino Mega 2560 firmware of the two-tank rig.
-// Protocol: ../PROTOCOL.md (v1), the same document as agents/rig/emulator.py and protocol.py.
+// Protocol: ../PROTOCOL.md (v2), the same document as agents/rig/emulator.py and protocol.py.
 //
-// Streams "$S,seq,adc1,adc2,pump_mv,cmd_seq,rx_bad,status*CRC\n" every period, takes pump
-// commands "$P,seq,mv*CRC\n", and stops the pump when no valid command came for watchdog_ms.
+// Streams "$S,seq,adc1,adc2,pump_mv,cmd_seq,rx_bad,status,outputs*CRC\n" every period, takes pump
+// commands "$P,seq,mv*CRC\n" and output commands "$O,seq,bits*CRC\n", and puts the pump and the
+// outputs in their safe state (pump off, valve open, inflow off) when no valid pump command came
+// for watchdog_ms.
 // Wiring: tank-1 sensor amplifier -> A0, tank-2 -> A1 (0..5 V); motor driver (L298N-style) enable
 // on pin 9 (PWM, with a pull-down so the pump is off while the board resets), IN1 = 8, IN2 = 7.
+// Digital outputs (v2), each through a driver (MOSFET or relay) with a pull-down on its input, so
+// that a board in reset (pins high-impedance) or unpowered leaves them safe: pin 22 energises the
+// normally-open solenoid valve on tank 1's outlet (HIGH = closed), pin 23 runs the auxiliary pump
+// (or opens the valve) of the inflow into tank 2 (HIGH = on).
 // Only Arduino core and avr-libc APIs.
 
 #include <Arduino.h>
@@ -15,9 +21,13 @@ static const uint8_t PIN_H2 = A1;
 static const uint8_t PIN_PWM = 9;
 static const uint8_t PIN_IN1 = 8;
 static const uint8_t PIN_IN2 = 7;
+static const uint8_t PIN_VALVE1 = 22;   // PA0: tank 1's outlet valve, HIGH = closed (output bit 0)
+static const uint8_t PIN_INFLOW2 = 23;  // PA1: the auxiliary inflow into tank 2, HIGH = on (bit 1)
 
-static const uint32_t PROTO = 1;
-static const uint32_t FW_VERSION = 10000;   // 1.0.0 as major*10000 + minor*100 + patch
+static const uint32_t PROTO = 2;
+static const uint32_t FW_VERSION = 10100;   // 1.1.0 as major*10000 + minor*100 + patch
+static const uint32_t OUT_VALVE1 = 1, OUT_INFLOW2 = 2;
+static const uint32_t OUTPUTS = OUT_VALVE1 | OUT_INFLOW2;  // the outputs this board drives
 static const uint32_t ADC_MAX = 1023;
 static const uint32_t VREF_MV = 5000;
 static const uint32_t PUMP_MAX_MV = 12000;  // pump supply: 100 % duty
@@ -36,6 +46,7 @@ static uint32_t cmdSeq = 0;         // seq of the last accepted host frame
 static uint32_t rxBad = 0;
 static bool rxError = false;
 static uint32_t pumpMv = 0;
+static uint32_t outputs = 0;        // digital output bits in force (0: all safe)
 static bool tripped = true;         // pump held off until the first valid P
 static uint32_t lastCmdMs = 0;
 static uint32_t nextMs = 0;
@@ -77,16 +88,23 @@ static void applyPump() {            // duty to the nearest of the 255 steps (tr
   analogWrite(PIN_PWM, (int)((pumpMv * 255UL + PUMP_MAX_MV / 2) / PUMP_MAX_MV));
 }
 
-static void stopPump() {
+static void applyOutputs() {
+  digitalWrite(PIN_VALVE1, (outputs & OUT_VALVE1) ? HIGH : LOW);
+  digitalWrite(PIN_INFLOW2, (outputs & OUT_INFLOW2) ? HIGH : LOW);
+}
+
+static void stopPump() {             // the safe state: pump off, valve open, inflow off
   pumpMv = 0;
   tripped = true;
   applyPump();
+  outputs = 0;
+  applyOutputs();
 }
 
 static void sendHello() {
   txBegin('H');
   txField(seq); txField(PROTO); txField(FW_VERSION); txField(periodMs); txField(watchdogMs);
-  txField(ADC_MAX); txField(VREF_MV); txField(PUMP_MAX_MV);
+  txField(ADC_MAX); txField(VREF_MV); txField(PUMP_MAX_MV); txField(OUTPUTS);
   txSend();
 }
 
@@ -110,6 +128,7 @@ static void sendSample(bool late) {
   rxError = false;
   txBegin('S');
   txField(seq); txField(a1); txField(a2); txField(pumpMv); txField(cmdSeq); txField(rxBad); txField(st);
+  txField(outputs);
   txSend();
   seq++;
 }
@@ -160,7 +179,7 @@ static void handleLine() {
     f[nf++] = v;
   }
   uint8_t need = (type == 'V') ? 1 : 2;
-  if ((type != 'P' && type != 'W' && type != 'T' && type != 'V') || nf != need) { reject(); return; }
+  if ((type != 'P' && type != 'W' && type != 'T' && type != 'V' && type != 'O') || nf != need) { reject(); return; }
 
   uint32_t s = f[0];
   if (type == 'V') {                  // a new host session: re-anchor, pump off, say who we are
@@ -178,6 +197,10 @@ static void handleLine() {
   } else if (type == 'T') {
     if (f[1] < 5 || f[1] > 1000) { reject(); return; }
     periodMs = f[1];
+  } else if (type == 'O') {           // held only while pump commands keep the watchdog fed
+    if (f[1] & ~OUTPUTS) { reject(); return; }
+    outputs = f[1];
+    applyOutputs();
   } else {
     pumpMv = f[1] > PUMP_MAX_MV ? PUMP_MAX_MV : f[1];
     tripped = false;
@@ -216,6 +239,8 @@ void setup() {
   pinMode(PIN_PWM, OUTPUT);
   pinMode(PIN_IN1, OUTPUT);
   pinMode(PIN_IN2, OUTPUT);
+  pinMode(PIN_VALVE1, OUTPUT);
+  pinMode(PIN_INFLOW2, OUTPUT);
   digitalWrite(PIN_IN1, HIGH);        // one direction only: the pump fills tank 2
   digitalWrite(PIN_IN2, LOW);
   stopPump();
@@ -229,7 +254,8 @@ void loop() {
   wdt_reset();
   pollSerial();
   uint32_t now = millis();
-  if (!tripped && now - lastCmdMs > watchdogMs) stopPump();
+  // no valid P for watchdog_ms: pump off and outputs safe (also outputs set by an O while tripped)
+  if ((!tripped || outputs) && now - lastCmdMs > watchdogMs) stopPump();
   if ((int32_t)(now - nextMs) >= 0) {
     bool late = now - nextMs >= periodMs;
     if (late) nextMs = now;           // missed ticks are skipped, not sent in a burst
