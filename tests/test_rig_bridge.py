@@ -179,7 +179,7 @@ def test_short_realtime_run_of_the_rig_deploy_file(tmp_path):
     assert summary
     # The manifest has the firmware the board said in its hello, and the rig file's calibration.
     rig = summary["manifest"]["rigs"][0]
-    assert rig["plant_side"] == "rig" and rig["firmware"] == "1.0.0"
+    assert rig["plant_side"] == "rig" and rig["firmware"] == "1.1.0"  # the emulated board is a v2 board (firmware 1.1.0)
     assert rig["calibration"]["path"] == str(ROOT / "deploy" / "rig" / "emulated.toml")
     assert rig["calibration"]["h2"]["gain_cm_per_v"] == 8.5106
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
