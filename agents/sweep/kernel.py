@@ -5,7 +5,9 @@ pump safety (clamp, non-finite commands held at 0 V, overflow interlock) and eve
 streamed through :class:`agents.sweep.metrics.BatchMetrics` in time chunks (memory bounded by
 block × chunk, not by N or the run's length).
 
-Step order (that of :mod:`agents.simulate`, with the sweep's additions marked +)::
+Step order (that of :mod:`agents.simulate`, with the sweep's additions marked +; the last three
+lines are :func:`agents.loop.step`, the one closed-loop step, with the plant side's
+:class:`agents.plant.safety.SafetyBatch` under ``limits``)::
 
     for k in 0 .. N-1:
         y_k   = h_k + σ·n_k, then q·round(y_k/q) if q > 0          + sensors (n_k ~ N(0, 1))
@@ -14,7 +16,7 @@ Step order (that of :mod:`agents.simulate`, with the sweep's additions marked +)
         u_app = 0 if u_k is not finite or the interlock is on, else clip(u_k, u_min, u_max)
         h_k+1 = plant.step(h_k, u_app, dist_k, ...)               (the TRUE plant)
     interlock: on when max(y1, y2) >= overflow_cm, off when both < overflow_release_cm
-    (agents.plant.safety, rule 4, on the readings of sample k, as the plant agent applies it)
+    (agents.plant.safety, rule 4, on the readings y_k of sample k, as the plant agent applies it)
 
 The metrics see the readings y_k (what the plant side publishes, as in ``simulate`` and the
 metrics agent) and u_k as commanded; ``dry1_s`` / ``dry2_s`` count the true levels. Sensor
