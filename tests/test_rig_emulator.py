@@ -229,7 +229,7 @@ def test_outputs_close_the_valve_pour_into_tank_2_and_the_watchdog_makes_them_sa
     """Protocol v2 on the emulated board: valve closed -> no outflow from tank 1; inflow on -> the
     pour rate into tank 2; no pump command for watchdog_ms -> outputs safe, also an O sent while
     tripped is undone."""
-    _, link = emulator("period_ms=20", "watchdog_ms=300", "adc_bits=16", "h1={gain_cm_per_v=9.3458, noise_v=0}",
+    _, link = emulator("period_ms=20", "watchdog_ms=5000", "adc_bits=16", "h1={gain_cm_per_v=9.3458, noise_v=0}",
                        "h2={gain_cm_per_v=8.5106, noise_v=0}",
                        "pump_dead_zone_v=0", "inflow2_cm3_s=50", "plant.s2_scale=0", "initial.h1_cm=10",
                        "initial.h2_cm=0")  # tank 2's outlet shut: what is poured in stays
@@ -256,9 +256,13 @@ def test_outputs_close_the_valve_pour_into_tank_2_and_the_watchdog_makes_them_sa
         # 50 cm³/s in (a late tick under load makes the seq span shorter than the time: up to +25 %)
         assert 0.97 * 50 / s2 * dt < dh2 < 1.25 * 50 / s2 * dt, (dh2, dt)
         # the host goes silent: the board's watchdog puts the pump and the outputs in their safe state
+        # (5 s until now: a loaded test host answering late must not trip it before)
+        h.send(lambda q: p.SetWatchdog(q, 300))
         h.send(lambda q: p.OutputsCmd(q, p.OUTLET1_VALVE | p.INFLOW2))
+        h.send(lambda q: p.PumpCmd(q, 0))
         after = samples(h.frames(0.8))
-        assert after[0].outputs == p.OUTPUTS_ALL and after[-1].outputs == 0 and after[-1].status & p.WATCHDOG
+        assert p.OUTPUTS_ALL in [x.outputs for x in after[:5]]  # both on (the frames' next sample or so)
+        assert after[-1].outputs == 0 and after[-1].status & p.WATCHDOG
         tripped = [x for x in after if x.status & p.WATCHDOG]
         assert tripped and all(x.outputs == 0 for x in tripped)
         h.send(lambda q: p.OutputsCmd(q, p.INFLOW2))     # while tripped: undone at once

@@ -237,7 +237,7 @@ def test_outputs_drive_pins_22_23_and_the_watchdog_returns_them_to_safe(board):
     try:
         h.hello()
         h.send(lambda q: p.SetPeriod(q, 20))
-        h.send(lambda q: p.SetWatchdog(q, 200))
+        h.send(lambda q: p.SetWatchdog(q, 5000))  # a loaded host answers late: no trip until we go silent
         h.samples_n(10, pump_mv=0)
         h.send(lambda q: p.OutputsCmd(q, p.OUTLET1_VALVE))
         closed = h.samples_n(40, pump_mv=0)[3:]
@@ -248,6 +248,8 @@ def test_outputs_drive_pins_22_23_and_the_watchdog_returns_them_to_safe(board):
         assert poured[-1].adc2 >= poured[0].adc2 + 4         # 50 cm³/s into tank 2: ~0.27 cm in 1.9 s
         h.send(lambda q: p.OutputsCmd(q, p.OUTPUTS_ALL))
         h.samples_n(10, pump_mv=3000)
+        h.send(lambda q: p.SetWatchdog(q, 200))
+        h.send(lambda q: p.PumpCmd(q, 3000))
         after = h.samples_n(30)                              # the host goes silent
         assert after[-1].outputs == 0 and after[-1].pump_mv == 0 and after[-1].status & p.WATCHDOG
         h.send(lambda q: p.OutputsCmd(q, p.INFLOW2))         # while tripped: undone at once
