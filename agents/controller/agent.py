@@ -73,12 +73,16 @@ class LawShell:
         self.spec, gains = cfg.law_gains(scen)
         self.model, self.ts = coefficients(scen.model_params()), float(scen.ts_s)
         self.P = self.spec.prepare(gains, self.model, self.ts)
-        agent.serve_params(gains, validate=lambda g: self.spec.prepare(g, self.model, self.ts))
+        agent.serve_params(gains, validate=lambda g: self.spec.prepare(g, self.model, self.ts), on_set=self.on_gains)
         self.gains = gains
         self.state = None
         self.last_ref = None
         self._step, self._name, self._law = self.spec.step, agent.name, self.spec.name
         self._pump = self._ctrl = None
+
+    def on_gains(self, gains) -> None:
+        """On a parameter set (the law's gains, validated by its prepare): the law prepared anew."""
+        self.P = self.spec.prepare(gains, self.model, self.ts)
 
     def declare_publishers(self) -> None:
         self._pump = self.agent.publisher(Stream.PUMP, express=True)  # on the plant's critical path
@@ -88,9 +92,7 @@ class LawShell:
         """Levels k with reference k: a parameter set queued applies from here, the law steps,
         ``pump`` k goes out (first), then the ``controller`` internals."""
         k = lv.seq
-        new = self.agent.take_params(k, lv.t)
-        if new is not None:
-            self.P = self.spec.prepare(new, self.model, self.ts)
+        self.agent.take_params(k, lv.t)  # a set queued applies from this sample on (on_gains)
         if self.state is None:
             self.start(lv, ref)
         u, self.state, internals = self._step(lv, ref, self.state, self.P)

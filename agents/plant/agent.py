@@ -191,10 +191,9 @@ class PlantLoop:
                                    f"{a.deploy.lockstep.start_timeout_s} s")
         a.log.info("all of %s up: starting", sorted(wait_for))
 
-    def apply_params(self, seq: int, t: float) -> None:
-        new = self.agent.take_params(seq, t)
-        if new is not None:
-            self.safety.rules = rules_of(new, self.ts)
+    def on_limits(self, limits) -> None:
+        """On a parameter set (the ``[safety]`` limits, checked): the safety rules from it."""
+        self.safety.rules = rules_of(limits, self.ts)
 
     def end(self, wall_s: float, extra: dict) -> None:
         a = self.agent
@@ -239,7 +238,7 @@ class PlantLoop:
                 dispatch(item)
                 need_pump = need_pump and ctrl in self.alive
                 need_dist = need_dist and sched in self.alive
-            self.apply_params(k, t)
+            a.take_params(k, t)  # a set queued applies from this sample on (on_limits)
             u_cmd = pumps.get(k)
             if u_cmd is not None:
                 self.publish_events(safety.command(u_cmd, t), k, t)
@@ -300,7 +299,7 @@ class PlantLoop:
                 if a.stopping:
                     return
             self.now = time.perf_counter() - t0
-            self.apply_params(k, t)
+            a.take_params(k, t)  # a set queued applies from this sample on (on_limits)
             for s in [s for s in self.pump_rx if s in pub_at]:
                 latency.append(self.pump_rx.pop(s) - pub_at[s])
             u, evs = safety.output(self.now, self.m1, self.m2)
@@ -325,7 +324,7 @@ def body(agent: Agent) -> None:
         if not lim.overflow_cm < h_max_cm:
             raise ValueError(f"overflow_cm = {lim.overflow_cm} cm must be below h_max_cm = {h_max_cm} cm")
 
-    agent.serve_params(agent.deploy.safety, validate=below_brim)
+    agent.serve_params(agent.deploy.safety, validate=below_brim, on_set=loop.on_limits)
     loop.declare()
     cfg = agent.config
     wait_for = list(cfg.wait_for) if cfg.wait_for is not None else \

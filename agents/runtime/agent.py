@@ -13,6 +13,11 @@ calls ``body(agent)`` with the session open. :class:`Agent` gives the body:
   never decode: they only hand the bytes off (a full inbox drops and counts);
 - ``agent.watch(other_agent)``: liveliness of another agent (history on), as ``("alive", name,
   bool)`` items in the inbox;
+- declared handlers, the shell of an agent (what to do on which stream): ``agent.on(Stream.X,
+  handler)`` (each sample decoded), ``agent.on_pair(Stream.LEVELS, Stream.REFERENCE, handler,
+  wait_s=...)`` ("on levels k with reference k", :mod:`agents.core.pairing`),
+  ``agent.on_alive(name, handler)``, ``agent.on_item(tag, handler)``, ``serve_params(...,
+  on_set=handler)``; ``agent.serve()`` is the loop that hands each item to its handler;
 - ``agent.params``: a :class:`ParamStore` answering ``twotank/<rig>/params/<agent>``;
 - ``agent.event(kind, message, ...)``: an Event on ``twotank/<rig>/events``;
 - ``agent.ready()``: declares the liveliness token ``twotank/<rig>/alive/<agent>`` — call it
@@ -215,6 +220,7 @@ class Agent:
         self.inbox = Inbox()
         self.stop_event = threading.Event()
         self.params: ParamStore | None = None
+        self._on_set: Callable[[Any], Any] | None = None  # serve_params' on_set
         self._decls: list[Any] = []
         self._polled: list[tuple[str, Any]] = []
         self._pubs: dict[Stream, zenoh.Publisher] = {}
@@ -328,12 +334,14 @@ class Agent:
             keys.alive(rig or self.rig, agent_name), on_token, history=True))
 
     def serve_params(self, value: msgspec.Struct, validate: Callable[[Any], None] | None = None,
-                     readonly: tuple[str, ...] = ()) -> ParamStore:
+                     readonly: tuple[str, ...] = (), on_set: Callable[[Any], Any] | None = None) -> ParamStore:
         """Declare ``twotank/<rig>/params/<agent>``: a query without payload gets the parameters
         as JSON; a query whose payload is a JSON object sets them (validated; an error reply
-        names the bad key or value and nothing changes)."""
+        names the bad key or value and nothing changes). ``on_set(new)``: on a parameter set,
+        called by :meth:`take_params` at the sample boundary where it applies."""
         store = ParamStore(value, validate, readonly)
         self.params = store
+        self._on_set = on_set
         key = keys.params(self.rig, self.name)
         log = self.log
 
@@ -363,8 +371,9 @@ class Agent:
         return store
 
     def take_params(self, seq: int = 0, t: float = 0.0) -> msgspec.Struct | None:
-        """At a sample boundary: the new parameters if a set arrived (and publish the
-        ``param.set`` event stamped with this sample), else None."""
+        """At a sample boundary: the new parameters if a set arrived (then ``on_set(new)`` of
+        :meth:`serve_params` is called and the ``param.set`` event stamped with this sample
+        published), else None."""
         if self.params is None:
             return None
         got = self.params.take()
@@ -372,6 +381,8 @@ class Agent:
             return None
         new, changes = got
         data = {k: (v if isinstance(v, (int, float, str, bool)) else json.dumps(v)) for k, v in changes.items()}
+        if self._on_set is not None:
+            self._on_set(new)
         self.event("param.set", f"parameters changed from sample {seq}: {changes}", seq=seq, t=t, data=data)
         return new
 
