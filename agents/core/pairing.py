@@ -30,6 +30,7 @@ class SeqJoin:
         self.buffers: dict[str, dict[int, Any]] = {s: {} for s in streams}
         self.floor = 0
         self.limit = limit
+        self._pops = tuple(b.pop for b in self.buffers.values())
 
     def add(self, stream: str, seq: int, value: Any) -> bool:
         """Keep ``value`` as ``stream``'s sample ``seq``; False (dropped) if ``seq`` is below the floor."""
@@ -67,14 +68,21 @@ class SeqJoin:
 
     def done(self, seq: int) -> None:
         """Samples up to ``seq`` are handled: forget them (and drop any that still arrive)."""
-        old, self.floor = self.floor, max(self.floor, seq + 1)
-        if self.floor - old > 64:  # a jump (a start mid-run): sweep the buffers once
+        old, new = self.floor, seq + 1
+        if new <= old:
+            return
+        self.floor = new
+        if new - old == 1:  # the usual case, once per sample: one seq out of each stream
+            for pop in self._pops:
+                pop(old, None)
+            return
+        if new - old > 64:  # a jump (a start mid-run): sweep the buffers once
             for buf in self.buffers.values():
-                for s in [s for s in buf if s < self.floor]:
+                for s in [s for s in buf if s < new]:
                     del buf[s]
             return
-        for buf in self.buffers.values():  # the usual case: one sample done, O(1)
-            for s in range(old, self.floor):
+        for buf in self.buffers.values():
+            for s in range(old, new):
                 buf.pop(s, None)
 
     def __len__(self) -> int:
@@ -114,6 +122,22 @@ class LeadJoin:
         """Keep ``msg`` as ``stream``'s sample ``msg.seq``."""
         self.join.add(stream, msg.seq, msg)
 
+    def adder(self, stream: str) -> Callable[[Any], None]:
+        """``add`` bound to ``stream``, without the indirections (once per sample, on a lock-step
+        step's critical path): ``adder("reference")(msg)`` is ``add("reference", msg)``."""
+        buf, join, limit = self.join.buffers[stream], self.join, self.join.limit
+
+        def add(msg: Any) -> None:
+            seq = msg.seq
+            if seq < join.floor:
+                return
+            buf[seq] = msg
+            if limit is not None and len(buf) > limit:
+                for s in sorted(buf)[:len(buf) // 2]:
+                    del buf[s]
+
+        return add
+
     def wait(self, idle: float) -> float:
         """Seconds until the oldest queued lead's wait is over (0: now), ``idle`` if none."""
         if not self.queue:
@@ -123,12 +147,16 @@ class LeadJoin:
     def flush(self) -> None:
         """Answer every queued lead whose samples are in (or whose wait is over), in order."""
         q, bufs = self.queue, self._bufs
+        one = bufs[0] if len(bufs) == 1 else None  # the usual case (levels with reference): no loop
         while q:
             msg, arrived = q[0]
             k = msg.seq
-            if all(k in b for b in bufs):
+            if (k in one) if one is not None else all(k in b for b in bufs):
                 q.popleft()
-                self.on_match(msg, *[b.pop(k) for b in bufs])
+                if one is not None:
+                    self.on_match(msg, one.pop(k))
+                else:
+                    self.on_match(msg, *[b.pop(k) for b in bufs])
                 continue
             if self.clock() - arrived < self.wait_s:
                 return  # wait for the others of sample k

@@ -29,7 +29,6 @@ calls ``body(agent)`` with the session open. :class:`Agent` gives the body:
 from __future__ import annotations
 
 import argparse
-import functools
 import gc
 import json
 import logging
@@ -228,6 +227,7 @@ class Agent:
         self._handlers: dict[str, Callable[..., Any]] = {}  # inbox tag -> handler(a, b)
         self._alive: dict[str | None, Callable[[str, bool], Any]] = {}  # agent name (None: any) -> handler
         self._joins: list[LeadJoin] = []  # on_pair's, answered by serve()
+        self._handlers[ALIVE] = self._on_alive_item
         self.bad_messages = 0  #: undecodable samples the handlers of on() did not get
         mode = args.mode or self.deploy.zenoh.mode
         if self.deploy.mode == "lockstep":  # CPU placement serves the lock-step step's latency only
@@ -435,7 +435,7 @@ class Agent:
         join = LeadJoin([s.value for s in others], handler, wait_s, on_missing)
         self.on(lead, join.lead, batched=batched)
         for s in others:
-            self.on(s, functools.partial(join.add, s.value), batched=batched)
+            self.on(s, join.adder(s.value), batched=batched)
         self._joins.append(join)
         return join
 
@@ -453,16 +453,18 @@ class Agent:
         self._alive[name] = handler
 
     def dispatch(self, item: tuple | None) -> Any:
-        """Hand one inbox item to its handler (None, a wake-up or an unhandled tag: nothing);
-        returns what the handler returned."""
+        """Hand one inbox item ``(tag, a, b, ...)`` to its handler, ``handler(a, b, ...)`` (None, a
+        wake-up or an unhandled tag: nothing); returns what the handler returned."""
         if item is None:
             return None
-        tag = item[0]
-        if tag == ALIVE:
-            h = self._alive.get(item[1]) or self._alive.get(None)
-            return h(item[1], item[2]) if h is not None else None
-        h = self._handlers.get(tag)
-        return h(*item[1:]) if h is not None else None
+        h = self._handlers.get(item[0])
+        if h is None:
+            return None
+        return h(item[1], item[2]) if len(item) == 3 else h(*item[1:])
+
+    def _on_alive_item(self, name: str, up: bool) -> Any:
+        h = self._alive.get(name) or self._alive.get(None)
+        return h(name, up) if h is not None else None
 
     def serve(self, timeout: float = 0.5, idle: Callable[[], Any] | None = None,
               until: Callable[[], bool] | None = None) -> None:
