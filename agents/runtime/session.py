@@ -29,7 +29,6 @@ from pathlib import Path
 import zenoh
 
 from agents.runtime.deploy import ZenohConfig
-from agents.runtime.secrets import load_credentials, zenoh_auth_json
 from twotank_msgs import MAX_BYTES, keys
 from twotank_msgs.keys import Stream
 
@@ -138,6 +137,10 @@ def _secure(conf: zenoh.Config, zc: ZenohConfig, kind: str, name: str) -> None:
     """Credentials file and TLS files of ``zc`` (``{kind}``/``{name}`` filled in) into ``conf``."""
     fill = lambda s: s.replace("{kind}", kind).replace("{name}", name)  # noqa: E731
     if zc.credentials:
+        # lazy: agents.runtime.secrets (stdlib secrets, hmac, hashlib, random) is ~5 ms of every
+        # agent's start-up (best of 5 runs), and only a deploy with credentials needs it
+        from agents.runtime.secrets import load_credentials, zenoh_auth_json
+
         conf.insert_json5("transport/auth/usrpwd", zenoh_auth_json(load_credentials(fill(zc.credentials))))
     if zc.tls_ca:
         conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(fill(zc.tls_ca)))
