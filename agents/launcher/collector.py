@@ -59,7 +59,8 @@ class Collector:
         self.bytes = {"trace": 0, "events": 0}  #: raw payload bytes kept
         self.limit = {"trace": MAX_TRACE_BYTES, "events": MAX_EVENT_BYTES}
         self.dropped: dict[str, int] = {}  #: "<rig>/<stream>" -> samples not kept (bound reached, oversized)
-        self._levels, self._metrics = Decoder("levels"), Decoder("metrics")
+        self.finished: set[Key] = set()  #: recorders whose ``recorder.finished`` event is in, (rig, name)
+        self._levels, self._metrics, self._events = Decoder("levels"), Decoder("metrics"), Decoder("events")
 
     def listen(self, session: zenoh.Session, rigs: list[str]) -> list[Any]:
         """Subscribe to every rig's :data:`STREAMS` and to every liveliness token, then declare the
@@ -113,6 +114,15 @@ class Collector:
             for b in got:
                 if self._metrics.decode(b).final:
                     self.final_metrics[rig] = b
+        elif stream == "events":
+            for b in got:
+                if b"recorder.finished" in b:
+                    try:
+                        ev = self._events.decode(b)
+                    except BadMessage:
+                        continue
+                    if ev.kind == "recorder.finished":
+                        self.finished.add((rig, ev.source))
 
     def on_alive(self, sample) -> None:
         """The liveliness subscriber's callback: a token up or gone (``twotank/<rig>/alive/<name>``)."""

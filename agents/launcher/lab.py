@@ -10,7 +10,7 @@ import threading
 import time
 import traceback
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from agents.core.config import ConfigError
 from agents.launcher.collector import Collector
@@ -35,14 +35,16 @@ def open_trace_session(loaded: Loaded, topo: Topology):
 class Run:
     """The state of one run that every end needs: where it writes, what it collected, its processes."""
 
-    def __init__(self, loaded: Loaded, overrides: list[str], out: Path, host: str | None, manifest: dict):
+    def __init__(self, loaded: Loaded, overrides: list[str], out: Path, host: str | None,
+                 make_manifest: Callable[[], dict]):
         self.loaded, self.overrides, self.host = loaded, overrides, host
         self.out = Path(out).resolve()  # the caller's working directory: the agents run from the install root
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "logs").mkdir(exist_ok=True)
         self.t_started = time.time() - 1.0  # recording files modified after this are the run's
-        self.manifest = manifest
-        self.manifest_path = write_manifest(self.out / "manifest.json", manifest)  # before any agent starts
+        self.make_manifest = make_manifest
+        self.manifest: dict | None = None
+        self.manifest_path = self.out / "manifest.json"
         self.stop = threading.Event()
         self.col = Collector([r.name for r in loaded.deploy.rigs])
         self.sup: Supervisor | None = None
@@ -50,12 +52,19 @@ class Run:
         self.decls: list[Any] = []
         self.t_run: float | None = None  # when every agent was up
 
+    def write_manifest(self) -> None:
+        if self.manifest is None:
+            self.manifest = self.make_manifest()
+            write_manifest(self.manifest_path, self.manifest)
+
     def go(self, progress: bool) -> None:
         """Start everything and run to the end (raises RunEnded / ConfigError on another end)."""
         topo = plan(self.loaded)
         self.sup = Supervisor(self.loaded, topo, self.overrides, self.out, self.col, self.stop, self.host,
                               self.manifest_path)
-        self.sup.start_router()
+        self.sup.spawn_router()
+        self.write_manifest()  # while the router starts; before any agent (the recorders read it)
+        self.sup.wait_router()
         self.session = self.sup.session = open_trace_session(self.loaded, topo)
         self.decls = self.col.listen(self.session, self.sup.rigs)
         for a in local_agents(self.loaded, self.host):
@@ -72,10 +81,14 @@ class Run:
         if self.sup is not None:
             self.sup.stop()
         try:
-            time.sleep(0.05)
+            time.sleep(0.01)  # what the last agents sent, from the session's receive thread to its channels
             self.col.drain()
         except Exception:  # noqa: BLE001 (a session already gone: write what was collected)
             pass
+        try:  # every end has one (also a run that ended before it was written)
+            self.write_manifest()
+        except Exception as e:  # noqa: BLE001 (the summary and the traces matter more)
+            print(f"twotank run: could not write the manifest: {e}", file=sys.stderr)
         try:  # every end: the summary, the traces (what was captured) and the state of the recording
             write_outputs(self.loaded, self.col, self.out, status, wall, self.t_started, self.manifest)
         except Exception as e:  # noqa: BLE001 (never lose events.jsonl to a failing summary)
@@ -97,9 +110,8 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
     ``command``: for the run's manifest. The exit code: 0 completed, 1 aborted (an agent lost or
     not up, a stall, the router), 2 a configuration error, 130 interrupted."""
     started = time.time()
-    manifest = build_manifest(loaded, overrides=overrides, operator=operator, notes=notes, started=started,
-                              command=command, host=host)
-    r = Run(loaded, overrides, out, host, manifest)
+    r = Run(loaded, overrides, out, host, lambda: build_manifest(
+        loaded, overrides=overrides, operator=operator, notes=notes, started=started, command=command, host=host))
     old = {s: signal.signal(s, lambda *_: r.stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     status, rc = "aborted: the launcher failed", 1  # what summary.json says, whatever the end
     try:

@@ -9,9 +9,11 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 RECORDER_MAX_WAIT_S = 600.0  #: the longest the launcher waits for a recorder to finish its files, s
 STOP_GRACE_S = 5.0  #: after SIGTERM, how long an agent or the router gets before SIGKILL, s
+RECORDER_LINGER_S = 0.2  #: at most this long after the recorders exit, for their last event to get out, s
 
 #: What ``twotank router`` prints once its session is open and listening (agents.runtime.router).
 ROUTER_READY = b"router listening on"
@@ -71,13 +73,15 @@ def wait_listening(router: Proc, timeout_s: float, stop: threading.Event | None 
     return False
 
 
-def stop_all(procs: list[Proc], grace_s: float = STOP_GRACE_S, recorder_wait_s: float = RECORDER_MAX_WAIT_S) -> None:
+def stop_all(procs: list[Proc], grace_s: float = STOP_GRACE_S, recorder_wait_s: float = RECORDER_MAX_WAIT_S,
+             settled: Callable[[], bool] | None = None) -> None:
     """SIGTERM every live process, wait up to ``grace_s``, SIGKILL what is left (by pid), reap all;
     phase by phase (:data:`STOP_AGENT`, then :data:`STOP_RECORDER`, then :data:`STOP_ROUTER`): a
     recorder stopped after the agents has already seen every other token go away, so it need not
     linger for them, and the router goes last. A recorder is not given a fixed grace: it is waited
     for while it writes what it has (saying so every 5 s), up to ``recorder_wait_s``; the router
-    stays up meanwhile, so its ``recorder.finished`` gets out."""
+    stays up meanwhile, and after the recorders exit until ``settled()`` says their last event
+    (``recorder.finished``) is in, at most RECORDER_LINGER_S (all of it without ``settled``)."""
     for phase in sorted({p.stop_phase for p in procs}):
         group = [p for p in procs if p.stop_phase == phase]
         for p in group:
@@ -88,7 +92,13 @@ def stop_all(procs: list[Proc], grace_s: float = STOP_GRACE_S, recorder_wait_s: 
         for p in group:
             _reap(p, deadline, t0 if patient else None)
         if patient and group:
-            time.sleep(0.2)  # its last event (recorder.finished) through the router before the router stops
+            _linger(settled, RECORDER_LINGER_S)  # their last event through the router before it stops
+
+
+def _linger(settled: Callable[[], bool] | None, limit_s: float) -> None:
+    end = time.monotonic() + limit_s
+    while time.monotonic() < end and not (settled is not None and settled()):
+        time.sleep(0.005)
 
 
 def _terminate(p: Proc) -> None:

@@ -74,6 +74,7 @@ class Supervisor:
         self.n_of = {r: loaded.scenarios[r].n_samples for r in self.rigs}
         self.ts_of = {r: loaded.scenarios[r].ts_s for r in self.rigs}
         self._n_gone = 0
+        self.router: Proc | None = None
         # After a death, the plants get a few periods to act on it (pump 0, events) before the stop.
         self.grace_s = max(1.0, 5 * max(self.ts_of.values()))
 
@@ -84,14 +85,19 @@ class Supervisor:
             say(msg)
             raise RunEnded(130, "interrupted")
 
-    def start_router(self) -> None:
-        """Start the router of the topology (if it has one) and wait until it listens."""
-        if self.topo.router_argv is None:
+    def spawn_router(self) -> None:
+        """Start the router of the topology, if it has one (:meth:`wait_router` waits for it)."""
+        if self.topo.router_argv is not None:
+            self.router = Proc("router", self.topo.router_argv, self.out / "logs" / "router.log", self.env,
+                               stop_phase=STOP_ROUTER)
+            self.procs.append(self.router)
+
+    def wait_router(self) -> None:
+        """Wait until the router started by :meth:`spawn_router` listens."""
+        router = self.router
+        if router is None:
             return
         timeout = self.loaded.deploy.lockstep.start_timeout_s
-        router = Proc("router", self.topo.router_argv, self.out / "logs" / "router.log", self.env,
-                      stop_phase=STOP_ROUTER)
-        self.procs.append(router)
         if wait_listening(router, timeout, self.stop_requested):
             return
         self._interrupted("twotank run: interrupted while starting")
@@ -231,9 +237,14 @@ class Supervisor:
         raise RunEnded(1, status)
 
     def stop(self) -> None:
-        """Stop every process, in phases (:func:`agents.launcher.procs.stop_all`)."""
-        stop_all(self.procs)
+        """Stop every process, in phases (:func:`agents.launcher.procs.stop_all`); the router once
+        every recorder's ``recorder.finished`` is in."""
+        stop_all(self.procs, settled=self._recorders_finished)
         self.procs.clear()
+
+    def _recorders_finished(self) -> bool:
+        self.col.drain()
+        return {k for k in self.agent_procs if self.entries[k].spec.stops_last} <= self.col.finished
 
 
 class EndWatch:
