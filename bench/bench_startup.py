@@ -7,8 +7,10 @@ negligible). Times are from the exec of the command (wall clock), read from what
 the router's log line "router listening" (polled every 5 ms), each agent's log ("session open",
 "up", "SIGTERM: stopping", "closed"; stamped to the ms), the launcher's "agents up" line, the
 plant's ``run.end`` event, and the command's exit. Floors, in the same run: ``python -c pass``
-(an interpreter's start), and one process that imports zenoh and opens a client session to an
-already-listening router (what one agent alone needs before its token can be up).
+(an interpreter's start), one process that imports zenoh, opens a client session to an
+already-listening router and declares a token, and one agent alone (``twotank agent scheduler``,
+``twotank agent recorder``: exec → its token up, the router already listening): a lab cannot be up
+before its slowest agent alone would be.
 
 Targets (issue 11): exec → every agent up ≤ 1.5 s; last sample → exit (teardown) ≤ 1 s. The machine
 may be shared: read the ratios to the floors, which come from the same run.
@@ -123,10 +125,29 @@ def one_run(deploy: str) -> dict[str, float]:
     return marks
 
 
+def agent_alone(kind: str, ep: str, out: str) -> float:
+    """Seconds from the exec of ``twotank agent KIND`` (deploy/paper-nominal.toml, rig nominal) to
+    its "up" line, with a router already listening at ``ep`` and nothing else running."""
+    args = [sys.executable, "-m", "agents.cli", "agent", kind, "--config", "deploy/paper-nominal.toml", "--rig",
+            "nominal", "--name", kind, "--connect", ep] + (["--out", out] if kind == "recorder" else [])
+    t0 = time.time()
+    p = subprocess.Popen(args, cwd=ROOT, env=dict(ENV, PYTHONUNBUFFERED="1"), stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in p.stdout:
+            if ": up: " in line:
+                return time.time() - t0
+        raise RuntimeError(f"twotank agent {kind} exited before coming up")
+    finally:
+        p.terminate()
+        p.communicate(timeout=30)
+
+
 def floors(n: int) -> dict[str, float]:
     """Medians over ``n``: an interpreter's start; import zenoh + open a client session to a router
-    that already listens + declare a token."""
-    py, sess = [], []
+    that already listens + declare a token; one agent alone (the scheduler, the recorder), exec to
+    its token up."""
+    py, sess, sched, rec = [], [], [], []
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     router = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep], cwd=ROOT, env=ENV,
@@ -140,10 +161,14 @@ def floors(n: int) -> dict[str, float]:
             t0 = time.time()
             out = subprocess.run([sys.executable, "-c", ONE_SESSION, ep], check=True, capture_output=True, text=True)
             sess.append(float(out.stdout.split()[0]) - t0)
+            with tempfile.TemporaryDirectory() as d:
+                sched.append(agent_alone("scheduler", ep, d))
+                rec.append(agent_alone("recorder", ep, d))
     finally:
         router.terminate()
         router.wait(10)
-    return {"python -c pass": statistics.median(py), "one client session + token": statistics.median(sess)}
+    return {"python -c pass": statistics.median(py), "one client session + token": statistics.median(sess),
+            "scheduler alone": statistics.median(sched), "recorder alone": statistics.median(rec)}
 
 
 def main() -> int:
@@ -155,9 +180,11 @@ def main() -> int:
           f"machine shows in the absolute figures; the ratios come from this same run)")
     fl = floors(args.runs)
     runs = [one_run(args.deploy) for _ in range(args.runs)]
-    fl.update(floors(args.runs))  # again after the runs: the load may have changed
-    base = fl["one client session + token"]
-    print(f"\nfloors (median of {args.runs}): " + ", ".join(f"{k} {v:.2f} s" for k, v in fl.items()))
+    after = floors(args.runs)  # again after the runs: the load may have changed
+    fl = {k: min(v, after[k]) for k, v in fl.items()}
+    base = fl["recorder alone"]
+    print(f"\nfloors (the lower of two medians of {args.runs}, before and after the runs): "
+          + ", ".join(f"{k} {v:.2f} s" for k, v in fl.items()))
     print(f"\n`twotank run {args.deploy} --set duration_s=1`, s after exec: median (min .. max) over {args.runs} runs")
     keys = ["router spawned", "router listening", "first agent session open", "last agent session open",
             "last agent token up", "agents up", "last sample (run.end)", "first SIGTERM", "last agent closed", "exit"]
@@ -167,8 +194,8 @@ def main() -> int:
             print(f"  {k:28s} {statistics.median(vals):6.2f}  ({min(vals):.2f} .. {max(vals):.2f})")
     up = [r["agents up"] for r in runs]
     down = [r["exit"] - r["last sample (run.end)"] for r in runs]
-    print(f"\n  exec -> agents up: {statistics.median(up):.2f} s = {statistics.median(up) / base:.2f}x one session's "
-          f"start (target <= 1.5 s)")
+    print(f"\n  exec -> agents up: {statistics.median(up):.2f} s = {statistics.median(up) / base:.2f}x the recorder "
+          f"alone, {statistics.median(up) / fl['scheduler alone']:.2f}x the scheduler alone (target <= 1.5 s)")
     print(f"  last sample -> exit (teardown): {statistics.median(down):.2f} s (target <= 1 s)")
     print(f"\nload average at end {os.getloadavg()[0]:.2f}")
     return 0
