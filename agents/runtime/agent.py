@@ -13,6 +13,11 @@ calls ``body(agent)`` with the session open. :class:`Agent` gives the body:
   never decode: they only hand the bytes off (a full inbox drops and counts);
 - ``agent.watch(other_agent)``: liveliness of another agent (history on), as ``("alive", name,
   bool)`` items in the inbox;
+- declared handlers, the shell of an agent (what to do on which stream): ``agent.on(Stream.X,
+  handler)`` (each sample decoded), ``agent.on_pair(Stream.LEVELS, Stream.REFERENCE, handler,
+  wait_s=...)`` ("on levels k with reference k", :mod:`agents.core.pairing`),
+  ``agent.on_alive(name, handler)``, ``agent.on_item(tag, handler)``, ``serve_params(...,
+  on_set=handler)``; ``agent.serve()`` is the loop that hands each item to its handler;
 - ``agent.params``: a :class:`ParamStore` answering ``twotank/<rig>/params/<agent>``;
 - ``agent.event(kind, message, ...)``: an Event on ``twotank/<rig>/events``;
 - ``agent.ready()``: declares the liveliness token ``twotank/<rig>/alive/<agent>`` — call it
@@ -24,7 +29,6 @@ calls ``body(agent)`` with the session open. :class:`Agent` gives the body:
 from __future__ import annotations
 
 import argparse
-import functools
 import gc
 import json
 import logging
@@ -215,6 +219,7 @@ class Agent:
         self.inbox = Inbox()
         self.stop_event = threading.Event()
         self.params: ParamStore | None = None
+        self._on_set: Callable[[Any], Any] | None = None  # serve_params' on_set
         self._decls: list[Any] = []
         self._polled: list[tuple[str, Any]] = []
         self._pubs: dict[Stream, zenoh.Publisher] = {}
@@ -222,6 +227,7 @@ class Agent:
         self._handlers: dict[str, Callable[..., Any]] = {}  # inbox tag -> handler(a, b)
         self._alive: dict[str | None, Callable[[str, bool], Any]] = {}  # agent name (None: any) -> handler
         self._joins: list[LeadJoin] = []  # on_pair's, answered by serve()
+        self._handlers[ALIVE] = self._on_alive_item
         self.bad_messages = 0  #: undecodable samples the handlers of on() did not get
         mode = args.mode or self.deploy.zenoh.mode
         if self.deploy.mode == "lockstep":  # CPU placement serves the lock-step step's latency only
@@ -328,12 +334,14 @@ class Agent:
             keys.alive(rig or self.rig, agent_name), on_token, history=True))
 
     def serve_params(self, value: msgspec.Struct, validate: Callable[[Any], None] | None = None,
-                     readonly: tuple[str, ...] = ()) -> ParamStore:
+                     readonly: tuple[str, ...] = (), on_set: Callable[[Any], Any] | None = None) -> ParamStore:
         """Declare ``twotank/<rig>/params/<agent>``: a query without payload gets the parameters
         as JSON; a query whose payload is a JSON object sets them (validated; an error reply
-        names the bad key or value and nothing changes)."""
+        names the bad key or value and nothing changes). ``on_set(new)``: on a parameter set,
+        called by :meth:`take_params` at the sample boundary where it applies."""
         store = ParamStore(value, validate, readonly)
         self.params = store
+        self._on_set = on_set
         key = keys.params(self.rig, self.name)
         log = self.log
 
@@ -363,8 +371,9 @@ class Agent:
         return store
 
     def take_params(self, seq: int = 0, t: float = 0.0) -> msgspec.Struct | None:
-        """At a sample boundary: the new parameters if a set arrived (and publish the
-        ``param.set`` event stamped with this sample), else None."""
+        """At a sample boundary: the new parameters if a set arrived (then ``on_set(new)`` of
+        :meth:`serve_params` is called and the ``param.set`` event stamped with this sample
+        published), else None."""
         if self.params is None:
             return None
         got = self.params.take()
@@ -372,6 +381,8 @@ class Agent:
             return None
         new, changes = got
         data = {k: (v if isinstance(v, (int, float, str, bool)) else json.dumps(v)) for k, v in changes.items()}
+        if self._on_set is not None:
+            self._on_set(new)
         self.event("param.set", f"parameters changed from sample {seq}: {changes}", seq=seq, t=t, data=data)
         return new
 
@@ -424,7 +435,7 @@ class Agent:
         join = LeadJoin([s.value for s in others], handler, wait_s, on_missing)
         self.on(lead, join.lead, batched=batched)
         for s in others:
-            self.on(s, functools.partial(join.add, s.value), batched=batched)
+            self.on(s, join.adder(s.value), batched=batched)
         self._joins.append(join)
         return join
 
@@ -442,16 +453,18 @@ class Agent:
         self._alive[name] = handler
 
     def dispatch(self, item: tuple | None) -> Any:
-        """Hand one inbox item to its handler (None, a wake-up or an unhandled tag: nothing);
-        returns what the handler returned."""
+        """Hand one inbox item ``(tag, a, b, ...)`` to its handler, ``handler(a, b, ...)`` (None, a
+        wake-up or an unhandled tag: nothing); returns what the handler returned."""
         if item is None:
             return None
-        tag = item[0]
-        if tag == ALIVE:
-            h = self._alive.get(item[1]) or self._alive.get(None)
-            return h(item[1], item[2]) if h is not None else None
-        h = self._handlers.get(tag)
-        return h(*item[1:]) if h is not None else None
+        h = self._handlers.get(item[0])
+        if h is None:
+            return None
+        return h(item[1], item[2]) if len(item) == 3 else h(*item[1:])
+
+    def _on_alive_item(self, name: str, up: bool) -> Any:
+        h = self._alive.get(name) or self._alive.get(None)
+        return h(name, up) if h is not None else None
 
     def serve(self, timeout: float = 0.5, idle: Callable[[], Any] | None = None,
               until: Callable[[], bool] | None = None) -> None:

@@ -31,6 +31,7 @@ import hashlib
 import json
 import socket
 import subprocess
+import time
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -38,6 +39,8 @@ import msgspec
 
 from agents.core.config import ConfigError, apply_overrides, read_toml
 from agents.runtime.deploy import _resolve_scenario, split_overrides
+from agents.scenario import find
+from twotank_msgs import SCHEMA_VERSION
 
 MANIFEST_VERSION = 1
 MAX_EMBED_BYTES = 256 << 10  #: files up to this size are embedded whole (their text), bytes
@@ -47,6 +50,8 @@ UNKNOWN = "unknown"
 
 def project_version() -> str:
     """The installed distribution's version (``twotank-lab``), "unknown" if not installed."""
+    # lazy: importlib.metadata costs ~25 ms of start-up, and only building a manifest needs it
+    # (the recorder agent imports this module for reading one)
     from importlib.metadata import PackageNotFoundError, version
 
     try:
@@ -90,8 +95,6 @@ def _ref(entry: dict[str, Any] | None) -> dict[str, Any] | None:
 
 
 def _scenario_path(loaded, rig) -> Path:
-    from agents.scenario import find
-
     return find(_resolve_scenario(rig.scenario or loaded.deploy.scenario, Path(loaded.path).parent)).resolve()
 
 
@@ -190,8 +193,6 @@ def build_manifest(loaded, *, overrides: Iterable[str] = (), operator: str = "",
     ``--set`` ``overrides``, by ``operator`` with ``notes``, started at ``started`` (Unix s;
     default now); ``host``: the ``twotank run --host`` of a lab across hosts (None: every agent
     here). JSON-ready builtins (see the module docstring for every field)."""
-    from twotank_msgs import SCHEMA_VERSION
-
     started = float(started) if started is not None else _now()
     here = socket.gethostname()
     files: dict[str, dict] = {}
@@ -211,8 +212,6 @@ def build_manifest(loaded, *, overrides: Iterable[str] = (), operator: str = "",
 
 
 def _now() -> float:
-    import time
-
     return time.time()
 
 
