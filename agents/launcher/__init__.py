@@ -11,6 +11,8 @@
    declares the token ``twotank/<rig>/alive/launcher`` of each rig (the plants wait for it: nothing
    is missed), and starts every agent as its own OS process: ``python -m agents.cli agent KIND
    --config DEPLOY --rig RIG --name NAME --connect ENDPOINT [--set ...]`` (its log in ``DIR/logs/``).
+   Via a router, the recorders are started already while the router starts: they are the slowest
+   to come up (Rerun's import), and they publish nothing the trace needs before the plants start.
 4. Waits until every agent's liveliness token is up, runs to the end (every plant has published
    its last sample, every metrics agent its final metrics) with a progress bar on stderr (sim
    time, × real time, ETA; plain lines when stderr is not a tty, :mod:`.progress`).

@@ -64,11 +64,16 @@ class Run:
                               self.manifest_path)
         self.sup.spawn_router()
         self.write_manifest()  # while the router starts; before any agent (the recorders read it)
+        local = local_agents(self.loaded, self.host)
+        early = [a for a in local if a.spec.stops_last and not topo.peer]
+        for a in early:  # the slowest to come up (Rerun's import): it starts while the router does
+            self.sup.spawn(a)
         self.sup.wait_router()
         self.session = self.sup.session = open_trace_session(self.loaded, topo)
         self.decls = self.col.listen(self.session, self.sup.rigs)
-        for a in local_agents(self.loaded, self.host):
-            self.sup.spawn(a)
+        for a in local:
+            if a not in early:
+                self.sup.spawn(a)
         self.sup.wait_up()
         print(f"twotank run: {len(self.sup.entries)} agents up on {len(self.sup.rigs)} rig(s) "
               f"({topo.describe()}); {self.loaded.deploy.mode}", file=sys.stderr)
