@@ -15,7 +15,7 @@ Disturbances the rig applies itself — a valve or an auxiliary inflow driven by
 (protocol v2 outputs, the rig file's ``outputs``) — are shown as "by the rig (OUTPUT)" and need
 no marks: the console learns which from the bridge's ``serial.connected`` event (``data.outputs``,
 the outputs applied on the board connected, comma-separated), and the bridge's ``output.on``/``output.off``
-events say when they happened.
+events say when they happened (shown in the marked columns).
 
 ``--script "start@150,end@155"`` makes the marks by itself when experiment time reaches each
 offset (tests, rehearsals); ``--plain`` prints plain frames (pipes); the console ends after the
@@ -102,6 +102,19 @@ class Console:
         outputs = [o for o in outputs.split(",") if o]
         for p in self.plan:
             p.by = output_for(p.event, outputs) if p.event is not None else None
+
+    def on_output(self, ev: Event) -> None:
+        """The bridge's ``output.on`` / ``output.off``: when the rig really applied a disturbance
+        (shown in the marked columns; ``data.index`` names it)."""
+        i = ev.data.get("index")
+        if ev.kind not in ("output.on", "output.off") or not isinstance(i, int) or not 0 <= i < len(self.plan):
+            return
+        p = self.plan[i]
+        if ev.kind == "output.on":
+            p.marked_start = ev.t
+        else:
+            p.marked_end = ev.t
+        self.log = (self.log + [f"t {ev.t:8.1f}  {ev.source}: {ev.message}"])[-6:]
 
     def on_mark(self, ev: Event) -> None:
         """A mark seen on the bus (ours echoed, or another console's)."""
@@ -322,6 +335,8 @@ def _loop(session, con: Console, script: list[tuple[float, str]], args) -> int:
                     con.ended = True
                 elif msg.kind == "serial.connected":
                     con.on_rig(msg)
+                elif msg.kind in ("output.on", "output.off"):
+                    con.on_output(msg)
             presses = [m for t, m in script if con.t is not None and con.t >= t]
             script[:] = [(t, m) for t, m in script if not (con.t is not None and con.t >= t)]
             ch = kb.read(0.05) if kb else (time.sleep(0.05) or "")

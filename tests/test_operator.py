@@ -127,3 +127,6 @@ def test_disturbances_the_rig_applies_are_shown_as_such_and_need_no_marks():
     assert ev.data["index"] == 1  # the key marks the pour, the valve is the rig's
     con.on_rig(Event(t=0.0, seq=0, source="plant", kind="serial.connected", data={"outputs": ""}))
     assert [p.by for p in con.plan] == [None, None] and con.next_to("start").index == 0
+    con.on_output(Event(t=150.1, seq=1501, source="plant", kind="output.on",
+                        data={"output": "outlet1_valve", "on": True, "index": 0}))
+    assert con.plan[0].marked_start == 150.1 and con.plan[0].marked_end is None  # when the rig really did it

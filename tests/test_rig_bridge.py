@@ -233,6 +233,8 @@ def test_the_bridge_applies_the_disturbances_its_outputs_can_and_a_v1_board_leav
     # confirmed by the board's next sample after the one the disturbance starts or ends at
     for (_, _, t), want in zip(outs, (2.0, 4.0, 5.0, 6.0)):
         assert want < t <= want + 0.3, outs
+    assert [(e["data"]["index"], e["data"]["scheduled_s"]) for e in ev2 if e["kind"].startswith("output.")] == [
+        (0, 2.0), (0, 4.0), (1, 5.0), (1, 6.0)]                 # which disturbance, and when it was due
     assert not [e for e in ev2 if e["kind"] == "outputs.unavailable"]
     ev1 = _rig_run(tmp_path, "v1", 1, 3.0)  # the valve's disturbance starts at 2 s: not applied
     hello1 = next(e for e in ev1 if e["kind"] == "serial.connected")

@@ -8,7 +8,8 @@ Outputs: after each sample the bridge compares the outputs the board reports wit
 disturbance in force for that sample wants (all safe when none came, while the overflow
 interlock holds, after the run's end) and sends an ``O`` when they differ (so outputs the board's
 watchdog reset are set again). Each change the board confirms is an event ``output.on`` /
-``output.off`` (``data.output``: its name) stamped with that sample: when the disturbance really
+``output.off`` (``data.output``: its name; ``data.index`` / ``data.scheduled_s``: the scenario's
+disturbance and its scheduled start or end) stamped with that sample: when the disturbance really
 started and ended on the rig.
 """
 
@@ -21,7 +22,7 @@ from agents.plant.safety import Safety, rules_of
 from agents.rig import protocol as proto
 from agents.rig.calibration import Calibration, level_cm
 from agents.rig.config import RigFile
-from agents.rig.outputs import DESCRIPTION, bits_of, names_of, wanted_bits
+from agents.rig.outputs import DESCRIPTION, bits_of, names_of, output_for, wanted_bits
 from twotank_msgs.codec import BadMessage, Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Levels
@@ -128,9 +129,15 @@ class Bridge:
         if s.outputs != self.out_board:
             for name in names_of(s.outputs ^ self.out_board):
                 on = bool(s.outputs & bits_of([name]))
+                data = {"output": name, "on": on, "bits": s.outputs}
+                i = self._scheduled(name, on, k * self.ts_s)
+                if i is not None:
+                    data.update(index=i, scheduled_s=getattr(self.agent.scenario.disturbances[i],
+                                                             "t_start_s" if on else "t_end_s"))
                 self.agent.event(f"output.{'on' if on else 'off'}",
-                                 f"{DESCRIPTION[name]} {'on' if on else 'off'} (board, sample {k})",
-                                 seq=k, t=k * self.ts_s, data={"output": name, "on": on, "bits": s.outputs})
+                                 f"{DESCRIPTION[name]} {'on' if on else 'off'} (board, sample {k})"
+                                 + (f": disturbance {i}" if i is not None else ""),
+                                 seq=k, t=k * self.ts_s, data=data)
             self.out_board = s.outputs
         want = 0
         if d is not None and not self.ended and not self.safety.interlocked:
@@ -181,6 +188,16 @@ class Bridge:
             if changed & bit and s.status & bit and not (bit == proto.WATCHDOG and k == 0):
                 self.agent.event(kind, f"board status: {', '.join(proto.status_names(s.status))}",
                                  severity="warning", seq=k, t=k * self.ts_s, data={"status": s.status})
+
+    def _scheduled(self, name: str, on: bool, t: float) -> int | None:
+        """The scenario disturbance (index) an output change at experiment time t (s) belongs to:
+        the latest one that output applies starting (on) or ending (off) at or before t."""
+        best, when = None, -1.0
+        for i, ev in enumerate(self.agent.scenario.disturbances):
+            at = ev.t_start_s if on else ev.t_end_s
+            if output_for(ev, [name]) is not None and when < at <= t + 1e-9:
+                best, when = i, at
+        return best
 
     def on_pump(self, payload: bytes, now: float):
         if self.ended:  # a late answer to the last levels must not restart the pump after the run
