@@ -228,14 +228,27 @@ def test_the_bridge_applies_the_disturbances_its_outputs_can_and_a_v1_board_leav
     assert hello["data"]["fw_version"] == "1.1.0" and hello["data"]["proto"] == 2
     assert hello["data"]["outputs"] == "outlet1_valve,inflow2"
     outs = [(e["kind"], e["data"]["output"], e["t"]) for e in ev2 if e["kind"] in ("output.on", "output.off")]
-    assert [(k, o) for k, o, _ in outs] == [("output.on", "outlet1_valve"), ("output.off", "outlet1_valve"),
-                                            ("output.on", "inflow2"), ("output.off", "inflow2")], outs
+    # On a loaded host a late pump command can trip the board's watchdog mid-disturbance: it puts
+    # the output safe (output.off, with a board.watchdog event) and the bridge sets it again
+    # (output.on). Each output's first on and last off are the disturbance's.
+    trips = sum(e["kind"] == "board.watchdog" and e["t"] > 0 for e in ev2)
+    assert 4 <= len(outs) <= 4 + 2 * trips, (outs, trips)
+    first_on = {o: t for k, o, t in reversed(outs) if k == "output.on"}
+    last_off = {o: t for k, o, t in outs if k == "output.off"}
+    assert [(k, o) for k, o, _ in outs][:1] == [("output.on", "outlet1_valve")] and outs[-1][:2] == ("output.off", "inflow2")
     # confirmed by the board's next sample after the one the disturbance starts or ends at
-    for (_, _, t), want in zip(outs, (2.0, 4.0, 5.0, 6.0)):
+    for t, want in ((first_on["outlet1_valve"], 2.0), (last_off["outlet1_valve"], 4.0), (first_on["inflow2"], 5.0),
+                    (last_off["inflow2"], 6.0)):
         assert want < t <= want + 0.3, outs
-    assert [(e["data"]["index"], e["data"]["scheduled_s"]) for e in ev2 if e["kind"].startswith("output.")] == [
-        (0, 2.0), (0, 4.0), (1, 5.0), (1, 6.0)]                 # which disturbance, and when it was due
+    applied = [e for e in ev2 if e["kind"].startswith("output.")]
+    assert {(e["data"].get("index"), e["kind"], e["data"].get("scheduled_s")) for e in applied} >= {
+        (0, "output.on", 2.0), (0, "output.off", 4.0), (1, "output.on", 5.0), (1, "output.off", 6.0)}
     assert not [e for e in ev2 if e["kind"] == "outputs.unavailable"]
+    # the metrics place both disturbances at those times (the rig's marks), not the scheduled ones
+    run = json.loads((tmp_path / "v2" / "summary.json").read_text())["runs"][0]
+    dist = run["metrics"]["disturbances"]
+    assert [d["time_source"] for d in dist] == ["marked", "marked"] and run["disturbance_times"] == "marked"
+    assert [d["t_start_s"] for d in dist] == [first_on["outlet1_valve"], first_on["inflow2"]]
     ev1 = _rig_run(tmp_path, "v1", 1, 3.0)  # the valve's disturbance starts at 2 s: not applied
     hello1 = next(e for e in ev1 if e["kind"] == "serial.connected")
     assert hello1["data"]["proto"] == 1 and hello1["data"]["outputs"] == ""

@@ -155,10 +155,12 @@ def rig_events(col: Collector, kind: str) -> list[tuple[str, Any]]:
 
 
 def marked_times(scen, col: Collector, rig: str, res: RunResult, m: int, metrics):
-    """(metrics, windows): the disturbance windows of ``rig`` from its operator's marks
-    (:mod:`agents.metrics.marks`) and, when any disturbance was marked, the metrics computed again
+    """(metrics, windows): the disturbance windows of ``rig`` from its operator's marks and its
+    bridge's output changes (:mod:`agents.metrics.marks`) and, when any disturbance was marked, the
+    metrics computed again
     from the trace's captured prefix (samples 0..m-1) with them; else ``metrics`` as they were."""
-    wins = marks.windows(scen.disturbances, decode_all(col.raw_of(rig, "operator"), "operator"))
+    applied = [ev for kind in (marks.RIG_START, marks.RIG_END) for r, ev in rig_events(col, kind) if r == rig]
+    wins = marks.windows(scen.disturbances, decode_all(col.raw_of(rig, "operator"), "operator") + applied)
     if marks.any_marked(wins) and m >= 2:
         metrics = marks.metrics_with_windows(scen, wins, res.t[:m], res.h1[:m], res.h2[:m], res.r[:m], res.u[:m])
         used = ", ".join(f"#{w.index} {w.t_start_s:g}-{w.t_end_s:g} s (scheduled {w.scheduled_t_start_s:g})"

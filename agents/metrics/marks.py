@@ -5,7 +5,9 @@ really started and ended (``twotank operator``: :class:`twotank_msgs.messages.Ev
 kinds ``operator.start`` / ``operator.end`` on ``twotank/<rig>/operator``, ``data["index"]`` the
 disturbance's index in the scenario, ``t`` the experiment time of the mark in s). The rejection
 metrics of a rig run are measured from those times where they exist, the scheduled ones otherwise,
-and say which:
+and say which. A disturbance the rig applies itself (a valve or an auxiliary inflow driven by the rig
+bridge, :mod:`agents.rig.outputs`) is marked by the bridge's ``output.on`` / ``output.off`` events
+(``data["index"]`` likewise; marked by "<bridge> (<output>)"), when the board confirmed the change:
 
 - a disturbance with a start mark runs from its first start mark to the first end mark after it
   (``end_marked`` true), or for its scheduled duration when no end was marked
@@ -26,6 +28,7 @@ from dataclasses import dataclass
 from agents.metrics.kernel import MetricsKernel, _kind
 
 START, END = "operator.start", "operator.end"
+RIG_START, RIG_END = "output.on", "output.off"  #: the rig bridge's confirmed output changes
 MARKED, SCHEDULED = "marked", "scheduled"
 
 
@@ -55,9 +58,10 @@ def windows(disturbances, marks) -> list[Window]:
         i = m.data.get("index") if isinstance(m.data, dict) else None
         if not isinstance(i, int) or isinstance(i, bool) or not 0 <= i < n:
             continue
-        if m.kind == START and i not in starts:
-            starts[i] = (float(m.t), str(m.data.get("operator", m.source)))
-        elif m.kind == END:
+        if m.kind in (START, RIG_START) and i not in starts:
+            who = m.data.get("operator", m.source) if m.kind == START else f"{m.source} ({m.data.get('output', '')})"
+            starts[i] = (float(m.t), str(who))
+        elif m.kind in (END, RIG_END):
             ends.setdefault(i, []).append(float(m.t))
     out = []
     for i, ev in enumerate(disturbances):
