@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.simulate import load_trace
+from procs import stop
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -78,11 +79,8 @@ def test_same_controller_tracks_the_same_on_sim_and_emulated_rig(tmp_path):
     try:
         finish(sim, "the sim run")
         finish(rig, "the rig run")
-    finally:
-        for p in (sim, rig):
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+    finally:  # SIGTERM: the launcher stops its agents and router (SIGKILL would orphan them)
+        stop([sim, rig], timeout_s=30)
 
     a = load_trace(tmp_path / "sim" / "nominal.npz")
     b = load_trace(tmp_path / "rig-run" / "nominal.npz")
