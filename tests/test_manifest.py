@@ -148,8 +148,9 @@ def test_realtime_run_with_marks_off_the_schedule(tmp_path, env):
     scen = load_scenario("paper-nominal", sets[1:])
     with np.load(out / "nominal.npz") as z:
         tr = {k: z[k] for k in ("t", "h1", "h2", "r", "u")}
-    n = scen.n_samples
-    args = (tr["t"][:n], tr["h1"][:n], tr["h2"][:n], tr["r"][:n], tr["u"][:n])
+        m = int(z["complete_span"])  # what the launcher computed over (a loaded host may lose a sample)
+    assert m == summary["captured"]["nominal"]["complete_span"] and m * scen.ts_s > d["t_end_s"]
+    args = (tr["t"][:m], tr["h1"][:m], tr["h2"][:m], tr["r"][:m], tr["u"][:m])
     with open(out / "paper-nominal.mcap", "rb") as f:
         marks = [Decoder("operator").decode(m.data) for _s, ch, m in make_reader(f).iter_messages()
                  if ch.topic == "twotank/nominal/operator"]
