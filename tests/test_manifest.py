@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -66,6 +67,15 @@ def test_marked_windows_move_the_rejection_metrics_of_a_trace():
     assert ms.iae_cm_s == mm.iae_cm_s  # the whole-run figures do not depend on the windows
     figs = annotate([{"t_start_s": 29.5, "peak_dev_cm": 0.8}], marked)
     assert figs[0]["time_source"] == "marked" and figs[0]["scheduled_t_start_s"] == 20.0 and figs[0]["end_marked"]
+    # A sample lost on the way (NaN in the trace) is skipped, not the rest of the run: the figures
+    # are those of the samples that came, the later plateau and disturbance included.
+    h1_lost, keep = h1.copy(), np.ones(600, bool)
+    h1_lost[100:103], keep[100:103] = np.nan, False
+    lost = metrics_with_windows(scen, marked, t, h1_lost, h1_lost, r, u)
+    came = metrics_with_windows(scen, marked, t[keep], h1[keep], h1[keep], r[keep], u[keep])
+    assert lost.seq == 599 and lost.n_samples == 597  # the run's last sample; the samples in the figures
+    assert msgspec.structs.replace(lost, seq=came.seq) == came
+    assert lost.disturbances[0].peak_dev_cm == pytest.approx(0.8)
 
 
 def test_manifest_of_a_rig_deploy_file():
@@ -148,9 +158,8 @@ def test_realtime_run_with_marks_off_the_schedule(tmp_path, env):
     scen = load_scenario("paper-nominal", sets[1:])
     with np.load(out / "nominal.npz") as z:
         tr = {k: z[k] for k in ("t", "h1", "h2", "r", "u")}
-        m = int(z["complete_span"])  # what the launcher computed over (a loaded host may lose a sample)
-    assert m == summary["captured"]["nominal"]["complete_span"] and m * scen.ts_s > d["t_end_s"]
-    args = (tr["t"][:m], tr["h1"][:m], tr["h2"][:m], tr["r"][:m], tr["u"][:m])
+    n = scen.n_samples  # a sample lost on a loaded host is NaN here: skipped, by the launcher as here
+    args = (tr["t"][:n], tr["h1"][:n], tr["h2"][:n], tr["r"][:n], tr["u"][:n])
     with open(out / "paper-nominal.mcap", "rb") as f:
         marks = [Decoder("operator").decode(m.data) for _s, ch, m in make_reader(f).iter_messages()
                  if ch.topic == "twotank/nominal/operator"]

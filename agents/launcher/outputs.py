@@ -157,12 +157,13 @@ def rig_events(col: Collector, kind: str) -> list[tuple[str, Any]]:
 def marked_times(scen, col: Collector, rig: str, res: RunResult, m: int, metrics):
     """(metrics, windows): the disturbance windows of ``rig`` from its operator's marks and its
     bridge's output changes (:mod:`agents.metrics.marks`) and, when any disturbance was marked, the
-    metrics computed again
-    from the trace's captured prefix (samples 0..m-1) with them; else ``metrics`` as they were."""
+    metrics computed again from the trace's samples 0..n-1 that came (m: its complete span, at
+    least 2 for any figure) with them; else ``metrics`` as they were."""
     applied = [ev for kind in (marks.RIG_START, marks.RIG_END) for r, ev in rig_events(col, kind) if r == rig]
     wins = marks.windows(scen.disturbances, decode_all(col.raw_of(rig, "operator"), "operator") + applied)
-    if marks.any_marked(wins) and m >= 2:
-        metrics = marks.metrics_with_windows(scen, wins, res.t[:m], res.h1[:m], res.h2[:m], res.r[:m], res.u[:m])
+    n = scen.n_samples
+    if marks.any_marked(wins) and m >= 2:  # every sample that came (a lost one is skipped, not the rest)
+        metrics = marks.metrics_with_windows(scen, wins, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u[:n])
         used = ", ".join(f"#{w.index} {w.t_start_s:g}-{w.t_end_s:g} s (scheduled {w.scheduled_t_start_s:g})"
                          for w in wins if w.time_source == marks.MARKED)
         print(f"twotank run: rig {rig}: disturbance metrics from the operator's marks: {used}", file=sys.stderr)

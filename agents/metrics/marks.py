@@ -25,6 +25,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from agents.metrics.kernel import MetricsKernel, _kind
 
 START, END = "operator.start", "operator.end"
@@ -83,10 +85,14 @@ def any_marked(wins: list[Window]) -> bool:
 def metrics_with_windows(scenario, wins: list[Window], t, h1, h2, r, u):
     """The run's final ``twotank_msgs.Metrics`` from samples k = 0..N-1 (1-D arrays: s, cm, cm, cm,
     V) with the disturbances placed at ``wins`` (the plateaus' response windows are cut at them
-    too, as at scheduled ones)."""
+    too, as at scheduled ones). A sample with a non-finite value (lost on the way) is skipped, as
+    the metrics agent skips a gap: the figures hold the samples that came."""
+    t, h1, h2, r, u = (np.asarray(a, dtype=np.float64) for a in (t, h1, h2, r, u))
+    ok = np.isfinite(t) & np.isfinite(h1) & np.isfinite(h2) & np.isfinite(r) & np.isfinite(u)
     kern = MetricsKernel.from_scenario(scenario, disturbances=sorted(wins, key=lambda w: (w.t_start_s, w.index)))
-    kern.update(t, h1, h2, r, u)
-    return kern.snapshot(t=float(t[-1]) if len(t) else 0.0, seq=max(len(t) - 1, 0), final=True)
+    kern.update(t[ok], h1[ok], h2[ok], r[ok], u[ok])
+    k_last = int(np.flatnonzero(ok)[-1]) if ok.any() else 0
+    return kern.snapshot(t=float(t[k_last]) if ok.any() else 0.0, seq=k_last, final=True)
 
 
 def annotate(figures: list[dict], wins: list[Window]) -> list[dict]:
