@@ -13,7 +13,6 @@ Not thread-safe: one writer thread (the recorder's worker) owns it.
 from __future__ import annotations
 
 import math
-import socket
 import time
 import uuid
 from pathlib import Path
@@ -26,6 +25,7 @@ from twotank_msgs import BadMessage, Decoder
 
 from . import mapping
 from .mapping import Layout, Row, Style, View
+from .webviewer import check_bindable
 
 APPLICATION_ID = "twotank-lab"
 
@@ -93,16 +93,6 @@ class _Buf:
         self.levels: list[str] = []
 
 
-def _check_bindable(ip: str, port: int) -> None:
-    """Raise OSError naming ``ip:port`` if a TCP server cannot listen there (in use, bad address)."""
-    fam = socket.AF_INET6 if ":" in ip else socket.AF_INET
-    try:
-        with socket.socket(fam, socket.SOCK_STREAM) as s:
-            s.bind((ip, port))
-    except OSError as e:
-        raise OSError(f"cannot serve the live Rerun stream on {ip}:{port}: {e.strerror or e}") from None
-
-
 class RrdWriter:
     """Writes rows to Rerun sinks: a file ``path`` (None: none) and/or a gRPC server bound to
     ``grpc_bind`` = (ip, port) (None: none) that viewers connect to with
@@ -133,7 +123,7 @@ class RrdWriter:
         self.grpc_uri: str | None = None
         if grpc_bind is not None:
             ip, port = grpc_bind
-            _check_bindable(ip, int(port))  # Rerun only logs a failed bind: make it an error here
+            check_bindable(ip, int(port), "the live Rerun stream")  # Rerun only logs a failed bind: make it an error here
             server = rr.GrpcServerSink(ip, int(port), server_memory_limit=grpc_memory_limit)
             self.grpc_uri = server.uri
             sinks.append(server)
