@@ -3,11 +3,69 @@
 from __future__ import annotations
 
 import os
+import resource
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+
+#: Tests that share something of this machine run one after another on one pytest-xdist worker:
+#: the emulated rig's pty link (deploy/rig/emulated.toml's ``port``, one per machine), the
+#: firmware build (a session fixture: built once, by the worker that runs them) and the network
+#: namespaces of the lab across hosts. file -> group; a test's own ``xdist_group`` mark wins.
+SHARED = {
+    "test_rig_vs_sim.py": "emulated-rig", "test_identify_rig.py": "emulated-rig", "test_rig_bridge.py": "emulated-rig",
+    "test_papercuts.py": "emulated-rig",
+    "test_rig_firmware.py": "firmware", "test_rig_firmware_loop.py": "firmware",
+    "test_netlab.py": "netlab",
+}
+
+
+#: The modules whose tests run on the wall clock (realtime runs, the emulated rig, the board
+#: simulator, watchdogs, stalls): marked ``realtime`` (see :func:`_priority`).
+REALTIME = {
+    "test_agents_safety.py", "test_bumpless.py", "test_events.py", "test_faults.py", "test_flood.py",
+    "test_identify_rig.py", "test_launcher.py", "test_launcher_ends.py", "test_manifest.py", "test_metrics_gaps.py",
+    "test_monitor.py", "test_netlab.py", "test_operator.py", "test_placement.py", "test_recorder_kill.py",
+    "test_recorder_live.py", "test_restart.py", "test_rig_bridge.py", "test_rig_emulator.py", "test_rig_firmware.py",
+    "test_rig_firmware_loop.py", "test_rig_vs_sim.py", "test_view_web.py",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Group the tests of :data:`SHARED` (``--dist loadgroup``); mark those of :data:`REALTIME`."""
+    for item in items:
+        group = SHARED.get(item.path.name)
+        if group is not None and item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(group))
+        if item.path.name in REALTIME:
+            item.add_marker(pytest.mark.realtime)
+
+
+def _may_renice() -> bool:
+    """Can this process lower its niceness back (root, or an RLIMIT_NICE that allows it)?"""
+    if os.geteuid() == 0:
+        return True
+    soft, _ = resource.getrlimit(resource.RLIMIT_NICE)
+    return soft == resource.RLIM_INFINITY or 20 - soft <= os.getpriority(os.PRIO_PROCESS, 0)
+
+
+@pytest.fixture(autouse=True)
+def _priority(request):
+    """Under pytest-xdist (the README's test command) tests run side by side. One that is not
+    marked ``realtime`` runs, with every process it starts, at niceness +10: a lock-step run or a
+    sweep going flat out then leaves the CPU to a realtime test beside it, which sees the machine
+    it would see alone (its deadlines, watchdogs and lost-sample counts are what it checks)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER") or request.node.get_closest_marker("realtime") or not _may_renice():
+        yield
+        return
+    old = os.getpriority(os.PRIO_PROCESS, 0)  # Linux: the calling thread's, which its children inherit
+    os.setpriority(os.PRIO_PROCESS, 0, min(19, old + 10))
+    try:
+        yield
+    finally:
+        os.setpriority(os.PRIO_PROCESS, 0, old)
 
 
 @pytest.fixture
