@@ -23,10 +23,12 @@ SHARED = {
 
 
 #: The modules whose tests run on the wall clock (realtime runs, the emulated rig, the board
-#: simulator, watchdogs, stalls): marked ``realtime`` (see :func:`_priority`).
+#: simulator, watchdogs, stalls): marked ``realtime`` (see :func:`_priority`). A module of mostly
+#: flat-out lock-step runs marks its realtime tests itself (``@pytest.mark.realtime``:
+#: test_launcher.py), so that its lock-step runs yield to them.
 REALTIME = {
     "test_agents_safety.py", "test_bumpless.py", "test_events.py", "test_faults.py", "test_flood.py",
-    "test_identify_rig.py", "test_launcher.py", "test_launcher_ends.py", "test_manifest.py", "test_metrics_gaps.py",
+    "test_identify_rig.py", "test_launcher_ends.py", "test_manifest.py", "test_metrics_gaps.py",
     "test_monitor.py", "test_netlab.py", "test_operator.py", "test_placement.py", "test_recorder_kill.py",
     "test_recorder_live.py", "test_restart.py", "test_rig_bridge.py", "test_rig_emulator.py", "test_rig_firmware.py",
     "test_rig_firmware_loop.py", "test_rig_vs_sim.py", "test_view_web.py",

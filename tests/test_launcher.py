@@ -107,6 +107,7 @@ def test_comparison_three_rigs_each_equal_their_simulation(tmp_path):
         assert run["metrics"] == json.loads(json.dumps(metrics_dict(ref.metrics)))
 
 
+@pytest.mark.realtime
 def test_realtime_run_loses_no_sample_at_start(tmp_path):
     """The first window of references goes out when the agents are up (not on levels 0), and the
     realtime controller waits half a period for a late reference: pump 0 is answered, every

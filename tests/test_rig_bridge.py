@@ -53,6 +53,7 @@ class Bus:
         conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "false")
+        conf.insert_json5("connect/timeout_ms", "15000")  # the router was just spawned: wait for it to listen
         self.s = zenoh.open(conf)
         self.lock = threading.Lock()
         self.levels, self.events = [], []

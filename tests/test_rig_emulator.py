@@ -73,6 +73,15 @@ def samples(frames):
     return [f for f in frames if type(f) is p.Sample]
 
 
+def from_switch(sams, outputs, within=10):
+    """The samples from the first one that shows ``outputs`` on (an O command takes effect at the
+    board's next sample, later when the test host runs late), which must come within ``within``
+    samples."""
+    k = next((i for i, x in enumerate(sams) if x.outputs == outputs), None)
+    assert k is not None and k < within, f"outputs {outputs} not on within {within} samples: {[x.outputs for x in sams]}"
+    return sams[k:]
+
+
 def test_hello_settings_and_pump_round_trip(emulator):
     _, link = emulator()
     h = Host(link)
@@ -238,16 +247,16 @@ def test_outputs_close_the_valve_pour_into_tank_2_and_the_watchdog_makes_them_sa
         h.send(p.VersionReq)
         h.frames(0.1, pump_mv=0)                          # the experiment clock starts, pump off
         h.send(lambda q: p.OutputsCmd(q, p.OUTLET1_VALVE))
-        closed = samples(h.frames(1.0, pump_mv=0))[5:]
+        closed = from_switch(samples(h.frames(1.0, pump_mv=0)), p.OUTLET1_VALVE)[1:]
         assert all(x.outputs == p.OUTLET1_VALVE for x in closed)
         c1 = [level_cm(x.adc1, Calibration().h1, 65535) for x in closed]
         assert max(c1) - min(c1) < 0.002                  # tank 1 holds: its outlet is closed, no inflow
         h.send(lambda q: p.OutputsCmd(q, 0))
-        opened = samples(h.frames(1.0, pump_mv=0))[3:]
+        opened = from_switch(samples(h.frames(1.0, pump_mv=0)), 0)[1:]
         o1 = [level_cm(x.adc1, Calibration().h1, 65535) for x in opened]
         assert opened[-1].outputs == 0 and o1[0] - o1[-1] > 0.02   # ~0.045 cm/s out of tank 1 at 10 cm
         h.send(lambda q: p.OutputsCmd(q, p.INFLOW2))
-        poured = samples(h.frames(1.5, pump_mv=0))[3:]
+        poured = from_switch(samples(h.frames(1.5, pump_mv=0)), p.INFLOW2)[1:]
         assert all(x.outputs == p.INFLOW2 for x in poured)
         c = Calibration()
         dh2 = level_cm(poured[-1].adc2, c.h2, 65535) - level_cm(poured[0].adc2, c.h2, 65535)
