@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import os
 import resource
+import socket
+import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,6 +46,45 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.xdist_group(group))
         if item.path.name in REALTIME:
             item.add_marker(pytest.mark.realtime)
+
+
+def pytest_configure(config):
+    """In a pytest-xdist worker: start Zenoh's runtime threads now, at this process's priority.
+    Linux gives each thread its own niceness, inherited by the threads it creates: Zenoh's pools
+    (app, net, acc, rx, tx), started lazily by the first session, would otherwise keep the +10 of
+    the first test that opens one (:func:`_priority`), and a realtime test's own observer
+    session in this process would lag behind its agents."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        _start_zenoh_threads()
+
+
+def _start_zenoh_threads() -> None:
+    """A router and a client on 127.0.0.1 in this process, one sample between them, closed."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+    def conf(mode: str, key: str) -> zenoh.Config:
+        c = zenoh.Config()
+        c.insert_json5("mode", f'"{mode}"')
+        c.insert_json5(key, f'["{ep}"]')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("scouting/gossip/enabled", "false")
+        if mode == "client":
+            c.insert_json5("connect/timeout_ms", "5000")
+        return c
+
+    router = zenoh.open(conf("router", "listen/endpoints"))
+    client = zenoh.open(conf("client", "connect/endpoints"))
+    got = []
+    sub = client.declare_subscriber("twotank-test/warm-up", lambda smp: got.append(1))
+    deadline = time.monotonic() + 5
+    while not got and time.monotonic() < deadline:
+        router.put("twotank-test/warm-up", b"x")
+        time.sleep(0.01)
+    sub.undeclare()
+    client.close()
+    router.close()
 
 
 def _may_renice() -> bool:

@@ -68,7 +68,10 @@ def test_hello_and_samples_at_the_configured_period(board):
     t_set = next(r["t"] for r in tr if r["ev"] == "SetPeriod")
     starts = [r["t_start"] for r in tr if r["ev"] == "Sample"]
     before = [y - x for x, y in zip(starts, starts[1:]) if y < t_set]
-    after = [y - x for x, y in zip(starts, starts[1:]) if x > t_set + 0.1]
+    # up to the second hello's request: its reply on the wire can hold the next sample frame back by
+    # a few ms, when the host (late on a loaded machine) asks just before a sample is due
+    t_req = [r["t"] for r in tr if r["ev"] == "VersionReq"][-1]
+    after = [y - x for x, y in zip(starts, starts[1:]) if x > t_set + 0.1 and y < t_req]
     assert before and all(abs(d - 0.100) < 0.0025 for d in before), before   # millis() ticks 1.024 ms
     assert len(after) >= 20 and all(abs(d - 0.020) < 0.0025 for d in after), after
     seqs = [r["seq"] for r in tr if r["ev"] == "Sample"]
