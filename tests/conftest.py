@@ -13,39 +13,34 @@ import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: Tests that share something of this machine run one after another on one pytest-xdist worker:
-#: the emulated rig's pty link (deploy/rig/emulated.toml's ``port``, one per machine), the
-#: firmware build (a session fixture: built once, by the worker that runs them) and the network
-#: namespaces of the lab across hosts. file -> group; a test's own ``xdist_group`` mark wins.
-SHARED = {
-    "test_rig_vs_sim.py": "emulated-rig", "test_identify_rig.py": "emulated-rig", "test_rig_bridge.py": "emulated-rig",
-    "test_papercuts.py": "emulated-rig",
-    "test_rig_firmware.py": "firmware", "test_rig_firmware_loop.py": "firmware",
-    "test_netlab.py": "netlab",
-}
-
-
 #: The modules whose tests run on the wall clock (realtime runs, the emulated rig, the board
-#: simulator, watchdogs, stalls): marked ``realtime`` (see :func:`_priority`). A module of mostly
-#: flat-out lock-step runs marks its realtime tests itself (``@pytest.mark.realtime``:
-#: test_launcher.py), so that its lock-step runs yield to them.
+#: simulator, watchdogs, stalls): marked ``realtime``, and run one after another on one
+#: pytest-xdist worker. That also keeps apart the tests that share something machine-wide, all of
+#: them realtime: the emulated rig's pty link (deploy/rig/emulated.toml's ``port``: test_rig_bridge,
+#: test_identify_rig, test_papercuts' rig run), the session's firmware build (test_rig_firmware*),
+#: the network namespaces (test_netlab). A module of mostly flat-out lock-step runs marks its
+#: realtime tests itself (``@pytest.mark.realtime``: test_launcher.py), so that those runs yield.
 REALTIME = {
     "test_agents_safety.py", "test_bumpless.py", "test_events.py", "test_faults.py", "test_flood.py",
     "test_identify_rig.py", "test_launcher_ends.py", "test_manifest.py", "test_metrics_gaps.py",
-    "test_monitor.py", "test_netlab.py", "test_operator.py", "test_placement.py", "test_recorder_kill.py",
-    "test_recorder_live.py", "test_restart.py", "test_rig_bridge.py", "test_rig_emulator.py", "test_rig_firmware.py",
+    "test_monitor.py", "test_netlab.py", "test_operator.py", "test_papercuts.py", "test_placement.py",
+    "test_recorder_kill.py", "test_recorder_live.py", "test_restart.py", "test_rig_bridge.py", "test_rig_emulator.py", "test_rig_firmware.py",
     "test_rig_firmware_loop.py", "test_rig_vs_sim.py", "test_view_web.py",
 }
 
 
 def pytest_collection_modifyitems(config, items):
-    """Group the tests of :data:`SHARED` (``--dist loadgroup``); mark those of :data:`REALTIME`."""
+    """Mark the tests of :data:`REALTIME` and put every realtime test in one group, run one after
+    another on one worker (``--dist loadgroup``). Side by side, realtime tests missed their own
+    deadlines (a liveliness loss seen 9 periods late, a sample lost in a 40 s realtime run): each
+    now runs beside lock-step tests only, which yield to it (:func:`_priority`). The realtime
+    group goes first: it is the suite's longest."""
     for item in items:
-        group = SHARED.get(item.path.name)
-        if group is not None and item.get_closest_marker("xdist_group") is None:
-            item.add_marker(pytest.mark.xdist_group(group))
         if item.path.name in REALTIME:
             item.add_marker(pytest.mark.realtime)
+        if item.get_closest_marker("realtime") and item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group("realtime"))
+    items.sort(key=lambda it: not it.get_closest_marker("realtime"))  # stable: files keep their order
 
 
 def pytest_configure(config):

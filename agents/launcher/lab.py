@@ -1,6 +1,6 @@
-"""One ``twotank run``, start to end: plan the topology, start the router, open the launcher's
-session (the trace and the tokens), start the agents, supervise the run, stop everything and write
-the outputs — whatever the end."""
+"""One ``twotank run``, start to end: plan the topology, start the router and (via a router) the
+agents, open the launcher's session (the trace and the tokens; with peer links, before the agents
+start), supervise the run, stop everything and write the outputs — whatever the end."""
 
 from __future__ import annotations
 
@@ -67,7 +67,8 @@ class Run:
         local = local_agents(self.loaded, self.host)
         # Via a router, every agent starts while the router does: its imports take longer than the
         # router's start, so its first connect finds the router listening (measured: agents up
-        # 1.54 -> 1.18 s, median of 8 runs each, against starting them after the launcher's session). Nothing is missed: the plant sides and the scheduler wait for the launcher's
+        # 1.54 -> 1.18 s, median of 8 runs each, against starting them after the launcher's
+        # session). Nothing is missed: the plant sides and the scheduler wait for the launcher's
         # token before sample 0 and the first window. Peer links: the launcher listens before any
         # agent dials it. The slowest to come up (the recorder: Rerun's import) starts first.
         early = [] if topo.peer else sorted(local, key=lambda a: not a.spec.stops_last)
