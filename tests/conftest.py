@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import os
 import resource
-import socket
 import time
 from pathlib import Path
 
 import pytest
 import zenoh
+from labnet import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,9 +55,7 @@ def pytest_configure(config):
 
 def _start_zenoh_threads() -> None:
     """A router and a client on 127.0.0.1 in this process, one sample between them, closed."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
 
     def conf(mode: str, key: str) -> zenoh.Config:
         c = zenoh.Config()
