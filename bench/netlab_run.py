@@ -264,12 +264,17 @@ def events_of(bus: dict, kind_prefix: str, t0_ns: int = 0, t1_ns: int = 2**63) -
 FAULT_AT_S = {"ctl": 6.0, "router": 14.0, "mon": 22.0}
 
 
-def run_with_faults(run: LabRun, faults: list[str], live_view: bool = True) -> dict:
-    """Start the lab, apply ``faults`` at FAULT_AT_S, wait for the end, stop everything; figures."""
+def run_with_faults(run: LabRun, faults: list[str], live_view: bool = True,
+                    fault_at_s: dict[str, float] | None = None) -> dict:
+    """Start the lab, apply ``faults`` at ``fault_at_s`` (default FAULT_AT_S: experiment time, s,
+    of each fault's start), wait for the end, stop everything; figures."""
+    fault_at_s = FAULT_AT_S if fault_at_s is None else fault_at_s
     for f in faults:
         if f not in FAULT_AT_S:
             raise ValueError(f"fault {f!r}: not one of {', '.join(FAULT_AT_S)}")
-    need = max([FAULT_AT_S[f] for f in faults], default=0.0) + 8.0
+        if f not in fault_at_s:
+            raise ValueError(f"fault {f!r}: no time for it in fault_at_s {fault_at_s}")
+    need = max([fault_at_s[f] for f in faults], default=0.0) + 8.0
     if run.duration_s < need:
         raise ValueError(f"duration_s {run.duration_s:g} s: at least {need:g} s for faults {faults}")
     run.prepare()
@@ -289,8 +294,8 @@ def run_with_faults(run: LabRun, faults: list[str], live_view: bool = True) -> d
         def at(t_s: float) -> None:
             time.sleep(max(0.0, start_ns / 1e9 + t_s - time.time()))
 
-        for f in sorted(faults, key=FAULT_AT_S.get):
-            at(FAULT_AT_S[f])
+        for f in sorted(faults, key=fault_at_s.get):
+            at(fault_at_s[f])
             if f == "ctl":
                 marks["ctl_cut"] = time.time_ns()
                 run.lab.cut("ctl")

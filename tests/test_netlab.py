@@ -122,23 +122,35 @@ def test_systemd_units_verify_and_the_template_splits_kind_name_rig(tmp_path):
                                       "--name", "ctl1", "--rig", "rig1"])
 
 
+#: The faults' experiment times (s) and the run's length for the test: bench/netlab_run.py's
+#: schedule (6, 14, 22 s in 30 s) packed closer, each fault still starting once the one before has
+#: settled, with margin on this 2-core machine under load (measured beside a CPU hog on both
+#: cores): the control PC's cable is back at 4 s, control resumes ~1.3 s later and its last
+#: stale-command event comes by ~6.5 s; the router is killed at 8 s, after the ctl cut's window of
+#: watchdog events (to 9 s), is back at 9 s and everyone is back on it ~0.6-1.7 s later; the
+#: laptop's flapping (13.5..16.5 s, its window to 18.5 s) sees neither; run_with_faults wants 8 s
+#: after the last fault (the flapping, then `twotank monitor --once`) before the run ends.
+FAULT_AT_S = {"ctl": 2.0, "router": 8.0, "mon": 13.5}
+DURATION_S = 21.5
+
+
 @needs_netns
 def test_secure_realtime_lab_across_hosts_survives_faults_between_them(tmp_path, env):
     """deploy/lab-example.toml as a lab runs it (router, rig PC, control PC, laptop; TLS with the
     router's certificate naming its address; per-role credentials; `twotank run --host lab-host`
-    supervising), 30 s realtime, with the control PC's cable pulled for 2 s, the router killed and
-    restarted, and the laptop's cable flapping."""
+    supervising), 21.5 s realtime, with the control PC's cable pulled for 2 s, the router killed and
+    restarted, and the laptop's cable flapping (at FAULT_AT_S)."""
     from netlab_run import LabRun, read_bus, run_with_faults
 
     with NetLab() as lab:
-        run = LabRun(lab, tmp_path / "lab", duration_s=30.0)
-        fig = run_with_faults(run, ["ctl", "router", "mon"])
+        run = LabRun(lab, tmp_path / "lab", duration_s=DURATION_S)
+        fig = run_with_faults(run, ["ctl", "router", "mon"], fault_at_s=FAULT_AT_S)
     print(fig)
     out = run.work / "run"
     assert fig["exit_codes"] == "all 0", fig
     assert fig["summary_status"] == "completed", fig
     n = fig["samples"]
-    assert n == 301
+    assert n == 216  # DURATION_S / Ts + 1
     # Control PC cut: the plant side held the pump at 0 within the watchdog (3 periods, +1 for the
     # sample in flight), said so, and control came back by itself once the cable was back.
     # (Counted from the recorder's receive times, which lag the plant by a sample or two under load.)
