@@ -111,6 +111,13 @@ class Host:
         self.seq = 0
         self.sent = bytearray()  #: every byte written (for a mirror receiver)
 
+    def read(self) -> bytes:
+        """What the board has sent: as soon as one byte is there (at most the port's 50 ms timeout),
+        with whatever else has arrived by then. (``port.read(512)`` would wait the whole timeout
+        for 512 bytes: every frame a 50 ms late, every sample answered up to 50 ms late.)"""
+        data = self.port.read(1)
+        return data + self.port.read(self.port.in_waiting) if data else data
+
     def write(self, data: bytes) -> None:
         self.sent.extend(data)
         self.port.write(data)
@@ -130,7 +137,7 @@ class Host:
         with P(pump_mv) if given."""
         out, end = [], time.monotonic() + duration_s
         while time.monotonic() < end:
-            for f in self.parser.feed(self.port.read(512)):
+            for f in self.parser.feed(self.read()):
                 out.append(f)
                 if pump_mv is not None and type(f) is p.Sample:
                     self.send(lambda s: p.PumpCmd(s, pump_mv))
@@ -144,7 +151,7 @@ class Host:
         got: list = []
         end = time.monotonic() + timeout_s
         while len(got) < n and time.monotonic() < end:
-            for f in self.parser.feed(self.port.read(512)):
+            for f in self.parser.feed(self.read()):
                 if type(f) is p.Sample:
                     got.append(f)
                     if pump_mv is not None:

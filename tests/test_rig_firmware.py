@@ -17,6 +17,11 @@ from agents.scenario import load_scenario
 from firmware import Board, Host
 
 H0 = 4.0  # paper-nominal's initial levels, cm
+#: The board simulator's pace, board seconds per wall second (the rig file's boardsim.speed): what
+#: these tests assert is in board time, so they wait half as long at 2 (a loaded host that cannot
+#: keep it slips, and the board is slower, as at 1). The host (the test) answers within a few ms of
+#: wall time, well inside the watchdogs' 200 ms of board time (100 ms of wall time here).
+SPEED = 2.0
 
 
 @pytest.fixture
@@ -24,7 +29,7 @@ def board(tmp_path, firmware_binaries):
     boards = []
 
     def start(*sets, **kw):
-        b = Board(tmp_path, firmware_binaries, *sets, name=f"board{len(boards)}", **kw)
+        b = Board(tmp_path, firmware_binaries, f"speed={SPEED:g}", *sets, name=f"board{len(boards)}", **kw)
         boards.append(b)
         return b
 
