@@ -265,7 +265,13 @@ def test_outputs_drive_pins_22_23_and_the_watchdog_returns_them_to_safe(board):
     finally:
         h.close()
     tr = b.trace()
-    outs = [r for r in tr if r["ev"] == "outputs"]
+    # The harness reads the pins at the end of each 100 µs chunk of board time, and the firmware
+    # sets them with one digitalWrite each, a few µs apart: when a chunk ends between the two, a
+    # change of both pins (valve closed -> inflow on) shows for one chunk the state in between
+    # (1 -> 0 -> 2). That is the harness's resolution, not a state the firmware was asked for (an
+    # O frame takes > 1 ms on the wire): a state followed by the next within 150 µs is dropped.
+    pins = [r for r in tr if r["ev"] == "outputs"]
+    outs = [r for r, nxt in zip(pins, pins[1:] + [None]) if nxt is None or nxt["t"] - r["t"] > 150e-6]
     assert [r["outputs"] for r in outs][1:4] == [p.OUTLET1_VALVE, p.INFLOW2, p.OUTPUTS_ALL], outs
     # valve closed: tank 1 holds (no inflow from an empty tank 2, no outflow)
     t_close, t_pour = outs[1]["t"], outs[2]["t"]
