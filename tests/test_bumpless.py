@@ -68,8 +68,10 @@ def test_laws_without_state_or_integrator_need_no_bumpless_init():
 RIG = "nominal"
 AGENTS = {"plant": "plant", "controller": "controller", "scheduler": "scheduler", "metrics": "metrics"}
 # A held 4 cm plateau, the controller's model the Table-1 plant (the true one is paper-fit), h1
-# starting 0.5 cm low: after ~20 s the integral carries ~3 V of the command (bench figure in the
-# report: a zero-state restart would command ~0 V).
+# starting 0.5 cm low: from ~8 s on the integral carries 2.5-3.5 V of the command. In simulation,
+# killed at sample 80 (u = 7.7 V) and restarted G samples later with the pump held at 0 meanwhile,
+# a zero-state law would command 2.5 V less for G <= 20, 2.3 V less for G = 40, 1.4 V for G = 80
+# (the restart here takes 10-20 samples); killed at sample 200, 3.3 V against 0 V.
 OVERRIDES = ["mode=realtime", "duration_s=1000", 'rigs.0.agents.controller.law="ibc"', 'model.preset="table1"',
              "reference.points=[[0.0, 4.0], [1000.0, 4.0]]", "initial.h1_cm=3.5", "initial.h2_cm=1.57",
              'rigs.0.agents.plant.wait_for=["controller", "scheduler", "metrics"]']
@@ -79,7 +81,7 @@ def test_kill9_ibc_controller_restarts_bumpless(tmp_path):
     lab = RigProcs(REPO / "deploy" / "paper-nominal.toml", RIG, AGENTS, OVERRIDES, tmp_path)
     obs = lab.start_all(observer=True)
     try:
-        assert wait_for(lambda: any(p.seq >= 200 for p, _ in obs.decoded(Stream.PUMP)), timeout_s=90), \
+        assert wait_for(lambda: any(p.seq >= 80 for p, _ in obs.decoded(Stream.PUMP)), timeout_s=90), \
             {n: lab.log(n)[-2000:] for n in lab.procs}
         lab.kill9("controller")
         k0 = max(lv.seq for lv, _ in obs.decoded(Stream.LEVELS))
