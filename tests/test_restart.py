@@ -19,9 +19,11 @@ WATCHDOG_PERIODS = 3
 
 
 def test_on_failure_controller_is_restarted_and_the_run_completes(tmp_path):
-    lab = Lab(tmp_path, *REALTIME, "duration_s=12", 'rigs.0.agents.controller.restart="on-failure"')
+    # 8 s realtime: the kill at ~1.5 s, the restart (0.5 s backoff, then the controller's start-up,
+    # 1-3 s) driving the pump again well before the last sample (80).
+    lab = Lab(tmp_path, *REALTIME, "duration_s=8", 'rigs.0.agents.controller.restart="on-failure"')
     try:
-        lab.wait_seq(20)
+        lab.wait_seq(15)
         pid = _pid_of("agent controller", f"router.listen=[\"tcp/127.0.0.1:{lab.port}\"]")
         k_kill = lab.levels[-1].seq
         os.kill(pid, signal.SIGKILL)
@@ -33,7 +35,7 @@ def test_on_failure_controller_is_restarted_and_the_run_completes(tmp_path):
     summary = json.loads((lab.out / "summary.json").read_text())
     assert summary["runs"][0]["controller"] == "constant"
     levels = {lv.seq: lv for lv in lab.levels}
-    assert max(levels) == 120  # the run went to its end
+    assert max(levels) == 80  # the run went to its end
     # u over [k, k+1] is reported by levels k+1: at 0 from k_kill + 1 + WATCHDOG_PERIODS on, until the restart.
     back = min(k for k in levels if k > k_kill + WATCHDOG_PERIODS and levels[k].u_applied > 0)
     gap = [levels[k].u_applied for k in range(k_kill + WATCHDOG_PERIODS + 1, back) if k in levels]
