@@ -96,7 +96,7 @@ def _deploy(tmp_path) -> Path:
 def test_kill9_recorder_loop_goes_on_archive_readable_restart_resumes(tmp_path, env):
     dep, out, port = _deploy(tmp_path), tmp_path / "out", free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    n = 15001  # 1500 s at Ts = 0.1 s, lock-step: ~10 s of wall time
+    n = 6001  # 600 s at Ts = 0.1 s, lock-step: ~4 s of wall time
     procs: dict[str, subprocess.Popen] = {}
 
     def start(name: str, *extra: str) -> subprocess.Popen:
@@ -106,14 +106,17 @@ def test_kill9_recorder_loop_goes_on_archive_readable_restart_resumes(tmp_path, 
         else:
             kind = name.split("#")[0]
             argv = [sys.executable, "-m", "agents.cli", "agent", kind, "--config", str(dep), "--rig", RIG,
-                    "--name", kind, "--connect", ep, "--set", "duration_s=1500", *extra]
+                    "--name", kind, "--connect", ep, "--set", "duration_s=600", *extra]
         procs[name] = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=log, stderr=log, stdin=subprocess.DEVNULL)
         return procs[name]
 
     session = None
     try:
         start("router")
-        time.sleep(0.5)
+        t_router = time.monotonic() + 20
+        while b"router listening on" not in (tmp_path / "router.log").read_bytes():  # it listens: no connect retry
+            assert procs["router"].poll() is None and time.monotonic() < t_router, (tmp_path / "router.log").read_text()
+            time.sleep(0.01)
         session = open_session(ZenohConfig(), mode="client", connect=[ep], connect_timeout_ms=20000)
         levels = session.declare_subscriber(keys.stream(RIG, "levels"), zenoh.handlers.FifoChannel(100_000))
         events = session.declare_subscriber(keys.stream(RIG, "events"), zenoh.handlers.FifoChannel(10_000))
@@ -130,7 +133,9 @@ def test_kill9_recorder_loop_goes_on_archive_readable_restart_resumes(tmp_path, 
                 evs.append(dec_e.decode(smp.payload.to_bytes()))
 
         deadline = time.monotonic() + 120
-        while (not seen or seen[-1] < n // 5) and time.monotonic() < deadline:
+        # the kill at sample ~1000: the restarted recorder (its start-up: 400-1,500 samples of this
+        # run) has 5,000 more to come up in
+        while (not seen or seen[-1] < 1000) and time.monotonic() < deadline:
             drain()
             time.sleep(0.01)
         first_mcap = out / "deploy.mcap"
@@ -167,6 +172,7 @@ def test_kill9_recorder_loop_goes_on_archive_readable_restart_resumes(tmp_path, 
     assert b.complete
     lv2 = seqs_by_key(b.records)[keys.stream(RIG, "levels")]
     assert lv2 == list(range(lv2[0], n)) and lv2[0] > killed_at
+    print(f"recorder killed at sample {killed_at}, the restarted one from sample {lv2[0]}, of {n}")
     assert verify(out / "deploy.1.rrd", env).returncode == 0
     s = read_series(out / "deploy.1.rrd", f"/{RIG}/levels/h1")
     assert np.array_equal(s["seq"], np.arange(lv2[0], n))
