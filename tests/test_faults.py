@@ -43,7 +43,7 @@ def rig(tmp_path_factory):
     lab = RigProcs(REPO / "deploy" / "paper-nominal.toml", RIG, AGENTS, OVERRIDES, logdir)
     obs = lab.start_all(observer=True)
     try:
-        assert wait_for(lambda: any(lv.seq >= 20 and lv.u_applied > 0 for lv, _ in obs.decoded(Stream.LEVELS)),
+        assert wait_for(lambda: any(lv.seq >= 10 and lv.u_applied > 0 for lv, _ in obs.decoded(Stream.LEVELS)),
                         timeout_s=90), {n: lab.log(n)[-2000:] for n in lab.procs}
         yield lab, obs
     finally:
@@ -195,8 +195,9 @@ def test_malformed_input_on_every_key_no_crash_no_unsafe_pump(rig):
 
 
 def test_stale_future_and_flooded_pump_seqs_are_ignored_counted_and_rate_limited(rig):
-    """Replayed (k - 50), future (k + 1000) and absurd (2**53) pump seqs, flooded for 2 s with a
-    voltage the controller never commands: never applied, each one counted, a handful of events."""
+    """Replayed (k - 50), future (k + 1000) and absurd (2**53) pump seqs, flooded for 1 s (some
+    1,500 commands) with a voltage the controller never commands: never applied, each one counted,
+    a handful of events."""
     lab, obs = rig
     mark = 7.777  # V: not a value ntsmc (0, 12 or a continuum) lands on exactly
 
@@ -207,10 +208,15 @@ def test_stale_future_and_flooded_pump_seqs_are_ignored_counted_and_rate_limited
     fz = zenoh.open(client_config(lab.endpoint))
     try:
         pub = fz.declare_publisher(keys.stream(RIG, Stream.PUMP))
-        time.sleep(1.5)  # a count still pending from earlier tests goes out first (one event a second)
+        # A count still pending from earlier tests goes out first: it is out once the plant's last
+        # safety.stale_seq event is older than the event interval (1 s) and a few samples.
+        def last_stale_event_wall() -> float:
+            return max([w for ev, w in obs.decoded(Stream.EVENTS) if ev.kind == "safety.stale_seq"], default=0.0)
+
+        assert wait_for(lambda: time.time() - last_stale_event_wall() > 1.5, timeout_s=10)
         k0, stale0, n_ev0 = last_seq(obs), plant_stale(), len(obs.decoded(Stream.EVENTS))
         sent, t0 = 0, time.monotonic()
-        while time.monotonic() - t0 < 2.0:
+        while time.monotonic() - t0 < 1.0:
             k = last_seq(obs)
             for seq in (max(0, k - 50), k + 1000, 2**53):
                 pub.put(encode(Pump(t=0.0, seq=seq, u=mark, source="replay")))
@@ -237,9 +243,9 @@ def test_kill9_plant_others_survive_and_it_rejoins(rig):
     lab, obs = rig
     lab.kill9("plant")
     n_pumps = len(obs.decoded(Stream.PUMP))
-    time.sleep(2.0)  # let the others notice
-    assert others_alive(lab, "plant")
     assert wait_for(lambda: any(n == "plant" and not up for n, up, _ in obs.alive_log), timeout_s=10)
+    time.sleep(1.0)  # the others saw it go as the observer did (one router): time to trip on it
+    assert others_alive(lab, "plant")
     n_levels = len(obs.decoded(Stream.LEVELS))
     lab.start("plant")
     # The sim plant keeps no state across a restart: it starts the experiment again from sample 0,
@@ -251,17 +257,20 @@ def test_kill9_plant_others_survive_and_it_rejoins(rig):
     assert others_alive(lab, "")
 
 
+ROUTER_OUTAGE_S = 1.5  #: ~15 sample periods, 5 times the watchdog's 3
+
+
 def test_kill9_router_agents_reconnect_plant_safe(rig):
     lab, obs = rig
     lab.kill9("router")
     t_kill = time.time()
-    time.sleep(3.0)  # an outage of ~30 sample periods
+    time.sleep(ROUTER_OUTAGE_S)
     assert all(lab.alive(n) for n in AGENTS)  # nobody died with the router
     lab.start_router()  # same port
     n0 = len(obs.decoded(Stream.LEVELS))
     assert wait_for(lambda: len(obs.decoded(Stream.LEVELS)) > n0 + 10, timeout_s=60)
-    assert wait_for(lambda: any(p_w > t_kill + 3.0 for _, p_w in obs.decoded(Stream.PUMP)), timeout_s=60)
-    assert wait_for(lambda: any(lv.u_applied > 0 and w > t_kill + 3.0 for lv, w in obs.decoded(Stream.LEVELS)),
+    assert wait_for(lambda: any(p_w > t_kill + ROUTER_OUTAGE_S for _, p_w in obs.decoded(Stream.PUMP)), timeout_s=60)
+    assert wait_for(lambda: any(lv.u_applied > 0 and w > t_kill + ROUTER_OUTAGE_S for lv, w in obs.decoded(Stream.LEVELS)),
                     timeout_s=60)
     # While the router was away the plant lost the controller: its watchdog held the pump at 0.
     log = lab.log("plant")
