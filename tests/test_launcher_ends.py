@@ -63,7 +63,7 @@ def test_ctrl_c_and_a_stranger_on_pump_trace_is_what_the_plant_applied(tmp_path)
         lab.wait_seq(10)
         pub = lab.session.declare_publisher(keys.stream("nominal", Stream.PUMP))
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 1.5:  # plausible commands answering the current sample
+        while time.monotonic() - t0 < 1.0:  # plausible commands answering the current sample
             k = lab.levels[-1].seq
             for u in (-50.0, 90.0, 11.0):
                 pub.put(encode(Pump(t=k * 0.1, seq=k, u=u, source="stranger")))
@@ -109,15 +109,18 @@ def test_out_is_resolved_against_the_callers_directory(tmp_path):
     assert set(summary["recording"]["files"]) == {"paper-nominal.rrd", "paper-nominal.mcap"}
 
 
+STALL_S = 2  #: 20 sample periods; well before Zenoh's 10 s lease would call a frozen agent lost
+
+
 def test_a_frozen_plant_is_a_stall_with_summary_and_trace(tmp_path):
     """SIGSTOP of the plant in a realtime run: every token is still there, but the clock stops; the
-    launcher aborts with "stalled at t = ..." (stall_s = 4 s: before Zenoh's 10 s lease would call
-    the plant lost), stops every agent (the frozen one with SIGKILL) and writes summary.json and
-    the trace."""
-    lab = Lab(tmp_path, *REALTIME, "duration_s=120", "stall_s=4")
+    launcher aborts with "stalled at t = ..." (stall_s = STALL_S: before Zenoh's 10 s lease would
+    call the plant lost), stops every agent (the frozen one with SIGKILL) and writes summary.json
+    and the trace."""
+    lab = Lab(tmp_path, *REALTIME, "duration_s=120", f"stall_s={STALL_S}")
     pid = None
     try:
-        lab.wait_seq(15)
+        lab.wait_seq(10)
         pid = _pid_of("agent plant", f"router.listen=[\"tcp/127.0.0.1:{lab.port}\"]")
         os.kill(pid, signal.SIGSTOP)
         k_frozen = lab.levels[-1].seq
@@ -131,8 +134,9 @@ def test_a_frozen_plant_is_a_stall_with_summary_and_trace(tmp_path):
         lab.close()
     assert rc == 1, err
     summary = json.loads((lab.out / "summary.json").read_text())
-    assert re.fullmatch(r"aborted: stalled at t = \d+\.\d s \(no progress for 4 s\)", summary["status"]), summary["status"]
-    assert "no progress for 4 s" in err
+    assert re.fullmatch(rf"aborted: stalled at t = \d+\.\d s \(no progress for {STALL_S} s\)", summary["status"]), \
+        summary["status"]
+    assert f"no progress for {STALL_S} s" in err
     cap = summary["captured"]["nominal"]
     assert k_frozen - 2 <= cap["complete_span"] <= k_frozen + 2, (cap, k_frozen)
     tr = np.load(lab.out / "nominal.npz")
