@@ -44,7 +44,9 @@ def test_on_failure_controller_is_restarted_and_the_run_completes(tmp_path):
     events = [json.loads(x) for x in (lab.out / "events.jsonl").read_text().splitlines()]
     restarted = [e for e in events if e["kind"] == "agent.restarted"]
     assert len(restarted) == 1 and restarted[0]["source"] == "launcher" and restarted[0]["data"]["agent"] == "controller"
-    lost = [e for e in events if e["kind"] == "agent.lost" and e["data"]["agent"] == "controller"]
+    # (the run's end is excluded: the launcher stops every agent at once, and a plant still up then
+    # may report a token it sees go, at sample 80, after run.end)
+    lost = [e for e in events if e["kind"] == "agent.lost" and e["data"]["agent"] == "controller" and e["seq"] < 80]
     up = [e for e in events if e["kind"] == "agent.up" and e["data"]["agent"] == "controller"]
     assert len(lost) == 1 and lost[0]["source"] == "plant" and k_kill <= lost[0]["seq"] <= k_kill + WATCHDOG_PERIODS
     assert len(up) == 1 and up[0]["data"]["back"] and up[0]["seq"] > lost[0]["seq"]
