@@ -115,7 +115,7 @@ STALL_S = 2  #: 20 sample periods; well before Zenoh's 10 s lease would call a f
 def test_a_frozen_plant_is_a_stall_with_summary_and_trace(tmp_path):
     """SIGSTOP of the plant in a realtime run: every token is still there, but the clock stops; the
     launcher aborts with "stalled at t = ..." (stall_s = STALL_S: before Zenoh's 10 s lease would
-    call the plant lost), stops every agent (the frozen one with SIGKILL) and writes summary.json
+    call the plant lost), stops every agent (the frozen one with SIGKILL, at once) and writes summary.json
     and the trace."""
     lab = Lab(tmp_path, *REALTIME, "duration_s=120", f"stall_s={STALL_S}")
     pid = None
@@ -145,3 +145,6 @@ def test_a_frozen_plant_is_a_stall_with_summary_and_trace(tmp_path):
     assert np.isfinite(tr["h1"][:m]).all() and tr["u"][:m].min() >= 0.0 and tr["u"][:m].max() <= 12.0
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)  # the frozen plant was stopped too
+    # at once, not after the SIGTERM grace it could never act on
+    assert f"(pid {pid}) is stopped (frozen): killing it" in err, err[-2000:]
+    assert "ignored SIGTERM" not in err

@@ -102,11 +102,26 @@ def _linger(settled: Callable[[], bool] | None, limit_s: float) -> None:
 
 
 def _terminate(p: Proc) -> None:
+    """SIGTERM ``p``; one stopped by a signal (SIGSTOP, a stall's frozen agent) cannot act on it
+    until continued, and would only be killed after the grace: it is killed at once."""
     if p.poll() is None:
         try:
-            p.popen.send_signal(signal.SIGTERM)
+            if _stopped(p.pid):
+                print(f"twotank run: {p.label} (pid {p.pid}) is stopped (frozen): killing it", file=sys.stderr)
+                p.popen.kill()
+            else:
+                p.popen.send_signal(signal.SIGTERM)
         except ProcessLookupError:
             pass
+
+
+def _stopped(pid: int) -> bool:
+    """Is process ``pid`` stopped by a signal (state T in /proc/<pid>/stat; False where unknown)?"""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rfind(")") + 2:].startswith("T")
 
 
 def _reap(p: Proc, deadline: float, patient_since: float | None) -> None:
