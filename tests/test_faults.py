@@ -317,7 +317,13 @@ def test_seeded_fuzz_at_running_plant_and_controller_no_crash_no_unsafe_pump(rig
         mine = [b for kk, b, _ in obs.items[n0:] if kk == key and b not in ours]
     dec = Decoder(Stream.LEVELS)
     plant = [lv for lv in map(dec.decode, mine) if lv.seq > k0]
-    assert sorted({lv.seq for lv in plant}) == list(range(k0 + 1, plant[-1].seq + 1))  # the clock went on
+    # The clock went on: every sample from k0 + 1 on. The observer is a client whose link from the
+    # router also carries the fuzzer's bursts, and realtime puts are DROP on congestion (a plant
+    # never waits for a slow subscriber), so under load it may miss a sample the plant did
+    # publish: at most 2, never two in a row (a plant that lost its clock misses runs of them).
+    seqs = sorted({lv.seq for lv in plant})
+    missing = sorted(set(range(k0 + 1, plant[-1].seq + 1)) - set(seqs))
+    assert len(missing) <= 2 and not any(b - a == 1 for a, b in zip(missing, missing[1:])), missing
     assert plant[-1].seq >= k1 + 10
     unsafe = [lv.u_applied for lv in plant if not (math.isfinite(lv.u_applied) and 0.0 <= lv.u_applied <= 12.0)]
     assert unsafe == []
