@@ -4,8 +4,10 @@
 reference to within 1 % of the level, sample by sample.
 
 Both runs are the real launcher (`twotank run`) as subprocesses, in realtime, side by side (each
-its own router on a free port, its own pty link). The scenario is paper-nominal shortened to 40 s
-with a reference the pump can follow in that time (a ramp 4 -> 5 cm over 40 s).
+its own router on a free port, its own pty link). The scenario is paper-nominal shortened to 6 s
+with a reference the pump can follow in that time (a ramp 4 -> 4.3 cm over 6 s, 0.05 cm/s): the
+controller works the pump all along (0.3 .. 7.5 V on the sim, never saturated), so every sample
+compares the closed loop, not two tanks at rest or a pump pinned at a limit.
 """
 
 import os
@@ -22,8 +24,9 @@ ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 PY = [sys.executable, "-m", "agents.cli"]
 
-DURATION_S = 40.0
-SCENARIO = [f"duration_s={DURATION_S}", "reference.points=[[0.0, 4.0], [40.0, 5.0]]"]
+DURATION_S = 6.0
+H1_END_CM = 4.3  # the ramp's end: from 4.0 cm at t = 0
+SCENARIO = [f"duration_s={DURATION_S}", f"reference.points=[[0.0, 4.0], [{DURATION_S}, {H1_END_CM}]]"]
 
 # An ideal emulated rig: the paper's sensors exactly calibrated, 24-bit ADC (1 LSB = 0.3 uV),
 # no noise, no offset, no dead zone, no model mismatch.
@@ -90,7 +93,7 @@ def test_same_controller_tracks_the_same_on_sim_and_emulated_rig(tmp_path):
     assert np.isfinite(a["h1"]).all() and np.isfinite(b["h1"]).all(), "samples missing from a trace"
     assert np.allclose(a["r"], b["r"])               # the same reference
     # The loop really tracked (not two idle traces that agree): h1 rose with the ramp and ends on it.
-    assert a["h1"][0] == 4.0 and abs(a["h1"][-1] - 5.0) < 0.05
+    assert a["h1"][0] == 4.0 and abs(a["h1"][-1] - H1_END_CM) < 0.05
     dev = np.abs(b["h1"] - a["h1"])
     rel = dev / a["h1"]
     k = int(np.argmax(rel))
