@@ -141,7 +141,7 @@ def test_watchdogs_and_unplug_replug(lab):
         bus.wait(lambda b: "serial.lost" in [e.kind for e in b.events], 5, "serial.lost")
         with bus.lock:
             k_lost = bus.levels[-1].seq
-        time.sleep(1.0)
+        time.sleep(0.5)                                  # 5 board periods
         with bus.lock:
             assert bus.levels[-1].seq == k_lost       # the board is the clock: no samples, no levels
         emu.send_signal(signal.SIGUSR1)
@@ -168,14 +168,35 @@ def test_watchdogs_and_unplug_replug(lab):
         bus.close()
 
 
-def test_short_realtime_run_of_the_rig_deploy_file(tmp_path):
+DISTURBANCES = ('disturbances=[{kind="outlet", t_start_s=1.5, t_end_s=2.5, scale=0.0}, '
+                '{kind="inflow", t_start_s=3.0, t_end_s=4.0, q_cm3_s=50.0}]')
+V2_DURATION_S = 5.0  # the inflow's end (4 s) and 1 s more: the board confirms within 0.3 s
+
+
+@pytest.fixture(scope="module")
+def v2_run(tmp_path_factory):
+    """One `twotank run deploy/rig-emulated.toml` as shipped (its rig file deploy/rig/emulated.toml:
+    a protocol-2 board, both outputs listed; only the pty link moved to a private path) with the
+    scenario's two disturbances, 5 s: emulator, bridge, scheduler, controller, metrics. Two tests
+    check different things of it: the deploy file's run as a whole, and the outputs. (out dir,
+    events, link)"""
+    tmp = tmp_path_factory.mktemp("rig-v2")
+    link, out = str(tmp / "rig"), tmp / "run"
+    proc = subprocess.Popen(PY + ["run", "deploy/rig-emulated.toml", "--out", str(out), "--no-progress",
+                                  "--set", f"duration_s={V2_DURATION_S}", "--set", DISTURBANCES,
+                                  "--set", f"rigs.0.agents.plant.port={link}", "--set", f"rigs.0.agents.board.link={link}"],
+                            cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = proc.communicate(timeout=90)
+    finally:
+        stop([proc])
+    assert proc.returncode == 0, err[-3000:]
+    return out, [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()], link
+
+
+def test_short_realtime_run_of_the_rig_deploy_file(v2_run):
     """`twotank run deploy/rig-emulated.toml` alone: emulator, bridge, scheduler, controller, metrics."""
-    link = str(tmp_path / "rig")
-    out = tmp_path / "run"
-    proc = subprocess.run(PY + ["run", "deploy/rig-emulated.toml", "--out", str(out), "--set", "duration_s=20",
-                                "--set", f"rigs.0.agents.plant.port={link}", "--set", f"rigs.0.agents.board.link={link}"],
-                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=90)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    out, events, link = v2_run
     summary = json.loads((out / "summary.json").read_text())
     assert summary
     # The manifest has the firmware the board said in its hello, and the rig file's calibration.
@@ -183,11 +204,10 @@ def test_short_realtime_run_of_the_rig_deploy_file(tmp_path):
     assert rig["plant_side"] == "rig" and rig["firmware"] == "1.1.0"  # the emulated board is a v2 board (firmware 1.1.0)
     assert rig["calibration"]["path"] == str(ROOT / "deploy" / "rig" / "emulated.toml")
     assert rig["calibration"]["h2"]["gain_cm_per_v"] == 8.5106
-    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     kinds = [e["kind"] for e in events]
     assert "serial.connected" in kinds and "run.end" in kinds
     end = next(e for e in events if e["kind"] == "run.end" and e["source"] == "plant")
-    assert end["data"]["corrupted"] == 0 and end["data"]["samples"] == 200
+    assert end["data"]["corrupted"] == 0 and end["data"]["samples"] == round(V2_DURATION_S / 0.1)
     assert not os.path.lexists(link)                    # the emulator removed its link
 
 
@@ -197,8 +217,6 @@ outputs = ["outlet1_valve", "inflow2"]
 [emulator]
 proto = {proto}
 """
-DISTURBANCES = ('disturbances=[{kind="outlet", t_start_s=2.0, t_end_s=4.0, scale=0.0}, '
-                '{kind="inflow", t_start_s=5.0, t_end_s=6.0, q_cm3_s=50.0}]')
 
 
 def _rig_run(tmp_path, name: str, proto: int, duration_s: float) -> list[dict]:
@@ -219,12 +237,13 @@ def _rig_run(tmp_path, name: str, proto: int, duration_s: float) -> list[dict]:
     return [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
 
 
-def test_the_bridge_applies_the_disturbances_its_outputs_can_and_a_v1_board_leaves_them_to_the_operator(tmp_path):
-    """deploy/rig-emulated.toml with a rig file listing both outputs: on a protocol-2 board the
-    bridge closes tank 1's outlet valve over [2, 4) s and runs the inflow into tank 2 over [5, 6) s
+def test_the_bridge_applies_the_disturbances_its_outputs_can_and_a_v1_board_leaves_them_to_the_operator(v2_run, tmp_path):
+    """deploy/rig-emulated.toml with a rig file listing both outputs: on a protocol-2 board (the
+    shipped rig file, :func:`v2_run`) the bridge closes tank 1's outlet valve over [1.5, 2.5) s and
+    runs the inflow into tank 2 over [3, 4) s
     (the board confirms each change: output.on / output.off at those samples), and publishes the
     firmware version; on a protocol-1 board it says the outputs are unavailable and drives none."""
-    ev2 = _rig_run(tmp_path, "v2", 2, 8.0)
+    v2_out, ev2, _ = v2_run
     hello = next(e for e in ev2 if e["kind"] == "serial.connected")
     assert hello["data"]["fw_version"] == "1.1.0" and hello["data"]["proto"] == 2
     assert hello["data"]["outputs"] == "outlet1_valve,inflow2"
@@ -238,19 +257,19 @@ def test_the_bridge_applies_the_disturbances_its_outputs_can_and_a_v1_board_leav
     last_off = {o: t for k, o, t in outs if k == "output.off"}
     assert [(k, o) for k, o, _ in outs][:1] == [("output.on", "outlet1_valve")] and outs[-1][:2] == ("output.off", "inflow2")
     # confirmed by the board's next sample after the one the disturbance starts or ends at
-    for t, want in ((first_on["outlet1_valve"], 2.0), (last_off["outlet1_valve"], 4.0), (first_on["inflow2"], 5.0),
-                    (last_off["inflow2"], 6.0)):
+    for t, want in ((first_on["outlet1_valve"], 1.5), (last_off["outlet1_valve"], 2.5), (first_on["inflow2"], 3.0),
+                    (last_off["inflow2"], 4.0)):
         assert want < t <= want + 0.3, outs
     applied = [e for e in ev2 if e["kind"].startswith("output.")]
     assert {(e["data"].get("index"), e["kind"], e["data"].get("scheduled_s")) for e in applied} >= {
-        (0, "output.on", 2.0), (0, "output.off", 4.0), (1, "output.on", 5.0), (1, "output.off", 6.0)}
+        (0, "output.on", 1.5), (0, "output.off", 2.5), (1, "output.on", 3.0), (1, "output.off", 4.0)}
     assert not [e for e in ev2 if e["kind"] == "outputs.unavailable"]
     # the metrics place both disturbances at those times (the rig's marks), not the scheduled ones
-    run = json.loads((tmp_path / "v2" / "summary.json").read_text())["runs"][0]
+    run = json.loads((v2_out / "summary.json").read_text())["runs"][0]
     dist = run["metrics"]["disturbances"]
     assert [d["time_source"] for d in dist] == ["marked", "marked"] and run["disturbance_times"] == "marked"
     assert [d["t_start_s"] for d in dist] == [first_on["outlet1_valve"], first_on["inflow2"]]
-    ev1 = _rig_run(tmp_path, "v1", 1, 3.0)  # the valve's disturbance starts at 2 s: not applied
+    ev1 = _rig_run(tmp_path, "v1", 1, 2.0)  # the valve's disturbance starts at 1.5 s: not applied
     hello1 = next(e for e in ev1 if e["kind"] == "serial.connected")
     assert hello1["data"]["proto"] == 1 and hello1["data"]["outputs"] == ""
     un = [e for e in ev1 if e["kind"] == "outputs.unavailable"]
