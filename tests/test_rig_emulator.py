@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import serial
+from procs import stop
 
 from agents.plant.model import coefficients, steady_state
 from agents.rig import protocol as p
@@ -50,6 +51,7 @@ class Host:
         self.port.reset_input_buffer()
         self.parser = p.Parser(p.BOARD_FRAMES)
         self.seq = 0
+        self.pending = []  # frames read by first() after the one it returned
 
     def send(self, make):
         self.seq += 1
@@ -57,12 +59,29 @@ class Host:
 
     def frames(self, duration_s, pump_mv=None):
         """Board frames over ``duration_s``; answer each sample with P(pump_mv) if given."""
-        out, end = [], time.monotonic() + duration_s
+        out, end = self._take(), time.monotonic() + duration_s
         while time.monotonic() < end:
             for f in self.parser.feed(self.port.read(512)):
                 out.append(f)
                 if pump_mv is not None and type(f) is p.Sample:
                     self.send(lambda s: p.PumpCmd(s, pump_mv))
+        return out
+
+    def first(self, typ, timeout_s=5.0):
+        """The first board frame of type ``typ`` (the frames before it are dropped, those after it
+        in the same read are kept for the next call); AssertionError if none within ``timeout_s``."""
+        got, end = self._take(), time.monotonic() + timeout_s
+        while True:
+            k = next((i for i, f in enumerate(got) if type(f) is typ), None)
+            if k is not None:
+                self.pending = got[k + 1:]
+                return got[k]
+            if time.monotonic() >= end:
+                raise AssertionError(f"no {typ.__name__} from the board within {timeout_s} s")
+            got = self.parser.feed(self.port.read(512))
+
+    def _take(self):
+        out, self.pending = self.pending, []
         return out
 
     def close(self):
@@ -87,7 +106,7 @@ def test_hello_settings_and_pump_round_trip(emulator):
     h = Host(link)
     try:
         h.send(p.VersionReq)
-        hello = next(f for f in h.frames(1.0) if type(f) is p.Hello)
+        hello = h.first(p.Hello)
         assert (hello.proto, hello.adc_max, hello.vref_mv, hello.pump_max_mv, hello.period_ms) == (2, 1023, 5000, 12000, 100)
         assert hello.outputs == p.OUTPUTS_ALL                 # protocol 2: the valve and the inflow
         h.send(lambda s: p.SetPeriod(s, 20))
@@ -98,7 +117,7 @@ def test_hello_settings_and_pump_round_trip(emulator):
         assert last.pump_mv == 6500 and last.status & p.PUMP_ON and not last.status & p.WATCHDOG
         assert last.cmd_seq > 3 and last.rx_bad == 0
         h.send(p.VersionReq)
-        hello2 = next(f for f in h.frames(0.5) if type(f) is p.Hello)
+        hello2 = h.first(p.Hello)
         assert (hello2.period_ms, hello2.watchdog_ms) == (20, 300)
         assert samples(h.frames(0.2))[-1].pump_mv == 0   # V stops the pump
         assert h.parser.counters().corrupted == 0 and h.parser.counters().out_of_order == 0
@@ -196,22 +215,27 @@ def test_calibrate_fits_the_emulated_sensors_and_rewrites_the_rig_file(emulator,
 
     from agents.rig.calibrate import replace_table
 
-    rig = tmp_path / "rig.toml"
-    emu_tmp = tmp_path / "emu"
-    emu_tmp.mkdir()
-    # each point: an emulator whose tanks hold that level (outlets closed, pump off)
+    # each point: an emulator whose tanks hold that level (outlets closed, pump off), its own rig
+    # file, and a `calibrate` on it; the three points side by side (independent boards and ports)
     points = [(6.0, 7.0), (14.0, 16.0), (24.0, 26.0)]
-    raw = []
-    for h1, h2 in points:
+    runs = []
+    for i, (h1, h2) in enumerate(points):
         proc, link = emulator(f"initial.h1_cm={h1}", f"initial.h2_cm={h2}", "period_ms=10", "h1.gain_cm_per_v=9.3458", "h1.offset_v=0.1", "h2.gain_cm_per_v=8.5106", "plant.s1_scale=0", "plant.s2_scale=0",
                               "h1.noise_v=0", "h2.noise_v=0", "adc_bits=16")
+        rig = tmp_path / f"rig-{i}.toml"
         rig.write_text(f'port = "{link}"\nbaud = 115200\n\n[calibration.h1]\ngain_cm_per_v = 1.0\n')
-        out = subprocess.run([sys.executable, "-m", "agents.cli", "calibrate", "--config", str(rig),
-                              "--level", f"{h1},{h2}", "--samples", "5", "--dry-run"],
-                             cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True,
-                             timeout=30)
-        assert out.returncode == 0, out.stderr
-        raw.append(out.stdout)
+        runs.append(subprocess.Popen([sys.executable, "-m", "agents.cli", "calibrate", "--config", str(rig),
+                                      "--level", f"{h1},{h2}", "--samples", "5", "--dry-run"],
+                                     cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True))
+    raw = []
+    try:
+        for run in runs:
+            out, err = run.communicate(timeout=30)
+            assert run.returncode == 0, err
+            raw.append(out)
+    finally:
+        stop(runs)
     # one emulator at all three levels is not possible with the pump off; fit the recorded raws
     from agents.rig.calibration import fit
     import re
@@ -287,8 +311,12 @@ def test_a_protocol_1_board_has_no_outputs(emulator):
     try:
         raw = bytearray()
         h.send(p.VersionReq)
-        end = time.monotonic() + 0.5
-        while time.monotonic() < end:
+
+        def lines(start):  # the whole lines read so far that start so
+            return [x for x in bytes(raw).split(b"\n")[:-1] if x.startswith(start)]
+
+        end = time.monotonic() + 5.0                      # until a hello line and a sample line are in
+        while time.monotonic() < end and not (lines(b"$H,") and lines(b"$S,")):
             raw += h.port.read(512)
         hello_line = next(x for x in bytes(raw).split(b"\n") if x.startswith(b"$H,"))
         assert hello_line.count(b",") == 8                # v1: 8 fields, no outputs
@@ -311,7 +339,7 @@ def test_calibration_rehearsal_end_to_end_on_the_emulated_rig(tmp_path):
 
     link, fifo, rig = str(tmp_path / "rig"), str(tmp_path / "rig.control"), tmp_path / "rig.toml"
     text = (f'port = "{link}"\nbaud = 115200\n\n[calibration.h1]\ngain_cm_per_v = 1.0\n\n'
-            "[emulator]\nperiod_ms = 20\nseed = 4\n\n[emulator.h1]\ngain_cm_per_v = 9.3458\noffset_v = 0.1\n\n"
+            "[emulator]\nperiod_ms = 10\nseed = 4\n\n[emulator.h1]\ngain_cm_per_v = 9.3458\noffset_v = 0.1\n\n"
             "[emulator.h2]\ngain_cm_per_v = 8.5106\n")
     rig.write_text(text)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -343,7 +371,7 @@ def test_calibration_rehearsal_end_to_end_on_the_emulated_rig(tmp_path):
     assert cal["h1"]["offset_cm"] == pytest.approx(-0.1 * 9.3458, abs=0.1)
     assert cal["h2"]["gain_cm_per_v"] == pytest.approx(8.5106, rel=0.01)
     assert cal["h2"]["offset_cm"] == pytest.approx(0.0, abs=0.1)
-    assert tomllib.loads(rig.read_text())["emulator"]["period_ms"] == 20  # the rest of the file is kept
+    assert tomllib.loads(rig.read_text())["emulator"]["period_ms"] == 10  # the rest of the file is kept
 
 
 def test_control_commands_are_checked_and_a_bad_one_is_named():
