@@ -171,32 +171,60 @@ def test_watchdogs_and_unplug_replug(lab):
 DISTURBANCES = ('disturbances=[{kind="outlet", t_start_s=1.5, t_end_s=2.5, scale=0.0}, '
                 '{kind="inflow", t_start_s=3.0, t_end_s=4.0, q_cm3_s=50.0}]')
 V2_DURATION_S = 5.0  # the inflow's end (4 s) and 1 s more: the board confirms within 0.3 s
+V1_DURATION_S = 6.0  # covers the valve's start (1.5 s); ends after the v2 run's last output change
+RIG_WITH_OUTPUTS = """
+port = "{link}"
+outputs = ["outlet1_valve", "inflow2"]
+[emulator]
+proto = {proto}
+"""
+
+
+def _start_run(out: Path, duration_s: float, sets: list[str]) -> subprocess.Popen:
+    """`twotank run deploy/rig-emulated.toml` with the disturbances, its stderr to OUT.stderr."""
+    args = PY + ["run", "deploy/rig-emulated.toml", "--out", str(out), "--no-progress",
+                 "--set", f"duration_s={duration_s}", "--set", DISTURBANCES]
+    for x in sets:
+        args += ["--set", x]
+    with open(f"{out}.stderr", "w") as err:
+        return subprocess.Popen(args, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=err)
 
 
 @pytest.fixture(scope="module")
-def v2_run(tmp_path_factory):
-    """One `twotank run deploy/rig-emulated.toml` as shipped (its rig file deploy/rig/emulated.toml:
-    a protocol-2 board, both outputs listed; only the pty link moved to a private path) with the
-    scenario's two disturbances, 5 s: emulator, bridge, scheduler, controller, metrics. Two tests
-    check different things of it: the deploy file's run as a whole, and the outputs. (out dir,
-    events, link)"""
-    tmp = tmp_path_factory.mktemp("rig-v2")
-    link, out = str(tmp / "rig"), tmp / "run"
-    proc = subprocess.Popen(PY + ["run", "deploy/rig-emulated.toml", "--out", str(out), "--no-progress",
-                                  "--set", f"duration_s={V2_DURATION_S}", "--set", DISTURBANCES,
-                                  "--set", f"rigs.0.agents.plant.port={link}", "--set", f"rigs.0.agents.board.link={link}"],
-                            cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+def rig_runs(tmp_path_factory):
+    """Two `twotank run deploy/rig-emulated.toml` side by side (each its own router on a free port,
+    its own pty link), with the scenario's two disturbances: emulator, bridge, scheduler,
+    controller, metrics.
+
+    ``v2``: the deploy file as shipped (its rig file deploy/rig/emulated.toml: a protocol-2 board,
+    both outputs listed; only the pty link moved to a private path), 5 s: (out dir, events, link).
+    Two tests check different things of it: the deploy file's run as a whole, and the outputs.
+    ``v1``: a rig file listing both outputs on a protocol-1 board, 6 s: its events. It ends after
+    the v2 run's last output change, so that its teardown does not fall in the v2 run's 0.3 s
+    confirmation windows (its own checks are not timed)."""
+    tmp = tmp_path_factory.mktemp("rig-runs")
+    link2, out2, link1, out1 = str(tmp / "v2-link"), tmp / "v2", str(tmp / "v1-link"), tmp / "v1"
+    rig1 = tmp / "v1.toml"
+    rig1.write_text(RIG_WITH_OUTPUTS.format(link=link1, proto=1))
+    procs = [_start_run(out2, V2_DURATION_S, [f"rigs.0.agents.plant.port={link2}", f"rigs.0.agents.board.link={link2}"]),
+             _start_run(out1, V1_DURATION_S, [f"rigs.0.agents.plant.config={rig1}", f"rigs.0.agents.board.config={rig1}"])]
     try:
-        _, err = proc.communicate(timeout=90)
+        for proc in procs:
+            proc.wait(90)
     finally:
-        stop([proc])
-    assert proc.returncode == 0, err[-3000:]
-    return out, [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()], link
+        stop(procs)
+    for name, proc, out in (("v2", procs[0], out2), ("v1", procs[1], out1)):
+        assert proc.returncode == 0, f"the {name} run exited {proc.returncode}: {Path(f'{out}.stderr').read_text()[-3000:]}"
+
+    def events(out):
+        return [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
+
+    return {"v2": (out2, events(out2), link2), "v1": events(out1)}
 
 
-def test_short_realtime_run_of_the_rig_deploy_file(v2_run):
-    """`twotank run deploy/rig-emulated.toml` alone: emulator, bridge, scheduler, controller, metrics."""
-    out, events, link = v2_run
+def test_short_realtime_run_of_the_rig_deploy_file(rig_runs):
+    """`twotank run deploy/rig-emulated.toml` as shipped: emulator, bridge, scheduler, controller, metrics."""
+    out, events, link = rig_runs["v2"]
     summary = json.loads((out / "summary.json").read_text())
     assert summary
     # The manifest has the firmware the board said in its hello, and the rig file's calibration.
@@ -211,39 +239,13 @@ def test_short_realtime_run_of_the_rig_deploy_file(v2_run):
     assert not os.path.lexists(link)                    # the emulator removed its link
 
 
-RIG_WITH_OUTPUTS = """
-port = "{link}"
-outputs = ["outlet1_valve", "inflow2"]
-[emulator]
-proto = {proto}
-"""
-
-
-def _rig_run(tmp_path, name: str, proto: int, duration_s: float) -> list[dict]:
-    """A `twotank run deploy/rig-emulated.toml` with both outputs in the rig file, the emulated board
-    of protocol ``proto``; its events."""
-    link, out = str(tmp_path / f"{name}-link"), tmp_path / name
-    rig = tmp_path / f"{name}.toml"
-    rig.write_text(RIG_WITH_OUTPUTS.format(link=link, proto=proto))
-    proc = subprocess.Popen(PY + ["run", "deploy/rig-emulated.toml", "--out", str(out), "--set", f"duration_s={duration_s}",
-                                  "--set", DISTURBANCES, "--set", f"rigs.0.agents.plant.config={rig}",
-                                  "--set", f"rigs.0.agents.board.config={rig}"],
-                            cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        _, err = proc.communicate(timeout=60)
-    finally:
-        stop([proc])
-    assert proc.returncode == 0, err[-3000:]
-    return [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
-
-
-def test_the_bridge_applies_the_disturbances_its_outputs_can_and_a_v1_board_leaves_them_to_the_operator(v2_run, tmp_path):
+def test_the_bridge_applies_the_disturbances_its_outputs_can_and_a_v1_board_leaves_them_to_the_operator(rig_runs):
     """deploy/rig-emulated.toml with a rig file listing both outputs: on a protocol-2 board (the
-    shipped rig file, :func:`v2_run`) the bridge closes tank 1's outlet valve over [1.5, 2.5) s and
+    shipped rig file, :func:`rig_runs`) the bridge closes tank 1's outlet valve over [1.5, 2.5) s and
     runs the inflow into tank 2 over [3, 4) s
     (the board confirms each change: output.on / output.off at those samples), and publishes the
     firmware version; on a protocol-1 board it says the outputs are unavailable and drives none."""
-    v2_out, ev2, _ = v2_run
+    v2_out, ev2, _ = rig_runs["v2"]
     hello = next(e for e in ev2 if e["kind"] == "serial.connected")
     assert hello["data"]["fw_version"] == "1.1.0" and hello["data"]["proto"] == 2
     assert hello["data"]["outputs"] == "outlet1_valve,inflow2"
@@ -269,7 +271,7 @@ def test_the_bridge_applies_the_disturbances_its_outputs_can_and_a_v1_board_leav
     dist = run["metrics"]["disturbances"]
     assert [d["time_source"] for d in dist] == ["marked", "marked"] and run["disturbance_times"] == "marked"
     assert [d["t_start_s"] for d in dist] == [first_on["outlet1_valve"], first_on["inflow2"]]
-    ev1 = _rig_run(tmp_path, "v1", 1, 2.0)  # the valve's disturbance starts at 1.5 s: not applied
+    ev1 = rig_runs["v1"]  # the valve's disturbance starts at 1.5 s: not applied
     hello1 = next(e for e in ev1 if e["kind"] == "serial.connected")
     assert hello1["data"]["proto"] == 1 and hello1["data"]["outputs"] == ""
     un = [e for e in ev1 if e["kind"] == "outputs.unavailable"]
