@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -21,7 +20,7 @@ from agents.metrics.marks import annotate, metrics_with_windows, windows
 from agents.runtime.deploy import load_deploy
 from agents.runtime.manifest import build_manifest, firmware_of, flat, git_state, with_firmware
 from agents.scenario import Inflow, Outlet, load_scenario
-from procs import stop
+from nominal_realtime import NOTES, OPERATOR, SETS, nominal_run
 from twotank_msgs.codec import Decoder
 from twotank_msgs.messages import Event
 
@@ -121,31 +120,15 @@ def _properties(rrd: Path) -> dict[str, dict]:
     return props
 
 
-def test_realtime_run_with_marks_off_the_schedule(tmp_path, env):
+def test_realtime_run_with_marks_off_the_schedule(tmp_path_factory):
     """A real realtime run of deploy/paper-nominal.toml (recorder included) and a scripted console
-    marking the disturbance 1.5 s late and ending it 2 s later than scheduled."""
-    from agents.launcher import free_port
-
-    port, out = free_port(), tmp_path / "run"
-    sets = ["mode=realtime", "duration_s=8",
-            'disturbances=[{kind="inflow", t_start_s=2.0, t_end_s=3.0, q_cm3_s=50.0}]']
-    over = [x for s in sets for x in ("--set", s)]
-    run = subprocess.Popen([sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out", str(out),
-                            "--no-progress", "--set", f'router.listen=["tcp/127.0.0.1:{port}"]', *over,
-                            "--operator", "ana", "--note", "rehearsal, bucket B", "--note", "pump warm"],
-                           cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    con = None
-    try:
-        con = subprocess.Popen([sys.executable, "-m", "agents.cli", "operator", "--connect", f"tcp/127.0.0.1:{port}",
-                                "--rig", "nominal", "--config", "deploy/paper-nominal.toml", *over, "--name", "ana",
-                                "--script", "start@3.5,end@5.0", "--plain", "--rate-hz", "1", "--connect-timeout-s", "30"],
-                               cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        _, err = con.communicate(timeout=60)
-        assert con.returncode == 0, err
-        log, _ = run.communicate(timeout=60)
-        assert run.returncode == 0, log
-    finally:
-        stop([con, run], signal.SIGINT)
+    marking the disturbance 1.5 s late and ending it 2 s later than scheduled (the run of
+    tests/nominal_realtime.py, which its other tests look at from other sides)."""
+    r = nominal_run(tmp_path_factory)
+    sets, out, env = SETS, r.out, r.env
+    assert r.con_rc == 0, r.con_err
+    log = r.log
+    assert r.rc == 0, log
     assert "disturbance metrics from the operator's marks" in log
     summary = json.loads((out / "summary.json").read_text())
     entry = summary["runs"][0]
@@ -172,7 +155,8 @@ def test_realtime_run_with_marks_off_the_schedule(tmp_path, env):
     man = summary["manifest"]
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     assert man["project"]["git_commit"] == (head or "unknown")
-    assert man["operator"] == {"name": "ana", "notes": ["rehearsal, bucket B", "pump warm"]}
+    assert man["operator"] == {"name": "ana", "notes": ["rehearsal, bucket B", "pump warm"]} == \
+        {"name": OPERATOR, "notes": NOTES}
     dep = next(f for f in man["files"] if f["role"] == "deploy")
     assert dep["content"] == (ROOT / "deploy" / "paper-nominal.toml").read_text()
     assert man["rigs"][0]["firmware"] == "none" and man["rigs"][0]["controllers"][0]["law"] == "ntsmc"

@@ -5,10 +5,6 @@ recording."""
 from __future__ import annotations
 
 import re
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -16,7 +12,7 @@ from mcap.reader import make_reader
 
 from agents.operator import Console, instruction, parse_script, plan_of
 from agents.scenario import load_scenario
-from procs import stop
+from nominal_realtime import OPERATOR, nominal_run
 from twotank_msgs.codec import Decoder, encode
 from twotank_msgs.messages import Event, Levels
 
@@ -70,42 +66,26 @@ def test_instruction_of_other_disturbances():
     assert instruction(Inflow(t_start_s=0.0, t_end_s=4.0, q_cm3_s=-10.0)) == "draw 40 cm³ out of tank 2 over 4 s"
 
 
-def test_scripted_console_marks_a_realtime_run_and_the_recording_has_the_marks(tmp_path, env):
-    from agents.launcher import free_port
-
-    port = free_port()
-    sets = ["mode=realtime", "duration_s=6",
-            'disturbances=[{kind="inflow", t_start_s=2.0, t_end_s=3.0, q_cm3_s=50.0}]']
-    over = [x for s in sets for x in ("--set", s)]
-    run = subprocess.Popen([sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out",
-                            str(tmp_path / "run"), "--no-progress", "--set", f'router.listen=["tcp/127.0.0.1:{port}"]',
-                            *over], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    con = None
-    try:
-        con = subprocess.Popen([sys.executable, "-m", "agents.cli", "operator", "--connect", f"tcp/127.0.0.1:{port}",
-                                "--rig", "nominal", "--config", "deploy/paper-nominal.toml", *over,
-                                "--name", "tester", "--script", "start@2.2,end@3.1", "--plain", "--rate-hz", "1",
-                                "--connect-timeout-s", "30"],
-                               cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        out, err = con.communicate(timeout=60)
-        assert con.returncode == 0, err
-        log, _ = run.communicate(timeout=60)
-        assert run.returncode == 0, log
-    finally:
-        stop([con, run], signal.SIGINT)
+def test_scripted_console_marks_a_realtime_run_and_the_recording_has_the_marks(tmp_path_factory):
+    """The console of tests/nominal_realtime.py's realtime run: ``--script start@3.5,end@5.0``
+    against the scenario's one disturbance (scheduled 2.0-3.0 s)."""
+    r = nominal_run(tmp_path_factory)
+    assert r.con_rc == 0, r.con_err
+    assert r.rc == 0, r.log
+    out = r.con_out
     last = out[out.rindex("twotank operator   rig"):]  # the last frame
     assert "(run ended)" in last and "nothing left to mark" in last
     row = next(ln for ln in last.splitlines() if ln.strip().startswith("0 "))
     got = [float(x) for x in re.findall(r"(\d+\.\d) s", row)[-2:]]
-    assert 2.2 <= got[0] < 2.6 and 3.1 <= got[1] < 3.5, row  # marked when the script said, to a sample or so
+    assert 3.5 <= got[0] < 3.9 and 5.0 <= got[1] < 5.4, row  # marked when the script said, to a sample or so
     # In the recorder's archive, on the operator key, with experiment and wall time.
     dec, marks = Decoder("operator"), []
-    with open(next((tmp_path / "run").glob("*.mcap")), "rb") as f:
+    with open(next(r.out.glob("*.mcap")), "rb") as f:
         for _s, ch, m in make_reader(f).iter_messages():
             if ch.topic == "twotank/nominal/operator":
                 marks.append(dec.decode(m.data))
     assert [m.kind for m in marks] == ["operator.start", "operator.end"]
-    assert all(m.source == "tester" and m.data["index"] == 0 and m.data["wall_time"] > time.time() - 300 for m in marks)
+    assert all(m.source == OPERATOR and m.data["index"] == 0 and r.started < m.data["wall_time"] < r.ended for m in marks)
 
 
 def test_disturbances_the_rig_applies_are_shown_as_such_and_need_no_marks():

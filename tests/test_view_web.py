@@ -10,12 +10,15 @@ import subprocess
 import sys
 import time
 import urllib.request
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from agents.launcher import free_port
 from agents.recorder.rrd import read_series
+from labnet import wait_for
+from nominal_realtime import nominal_run
 from procs import stop
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,6 +86,18 @@ def _wait_listen(port: int, proc, timeout_s: float = 40.0) -> None:
         time.sleep(0.2)
 
 
+def _n_samples(rrd: Path, entity: str) -> int:
+    """Samples of ``entity`` in a .rrd still being written (0 while it has no whole recording yet)."""
+    if not rrd.exists():
+        return 0
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "RRD file has no footer": it is still being written
+            return len(read_series(rrd, entity)["seq"])
+    except (ValueError, OSError):  # "No recording store found in RRD file": nothing whole yet
+        return 0
+
+
 def test_view_web_serves_page_and_recording_on_127_0_0_1_only(tmp_path, env):
     from test_recorder import record, synthetic_bus
 
@@ -106,7 +121,10 @@ def test_view_web_serves_page_and_recording_on_127_0_0_1_only(tmp_path, env):
         saver = subprocess.Popen([str(RERUN), f"rerun+http://127.0.0.1:{grpc}/proxy", "--save", str(out),
                                   "--bind", "127.0.0.1", "--port", str(free_port())], env=env,
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(6)
+        # Until what it saved so far holds the recording's 300 samples (then it is stopped; the
+        # file it finishes is compared below), not a fixed 6 s: it has them in well under 1 s.
+        assert wait_for(lambda: _n_samples(out, "/r1/levels/h1") >= 300, timeout_s=60, period_s=0.1), \
+            "the saver did not get the recording's 300 samples"
     finally:
         stop([saver, view], signal.SIGINT)
     assert view.returncode == 0
@@ -124,22 +142,12 @@ def test_view_refuses_what_it_cannot_serve(tmp_path, env):
     assert p.returncode == 2 and "--web 'nohost': expected HOST:PORT" in p.stderr
 
 
-def test_recorder_web_serves_the_live_view_on_the_given_address(tmp_path, env):
-    web, grpc, out = free_port(), free_port(), tmp_path / "run"
-    run = subprocess.Popen(
-        [sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out", str(out), "--no-progress",
-         "--set", "mode=realtime", "--set", "duration_s=8",
-         "--set", f'rigs.0.agents.recorder.grpc="127.0.0.1:{grpc}"',
-         "--set", f'rigs.0.agents.recorder.web="127.0.0.1:{web}"'],
-        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        page = _wait_http(f"http://127.0.0.1:{web}/", run)
-        assert "<html" in page and "rerun" in page.lower()
-        socks = {s for s in listening(_tree(run.pid)) if s[1] in (web, grpc)}
-        assert socks == {("127.0.0.1", web), ("127.0.0.1", grpc)}, socks
-        _, err = run.communicate(timeout=90)
-        assert run.returncode == 0, err
-    finally:
-        stop([run], signal.SIGINT)
-    log = next(out.glob("logs/*recorder.log")).read_text()
-    assert f"web viewer on 127.0.0.1:{web}: open http://127.0.0.1:{web}/?url=" in log
+def test_recorder_web_serves_the_live_view_on_the_given_address(tmp_path_factory):
+    """The recorder of a realtime run (tests/nominal_realtime.py) with ``grpc`` and ``web`` on
+    127.0.0.1 ports: the page, fetched and the sockets looked at while the run ran."""
+    r = nominal_run(tmp_path_factory)
+    assert "<html" in r.page and "rerun" in r.page.lower()
+    assert r.socks == {("127.0.0.1", r.web), ("127.0.0.1", r.grpc)}, r.socks
+    assert r.rc == 0, r.log
+    log = next(r.out.glob("logs/*recorder.log")).read_text()
+    assert f"web viewer on 127.0.0.1:{r.web}: open http://127.0.0.1:{r.web}/?url=" in log
