@@ -9,7 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 from mcap.reader import make_reader
 
@@ -40,13 +39,28 @@ def last_seq(obs) -> int:
     return lv[-1][0].seq if lv else -1
 
 
+def flushed_levels(mcap) -> int:
+    """The last levels seq in an archive still being written, as far as its flushes go (-1: none)."""
+    if not mcap.exists():
+        return -1
+    dec, key, last = Decoder(Stream.LEVELS), keys.stream(RIG, Stream.LEVELS), -1
+    try:
+        for r in archive.iter_records(mcap):
+            if r.key == key:
+                last = max(last, dec.decode(r.data).seq)
+    except Exception:  # a chunk half written as we read: the next look sees it whole
+        pass
+    return last
+
+
 def test_kill9_recorder_then_export_rebuilds_valid_rrd_and_mcap(tmp_path, env):
     out = tmp_path / "run"
     lab, obs = start_rig(tmp_path, out)
     try:
-        assert wait_for(lambda: last_seq(obs) >= 30 and (out / "killed.mcap").exists(), timeout_s=90), \
+        # Until the archive on disk (what its flushes wrote, read as the recovery reads it) holds
+        # levels up to sample 20 at least, two flushes or so: not a fixed 3 s of samples + 1.5 s.
+        assert wait_for(lambda: flushed_levels(out / "killed.mcap") >= 20, timeout_s=90, period_s=0.1), \
             {n: lab.log(n)[-1500:] for n in AGENTS}
-        time.sleep(1.5)  # at least one flush of the archive after the first samples
         k_kill = last_seq(obs)
         lab.kill9("recorder")
     finally:
@@ -98,7 +112,8 @@ def test_sigterm_recorder_finishes_with_footers_and_says_so(tmp_path, env):
     out = tmp_path / "run"
     lab, obs = start_rig(tmp_path, out, run="stopped")
     try:
-        assert wait_for(lambda: last_seq(obs) >= 20, timeout_s=90), {n: lab.log(n)[-1500:] for n in AGENTS}
+        # a second of samples recorded (it records from sample 0: the plant waits for it)
+        assert wait_for(lambda: last_seq(obs) >= 10, timeout_s=90), {n: lab.log(n)[-1500:] for n in AGENTS}
         lab.procs["recorder"].send_signal(signal.SIGTERM)
         assert lab.procs["recorder"].wait(60) == 0
         assert wait_for(lambda: any(ev.kind == "recorder.finished" for ev, _ in obs.decoded(Stream.EVENTS)),
@@ -129,7 +144,9 @@ def test_a_recorder_on_another_rig_gets_this_rigs_reference_from_t0(tmp_path, en
     try:
         for name in bc:
             lab.start(name)
-        time.sleep(3.0)  # bc's agents are up; its plant waits for the recorder of rig ntsmc
+        # bc's agents are up (their tokens); its plant waits for the recorder of rig ntsmc
+        assert wait_for(lambda: set(bc) <= {a for a, up, _ in list(obs.alive_log) if up}, timeout_s=60), \
+            {n: lab.log(n)[-1500:] for n in bc}
         lab.rig, lab.agents = "ntsmc", {"recorder": "recorder"}
         lab.extra = {"recorder": ["--out", str(out), "--run", "late"]}
         lab.start("recorder")
