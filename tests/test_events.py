@@ -41,6 +41,7 @@ def test_limiter_refuses_bad_settings():
 
 
 FLOOD = 10_000
+DURATION_S = 3  #: the run's, s
 
 
 def test_a_10000_message_flood_writes_a_few_events_and_counts_them_all(tmp_path):
@@ -48,7 +49,9 @@ def test_a_10000_message_flood_writes_a_few_events_and_counts_them_all(tmp_path)
     reaches it (counted), publishes ~10 + 1/s safety.rejected events, each with the count of those
     suppressed before it; together they account for every rejection."""
     # the plant's own limiter: with the router's pump rate limit off (tests/test_flood.py has it on)
-    lab = Lab(tmp_path, *REALTIME, "duration_s=4", "router.pump_rate_limit_hz=0")
+    # 3 s: the flood takes well under 1 s (0.2 s measured) after sample 5, the rest is the limiter's
+    # refill and the run's end
+    lab = Lab(tmp_path, *REALTIME, f"duration_s={DURATION_S}", "router.pump_rate_limit_hz=0")
     try:
         lab.wait_seq(5)
         pub = lab.session.declare_publisher(keys.stream("nominal", Stream.PUMP))
@@ -67,7 +70,7 @@ def test_a_10000_message_flood_writes_a_few_events_and_counts_them_all(tmp_path)
     print(f"flood of {FLOOD} undecodable pump commands in {flood_s:.2f} s: the plant rejected {n_rejected}, "
           f"wrote {len(rejected)} safety.rejected events ({len(events)} events in all)")
     assert n_rejected > 0.5 * FLOOD  # most of the flood reached the plant and was counted
-    assert len(rejected) <= 10 + 4 + 3  # burst + ~1 a second over the run + the last held one
+    assert len(rejected) <= 10 + DURATION_S + 3  # burst + ~1 a second over the run + the last held one
     assert sum(1 + e["data"].get("suppressed", 0) for e in rejected) == n_rejected
     assert max(e["data"]["rejected"] for e in rejected) == n_rejected  # the last count got out
     counts = json.loads((lab.out / "summary.json").read_text())["events"]["safety.rejected"]
