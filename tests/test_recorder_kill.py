@@ -57,10 +57,12 @@ def test_kill9_recorder_then_export_rebuilds_valid_rrd_and_mcap(tmp_path, env):
     out = tmp_path / "run"
     lab, obs = start_rig(tmp_path, out)
     try:
-        # Until the archive on disk (what its flushes wrote, read as the recovery reads it) holds
-        # levels up to sample 20 at least, two flushes or so: not a fixed 3 s of samples + 1.5 s.
-        assert wait_for(lambda: flushed_levels(out / "killed.mcap") >= 20, timeout_s=90, period_s=0.1), \
-            {n: lab.log(n)[-1500:] for n in AGENTS}
+        assert wait_for(lambda: last_seq(obs) >= 20, timeout_s=90), {n: lab.log(n)[-1500:] for n in AGENTS}
+        # Then until the archive on disk (what its flushes wrote, read as the recovery reads it)
+        # holds those samples too, two flushes or so, not a fixed 1 s of samples + 1.5 s more: it is
+        # flushed every second (flush_s), so within 5 s even on a loaded machine.
+        assert wait_for(lambda: flushed_levels(out / "killed.mcap") >= 20, timeout_s=5, period_s=0.1), \
+            (flushed_levels(out / "killed.mcap"), lab.log("recorder")[-1500:])
         k_kill = last_seq(obs)
         lab.kill9("recorder")
     finally:
