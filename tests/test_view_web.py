@@ -94,8 +94,8 @@ def _n_samples(rrd: Path, entity: str) -> int:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "RRD file has no footer": it is still being written
             return len(read_series(rrd, entity)["seq"])
-    except (ValueError, OSError):  # "No recording store found in RRD file": nothing whole yet
-        return 0
+    except Exception:  # "No recording store found", "Message payload ... exceeds file size": a frame
+        return 0        # half written as we read (RuntimeError, ValueError); the next look sees it whole
 
 
 def test_view_web_serves_page_and_recording_on_127_0_0_1_only(tmp_path, env):
