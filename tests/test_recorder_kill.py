@@ -9,7 +9,10 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
+from typing import NamedTuple
 
+import pytest
 from mcap.reader import make_reader
 
 from agents.recorder import archive
@@ -19,19 +22,51 @@ from twotank_msgs import Decoder, keys
 from twotank_msgs.keys import Stream
 
 RIG = "nominal"
-AGENTS = {"plant": "plant", "controller": "controller", "scheduler": "scheduler", "recorder": "recorder"}
-OVERRIDES = ["mode=realtime", "duration_s=300", "lockstep.window=20",
-             'rigs.0.agents.plant.wait_for=["controller", "scheduler", "recorder"]']
+#: Two recorders on the rig, both from sample 0 (the plant waits for both): ``recorder`` is killed
+#: with SIGKILL (test_kill9...), ``recorder2`` then stopped with SIGTERM (test_sigterm...). One
+#: rig for the two, not one each: its start-up was most of each test's wall clock.
+AGENTS = {"plant": "plant", "controller": "controller", "scheduler": "scheduler", "recorder": "recorder",
+          "recorder2": "recorder"}
+OVERRIDES = ["mode=realtime", "duration_s=300", "lockstep.window=20", 'rigs.0.agents.recorder2={kind="recorder"}',
+             'rigs.0.agents.plant.wait_for=["controller", "scheduler", "recorder", "recorder2"]']
 
 
-def start_rig(tmp, out, run="killed"):
+class Recorders(NamedTuple):
+    lab: RigProcs
+    obs: Observer
+    killed: Path   #: recorder's directory: killed.rrd, killed.mcap, cut short
+    stopped: Path  #: recorder2's: stopped.rrd, stopped.mcap, finished
+    k_kill: int    #: the last sample seen on the bus when recorder was killed
+
+
+@pytest.fixture(scope="module")
+def recorders(tmp_path_factory) -> Recorders:
+    tmp = tmp_path_factory.mktemp("recorder-kill")
+    killed, stopped = tmp / "killed-run", tmp / "stopped-run"
     lab = RigProcs(REPO / "deploy" / "paper-nominal.toml", RIG, AGENTS, OVERRIDES, tmp)
     lab.start_router()
     obs = Observer(lab.endpoint, RIG, token=True)
-    lab.extra = {"plant": ["--wait-for", Observer.NAME], "recorder": ["--out", str(out), "--run", run]}
-    for name in AGENTS:
-        lab.start(name)
-    return lab, obs
+    lab.extra = {"plant": ["--wait-for", Observer.NAME], "recorder": ["--out", str(killed), "--run", "killed"],
+                 "recorder2": ["--out", str(stopped), "--run", "stopped"]}
+    try:
+        for name in AGENTS:
+            lab.start(name)
+        assert wait_for(lambda: last_seq(obs) >= 20, timeout_s=90), {n: lab.log(n)[-1500:] for n in AGENTS}
+        # Then until recorder's archive on disk (what its flushes wrote, read as the recovery reads
+        # it) holds those samples too, two flushes or so, not a fixed 1 s of samples + 1.5 s more: it
+        # is flushed every second (flush_s), so within 5 s even on a loaded machine.
+        assert wait_for(lambda: flushed_levels(killed / "killed.mcap") >= 20, timeout_s=5, period_s=0.1), \
+            (flushed_levels(killed / "killed.mcap"), lab.log("recorder")[-1500:])
+        k_kill = last_seq(obs)
+        lab.kill9("recorder")
+        lab.procs["recorder2"].send_signal(signal.SIGTERM)
+        assert lab.procs["recorder2"].wait(60) == 0, lab.log("recorder2")[-1500:]
+        assert wait_for(lambda: any(ev.kind == "recorder.finished" for ev, _ in obs.decoded(Stream.EVENTS)),
+                        timeout_s=10)
+    finally:
+        obs.close()
+        lab.stop_all()
+    return Recorders(lab, obs, killed, stopped, k_kill)
 
 
 def last_seq(obs) -> int:
@@ -53,21 +88,8 @@ def flushed_levels(mcap) -> int:
     return last
 
 
-def test_kill9_recorder_then_export_rebuilds_valid_rrd_and_mcap(tmp_path, env):
-    out = tmp_path / "run"
-    lab, obs = start_rig(tmp_path, out)
-    try:
-        assert wait_for(lambda: last_seq(obs) >= 20, timeout_s=90), {n: lab.log(n)[-1500:] for n in AGENTS}
-        # Then until the archive on disk (what its flushes wrote, read as the recovery reads it)
-        # holds those samples too, two flushes or so, not a fixed 1 s of samples + 1.5 s more: it is
-        # flushed every second (flush_s), so within 5 s even on a loaded machine.
-        assert wait_for(lambda: flushed_levels(out / "killed.mcap") >= 20, timeout_s=5, period_s=0.1), \
-            (flushed_levels(out / "killed.mcap"), lab.log("recorder")[-1500:])
-        k_kill = last_seq(obs)
-        lab.kill9("recorder")
-    finally:
-        obs.close()
-        lab.stop_all()
+def test_kill9_recorder_then_export_rebuilds_valid_rrd_and_mcap(recorders, tmp_path, env):
+    out, k_kill = recorders.killed, recorders.k_kill
     assert not mcap_complete(out / "killed.mcap")  # cut short: what the recovery is for
     assert not rrd_complete(out / "killed.rrd")
     cut = subprocess.run([sys.executable, "-m", "agents.cli", "export", str(out), "--rrd", str(tmp_path / "r.rrd"),
@@ -108,26 +130,15 @@ def test_kill9_recorder_then_export_rebuilds_valid_rrd_and_mcap(tmp_path, env):
     assert no_mcap.returncode == 2 and "raw bus" in no_mcap.stderr
 
 
-def test_sigterm_recorder_finishes_with_footers_and_says_so(tmp_path, env):
+def test_sigterm_recorder_finishes_with_footers_and_says_so(recorders):
     """A stopped recorder has written everything as it came: closing costs the footers only, and it
     publishes recorder.finished naming both files complete (what the launcher waits for)."""
-    out = tmp_path / "run"
-    lab, obs = start_rig(tmp_path, out, run="stopped")
-    try:
-        # a second of samples recorded (it records from sample 0: the plant waits for it)
-        assert wait_for(lambda: last_seq(obs) >= 10, timeout_s=90), {n: lab.log(n)[-1500:] for n in AGENTS}
-        lab.procs["recorder"].send_signal(signal.SIGTERM)
-        assert lab.procs["recorder"].wait(60) == 0
-        assert wait_for(lambda: any(ev.kind == "recorder.finished" for ev, _ in obs.decoded(Stream.EVENTS)),
-                        timeout_s=10)
-    finally:
-        obs.close()
-        lab.stop_all()
+    lab, obs, out = recorders.lab, recorders.obs, recorders.stopped
     fin = next(ev for ev, _ in obs.decoded(Stream.EVENTS) if ev.kind == "recorder.finished")
     assert fin.severity == "info" and fin.data["rrd_complete"] and fin.data["mcap_complete"]
     assert fin.data["messages"] > 0 and fin.data["dropped"] == 0
     assert mcap_complete(out / "stopped.mcap") and rrd_complete(out / "stopped.rrd")
-    assert "footers written in" in lab.log("recorder")
+    assert fin.source == "recorder2" and "footers written in" in lab.log("recorder2")
 
 
 def test_a_recorder_on_another_rig_gets_this_rigs_reference_from_t0(tmp_path, env):
