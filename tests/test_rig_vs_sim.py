@@ -1,7 +1,7 @@
 """The swap is faithful: the same controller (ntsmc-smooth) against the sim plant
 (deploy/paper-realtime.toml) and against the emulated rig through the bridge
 (deploy/rig-emulated.toml, noise, quantisation, dead zone and offsets off) tracks the same
-reference to within 1 % of the level, sample by sample.
+reference to within 1 % of the level and 0.1 V of the pump, sample by sample.
 
 Both runs are the real launcher (`twotank run`) as subprocesses, in realtime, side by side (each
 its own router on a free port, its own pty link). The scenario is paper-nominal shortened to 6 s
@@ -26,6 +26,7 @@ PY = [sys.executable, "-m", "agents.cli"]
 
 DURATION_S = 6.0
 H1_END_CM = 4.3  # the ramp's end: from 4.0 cm at t = 0
+U_TOL_V = 0.1  #: how far the two runs' pump voltages may be apart at any sample
 SCENARIO = [f"duration_s={DURATION_S}", f"reference.points=[[0.0, 4.0], [{DURATION_S}, {H1_END_CM}]]"]
 
 # An ideal emulated rig: the paper's sensors exactly calibrated, 24-bit ADC (1 LSB = 0.3 uV),
@@ -94,6 +95,14 @@ def test_same_controller_tracks_the_same_on_sim_and_emulated_rig(tmp_path):
     assert np.allclose(a["r"], b["r"])               # the same reference
     # The loop really tracked (not two idle traces that agree): h1 rose with the ramp and ends on it.
     assert a["h1"][0] == 4.0 and abs(a["h1"][-1] - H1_END_CM) < 0.05
+    # The same commands too, sample by sample: the closed loop hides a plant that differs in the
+    # levels (a pump 0.4x as strong stays within 1 % of h1 on this ramp), not in the voltage it
+    # needs to track (measured: at most 0.011 V apart, the board's 1 mV steps and the sensors).
+    du = np.abs(b["u"] - a["u"])
+    j = int(np.argmax(du))
+    print(f"max |u_rig - u_sim| = {du.max():.4f} V (at t = {a['t'][j]:.1f} s; u {a['u'].min():.2f} .. {a['u'].max():.2f} V)")
+    assert du.max() <= U_TOL_V, (f"the rig run's pump leaves the sim run's by {du.max():.3f} V at t = {a['t'][j]:.1f} s: "
+                                 f"sim {a['u'][j]:.3f} V, rig {b['u'][j]:.3f} V")
     dev = np.abs(b["h1"] - a["h1"])
     rel = dev / a["h1"]
     k = int(np.argmax(rel))
