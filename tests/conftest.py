@@ -15,11 +15,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: The modules whose tests run on the wall clock (realtime runs, the emulated rig, the board
 #: simulator, watchdogs, stalls): marked ``realtime``, and run one after another on one
-#: pytest-xdist worker. That also keeps apart the tests that share something machine-wide, all of
-#: them realtime: the emulated rig's pty link (deploy/rig/emulated.toml's ``port``: test_rig_bridge,
-#: test_identify_rig, test_papercuts' rig run), the session's firmware build (test_rig_firmware*),
-#: the network namespaces (test_netlab). A module of mostly flat-out lock-step runs marks its
-#: realtime tests itself (``@pytest.mark.realtime``: test_launcher.py), so that those runs yield.
+#: pytest-xdist worker (the board simulator's on a second one, :data:`BOARD`). That also keeps
+#: apart the tests that share something machine-wide, all of them realtime: the emulated rig's pty
+#: link (deploy/rig/emulated.toml's ``port``: test_rig_bridge, test_identify_rig, test_papercuts'
+#: rig run), the network namespaces (test_netlab). A module of mostly flat-out lock-step runs marks
+#: its realtime tests itself (``@pytest.mark.realtime``: test_launcher.py), so that those runs yield.
 REALTIME = {
     "test_agents_safety.py", "test_bumpless.py", "test_events.py", "test_faults.py", "test_flood.py",
     "test_identify_rig.py", "test_launcher_ends.py", "test_manifest.py", "test_metrics_gaps.py",
@@ -29,17 +29,25 @@ REALTIME = {
 }
 
 
+#: The realtime tests of the compiled firmware in the board simulator (simavr, its own pty links):
+#: one group of their own (one worker builds the firmware, once), beside the other realtime tests
+#: for the ~45 s they take. What they check is in board time, which the firmware's clock keeps.
+BOARD = {"test_rig_firmware.py", "test_rig_firmware_loop.py"}
+
+
 def pytest_collection_modifyitems(config, items):
-    """Mark the tests of :data:`REALTIME` and put every realtime test in one group, run one after
-    another on one worker (``--dist loadgroup``). Side by side, realtime tests missed their own
-    deadlines (a liveliness loss seen 9 periods late, a sample lost in a 40 s realtime run): each
-    now runs beside lock-step tests only, which yield to it (:func:`_priority`). The realtime
-    group goes first: it is the suite's longest."""
+    """Mark the tests of :data:`REALTIME` and put the realtime tests in two groups (the board
+    simulator's, :data:`BOARD`, and the others), each run one after another on one worker
+    (``--dist loadgroup``). Four workers free to run any test beside any other missed realtime
+    deadlines (a liveliness loss seen 9 periods late, a sample lost in a 40 s realtime run): a
+    realtime test now runs beside lock-step tests, which yield to it (:func:`_priority`), and for
+    at most the board group's time beside one realtime test. The realtime groups go first: theirs
+    is the suite's longest chain."""
     for item in items:
         if item.path.name in REALTIME:
             item.add_marker(pytest.mark.realtime)
         if item.get_closest_marker("realtime") and item.get_closest_marker("xdist_group") is None:
-            item.add_marker(pytest.mark.xdist_group("realtime"))
+            item.add_marker(pytest.mark.xdist_group("realtime-board" if item.path.name in BOARD else "realtime"))
     items.sort(key=lambda it: not it.get_closest_marker("realtime"))  # stable: files keep their order
 
 

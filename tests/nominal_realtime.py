@@ -85,10 +85,12 @@ def _wait_port(port: int, proc: subprocess.Popen, what: str, timeout_s: float = 
         time.sleep(0.05)
 
 
-def _fetch(url: str, proc: subprocess.Popen, timeout_s: float = 60.0) -> str:
+def fetch_http(url: str, proc: subprocess.Popen, timeout_s: float = 60.0, what: str = "twotank run") -> str:
+    """The text served at ``url``, polled until it answers (``proc``, the server, must stay up;
+    at most ``timeout_s``)."""
     deadline = time.monotonic() + timeout_s
     while True:
-        assert proc.poll() is None, "twotank run ended before its web viewer served the page"
+        assert proc.poll() is None, f"{what} ended before it served {url}"
         try:
             with urllib.request.urlopen(url, timeout=2) as r:
                 return r.read().decode("utf-8", "replace")
@@ -126,7 +128,7 @@ def _run(tmp: Path) -> NominalRun:
         viewer = subprocess.Popen([str(RERUN), f"rerun+http://127.0.0.1:{r.grpc}/proxy", "--save", str(r.live),
                                    "--bind", "127.0.0.1", "--port", str(free_port())],
                                   env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        r.page = _fetch(f"http://127.0.0.1:{r.web}/", run)
+        r.page = fetch_http(f"http://127.0.0.1:{r.web}/", run)
         r.socks = {s for s in listening(_tree(run.pid)) if s[1] in (r.web, r.grpc)}
         r.con_out, r.con_err = con.communicate(timeout=90)
         r.con_rc = con.returncode

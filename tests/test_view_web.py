@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import time
-import urllib.request
 import warnings
 from pathlib import Path
 
@@ -18,7 +17,7 @@ import numpy as np
 from agents.launcher import free_port
 from agents.recorder.rrd import read_series
 from labnet import wait_for
-from nominal_realtime import nominal_run
+from nominal_realtime import fetch_http, nominal_run
 from procs import stop
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,19 +64,6 @@ def listening(pids: list[int]) -> set[tuple[str, int]]:
     return out
 
 
-def _wait_http(url: str, proc: subprocess.Popen, timeout_s: float = 50.0) -> str:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        assert proc.poll() is None, "the server exited"
-        try:
-            with urllib.request.urlopen(url, timeout=2) as r:
-                return r.read().decode("utf-8", "replace")
-        except OSError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.2)
-
-
 def _wait_listen(port: int, proc, timeout_s: float = 40.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not any(p == port for _, p in listening(_tree(proc.pid))):
@@ -109,7 +95,7 @@ def test_view_web_serves_page_and_recording_on_127_0_0_1_only(tmp_path, env):
                             stderr=subprocess.PIPE, text=True)
     saver = None
     try:
-        page = _wait_http(f"http://127.0.0.1:{web}/", view)
+        page = fetch_http(f"http://127.0.0.1:{web}/", view, 50.0, "twotank view --web")
         assert "<html" in page and "rerun" in page.lower()
         _wait_listen(grpc, view)
         socks = listening(_tree(view.pid))
