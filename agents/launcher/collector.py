@@ -23,6 +23,7 @@ from twotank_msgs.keys import Stream
 MAX_TRACE_BYTES = 512 << 20  #: raw payload bytes of the trace the launcher keeps (every rig, every stream)
 MAX_EVENT_BYTES = 32 << 20  #: and of the events
 CHANNEL_DEPTH = 1_000_000  #: samples a stream's FIFO channel holds between two drains
+FINAL_METRICS_WAIT_S = 3.0  #: after the last sample, how long to wait for the metrics agents' final figures
 
 #: The streams of each rig the launcher collects.
 STREAMS = (Stream.LEVELS, Stream.REFERENCE, Stream.PUMP, Stream.CONTROLLER, Stream.METRICS, Stream.EVENTS,

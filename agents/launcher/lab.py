@@ -14,7 +14,6 @@ from typing import Any, Callable
 
 from agents.core.config import ConfigError
 from agents.launcher.collector import Collector
-from agents.launcher.outputs import write_events, write_outputs
 from agents.launcher.supervisor import RunEnded, Supervisor
 from agents.launcher.topology import Topology, local_agents, plan
 from agents.runtime.deploy import Loaded
@@ -81,6 +80,10 @@ class Run:
             if a not in early:
                 self.sup.spawn(a)
         self.sup.wait_up()
+        # What writes the outputs (numpy, the summary, the metrics kernel: 0.2 s of imports) is
+        # needed only at the end: imported now, while the lab runs, not before the router and
+        # the agents are spawned (it held their start back) nor in the teardown.
+        threading.Thread(target=_import_outputs, name="import-outputs", daemon=True).start()
         print(f"twotank run: {len(self.sup.entries)} agents up on {len(self.sup.rigs)} rig(s) "
               f"({topo.describe()}); {self.loaded.deploy.mode}", file=sys.stderr)
         self.t_run = time.monotonic()
@@ -88,6 +91,7 @@ class Run:
 
     def finish(self, status: str) -> None:
         """Stop every process, write summary.json, the traces and events.jsonl, close the session."""
+        from agents.launcher.outputs import write_events, write_outputs  # 0.2 s of imports off the start-up (go())
         wall = time.monotonic() - self.t_run if self.t_run is not None else 0.0
         if self.sup is not None:
             self.sup.stop()
@@ -112,6 +116,10 @@ class Run:
                 pass
         if self.session is not None:
             self.session.close()
+
+
+def _import_outputs() -> None:
+    import agents.launcher.outputs  # imported while the lab runs, not before the spawns: 0.2 s off the start-up
 
 
 def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True, host: str | None = None,

@@ -21,7 +21,7 @@ from typing import Any, Mapping
 import msgspec
 import numpy as np
 
-from agents.launcher.collector import Collector, decode_all
+from agents.launcher.collector import FINAL_METRICS_WAIT_S, Collector, decode_all
 from agents.metrics import marks
 from agents.recorder.recover import mcap_complete, rrd_complete
 from agents.runtime.deploy import Loaded
@@ -32,7 +32,6 @@ from agents.trace import RunResult, save_trace
 from twotank_msgs.codec import BadMessage, Decoder
 from twotank_msgs.messages import Metrics
 
-FINAL_METRICS_WAIT_S = 3.0  #: after the last sample, how long to wait for the metrics agents' final figures
 
 
 @dataclass

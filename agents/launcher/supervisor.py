@@ -22,8 +22,7 @@ from typing import Any
 
 import zenoh
 
-from agents.launcher.collector import Collector
-from agents.launcher.outputs import FINAL_METRICS_WAIT_S
+from agents.launcher.collector import FINAL_METRICS_WAIT_S, Collector
 from agents.launcher.procs import STOP_AGENT, STOP_RECORDER, STOP_ROUTER, Proc, stop_all, wait_listening
 from agents.launcher.progress import Progress
 from agents.launcher.topology import LAUNCHER, Key, Topology, agent_argv, child_env, host_of
