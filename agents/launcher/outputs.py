@@ -33,7 +33,6 @@ from twotank_msgs.codec import BadMessage, Decoder
 from twotank_msgs.messages import Metrics
 
 
-
 @dataclass
 class Commands:
     """The pump commands of a rig: by_source counts every source's; unexpected those not from
