@@ -1,7 +1,8 @@
 """CPU placement (agents.runtime.session.place_threads), seen from outside on a real `twotank run`:
 in lock-step the plant (critical path) is pinned to one core and the metrics agent (a listener)
 to the others; in realtime nothing is pinned (a realtime loop waits on the clock, and pinned to one
-core a run would lose half the machine when it is loaded)."""
+core a run would lose half the machine when it is loaded); and an agent starts one OpenBLAS thread,
+not one per CPU, unless the user says how many."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ def allowed_cpus(pid: int) -> set[int]:
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="placement needs two CPUs")
-@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("mode", ["lockstep", pytest.param("realtime", marks=pytest.mark.realtime)])
 def test_lockstep_pins_the_critical_path_realtime_pins_nothing(tmp_path: Path, mode):
     sets = ("duration_s=3000",) if mode == "lockstep" else (*REALTIME, "duration_s=60")
     lab = Lab(tmp_path, *sets)
@@ -33,3 +34,25 @@ def test_lockstep_pins_the_critical_path_realtime_pins_nothing(tmp_path: Path, m
         assert len(plant) == 1 and metrics == everything - plant, (plant, metrics)
     else:
         assert plant == everything and metrics == everything, (plant, metrics)
+
+
+def _blas_threads(env: dict[str, str]) -> tuple[str, int]:
+    """(OPENBLAS_NUM_THREADS, threads of the process) of a Python that imports what an agent
+    process imports first (agents.runtime.agentcli), then numpy."""
+    import subprocess
+    import sys
+    code = ("import agents.runtime.agentcli, numpy, os; "
+            "print(os.environ['OPENBLAS_NUM_THREADS'], len(os.listdir('/proc/self/task')))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60, check=True)
+    value, threads = out.stdout.split()
+    return value, int(threads)
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="OpenBLAS starts one thread per CPU")
+def test_an_agent_starts_one_openblas_thread_unless_the_user_sets_how_many():
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent)
+    default, n_default = _blas_threads(env)
+    user, n_user = _blas_threads({**env, "OPENBLAS_NUM_THREADS": "2"})
+    assert (default, user) == ("1", "2")
+    assert n_user == n_default + 1, (n_default, n_user)  # the user's pool: one more thread
