@@ -19,11 +19,12 @@ ROOT = Path(__file__).resolve().parents[1]
 #: apart the tests that share something machine-wide, all of them realtime: the emulated rig's pty
 #: link (deploy/rig/emulated.toml's ``port``: test_rig_bridge, test_identify_rig, test_papercuts'
 #: rig run), the network namespaces (test_netlab). A module of mostly flat-out lock-step runs marks
-#: its realtime tests itself (``@pytest.mark.realtime``: test_launcher.py), so that those runs yield.
+#: its realtime tests itself (``@pytest.mark.realtime``: test_launcher.py, test_launcher_ends.py,
+#: test_papercuts.py, test_placement.py), so that those runs yield and stay off the realtime chain.
 REALTIME = {
     "test_agents_safety.py", "test_bumpless.py", "test_events.py", "test_faults.py", "test_flood.py",
-    "test_identify_rig.py", "test_launcher_ends.py", "test_manifest.py", "test_metrics_gaps.py",
-    "test_monitor.py", "test_netlab.py", "test_operator.py", "test_papercuts.py", "test_placement.py",
+    "test_identify_rig.py", "test_manifest.py", "test_metrics_gaps.py",
+    "test_monitor.py", "test_netlab.py", "test_operator.py",
     "test_recorder_kill.py", "test_recorder_live.py", "test_restart.py", "test_rig_bridge.py", "test_rig_emulator.py", "test_rig_firmware.py",
     "test_rig_firmware_loop.py", "test_rig_vs_sim.py", "test_view_web.py",
 }

@@ -56,6 +56,7 @@ def test_agent_lost_in_lockstep_writes_summary_trace_and_says_the_recording_is_i
     assert rrd_complete(cmd[2]) and mcap_complete(cmd[4])
 
 
+@pytest.mark.realtime
 def test_ctrl_c_and_a_stranger_on_pump_trace_is_what_the_plant_applied(tmp_path):
     lab = Lab(tmp_path, *REALTIME, "duration_s=60")
     sent = 0
@@ -112,6 +113,7 @@ def test_out_is_resolved_against_the_callers_directory(tmp_path):
 STALL_S = 2  #: 20 sample periods; well before Zenoh's 10 s lease would call a frozen agent lost
 
 
+@pytest.mark.realtime
 def test_a_frozen_plant_is_a_stall_with_summary_and_trace(tmp_path):
     """SIGSTOP of the plant in a realtime run: every token is still there, but the clock stops; the
     launcher aborts with "stalled at t = ..." (stall_s = STALL_S: before Zenoh's 10 s lease would

@@ -139,6 +139,7 @@ def test_run_refuses_a_non_empty_out(env, tmp_path):
     assert sorted(x.name for x in out.iterdir()) == ["summary.json"]  # nothing started, nothing written
 
 
+@pytest.mark.realtime  # its rig run: the emulated rig on the wall clock (and its pty link)
 def test_run_prints_the_comparison_table_and_a_rig_run_is_not_simulated(env, tmp_path):
     # Run from another directory with a relative --out, as a user does: the recording goes there too
     # (the agents run in the repository's root: they get it absolute).
