@@ -34,6 +34,24 @@ from agents.launcher import free_port  # noqa: E402
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 PLACED = True  # zenoh.cpu_placement of every run (--no-placement: false)
 
+
+def compile_project(skip: bool = False) -> str:
+    """Compile ``agents`` and ``twotank_msgs`` to bytecode (``__pycache__``, as pip does for an
+    installed package) when this Python would not write it itself (PYTHONDONTWRITEBYTECODE, set on
+    the project's machines: an editable checkout then compiles its ~100 modules from source in every
+    process, 0.05-0.1 s of CPU each); ``skip``: leave the checkout as it is. The line that says so."""
+    import compileall
+
+    if not sys.dont_write_bytecode:
+        return "bytecode: Python writes it as it imports (the runs after the first use it)"
+    if skip:
+        return ("bytecode: none written (PYTHONDONTWRITEBYTECODE is set, --no-compile): every process compiles "
+                "the project's modules from source")
+    ok = all(compileall.compile_dir(ROOT / pkg, quiet=1) for pkg in ("agents", "twotank_msgs"))
+    return ("bytecode: PYTHONDONTWRITEBYTECODE is set here, so the project's modules were compiled first "
+            f"(python -m compileall agents twotank_msgs{', with errors' if not ok else ''}), as pip does for "
+            "an installed package; --no-compile measures without")
+
 PINGPONG = r'''
 import json, queue, sys, time, zenoh
 role, mode, ep, n, placed = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5] == "1"

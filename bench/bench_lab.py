@@ -1,6 +1,6 @@
 """The lab's speed ladder, in ONE run: floor → bare loop → minimal lab → full lab, and start-up.
 
-    python bench/bench_lab.py [--steps 3000] [--repeat 3] [--startup-runs 5] [--modes router,peer]
+    python bench/bench_lab.py [--steps 3000] [--repeat 3] [--startup-runs 5] [--modes router,peer] [--no-compile]
 
 Every figure is measured in this run, on this machine, with the agents' process placement
 (``zenoh.cpu_placement``, the default). Rungs, each through a ``twotank router`` and with peer
@@ -27,7 +27,9 @@ where the CPU of a full-lab step goes (per process, on both cores).
 
 Targets (issue 11): start-up ≤ 1.5 s, teardown ≤ 1 s; full lab ≥ 150× via the router and ≥ 250×
 with peer links; a step ≤ 1.5× the round trip. The machine may be shared: read the ratios, which
-come from the same run, before the absolute figures.
+come from the same run, before the absolute figures. Where PYTHONDONTWRITEBYTECODE is set (this
+project's machines), the project's modules are compiled to bytecode first, as pip does for an
+installed package (``--no-compile``: not; bench_bus.compile_project).
 """
 
 from __future__ import annotations
@@ -258,10 +260,13 @@ def main() -> int:
                     help="rounds over every rung, interleaved (a burst of load hits one round, not one rung)")
     ap.add_argument("--startup-runs", type=int, default=5, help="short runs (10 samples) timing start-up and teardown")
     ap.add_argument("--modes", default="router,peer", help="router, peer or both (default)")
+    ap.add_argument("--no-compile", action="store_true",
+                    help="do not compile the project to bytecode first (see bench_bus.compile_project)")
     args = ap.parse_args()
     n, modes = args.steps, args.modes.split(",")
     print(f"bench_lab: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start "
           f"(a shared machine shows in the absolute figures; the ratios come from this same run)")
+    print(bench_bus.compile_project(args.no_compile))
     runs: dict[tuple[str, str], list] = {}
     with tempfile.TemporaryDirectory() as d:
         minimal = Path(d) / "paper-nominal-minimal.toml"

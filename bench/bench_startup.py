@@ -1,6 +1,6 @@
 """Start-up and teardown of ``twotank run``, phase by phase, next to a floor measured in the same run.
 
-    python bench/bench_startup.py [--runs 5] [--deploy deploy/paper-nominal.toml]
+    python bench/bench_startup.py [--runs 5] [--deploy deploy/paper-nominal.toml] [--no-compile]
 
 Each run is ``twotank run DEPLOY --set duration_s=1`` (10 lock-step samples: the loop itself is
 negligible). Times are from the exec of the command (wall clock), read from what the run leaves:
@@ -13,7 +13,9 @@ already-listening router and declares a token, and one agent alone (``twotank ag
 before its slowest agent alone would be.
 
 Targets (issue 11): exec → every agent up ≤ 1.5 s; last sample → exit (teardown) ≤ 1 s. The machine
-may be shared: read the ratios to the floors, which come from the same run.
+may be shared: read the ratios to the floors, which come from the same run. Where
+PYTHONDONTWRITEBYTECODE is set, the project's modules are compiled to bytecode first (as pip does
+for an installed package; ``--no-compile``: not).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from agents.launcher import free_port  # noqa: E402
+from bench_bus import compile_project  # noqa: E402
 
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 STAMP = re.compile(r"^(\d\d):(\d\d):(\d\d)\.(\d\d\d) ")
@@ -175,9 +178,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--deploy", default="deploy/paper-nominal.toml")
+    ap.add_argument("--no-compile", action="store_true",
+                    help="do not compile the project to bytecode first (see bench_bus.compile_project)")
     args = ap.parse_args()
     print(f"bench_startup: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start (a shared "
           f"machine shows in the absolute figures; the ratios come from this same run)")
+    print(compile_project(args.no_compile))
     fl = floors(args.runs)
     runs = [one_run(args.deploy) for _ in range(args.runs)]
     after = floors(args.runs)  # again after the runs: the load may have changed

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import compileall
 import os
 import resource
+import sys
 import time
 from pathlib import Path
 
@@ -53,13 +55,26 @@ def pytest_collection_modifyitems(config, items):
 
 
 def pytest_configure(config):
-    """In a pytest-xdist worker: start Zenoh's runtime threads now, at this process's priority.
+    """Once, before any worker: the project's modules compiled to bytecode (:func:`_compile_project`).
+    In a pytest-xdist worker: start Zenoh's runtime threads now, at this process's priority.
     Linux gives each thread its own niceness, inherited by the threads it creates: Zenoh's pools
     (app, net, acc, rx, tx), started lazily by the first session, would otherwise keep the +10 of
     the first test that opens one (:func:`_priority`), and a realtime test's own observer
     session in this process would lag behind its agents."""
     if os.environ.get("PYTEST_XDIST_WORKER"):
         _start_zenoh_threads()
+    else:
+        _compile_project()
+
+
+def _compile_project() -> None:
+    """``agents`` and ``twotank_msgs`` compiled to ``__pycache__`` (what pip does for an installed
+    package, not for an editable checkout), where Python would not write them itself
+    (PYTHONDONTWRITEBYTECODE, set on the project's machines): otherwise every process a test
+    starts compiles the project's ~100 modules from source again, 0.05-0.1 s of CPU each."""
+    if sys.dont_write_bytecode:
+        for pkg in ("agents", "twotank_msgs"):
+            compileall.compile_dir(ROOT / pkg, quiet=1)
 
 
 def _start_zenoh_threads() -> None:
