@@ -1,6 +1,7 @@
 """Start-up and teardown of ``twotank run``, phase by phase, next to a floor measured in the same run.
 
     python bench/bench_startup.py [--runs 5] [--deploy deploy/paper-nominal.toml] [--no-compile]
+    python bench/bench_startup.py --compare-bytecode [--runs 8]
 
 Each run is ``twotank run DEPLOY --set duration_s=1`` (10 lock-step samples: the loop itself is
 negligible). Times are from the exec of the command (wall clock), read from what the run leaves:
@@ -24,6 +25,8 @@ import argparse
 import datetime as dt
 import os
 import re
+import resource
+import shutil
 import statistics
 import subprocess
 import sys
@@ -83,13 +86,16 @@ def agent_times(logs: Path, t0: float) -> dict[str, dict[str, float]]:
     return out
 
 
-def one_run(deploy: str) -> dict[str, float]:
-    """One short ``twotank run``: its phases, s after the exec."""
+def one_run(deploy: str, root: Path = ROOT, env: dict | None = None) -> dict[str, float]:
+    """One short ``twotank run`` of the checkout at ``root``: its phases, s after the exec, and
+    ``cpu``: the CPU time (user + system, s) of all its processes."""
     with tempfile.TemporaryDirectory() as d:
         args = [sys.executable, "-m", "agents.cli", "run", deploy, "--out", d, "--no-progress", "--no-table",
                 "--set", "duration_s=1"]
+        cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.time()
-        p = subprocess.Popen(args, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        p = subprocess.Popen(args, cwd=root, env=env or ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                             text=True)
         marks: dict[str, float] = {}
 
         def read_err():
@@ -111,6 +117,8 @@ def one_run(deploy: str) -> dict[str, float]:
             t.start()
         p.wait(300)
         marks["exit"] = time.time() - t0
+        cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)  # the agents and the router: reaped by the launcher
+        marks["cpu"] = cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime
         for t in threads:
             t.join(5)
         if p.returncode != 0:
@@ -174,15 +182,43 @@ def floors(n: int) -> dict[str, float]:
             "scheduler alone": statistics.median(sched), "recorder alone": statistics.median(rec)}
 
 
+def compare_bytecode(deploy: str, n: int) -> None:
+    """``n`` runs each, alternating: this checkout with the project's bytecode, and a copy of it
+    without (agents/, twotank_msgs/, deploy/; PYTHONDONTWRITEBYTECODE set: compiled from source in
+    every process, as an editable checkout is where that variable is set)."""
+    print(compile_project())
+    res: dict[str, list] = {"with bytecode": [], "without (from source)": []}
+    with tempfile.TemporaryDirectory() as d:
+        bare = Path(d) / "checkout"
+        for sub in ("agents", "twotank_msgs", "deploy"):
+            shutil.copytree(ROOT / sub, bare / sub, ignore=shutil.ignore_patterns("__pycache__"))
+        variants = (("with bytecode", ROOT, ENV),
+                    ("without (from source)", bare, dict(ENV, PYTHONPATH=str(bare), PYTHONDONTWRITEBYTECODE="1")))
+        for _ in range(n):
+            for name, root, env in variants:
+                m = one_run(deploy, root, env)
+                res[name].append((m["agents up"], m["cpu"]))
+    print(f"\n`twotank run {deploy} --set duration_s=1`, {n} runs each, alternating: median (min .. max)")
+    for name, v in res.items():
+        up, cpu = [x[0] for x in v], [x[1] for x in v]
+        print(f"  {name:24s} exec -> agents up {statistics.median(up):.2f} s ({min(up):.2f} .. {max(up):.2f}), "
+              f"CPU of all its processes {statistics.median(cpu):.2f} s ({min(cpu):.2f} .. {max(cpu):.2f})")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--deploy", default="deploy/paper-nominal.toml")
     ap.add_argument("--no-compile", action="store_true",
                     help="do not compile the project to bytecode first (see bench_bus.compile_project)")
+    ap.add_argument("--compare-bytecode", action="store_true",
+                    help="only: --runs runs each with and without the project's bytecode, alternating")
     args = ap.parse_args()
     print(f"bench_startup: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start (a shared "
           f"machine shows in the absolute figures; the ratios come from this same run)")
+    if args.compare_bytecode:
+        compare_bytecode(args.deploy, args.runs)
+        return 0
     print(compile_project(args.no_compile))
     fl = floors(args.runs)
     runs = [one_run(args.deploy) for _ in range(args.runs)]
