@@ -74,7 +74,7 @@ def _compile_project() -> None:
     starts compiles the project's ~100 modules from source again, 0.05-0.1 s of CPU each."""
     if sys.dont_write_bytecode:
         for pkg in ("agents", "twotank_msgs"):
-            compileall.compile_dir(ROOT / pkg, quiet=1)
+            compileall.compile_dir(ROOT / pkg, quiet=2)  # a read-only checkout: no bytecode, no noise
 
 
 def _start_zenoh_threads() -> None:
