@@ -124,7 +124,11 @@ def _descendants(pid: int) -> list[int]:
     out, todo = [], [pid]
     while todo:
         p = todo.pop()
-        for ch in Path(f"/proc/{p}/task").glob("*/children"):
+        try:
+            tasks = list(Path(f"/proc/{p}/task").glob("*/children"))
+        except OSError:  # it exited meanwhile
+            continue
+        for ch in tasks:
             try:
                 kids = [int(x) for x in ch.read_text().split()]
             except OSError:
