@@ -11,9 +11,11 @@ links:
 2. bare lock-step loop: two raw zenoh-python processes, plant ↔ controller, the lab's messages
    (``twotank_msgs`` codec), kernels (``agents.plant.model.step``, the deploy file's law) and
    step order, and nothing else (no runtime, scheduler, safety, params, liveliness);
-2b. (router only) the bare loop with four passive subscribers of both its streams (Zenoh FIFO
-   channels drained every 10 ms, on the listener core) — as many listeners as the full lab has on
-   ``levels`` (scheduler, metrics, recorder, the launcher's trace): what the router's fan-out costs;
+2b. the bare loop with four passive subscribers of both its streams (Zenoh FIFO channels drained
+   every 10 ms, on the listener core; with peer links each dials the plant and the controller, as
+   the lab's peers do) — as many listeners as the full lab has on ``levels`` (scheduler, metrics,
+   recorder, the launcher's trace): what per-sample listeners cost before any of the lab's code
+   (the router's fan-out, or with peer links the publishers' own writes to every listener);
 3. minimal lab: ``twotank run`` of deploy/paper-nominal.toml with only plant, controller and
    scheduler;
 4. full lab: ``twotank run deploy/paper-nominal.toml`` as shipped (recorder, metrics and the
@@ -26,7 +28,10 @@ teardown (the plant's last sample → the command's exit) over ``--startup-runs`
 where the CPU of a full-lab step goes (per process, on both cores).
 
 Targets (issue 11): start-up ≤ 1.5 s, teardown ≤ 1 s; full lab ≥ 150× via the router and ≥ 250×
-with peer links; a step ≤ 1.5× the round trip. The machine may be shared: read the ratios, which
+with peer links; a step ≤ 1.5× "the bare plant ↔ controller round trip measured with the same
+process placement", read here (and in the README) as a step of the bare loop (rung 2: plant ↔
+controller, the same placement); the step's ratio to the floor (rung 1, a bare ping-pong with
+neither plant nor controller) is printed beside it. The machine may be shared: read the ratios, which
 come from the same run, before the absolute figures. Where PYTHONDONTWRITEBYTECODE is set (this
 project's machines), the project's modules are compiled to bytecode first, as pip does for an
 installed package (``--no-compile``: not; bench_bus.compile_project).
@@ -75,13 +80,15 @@ c.insert_json5("mode", json.dumps(mode))
 c.insert_json5("scouting/multicast/enabled", "false")
 c.insert_json5("scouting/gossip/enabled", "false")
 c.insert_json5("scouting/delay", "0")
-if mode == "peer" and role == "plant":  # the others dial the plant
-    c.insert_json5("listen/endpoints", json.dumps([ep]))
-else:
-    c.insert_json5("connect/endpoints", json.dumps([ep]))
+eps = ep.split(",")  # peer links: the plant's endpoint, then the controller's (listeners dial both, as in the lab)
+dial = {"plant": [], "controller": eps[:1]}.get(role, eps) if mode == "peer" else eps[:1]
+if mode == "peer" and role in ("plant", "controller"):
+    c.insert_json5("listen/endpoints", json.dumps(eps[:1] if role == "plant" else eps[1:2]))
+if dial:
+    c.insert_json5("connect/endpoints", json.dumps(dial))
     c.insert_json5("connect/timeout_ms", "-1")
     c.insert_json5("connect/retry", '{"period_init_ms": 20, "period_max_ms": 100, "period_increase_factor": 2}')
-place_threads("listener" if role == "listener" else "critical", [ep])
+place_threads("listener" if role == "listener" else "critical", eps[:1])
 s = zenoh.open(c)
 q = queue.SimpleQueue()
 inkey, outkey = ("bare/pump", "bare/levels") if role == "plant" else ("bare/levels", "bare/pump")
@@ -91,12 +98,14 @@ tok = s.liveliness().declare_token("bare/alive/" + role)
 ts, N, sub_n = float(scen.ts_s), scen.n_samples, int(scen.substeps)
 if role == "listener":  # a passive subscriber of both streams (FIFO, drained every 10 ms), as the lab's listeners
     subs = [s.declare_subscriber(k, zenoh.handlers.FifoChannel(1_000_000)) for k in ("bare/levels", "bare/pump")]
+    while mode == "peer" and len(list(s.info.peers_zid())) < 2:  # linked to the plant AND the controller
+        time.sleep(0.005)
     tok2 = s.liveliness().declare_token("bare/alive/listener" + sys.argv[7])
-    got = 0
-    while got < 2 * N + 1:
+    got, last = 0, time.monotonic()
+    while got < 2 * N + 1 and not (got and time.monotonic() - last > 2.0):  # all, or the loop is over
         for x in subs:
             while x.try_recv() is not None:
-                got += 1
+                got, last = got + 1, time.monotonic()
         time.sleep(0.01)
 elif role == "plant":
     want = {"bare/alive/controller"} | {f"bare/alive/listener{i}" for i in range(int(sys.argv[6]))}
@@ -142,11 +151,13 @@ s.close()
 
 def bare_loop(mode: str, n: int, listeners: int = 0, port: int | None = None) -> dict:
     """The bare lock-step loop (module docstring, rung 2) over ``n`` samples, with ``listeners``
-    passive subscribers of both its streams (rung 2b; router only): loop_s (the plant's
+    passive subscribers of both its streams (rung 2b): loop_s (the plant's
     sample 0 -> N), whole_s (router and both processes spawned -> all exited), and, as
     bench_bus.run_deploy gives them, ``cpu`` (per process, schedstat sampled every 0.1 s), ``t_up``
     (the loop's start) and ``ends`` (for bench_bus.breakdown)."""
     ep = f"tcp/127.0.0.1:{port or free_port()}"
+    if mode == "peer":  # the controller listens too: every listener dials both, as the lab's peers do
+        ep += f",tcp/127.0.0.1:{free_port()}"
     procs: dict[str, subprocess.Popen] = {}
     t0 = time.perf_counter()
     try:
@@ -281,8 +292,7 @@ def main() -> int:
                 rt = bench_bus.round_trip(mode, n, True, port())
                 runs.setdefault((mode, "floor"), []).append({"loop_s": rt * n, "samples": n})
                 runs.setdefault((mode, "bare"), []).append(bare_loop(mode, n, 0, port()))
-                if mode == "router":
-                    runs.setdefault((mode, "bare+4"), []).append(bare_loop(mode, n, 4, port()))
+                runs.setdefault((mode, "bare+4"), []).append(bare_loop(mode, n, 4, port()))
                 runs.setdefault((mode, "minimal"), []).append(lab(str(minimal), n, peer, port()))
                 runs.setdefault((mode, "full"), []).append(lab(DEPLOY, n, peer, port()))
         ups = [lab(DEPLOY, 10, False) for _ in range(args.startup_runs)]
@@ -312,11 +322,12 @@ def main() -> int:
             whole = f"{w1:7.1f}x ({w2:5.1f}x)" if w1 is not None else " " * 16
             print(f"   {label:38s} {a1:7.1f}x ({a2:5.1f}x) {whole} {s1:7.1f} ({s2:6.1f}) {f1:5.2f}x ({f2:4.2f}x) "
                   f"{b1:5.2f}x ({b2:4.2f}x)")
-        full, fl = picks[True]["full"], picks[True]["floor"]
+        full, fl, bare = picks[True]["full"], picks[True]["floor"], picks[True]["bare"]
         step = full["loop_s"] / full["samples"]
         tgt = 150 if mode == "router" else 250
         print(f"   full lab (best round): {sim / full['loop_s']:.1f}x real time (target >= {tgt}x), a step "
-              f"{step / (fl['loop_s'] / n):.2f}x the round trip (target <= 1.5x)")
+              f"{step / (bare['loop_s'] / bare['samples']):.2f}x the bare loop (target <= 1.5x; "
+              f"{step / (fl['loop_s'] / n):.2f}x the floor)")
         per_round = [(f["loop_s"] / f["samples"]) / (r["loop_s"] / r["samples"])
                      for f, r in zip(runs[(mode, "full")], runs[(mode, "floor")])]
         per_bare = [(f["loop_s"] / f["samples"]) / (b["loop_s"] / b["samples"])
