@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 from agents.core.doc import describe  # noqa: F401  (verbs import it from here too)
@@ -72,6 +73,12 @@ def main(argv: list[str] | None = None) -> int:
     if verb not in VERBS:
         print(f"twotank: unknown verb {verb!r}\n\n{_usage()}", file=sys.stderr)
         return 2
+    if verb == "run":
+        # One OpenBLAS thread for the launcher, as for every agent (agents.runtime.agentcli): it
+        # imports numpy while it checks the deploy file, before it spawns the lab, and the pool's
+        # spinning thread takes CPU from the agents starting beside it. Set before the verb's
+        # module imports numpy; a user's setting wins.
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     try:
         fn = resolve(VERBS[verb][0])
     except ModuleNotFoundError as e:

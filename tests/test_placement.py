@@ -48,6 +48,30 @@ def _blas_threads(env: dict[str, str]) -> tuple[str, int]:
     return value, int(threads)
 
 
+def _launcher_blas_threads(env: dict[str, str]) -> tuple[str, int]:
+    """(OPENBLAS_NUM_THREADS, threads of the process) of ``twotank run --help`` run through the
+    CLI's entry point (as ``twotank run`` is: the launcher's modules import numpy), then numpy."""
+    import subprocess
+    import sys
+    code = ("import os, sys, agents.cli\n"
+            "try:\n    agents.cli.main(['run', '--help'])\nexcept SystemExit:\n    pass\n"
+            "import numpy\n"
+            "print(os.environ.get('OPENBLAS_NUM_THREADS', 'unset'), len(os.listdir('/proc/self/task')), file=sys.stderr)")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60, check=True)
+    value, threads = out.stderr.split()[-2:]
+    return value, int(threads)
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="OpenBLAS starts one thread per CPU")
+def test_the_launcher_starts_one_openblas_thread_unless_the_user_sets_how_many():
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent)
+    default, n_default = _launcher_blas_threads(env)
+    user, n_user = _launcher_blas_threads({**env, "OPENBLAS_NUM_THREADS": "2"})
+    assert (default, user) == ("1", "2")
+    assert n_user == n_default + 1, (n_default, n_user)  # the user's pool: one more thread
+
+
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="OpenBLAS starts one thread per CPU")
 def test_an_agent_starts_one_openblas_thread_unless_the_user_sets_how_many():
     env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
