@@ -80,10 +80,17 @@ c.insert_json5("mode", json.dumps(mode))
 c.insert_json5("scouting/multicast/enabled", "false")
 c.insert_json5("scouting/gossip/enabled", "false")
 c.insert_json5("scouting/delay", "0")
-eps = ep.split(",")  # peer links: the plant's endpoint, then the controller's (listeners dial both, as in the lab)
-dial = {"plant": [], "controller": eps[:1]}.get(role, eps) if mode == "peer" else eps[:1]
-if mode == "peer" and role in ("plant", "controller"):
-    c.insert_json5("listen/endpoints", json.dumps(eps[:1] if role == "plant" else eps[1:2]))
+eps = ep.split(",")  # via a router: its endpoint; peer links: the plant's, then the controller's
+if mode != "peer":
+    listen, dial = [], eps[:1]
+elif role == "plant":
+    listen, dial = eps[:1], []
+elif role == "controller":
+    listen, dial = eps[1:2], eps[:1]
+else:  # a listener dials both, as the lab's peers do
+    listen, dial = [], eps
+if listen:
+    c.insert_json5("listen/endpoints", json.dumps(listen))
 if dial:
     c.insert_json5("connect/endpoints", json.dumps(dial))
     c.insert_json5("connect/timeout_ms", "-1")
