@@ -31,6 +31,13 @@ VERBS: dict[str, tuple[str, str]] = {
     "tune": ("agents.sweep.tune:cli", "tune a law's gains for a robust objective over a sample of plants"),
 }
 
+#: Verbs whose process is one of the lab's (the launcher, an agent): one OpenBLAS thread unless the
+#: user set OPENBLAS_NUM_THREADS. They do no BLAS work worth a second thread, and the pool's thread
+#: spins at numpy's import on the cores the lab's other processes start on (0.1 s of CPU per agent;
+#: the launcher's CPU until "agents up" 0.42-0.45 -> 0.28-0.29 s) and shares an agent's pinned core.
+ONE_BLAS_THREAD = {"run", "agent"}
+
+
 def resolve(target: str):
     """The function named by "module:function"."""
     mod, _, fn = target.partition(":")
@@ -73,12 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     if verb not in VERBS:
         print(f"twotank: unknown verb {verb!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    if verb == "run":
-        # One OpenBLAS thread for the launcher, as for every agent (agents.runtime.agentcli): it
-        # imports numpy while it checks the deploy file, before it spawns the lab, and the pool's
-        # spinning thread takes CPU from the agents starting beside it. Set before the verb's
-        # module imports numpy; a user's setting wins.
-        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    if verb in ONE_BLAS_THREAD:
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before the verb's module imports numpy
     try:
         fn = resolve(VERBS[verb][0])
     except ModuleNotFoundError as e:

@@ -36,33 +36,26 @@ def test_lockstep_pins_the_critical_path_realtime_pins_nothing(tmp_path: Path, m
         assert plant == everything and metrics == everything, (plant, metrics)
 
 
-#: What each kind of the lab's processes runs first: an agent process imports agents.runtime.agentcli;
-#: ``twotank run`` goes through the CLI's entry point (``run --help``: the launcher's modules imported).
-BLAS_ENTRIES = {
-    "agent": "import agents.runtime.agentcli\n",
-    "launcher": "import agents.cli\ntry:\n    agents.cli.main(['run', '--help'])\nexcept SystemExit:\n    pass\n",
-}
-
-
-def _blas_threads(entry: str, env: dict[str, str]) -> tuple[str, int]:
-    """(OPENBLAS_NUM_THREADS, threads of the process) of a Python that starts as ``entry`` does
-    (:data:`BLAS_ENTRIES`), then imports numpy."""
+def _blas_threads(verb: str, env: dict[str, str]) -> tuple[str, int]:
+    """(OPENBLAS_NUM_THREADS, threads of the process) of ``twotank VERB --help`` run through the
+    CLI's entry point, as the launcher and every agent are (the verb's modules imported), then numpy."""
     import subprocess
     import sys
-    code = BLAS_ENTRIES[entry] + ("import numpy, os, sys\n"
-                                  "print(os.environ.get('OPENBLAS_NUM_THREADS', 'unset'), "
-                                  "len(os.listdir('/proc/self/task')), file=sys.stderr)")
+    code = ("import agents.cli\n"
+            f"try:\n    agents.cli.main([{verb!r}, '--help'])\nexcept SystemExit:\n    pass\n"
+            "import numpy, os, sys\n"
+            "print(os.environ.get('OPENBLAS_NUM_THREADS', 'unset'), len(os.listdir('/proc/self/task')), file=sys.stderr)")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60, check=True)
     value, threads = out.stderr.split()[-2:]
     return value, int(threads)
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="OpenBLAS starts one thread per CPU")
-@pytest.mark.parametrize("entry", sorted(BLAS_ENTRIES))
-def test_a_lab_process_starts_one_openblas_thread_unless_the_user_sets_how_many(entry):
+@pytest.mark.parametrize("verb", ["agent", "run"])
+def test_a_lab_process_starts_one_openblas_thread_unless_the_user_sets_how_many(verb):
     env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
     env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent)
-    default, n_default = _blas_threads(entry, env)
-    user, n_user = _blas_threads(entry, {**env, "OPENBLAS_NUM_THREADS": "2"})
+    default, n_default = _blas_threads(verb, env)
+    user, n_user = _blas_threads(verb, {**env, "OPENBLAS_NUM_THREADS": "2"})
     assert (default, user) == ("1", "2")
     assert n_user == n_default + 1, (n_default, n_user)  # the user's pool: one more thread

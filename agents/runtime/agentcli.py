@@ -7,13 +7,7 @@ line goes to :func:`agents.runtime.agent.run_agent` with that kind's descriptor 
 
 from __future__ import annotations
 
-import os
 import sys
-
-# One OpenBLAS thread (unless the user set it): an agent does no BLAS work worth a second thread,
-# and the pool's thread spins at numpy's import (0.1 s of CPU per agent here, on the cores the other
-# agents start on) and shares the core the agent is pinned to. Set before anything imports numpy.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from agents.core.config import ConfigError
 from agents.runtime.agent import run_agent
