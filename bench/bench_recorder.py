@@ -96,8 +96,11 @@ def bench_agent(n: int, tmp: Path, env: dict) -> None:
     router = subprocess.Popen([py, "-m", "agents.cli", "router", "--listen", ep], cwd=ROOT, env=env,
                               stderr=subprocess.DEVNULL)
     time.sleep(0.5)
+    # the publisher offers each sample alone, as a realtime rig does: a lock-step recorder would read
+    # the batch keys (agents/runtime/feed.py), so this one reads every sample on its stream's key
     rec = subprocess.Popen([py, "-m", "agents.cli", "agent", "recorder", "--config", str(dep), "--connect", ep,
-                            "--out", str(tmp / "agent")], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+                            "--out", str(tmp / "agent"), "--set", "lockstep.observer_batch=1"],
+                           cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     try:
         time.sleep(3.0)  # the recorder imports Rerun and declares its subscribers
         pub = subprocess.run([py, "-c", PUBLISHER, ep, str(n), str(ROOT)], cwd=ROOT, env=env, capture_output=True,

@@ -25,7 +25,7 @@ from agents.core.config import ConfigError
 from labnet import ROUTER_LAB, Router, client_config, free_port, lab_router_overrides, make_certs, wait_for
 from twotank_msgs import keys
 from twotank_msgs.codec import encode
-from twotank_msgs.keys import Stream
+from twotank_msgs.keys import SAMPLED, Stream
 from twotank_msgs.messages import Event, Pump
 from procs import stop
 
@@ -205,6 +205,39 @@ def test_each_role_puts_only_its_own_streams(lab):
         wait_for(lambda: False, timeout_s=0.5)
         with lock:
             assert got - {("probe", keys.stream(RIG, Stream.EVENTS))} == expected
+    finally:
+        for s in [watcher, *sessions.values()]:
+            s.close()
+
+
+def test_each_role_puts_only_the_batches_of_its_own_streams(lab):
+    """A lock-step run's batches (twotank/<rig>/batch/<stream>): every role puts on every batch key;
+    a watcher sees exactly those of the streams the role may put alone."""
+    got: set[tuple[str, str]] = set()
+    lock = threading.Lock()
+
+    def on_sample(sample):
+        with lock:
+            got.add((sample.payload.to_bytes().decode(), str(sample.key_expr)))
+
+    watcher = open_as(lab, "recorder")
+    sessions = {r: open_as(lab, r) for r in ALLOWED_PUTS}
+    try:
+        watcher.declare_subscriber(f"{keys.PREFIX}/{RIG}/{keys.BATCH}/*", on_sample)
+        probe = keys.batch(RIG, Stream.LEVELS)
+        assert wait_for(lambda: sessions["plant"].put(probe, b"probe") or ("probe", probe) in got)
+        with lock:
+            got.clear()
+        expected = set()
+        for role, s in sessions.items():
+            for st in sorted(SAMPLED):
+                s.put(keys.batch(RIG, st), role.encode())
+                if st in ALLOWED_PUTS[role]:
+                    expected.add((role, keys.batch(RIG, st)))
+        assert wait_for(lambda: expected <= got)
+        wait_for(lambda: False, timeout_s=0.5)
+        with lock:
+            assert got - {("probe", probe)} == expected
     finally:
         for s in [watcher, *sessions.values()]:
             s.close()

@@ -5,11 +5,13 @@ This package imports nothing of ``agents``. ``python -m twotank_msgs schema`` pr
 """
 
 from . import keys
-from .codec import MAX_BYTES, MAX_BYTES_OF, SCHEMA_VERSION, STREAM_TYPES, BadMessage, Decoder, decoder, encode
+from .codec import (MAX_BATCH_ITEMS, MAX_BYTES, MAX_BYTES_OF, SCHEMA_VERSION, STREAM_TYPES, BadMessage, BatchDecoder,
+                    Decoder, decoder, encode, encode_batch)
 from .keys import Stream
 from .messages import (
     ALL_MESSAGES,
     AnyMessage,
+    Batch,
     Controller,
     Disturbance,
     DisturbanceMetrics,
@@ -23,7 +25,8 @@ from .messages import (
 )
 
 __all__ = [
-    "ALL_MESSAGES", "AnyMessage", "BadMessage", "Controller", "Decoder", "Disturbance",
+    "ALL_MESSAGES", "AnyMessage", "BadMessage", "Batch", "BatchDecoder", "Controller", "Decoder", "Disturbance",
     "DisturbanceMetrics", "Event", "Levels", "MAX_BYTES", "MAX_BYTES_OF", "Message", "Metrics", "PlateauMetrics", "Pump",
-    "Reference", "SCHEMA_VERSION", "STREAM_TYPES", "Stream", "decoder", "encode", "keys",
+    "Reference", "MAX_BATCH_ITEMS", "SCHEMA_VERSION", "STREAM_TYPES", "Stream", "decoder", "encode",
+    "encode_batch", "keys",
 ]

@@ -6,7 +6,7 @@ import sys
 
 import msgspec
 
-from . import ALL_MESSAGES, SCHEMA_VERSION, STREAM_TYPES
+from . import ALL_MESSAGES, SCHEMA_VERSION, STREAM_TYPES, Batch, keys
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -16,12 +16,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "version":
         print(SCHEMA_VERSION)
         return 0
-    (schemas, components) = msgspec.json.schema_components(ALL_MESSAGES, ref_template="#/$defs/{name}")
+    (schemas, components) = msgspec.json.schema_components(ALL_MESSAGES + (Batch,), ref_template="#/$defs/{name}")
     doc = {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": "twotank_msgs",
         "version": SCHEMA_VERSION,
         "streams": {s.value: t.__name__ for s, t in STREAM_TYPES.items()},
+        # lock-step observers' feed: a Batch of these streams' messages on twotank/<rig>/batch/<stream>
+        "batches": sorted(s.value for s in keys.SAMPLED),
         "messages": schemas,
         "$defs": components,
     }

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import msgspec
 
-from .keys import Stream
+from .keys import SAMPLED, Stream
 from .messages import (
     AnyMessage,
+    Batch,
     Controller,
     Disturbance,
     Event,
@@ -48,6 +49,11 @@ MAX_BYTES_OF: dict[Stream, int] = {
 }
 #: The largest of them: the any-message decoder's bound (recorder, replay) and the routers' limit.
 MAX_BYTES = max(MAX_BYTES_OF.values())
+
+#: A Batch (``twotank/<rig>/batch/<stream>``) is at most MAX_BYTES, as any message (the routers'
+#: size filter applies to it too), and holds at most MAX_BATCH_ITEMS messages. A sender starts a new
+#: one before either bound (agents.runtime.feed).
+MAX_BATCH_ITEMS = 4096
 
 _encoder = msgspec.msgpack.Encoder()
 
@@ -102,6 +108,44 @@ class Decoder:
             raise BadMessage(self._name, "nested too deep to be a message", size) from None
         except Exception as e:  # anything else the bytes can provoke (MemoryError, TypeError, ...)
             raise BadMessage(self._name, f"{type(e).__name__}: {e}", size) from None
+
+
+def encode_batch(stream: Stream | str, items: list[bytes]) -> bytes:
+    """msgpack bytes of a :class:`~twotank_msgs.messages.Batch` of ``stream`` holding ``items``
+    (each the bytes of one message of that stream, as :func:`encode` gave them)."""
+    return _encoder.encode(Batch(stream=Stream(stream).value, items=[msgspec.Raw(b) for b in items]))
+
+
+class BatchDecoder:
+    """Decoder of a per-sample stream's batch key: ``decode(data)`` gives the items' bytes (each one
+    a message for that stream's :class:`Decoder`), or raises :class:`BadMessage` naming
+    ``batch/<stream>`` and the reason (too large, not a Batch, a Batch of another stream, too many
+    items)."""
+
+    def __init__(self, stream: Stream | str):
+        self.stream = Stream(stream)
+        if self.stream not in SAMPLED:
+            raise ValueError(f"stream {self.stream.value!r} has no batches")
+        self._dec = msgspec.msgpack.Decoder(Batch)
+        self._name = f"batch/{self.stream.value}"
+
+    def decode(self, data: bytes | bytearray | memoryview) -> list[msgspec.Raw]:
+        size = len(data)
+        if size > MAX_BYTES:
+            raise BadMessage(self._name, f"larger than a batch's bound of {MAX_BYTES} bytes", size)
+        try:
+            b = self._dec.decode(data)
+        except (msgspec.DecodeError, msgspec.ValidationError) as e:
+            raise BadMessage(self._name, str(e), size) from None
+        except RecursionError:
+            raise BadMessage(self._name, "nested too deep to be a batch", size) from None
+        except Exception as e:
+            raise BadMessage(self._name, f"{type(e).__name__}: {e}", size) from None
+        if b.stream != self.stream.value:
+            raise BadMessage(self._name, f"a batch of {b.stream!r}, not of {self.stream.value!r}", size)
+        if len(b.items) > MAX_BATCH_ITEMS:
+            raise BadMessage(self._name, f"{len(b.items)} items, more than {MAX_BATCH_ITEMS}", size)
+        return b.items
 
 
 def decoder(stream: Stream | str | None = None) -> Decoder:

@@ -23,6 +23,14 @@ class Stream(str, enum.Enum):
     OPERATOR = "operator"
 
 
+#: The streams with one message per sample. In a lock-step run the lab's own observers (metrics,
+#: recorder, the launcher's trace, the scheduler) read them from their batch keys (:func:`batch`):
+#: each message still goes, alone, to the stream's key for the loop (controller, plant) and for any
+#: other subscriber; a run of them goes to ``twotank/<rig>/batch/<stream>`` as one :class:`~twotank_msgs.messages.Batch`.
+SAMPLED = frozenset({Stream.LEVELS, Stream.PUMP, Stream.REFERENCE, Stream.DISTURBANCE, Stream.CONTROLLER})
+BATCH = "batch"
+
+
 def check_name(what: str, name: str) -> str:
     """Return ``name`` if it is a valid rig or agent name (letters, digits, ``_``, ``-``), else raise."""
     if not isinstance(name, str) or not _NAME.match(name):
@@ -33,6 +41,24 @@ def check_name(what: str, name: str) -> str:
 def stream(rig: str, s: Stream | str) -> str:
     """Key of stream ``s`` of rig ``rig``: ``twotank/<rig>/<stream>``."""
     return f"{PREFIX}/{check_name('rig', rig)}/{Stream(s).value}"
+
+
+def batch(rig: str, s: Stream | str) -> str:
+    """Batch key of a per-sample stream ``s`` of rig ``rig``: ``twotank/<rig>/batch/<stream>`` (its
+    messages, several at a time, as one Batch: the lock-step observers' feed)."""
+    st = Stream(s)
+    if st not in SAMPLED:
+        raise ValueError(f"stream {st.value!r} has no batch key: only {sorted(x.value for x in SAMPLED)} do")
+    return f"{PREFIX}/{check_name('rig', rig)}/{BATCH}/{st.value}"
+
+
+def unbatch(key: str) -> str | None:
+    """The stream key whose messages a batch key carries (``twotank/r/batch/levels`` ->
+    ``twotank/r/levels``), or None if ``key`` is not a batch key."""
+    parts = str(key).split("/")
+    if len(parts) == 4 and parts[0] == PREFIX and parts[2] == BATCH and parts[3] in _SAMPLED_NAMES:
+        return f"{PREFIX}/{parts[1]}/{parts[3]}"
+    return None
 
 
 def alive(rig: str, agent: str) -> str:
@@ -60,7 +86,13 @@ def everything(rig: str = "*") -> str:
     return f"{PREFIX}/{rig}/*"
 
 
+def batch_all(s: Stream | str, rig: str = "*") -> str:
+    """Key expression matching the batch key of stream ``s`` of ``rig`` (``*``: every rig)."""
+    return f"{PREFIX}/{rig}/{BATCH}/{Stream(s).value}"
+
+
 ALL = f"{PREFIX}/**"
+_SAMPLED_NAMES = frozenset(s.value for s in SAMPLED)
 
 
 def parse(key: str) -> tuple[str, str, str | None]:

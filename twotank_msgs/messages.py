@@ -160,6 +160,17 @@ class Event(Message):
     data: dict[str, float | int | str | bool] = {}
 
 
+class Batch(msgspec.Struct, tag=True, kw_only=True, frozen=True):
+    """Consecutive messages of one per-sample stream, in the order they were published: what a
+    lock-step run puts on ``twotank/<rig>/batch/<stream>`` for the lab's observers (a few per
+    hundred samples instead of one per sample). ``stream``: the stream's name (``levels``...);
+    ``items``: each message exactly as it went alone on the stream's key (msgpack, decoded by the
+    receiver with that stream's decoder, one by one, so a bad item costs only itself)."""
+
+    stream: str
+    items: list[msgspec.Raw] = []
+
+
 #: Every message type, for decoders that accept any stream (recorder, replay).
 AnyMessage = Levels | Pump | Reference | Disturbance | Controller | Metrics | Event
 ALL_MESSAGES: tuple[type[Message], ...] = (Levels, Pump, Reference, Disturbance, Controller, Metrics, Event)

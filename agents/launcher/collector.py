@@ -5,7 +5,9 @@ The samples wait in Zenoh FIFO channels (no Python work per sample: the launcher
 the agents on the critical path) and :meth:`Collector.drain` moves them into bounded lists every
 50 ms. Bounds: MAX_TRACE_BYTES of raw payload for the trace (every rig, every stream),
 MAX_EVENT_BYTES for the events; beyond, and for a payload larger than its stream's decoder accepts,
-samples are dropped and counted per ``<rig>/<stream>``.
+samples are dropped and counted per ``<rig>/<stream>``. In a lock-step run whose observers read
+batches (:mod:`agents.runtime.feed`), the per-sample streams come from their batch keys, each batch
+unpacked into its messages as they went alone on the stream's key.
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ import zenoh
 
 from agents.launcher.topology import LAUNCHER, Key
 from twotank_msgs import keys
-from twotank_msgs.codec import MAX_BYTES_OF, BadMessage, Decoder
-from twotank_msgs.keys import Stream
+from twotank_msgs.codec import MAX_BYTES_OF, BadMessage, BatchDecoder, Decoder
+from twotank_msgs.keys import SAMPLED, Stream
 
 MAX_TRACE_BYTES = 512 << 20  #: raw payload bytes of the trace the launcher keeps (every rig, every stream)
 MAX_EVENT_BYTES = 32 << 20  #: and of the events
@@ -56,6 +58,7 @@ class Collector:
         self.progress: dict[str, int] = {r: -1 for r in rigs}
         self.final_metrics: dict[str, bytes] = {}
         self.channels: list[tuple[str, str, Any]] = []
+        self._batches: dict[str, BatchDecoder] = {}  #: stream -> its batch decoder, for the channels on batch keys
         self.lock = threading.Lock()
         self.bytes = {"trace": 0, "events": 0}  #: raw payload bytes kept
         self.limit = {"trace": MAX_TRACE_BYTES, "events": MAX_EVENT_BYTES}
@@ -63,13 +66,17 @@ class Collector:
         self.finished: set[Key] = set()  #: recorders whose ``recorder.finished`` event is in, (rig, name)
         self._levels, self._metrics, self._events = Decoder("levels"), Decoder("metrics"), Decoder("events")
 
-    def listen(self, session: zenoh.Session, rigs: list[str]) -> list[Any]:
-        """Subscribe to every rig's :data:`STREAMS` and to every liveliness token, then declare the
-        launcher's token on each rig (the plants wait for it: nothing is missed); the declarations."""
+    def listen(self, session: zenoh.Session, rigs: list[str], batched: bool = False) -> list[Any]:
+        """Subscribe to every rig's :data:`STREAMS` (``batched``: the per-sample ones on their batch
+        keys) and to every liveliness token, then declare the launcher's token on each rig (the
+        plants wait for it: nothing is missed); the declarations."""
         decls: list[Any] = []
+        if batched:
+            self._batches = {s.value: BatchDecoder(s) for s in STREAMS if s in SAMPLED}
         for rig in rigs:
             for s in STREAMS:
-                sub = session.declare_subscriber(keys.stream(rig, s), zenoh.handlers.FifoChannel(CHANNEL_DEPTH))
+                key = (keys.batch if s.value in self._batches else keys.stream)(rig, s)
+                sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_DEPTH))
                 decls.append(sub)
                 self.channels.append((rig, s.value, sub))
         decls.append(session.liveliness().declare_subscriber(keys.alive_all("*"), self.on_alive, history=True))
@@ -97,13 +104,22 @@ class Collector:
         pool = "events" if stream == "events" else "trace"
         cap, limit = MAX_BYTES_OF[stream], self.limit[pool]
         got, lost = [], 0
+        bdec = self._batches.get(stream)
         while (smp := sub.try_recv()) is not None:
-            b = smp.payload.to_bytes()
-            if len(b) > cap or self.bytes[pool] + len(b) > limit:
-                lost += 1
-                continue
-            self.bytes[pool] += len(b)
-            got.append(b)
+            if bdec is None:
+                payloads = (smp.payload.to_bytes(),)
+            else:
+                try:
+                    payloads = [bytes(item) for item in bdec.decode(smp.payload.to_bytes())]
+                except BadMessage:
+                    lost += 1
+                    continue
+            for b in payloads:
+                if len(b) > cap or self.bytes[pool] + len(b) > limit:
+                    lost += 1
+                    continue
+                self.bytes[pool] += len(b)
+                got.append(b)
         if lost:
             self.dropped[f"{rig}/{stream}"] = self.dropped.get(f"{rig}/{stream}", 0) + lost
         return got

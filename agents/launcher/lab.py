@@ -75,7 +75,7 @@ class Run:
             self.sup.spawn(a)
         self.sup.wait_router()
         self.session = self.sup.session = open_trace_session(self.loaded, topo)
-        self.decls = self.col.listen(self.session, self.sup.rigs)
+        self.decls = self.col.listen(self.session, self.sup.rigs, batched=self.loaded.deploy.observer_batch() > 1)
         for a in local:
             if a not in early:
                 self.sup.spawn(a)

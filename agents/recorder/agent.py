@@ -39,8 +39,10 @@ from agents.runtime.agent import WAKE, Agent
 from agents.runtime.manifest import build_manifest, firmware_of, flat, read_manifest
 from agents.runtime.registry import AgentKind
 from twotank_msgs import keys
+from twotank_msgs.codec import BadMessage, BatchDecoder
+from twotank_msgs.keys import SAMPLED, Stream
 
-_DATA, _LIVE = "d", "l"
+_DATA, _LIVE, _BATCH = "d", "l", "b"
 LINGER_QUIET_S = 0.2  #: the stop linger ends after this long without a sample or token change, s
 
 
@@ -179,8 +181,8 @@ class Recorder:
     """One recorder run: the files, the counts, and what to do on each sample and token change.
 
     ``subscribe`` declares the callbacks (they stamp the receive time and hand off:
-    ``(_DATA, key, payload, recv_ns)`` and ``(_LIVE, key, up, recv_ns)``, to :meth:`on_data` and
-    :meth:`on_liveliness`); ``open`` opens the files (before the token goes up: what the recorder
+    ``(_DATA, key, payload, recv_ns)``, ``(_BATCH, key, payload, recv_ns)`` and ``(_LIVE, key, up,
+    recv_ns)``, to :meth:`on_data`, :meth:`on_batch` and :meth:`on_liveliness`); ``open`` opens the files (before the token goes up: what the recorder
     has received is on disk by its next flush); ``record`` is the loop until stopped, ``drain``
     the linger and the last items, ``close`` the footers, ``finish`` the ``recorder.finished``
     event."""
@@ -197,14 +199,18 @@ class Recorder:
         self.rid = recording_id(self.out_dir, self.name)
         agent.inbox.capacity = cfg.inbox
         self.budget = ByteBudget(cfg.inbox_bytes)
-        self.stats = {"messages": 0, "liveliness": 0, "foreign": 0}
+        self.stats = {"messages": 0, "liveliness": 0, "foreign": 0, "batches": 0, "bad_batches": 0}
+        self._batch_dec: dict[str, BatchDecoder] = {}
         self.reported_drops = 0
         self.subs: list = []
         self.rrdw = self.arch = self.web = self.web_log = self.info = None
         self.timing: dict[str, float] = {}  # backlog_at_stop, drain_s, close_s
 
     def subscribe(self) -> None:
-        """Everything under ``twotank/**`` and every liveliness token (history on)."""
+        """Everything under ``twotank/**`` and every liveliness token (history on). In a lock-step
+        run whose observers read batches (:attr:`Agent.feed`), the per-sample streams from their
+        batch keys instead, and the other streams by name: each message of a batch is recorded as
+        if it had come alone on its stream's key, at the batch's arrival time."""
         put, now, take = self.agent.inbox.put, time.time_ns, self.budget.take
 
         def on_sample(s: zenoh.Sample) -> None:  # never blocks: stamp and hand off
@@ -212,13 +218,23 @@ class Recorder:
             if take(len(b)):
                 put((_DATA, str(s.key_expr), b, now()))
 
+        def on_batch(s: zenoh.Sample) -> None:
+            b = s.payload.to_bytes()
+            if take(len(b)):
+                put((_BATCH, str(s.key_expr), b, now()))
+
         def on_token(s: zenoh.Sample) -> None:
             put((_LIVE, str(s.key_expr), s.kind == zenoh.SampleKind.PUT, now()))
 
         sess = self.agent.session
-        self.subs = [sess.declare_subscriber(keys.ALL, on_sample),
-                     sess.liveliness().declare_subscriber(keys.alive_all("*"), on_token, history=True)]
+        if self.agent.feed is None:
+            self.subs = [sess.declare_subscriber(keys.ALL, on_sample)]
+        else:
+            self.subs = [sess.declare_subscriber(keys.batch_all(st) if st in SAMPLED else keys.stream_all(st),
+                                                 on_batch if st in SAMPLED else on_sample) for st in Stream]
+        self.subs.append(sess.liveliness().declare_subscriber(keys.alive_all("*"), on_token, history=True))
         self.agent.on_item(_DATA, self.on_data)
+        self.agent.on_item(_BATCH, self.on_batch)
         self.agent.on_item(_LIVE, self.on_liveliness)
 
     def open(self) -> None:
@@ -258,6 +274,29 @@ class Recorder:
         """A sample: mapped into the .rrd and archived at its experiment time (an undecodable one:
         archived as is, at its rig's latest time). Not the lab's layout, tokens, params: counted."""
         self.budget.give(len(payload))
+        self._record(key, payload, recv_ns)
+
+    def on_batch(self, key: str, payload: bytes, recv_ns: int) -> None:
+        """A Batch on a batch key: each of its messages recorded as :meth:`on_data` does, under its
+        stream's key; an undecodable batch: counted and reported (an event), nothing recorded."""
+        self.budget.give(len(payload))
+        skey = keys.unbatch(key)
+        if skey is None:
+            self.stats["foreign"] += 1
+            return
+        stream = skey.rsplit("/", 1)[1]
+        dec = self._batch_dec.get(stream) or self._batch_dec.setdefault(stream, BatchDecoder(stream))
+        try:
+            items = dec.decode(payload)
+        except BadMessage as e:
+            self.stats["bad_batches"] += 1
+            self.agent.event("recorder.bad_message", f"{key}: {e}", severity="warning")
+            return
+        self.stats["batches"] += 1
+        for item in items:
+            self._record(skey, bytes(item), recv_ns)
+
+    def _record(self, key: str, payload: bytes, recv_ns: int) -> None:
         try:
             rig, kind, _ = keys.parse(key)
         except ValueError:

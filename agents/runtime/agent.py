@@ -7,7 +7,8 @@ calls ``body(agent)`` with the session open. :class:`Agent` gives the body:
 - ``agent.loaded`` / ``agent.entry.config`` / ``agent.scenario``: the deploy file, this agent's
   table (decoded by its kind's config Struct) and its rig's scenario;
 - ``agent.session``: the Zenoh session (client around the router unless the deploy says peer);
-- ``agent.publisher(Stream.X)``: a declared publisher on ``twotank/<rig>/<stream>``;
+- ``agent.publisher(Stream.X)``: a declared publisher on ``twotank/<rig>/<stream>`` (in a
+  lock-step run, a per-sample stream's also feeds its batch key: :mod:`agents.runtime.feed`);
 - ``agent.subscribe(Stream.X)``: the samples go, as ``(tag, bytes)``, into ``agent.inbox``, a
   bounded queue that the body drains from its own thread. Subscriber callbacks never block and
   never decode: they only hand the bytes off (a full inbox drops and counts);
@@ -46,11 +47,12 @@ from agents.core.config import ConfigError
 from agents.core.pairing import LeadJoin
 from agents.runtime.deploy import AgentEntry, Loaded, load_deploy
 from agents.runtime.events import EventLimiter
+from agents.runtime.feed import Feed, FeedPublisher
 from agents.runtime.registry import AgentKind, lookup
 from agents.runtime.session import open_session
 from twotank_msgs import keys
-from twotank_msgs.codec import BadMessage, Decoder, encode
-from twotank_msgs.keys import Stream
+from twotank_msgs.codec import BadMessage, BatchDecoder, Decoder, encode
+from twotank_msgs.keys import SAMPLED, Stream
 from twotank_msgs.messages import Event
 
 #: Events of one kind an agent publishes at once, then a second (the rest are counted; see event()).
@@ -236,6 +238,10 @@ class Agent:
             role = None
         self.session = open_session(self.deploy.zenoh, mode=mode, connect=args.connect or None,
                                     listen=args.listen or None, kind=kind, name=self.name, role=role)
+        #: lock-step: the observers read the per-sample streams in batches (None: every sample alone)
+        self.feed: Feed | None = None
+        if self.deploy.observer_batch() > 1:
+            self.feed = Feed(self.deploy.observer_batch(), self.deploy.lockstep.observer_flush_s, self.log)
         self._events = self.publisher(Stream.EVENTS)
         self.events = EventLimiter(EVENT_BURST, EVENT_RATE_PER_S)  #: per-kind rate limit and counts
         self._ev_lock = threading.Lock()
@@ -257,18 +263,27 @@ class Agent:
     def key(self, stream: Stream) -> str:
         return keys.stream(self.rig, stream)
 
-    def publisher(self, stream: Stream, *, express: bool = False) -> zenoh.Publisher:
-        """A publisher on this rig's ``stream`` (one per stream, reused). Congestion control:
-        BLOCK in lockstep (a lock-step run must not lose a sample to a full queue), DROP in
+    def publisher(self, stream: Stream, *, express: bool = False) -> zenoh.Publisher | FeedPublisher:
+        """A publisher on this rig's ``stream`` (one per stream, reused): ``put(bytes)``. Congestion
+        control: BLOCK in lockstep (a lock-step run must not lose a sample to a full queue), DROP in
         realtime (a BLOCK put on a full queue can stall the sender for seconds, and the plant's
         clock and the rig bridge must never wait for a slow subscriber). ``express``: send at
-        once, without waiting to batch (for the messages on a step's critical path)."""
+        once, without waiting to batch (for the messages on a step's critical path). In a
+        lock-step run with :attr:`feed`, a per-sample stream's messages also go, batched, to its
+        batch key (:class:`~agents.runtime.feed.FeedPublisher`)."""
         pub = self._pubs.get(stream)
         if pub is None:
             cc = zenoh.CongestionControl.BLOCK if self.deploy.mode == "lockstep" else zenoh.CongestionControl.DROP
             pub = self.session.declare_publisher(self.key(stream), congestion_control=cc, express=express)
+            if self.feed is not None and stream in SAMPLED:
+                pub = self.feed.publisher(stream, pub, self.session.declare_publisher(
+                    keys.batch(self.rig, stream), congestion_control=cc))
             self._pubs[stream] = pub
         return pub
+
+    def batches(self, stream: Stream) -> bool:
+        """Whether the observers of ``stream`` read it from its batch key in this run."""
+        return self.feed is not None and stream in SAMPLED
 
     def subscribe(self, stream: Stream, tag: str | None = None, rig: str | None = None) -> None:
         """Subscribe to ``stream`` of ``rig`` (default: this rig): each sample goes into the inbox
@@ -286,8 +301,10 @@ class Agent:
         """Like :meth:`subscribe`, for listeners off the critical path (metrics, recorder, scheduler):
         samples wait in a Zenoh FIFO channel (no Python work, no wake-up per sample) and
         :meth:`get` moves them into the inbox every ``poll_s``. Fewer context switches on a
-        loaded machine leave the CPU to the plant and the controller."""
-        sub = self.session.declare_subscriber(keys.stream(rig or self.rig, stream), zenoh.handlers.FifoChannel(capacity))
+        loaded machine leave the CPU to the plant and the controller. Where :meth:`batches`
+        (lock-step), the stream's batch key: each inbox item is then a Batch's bytes."""
+        key = (keys.batch if self.batches(stream) else keys.stream)(rig or self.rig, stream)
+        sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
         self._decls.append(sub)
         self._polled.append((tag or stream.value, sub))
 
@@ -392,7 +409,8 @@ class Agent:
            ring: int | None = None) -> None:
         """On each sample of ``stream`` (of ``rig``, default this one): ``handler(msg)``, decoded,
         called from :meth:`serve` on the agent's thread (the Zenoh callback only hands the bytes
-        off). ``batched``: through :meth:`subscribe_batched` (listeners off the critical path);
+        off). ``batched``: through :meth:`subscribe_batched` (listeners off the critical path: in a
+  lock-step run, a per-sample stream's batches, each message handed to ``handler`` in turn);
         ``ring``: through :meth:`subscribe_ring` of that capacity (a key a client may flood).
         A sample that does not decode goes to ``on_bad(error)``, by default an event
         ``<kind>.bad_message`` (warning); it is counted in ``bad_messages`` and never raises.
@@ -419,7 +437,20 @@ class Agent:
                 return bad(BadMessage(stream.value, why, len(data)))
             return _h(msg)
 
-        self._handlers[tag] = on_bytes
+        if batched and ring is None and self.batches(stream):  # a Batch: each of its messages in turn
+            bdec = BatchDecoder(stream)
+
+            def on_batch(data: bytes, _b, _dec=bdec.decode, _one=on_bytes) -> Any:
+                try:
+                    items = _dec(data)
+                except BadMessage as e:
+                    return bad(e)
+                for item in items:
+                    _one(item, None)
+
+            self._handlers[tag] = on_batch
+        else:
+            self._handlers[tag] = on_bytes
 
     def on_pair(self, lead: Stream, others: Stream | tuple[Stream, ...], handler: Callable[..., Any], *,
                 wait_s: float, on_missing: Callable[[Any, tuple], tuple | None] | None = None,
@@ -548,6 +579,8 @@ class Agent:
         """Publish the held events, undeclare the token, subscribers, queryable and publishers, close
         the session."""
         self._closing.set()
+        if self.feed is not None:  # what waits for a batch goes out before the publishers go
+            self.feed.close()
         try:
             self.flush_events(force=True)
         except Exception:

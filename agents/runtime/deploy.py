@@ -38,6 +38,7 @@ from msgspec import Meta
 from agents.core.config import ConfigError, apply_overrides, decode, include_file, read_toml
 from agents.core.limits import SafetyLimits
 from agents.runtime.registry import KINDS, AgentKind, lookup
+from twotank_msgs.codec import MAX_BATCH_ITEMS
 from twotank_msgs.keys import check_name
 
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
@@ -115,11 +116,25 @@ class LockstepConfig(msgspec.Struct, **_Cfg):
       (the plant: pump 0 + an event; never hangs).
     window: samples of reference and disturbance the scheduler publishes ahead of the plant.
     start_timeout_s: wall time the plant waits for the agents of its rig to be up before sample 0.
+    observer_batch: messages per Batch on the batch keys (``twotank/<rig>/batch/<stream>``) that
+      the lab's observers read (metrics, recorder, the launcher's trace, the scheduler): each
+      per-sample message still goes alone to the loop's reader, and its observers get it with the
+      next ones, instead of one write and one wake-up per sample each. At most a quarter of
+      ``window`` is used (the scheduler must see the plant's progress before the window runs out).
+      1: the observers read every sample on the stream keys, as in a realtime run.
+    observer_flush_s: wall time a message waits at most for its batch to fill (a slow step, a
+      stall, the end of a run), s.
     """
 
     timeout_s: Annotated[float, Meta(gt=0.0, le=3600.0)] = 2.0
     window: Annotated[int, Meta(ge=2, le=100000)] = 200
     start_timeout_s: Annotated[float, Meta(gt=0.0, le=3600.0)] = 60.0
+    observer_batch: Annotated[int, Meta(ge=1, le=MAX_BATCH_ITEMS)] = 32
+    observer_flush_s: Annotated[float, Meta(gt=0.0, le=10.0)] = 0.02
+
+    def batch_size(self) -> int:
+        """The messages per Batch in force: ``observer_batch``, at most ``window // 4`` (1: no batches)."""
+        return max(1, min(self.observer_batch, self.window // 4))
 
 
 class RigConfig(msgspec.Struct, **_Cfg):
@@ -166,6 +181,11 @@ class Deploy(msgspec.Struct, **_Cfg):
         dup = {n for n in names if names.count(n) > 1}
         if dup:
             raise ValueError(f"rigs: rig names must be unique, {sorted(dup)} repeated")
+
+    def observer_batch(self) -> int:
+        """Messages per Batch for the observers of the per-sample streams (agents.runtime.feed):
+        ``lockstep.batch_size()`` in a lock-step run, 1 (each sample alone) in realtime."""
+        return self.lockstep.batch_size() if self.mode == "lockstep" else 1
 
 
 #: ``restart`` in any agent table: what ``twotank run`` does when that agent's process dies.
