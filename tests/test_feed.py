@@ -4,7 +4,8 @@ one Batch to ``twotank/<rig>/batch/<stream>``, which metrics, the recorder, the 
 the scheduler read in a lock-step run. The kernel with stand-in publishers; the batch decoder on bad
 bytes; the deploy fields; real lock-step runs of `twotank run` on 127.0.0.1: the stream key still
 carries every sample, the batch key the same bytes in the same order, the outputs are those of a run
-without batches, and garbage on a batch key is reported and survived."""
+without batches, and garbage on a batch key is reported and survived; `twotank replay` feeds an
+agent of a lock-step deploy file."""
 
 from __future__ import annotations
 
@@ -21,8 +22,12 @@ import pytest
 from mcap.reader import make_reader
 
 from agents.core.config import ConfigError
-from agents.runtime.deploy import load_deploy
+from agents.launcher import free_port
+from agents.recorder import archive
+from agents.runtime.deploy import ZenohConfig, load_deploy
 from agents.runtime.feed import Feed
+from agents.runtime.session import open_session
+from procs import stop
 from test_agents_safety import ROOT, Lab
 from twotank_msgs import MAX_BYTES, BadMessage, BatchDecoder, Decoder, encode, encode_batch, keys
 from twotank_msgs.keys import SAMPLED, Stream
@@ -251,3 +256,46 @@ def test_garbage_on_a_batch_key_is_reported_and_survived(tmp_path):
     summary = json.loads((lab.out / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["recording"]["complete"] is True
     assert summary["captured"]["nominal"]["complete_span"] == 15000
+
+
+def test_a_replay_feeds_an_agent_of_a_lockstep_deploy_its_batches(tmp_path, env):
+    """`twotank replay` sends the per-sample streams alone and batched, as the run's agents did: a
+    metrics agent of the lock-step deploy file (it reads the batch keys) recomputes the run's final
+    figures, the same bytes as the recorded ones."""
+    out = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out", str(out),
+                        "--set", "duration_s=60", "--no-progress"], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=180)
+    assert p.returncode == 0, p.stderr
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep], cwd=ROOT, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    metrics, session, got, up = None, None, [], threading.Event()
+    try:
+        session = open_session(ZenohConfig(), mode="client", connect=[ep], connect_timeout_ms=20000)
+        decls = [session.declare_subscriber(keys.stream("nominal", Stream.METRICS),
+                                            lambda s: got.append(s.payload.to_bytes())),
+                 session.liveliness().declare_subscriber(keys.alive("nominal", "metrics"), lambda s: up.set())]
+        metrics = subprocess.Popen([sys.executable, "-m", "agents.cli", "agent", "metrics", "--config",
+                                    "deploy/paper-nominal.toml", "--rig", "nominal", "--name", "metrics",
+                                    "--connect", ep, "--set", "duration_s=60"],
+                                   cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        assert up.wait(60), "the metrics agent did not come up"
+        r = subprocess.run([sys.executable, "-m", "agents.cli", "replay", str(out / "paper-nominal.mcap"),
+                            "--connect", ep, "--lockstep"], cwd=ROOT, env=env, capture_output=True, text=True,
+                           timeout=120)
+        assert r.returncode == 0, r.stderr
+        dec = Decoder(Stream.METRICS)
+        finals = lambda: [b for b in list(got) if dec.decode(b).final]  # noqa: E731
+        deadline = time.monotonic() + 30
+        while len(finals()) < 2 and time.monotonic() < deadline:  # the replayed one and the agent's own
+            time.sleep(0.05)
+        for d in decls:
+            d.undeclare()
+    finally:
+        if session is not None:
+            session.close()
+        stop([metrics, router])
+    recorded = [rec.data for rec in archive.read(out / "paper-nominal.mcap").records
+                if rec.key == keys.stream("nominal", Stream.METRICS)][-1]
+    assert finals() == [recorded, recorded], (len(finals()), metrics.stderr.read() if metrics.stderr else "")

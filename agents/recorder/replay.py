@@ -8,8 +8,11 @@ order — to re-render a run in a viewer, recompute metrics, or feed an agent:
 - ``--lockstep``: as fast as possible, in order (publishers use BLOCK congestion control, so a
   slow subscriber slows the replay down instead of losing samples).
 
+The per-sample streams (``levels``, ``pump``, ...) also go, 32 at a time, to their batch keys, as a
+lock-step run's agents send them (:mod:`agents.runtime.feed`): an agent of a lock-step deploy file
+(a metrics agent recomputing the figures) reads those, a realtime one and a script the stream keys.
 Before the first sample it waits (``--wait-s``, default 5 s) until a subscriber matches every
-``levels`` key of the archive, so nothing is published into the void. ``--liveliness`` also
+``levels`` key of the archive (alone or batched), so nothing is published into the void. ``--liveliness`` also
 replays the agents' tokens (off by default: on a live lab they would impersonate real agents).
 Client mode, connecting to ``--connect`` (default tcp/127.0.0.1:7447), scouting off.
 """
@@ -26,7 +29,23 @@ import zenoh
 from agents.cli import describe
 from agents.recorder import archive
 from agents.core.config import ConfigError
+from agents.runtime.deploy import LockstepConfig
+from agents.runtime.feed import Feed
 from agents.runtime.toolsession import add_session_args, open_tool_session, tool_zenoh
+from twotank_msgs import keys
+from twotank_msgs.keys import SAMPLED, Stream
+
+
+def _sampled(key: str) -> tuple[str, Stream] | None:
+    """(rig, stream) of a per-sample stream's key (which has a batch key), else None."""
+    try:
+        rig, kind, agent = keys.parse(key)
+    except ValueError:
+        return None
+    if agent is not None:  # alive, params
+        return None
+    st = Stream(kind)
+    return (rig, st) if st in SAMPLED else None
 
 
 def replay(path: str | Path, session: zenoh.Session, *, speed: float | None = 1.0, wait_s: float = 5.0,
@@ -36,16 +55,31 @@ def replay(path: str | Path, session: zenoh.Session, *, speed: float | None = 1.
     if speed is not None and not speed > 0:
         raise ValueError(f"speed must be > 0 (times the original pace), got {speed!r}")
     recs = archive.read(path)
-    pubs: dict[str, zenoh.Publisher] = {}
+    block = zenoh.CongestionControl.BLOCK
+    defaults = LockstepConfig()
+    feed = Feed(defaults.observer_batch, defaults.observer_flush_s)
+    pubs: dict[str, object] = {}
+    clocks: list[tuple] = []  # per levels key: its publisher, and its batch key's
     for r in recs.records:
         if not r.is_liveliness and r.key not in pubs:
-            pubs[r.key] = session.declare_publisher(r.key, congestion_control=zenoh.CongestionControl.BLOCK)
-    clocks = [p for k, p in pubs.items() if k.endswith("/levels")] or list(pubs.values())
+            alone = pubs[r.key] = session.declare_publisher(r.key, congestion_control=block)
+            sampled = _sampled(r.key)
+            if sampled is not None:
+                bpub = session.declare_publisher(keys.batch(*sampled), congestion_control=block)
+                pubs[r.key] = feed.publisher(sampled[1], alone, bpub)
+                if sampled[1] is Stream.LEVELS:
+                    clocks.append((alone, bpub))
+    if not clocks:
+        clocks = [(p,) for p in pubs.values()]
+
+    def matched() -> bool:
+        return all(any(p.matching_status for p in c) for c in clocks)
+
     t0 = time.monotonic()
-    while not all(p.matching_status for p in clocks) and time.monotonic() - t0 < wait_s:
+    while not matched() and time.monotonic() - t0 < wait_s:
         time.sleep(0.01)
     waited = time.monotonic() - t0
-    if not all(p.matching_status for p in clocks):
+    if not matched():
         log(f"twotank replay: no subscriber on some levels key after {wait_s:g} s: publishing anyway")
     tokens: dict[str, object] = {}
     n = n_live = 0
@@ -69,6 +103,7 @@ def replay(path: str | Path, session: zenoh.Session, *, speed: float | None = 1.
             pubs[r.key].put(r.data)
             n += 1
     finally:
+        feed.close()  # what waits for a batch goes out
         for tok in tokens.values():
             tok.undeclare()
         for p in pubs.values():
