@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -299,3 +300,24 @@ def test_a_replay_feeds_an_agent_of_a_lockstep_deploy_its_batches(tmp_path, env)
     recorded = [rec.data for rec in archive.read(out / "paper-nominal.mcap").records
                 if rec.key == keys.stream("nominal", Stream.METRICS)][-1]
     assert finals() == [recorded, recorded], (len(finals()), metrics.stderr.read() if metrics.stderr else "")
+
+
+def test_ctrl_c_mid_lockstep_run_the_last_batches_reach_the_trace_and_the_recording(tmp_path):
+    """Ctrl-C: the launcher stops the agents, each sends what waits for a batch as it closes, so the
+    trace and the archive hold every sample the plant published, up to the last one."""
+    lab = Lab(tmp_path, "duration_s=5000", "lockstep.observer_flush_s=5")  # no batch goes out on age
+    try:
+        lab.wait_seq(2000, timeout_s=90)
+        lab.proc.send_signal(signal.SIGINT)
+        rc, err = lab.finish(timeout_s=120)
+    finally:
+        lab.close()
+    assert rc == 130, err
+    last = lab.levels[-1].seq  # what the plant published alone on the stream key
+    summary = json.loads((lab.out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["recording"]["complete"] is True
+    cap = summary["captured"]["nominal"]
+    assert cap["samples"] == last + 1 and cap["complete_span"] >= last - 1, (cap, last)
+    seqs = [Decoder(Stream.LEVELS).decode(r.data).seq for r in archive.read(lab.out / "paper-nominal.mcap").records
+            if r.key == keys.stream("nominal", Stream.LEVELS)]
+    assert seqs == list(range(last + 1))
