@@ -16,6 +16,9 @@ links:
    the lab's peers do) — as many listeners as the full lab has on ``levels`` (scheduler, metrics,
    recorder, the launcher's trace): what per-sample listeners cost before any of the lab's code
    (the router's fan-out, or with peer links the publishers' own writes to every listener);
+2c. the same four listeners reading the loop's messages 32 at a time, as the lab's observers do in
+   a lock-step run (the plant and the controller also put each message, with the next ones, in a
+   ``Batch`` on a batch key: agents/runtime/feed.py): the floor of the lab's design;
 3. minimal lab: ``twotank run`` of deploy/paper-nominal.toml with only plant, controller and
    scheduler;
 4. full lab: ``twotank run deploy/paper-nominal.toml`` as shipped (recorder, metrics and the
@@ -64,13 +67,14 @@ DEPLOY = "deploy/paper-nominal.toml"
 #: The bare lock-step loop: argv = role mode endpoint deploy steps. The plant prints its loop time.
 BARE = r'''
 import json, queue, sys, time, zenoh
-role, mode, ep, deploy, n = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5])  # [6]: listeners, [7]: index
+role, mode, ep, deploy, n = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5])
+nl, idx, batch = int(sys.argv[6]), sys.argv[7], int(sys.argv[8])  # listeners, a listener's index, batch size (0: none)
 from agents.runtime.deploy import load_deploy
 from agents.runtime.session import place_threads
 from agents.plant import model
 from agents.plant.model import coefficients
 from agents.scheduler import kernel
-from twotank_msgs.codec import Decoder, encode
+from twotank_msgs.codec import BatchDecoder, Decoder, encode, encode_batch
 from twotank_msgs.messages import Levels, Pump
 loaded = load_deploy(deploy, [f"duration_s={n * 0.1:g}"])
 rig = loaded.deploy.rigs[0].name
@@ -101,21 +105,37 @@ q = queue.SimpleQueue()
 inkey, outkey = ("bare/pump", "bare/levels") if role == "plant" else ("bare/levels", "bare/pump")
 sub = s.declare_subscriber(inkey, lambda smp: q.put(smp.payload.to_bytes()))
 pub = s.declare_publisher(outkey, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+bpub = s.declare_publisher(outkey.replace("bare/", "bare/batch/"), congestion_control=zenoh.CongestionControl.BLOCK)
+buf = []
+
+
+def put(data):  # each message alone to the loop, and (2c) in batches to the listeners
+    pub.put(data)
+    if batch:
+        buf.append(data)
+        if len(buf) >= batch:
+            bpub.put(encode_batch(outkey.split("/")[-1], buf))
+            buf.clear()
+
+
 tok = s.liveliness().declare_token("bare/alive/" + role)
 ts, N, sub_n = float(scen.ts_s), scen.n_samples, int(scen.substeps)
 if role == "listener":  # a passive subscriber of both streams (FIFO, drained every 10 ms), as the lab's listeners
-    subs = [s.declare_subscriber(k, zenoh.handlers.FifoChannel(1_000_000)) for k in ("bare/levels", "bare/pump")]
+    streams = ("levels", "pump")
+    subs = [s.declare_subscriber(f"bare/batch/{k}" if batch else f"bare/{k}", zenoh.handlers.FifoChannel(1_000_000))
+            for k in streams]
+    unbatch = [BatchDecoder(k).decode for k in streams]
     while mode == "peer" and len(list(s.info.peers_zid())) < 2:  # linked to the plant AND the controller
         time.sleep(0.005)
-    tok2 = s.liveliness().declare_token("bare/alive/listener" + sys.argv[7])
+    tok2 = s.liveliness().declare_token("bare/alive/listener" + idx)
     got, last = 0, time.monotonic()
     while got < 2 * N + 1 and not (got and time.monotonic() - last > 2.0):  # all, or the loop is over
-        for x in subs:
-            while x.try_recv() is not None:
-                got, last = got + 1, time.monotonic()
+        for x, ub in zip(subs, unbatch):
+            while (smp := x.try_recv()) is not None:
+                got, last = got + (len(ub(smp.payload.to_bytes())) if batch else 1), time.monotonic()
         time.sleep(0.01)
 elif role == "plant":
-    want = {"bare/alive/controller"} | {f"bare/alive/listener{i}" for i in range(int(sys.argv[6]))}
+    want = {"bare/alive/controller"} | {f"bare/alive/listener{i}" for i in range(nl)}
     ls = s.liveliness().declare_subscriber("bare/alive/*", zenoh.handlers.FifoChannel(64), history=True)
     seen = set()
     while not want <= seen:
@@ -128,8 +148,8 @@ elif role == "plant":
     t0 = time.perf_counter()
     for k in range(N + 1):
         t = k * ts
-        pub.put(encode(Levels(t=t, seq=k, h1=h1, h2=h2, u_applied=u_applied,
-                              overflow=bool(model.overflowing(h1, h2, kt)), u_cmd_last=u_applied)))
+        put(encode(Levels(t=t, seq=k, h1=h1, h2=h2, u_applied=u_applied,
+                          overflow=bool(model.overflowing(h1, h2, kt)), u_cmd_last=u_applied)))
         if k == N:
             break
         p = dec.decode(get(timeout=10))
@@ -149,16 +169,19 @@ else:
         if state is None:
             state = spec.init(P, lv)
         u, state, _ = spec.step(lv, kernel.reference(lv.t, tab), state, P)
-        pub.put(encode(Pump(t=lv.t, seq=lv.seq, u=float(u), source="controller")))
+        put(encode(Pump(t=lv.t, seq=lv.seq, u=float(u), source="controller")))
         if lv.seq == N:
             break
+if buf:  # the last batch
+    bpub.put(encode_batch(outkey.split("/")[-1], buf))
 s.close()
 '''
 
 
-def bare_loop(mode: str, n: int, listeners: int = 0, port: int | None = None) -> dict:
+def bare_loop(mode: str, n: int, listeners: int = 0, port: int | None = None, batch: int = 0) -> dict:
     """The bare lock-step loop (module docstring, rung 2) over ``n`` samples, with ``listeners``
-    passive subscribers of both its streams (rung 2b): loop_s (the plant's
+    passive subscribers of both its streams (rung 2b; ``batch`` > 0: reading batches of that many
+    messages, rung 2c): loop_s (the plant's
     sample 0 -> N), whole_s (router and both processes spawned -> all exited), and, as
     bench_bus.run_deploy gives them, ``cpu`` (per process, schedstat sampled every 0.1 s), ``t_up``
     (the loop's start) and ``ends`` (for bench_bus.breakdown)."""
@@ -172,14 +195,14 @@ def bare_loop(mode: str, n: int, listeners: int = 0, port: int | None = None) ->
             procs["router"] = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep,
                                                 "--cpu-placement"], cwd=ROOT, env=ENV, stderr=subprocess.DEVNULL)
         zmode = "client" if mode == "router" else "peer"
-        lst = str(listeners)
-        procs["bare/plant"] = plant = subprocess.Popen([sys.executable, "-c", BARE, "plant", zmode, ep, DEPLOY, str(n), lst],
+        args = [zmode, ep, DEPLOY, str(n), str(listeners)]
+        procs["bare/plant"] = plant = subprocess.Popen([sys.executable, "-c", BARE, "plant", *args, "-", str(batch)],
                                                        cwd=ROOT, env=ENV, stdout=subprocess.PIPE, text=True)
-        procs["bare/controller"] = ctrl = subprocess.Popen([sys.executable, "-c", BARE, "controller", zmode, ep, DEPLOY,
-                                                            str(n), lst], cwd=ROOT, env=ENV)
+        procs["bare/controller"] = subprocess.Popen([sys.executable, "-c", BARE, "controller", *args, "-", str(batch)],
+                                                    cwd=ROOT, env=ENV)
         for i in range(listeners):
-            procs[f"bare/listener{i}"] = subprocess.Popen([sys.executable, "-c", BARE, "listener", zmode, ep, DEPLOY,
-                                                           str(n), lst, str(i)], cwd=ROOT, env=ENV)
+            procs[f"bare/listener{i}"] = subprocess.Popen([sys.executable, "-c", BARE, "listener", *args, str(i),
+                                                           str(batch)], cwd=ROOT, env=ENV)
         lines: list[tuple[float, str]] = []
         reader = threading.Thread(target=lambda: lines.extend((time.perf_counter(), ln) for ln in plant.stdout),
                                   daemon=True)
@@ -300,6 +323,7 @@ def main() -> int:
                 runs.setdefault((mode, "floor"), []).append({"loop_s": rt * n, "samples": n})
                 runs.setdefault((mode, "bare"), []).append(bare_loop(mode, n, 0, port()))
                 runs.setdefault((mode, "bare+4"), []).append(bare_loop(mode, n, 4, port()))
+                runs.setdefault((mode, "bare+4b"), []).append(bare_loop(mode, n, 4, port(), batch=32))
                 runs.setdefault((mode, "minimal"), []).append(lab(str(minimal), n, peer, port()))
                 runs.setdefault((mode, "full"), []).append(lab(DEPLOY, n, peer, port()))
         ups = [lab(DEPLOY, 10, False) for _ in range(args.startup_runs)]
@@ -308,7 +332,8 @@ def main() -> int:
     print(f"\n1-4. lock-step, {n} samples of Ts = 0.1 s ({sim:g} s simulated) per run, {args.repeat} rounds; "
           f"placement as the agents (one core for the critical path)")
     labels = {"floor": "1. floor: bare round trip", "bare": "2. bare lock-step loop (2 processes)",
-              "bare+4": "2b. bare loop + 4 passive listeners", "minimal": "3. minimal lab (plant, ctrl, sched)",
+              "bare+4": "2b. bare loop + 4 passive listeners", "bare+4b": "2c. the same, reading batches of 32",
+              "minimal": "3. minimal lab (plant, ctrl, sched)",
               "full": "4. full lab (paper-nominal.toml)"}
     for mode in modes:
         print(f"\n   {'via a Python router' if mode == 'router' else 'peer links'}: best of {args.repeat} "
