@@ -26,7 +26,7 @@ from .messages import (
 
 __all__ = [
     "ALL_MESSAGES", "AnyMessage", "BadMessage", "Batch", "BatchDecoder", "Controller", "Decoder", "Disturbance",
-    "DisturbanceMetrics", "Event", "Levels", "MAX_BYTES", "MAX_BYTES_OF", "Message", "Metrics", "PlateauMetrics", "Pump",
-    "Reference", "MAX_BATCH_ITEMS", "SCHEMA_VERSION", "STREAM_TYPES", "Stream", "decoder", "encode",
+    "DisturbanceMetrics", "Event", "Levels", "MAX_BATCH_ITEMS", "MAX_BYTES", "MAX_BYTES_OF", "Message", "Metrics",
+    "PlateauMetrics", "Pump", "Reference", "SCHEMA_VERSION", "STREAM_TYPES", "Stream", "decoder", "encode",
     "encode_batch", "keys",
 ]

@@ -26,7 +26,8 @@ class Stream(str, enum.Enum):
 #: The streams with one message per sample. In a lock-step run the lab's own observers (metrics,
 #: recorder, the launcher's trace, the scheduler) read them from their batch keys (:func:`batch`):
 #: each message still goes, alone, to the stream's key for the loop (controller, plant) and for any
-#: other subscriber; a run of them goes to ``twotank/<rig>/batch/<stream>`` as one :class:`~twotank_msgs.messages.Batch`.
+#: other subscriber; a run of them goes to ``twotank/<rig>/batch/<stream>`` as one
+#: :class:`~twotank_msgs.messages.Batch`.
 SAMPLED = frozenset({Stream.LEVELS, Stream.PUMP, Stream.REFERENCE, Stream.DISTURBANCE, Stream.CONTROLLER})
 BATCH = "batch"
 

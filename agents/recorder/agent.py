@@ -182,10 +182,10 @@ class Recorder:
 
     ``subscribe`` declares the callbacks (they stamp the receive time and hand off:
     ``(_DATA, key, payload, recv_ns)``, ``(_BATCH, key, payload, recv_ns)`` and ``(_LIVE, key, up,
-    recv_ns)``, to :meth:`on_data`, :meth:`on_batch` and :meth:`on_liveliness`); ``open`` opens the files (before the token goes up: what the recorder
-    has received is on disk by its next flush); ``record`` is the loop until stopped, ``drain``
-    the linger and the last items, ``close`` the footers, ``finish`` the ``recorder.finished``
-    event."""
+    recv_ns)``, to :meth:`on_data`, :meth:`on_batch` and :meth:`on_liveliness`); ``open`` opens the
+    files (before the token goes up: what the recorder has received is on disk by its next flush);
+    ``record`` is the loop until stopped, ``drain`` the linger and the last items, ``close`` the
+    footers, ``finish`` the ``recorder.finished`` event."""
 
     def __init__(self, agent: Agent, out: str | None, run: str | None):
         cfg: RecorderConfig = agent.config

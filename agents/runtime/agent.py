@@ -410,7 +410,7 @@ class Agent:
         """On each sample of ``stream`` (of ``rig``, default this one): ``handler(msg)``, decoded,
         called from :meth:`serve` on the agent's thread (the Zenoh callback only hands the bytes
         off). ``batched``: through :meth:`subscribe_batched` (listeners off the critical path: in a
-  lock-step run, a per-sample stream's batches, each message handed to ``handler`` in turn);
+        lock-step run, a per-sample stream's batches, each message handed to ``handler`` in turn);
         ``ring``: through :meth:`subscribe_ring` of that capacity (a key a client may flood).
         A sample that does not decode goes to ``on_bad(error)``, by default an event
         ``<kind>.bad_message`` (warning); it is counted in ``bad_messages`` and never raises.
