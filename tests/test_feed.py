@@ -235,7 +235,7 @@ def test_outputs_with_batches_are_those_without(tmp_path):
 
 
 def test_garbage_on_a_batch_key_is_reported_and_survived(tmp_path):
-    lab = Lab(tmp_path, "duration_s=1500")
+    lab = Lab(tmp_path, "duration_s=400")
     try:
         lab.wait_seq(50)
         key = keys.batch("nominal", Stream.LEVELS)
@@ -256,7 +256,7 @@ def test_garbage_on_a_batch_key_is_reported_and_survived(tmp_path):
     assert any("batch/levels" in m for m in by["metrics.bad_message"])
     summary = json.loads((lab.out / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["recording"]["complete"] is True
-    assert summary["captured"]["nominal"]["complete_span"] == 15000
+    assert summary["captured"]["nominal"]["complete_span"] == 4000
 
 
 def test_a_replay_feeds_an_agent_of_a_lockstep_deploy_its_batches(tmp_path, env):
