@@ -1,6 +1,7 @@
 """The lab's speed ladder, in ONE run: floor → bare loop → minimal lab → full lab, and start-up.
 
     python bench/bench_lab.py [--steps 3000] [--repeat 3] [--startup-runs 5] [--modes router,peer] [--no-compile]
+    python bench/bench_lab.py --compare-batches [--repeat 4] [--modes router,peer]
 
 Every figure is measured in this run, on this machine, with the agents' process placement
 (``zenoh.cpu_placement``, the default). Rungs, each through a ``twotank router`` and with peer
@@ -23,6 +24,11 @@ links:
    scheduler;
 4. full lab: ``twotank run deploy/paper-nominal.toml`` as shipped (recorder, metrics and the
    launcher's trace included).
+
+``--compare-batches`` measures only the full lab, alternating run by run the deploy file as shipped
+(the observers read the per-sample streams in batches of ``lockstep.observer_batch``) and the same
+with ``lockstep.observer_batch=1`` (every observer reads every sample alone, as before the batches):
+a step and the CPU per step of each process, medians over ``--repeat`` rounds.
 
 For each: × real time of the loop (sample 0 → N; the plant's ``run.end`` for the lab) and of the
 whole command (exec → exit: start-up and teardown included), µs per step, and the ratios to the
@@ -288,6 +294,41 @@ def lab(deploy: str, n: int, peer: bool, port: int | None = None) -> dict:
     return r
 
 
+def cpu_per_step(r: dict) -> dict[str, float]:
+    """µs of CPU per step of each process of a lab run, over the middle 80 % of its loop."""
+    e = r["ends"][0]
+    ta, tb = r["t_up"] + 0.1 * e["wall_s"], r["t_up"] + 0.9 * e["wall_s"]
+    out = {}
+    for label, ser in r["cpu"].items():
+        a, b = bench_bus._at(ser, ta), bench_bus._at(ser, tb)
+        if a and b:
+            out[label.split("/")[-1]] = (b[0] - a[0]) / (0.8 * e["samples"]) / 1e3
+    return out
+
+
+def compare_batches(n: int, repeat: int, modes: list[str]) -> None:
+    """The full lab with the observers' batches and without (observer_batch=1), alternating."""
+    variants = (("batches", []), ("alone", ["lockstep.observer_batch=1"]))
+    print(f"\nfull lab ({DEPLOY}, {n} samples), with the observers' batches (as shipped) and without "
+          f"(lockstep.observer_batch=1), alternating, {repeat} rounds: medians (best)")
+    for mode in modes:
+        got: dict[str, list] = {v: [] for v, _ in variants}
+        for i in range(repeat):
+            for name, sets in (variants if i % 2 == 0 else variants[::-1]):
+                extra = sets + (['zenoh.mode="peer"'] if mode == "peer" else [])
+                r = bench_bus.run_deploy(DEPLOY, f"duration_s={n * 0.1:g}", *extra)
+                e = r["ends"][0]
+                got[name].append((e["wall_s"] / e["samples"] * 1e6, cpu_per_step(r)))
+        print(f"   {'via a Python router' if mode == 'router' else 'peer links'}:")
+        for name, _ in variants:
+            steps = [s for s, _ in got[name]]
+            procs = sorted({k for _, c in got[name] for k in c})
+            med = {k: statistics.median([c.get(k, 0.0) for _, c in got[name]]) for k in procs}
+            print(f"     {name:8s} a step {statistics.median(steps):6.1f} us ({min(steps):6.1f}), "
+                  f"{0.1e6 / statistics.median(steps):5.0f}x real time; CPU us a step: "
+                  + ", ".join(f"{k} {v:.0f}" for k, v in med.items()))
+
+
 def _pick(runs: list[dict], best: bool) -> dict:
     """The run with the shortest loop (best) or the median one (runs of one rung)."""
     runs = sorted(runs, key=lambda x: x["loop_s"])
@@ -303,11 +344,17 @@ def main() -> int:
     ap.add_argument("--modes", default="router,peer", help="router, peer or both (default)")
     ap.add_argument("--no-compile", action="store_true",
                     help="do not compile the project to bytecode first (see bench_bus.compile_project)")
+    ap.add_argument("--compare-batches", action="store_true",
+                    help="only the full lab, with the observers' batches and without, alternating (see above)")
     args = ap.parse_args()
     n, modes = args.steps, args.modes.split(",")
     print(f"bench_lab: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} at start "
           f"(a shared machine shows in the absolute figures; the ratios come from this same run)")
     print(bench_bus.compile_project(args.no_compile))
+    if args.compare_batches:
+        compare_batches(n, max(2, args.repeat), modes)
+        print(f"\nload average at end {os.getloadavg()[0]:.2f}")
+        return 0
     runs: dict[tuple[str, str], list] = {}
     with tempfile.TemporaryDirectory() as d:
         minimal = Path(d) / "paper-nominal-minimal.toml"
