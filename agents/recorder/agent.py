@@ -213,15 +213,14 @@ class Recorder:
         if it had come alone on its stream's key, at the batch's arrival time."""
         put, now, take = self.agent.inbox.put, time.time_ns, self.budget.take
 
-        def on_sample(s: zenoh.Sample) -> None:  # never blocks: stamp and hand off
-            b = s.payload.to_bytes()
-            if take(len(b)):
-                put((_DATA, str(s.key_expr), b, now()))
+        def handoff(tag: str):
+            def on_sample(s: zenoh.Sample) -> None:  # never blocks: stamp and hand off
+                b = s.payload.to_bytes()
+                if take(len(b)):
+                    put((tag, str(s.key_expr), b, now()))
+            return on_sample
 
-        def on_batch(s: zenoh.Sample) -> None:
-            b = s.payload.to_bytes()
-            if take(len(b)):
-                put((_BATCH, str(s.key_expr), b, now()))
+        on_sample, on_batch = handoff(_DATA), handoff(_BATCH)
 
         def on_token(s: zenoh.Sample) -> None:
             put((_LIVE, str(s.key_expr), s.kind == zenoh.SampleKind.PUT, now()))
