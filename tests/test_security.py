@@ -175,8 +175,18 @@ def test_mutual_tls_needs_a_lab_client_certificate(lab, tmp_path):
 # --- access control ---------------------------------------------------------------------------------
 
 
-def test_each_role_puts_only_its_own_streams(lab):
-    """Every role puts on every stream; an independent recorder session sees exactly the allowed ones."""
+#: What test_each_role_puts_only_its_own_streams puts on: the stream keys, and the batch keys a
+#: lock-step run's agents also put their per-sample streams on (agents/runtime/feed.py):
+#: (key of a stream, the streams, what the watcher subscribes, the plant's probe stream).
+PUT_KEYS = {"stream": (keys.stream, tuple(Stream), keys.everything(RIG), Stream.EVENTS),
+            "batch": (keys.batch, tuple(sorted(SAMPLED)), f"{keys.PREFIX}/{RIG}/{keys.BATCH}/*", Stream.LEVELS)}
+
+
+@pytest.mark.parametrize("kind", sorted(PUT_KEYS))
+def test_each_role_puts_only_its_own_streams(lab, kind):
+    """Every role puts on every stream (``batch``: on every stream's batch key); an independent
+    recorder session sees exactly the allowed ones."""
+    key_of, streams, watched, probe_stream = PUT_KEYS[kind]
     got: set[tuple[str, str]] = set()
     lock = threading.Lock()
 
@@ -186,55 +196,22 @@ def test_each_role_puts_only_its_own_streams(lab):
 
     watcher = open_as(lab, "recorder")
     sessions = {r: open_as(lab, r) for r in ALLOWED_PUTS}
+    probe = key_of(RIG, probe_stream)
     try:
-        watcher.declare_subscriber(keys.everything(RIG), on_sample)
+        watcher.declare_subscriber(watched, on_sample)
         # The sub's declaration has reached the router once an allowed put gets through.
-        assert wait_for(lambda: (sessions["plant"].put(keys.stream(RIG, Stream.EVENTS), b"probe") or
-                                 ("probe", keys.stream(RIG, Stream.EVENTS)) in got))
-        with lock:
-            got.clear()
-        expected = set()
-        for role, s in sessions.items():
-            for st in Stream:
-                s.put(keys.stream(RIG, st), role.encode())
-                if st in ALLOWED_PUTS[role]:
-                    expected.add((role, keys.stream(RIG, st)))
-        assert wait_for(lambda: expected <= got)
-        # Denied puts, if they were going to arrive, would have arrived with the allowed ones;
-        # a settle period lets a straggler show up before asserting.
-        wait_for(lambda: False, timeout_s=0.5)
-        with lock:
-            assert got - {("probe", keys.stream(RIG, Stream.EVENTS))} == expected
-    finally:
-        for s in [watcher, *sessions.values()]:
-            s.close()
-
-
-def test_each_role_puts_only_the_batches_of_its_own_streams(lab):
-    """A lock-step run's batches (twotank/<rig>/batch/<stream>): every role puts on every batch key;
-    a watcher sees exactly those of the streams the role may put alone."""
-    got: set[tuple[str, str]] = set()
-    lock = threading.Lock()
-
-    def on_sample(sample):
-        with lock:
-            got.add((sample.payload.to_bytes().decode(), str(sample.key_expr)))
-
-    watcher = open_as(lab, "recorder")
-    sessions = {r: open_as(lab, r) for r in ALLOWED_PUTS}
-    try:
-        watcher.declare_subscriber(f"{keys.PREFIX}/{RIG}/{keys.BATCH}/*", on_sample)
-        probe = keys.batch(RIG, Stream.LEVELS)
         assert wait_for(lambda: sessions["plant"].put(probe, b"probe") or ("probe", probe) in got)
         with lock:
             got.clear()
         expected = set()
         for role, s in sessions.items():
-            for st in sorted(SAMPLED):
-                s.put(keys.batch(RIG, st), role.encode())
+            for st in streams:
+                s.put(key_of(RIG, st), role.encode())
                 if st in ALLOWED_PUTS[role]:
-                    expected.add((role, keys.batch(RIG, st)))
+                    expected.add((role, key_of(RIG, st)))
         assert wait_for(lambda: expected <= got)
+        # Denied puts, if they were going to arrive, would have arrived with the allowed ones;
+        # a settle period lets a straggler show up before asserting.
         wait_for(lambda: False, timeout_s=0.5)
         with lock:
             assert got - {("probe", probe)} == expected
