@@ -1,4 +1,4 @@
-"""Figures of the firmware in the loop (agents/rig/boardsim.py, deploy/arduino/boardsim):
+"""Figures of the firmware in the loop (agents/hardware/boardsim.py, deploy/arduino/boardsim):
 
 1. the floor: the board simulator unpaced (``--speed 0``), board seconds per CPU second: how much
    faster than real time one core runs the firmware;
@@ -36,7 +36,7 @@ import serial
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from agents.rig import protocol as p  # noqa: E402
+from agents.hardware import protocol as p  # noqa: E402
 
 ARDUINO = ROOT / "deploy" / "arduino"
 FIX_COMMIT_SUBJECT = "Firmware in the loop: the compiled Mega firmware in simavr"  # the commit that fixed them
@@ -77,7 +77,7 @@ def realtime_run(tmp: Path, elf: Path, harness: Path, duration_s: float) -> tupl
     out = tmp / "run"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "XDG_CONFIG_HOME": str(tmp / "cfg"),
            "XDG_DATA_HOME": str(tmp / "data"), "XDG_CACHE_HOME": str(tmp / "cache")}
-    cmd = [sys.executable, "-m", "agents.cli", "run", "deploy/rig-firmware.toml", "--out", str(out), "--no-progress",
+    cmd = [sys.executable, "-m", "agents.apps.cli", "run", "deploy/rig-firmware.toml", "--out", str(out), "--no-progress",
            "--set", f"duration_s={duration_s}", "--set", f"rigs.0.agents.plant.config={tmp / 'rig.toml'}",
            "--set", f"rigs.0.agents.board.config={tmp / 'rig.toml'}", "--set", f"rigs.0.agents.board.trace={trace}"]
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=duration_s * 3 + 120)
@@ -117,7 +117,7 @@ def probe_bugs(tmp: Path, elf: Path, harness: Path, name: str) -> dict:
     """On one firmware: the duty of P 7100 mV, and whether a 14-digit field is accepted."""
     link = str(tmp / f"{name}-link")
     trace = tmp / f"{name}-trace.jsonl"
-    proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "emulate-rig", "--firmware", str(elf), "--link", link,
+    proc = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "emulate-rig", "--firmware", str(elf), "--link", link,
                              "--trace", str(trace), "--set", f"harness={harness}"],
                             cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True)

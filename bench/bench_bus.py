@@ -29,7 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from agents.launcher import free_port  # noqa: E402
+from agents.apps.launcher import free_port  # noqa: E402
 
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 PLACED = True  # zenoh.cpu_placement of every run (--no-placement: false)
@@ -65,7 +65,7 @@ else:
     c.insert_json5("connect/endpoints", json.dumps([ep]))
     c.insert_json5("connect/timeout_ms", "-1")
 if placed:
-    from agents.runtime.session import place_threads
+    from agents.bus.session import place_threads
     place_threads("critical", [ep])  # the agents' placement (zenoh.cpu_placement)
 s = zenoh.open(c)
 inkey, outkey = ("bench/pong", "bench/ping") if role == "ping" else ("bench/ping", "bench/pong")
@@ -92,7 +92,7 @@ s.close()
 
 def round_trip(mode: str, n: int, placed: bool = True, port: int | None = None) -> float:
     """Mean seconds per round trip of the bare ping-pong chain (mode: 'router' or 'peer'); placed:
-    the three processes on one core as the agents' critical path (agents/runtime/session.py), else
+    the three processes on one core as the agents' critical path (agents/bus/session.py), else
     left to the kernel (zenoh.cpu_placement = false); port: the endpoint's (default: a free one)."""
     port = port or free_port()
     ep = f"tcp/127.0.0.1:{port}"
@@ -100,7 +100,7 @@ def round_trip(mode: str, n: int, placed: bool = True, port: int | None = None) 
     procs = []
     try:
         if mode == "router":
-            procs.append(subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep]
+            procs.append(subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "router", "--listen", ep]
                                           + (["--cpu-placement"] if placed else []),
                                           cwd=ROOT, env=env, stderr=subprocess.DEVNULL))
         zmode = "client" if mode == "router" else "peer"
@@ -175,7 +175,7 @@ def run_deploy(deploy: str, *sets: str) -> dict:
     as [(t, (run_ns, wait_ns, slices))], t on this process's perf_counter, plus ``t_up``: when the
     launcher said every agent was up (the plants start stepping then)."""
     with tempfile.TemporaryDirectory() as d:
-        args = [sys.executable, "-m", "agents.cli", "run", deploy, "--out", d, "--no-progress"]
+        args = [sys.executable, "-m", "agents.apps.cli", "run", deploy, "--out", d, "--no-progress"]
         if not PLACED:
             sets = (*sets, "zenoh.cpu_placement=false")
         for s in sets:

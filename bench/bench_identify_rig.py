@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 def twotank(*args, cwd=ROOT):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=cwd, env=env,
+    return subprocess.run([sys.executable, "-m", "agents.apps.cli", *args], cwd=cwd, env=env,
                           capture_output=True, text=True)
 
 
@@ -53,8 +53,8 @@ def main() -> int:
     args = ap.parse_args()
     import msgspec
 
-    from agents.identify.kernel import physical_of
-    from agents.scenario import load_model_file, load_scenario
+    from agents.kernels.identify import physical_of
+    from agents.loop.scenario import load_model_file, load_scenario
 
     out = args.out or Path(tempfile.mkdtemp(prefix="ident-rig-"))
     out.mkdir(parents=True, exist_ok=True)
@@ -96,7 +96,7 @@ def main() -> int:
     if args.speedup == 1.0:
         for label, over in (("nominal model (paper-fit)", []), ("identified model", [f"model.file={model}"])):
             s = load_scenario("experiment-external", over)
-            from agents.simulate import simulate
+            from agents.loop.simulate import simulate
 
             res = simulate(s, s.gains("bc"))
             errs = [p.steady_error_pct for p in res.metrics.plateaus]

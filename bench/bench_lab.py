@@ -10,7 +10,7 @@ links:
 1. floor: the bare Zenoh round trip between two processes (40 B, callback → queue hand-off;
    bench/bench_bus.py's chain), µs per round trip;
 2. bare lock-step loop: two raw zenoh-python processes, plant ↔ controller, the lab's messages
-   (``twotank_msgs`` codec), kernels (``agents.plant.model.step``, the deploy file's law) and
+   (``twotank_msgs`` codec), kernels (``agents.kernels.plant.model.step``, the deploy file's law) and
    step order, and nothing else (no runtime, scheduler, safety, params, liveliness);
 2b. the bare loop with four passive subscribers of both its streams (Zenoh FIFO channels drained
    every 10 ms, on the listener core; with peer links each dials the plant and the controller, as
@@ -19,7 +19,7 @@ links:
    (the router's fan-out, or with peer links the publishers' own writes to every listener);
 2c. the same four listeners reading the loop's messages 32 at a time, as the lab's observers do in
    a lock-step run (the plant and the controller also put each message, with the next ones, in a
-   ``Batch`` on a batch key: agents/runtime/feed.py): the floor of the lab's design;
+   ``Batch`` on a batch key: agents/bus/feed.py): the floor of the lab's design;
 3. minimal lab: ``twotank run`` of deploy/paper-nominal.toml with only plant, controller and
    scheduler;
 4. full lab: ``twotank run deploy/paper-nominal.toml`` as shipped (recorder, metrics and the
@@ -64,8 +64,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 import bench_bus  # noqa: E402
-from agents.launcher import free_port  # noqa: E402
-from agents.runtime.session import _cpus  # noqa: E402
+from agents.apps.launcher import free_port  # noqa: E402
+from agents.bus.session import _cpus  # noqa: E402
 
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 DEPLOY = "deploy/paper-nominal.toml"
@@ -75,11 +75,11 @@ BARE = r'''
 import json, queue, sys, time, zenoh
 role, mode, ep, deploy, n = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5])
 nl, idx, batch = int(sys.argv[6]), sys.argv[7], int(sys.argv[8])  # listeners, a listener's index, batch size (0: none)
-from agents.runtime.deploy import load_deploy
-from agents.runtime.session import place_threads
-from agents.plant import model
-from agents.plant.model import coefficients
-from agents.scheduler import kernel
+from agents.bus.deploy import load_deploy
+from agents.bus.session import place_threads
+from agents.kernels.plant import model
+from agents.kernels.plant.model import coefficients
+from agents.kernels import reference as kernel
 from twotank_msgs.codec import BatchDecoder, Decoder, encode, encode_batch
 from twotank_msgs.messages import Levels, Pump
 loaded = load_deploy(deploy, [f"duration_s={n * 0.1:g}"])
@@ -198,7 +198,7 @@ def bare_loop(mode: str, n: int, listeners: int = 0, port: int | None = None, ba
     t0 = time.perf_counter()
     try:
         if mode == "router":
-            procs["router"] = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep,
+            procs["router"] = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "router", "--listen", ep,
                                                 "--cpu-placement"], cwd=ROOT, env=ENV, stderr=subprocess.DEVNULL)
         zmode = "client" if mode == "router" else "peer"
         args = [zmode, ep, DEPLOY, str(n), str(listeners)]
@@ -265,7 +265,7 @@ kind = "scheduler"
 
 def port_on_core(i: int) -> int:
     """A free port whose endpoint places a run's critical path on CPU ``i`` (mod the CPU count;
-    :func:`agents.runtime.session.place_threads` picks the core from the port): every rung of a
+    :func:`agents.bus.session.place_threads` picks the core from the port): every rung of a
     round then shares one core, whatever else the machine runs on the other."""
     cpus = _cpus()
     while True:

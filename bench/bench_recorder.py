@@ -25,8 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from twotank_msgs import Controller, Levels, Pump, Reference, Stream, encode, keys  # noqa: E402
-from agents.recorder import archive  # noqa: E402
-from agents.recorder.rrd import RrdWriter  # noqa: E402
+from agents.shells.recorder import archive  # noqa: E402
+from agents.shells.recorder.rrd import RrdWriter  # noqa: E402
 
 
 def bus(n: int, rig: str = "bench"):
@@ -67,8 +67,8 @@ PUBLISHER = r"""
 import sys, time, zenoh
 sys.path.insert(0, sys.argv[3])
 from bench.bench_recorder import bus
-from agents.runtime.deploy import ZenohConfig
-from agents.runtime.session import open_session
+from agents.bus.deploy import ZenohConfig
+from agents.bus.session import open_session
 s = open_session(ZenohConfig(connect=[sys.argv[1]], connect_timeout_ms=10000), mode="client")
 data = bus(int(sys.argv[2]), "bench")
 pubs = {k: s.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in {k for k, _ in data}}
@@ -93,12 +93,12 @@ def bench_agent(n: int, tmp: Path, env: dict) -> None:
     dep = tmp / "bench.toml"
     dep.write_text('scenario = "paper-nominal"\n[[rigs]]\nname = "bench"\n[rigs.agents.recorder]\nkind = "recorder"\n')
     py = sys.executable
-    router = subprocess.Popen([py, "-m", "agents.cli", "router", "--listen", ep], cwd=ROOT, env=env,
+    router = subprocess.Popen([py, "-m", "agents.apps.cli", "router", "--listen", ep], cwd=ROOT, env=env,
                               stderr=subprocess.DEVNULL)
     time.sleep(0.5)
     # the publisher offers each sample alone, as a realtime rig does: a lock-step recorder would read
-    # the batch keys (agents/runtime/feed.py), so this one reads every sample on its stream's key
-    rec = subprocess.Popen([py, "-m", "agents.cli", "agent", "recorder", "--config", str(dep), "--connect", ep,
+    # the batch keys (agents/bus/feed.py), so this one reads every sample on its stream's key
+    rec = subprocess.Popen([py, "-m", "agents.apps.cli", "agent", "recorder", "--config", str(dep), "--connect", ep,
                             "--out", str(tmp / "agent"), "--set", "lockstep.observer_batch=1"],
                            cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     try:
@@ -120,7 +120,7 @@ def bench_agent(n: int, tmp: Path, env: dict) -> None:
 
 def run_speed(deploy: Path, duration_s: float, env: dict, tmp: Path, label: str) -> float:
     out = tmp / label
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", str(deploy), "--out", str(out),
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", str(deploy), "--out", str(out),
                         "--set", f"duration_s={duration_s:g}", "--no-progress"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
     m = re.search(r"\(([\d.]+)x real time\)", p.stderr)

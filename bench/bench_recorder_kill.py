@@ -31,7 +31,7 @@ SETS = ["mode=realtime", "duration_s=600", 'rigs.0.agents.plant.wait_for=["contr
 
 
 def one(tmp: Path, rng: random.Random) -> dict:
-    from agents.recorder import archive
+    from agents.shells.recorder import archive
 
     out = tmp / "run"
     lab = RigProcs(REPO / "deploy" / "paper-nominal.toml", RIG, AGENTS, SETS, tmp)
@@ -50,7 +50,7 @@ def one(tmp: Path, rng: random.Random) -> dict:
         obs.close()
         lab.stop_all()
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "export", str(out), "--rrd", str(tmp / "r.rrd"),
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "export", str(out), "--rrd", str(tmp / "r.rrd"),
                         "--mcap", str(tmp / "r.mcap")], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     v = subprocess.run(["rerun", "rrd", "verify", str(tmp / "r.rrd")], capture_output=True, text=True, timeout=300)
     recs = [r for r in archive.read(tmp / "r.mcap").records if not r.is_liveliness]

@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def run(duration_s: float, ts_s: float) -> dict:
     with tempfile.TemporaryDirectory() as d:
         link, out = f"{d}/rig", f"{d}/run"
-        cmd = [sys.executable, "-m", "agents.cli", "run", "deploy/rig-emulated.toml", "--out", out,
+        cmd = [sys.executable, "-m", "agents.apps.cli", "run", "deploy/rig-emulated.toml", "--out", out,
                "--set", f"duration_s={duration_s}", "--set", f"ts_s={ts_s}",
                "--set", f"rigs.0.agents.plant.port={link}", "--set", f"rigs.0.agents.board.link={link}"]
         p = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True)

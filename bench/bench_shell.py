@@ -24,10 +24,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from agents.controller.agent import LawShell  # noqa: E402
-from agents.plant.model import coefficients  # noqa: E402
-from agents.runtime.agent import Agent  # noqa: E402
-from agents.runtime.deploy import load_deploy  # noqa: E402
+from agents.shells.controller import LawShell  # noqa: E402
+from agents.kernels.plant.model import coefficients  # noqa: E402
+from agents.bus.agent import Agent  # noqa: E402
+from agents.bus.deploy import load_deploy  # noqa: E402
 from twotank_msgs.codec import Decoder, encode  # noqa: E402
 from twotank_msgs.keys import Stream  # noqa: E402
 from twotank_msgs.messages import Controller, Levels, Pump, Reference  # noqa: E402

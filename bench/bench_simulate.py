@@ -1,4 +1,4 @@
-"""Benchmark of the in-process closed loop (agents.simulate). Prints figures, asserts nothing.
+"""Benchmark of the in-process closed loop (agents.loop.simulate). Prints figures, asserts nothing.
 
     PYTHONPATH=. python bench/bench_simulate.py [--scenario paper-nominal] [--quick]
 
@@ -28,10 +28,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from agents import simulate as S  # noqa: E402
-from agents.controller import LAWS  # noqa: E402
-from agents.plant import model as plant_model  # noqa: E402
-from agents.scenario import load_scenario  # noqa: E402
+from agents.loop import simulate as S  # noqa: E402
+from agents.kernels.laws import LAWS  # noqa: E402
+from agents.kernels.plant import model as plant_model  # noqa: E402
+from agents.loop.scenario import load_scenario  # noqa: E402
 
 
 def rss_mb(who=resource.RUSAGE_SELF) -> float:
@@ -122,7 +122,7 @@ def bench_ivp(sc, law: str) -> None:
         s2 = msgspec.structs.replace(sc, substeps=sub)
         best = min(S.simulate(s2, s2.gains(law), metrics=False).wall_s for _ in range(3))
         h1 = S.simulate(s2, s2.gains(law), metrics=False).h1
-        rows.append((f"RK4 fixed, {sub} substep(s) per Ts (agents.simulate)", best, np.abs(h1 - ref).max()))
+        rows.append((f"RK4 fixed, {sub} substep(s) per Ts (agents.loop.simulate)", best, np.abs(h1 - ref).max()))
     for method, rtol, atol in (("RK45", 1e-3, 1e-6), ("RK45", 1e-6, 1e-9), ("LSODA", 1e-6, 1e-9)):
         t0 = time.perf_counter()
         h1 = closed_loop_ivp(sc, law, method, rtol, atol)

@@ -38,7 +38,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from agents.launcher import free_port  # noqa: E402
+from agents.apps.launcher import free_port  # noqa: E402
 from bench_bus import compile_project  # noqa: E402
 
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -90,7 +90,7 @@ def one_run(deploy: str, root: Path = ROOT, env: dict | None = None) -> dict[str
     """One short ``twotank run`` of the checkout at ``root``: its phases, s after the exec, and
     ``cpu``: the CPU time (user + system, s) of all its processes."""
     with tempfile.TemporaryDirectory() as d:
-        args = [sys.executable, "-m", "agents.cli", "run", deploy, "--out", d, "--no-progress", "--no-table",
+        args = [sys.executable, "-m", "agents.apps.cli", "run", deploy, "--out", d, "--no-progress", "--no-table",
                 "--set", "duration_s=1"]
         cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.time()
@@ -139,7 +139,7 @@ def one_run(deploy: str, root: Path = ROOT, env: dict | None = None) -> dict[str
 def agent_alone(kind: str, ep: str, out: str) -> float:
     """Seconds from the exec of ``twotank agent KIND`` (deploy/paper-nominal.toml, rig nominal) to
     its "up" line, with a router already listening at ``ep`` and nothing else running."""
-    args = [sys.executable, "-m", "agents.cli", "agent", kind, "--config", "deploy/paper-nominal.toml", "--rig",
+    args = [sys.executable, "-m", "agents.apps.cli", "agent", kind, "--config", "deploy/paper-nominal.toml", "--rig",
             "nominal", "--name", kind, "--connect", ep] + (["--out", out] if kind == "recorder" else [])
     t0 = time.time()
     p = subprocess.Popen(args, cwd=ROOT, env=dict(ENV, PYTHONUNBUFFERED="1"), stdout=subprocess.PIPE,
@@ -161,7 +161,7 @@ def floors(n: int) -> dict[str, float]:
     py, sess, sched, rec = [], [], [], []
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep], cwd=ROOT, env=ENV,
+    router = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "router", "--listen", ep], cwd=ROOT, env=ENV,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         router.stdout.readline()  # "router listening on ..."

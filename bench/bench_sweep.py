@@ -1,4 +1,4 @@
-"""Benchmark of `twotank sweep` (agents.sweep). Prints figures, asserts nothing.
+"""Benchmark of `twotank sweep` (agents.apps.sweep). Prints figures, asserts nothing.
 
     python bench/bench_sweep.py [--variants 10000] [--workers 2] [--block 2048]
 
@@ -34,9 +34,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from agents import simulate as SIM  # noqa: E402
-from agents.scenario import load_scenario  # noqa: E402
-from agents.sweep.kernel import run_block  # noqa: E402
+from agents.loop import simulate as SIM  # noqa: E402
+from agents.loop.scenario import load_scenario  # noqa: E402
+from agents.loop.batch import run_block  # noqa: E402
 
 
 def load() -> str:
@@ -52,7 +52,7 @@ def headline(variants: int, workers: int, block: int) -> None:
     spec = ROOT / "deploy" / "sweeps" / "paper-robustness.toml"
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ, XDG_CONFIG_HOME=f"{tmp}/c", XDG_DATA_HOME=f"{tmp}/d", XDG_CACHE_HOME=f"{tmp}/k")
-        cmd = [sys.executable, "-m", "agents.cli", "sweep", str(spec), "--out", f"{tmp}/out", "--workers",
+        cmd = [sys.executable, "-m", "agents.apps.cli", "sweep", str(spec), "--out", f"{tmp}/out", "--workers",
                str(workers), "--no-figures", "--quiet", "--set", f"variants={variants}", "--set", f"block={block}"]
         c0, t0 = children_cpu(), time.perf_counter()
         p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
@@ -92,8 +92,8 @@ def floor(n: int) -> None:
 def memory() -> None:
     print("\n3. peak RSS of one process running one block (ibc, paper-external, 1000 s):")
     for b in (512, 2048):
-        code = ("import numpy as np, resource; from agents.scenario import load_scenario; "
-                "from agents.sweep.kernel import run_block; sc = load_scenario('paper-external'); "
+        code = ("import numpy as np, resource; from agents.loop.scenario import load_scenario; "
+                "from agents.loop.batch import run_block; sc = load_scenario('paper-external'); "
                 f"run_block(sc, sc.gains('ibc'), {{'plant': {{'Kp_scale': np.linspace(0.85, 1.15, {b})}}}}, {b}); "
                 "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)")
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT).stdout.strip()

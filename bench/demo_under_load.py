@@ -28,8 +28,8 @@ def check(out: Path) -> dict:
     """The figures of one demo's output directory."""
     from mcap.reader import make_reader
 
-    from agents.recorder.recover import mcap_complete, rrd_complete
-    from agents.recorder.rrd import read_series
+    from agents.shells.recorder.recover import mcap_complete, rrd_complete
+    from agents.shells.recorder.rrd import read_series
 
     rrd, mcap = out / "paper-demo.rrd", out / "paper-demo.mcap"
     res: dict = {"rrd_footer": rrd_complete(rrd), "mcap_footer": mcap_complete(mcap)}
@@ -73,7 +73,7 @@ def main() -> int:
                 out = Path(d) / f"demo{i}"
                 load0 = os.getloadavg()[0]
                 t0 = time.monotonic()
-                p = subprocess.run([sys.executable, "-m", "agents.cli", "demo", "--out", str(out)], cwd=ROOT, env=env,
+                p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "demo", "--out", str(out)], cwd=ROOT, env=env,
                                    capture_output=True, text=True, timeout=1800)
                 wall = time.monotonic() - t0
                 print(f"demo {i + 1}/{a.runs} with {a.hogs} CPU hogs: exit {p.returncode}, {wall:.1f} s wall, "

@@ -54,7 +54,7 @@ HOST_OF = {"lab-host": "router", "rig-pc": "rig", "control-pc": "ctl", "laptop":
 
 
 def twotank(*args: str) -> list[str]:
-    return [sys.executable, "-m", "agents.cli", *args]
+    return [sys.executable, "-m", "agents.apps.cli", *args]
 
 
 @dataclass
@@ -384,7 +384,7 @@ def analyse(run: LabRun, marks: dict[str, int], faults: list[str]) -> dict:
         fig["mon_flap_samples_missed"] = missing_between(levels, t0, t1)
     live = run.work / "live.rrd"
     if live.exists():
-        from agents.recorder.rrd import read_series
+        from agents.shells.recorder.rrd import read_series
         got = read_series(live, f"/{RIG}/levels/h1")
         fig["lost_at_live_viewer"] = n - len({int(k) for k in got["seq"]} & set(range(n)))
     else:

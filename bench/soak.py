@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import zenoh  # noqa: E402
 
 from labnet import REPO, Observer, RigProcs, client_config, rss_kb, wait_for  # noqa: E402
-from agents.runtime.session import run_rate_limits  # noqa: E402
+from agents.bus.session import run_rate_limits  # noqa: E402
 from twotank_msgs import keys  # noqa: E402
 from twotank_msgs.codec import BadMessage, Decoder  # noqa: E402
 from twotank_msgs.keys import Stream  # noqa: E402

@@ -151,7 +151,7 @@ def browser_screenshot(rrd: Path, png: Path, *, budget_ms: int = 60000) -> Path:
     grpc = _free_port()
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ, XDG_CONFIG_HOME=f"{tmp}/c", XDG_DATA_HOME=f"{tmp}/d", XDG_CACHE_HOME=f"{tmp}/k")
-        view = subprocess.Popen([sys.executable, "-m", "agents.cli", "view", str(rrd), "--web", f"127.0.0.1:{port}",
+        view = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "view", str(rrd), "--web", f"127.0.0.1:{port}",
                                  "--grpc-port", str(grpc)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, text=True)
         try:
@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         if rrd is None:
             t0 = time.monotonic()
             env = dict(os.environ, XDG_CONFIG_HOME=f"{tmp}/c", XDG_DATA_HOME=f"{tmp}/d", XDG_CACHE_HOME=f"{tmp}/k")
-            subprocess.run([sys.executable, "-m", "agents.cli", "demo", "--out", f"{tmp}/demo"], cwd=ROOT, env=env,
+            subprocess.run([sys.executable, "-m", "agents.apps.cli", "demo", "--out", f"{tmp}/demo"], cwd=ROOT, env=env,
                            check=True, stdout=subprocess.DEVNULL)
             rrd = Path(tmp) / "demo" / "paper-demo.rrd"
             print(f"twotank demo: {time.monotonic() - t0:.1f} s")

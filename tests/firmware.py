@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import serial
 
-from agents.rig import protocol as p
+from agents.hardware import protocol as p
 
 ROOT = Path(__file__).resolve().parent.parent
 ARDUINO = ROOT / "deploy" / "arduino"
@@ -74,7 +74,7 @@ class Board:
         self.link = str(tmp / f"{name}-link")
         self.trace_path = tmp / f"{name}-trace.jsonl"
         self.log_path = tmp / f"{name}.log"
-        args = [sys.executable, "-m", "agents.cli", "emulate-rig", "--firmware", str(firmware), "--link", self.link,
+        args = [sys.executable, "-m", "agents.apps.cli", "emulate-rig", "--firmware", str(firmware), "--link", self.link,
                 "--scenario", scenario, "--trace", str(self.trace_path), "--set", f"harness={harness}"]
         for s in sets:
             args += ["--set", s]

@@ -147,7 +147,7 @@ def rss_kb(pid: int) -> int:
 
 class RigProcs:
     """A plain router (``twotank router``) and every agent of a deploy file's rig, each started
-    as ``python -m agents.cli agent KIND ...`` (the launcher's command line), so that a test can
+    as ``python -m agents.apps.cli agent KIND ...`` (the launcher's command line), so that a test can
     kill -9 and restart any of them. Logs in ``logdir``."""
 
     def __init__(self, deploy: Path, rig: str, agents: dict[str, str], overrides: list[str], logdir: Path,
@@ -164,7 +164,7 @@ class RigProcs:
     def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
         self.starts[name] = self.starts.get(name, 0) + 1
         log = open(self.logdir / f"{name}.{self.starts[name]}.log", "wb")
-        p = subprocess.Popen([sys.executable, "-m", "agents.cli", *argv], stdout=log, stderr=subprocess.STDOUT,
+        p = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", *argv], stdout=log, stderr=subprocess.STDOUT,
                              env=self.env, cwd=REPO)
         log.close()
         self.procs[name] = p
@@ -219,8 +219,8 @@ class Observer:
     NAME = "observer"  #: its liveliness token's agent name, when it declares one
 
     def __init__(self, endpoint: str, rig: str, token: bool = False):
-        from agents.runtime.deploy import ZenohConfig
-        from agents.runtime.session import zenoh_config
+        from agents.bus.deploy import ZenohConfig
+        from agents.bus.session import zenoh_config
 
         self.rig = rig
         self.lock = threading.Lock()

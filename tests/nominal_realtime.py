@@ -110,7 +110,7 @@ def _run(tmp: Path) -> NominalRun:
     over = [x for s in SETS for x in ("--set", s)]
     r.started = time.time()
     run = subprocess.Popen(
-        [sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out", str(r.out), "--no-progress",
+        [sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-nominal.toml", "--out", str(r.out), "--no-progress",
          "--set", f'router.listen=["tcp/127.0.0.1:{r.port}"]',
          "--set", f'rigs.0.agents.recorder.grpc="127.0.0.1:{r.grpc}"',
          "--set", f'rigs.0.agents.recorder.web="127.0.0.1:{r.web}"', *over,
@@ -118,7 +118,7 @@ def _run(tmp: Path) -> NominalRun:
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     con = viewer = None
     try:
-        con = subprocess.Popen([sys.executable, "-m", "agents.cli", "operator", "--connect", f"tcp/127.0.0.1:{r.port}",
+        con = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "operator", "--connect", f"tcp/127.0.0.1:{r.port}",
                                 "--rig", "nominal", "--config", "deploy/paper-nominal.toml", *over, "--name", OPERATOR,
                                 "--script", SCRIPT, "--plain", "--rate-hz", "1", "--connect-timeout-s", "30"],
                                cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -15,10 +15,10 @@ from pathlib import Path
 import msgspec
 import pytest
 
-from agents.launcher import free_port
-from agents.plant.safety import Safety, SafetyRules
-from agents.runtime.deploy import ZenohConfig
-from agents.runtime.session import open_session
+from agents.apps.launcher import free_port
+from agents.kernels.plant.safety import Safety, SafetyRules
+from agents.bus.deploy import ZenohConfig
+from agents.bus.session import open_session
 from twotank_msgs import keys
 from twotank_msgs.codec import Decoder, encode
 from twotank_msgs.keys import Stream
@@ -154,7 +154,7 @@ class Lab:
         self.out = tmp / "out"
         env = dict(os.environ, PYTHONPATH=str(ROOT))
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out", str(self.out),
+            [sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-nominal.toml", "--out", str(self.out),
              "--no-progress", "--set", f'router.listen=["tcp/127.0.0.1:{self.port}"]', *[a for s in sets for a in ("--set", s)]],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.session = open_session(ZenohConfig(), connect=[f"tcp/127.0.0.1:{self.port}"], connect_timeout_ms=20000)
@@ -251,4 +251,4 @@ def test_kill_9_controller_stops_pump_within_3_periods_and_is_reported(tmp_path)
     # no orphan: every agent of this lab is gone
     time.sleep(0.5)
     with pytest.raises(AssertionError):
-        _pid_of("agents.cli agent", f"router.listen=[\"tcp/127.0.0.1:{lab.port}\"]")
+        _pid_of("agents.apps.cli agent", f"router.listen=[\"tcp/127.0.0.1:{lab.port}\"]")

@@ -11,11 +11,11 @@ from types import SimpleNamespace as NS
 
 import pytest
 
-from agents.controller import LAWS, get
-from agents.controller.backstepping import IBCGains
-from agents.controller.pid import PIDGains
-from agents.plant.model import coefficients
-from agents.scenario import load_scenario
+from agents.kernels.laws import LAWS, get
+from agents.kernels.laws.backstepping import IBCGains
+from agents.kernels.laws.pid import PIDGains
+from agents.kernels.plant.model import coefficients
+from agents.loop.scenario import load_scenario
 from labnet import REPO, RigProcs, wait_for
 from twotank_msgs.keys import Stream
 

@@ -1,5 +1,5 @@
 """docs/agents.md's example agent works as written: the doc's module is the shipped
-agents/echo/agent.py, it is registered by its one line, and `twotank run` runs it against a real
+agents/shells/echo.py, it is registered by its one line, and `twotank run` runs it against a real
 sim plant on 127.0.0.1 (real processes, a real router)."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import sys
 
 import numpy as np
 
-from agents.runtime.registry import KINDS, lookup
-from agents.simulate import load_trace
+from agents.bus.registry import KINDS, lookup
+from agents.loop.simulate import load_trace
 
 from conftest import ROOT
 
@@ -29,8 +29,8 @@ def doc_module() -> str:
 
 
 def test_doc_example_is_the_shipped_echo_module():
-    assert doc_module() == (ROOT / "agents" / "echo" / "agent.py").read_text(encoding="utf-8")
-    assert KINDS["echo"] == "agents.echo.agent"
+    assert doc_module() == (ROOT / "agents" / "shells" / "echo.py").read_text(encoding="utf-8")
+    assert KINDS["echo"] == "agents.shells.echo"
     assert f'"echo": "{KINDS["echo"]}",' in DOC.read_text(encoding="utf-8")  # the one line, as the doc shows it
     spec = lookup("echo")
     assert spec.kind == "echo" and spec.config.__name__ == "EchoConfig" and not spec.clock
@@ -42,7 +42,7 @@ def test_echo_agent_runs_against_a_real_plant(tmp_path, env):
                       '[rigs.agents.plant]\nkind = "plant"\n[rigs.agents.controller]\nkind = "controller"\nlaw = "bc"\n'
                       '[rigs.agents.scheduler]\nkind = "scheduler"\n[rigs.agents.echo]\nkind = "echo"\nevery = 7\n')
     out = tmp_path / "run"
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", str(deploy), "--out", str(out),
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", str(deploy), "--out", str(out),
                         "--no-progress", "--set", "duration_s=6"], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from agents.runtime.events import EventLimiter
+from agents.bus.events import EventLimiter
 from test_agents_safety import REALTIME, Lab
 from twotank_msgs import keys
 from twotank_msgs.keys import Stream

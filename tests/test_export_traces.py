@@ -17,7 +17,7 @@ from pathlib import Path
 import msgspec
 import pytest
 
-from agents.recorder import archive
+from agents.shells.recorder import archive
 from test_recorder import record, synthetic_bus
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,7 +25,7 @@ JS = ROOT / "tests" / "js"
 
 
 def export(*args, env) -> subprocess.CompletedProcess:
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "export", *map(str, args)], cwd=ROOT, env=env,
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "export", *map(str, args)], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     return p

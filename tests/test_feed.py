@@ -1,4 +1,4 @@
-"""The lock-step observers' feed (agents.runtime.feed): each message of a per-sample stream goes
+"""The lock-step observers' feed (agents.bus.feed): each message of a per-sample stream goes
 alone to the stream's key (the loop's reader, anyone subscribed there) and, with the next ones, as
 one Batch to ``twotank/<rig>/batch/<stream>``, which metrics, the recorder, the launcher's trace and
 the scheduler read in a lock-step run. The kernel with stand-in publishers; the batch decoder on bad
@@ -23,11 +23,11 @@ import pytest
 from mcap.reader import make_reader
 
 from agents.core.config import ConfigError
-from agents.launcher import free_port
-from agents.recorder import archive
-from agents.runtime.deploy import ZenohConfig, load_deploy
-from agents.runtime.feed import Feed
-from agents.runtime.session import open_session
+from agents.apps.launcher import free_port
+from agents.shells.recorder import archive
+from agents.bus.deploy import ZenohConfig, load_deploy
+from agents.bus.feed import Feed
+from agents.bus.session import open_session
 from procs import stop
 from test_agents_safety import ROOT, Lab
 from twotank_msgs import MAX_BYTES, BadMessage, BatchDecoder, Decoder, encode, encode_batch, keys
@@ -209,7 +209,7 @@ def test_outputs_with_batches_are_those_without(tmp_path):
     out = {}
     for name, sets in (("batched", []), ("alone", ["--set", "lockstep.observer_batch=1"])):
         out[name] = tmp_path / name
-        p = subprocess.run([sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out",
+        p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-nominal.toml", "--out",
                             str(out[name]), "--no-progress", "--set", "duration_s=60", *sets],
                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
         assert p.returncode == 0, p.stderr
@@ -264,12 +264,12 @@ def test_a_replay_feeds_an_agent_of_a_lockstep_deploy_its_batches(tmp_path, env)
     metrics agent of the lock-step deploy file (it reads the batch keys) recomputes the run's final
     figures, the same bytes as the recorded ones."""
     out = tmp_path / "run"
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out", str(out),
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-nominal.toml", "--out", str(out),
                         "--set", "duration_s=60", "--no-progress"], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=180)
     assert p.returncode == 0, p.stderr
     ep = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep], cwd=ROOT, env=env,
+    router = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "router", "--listen", ep], cwd=ROOT, env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     metrics, session, got, up = None, None, [], threading.Event()
     try:
@@ -277,12 +277,12 @@ def test_a_replay_feeds_an_agent_of_a_lockstep_deploy_its_batches(tmp_path, env)
         decls = [session.declare_subscriber(keys.stream("nominal", Stream.METRICS),
                                             lambda s: got.append(s.payload.to_bytes())),
                  session.liveliness().declare_subscriber(keys.alive("nominal", "metrics"), lambda s: up.set())]
-        metrics = subprocess.Popen([sys.executable, "-m", "agents.cli", "agent", "metrics", "--config",
+        metrics = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "agent", "metrics", "--config",
                                     "deploy/paper-nominal.toml", "--rig", "nominal", "--name", "metrics",
                                     "--connect", ep, "--set", "duration_s=60"],
                                    cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         assert up.wait(60), "the metrics agent did not come up"
-        r = subprocess.run([sys.executable, "-m", "agents.cli", "replay", str(out / "paper-nominal.mcap"),
+        r = subprocess.run([sys.executable, "-m", "agents.apps.cli", "replay", str(out / "paper-nominal.mcap"),
                             "--connect", ep, "--lockstep"], cwd=ROOT, env=env, capture_output=True, text=True,
                            timeout=120)
         assert r.returncode == 0, r.stderr

@@ -16,7 +16,7 @@ import pytest
 import zenoh
 
 from labnet import REPO, client_config, free_port, wait_for
-from agents.runtime.session import PUMP_RATE_LIMIT_HZ, rate_limits, run_rate_limits
+from agents.bus.session import PUMP_RATE_LIMIT_HZ, rate_limits, run_rate_limits
 from twotank_msgs import keys
 from twotank_msgs.keys import Stream
 
@@ -36,7 +36,7 @@ def test_rate_limits_are_per_stream_and_realtime_only():
 
 
 def test_router_cli_rejects_a_bad_rate_limit():
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "router", "--rate-limit", "pump=fast"],
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "router", "--rate-limit", "pump=fast"],
                        capture_output=True, text=True, cwd=REPO, timeout=60)
     assert p.returncode == 2 and "--rate-limit" in p.stderr and "STREAM=HZ" in p.stderr, p.stderr
 
@@ -48,7 +48,7 @@ def test_router_cuts_a_flooding_client_and_passes_the_others(tmp_path):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     log = open(tmp_path / "router.log", "wb")
-    router = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep, "--rate-limit", "pump=1000"],
+    router = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "router", "--listen", ep, "--rate-limit", "pump=1000"],
                               stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
     log.close()
     sessions = []

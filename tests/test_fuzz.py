@@ -9,7 +9,7 @@ import math
 
 import pytest
 
-from agents.plant.safety import Safety, SafetyRules
+from agents.kernels.plant.safety import Safety, SafetyRules
 from fuzz import nested_arrays, payloads, report_cases, with_extra, good
 from twotank_msgs import MAX_BYTES_OF, STREAM_TYPES, BadMessage, Decoder, Stream
 

@@ -14,11 +14,12 @@ import msgspec
 import numpy as np
 import pytest
 
-from agents.identify import kernel, recording
-from agents.identify.fit import fit
-from agents.plant.model import preset
-from agents.scenario import load_model_file, load_scenario
-from agents.simulate import run_comparison, simulate
+from agents.kernels import identify as kernel
+from agents.apps.identify import recording
+from agents.apps.identify.fit import fit
+from agents.kernels.plant.model import preset
+from agents.loop.scenario import load_model_file, load_scenario
+from agents.loop.simulate import run_comparison, simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 SHORT = ["controllers.staircase.step_s=60", "duration_s=540"]
@@ -27,7 +28,7 @@ TRUTH = kernel.physical_of(msgspec.structs.replace(preset("paper-fit"), Kp_scale
 
 def twotank(*args, cwd=ROOT, timeout=120):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=cwd, env=env,
+    return subprocess.run([sys.executable, "-m", "agents.apps.cli", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -89,14 +90,14 @@ def test_the_archive_of_a_distributed_run_gives_the_trace_of_its_run_directory(t
 def test_a_recording_that_never_excites_the_parameters_is_named_not_a_confident_answer(tmp_path):
     """At rest under a constant voltage only the ratios Kp/s1, Kp/s2 show: no model file, exit 3,
     the parameters named with their (infinite or wide) intervals."""
-    from agents.plant.model import coefficients, steady_state
+    from agents.kernels.plant.model import coefficients, steady_state
 
     h2, u = steady_state(10.0, coefficients(preset("paper-fit")))
     scen = load_scenario("step-10cm", ["duration_s=120", "initial.h1_cm=10.0", f"initial.h2_cm={h2!r}",
                                        "sensors.noise_std_cm=0.05", "reference.points=[[0.0, 10.0]]"])
     res = simulate(scen, msgspec.structs.replace(scen.gains("constant"), u_v=u))
-    from agents.simulate import save_trace
-    from agents.summary import build_run_entry, write_summary
+    from agents.loop.simulate import save_trace
+    from agents.core.summary import build_run_entry, write_summary
 
     save_trace(tmp_path / "constant.npz", res)
     write_summary(tmp_path, scen.name, [build_run_entry("constant", "constant", res.final_h1, res.final_h2,

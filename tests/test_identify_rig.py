@@ -27,8 +27,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from agents.identify.kernel import physical_of
-from agents.scenario import load_model_file, load_scenario
+from agents.kernels.identify import physical_of
+from agents.loop.scenario import load_model_file, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEEDUP = 40.0
@@ -36,7 +36,7 @@ SPEEDUP = 40.0
 
 def twotank(*args, timeout=120):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=ROOT, env=env,
+    return subprocess.run([sys.executable, "-m", "agents.apps.cli", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 

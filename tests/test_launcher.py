@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.scenario import load_scenario
-from agents.simulate import load_trace, simulate
-from agents.summary import metrics_dict
+from agents.loop.scenario import load_scenario
+from agents.loop.simulate import load_trace, simulate
+from agents.core.summary import metrics_dict
 
 ROOT = Path(__file__).resolve().parent.parent
 DURATION = "60"  # s of experiment: 600 lock-step samples, well under a second of run
@@ -22,7 +22,7 @@ DURATION = "60"  # s of experiment: 600 lock-step samples, well under a second o
 
 def twotank(*args, timeout=120):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=ROOT, env=env,
+    return subprocess.run([sys.executable, "-m", "agents.apps.cli", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -168,7 +168,7 @@ def test_agent_that_dies_before_coming_up_is_named_and_everything_stops(tmp_path
       "controllers.constant.u_v=12"], {"overflow_cm": 6.0, "overflow_release_cm": 5.5}, "constant"),
 ], ids=["u_max_v=10", "overflow-trip"])
 def test_lockstep_equals_simulate_with_safety_limits(tmp_path, sets, limits, law):
-    """The closed-loop step exists once (agents.loop): the distributed plant and the in-process
+    """The closed-loop step exists once (agents.loop.step): the distributed plant and the in-process
     loop apply the same Safety kernel, so non-default limits and an interlock trip stay bit for bit."""
     from agents.core.limits import SafetyLimits
 

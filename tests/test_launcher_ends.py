@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from agents.recorder.recover import mcap_complete, rrd_complete
+from agents.shells.recorder.recover import mcap_complete, rrd_complete
 from test_agents_safety import REALTIME, ROOT, Lab, _pid_of
 from twotank_msgs import encode, keys
 from twotank_msgs.keys import Stream
@@ -50,7 +50,7 @@ def test_agent_lost_in_lockstep_writes_summary_trace_and_says_the_recording_is_i
     assert summary["recording"]["complete"] is False and summary["recording"]["files"]
     assert "THE RECORDING IS INCOMPLETE" in err and f"twotank export {lab.out}" in err
     cmd = err.split("twotank export ", 1)[1].splitlines()[0].split()
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "export", *cmd], cwd=ROOT, env=env, capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "export", *cmd], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert rrd_complete(cmd[2]) and mcap_complete(cmd[4])
@@ -97,7 +97,7 @@ def test_out_is_resolved_against_the_callers_directory(tmp_path):
     cwd = tmp_path / "elsewhere"
     cwd.mkdir()
     env = dict(os.environ, PYTHONPATH=str(ROOT), XDG_CONFIG_HOME=str(tmp_path / "xdg"), XDG_DATA_HOME=str(tmp_path / "xdg"))
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", str(ROOT / "deploy" / "paper-nominal.toml"),
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", str(ROOT / "deploy" / "paper-nominal.toml"),
                         "--out", "rel/run1", "--no-progress", "--set", "duration_s=20"], cwd=cwd, env=env,
                        capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stderr

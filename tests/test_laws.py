@@ -14,12 +14,12 @@ import msgspec
 import numpy as np
 import pytest
 
-from agents.controller import LAWS, LawConfig, get, spec_of
-from agents.controller.backstepping import BCGains, IBCGains, char_poly, ki_bound
-from agents.controller.constant import ConstantGains
-from agents.controller.ntsmc import NTSMCGains, NTSMCSmoothGains, approach_rate_cap, f_g
-from agents.controller.pid import PIDGains
-from agents.plant import model as pm
+from agents.kernels.laws import LAWS, LawConfig, get, spec_of
+from agents.kernels.laws.backstepping import BCGains, IBCGains, char_poly, ki_bound
+from agents.kernels.laws.constant import ConstantGains
+from agents.kernels.laws.ntsmc import NTSMCGains, NTSMCSmoothGains, approach_rate_cap, f_g
+from agents.kernels.laws.pid import PIDGains
+from agents.kernels.plant import model as pm
 from agents.core.config import ConfigError, decode
 
 TS = 0.1

@@ -18,14 +18,14 @@ import msgspec
 import numpy as np
 import pytest
 
-from agents.controller import LAWS, LawConfig, get, spec_of
-from agents.controller import bcstd, lqi, observer, stsmc
-from agents.controller.backstepping import BCGains, IBCGains
-from agents.controller.bcstd import BCStdGains
-from agents.controller.lqi import LQIGains
-from agents.controller.ntsmc import NTSMCSmoothGains
-from agents.controller.stsmc import STSMCGains
-from agents.plant import model as pm
+from agents.kernels.laws import LAWS, LawConfig, get, spec_of
+from agents.kernels.laws import bcstd, lqi, observer, stsmc
+from agents.kernels.laws.backstepping import BCGains, IBCGains
+from agents.kernels.laws.bcstd import BCStdGains
+from agents.kernels.laws.lqi import LQIGains
+from agents.kernels.laws.ntsmc import NTSMCSmoothGains
+from agents.kernels.laws.stsmc import STSMCGains
+from agents.kernels.plant import model as pm
 from agents.core.config import ConfigError, decode
 
 TS = 0.1
@@ -338,11 +338,11 @@ def test_stateless_new_law_needs_no_bumpless():
 def test_distributed_lockstep_run_of_the_new_laws_equals_simulate(tmp_path):
     """`twotank run` of the three-rig comparison deploy with the rigs' laws set to bc-std, stsmc
     and lqi with h2 from the observer: each rig's trace equals the in-process simulation, bit for bit."""
-    from agents.scenario import load_scenario
-    from agents.simulate import load_trace, simulate
+    from agents.loop.scenario import load_scenario
+    from agents.loop.simulate import load_trace, simulate
 
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", "deploy/paper-comparison.toml", "--out", str(tmp_path),
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-comparison.toml", "--out", str(tmp_path),
                         "--set", "duration_s=30", "--no-progress",
                         "--set", 'rigs.0.agents.controller.law="bc-std"',
                         "--set", 'rigs.1.agents.controller.law="stsmc"',
@@ -377,8 +377,8 @@ def test_distributed_lockstep_run_of_the_new_laws_equals_simulate(tmp_path):
 def test_simulate_batch_over_a_gain_equals_the_single_runs(gains, field, values):
     """The sweeps' path: simulate_batch with one gain varying (the law re-prepared per variant and
     stacked) gives each variant's single run, bit for bit."""
-    from agents import simulate as S
-    from agents.scenario import load_scenario
+    from agents.loop import simulate as S
+    from agents.loop.scenario import load_scenario
 
     scen = load_scenario("experiment-external", ["duration_s=200"])
     res = S.simulate_batch(scen, gains, gains={field: values}, trace=True)
@@ -389,7 +389,7 @@ def test_simulate_batch_over_a_gain_equals_the_single_runs(gains, field, values)
 
 def test_simulate_help_lists_the_new_laws_and_their_gains():
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "simulate", "--help"], cwd=ROOT, env=env,
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "simulate", "--help"], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
     for line in ("  bc-std: ", "  stsmc: ", "  lqi: "):

@@ -1,96 +1,39 @@
-"""The layers of the code, checked on its imports (ast, every import statement of every module).
+"""The layers of the code and the shape of its modules.
 
-    twotank_msgs → core → kernels → closed loop → runtime → agents → apps
-
-each importing only its own layer and those below it (docs/agents.md, "Layers"). Besides:
-a kernel (and the core, and the closed loop) never imports Zenoh, Rerun, serial or MCAP; one
-agent never imports another agent's shell (a kernel of another package is fine: the rig bridge
-uses the plant's safety kernel); an import sits at the top of its module unless a comment on its
-line or the line above says why (a measured start-up reason); only the registry and the CLI import
-modules by name (importlib). Functions in agents/ stay short enough to hold in one's head.
-Each failure names the file and the line.
+The layers themselves are declared once, as import-linter contracts in ``pyproject.toml``
+(apps > hardware > shells > bus > loop > kernels > core > twotank_msgs; no package cycle; no I/O
+below the bus; no agent shell importing another's): :func:`test_lint_imports_keeps_every_contract`
+runs ``lint-imports`` (as ``.ci/run`` does), and a module's layer is the folder it sits in. Besides:
+an import sits at the top of its module unless a comment on its line or the line above says why
+(a measured start-up reason); only the registries and the CLI import modules by name
+(importlib); functions in agents/ stay short enough to hold in one's head. Each failure names the
+file and the line.
 """
 
 from __future__ import annotations
 
 import ast
+import os
+import shutil
+import subprocess
+import sys
+import tomllib
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = ("msgs", "core", "kernels", "closed loop", "runtime", "agents", "apps")
-RANK = {name: i for i, name in enumerate(LAYERS)}
+CONTRACTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+LAYERS = next(c for c in CONTRACTS if c["type"] == "layers")["layers"]
 
-#: Packages of agents (their shells may not import each other).
-AGENT_PACKAGES = ("plant", "controller", "scheduler", "metrics", "recorder", "rig", "echo")
-
-#: Modules placed by name (the rest by the rules of layer_of).
-EXPLICIT = {
-    "agents": "core",  # the package's __init__
-    "agents.numeric": "core",  # the numeric helpers (kept at agents/numeric.py)
-    "agents.scenario": "kernels",
-    "agents.plant": "kernels", "agents.plant.model": "kernels", "agents.plant.safety": "kernels",
-    "agents.plant.presence": "kernels", "agents.plant.sensors": "kernels",
-    "agents.scheduler": "kernels", "agents.metrics": "kernels", "agents.metrics.marks": "kernels",
-    "agents.rig": "kernels", "agents.rig.protocol": "kernels", "agents.rig.calibration": "kernels",
-    "agents.rig.config": "kernels", "agents.rig.tanks": "kernels", "agents.rig.outputs": "kernels",
-    "agents.recorder": "kernels", "agents.recorder.mapping": "kernels",
-    "agents.echo": "kernels",
-    "agents.simulate": "closed loop", "agents.summary": "closed loop", "agents.trace": "closed loop",
-    "agents.loop": "closed loop",
-    "agents.sweep": "closed loop", "agents.sweep.kernel": "closed loop", "agents.sweep.metrics": "closed loop",
-    "agents.sweep.spec": "closed loop",
-    "agents.identify": "kernels", "agents.identify.kernel": "kernels", "agents.identify.fit": "apps",
-    "agents.identify.recording": "apps", "agents.identify.report": "apps", "agents.identify.cli": "apps", "agents.sweep.tune": "apps", "agents.sweep.app": "apps",
-    "agents.rig.bridge": "agents", "agents.rig.link": "agents", "agents.rig.emulator": "agents",
-    "agents.rig.boardsim": "agents", "agents.rig.signals": "agents",
-    "agents.recorder.rrd": "agents", "agents.recorder.archive": "agents", "agents.recorder.webviewer": "agents",
-    "agents.recorder.recover": "agents",
-    "agents.cli": "apps", "agents.launcher": "apps", "agents.launcher.command": "apps",
-    "agents.launcher.lab": "apps", "agents.launcher.topology": "apps", "agents.launcher.procs": "apps",
-    "agents.launcher.supervisor": "apps", "agents.launcher.collector": "apps", "agents.launcher.outputs": "apps",
-    "agents.launcher.progress": "apps", "agents.monitor": "apps", "agents.operator": "apps", "agents.demo": "apps",
-    "agents.recorder.report": "apps", "agents.recorder.replay": "apps", "agents.recorder.export": "apps",
-    "agents.recorder.view": "apps", "agents.recorder.traces": "apps",
-    "agents.rig.calibrate": "apps", "agents.rig.emulate": "apps",
-}
-#: Third-party packages of I/O that no module below the runtime may import.
-IO_PACKAGES = {"zenoh", "rerun", "serial", "mcap"}
 #: The only modules that import others by name (importlib.import_module).
-DYNAMIC_IMPORTERS = {"agents.runtime.registry", "agents.cli"}
+DYNAMIC_IMPORTERS = {"agents.bus.registry", "agents.apps.cli"}
 #: Longest function (def .. last line) in agents/ and twotank_msgs/, lines.
 MAX_FUNCTION_LINES = 80
-#: TEMPORARY: files another helper is rewriting right now (issue 9, item 4), exempt from the
-#: function-length and the import-placement rules until that lands: file → who and why. Remove an
-#: entry when its file passes both (test_pending_files_still_need_it fails on a stale entry).
+#: TEMPORARY: files another helper is rewriting right now, exempt from the function-length and the
+#: import-placement rules until that lands: file → who and why. Remove an entry when its file
+#: passes both (test_pending_files_still_need_it fails on a stale entry).
 PENDING: dict[str, str] = {}
-
-
-def layer_of(mod: str) -> str | None:
-    """The layer of module ``mod`` (dotted name), or None if it is not placed."""
-    if mod == "twotank_msgs" or mod.startswith("twotank_msgs."):
-        return "msgs"
-    if mod in EXPLICIT:
-        return EXPLICIT[mod]
-    parts = mod.split(".")
-    if parts[:2] == ["agents", "core"]:
-        return "core"
-    if parts[:2] == ["agents", "runtime"]:
-        return "runtime"
-    if len(parts) >= 3 and parts[1] in AGENT_PACKAGES:
-        if parts[2] == "agent":
-            return "agents"
-        if parts[2] == "kernel" or parts[1] == "controller":  # every law module is a kernel
-            return "kernels"
-    if mod == "agents.controller":  # the law registry
-        return "kernels"
-    return None
-
-
-def agent_package(mod: str) -> str | None:
-    parts = mod.split(".")
-    return parts[1] if len(parts) >= 2 and parts[0] == "agents" and parts[1] in AGENT_PACKAGES else None
 
 
 def modules() -> list[tuple[str, Path]]:
@@ -148,35 +91,40 @@ MODULES = modules()
 KNOWN = {m for m, _ in MODULES}
 
 
-def test_every_module_has_a_layer():
-    missing = [f"{p.relative_to(ROOT)}" for m, p in MODULES if layer_of(m) is None]
-    assert not missing, f"place these modules in a layer (tests/test_layers.py EXPLICIT): {missing}"
+def _lint_imports(cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
+    exe = Path(sys.executable).with_name("lint-imports")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-c", "from importlinter.cli import lint_imports_command as c; c()"]
+    return subprocess.run(cmd + ["--no-cache"], cwd=cwd, env=env, capture_output=True, text=True, timeout=120)
 
 
-def upward_edges(mods) -> list[str]:
-    """One line per import against the layers, in the modules ``mods`` ((name, path) pairs)."""
-    bad = []
-    for mod, path in mods:
-        mine = layer_of(mod)
-        if mine is None:
-            continue
-        for line, name, _ in imports(mod, path):
-            target = resolve(name, KNOWN)
-            rel = f"{path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}:{line}"
-            if target in KNOWN:
-                theirs = layer_of(target)
-                if theirs is not None and RANK[theirs] > RANK[mine]:
-                    bad.append(f"{rel}: {mod} ({mine}) imports {target} ({theirs})")
-                if mine == "agents" and theirs == "agents" and agent_package(mod) != agent_package(target):
-                    bad.append(f"{rel}: agent {mod} imports another agent's module {target}")
-            elif target in IO_PACKAGES and RANK[mine] < RANK["runtime"]:
-                bad.append(f"{rel}: {mod} ({mine}) imports {target} (I/O: runtime and above only)")
-    return bad
+def test_lint_imports_keeps_every_contract():
+    p = _lint_imports(ROOT)
+    assert p.returncode == 0 and " 0 broken" in p.stdout, p.stdout + p.stderr
 
 
-def test_no_upward_import():
-    bad = upward_edges(MODULES)
-    assert not bad, "imports against the layers:\n" + "\n".join(bad)
+def test_every_module_sits_in_a_layer():
+    """A module's layer is its folder: every module of agents/ is inside one of the contract's layers."""
+    outside = [f"{p.relative_to(ROOT)}" for m, p in MODULES
+               if m != "agents" and not any(m == layer or m.startswith(layer + ".") for layer in LAYERS)]
+    assert not outside, f"move these modules into a layer's folder ({', '.join(LAYERS)}): {outside}"
+
+
+@pytest.mark.parametrize("where, src, expect", [
+    ("agents/kernels/plant/bad.py", "from agents.bus.agent import Agent\n", "agents.kernels is not allowed to import agents.bus"),
+    ("agents/kernels/plant/bad.py", "import zenoh\n", "agents.kernels.plant.bad -> zenoh"),
+    ("agents/core/bad.py", "def f():\n    from agents.apps.launcher import run  # lazy\n", "agents.core is not allowed to import agents.apps"),
+    ("agents/shells/recorder/bad.py", "from agents.shells.plant import PlantAgentConfig\n", "agents.shells.recorder is not allowed to import agents.shells.plant"),
+])
+def test_the_contracts_catch_a_bad_import(tmp_path, where, src, expect):
+    """The contracts themselves: a copy of the tree with one bad import (a kernel importing the bus
+    or Zenoh, a lazy upward import, one shell importing another's) breaks them, naming the import."""
+    for pkg in ("agents", "twotank_msgs"):
+        shutil.copytree(ROOT / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "pyproject.toml", tmp_path)
+    (tmp_path / where).write_text('"""x"""\n' + src)
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    p = _lint_imports(tmp_path, env)
+    assert p.returncode == 1 and expect in p.stdout, p.stdout + p.stderr
 
 
 def test_only_the_registry_and_the_cli_import_by_name():
@@ -190,27 +138,6 @@ def test_only_the_registry_and_the_cli_import_by_name():
                     isinstance(node, ast.Name) and node.id == "__import__":
                 bad.append(f"{path.relative_to(ROOT)}:{node.lineno}: imports a module by name")
     assert not bad, "\n".join(bad)
-
-
-@pytest.mark.parametrize("src, expect", [
-    ("from agents.runtime.agent import Agent\n", "agents.plant.model (kernels) imports agents.runtime.agent (runtime)"),
-    ("import zenoh\n", "agents.plant.model (kernels) imports zenoh (I/O"),
-    ("def f():\n    from agents.launcher import run  # lazy\n", "imports agents.launcher (apps)"),
-])
-def test_the_check_catches_an_upward_edge(tmp_path, src, expect):
-    """The checker itself: a kernel that imports the runtime, Zenoh or an app is reported, by file and line."""
-    fake = tmp_path / "model.py"
-    fake.write_text('"""x"""\n' + src)
-    bad = upward_edges([("agents.plant.model", fake)])
-    assert len(bad) == 1 and expect in bad[0], bad
-    assert bad[0].startswith(f"{fake}:{2 if 'def' not in src else 3}:")
-
-
-def test_an_agent_importing_another_agents_shell_is_reported(tmp_path):
-    fake = tmp_path / "agent.py"
-    fake.write_text("from agents.plant.agent import PlantAgentConfig\nfrom agents.plant.safety import Safety\n")
-    bad = upward_edges([("agents.rig.agent", fake)])
-    assert bad == [f"{fake}:1: agent agents.rig.agent imports another agent's module agents.plant.agent"]
 
 
 # ---------------------------------------------------------------------------------------------

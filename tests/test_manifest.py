@@ -1,5 +1,5 @@
-"""The run manifest (agents.runtime.manifest) and the operator-marked disturbance times
-(agents.metrics.marks): the pure parts on real deploy files, then one real realtime run with a
+"""The run manifest (agents.bus.manifest) and the operator-marked disturbance times
+(agents.kernels.marks): the pure parts on real deploy files, then one real realtime run with a
 scripted operator console whose marks are off the schedule — summary.json, the .rrd's recording
 properties, the .mcap's metadata and `twotank report` all read back."""
 
@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from agents.metrics.marks import annotate, metrics_with_windows, windows
-from agents.runtime.deploy import load_deploy
-from agents.runtime.manifest import build_manifest, firmware_of, flat, git_state, with_firmware
-from agents.scenario import Inflow, Outlet, load_scenario
+from agents.kernels.marks import annotate, metrics_with_windows, windows
+from agents.bus.deploy import load_deploy
+from agents.bus.manifest import build_manifest, firmware_of, flat, git_state, with_firmware
+from agents.loop.scenario import Inflow, Outlet, load_scenario
 from nominal_realtime import NOTES, OPERATOR, SETS, nominal_run
 from twotank_msgs.codec import Decoder
 from twotank_msgs.messages import Event
@@ -173,7 +173,7 @@ def test_realtime_run_with_marks_off_the_schedule(tmp_path_factory):
     assert md["twotank.manifest"]["operator"] == "ana" and md["twotank.manifest"]["git_commit"] == man["project"]["git_commit"]
     assert json.loads(md["twotank.manifest"]["manifest_json"])["files"] == man["files"]
     # twotank report prints it, and which times the disturbance figures used.
-    rep = subprocess.run([sys.executable, "-m", "agents.cli", "report", str(out), "--no-figures"], cwd=ROOT, env=env,
+    rep = subprocess.run([sys.executable, "-m", "agents.apps.cli", "report", str(out), "--no-figures"], cwd=ROOT, env=env,
                          capture_output=True, text=True, timeout=60)
     assert rep.returncode == 0, rep.stderr
     assert f"commit {man['project']['git_commit']}" in rep.stdout and "note: pump warm" in rep.stdout

@@ -8,9 +8,9 @@ import msgspec
 import numpy as np
 import pytest
 
-from agents.metrics import MetricsBatch, MetricsKernel
-from agents.scenario import Inflow, Outlet, load_scenario
-from agents.scheduler.kernel import Plateau, plateaus, reference, table
+from agents.kernels.metrics import MetricsBatch, MetricsKernel
+from agents.loop.scenario import Inflow, Outlet, load_scenario
+from agents.kernels.reference import Plateau, plateaus, reference, table
 from twotank_msgs import Decoder, Metrics, Stream, encode
 
 

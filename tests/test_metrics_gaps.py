@@ -13,7 +13,7 @@ from pathlib import Path
 
 import zenoh
 
-from agents.launcher import free_port
+from agents.apps.launcher import free_port
 from procs import stop
 from twotank_msgs import keys
 from twotank_msgs.codec import Decoder, encode
@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_lost_samples_are_skipped_reported_and_the_final_metrics_still_come(tmp_path, env):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep], cwd=ROOT, env=env,
+    router = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "router", "--listen", ep], cwd=ROOT, env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     metrics = None
     conf = zenoh.Config()
@@ -50,7 +50,7 @@ def test_lost_samples_are_skipped_reported_and_the_final_metrics_still_come(tmp_
             session.declare_subscriber(keys.stream("nominal", Stream.EVENTS), on_event),
             session.liveliness().declare_subscriber(keys.alive("nominal", "metrics"), lambda s: up.set())]
     try:
-        metrics = subprocess.Popen([sys.executable, "-m", "agents.cli", "agent", "metrics", "--config",
+        metrics = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "agent", "metrics", "--config",
                                     "deploy/paper-nominal.toml", "--rig", "nominal", "--name", "metrics",
                                     "--connect", ep, "--set", "mode=realtime", "--set", "duration_s=5"],
                                    cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

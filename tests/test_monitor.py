@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from agents import monitor
-from agents.runtime import secrets
+from agents.apps import monitor
+from agents.bus import secrets
 from labnet import REPO, ROUTER_LAB, make_certs, wait_for
 from twotank_msgs import keys
 from twotank_msgs.codec import encode
@@ -40,7 +40,7 @@ def secure_lab_files(tmp: Path) -> tuple[Path, Path, Path]:
 
 def run_monitor(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    return subprocess.run([sys.executable, "-m", "agents.cli", "monitor", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "agents.apps.cli", "monitor", *args], capture_output=True, text=True,
                           env=env, timeout=timeout, cwd=REPO)
 
 
@@ -52,7 +52,7 @@ def live_run(tmp_path_factory):
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
     log = open(tmp / "run.log", "w")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "agents.cli", "run", str(REPO / "deploy" / "lab-secure.toml"), "--out", str(tmp / "run"),
+        [sys.executable, "-m", "agents.apps.cli", "run", str(REPO / "deploy" / "lab-secure.toml"), "--out", str(tmp / "run"),
          "--set", "duration_s=40", "--set", f"router.config={cfg}",
          "--set", f"zenoh.credentials={sdir}/{{kind}}.toml", "--set", f"zenoh.tls_ca={certs}/ca.pem"],
         stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
@@ -124,7 +124,7 @@ def test_frame_is_redrawn_in_place_without_clearing_the_screen():
 
 
 def test_monitor_is_read_only_by_construction():
-    """No call in agents/monitor.py can write to the bus: no put/delete/get, publisher, queryable,
+    """No call in agents/apps/monitor.py can write to the bus: no put/delete/get, publisher, queryable,
     querier or liveliness token."""
     tree = ast.parse(Path(monitor.__file__).read_text())
     forbidden = {"put", "delete", "declare_publisher", "declare_queryable", "declare_querier", "declare_token",

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from agents.operator import Console, instruction, parse_script, plan_of
-from agents.scenario import load_scenario
+from agents.apps.operator import Console, instruction, parse_script, plan_of
+from agents.loop.scenario import load_scenario
 from nominal_realtime import OPERATOR, nominal_run
 from twotank_msgs.codec import Decoder, encode
 from twotank_msgs.messages import Event, Levels
@@ -60,7 +60,7 @@ def test_script_parsing_names_the_bad_item():
 
 
 def test_instruction_of_other_disturbances():
-    from agents.scenario import Inflow, Outlet
+    from agents.loop.scenario import Inflow, Outlet
 
     assert instruction(Outlet(t_start_s=1.0, t_end_s=3.0, scale=0.5)) == "set tank 1's outlet to 50 % of its area for 2 s"
     assert instruction(Inflow(t_start_s=0.0, t_end_s=4.0, q_cm3_s=-10.0)) == "draw 40 cm³ out of tank 2 over 4 s"
@@ -92,7 +92,7 @@ def test_disturbances_the_rig_applies_are_shown_as_such_and_need_no_marks():
     """The bridge's serial.connected names the outputs it applies: an outlet closure becomes the
     rig's (its valve), the pours stay the operator's when the rig has no inflow output; a board
     without outputs (protocol 1) gives them all back to the operator."""
-    from agents.scenario import Inflow, Outlet, load_scenario as load
+    from agents.loop.scenario import Inflow, Outlet, load_scenario as load
 
     scen = load("experiment-parametric", [])
     scen = type(scen)(**{**{f: getattr(scen, f) for f in scen.__struct_fields__},

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from agents import monitor
+from agents.apps import monitor
 from agents.core.config import ConfigError
-from agents.runtime.paramcli import clamp_warnings, read_password
-from agents.runtime.toolsession import normalize_endpoint, wait_reachable
-from agents.launcher import free_port
+from agents.apps.param import clamp_warnings, read_password
+from agents.bus.toolsession import normalize_endpoint, wait_reachable
+from agents.apps.launcher import free_port
 from twotank_msgs import Levels, Reference, encode, keys
 from twotank_msgs.keys import Stream
 
@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def twotank(*args: str, env=None, timeout: float = 60.0, input: str | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=ROOT, env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "agents.apps.cli", *args], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=timeout, input=input)
 
 
@@ -49,7 +49,7 @@ def test_connect_takes_host_port_as_tcp_and_names_a_bad_endpoint():
 
 
 def test_replay_without_a_router_says_so_in_one_line(env, tmp_path):
-    from agents.recorder import archive
+    from agents.shells.recorder import archive
 
     mcap = tmp_path / "a.mcap"
     w = archive.ArchiveWriter(mcap)
@@ -143,7 +143,7 @@ def test_run_refuses_a_non_empty_out(env, tmp_path):
 def test_run_prints_the_comparison_table_and_a_rig_run_is_not_simulated(env, tmp_path):
     # Run from another directory with a relative --out, as a user does: the recording goes there too
     # (the agents run in the repository's root: they get it absolute).
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", str(ROOT / "deploy" / "paper-nominal.toml"),
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", str(ROOT / "deploy" / "paper-nominal.toml"),
                         "--out", "sim", "--no-progress", "--set", "duration_s=20"],
                        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr

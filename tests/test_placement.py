@@ -1,4 +1,4 @@
-"""CPU placement (agents.runtime.session.place_threads), seen from outside on a real `twotank run`:
+"""CPU placement (agents.bus.session.place_threads), seen from outside on a real `twotank run`:
 in lock-step the plant (critical path) is pinned to one core and the metrics agent (a listener)
 to the others; in realtime nothing is pinned (a realtime loop waits on the clock, and pinned to one
 core a run would lose half the machine when it is loaded); and an agent starts one OpenBLAS thread,
@@ -41,8 +41,8 @@ def _blas_threads(verb: str, env: dict[str, str]) -> tuple[str, int]:
     CLI's entry point, as the launcher and every agent are (the verb's modules imported), then numpy."""
     import subprocess
     import sys
-    code = ("import agents.cli\n"
-            f"try:\n    agents.cli.main([{verb!r}, '--help'])\nexcept SystemExit:\n    pass\n"
+    code = ("import agents.apps.cli\n"
+            f"try:\n    agents.apps.cli.main([{verb!r}, '--help'])\nexcept SystemExit:\n    pass\n"
             "import numpy, os, sys\n"
             "print(os.environ.get('OPENBLAS_NUM_THREADS', 'unset'), len(os.listdir('/proc/self/task')), file=sys.stderr)")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60, check=True)

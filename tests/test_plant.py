@@ -1,4 +1,4 @@
-"""The plant kernel (agents.plant.model): equilibrium, mass balance, accuracy against solve_ivp,
+"""The plant kernel (agents.kernels.plant.model): equilibrium, mass balance, accuracy against solve_ivp,
 physical limits, disturbances, presets, scalar/array agreement."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from agents.plant.model import (PRESETS, PlantParams, coefficients, derivatives, overflowing, preset,
+from agents.kernels.plant.model import (PRESETS, PlantParams, coefficients, derivatives, overflowing, preset,
                                 steady_state, step, time_constants)
 
 FIT = coefficients(preset("paper-fit"))
@@ -260,7 +260,7 @@ def test_safety_batch_is_safety_elementwise():
     the same commands and levels: clamp, non-finite -> 0 V, the interlock and its hysteresis."""
     import numpy as np
 
-    from agents.plant.safety import Safety, SafetyBatch, SafetyRules
+    from agents.kernels.plant.safety import Safety, SafetyBatch, SafetyRules
 
     rules = SafetyRules(u_min_v=0.5, u_max_v=10.0, overflow_cm=20.0, overflow_release_cm=18.0, watchdog_s=0.3)
     rng = np.random.default_rng(7)

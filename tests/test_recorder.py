@@ -19,9 +19,9 @@ import pytest
 
 from twotank_msgs import (Controller, Disturbance, Event, Levels, Metrics, PlateauMetrics, Pump, Reference,
                           Stream, encode, keys)
-from agents.recorder import archive, mapping
-from agents.recorder.export import export
-from agents.recorder.rrd import RrdWriter, read_series
+from agents.shells.recorder import archive, mapping
+from agents.apps.results.export import export
+from agents.shells.recorder.rrd import RrdWriter, read_series
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = Path(sys.executable).parent / "rerun"
@@ -304,7 +304,7 @@ def test_export_rebuilds_an_equivalent_rrd(tmp_path):
     rrd_path, mcap_path = record(tmp_path, synthetic_bus(rigs, 400), rigs)
     out = tmp_path / "rebuilt.rrd"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "export", str(mcap_path), "--rrd", str(out)],
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "export", str(mcap_path), "--rrd", str(out)],
                        capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
     assert p.returncode == 0, p.stderr
     assert "0 undecodable" in p.stdout
@@ -340,7 +340,7 @@ def test_export_and_replay_of_a_file_that_is_not_an_mcap_exit_2_naming_it(tmp_pa
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     for verb in (["export", str(bad), "--rrd", str(tmp_path / "x.rrd")],
                  ["replay", str(bad), "--connect", "tcp/127.0.0.1:9"]):  # refused before any session
-        p = subprocess.run([sys.executable, "-m", "agents.cli", *verb], capture_output=True, text=True,
+        p = subprocess.run([sys.executable, "-m", "agents.apps.cli", *verb], capture_output=True, text=True,
                            timeout=60, env=env, cwd=ROOT)
         assert p.returncode == 2, p.stderr
         assert str(bad) in p.stderr and "not an MCAP archive" in p.stderr

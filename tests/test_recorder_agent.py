@@ -20,11 +20,11 @@ import numpy as np
 import zenoh
 
 from twotank_msgs import Decoder, keys
-from agents.recorder import archive
-from agents.recorder.rrd import read_series
-from agents.runtime.deploy import ZenohConfig
-from agents.runtime.session import open_session
-from agents.launcher import free_port
+from agents.shells.recorder import archive
+from agents.shells.recorder.rrd import read_series
+from agents.bus.deploy import ZenohConfig
+from agents.bus.session import open_session
+from agents.apps.launcher import free_port
 from procs import stop
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,7 +46,7 @@ def seqs_by_key(records) -> dict[str, list[int]]:
 
 def test_run_with_recorder_records_every_sample(tmp_path, env):
     out = tmp_path / "run"
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out", str(out),
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-nominal.toml", "--out", str(out),
                         "--set", "duration_s=60", "--no-progress"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stderr
@@ -102,10 +102,10 @@ def test_kill9_recorder_loop_goes_on_archive_readable_restart_resumes(tmp_path, 
     def start(name: str, *extra: str) -> subprocess.Popen:
         log = open(tmp_path / f"{name}.log", "ab")
         if name == "router":
-            argv = [sys.executable, "-m", "agents.cli", "router", "--listen", ep]
+            argv = [sys.executable, "-m", "agents.apps.cli", "router", "--listen", ep]
         else:
             kind = name.split("#")[0]
-            argv = [sys.executable, "-m", "agents.cli", "agent", kind, "--config", str(dep), "--rig", RIG,
+            argv = [sys.executable, "-m", "agents.apps.cli", "agent", kind, "--config", str(dep), "--rig", RIG,
                     "--name", kind, "--connect", ep, "--set", "duration_s=600", *extra]
         procs[name] = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=log, stderr=log, stdin=subprocess.DEVNULL)
         return procs[name]

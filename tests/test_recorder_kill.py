@@ -15,8 +15,8 @@ from typing import NamedTuple
 import pytest
 from mcap.reader import make_reader
 
-from agents.recorder import archive
-from agents.recorder.recover import mcap_complete, rrd_complete
+from agents.shells.recorder import archive
+from agents.shells.recorder.recover import mcap_complete, rrd_complete
 from labnet import REPO, Observer, RigProcs, wait_for
 from twotank_msgs import Decoder, keys
 from twotank_msgs.keys import Stream
@@ -92,7 +92,7 @@ def test_kill9_recorder_then_export_rebuilds_valid_rrd_and_mcap(recorders, tmp_p
     out, k_kill = recorders.killed, recorders.k_kill
     assert not mcap_complete(out / "killed.mcap")  # cut short: what the recovery is for
     assert not rrd_complete(out / "killed.rrd")
-    cut = subprocess.run([sys.executable, "-m", "agents.cli", "export", str(out), "--rrd", str(tmp_path / "r.rrd"),
+    cut = subprocess.run([sys.executable, "-m", "agents.apps.cli", "export", str(out), "--rrd", str(tmp_path / "r.rrd"),
                           "--mcap", str(tmp_path / "r.mcap")], cwd=REPO, env=env, capture_output=True, text=True,
                          timeout=120)
     assert cut.returncode == 0, cut.stderr
@@ -118,13 +118,13 @@ def test_kill9_recorder_then_export_rebuilds_valid_rrd_and_mcap(recorders, tmp_p
           f"({(k_kill - seqs[-1]) * 0.1:.1f} s of samples behind the kill)")
     # An .rrd alone (its archive gone) is repaired too, cut at its last whole frame.
     os.remove(out / "killed.mcap")
-    alone = subprocess.run([sys.executable, "-m", "agents.cli", "export", str(out / "killed.rrd"),
+    alone = subprocess.run([sys.executable, "-m", "agents.apps.cli", "export", str(out / "killed.rrd"),
                             "--rrd", str(tmp_path / "alone.rrd")], cwd=REPO, env=env, capture_output=True,
                            text=True, timeout=120)
     assert alone.returncode == 0, alone.stderr
     assert subprocess.run(["rerun", "rrd", "verify", str(tmp_path / "alone.rrd")], capture_output=True,
                           timeout=120, env=env).returncode == 0
-    no_mcap = subprocess.run([sys.executable, "-m", "agents.cli", "export", str(out / "killed.rrd"),
+    no_mcap = subprocess.run([sys.executable, "-m", "agents.apps.cli", "export", str(out / "killed.rrd"),
                               "--mcap", str(tmp_path / "x.mcap")], cwd=REPO, env=env, capture_output=True,
                              text=True, timeout=60)
     assert no_mcap.returncode == 2 and "raw bus" in no_mcap.stderr
@@ -145,7 +145,7 @@ def test_a_recorder_on_another_rig_gets_this_rigs_reference_from_t0(tmp_path, en
     """The demo's layout: the recorder lives on rig ntsmc and records every rig. Rig bc's agents
     start first (realtime); the recorder a few seconds later. bc's plant and scheduler wait for that
     recorder too, so the recording has bc's levels and reference from sample 0."""
-    from agents.recorder.rrd import read_series
+    from agents.shells.recorder.rrd import read_series
 
     deploy = REPO / "deploy" / "paper-demo.toml"
     sets = ["mode=realtime", "duration_s=300"]

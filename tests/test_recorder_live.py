@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.recorder.rrd import read_series
-from agents.simulate import load_trace
+from agents.shells.recorder.rrd import read_series
+from agents.loop.simulate import load_trace
 from nominal_realtime import nominal_run
 
 

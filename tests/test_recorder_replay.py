@@ -11,12 +11,12 @@ from pathlib import Path
 import zenoh
 
 from twotank_msgs import Decoder, encode, keys
-from agents.metrics.kernel import MetricsKernel
-from agents.recorder import archive
-from agents.runtime.deploy import ZenohConfig
-from agents.runtime.session import open_session
-from agents.scenario import load_scenario
-from agents.launcher import free_port
+from agents.kernels.metrics import MetricsKernel
+from agents.shells.recorder import archive
+from agents.bus.deploy import ZenohConfig
+from agents.bus.session import open_session
+from agents.loop.scenario import load_scenario
+from agents.apps.launcher import free_port
 from procs import stop
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,7 +34,7 @@ def recompute(levels: dict, refs: dict, n: int, scen):
 
 def test_replay_recomputes_the_recorded_metrics_exactly(tmp_path, env):
     out = tmp_path / "run"
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out", str(out),
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-nominal.toml", "--out", str(out),
                         "--set", "duration_s=60", "--no-progress"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stderr
@@ -45,7 +45,7 @@ def test_replay_recomputes_the_recorded_metrics_exactly(tmp_path, env):
     n = scen.n_samples
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep], cwd=ROOT, env=env,
+    router = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "router", "--listen", ep], cwd=ROOT, env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     session = None
     try:
@@ -54,7 +54,7 @@ def test_replay_recomputes_the_recorded_metrics_exactly(tmp_path, env):
         subs = {s: session.declare_subscriber(keys.stream(RIG, s), zenoh.handlers.FifoChannel(100_000))
                 for s in ("levels", "reference")}
         for pace in (["--lockstep"], ["--speed", "4"]):
-            r = subprocess.run([sys.executable, "-m", "agents.cli", "replay", str(mcap), "--connect", ep, *pace],
+            r = subprocess.run([sys.executable, "-m", "agents.apps.cli", "replay", str(mcap), "--connect", ep, *pace],
                                cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
             assert r.returncode == 0, r.stderr
             time.sleep(0.3)

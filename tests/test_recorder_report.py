@@ -12,14 +12,14 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.numeric import fmt_figure
+from agents.core.numeric import fmt_figure
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(args, tmp_path, pre=""):
     env = dict(os.environ, PYTHONPATH=str(ROOT), MPLCONFIGDIR=str(tmp_path / "mpl"))
-    code = pre + "import sys; from agents.cli import main; raise SystemExit(main(sys.argv[1:]))"
+    code = pre + "import sys; from agents.apps.cli import main; raise SystemExit(main(sys.argv[1:]))"
     return subprocess.run([sys.executable, "-c", code, *args], cwd=ROOT, env=env, capture_output=True, text=True,
                           timeout=300)
 
@@ -71,7 +71,7 @@ def test_report_names_a_directory_without_summary(tmp_path):
 def test_disturbance_table_tells_the_deviation_from_the_error_apart():
     """peak_dev_cm is headed as the deviation from the pre-disturbance error, and the literal
     peak max |h1 − r| (peak_error_cm) has its own column (no | inside a cell)."""
-    from agents.recorder.report import tables
+    from agents.apps.results.report import tables
     dist = {"kind": "inflow", "t_start_s": 460.0, "t_end_s": 480.0, "peak_dev_cm": 0.2125,
             "peak_error_cm": 1.375, "rejection_time_s": 12.5}
     md = "\n".join(tables({"runs": [{"rig": "r1", "controller": "bc", "metrics": {"disturbances": [dist]}}]}))

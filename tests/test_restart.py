@@ -55,7 +55,7 @@ def test_on_failure_controller_is_restarted_and_the_run_completes(tmp_path):
     assert (lab.out / "logs" / "nominal.controller.1.log").exists()
     time.sleep(0.5)  # no orphan
     try:
-        _pid_of("agents.cli agent", f"router.listen=[\"tcp/127.0.0.1:{lab.port}\"]")
+        _pid_of("agents.apps.cli agent", f"router.listen=[\"tcp/127.0.0.1:{lab.port}\"]")
         orphan = True
     except AssertionError:
         orphan = False
@@ -64,7 +64,7 @@ def test_on_failure_controller_is_restarted_and_the_run_completes(tmp_path):
 
 def test_bad_restart_policy_is_named_before_anything_starts(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "run", "deploy/paper-nominal.toml", "--out", str(tmp_path),
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-nominal.toml", "--out", str(tmp_path),
                         "--set", 'rigs.0.agents.metrics.restart="always"'], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "rigs[0].agents.metrics.restart" in p.stderr and "on-failure" in p.stderr, p.stderr

@@ -14,17 +14,17 @@ import pytest
 import serial
 import zenoh
 
-from agents.rig import protocol as p
+from agents.hardware import protocol as p
 from twotank_msgs import keys
 from twotank_msgs.codec import Decoder, encode
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Pump
-from agents.launcher import free_port
+from agents.apps.launcher import free_port
 from procs import stop
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
-PY = [sys.executable, "-m", "agents.cli"]
+PY = [sys.executable, "-m", "agents.apps.cli"]
 
 
 DEPLOY = """

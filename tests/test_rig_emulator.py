@@ -12,10 +12,10 @@ import pytest
 import serial
 from procs import stop
 
-from agents.plant.model import coefficients, steady_state
-from agents.rig import protocol as p
-from agents.rig.calibration import Calibration, level_cm
-from agents.scenario import load_scenario
+from agents.kernels.plant.model import coefficients, steady_state
+from agents.hardware import protocol as p
+from agents.hardware.calibration import Calibration, level_cm
+from agents.loop.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -27,7 +27,7 @@ def emulator(tmp_path):
 
     def start(*sets, scenario="paper-nominal"):
         link = str(tmp_path / f"rig{len(procs)}")
-        args = [sys.executable, "-m", "agents.cli", "emulate-rig", "--link", link, "--scenario", scenario]
+        args = [sys.executable, "-m", "agents.apps.cli", "emulate-rig", "--link", link, "--scenario", scenario]
         for s in sets:
             args += ["--set", s]
         proc = subprocess.Popen(args, stdout=subprocess.PIPE, text=True, cwd=ROOT,
@@ -213,7 +213,7 @@ def test_calibrate_fits_the_emulated_sensors_and_rewrites_the_rig_file(emulator,
     finds the true gain and offset, and the rig file keeps its other fields."""
     import tomllib
 
-    from agents.rig.calibrate import replace_table
+    from agents.apps.calibrate import replace_table
 
     # each point: an emulator whose tanks hold that level (outlets closed, pump off), its own rig
     # file, and a `calibrate` on it; the three points side by side (independent boards and ports)
@@ -224,7 +224,7 @@ def test_calibrate_fits_the_emulated_sensors_and_rewrites_the_rig_file(emulator,
                               "h1.noise_v=0", "h2.noise_v=0", "adc_bits=16")
         rig = tmp_path / f"rig-{i}.toml"
         rig.write_text(f'port = "{link}"\nbaud = 115200\n\n[calibration.h1]\ngain_cm_per_v = 1.0\n')
-        runs.append(subprocess.Popen([sys.executable, "-m", "agents.cli", "calibrate", "--config", str(rig),
+        runs.append(subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "calibrate", "--config", str(rig),
                                       "--level", f"{h1},{h2}", "--samples", "5", "--dry-run"],
                                      cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True))
@@ -237,7 +237,7 @@ def test_calibrate_fits_the_emulated_sensors_and_rewrites_the_rig_file(emulator,
     finally:
         stop(runs)
     # one emulator at all three levels is not possible with the pump off; fit the recorded raws
-    from agents.rig.calibration import fit
+    from agents.hardware.calibration import fit
     import re
     r1 = [float(re.search(r"h1 = \S+ cm: raw (\S+)", s).group(1)) for s in raw]
     f = fit(list(zip(r1, [h for h, _ in points])), 65535, 5.0)
@@ -343,11 +343,11 @@ def test_calibration_rehearsal_end_to_end_on_the_emulated_rig(tmp_path):
             "[emulator.h2]\ngain_cm_per_v = 8.5106\n")
     rig.write_text(text)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    emu = subprocess.Popen([sys.executable, "-m", "agents.cli", "emulate-rig", "--config", str(rig), "--control", fifo],
+    emu = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "emulate-rig", "--config", str(rig), "--control", fifo],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     try:
         assert emu.stdout.readline().startswith("/dev/")
-        calibrate = [sys.executable, "-m", "agents.cli", "calibrate", "--config", str(rig), "--samples", "10",
+        calibrate = [sys.executable, "-m", "agents.apps.cli", "calibrate", "--config", str(rig), "--samples", "10",
                      "--level", "6,7", "--level", "14,16", "--level", "24,26"]
         same = subprocess.run(calibrate, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
         assert same.returncode == 1
@@ -375,7 +375,7 @@ def test_calibration_rehearsal_end_to_end_on_the_emulated_rig(tmp_path):
 
 
 def test_control_commands_are_checked_and_a_bad_one_is_named():
-    from agents.rig.emulator import parse_command
+    from agents.hardware.emulator import parse_command
 
     assert parse_command("level 1 12.5") == [(1, 12.5)]
     assert parse_command("  levels 6 7\n") == [(1, 6.0), (2, 7.0)]

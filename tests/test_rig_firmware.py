@@ -10,10 +10,10 @@ import math
 
 import pytest
 
-from agents.plant.model import coefficients, step
-from agents.rig import protocol as p
-from agents.rig.calibration import A1_CM_PER_V, A2_CM_PER_V
-from agents.scenario import load_scenario
+from agents.kernels.plant.model import coefficients, step
+from agents.hardware import protocol as p
+from agents.hardware.calibration import A1_CM_PER_V, A2_CM_PER_V
+from agents.loop.scenario import load_scenario
 from firmware import Board, Host
 
 H0 = 4.0  # paper-nominal's initial levels, cm
@@ -183,7 +183,7 @@ def _bad_frames(s: int) -> list[tuple[str, bytes]]:
 
 def test_every_malformed_frame_is_rejected_and_counted(board):
     """Each bad frame bumps the board's rx_bad by exactly one and sets RX_ERROR, changes nothing,
-    and the host kernel (agents.rig.protocol) drops the same frames: the two implementations agree."""
+    and the host kernel (agents.hardware.protocol) drops the same frames: the two implementations agree."""
     b = board()
     h = Host(b.link)
     mirror = p.Parser(p.HOST_FRAMES)  # the Python receiver, fed the same bytes

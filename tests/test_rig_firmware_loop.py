@@ -15,17 +15,17 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.launcher import free_port
-from agents.plant.model import coefficients, steady_state
-from agents.scenario import load_scenario
-from agents.simulate import load_trace
+from agents.apps.launcher import free_port
+from agents.kernels.plant.model import coefficients, steady_state
+from agents.loop.scenario import load_scenario
+from agents.loop.simulate import load_trace
 from firmware import Board, rig_file
 from procs import stop
 from test_rig_bridge import Bus
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
-PY = [sys.executable, "-m", "agents.cli"]
+PY = [sys.executable, "-m", "agents.apps.cli"]
 
 # ts_s = 50 ms, not the board's boot period (100 ms): a board that rebooted is back at 100 ms
 # until the bridge sends its settings again, which shows in the board's trace.

@@ -9,8 +9,8 @@ from pathlib import Path
 import msgspec
 import pytest
 
-from agents.rig import calibration as cal
-from agents.rig import protocol as p
+from agents.hardware import calibration as cal
+from agents.hardware import protocol as p
 
 FRAMES = [
     p.Hello(0, 1, 10000, 100, 500, 1023, 5000, 12000),
@@ -207,7 +207,7 @@ def test_calibration_fit_outside_the_sensorcal_bounds_names_sensor_and_value(gai
 
 def test_frame_length_limit_is_80_bytes_from_dollar_to_newline():
     """PROTOCOL.md: a frame is at most 80 bytes from '$' to '\\n' (the firmware's limit too)."""
-    from agents.rig import protocol as P
+    from agents.hardware import protocol as P
 
     def line(total: int) -> bytes:  # a CRC-valid line of exactly `total` bytes
         body = "S,1," + "0" * (total - 7 - 4)
@@ -242,17 +242,17 @@ def test_v2_frames_round_trip_and_v1_frames_still_decode():
 
 
 def test_protocol_md_examples_are_the_encoder_s():
-    """The examples of PROTOCOL.md are what `python -m agents.rig.protocol` prints (real CRCs)."""
+    """The examples of PROTOCOL.md are what `python -m agents.hardware.protocol` prints (real CRCs)."""
     doc = (Path(__file__).resolve().parent.parent / "deploy" / "arduino" / "PROTOCOL.md").read_text()
-    out = subprocess.run([sys.executable, "-m", "agents.rig.protocol"], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-m", "agents.hardware.protocol"], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parent.parent, check=True).stdout.split()
     assert len(out) == 6 and all(f"    {line}\n" in doc for line in out), out
     assert "# twotank rig serial protocol, version 2" in doc
 
 
 def test_outputs_kernel_says_which_disturbance_an_output_applies():
-    from agents.rig import outputs as o
-    from agents.scenario import Inflow, Outlet
+    from agents.hardware import outputs as o
+    from agents.loop.scenario import Inflow, Outlet
 
     close = Outlet(t_start_s=1.0, t_end_s=2.0, scale=0.0)
     half = Outlet(t_start_s=1.0, t_end_s=2.0, scale=0.5)

@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.simulate import load_trace
+from agents.loop.simulate import load_trace
 from procs import stop
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
-PY = [sys.executable, "-m", "agents.cli"]
+PY = [sys.executable, "-m", "agents.apps.cli"]
 
 DURATION_S = 6.0
 H1_END_CM = 4.3  # the ramp's end: from 4.0 cm at t = 0

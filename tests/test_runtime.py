@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.runtime.paramcli import query
-from agents.simulate import load_trace
+from agents.apps.param import query
+from agents.loop.simulate import load_trace
 from test_agents_safety import Lab
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -28,7 +28,7 @@ def test_agents_up_params_get_set_and_mid_run_change(tmp_path):
         lab.wait_seq(100)
         env = dict(os.environ, PYTHONPATH=str(ROOT))
         cli_args = ["--connect", f"tcp/127.0.0.1:{lab.port}", "--rig", "nominal", "--agent", "controller"]
-        param = [sys.executable, "-m", "agents.cli", "param"]
+        param = [sys.executable, "-m", "agents.apps.cli", "param"]
         # The command line tool, against the same queryable: a get, and a set as a user types it
         # (KEY=VALUE after the options) with a misspelled key. Both started now, side by side (each
         # process's start-up is most of its time), and read below.
@@ -85,11 +85,11 @@ def test_agents_up_params_get_set_and_mid_run_change(tmp_path):
 
 def test_agent_with_bad_config_reports_and_exits_2(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "agent", "controller", "--config", "deploy/paper-nominal.toml",
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "agent", "controller", "--config", "deploy/paper-nominal.toml",
                         "--set", "rigs.0.agents.controller.gains.k_wrong=1"], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=30)
     assert p.returncode == 2 and "k_wrong" in p.stderr
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "agent", "plant", "--config", "deploy/paper-nominal.toml",
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "agent", "plant", "--config", "deploy/paper-nominal.toml",
                         "--name", "controller"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
     assert p.returncode == 2 and "not a 'plant'" in p.stderr
 
@@ -106,7 +106,7 @@ def test_agent_with_bad_credentials_file_is_a_clean_error_naming_it(tmp_path):
     broken.chmod(0o600)
     for path, why in ((tmp_path / "missing.toml", "no such credentials file"), (public, "make it private"),
                       (broken, "")):
-        p = subprocess.run([sys.executable, "-m", "agents.cli", "agent", "controller", "--config",
+        p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "agent", "controller", "--config",
                             "deploy/paper-nominal.toml", "--connect", "tcp/127.0.0.1:9", "--set",
                             f"zenoh.credentials={path}"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
         assert p.returncode == 2, p.stderr
@@ -114,11 +114,11 @@ def test_agent_with_bad_credentials_file_is_a_clean_error_naming_it(tmp_path):
 
 
 def test_router_alone_starts_and_stops_cleanly(tmp_path):
-    from agents.launcher import free_port
+    from agents.apps.launcher import free_port
 
     port = free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+    p = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
                          cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     try:
         line = p.stderr.readline()

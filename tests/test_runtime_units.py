@@ -9,11 +9,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from agents.launcher import free_port
-from agents.runtime.agent import Inbox, ParamStore, drain_batched
+from agents.apps.launcher import free_port
+from agents.bus.agent import Inbox, ParamStore, drain_batched
 from agents.core.config import ConfigError
-from agents.runtime.deploy import SafetyLimits, ZenohConfig, load_deploy
-from agents.runtime.session import open_session
+from agents.bus.deploy import SafetyLimits, ZenohConfig, load_deploy
+from agents.bus.session import open_session
 from twotank_msgs import keys
 from twotank_msgs.keys import Stream
 

@@ -1,4 +1,4 @@
-"""Scenario files and their loader (agents.scenario, agents.core.config) and the scheduler kernel."""
+"""Scenario files and their loader (agents.loop.scenario, agents.core.config) and the scheduler kernel."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from agents.plant.model import coefficients, preset, steady_state
+from agents.kernels.plant.model import coefficients, preset, steady_state
 from agents.core.config import ConfigError, apply_overrides, parse_value
-from agents.scenario import SCENARIO_DIR, Inflow, Outlet, ReferenceProfile, find, load_scenario
-from agents.scheduler.kernel import Plateau, disturbance, plateaus, reference, table
+from agents.loop.scenario import SCENARIO_DIR, Inflow, Outlet, ReferenceProfile, find, load_scenario
+from agents.kernels.reference import Plateau, disturbance, plateaus, reference, table
 
 NOMINAL = (SCENARIO_DIR / "paper-nominal.toml").read_text(encoding="utf-8")
 FILES = sorted(SCENARIO_DIR.glob("*.toml"))

@@ -20,7 +20,7 @@ import time
 import pytest
 import zenoh
 
-from agents.runtime import secrets
+from agents.bus import secrets
 from agents.core.config import ConfigError
 from labnet import ROUTER_LAB, Router, client_config, free_port, lab_router_overrides, make_certs, wait_for
 from twotank_msgs import keys
@@ -176,7 +176,7 @@ def test_mutual_tls_needs_a_lab_client_certificate(lab, tmp_path):
 
 
 #: What test_each_role_puts_only_its_own_streams puts on: the stream keys, and the batch keys a
-#: lock-step run's agents also put their per-sample streams on (agents/runtime/feed.py):
+#: lock-step run's agents also put their per-sample streams on (agents/bus/feed.py):
 #: (key of a stream, the streams, what the watcher subscribes, the plant's probe stream).
 PUT_KEYS = {"stream": (keys.stream, tuple(Stream), keys.everything(RIG), Stream.EVENTS),
             "batch": (keys.batch, tuple(sorted(SAMPLED)), f"{keys.PREFIX}/{RIG}/{keys.BATCH}/*", Stream.LEVELS)}
@@ -282,13 +282,13 @@ def test_twotank_param_through_the_secure_router_operator_sets_monitor_cannot(la
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
     log = open(tmp / "param-controller.log", "wb")
     agent = subprocess.Popen(
-        [sys.executable, "-m", "agents.cli", "agent", "controller", "--config", str(REPO / "deploy" / "lab-secure.toml"),
+        [sys.executable, "-m", "agents.apps.cli", "agent", "controller", "--config", str(REPO / "deploy" / "lab-secure.toml"),
          "--connect", endpoint, "--set", f"zenoh.credentials={sdir}/{{kind}}.toml", "--set", f"zenoh.tls_ca={ca}"],
         cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
 
     def param(role: str, *args: str) -> subprocess.CompletedProcess:
         creds = role if "/" in role else sdir / f"{role}.toml"
-        return subprocess.run([sys.executable, "-m", "agents.cli", "param", *args, "--connect", endpoint, "--rig", "bench1",
+        return subprocess.run([sys.executable, "-m", "agents.apps.cli", "param", *args, "--connect", endpoint, "--rig", "bench1",
                                "--agent", "controller", "--credentials", str(creds), "--ca", str(ca),
                                "--timeout-s", "2"], cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
 
@@ -400,8 +400,8 @@ def test_router_configs_bound_sizes_as_the_codec_does():
     above twotank_msgs.MAX_BYTES on twotank/** and read no transport message above 1 MiB."""
     import json
 
-    from agents.runtime.deploy import ZenohConfig
-    from agents.runtime.session import SIZE_FILTER, zenoh_config
+    from agents.bus.deploy import ZenohConfig
+    from agents.bus.session import SIZE_FILTER, zenoh_config
     from twotank_msgs import MAX_BYTES
 
     confs = {p.name: zenoh.Config.from_file(str(p)) for p in sorted(ROUTER_LAB.parent.glob("*.json5"))}
@@ -437,7 +437,7 @@ def test_router_drops_payloads_above_the_size_bound(lab, tmp_path, config):
 
         port = free_port()
         ep = f"tcp/127.0.0.1:{port}"
-        proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "router", "--listen", ep], cwd=REPO,
+        proc = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "router", "--listen", ep], cwd=REPO,
                                 env=dict(os.environ, PYTHONPATH=str(REPO)), stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
         c = client_config(ep)

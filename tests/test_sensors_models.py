@@ -14,14 +14,14 @@ import msgspec
 import numpy as np
 import pytest
 
-from agents.controller import get
-from agents.controller import staircase as st
-from agents.plant import sensors
-from agents.plant.model import PlantParams, coefficients, preset
+from agents.kernels.laws import get
+from agents.kernels.laws import staircase as st
+from agents.kernels.plant import sensors
+from agents.kernels.plant.model import PlantParams, coefficients, preset
 from agents.core.config import ConfigError
-from agents.runtime.deploy import load_deploy
-from agents.scenario import Sensors, load_model_file, load_scenario
-from agents.simulate import load_trace, simulate, simulate_batch
+from agents.bus.deploy import load_deploy
+from agents.loop.scenario import Sensors, load_model_file, load_scenario
+from agents.loop.simulate import load_trace, simulate, simulate_batch
 
 ROOT = Path(__file__).resolve().parent.parent
 SHORT = ["duration_s=60", "controllers.staircase.step_s=10"]
@@ -29,7 +29,7 @@ SHORT = ["duration_s=60", "controllers.staircase.step_s=10"]
 
 def twotank(*args, cwd=ROOT, timeout=120):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=cwd, env=env,
+    return subprocess.run([sys.executable, "-m", "agents.apps.cli", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 

@@ -1,5 +1,5 @@
-"""The in-process closed loop (agents.simulate), `twotank simulate` as a real subprocess, and the
-summary.json it writes (agents.summary). Behaviour only; timings are in bench/bench_simulate.py."""
+"""The in-process closed loop (agents.loop.simulate), `twotank simulate` as a real subprocess, and the
+summary.json it writes (agents.core.summary). Behaviour only; timings are in bench/bench_simulate.py."""
 
 from __future__ import annotations
 
@@ -13,13 +13,13 @@ import msgspec
 import numpy as np
 import pytest
 
-from agents import simulate as S
-from agents.controller import LAWS
-from agents.plant import model as plant_model
+from agents.loop import simulate as S
+from agents.kernels.laws import LAWS
+from agents.kernels.plant import model as plant_model
 from agents.core.config import ConfigError
-from agents.scenario import SCENARIO_DIR, load_scenario
-from agents.scheduler import kernel as sched
-from agents.summary import build_run_entry, format_table, read_summary, write_summary
+from agents.loop.scenario import SCENARIO_DIR, load_scenario
+from agents.kernels import reference as sched
+from agents.core.summary import build_run_entry, format_table, read_summary, write_summary
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = sorted(f.stem for f in SCENARIO_DIR.glob("*.toml"))
@@ -27,9 +27,9 @@ PLATEAU_KEYS = {"r_cm", "rise_time_s", "overshoot_pct", "steady_error_pct", "ram
 
 
 def twotank(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
-    """`twotank ARGS...` as a real subprocess (python -m agents.cli), from the repository root."""
+    """`twotank ARGS...` as a real subprocess (python -m agents.apps.cli), from the repository root."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=ROOT, env=env,
+    return subprocess.run([sys.executable, "-m", "agents.apps.cli", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -201,7 +201,7 @@ def test_batch_equals_single_runs(law):
 
 
 def test_batch_variant_is_the_single_runs_result_and_trace_file(tmp_path):
-    """One result type for a run (agents.trace.RunResult): variant i of a batch with trace and
+    """One result type for a run (agents.core.trace.RunResult): variant i of a batch with trace and
     metrics is the RunResult simulate gives for it — u, u_applied and metrics included — and both
     write the same trace file."""
     sc = load_scenario("paper-nominal", ["duration_s=100"])

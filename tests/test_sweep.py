@@ -13,17 +13,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents import simulate as SIM
-from agents.controller import get as get_law
-from agents.metrics.kernel import MetricsKernel
-from agents.plant import model as plant_model
-from agents.plant.safety import Safety, SafetyRules
+from agents.loop import simulate as SIM
+from agents.kernels.laws import get as get_law
+from agents.kernels.metrics import MetricsKernel
+from agents.kernels.plant import model as plant_model
+from agents.kernels.plant.safety import Safety, SafetyRules
 from agents.core.config import ConfigError
-from agents.scenario import load_scenario
-from agents.scheduler.kernel import plateaus
-from agents.sweep import app, spec as S
-from agents.sweep.kernel import run_block
-from agents.sweep.metrics import BatchMetrics, from_metrics
+from agents.loop.scenario import load_scenario
+from agents.kernels.reference import plateaus
+from agents.apps.sweep import app, spec as S
+from agents.loop.batch import run_block
+from agents.kernels.batchmetrics import BatchMetrics, from_metrics
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -74,7 +74,7 @@ def test_sweep_block_equals_simulate_bit_for_bit(law):
 
 @pytest.mark.parametrize("case", ["u_max_v", "overflow"])
 def test_sweep_block_equals_simulate_with_safety_limits_and_an_overflow_trip(case):
-    """The sweep's plant side is the Safety kernel through agents.loop's step, as simulate's: with a
+    """The sweep's plant side is the Safety kernel through agents.loop.step's step, as simulate's: with a
     non-default [safety] pump range (commands clamped to [0.5, 7.5] V), and when the overflow
     interlock trips (11-12 V open loop past a 25 cm interlock), a variant equals simulate with the
     same limits, bit for bit."""
@@ -293,7 +293,7 @@ def test_twotank_sweep_writes_tables_and_is_the_same_on_one_or_two_workers(tmp_p
     outs = {}
     for w in (1, 2):
         out = tmp_path / f"out{w}"
-        cmd = [sys.executable, "-m", "agents.cli", "sweep", str(spec), "--out", str(out), "--workers", str(w)]
+        cmd = [sys.executable, "-m", "agents.apps.cli", "sweep", str(spec), "--out", str(out), "--workers", str(w)]
         if w == 1:
             cmd.append("--no-figures")
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT, env=_env(tmp_path))
@@ -326,7 +326,7 @@ def test_twotank_sweep_writes_tables_and_is_the_same_on_one_or_two_workers(tmp_p
 
 def test_twotank_sweep_bad_spec_exits_2_naming_the_field(tmp_path):
     spec = write_spec(tmp_path, BASE + "block = 0\n")
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "sweep", str(spec), "--out", str(tmp_path / "o")],
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "sweep", str(spec), "--out", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=60, cwd=ROOT, env=_env(tmp_path))
     assert p.returncode == 2 and "block" in p.stderr and "Traceback" not in p.stderr
 
@@ -344,7 +344,7 @@ def test_twotank_sweep_on_a_dask_cluster_gives_the_local_table(tmp_path):
         addr = cluster.scheduler_address
         assert addr.startswith("tcp://127.0.0.1:")
         remote = tmp_path / "dask"
-        p = subprocess.run([sys.executable, "-m", "agents.cli", "sweep", str(spec), "--out", str(remote),
+        p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "sweep", str(spec), "--out", str(remote),
                             "--no-figures", "--scheduler", addr], capture_output=True, text=True, timeout=120,
                            cwd=ROOT, env=_env(tmp_path))
         assert p.returncode == 0, p.stderr

@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.controller.backstepping import ki_bound
-from agents.plant.model import coefficients
+from agents.kernels.laws.backstepping import ki_bound
+from agents.kernels.plant.model import coefficients
 from agents.core.config import ConfigError
-from agents.runtime.deploy import load_deploy
-from agents.scenario import load_scenario
-from agents.sweep import spec as S
-from agents.sweep import tune as T
+from agents.bus.deploy import load_deploy
+from agents.loop.scenario import load_scenario
+from agents.apps.sweep import spec as S
+from agents.apps.sweep import tune as T
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -54,7 +54,7 @@ def test_twotank_tune_writes_a_gains_file_scenarios_deploys_and_sweeps_take(tmp_
     env = dict(os.environ, XDG_CONFIG_HOME=str(tmp_path / "c"), XDG_DATA_HOME=str(tmp_path / "d"),
                XDG_CACHE_HOME=str(tmp_path / "k"))
     gains = tmp_path / "gains" / "ibc.toml"
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "tune", "ibc", "--scenario", "experiment-external",
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "tune", "ibc", "--scenario", "experiment-external",
                         "--set", "duration_s=80", "--budget", "8", "--plants", "2", "--holdout", "3",
                         "--popsize", "4", "--out", str(gains)], capture_output=True, text=True, timeout=120,
                        cwd=ROOT, env=env)

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.launcher import free_port
-from agents.recorder.rrd import read_series
+from agents.apps.launcher import free_port
+from agents.shells.recorder.rrd import read_series
 from labnet import wait_for
 from nominal_realtime import fetch_http, nominal_run
 from procs import stop
@@ -90,7 +90,7 @@ def test_view_web_serves_page_and_recording_on_127_0_0_1_only(tmp_path, env):
     rrd, _ = record(tmp_path, synthetic_bus(("r1",), 300), ("r1",))
     web = free_port()
     grpc = free_port()
-    view = subprocess.Popen([sys.executable, "-m", "agents.cli", "view", str(rrd), "--web", f"127.0.0.1:{web}",
+    view = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "view", str(rrd), "--web", f"127.0.0.1:{web}",
                              "--grpc-port", str(grpc)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     saver = None
@@ -119,11 +119,11 @@ def test_view_web_serves_page_and_recording_on_127_0_0_1_only(tmp_path, env):
 
 
 def test_view_refuses_what_it_cannot_serve(tmp_path, env):
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "view", str(tmp_path), "--web", "127.0.0.1:1"],
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "view", str(tmp_path), "--web", "127.0.0.1:1"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
     assert p.returncode == 2 and "no .rrd in this directory" in p.stderr
     (tmp_path / "x.rrd").write_bytes(b"")
-    p = subprocess.run([sys.executable, "-m", "agents.cli", "view", str(tmp_path / "x.rrd"), "--web", "nohost"],
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "view", str(tmp_path / "x.rrd"), "--web", "nohost"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
     assert p.returncode == 2 and "--web 'nohost': expected HOST:PORT" in p.stderr
 

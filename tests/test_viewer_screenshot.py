@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.recorder import mapping
-from agents.recorder.rrd import RrdWriter
+from agents.shells.recorder import mapping
+from agents.shells.recorder.rrd import RrdWriter
 from twotank_msgs import Levels, Metrics, Pump, Reference, keys, encode
 from twotank_msgs.keys import Stream
 

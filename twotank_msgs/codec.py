@@ -52,7 +52,7 @@ MAX_BYTES = max(MAX_BYTES_OF.values())
 
 #: A Batch (``twotank/<rig>/batch/<stream>``) is at most MAX_BYTES, as any message (the routers'
 #: size filter applies to it too), and holds at most MAX_BATCH_ITEMS messages. A sender starts a new
-#: one before either bound (agents.runtime.feed).
+#: one before either bound (agents.bus.feed).
 MAX_BATCH_ITEMS = 4096
 
 _encoder = msgspec.msgpack.Encoder()

@@ -109,7 +109,7 @@ class PlateauMetrics(msgspec.Struct, kw_only=True, frozen=True):
 
 class DisturbanceMetrics(msgspec.Struct, kw_only=True, frozen=True):
     """Figures of one disturbance: peak deviation of h1 from its pre-disturbance tracking (cm) and
-    rejection time (s); see agents.metrics.kernel for the definitions."""
+    rejection time (s); see agents.kernels.metrics for the definitions."""
 
     kind: str
     t_start_s: float

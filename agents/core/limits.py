@@ -1,7 +1,7 @@
 """The pump's physical limits and the plant side's safety limits (the deploy file's ``[safety]``).
 
-Written once here: the safety kernel (:mod:`agents.plant.safety`), the laws' default clamp
-(:class:`agents.controller.base.LawGains`), the closed loop (:mod:`agents.simulate`) and the rig
+Written once here: the safety kernel (:mod:`agents.kernels.plant.safety`), the laws' default clamp
+(:class:`agents.kernels.laws.base.LawGains`), the closed loop (:mod:`agents.loop.simulate`) and the rig
 bridge read them from this module.
 """
 
@@ -20,7 +20,7 @@ PUMP_MAX_MV = int(PUMP_MAX_V * 1000)
 
 
 class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """The plant side's safety rules (see :mod:`agents.plant.safety`).
+    """The plant side's safety rules (see :mod:`agents.kernels.plant.safety`).
 
     u_min_v, u_max_v: the pump's range, V (commands are clamped into it).
     overflow_cm: interlock level: above it (either tank) the pump is held at 0 ...

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Build the board simulator (boardsim/twotank_boardsim.c): the firmware's .elf in simavr as an
 # ATmega2560 at 16 MHz, UART0 on a pty, ADC0/ADC1 and pin 9 over stdin/stdout to the plant process
-# (agents/rig/boardsim.py; `twotank emulate-rig --firmware ELF`, deploy/rig-firmware.toml).
+# (agents/hardware/boardsim.py; `twotank emulate-rig --firmware ELF`, deploy/rig-firmware.toml).
 #
 # Toolchain (Debian): apt-get install gcc pkg-config simavr libsimavr-dev libsimavrparts1 libelf-dev
 # Environment:

@@ -1,0 +1,219 @@
+"""``twotank identify RECORDING... [--out FILE.toml] [--fit NAMES]``: a rig's model from its recordings.
+
+Reads the recordings (:mod:`agents.apps.identify.recording`: run directories or .mcap archives, from
+simulation, the emulated rig or the real rig; several are fitted together), fits the physical
+parameters by nonlinear least squares on the simulation error (:mod:`agents.apps.identify.fit`), prints
+the table (parameter, prior, identified, 95 % interval; residual RMS on the fitted part and on the
+held-out part of each recording), writes the model file (a TOML usable wherever a preset is:
+``[model] file = ...``, ``--set model.file=...``, ``[[rigs]] model = ...``) and the fit report
+(:mod:`agents.apps.identify.report`: PNG + CSV) next to the first recording.
+
+A parameter the recordings do not determine (interval wider than ``--max-interval`` of its value)
+is named with the reason, and no model file is written (exit status 3) unless ``--force``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import math
+import sys
+from pathlib import Path
+
+import msgspec
+
+from agents.core.config import ConfigError
+from agents.apps.identify import report
+from agents.apps.identify.fit import FitError, fit
+from agents.kernels.identify import DEFAULT_FIT, PARAMS, Physical, physical_of, plant_of
+from agents.apps.identify.recording import RecordingError, read
+from agents.kernels.plant.model import preset
+from agents.loop.scenario import load_model_file
+
+EXIT_NOT_IDENTIFIED = 3
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return json.dumps(str(v), ensure_ascii=False)
+
+
+def model_file_text(res, sources: list[str]) -> str:
+    """The model file of a fit: the identified plant (every PlantParams field, written plainly: the
+    effective outlet diameters, scale factors 1) and an ``[identification]`` table with the figures."""
+    p = plant_of(res.identified, res.prior_params)
+    ph = res.identified
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    lines = [
+        f"# Model file written by `twotank identify` at {stamp} from:",
+        *[f"#   {s}" for s in sources],
+        "# Use it wherever a preset goes: [model] file = \"THIS.toml\" (scenario; relative to the scenario file),",
+        "# `--set model.file=THIS.toml` (relative to the working directory), `model = \"THIS.toml\"` in a deploy",
+        "# file's [[rigs]] entry (relative to the deploy file), or [plant] file = ... for a simulated twin.",
+        f"description = {_toml_value(f'identified from {len(res.fits)} recording(s): ' + ', '.join(sources))}",
+    ]
+    notes = {"Kp_cm3_s_V": f"pump constant, cm³/(s·V) (fitted: {'yes' if 'Kp' in res.names else 'no, the prior'})",
+             "d1_cm": f"effective tank-1 outlet diameter: area s1 = {ph.s1:.6g} cm² (fitted: {'yes' if 's1' in res.names else 'no, the prior'})",
+             "d2_cm": f"effective tank-2 outlet diameter: area s2 = {ph.s2:.6g} cm² (fitted: {'yes' if 's2' in res.names else 'no, the prior'})"}
+    for f, v in msgspec.structs.asdict(p).items():
+        lines.append(f"{f} = {_toml_value(float(v))}" + (f"    # {notes[f]}" if f in notes else ""))
+    lines += ["", "[identification]      # what the fit found (informational: the laws read the fields above)",
+              f"method = {_toml_value(res.method)}",
+              f"recordings = {_toml_value(sources)}",
+              f"fitted = {_toml_value(list(res.names))}",
+              f"holdout_fraction = {_toml_value(float(res.holdout))}"]
+    for nm in PARAMS:
+        v = getattr(ph, nm)
+        key = {"Kp": "Kp_cm3_s_V", "s1": "s1_cm2", "s2": "s2_cm2", "dead_zone": "dead_zone_v",
+               "offset1": "offset1_cm", "offset2": "offset2_cm"}[nm]
+        lines.append(f"{key} = {_toml_value(float(v))}")
+        if nm in res.names:
+            lines.append(f"{key}_ci95 = {_toml_value(float(res.ci95[nm]))}")
+            lines.append(f"{key}_prior = {_toml_value(float(getattr(res.prior, nm)))}")
+    lines.append(f"rms_fit_cm = {_toml_value(float(res.rms_cm))}")
+    for i, f in enumerate(res.fits):
+        if f.rms_holdout_cm is not None:
+            lines.append(f"rms_holdout_h1_cm_{i} = {_toml_value(float(f.rms_holdout_cm[0]))}")
+            lines.append(f"rms_holdout_h2_cm_{i} = {_toml_value(float(f.rms_holdout_cm[1]))}")
+    lines.append(f"not_identified = {_toml_value(sorted(res.not_identified))}")
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(v: float, unit_digits: int = 5) -> str:
+    return "—" if v is None else (f"{v:.{unit_digits}g}" if math.isfinite(v) else "∞")
+
+
+def table(res) -> list[str]:
+    """The printed table: one line per fitted parameter, then the residuals per recording."""
+    rows = [("parameter", "prior", "identified", "95 % interval")]
+    for nm in res.names:
+        info = PARAMS[nm]
+        half = res.ci95[nm]
+        v = res.value(nm)
+        rel = f" (± {100 * half / abs(v):.2f} %)" if info.relative and math.isfinite(half) and v else ""
+        flag = "   NOT IDENTIFIED" if nm in res.not_identified else ""
+        rows.append((f"{nm}: {info.what} ({info.unit})", _fmt(getattr(res.prior, nm)), _fmt(v),
+                     f"± {_fmt(half, 3)}{rel}{flag}"))
+    w = [max(len(r[i]) for r in rows) for i in range(4)]
+    out = ["  ".join(c.ljust(w[i]) if i == 0 else c.rjust(w[i]) if i < 3 else c for i, c in enumerate(r)).rstrip()
+           for r in rows]
+    out.insert(1, "-" * len(out[0]))
+    out.append("")
+    out.append(f"residual RMS, fitted part (all recordings, both tanks): {res.rms_cm:.4f} cm")
+    for f in res.fits:
+        rec = f.recording
+        t_h = f.k_holdout * rec.ts_s
+        held = (f"held-out fit (t ≥ {t_h:g} s): h1 {f.rms_holdout_cm[0]:.4f} cm, h2 {f.rms_holdout_cm[1]:.4f} cm"
+                if f.rms_holdout_cm else "no held-out part (--holdout 0)")
+        out.append(f"  {rec.label()}: {rec.duration_s:g} s; fitted part h1 {f.rms_fit_cm[0]:.4f} cm, "
+                   f"h2 {f.rms_fit_cm[1]:.4f} cm; {held}")
+    for f in res.fits:
+        u = f.recording.u
+        stops = int(((u[1:] == 0.0) & (u[:-1] > 0.0)).sum())
+        if stops:
+            out.append(f"  warning: {f.recording.label()}: the pump was stopped {stops} time(s) during the run "
+                       f"(the plant side's watchdog or interlock: a late controller, a stalled host); the fit "
+                       f"takes the input as applied, sample by sample, but a stop shorter or longer than a "
+                       f"sample, or a host stall that stretched the board's clock, is model error: record "
+                       f"again on a quieter host if the residuals show it")
+    if res.correlations:
+        out.append("correlations of the estimates: " + ", ".join(f"{k} {v:+.3f}" for k, v in res.correlations.items()))
+    return out
+
+
+def _parse_fixed(items: list[str]) -> dict[str, float]:
+    out = {}
+    for it in items:
+        k, sep, v = it.partition("=")
+        if not sep or k.strip() not in PARAMS:
+            raise ValueError(f"--start {it!r}: expected NAME=VALUE with NAME one of {', '.join(PARAMS)}")
+        try:
+            out[k.strip()] = float(v)
+        except ValueError:
+            raise ValueError(f"--start {it!r}: {v!r} is not a number") from None
+    return out
+
+
+def cli(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(
+        prog="twotank identify", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Fit a rig's physical parameters (pump constant, outlet areas; optionally a pump dead "
+                    "zone and sensor offsets) to its recordings; print them with their 95 % intervals and "
+                    "the held-out fit; write a model file and a fit report.",
+        epilog="parameters (--fit): " + "; ".join(f"{n}: {i.what} ({i.unit})" for n, i in PARAMS.items())
+        + f"\ndefault --fit {','.join(DEFAULT_FIT)}. Method and choices: docs/identification.md.")
+    ap.add_argument("recordings", nargs="+", metavar="RECORDING",
+                    help="a run directory (summary.json + <rig>.npz, or an .mcap in it) or an .mcap archive")
+    ap.add_argument("--out", metavar="FILE.toml", help="the model file to write (default: model.toml next to "
+                    "the first recording)")
+    ap.add_argument("--fit", default=",".join(DEFAULT_FIT), metavar="NAMES",
+                    help=f"comma-separated parameters to fit (default {','.join(DEFAULT_FIT)})")
+    ap.add_argument("--prior", default="paper-fit", metavar="PRESET|FILE.toml",
+                    help="the starting point and the tanks' geometry: a preset or a model file (default paper-fit)")
+    ap.add_argument("--start", action="append", default=[], metavar="NAME=VALUE",
+                    help="start (or fix, if not fitted) a parameter at VALUE in its unit, e.g. dead_zone=0.5")
+    ap.add_argument("--rig", default=None, help="only this rig of each recording")
+    ap.add_argument("--holdout", type=float, default=0.25, metavar="FRACTION",
+                    help="last fraction of each recording kept out of the fit, to check it (default 0.25)")
+    ap.add_argument("--max-interval", type=float, default=5.0, metavar="PCT",
+                    help="a Kp/s1/s2 whose 95 %% half-width exceeds PCT %% of its value is not identified (default 5)")
+    ap.add_argument("--report", metavar="DIR", help="where the fit report goes (default: next to the model file)")
+    ap.add_argument("--force", action="store_true", help="write the model file even if a parameter is not identified")
+    args = ap.parse_args(argv)
+
+    try:
+        if not 0.0 <= args.holdout < 0.9:
+            raise FitError(f"--holdout must be in [0, 0.9), got {args.holdout!r}")
+        if args.prior.endswith(".toml") or Path(args.prior).exists():
+            prior = load_model_file(args.prior)
+        else:
+            prior = preset(args.prior)
+        fixed = _parse_fixed(args.start)
+        recs = read(args.recordings, args.rig)
+        names = tuple(n.strip() for n in args.fit.split(",") if n.strip())
+        start = Physical(**{**physical_of(prior)._asdict(), **fixed})
+        print(f"twotank identify: {len(recs)} recording(s), fitting {', '.join(names)} "
+              f"(simulation error; last {100 * args.holdout:g} % of each held out)", file=sys.stderr, flush=True)
+        res = fit(recs, prior, names, holdout=args.holdout, start=start, max_rel_ci=args.max_interval / 100.0)
+    except ModuleNotFoundError as e:
+        print(f"twotank identify: needs scipy ({e}): pip install -e \".[identify]\"", file=sys.stderr)
+        return 2
+    except (RecordingError, FitError, ConfigError, ValueError) as e:
+        print(f"twotank identify: error: {e}", file=sys.stderr)
+        return 2
+    first = Path(args.recordings[0])
+    home = first if first.is_dir() else first.parent
+    out = Path(args.out) if args.out else home / "model.toml"
+    report_dir = Path(args.report) if args.report else out.parent
+    print("\n".join(table(res)))
+    if not res.success:
+        print(f"twotank identify: warning: the optimiser stopped without converging: {res.message}", file=sys.stderr)
+    written = report.write(res, report_dir, stem=out.stem)
+    print(f"fit report: {', '.join(str(p) for p in written)}")
+    if res.not_identified:
+        for why in res.not_identified.values():
+            print(f"twotank identify: not identified: {why}", file=sys.stderr)
+        if not args.force:
+            print(f"twotank identify: no model file written (a parameter is not identified; fit fewer with "
+                  f"--fit, record a longer or richer experiment, or --force)", file=sys.stderr)
+            return EXIT_NOT_IDENTIFIED
+    sources = [r.label() for r in recs]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(model_file_text(res, sources), encoding="utf-8")
+    print(f"wrote {out}   (use: --set model.file={out}, or model = \"...\" in a deploy file's [[rigs]])")
+    return EXIT_NOT_IDENTIFIED if res.not_identified else 0
+
+
+__all__ = ["cli", "model_file_text", "table"]

@@ -1,0 +1,163 @@
+"""The launcher's trace collection: every rig's streams as raw bytes (decoded only at the end), the
+agents' liveliness tokens, each plant's progress and the metrics agents' final figures.
+
+The samples wait in Zenoh FIFO channels (no Python work per sample: the launcher takes no CPU from
+the agents on the critical path) and :meth:`Collector.drain` moves them into bounded lists every
+50 ms. Bounds: MAX_TRACE_BYTES of raw payload for the trace (every rig, every stream),
+MAX_EVENT_BYTES for the events; beyond, and for a payload larger than its stream's decoder accepts,
+samples are dropped and counted per ``<rig>/<stream>``. In a lock-step run whose observers read
+batches (:mod:`agents.bus.feed`), the per-sample streams come from their batch keys, each batch
+unpacked into its messages as they went alone on the stream's key.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import zenoh
+
+from agents.apps.launcher.topology import LAUNCHER, Key
+from twotank_msgs import keys
+from twotank_msgs.codec import MAX_BYTES_OF, BadMessage, BatchDecoder, Decoder
+from twotank_msgs.keys import SAMPLED, Stream
+
+MAX_TRACE_BYTES = 512 << 20  #: raw payload bytes of the trace the launcher keeps (every rig, every stream)
+MAX_EVENT_BYTES = 32 << 20  #: and of the events
+CHANNEL_DEPTH = 1_000_000  #: samples a stream's FIFO channel holds between two drains
+FINAL_METRICS_WAIT_S = 3.0  #: after the last sample, how long to wait for the metrics agents' final figures
+
+#: The streams of each rig the launcher collects.
+STREAMS = (Stream.LEVELS, Stream.REFERENCE, Stream.PUMP, Stream.CONTROLLER, Stream.METRICS, Stream.EVENTS,
+           Stream.OPERATOR)
+
+
+def decode_all(raw: list[bytes], stream: str) -> list:
+    """The messages of ``raw`` payloads of ``stream`` that decode (the others are skipped)."""
+    dec, out = Decoder(stream), []
+    for b in raw:
+        try:
+            out.append(dec.decode(b))
+        except BadMessage:
+            pass
+    return out
+
+
+class Collector:
+    """Raw samples of every rig's streams (``raw[(rig, stream)]``, ``events``), kept as bytes;
+    liveliness (``alive``: agents up now, ``gone``: tokens lost, in order); ``progress``: the
+    highest levels seq per rig (-1: none yet); ``final_metrics``: each rig's final Metrics payload;
+    ``event_rigs``: the rig of each of ``events``."""
+
+    def __init__(self, rigs: list[str]):
+        self.raw: dict[tuple[str, str], list[bytes]] = {}
+        self.events: list[bytes] = []
+        self.event_rigs: list[str] = []  #: the rig (key) of each of ``events``
+        self.alive: set[Key] = set()
+        self.gone: list[Key] = []
+        self.progress: dict[str, int] = {r: -1 for r in rigs}
+        self.final_metrics: dict[str, bytes] = {}
+        self.channels: list[tuple[str, str, Any]] = []
+        self._batches: dict[str, BatchDecoder] = {}  #: stream -> its batch decoder, for the channels on batch keys
+        self.lock = threading.Lock()
+        self.bytes = {"trace": 0, "events": 0}  #: raw payload bytes kept
+        self.limit = {"trace": MAX_TRACE_BYTES, "events": MAX_EVENT_BYTES}
+        self.dropped: dict[str, int] = {}  #: "<rig>/<stream>" -> samples not kept (bound reached, oversized)
+        self.finished: set[Key] = set()  #: recorders whose ``recorder.finished`` event is in, (rig, name)
+        self._levels, self._metrics, self._events = Decoder("levels"), Decoder("metrics"), Decoder("events")
+
+    def listen(self, session: zenoh.Session, rigs: list[str], batched: bool = False) -> list[Any]:
+        """Subscribe to every rig's :data:`STREAMS` (``batched``: the per-sample ones on their batch
+        keys) and to every liveliness token, then declare the launcher's token on each rig (the
+        plants wait for it: nothing is missed); the declarations."""
+        decls: list[Any] = []
+        if batched:
+            self._batches = {s.value: BatchDecoder(s) for s in STREAMS if s in SAMPLED}
+        for rig in rigs:
+            for s in STREAMS:
+                key = (keys.batch if s.value in self._batches else keys.stream)(rig, s)
+                sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_DEPTH))
+                decls.append(sub)
+                self.channels.append((rig, s.value, sub))
+        decls.append(session.liveliness().declare_subscriber(keys.alive_all("*"), self.on_alive, history=True))
+        for rig in rigs:
+            decls.append(session.liveliness().declare_token(keys.alive(rig, LAUNCHER)))
+        return decls
+
+    def drain(self) -> None:
+        """Move what the channels hold into the raw lists (within the byte bounds); update the
+        progress and the final metrics."""
+        for rig, stream, sub in self.channels:
+            got = self._take(rig, stream, sub)
+            if not got:
+                continue
+            (self.events if stream == "events" else self.raw.setdefault((rig, stream), [])).extend(got)
+            if stream == "events":
+                self.event_rigs.extend([rig] * len(got))
+            try:
+                self._note(rig, stream, got)
+            except BadMessage:
+                pass
+
+    def _take(self, rig: str, stream: str, sub) -> list[bytes]:
+        """The payloads waiting in ``sub``'s channel that fit the bounds (the others counted as dropped)."""
+        pool = "events" if stream == "events" else "trace"
+        cap, limit = MAX_BYTES_OF[stream], self.limit[pool]
+        got, lost = [], 0
+        bdec = self._batches.get(stream)
+        while (smp := sub.try_recv()) is not None:
+            if bdec is None:
+                payloads = (smp.payload.to_bytes(),)
+            else:
+                try:
+                    payloads = [bytes(item) for item in bdec.decode(smp.payload.to_bytes())]
+                except BadMessage:
+                    lost += 1
+                    continue
+            for b in payloads:
+                if len(b) > cap or self.bytes[pool] + len(b) > limit:
+                    lost += 1
+                    continue
+                self.bytes[pool] += len(b)
+                got.append(b)
+        if lost:
+            self.dropped[f"{rig}/{stream}"] = self.dropped.get(f"{rig}/{stream}", 0) + lost
+        return got
+
+    def _note(self, rig: str, stream: str, got: list[bytes]) -> None:
+        if stream == "levels":
+            self.progress[rig] = max(self.progress[rig], max(self._levels.decode(b).seq for b in got[-3:]))
+        elif stream == "metrics":
+            for b in got:
+                if self._metrics.decode(b).final:
+                    self.final_metrics[rig] = b
+        elif stream == "events":
+            for b in got:
+                if b"recorder.finished" in b:
+                    try:
+                        ev = self._events.decode(b)
+                    except BadMessage:
+                        continue
+                    if ev.kind == "recorder.finished":
+                        self.finished.add((rig, ev.source))
+
+    def on_alive(self, sample) -> None:
+        """The liveliness subscriber's callback: a token up or gone (``twotank/<rig>/alive/<name>``)."""
+        try:
+            rig, _, name = keys.parse(str(sample.key_expr))
+        except ValueError:
+            return
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add((rig, name))
+            else:
+                self.alive.discard((rig, name))
+                self.gone.append((rig, name))
+
+    def gone_since(self, n: int) -> tuple[list[Key], int]:
+        """The tokens lost after the first ``n``, and how many are lost in all."""
+        with self.lock:
+            return self.gone[n:], len(self.gone)
+
+    def raw_of(self, rig: str, stream: str) -> list[bytes]:
+        return self.raw.get((rig, stream), [])

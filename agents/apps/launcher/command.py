@@ -1,0 +1,89 @@
+"""``twotank run``'s command line: parse, check the deploy file and ``--out`` before anything
+starts (exit 2 naming what is wrong), run, print the comparison table."""
+
+from __future__ import annotations
+
+import argparse
+import getpass
+import os
+import sys
+from pathlib import Path
+
+from agents.core.config import ConfigError, read_toml
+from agents.apps.launcher.lab import run
+from agents.bus.deploy import load_deploy
+from agents.loop.scenario import absolute_file_overrides
+from agents.core.summary import default_out_dir, format_table, read_summary
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="twotank run",
+        description="Start a router and every agent of a deploy file (each its own process), run the "
+                    "scenario to its end, write DIR/summary.json (as twotank simulate does), DIR/<rig>.npz "
+                    "and DIR/events.jsonl.")
+    ap.add_argument("deploy", metavar="DEPLOY.toml", help="a deploy file (deploy/*.toml)")
+    ap.add_argument("--out", metavar="DIR", help="output directory (default runs/<deploy>-<timestamp>/)")
+    ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
+                    help="override a deploy field (mode=realtime, rigs.0.agents.controller.law=\"bc\") or, "
+                         "for any other key, a scenario field (duration_s=20); repeatable")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--host", metavar="HOST", default=None,
+                    help="a lab across hosts: start only the agents whose `host` is HOST and supervise every "
+                         "agent of the deploy file (tokens, trace, summary.json); default: start them all here")
+    ap.add_argument("--no-table", action="store_true", help="do not print the comparison table at the end")
+    ap.add_argument("--operator", metavar="NAME", default=default_operator(),
+                    help="who runs it, in the run's manifest (default: $USER, else the login name)")
+    ap.add_argument("--note", action="append", default=[], dest="notes", metavar="TEXT",
+                    help="a note for the run's manifest (what, why, what was special); repeatable")
+    return ap
+
+
+def cli(argv: list[str]) -> int:
+    """``twotank run``: see ``twotank run --help``; the exit code of :func:`agents.apps.launcher.lab.run`."""
+    args = parser().parse_args(argv)
+    # model files given on the command line are relative to this directory; the agents run elsewhere
+    args.overrides = absolute_file_overrides(args.overrides)
+    try:
+        not_a_scenario(args.deploy)
+        loaded = load_deploy(args.deploy, args.overrides)
+        if args.out:
+            check_out_dir(Path(args.out))
+    except ConfigError as e:
+        print(f"twotank run: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else default_out_dir(Path(args.deploy).stem)
+    rc = run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host, operator=args.operator,
+             notes=args.notes, command=["twotank", "run", *argv])
+    if rc == 0 and not args.no_table and (out / "summary.json").is_file():
+        print(format_table(read_summary(out / "summary.json")))
+    return rc
+
+
+def default_operator() -> str:
+    """$USER, else the login name of the process (``getpass``), else "unknown"."""
+    try:
+        return os.environ.get("USER") or getpass.getuser()
+    except (OSError, KeyError):
+        return "unknown"
+
+
+def not_a_scenario(path: str) -> None:
+    """ConfigError saying so when ``path`` is a scenario file (what ``twotank simulate`` takes), not
+    a deploy file: it has a scenario's fields and no ``rigs``."""
+    doc = read_toml(path)
+    if "rigs" not in doc and ({"reference", "plant", "controllers"} & set(doc) or "name" in doc):
+        raise ConfigError(f"{path} is a scenario file, not a deploy file: run it in one process with "
+                          f"`twotank simulate {path}`, or distributed with a deploy file that names it "
+                          f"(scenario = \"{Path(path).stem}\"; e.g. deploy/paper-nominal.toml)")
+
+
+def check_out_dir(out: Path) -> None:
+    """ConfigError when ``--out`` already holds files: a second run would mix its files with the
+    first's (recordings get .1 names, the summary is overwritten). An empty directory is fine."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        held = sorted(p.name for p in out.iterdir())[:4]
+        raise ConfigError(f"--out {out} is not empty (it holds {', '.join(held)}{', ...' if len(held) == 4 else ''}): "
+                          f"give a new directory, or leave --out out for a fresh runs/<deploy>-<time>/")

@@ -1,0 +1,262 @@
+"""What a ``twotank run`` leaves in its directory, whatever its end: ``summary.json`` (the file
+``twotank simulate`` writes, :mod:`agents.core.summary`, with the run's own sections), one trace per rig
+``<rig>.npz`` (:mod:`agents.core.trace`) and ``events.jsonl``; and the lines on stderr that say so.
+
+The trace's ``u`` is what the plant applied (``u_applied`` of the levels), its ``u_cmd`` the rig's
+controller's commands; commands from any other source are counted in the summary, never stored as
+the law's output. Metrics: the final ones of the rig's metrics agent when the run completed, else
+computed from the captured prefix of the trace (samples 0..m-1 with their levels and reference);
+computed from the trace with the operator-marked disturbance times when any was marked (each
+disturbance says which times it used: ``time_source``, :mod:`agents.kernels.marks`). The run's
+manifest (:mod:`agents.bus.manifest`) goes into summary.json with the firmware the boards reported.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import msgspec
+import numpy as np
+
+from agents.apps.launcher.collector import FINAL_METRICS_WAIT_S, Collector, decode_all
+from agents.kernels import marks
+from agents.shells.recorder.recover import mcap_complete, rrd_complete
+from agents.bus.deploy import Loaded
+from agents.bus.manifest import firmware_of, with_firmware
+from agents.loop.simulate import compute_metrics
+from agents.core.summary import build_run_entry, write_summary
+from agents.core.trace import RunResult, save_trace
+from twotank_msgs.codec import BadMessage, Decoder
+from twotank_msgs.messages import Metrics
+
+
+@dataclass
+class Commands:
+    """The pump commands of a rig: by_source counts every source's; unexpected those not from
+    ``source`` (the rig's controller agent), counted, never taken as the law's output."""
+
+    source: str
+    by_source: dict[str, int] = field(default_factory=dict)
+    unexpected: int = 0
+
+
+def _by_seq(col: Collector, rig: str, stream: str) -> dict[int, Any]:
+    """The decoded messages of ``rig``'s ``stream`` by seq (the last copy of a seq wins)."""
+    return {m.seq: m for m in decode_all(col.raw_of(rig, stream), stream)}
+
+
+def build_trace(col: Collector, rig: str, n: int, controller: str | None = None) -> tuple[RunResult, dict, Commands]:
+    """(trace, missing, commands) from the collected samples of ``rig``: t, h1, h2, r over
+    k = 0..N; u over k = 0..N-1, what the plant applied over [t_k, t_k+1) (``u_applied`` of levels
+    k+1); u_cmd the commands of ``controller`` (a pump message's ``source``; None: any), by seq;
+    the internals the controller reported. ``missing``: per stream, the seqs not captured."""
+    lv, rf, ct = (_by_seq(col, rig, s) for s in ("levels", "reference", "controller"))
+    pumps = decode_all(col.raw_of(rig, "pump"), "pump")
+    cmds = Commands(controller or "")
+    for m in pumps:
+        cmds.by_source[m.source] = cmds.by_source.get(m.source, 0) + 1
+    cmds.unexpected = sum(c for s, c in cmds.by_source.items() if controller is not None and s != controller)
+    pu = {m.seq: m for m in pumps if controller is None or m.source == controller}
+    missing = {"levels": [k for k in range(n + 1) if k not in lv], "reference": [k for k in range(n + 1) if k not in rf],
+               "pump": [k for k in range(n) if k not in pu]}
+    nan = float("nan")
+    law = next(iter(ct.values())).law if ct else ""
+    names = list((ct[0] if 0 in ct else next(iter(ct.values()))).internals) if ct else []
+    res = RunResult(
+        scenario="", law=law,
+        t=np.array([lv[k].t if k in lv else nan for k in range(n + 1)]),
+        h1=np.array([lv[k].h1 if k in lv else nan for k in range(n + 1)]),
+        h2=np.array([lv[k].h2 if k in lv else nan for k in range(n + 1)]),
+        r=np.array([rf[k].r if k in rf else nan for k in range(n + 1)]),
+        u=np.array([lv[k + 1].u_applied if k + 1 in lv else nan for k in range(n)]),
+        internals={nm: np.array([ct[k].internals.get(nm, nan) if k in ct else nan for k in range(n)]) for nm in names},
+        u_cmd=np.array([pu[k].u if k in pu else nan for k in range(n)]))
+    return res, missing, cmds
+
+
+def captured_prefix(res: RunResult, n: int) -> int:
+    """How many samples k = 0.. have their levels k and k+1 and reference k in the trace: the span
+    metrics can be computed over (n for a complete run)."""
+    ok = np.isfinite(res.h1[1:n + 1]) & np.isfinite(res.h1[:n]) & np.isfinite(res.r[:n]) & np.isfinite(res.u[:n])
+    bad = np.flatnonzero(~ok)
+    return int(bad[0]) if bad.size else n
+
+
+def event_counts(raw: list[bytes]) -> dict[str, dict[str, int]]:
+    """Per event kind: how many were published, and how many their sources suppressed (the
+    ``suppressed`` counts of the per-kind rate limit, agents.bus.events)."""
+    out: dict[str, dict[str, int]] = {}
+    for ev in decode_all(raw, "events"):
+        c = out.setdefault(ev.kind, {"published": 0, "suppressed": 0})
+        c["published"] += 1
+        s = ev.data.get("suppressed", 0)
+        c["suppressed"] += s if isinstance(s, int) and not isinstance(s, bool) else 0
+    return dict(sorted(out.items()))
+
+
+def recording_files(out: Path, since: float) -> dict[str, bool]:
+    """The .rrd / .mcap files the run's recorders wrote under ``out`` (modified after ``since``,
+    a time.time()), and whether each has its footer."""
+    files = {}
+    for f in sorted(out.glob("*.rrd")) + sorted(out.glob("*.mcap")):
+        try:
+            if f.stat().st_mtime < since:
+                continue
+        except OSError:
+            continue
+        files[f.name] = rrd_complete(f) if f.suffix == ".rrd" else mcap_complete(f)
+    return files
+
+
+def write_events(path: Path, raw: list[bytes]) -> None:
+    """``events.jsonl``: one JSON object per event that decodes, in the order received."""
+    with open(path, "wb") as f:
+        for ev in decode_all(raw, "events"):
+            f.write(msgspec.json.encode(ev) + b"\n")
+
+
+def _rig_metrics(loaded: Loaded, col: Collector, rig: str, res: RunResult, m: int, status: str):
+    """The rig's final Metrics: its metrics agent's on a completed run (unless that agent joined
+    mid-run), else computed from the first ``m`` samples of the trace."""
+    scen = loaded.scenarios[rig]
+    metrics = None
+    if rig in col.final_metrics and status == "completed":
+        metrics = Decoder("metrics").decode(col.final_metrics[rig])
+        if metrics.from_seq:  # a metrics agent that joined mid-run: the trace has it all
+            print(f"twotank run: rig {rig}: the metrics agent's figures start at sample "
+                  f"{metrics.from_seq} (partial); the summary's are computed from the trace", file=sys.stderr)
+            metrics = None
+    elif status == "completed" and loaded.find_kind(rig, "metrics") is not None:
+        print(f"twotank run: rig {rig}: no final metrics from its metrics agent within "
+              f"{FINAL_METRICS_WAIT_S:g} s of the last sample; the summary's are computed from the trace",
+              file=sys.stderr)
+    if metrics is None:
+        metrics = Metrics(t=m * scen.ts_s, seq=m) if m < 2 else \
+            compute_metrics(scen, res.t[:m], res.h1[:m], res.h2[:m], res.r[:m], res.u[:m])
+    return metrics
+
+
+def rig_events(col: Collector, kind: str) -> list[tuple[str, Any]]:
+    """(rig, Event) of every collected event of ``kind``, in arrival order."""
+    dec, out = Decoder("events"), []
+    for rig, b in zip(col.event_rigs, col.events):
+        try:
+            ev = dec.decode(b)
+        except BadMessage:
+            continue
+        if ev.kind == kind:
+            out.append((rig, ev))
+    return out
+
+
+def marked_times(scen, col: Collector, rig: str, res: RunResult, m: int, metrics):
+    """(metrics, windows): the disturbance windows of ``rig`` from its operator's marks and its
+    bridge's output changes (:mod:`agents.kernels.marks`) and, when any disturbance was marked, the
+    metrics computed again from the trace's samples 0..n-1 that came (m: its complete span, at
+    least 2 for any figure) with them; else ``metrics`` as they were."""
+    applied = [ev for kind in (marks.RIG_START, marks.RIG_END) for r, ev in rig_events(col, kind) if r == rig]
+    wins = marks.windows(scen.disturbances, decode_all(col.raw_of(rig, "operator"), "operator") + applied)
+    n = scen.n_samples
+    if marks.any_marked(wins) and m >= 2:  # every sample that came (a lost one is skipped, not the rest)
+        metrics = marks.metrics_with_windows(scen, wins, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u[:n])
+        used = ", ".join(f"#{w.index} {w.t_start_s:g}-{w.t_end_s:g} s (scheduled {w.scheduled_t_start_s:g})"
+                         for w in wins if w.time_source == marks.MARKED)
+        print(f"twotank run: rig {rig}: disturbance metrics from the operator's marks: {used}", file=sys.stderr)
+    return metrics, wins
+
+
+def _times_of(wins) -> str:
+    marked = sum(w.time_source == marks.MARKED for w in wins)
+    return "none" if not wins else "marked" if marked == len(wins) else "scheduled" if not marked else "partly marked"
+
+
+def rig_outputs(loaded: Loaded, col: Collector, out: Path, rig: str, status: str, wall: float) -> tuple[dict, dict]:
+    """Write ``out/<rig>.npz``; return (the rig's ``runs`` entry, its ``captured`` section)."""
+    scen = loaded.scenarios[rig]
+    n = scen.n_samples
+    ctrl = loaded.find_kind(rig, "controller")
+    res, missing, cmds = build_trace(col, rig, n, ctrl.name if ctrl else None)
+    res.scenario = scen.name
+    res.law = res.law or (getattr(ctrl.config, "law", "") if ctrl else "")
+    m = captured_prefix(res, n)
+    captured = {"samples": int(np.isfinite(res.h1).sum()), "complete_span": m, "t_s": m * scen.ts_s,
+                "commands_by_source": cmds.by_source, "unexpected_commands": cmds.unexpected}
+    lost = {k: len(v) for k, v in missing.items() if v}
+    if lost and status == "completed":
+        print(f"twotank run: rig {rig}: samples missing from the trace: {lost}", file=sys.stderr)
+    if cmds.unexpected:
+        print(f"twotank run: rig {rig}: {cmds.unexpected} pump command(s) from other sources than "
+              f"{cmds.source!r} ({cmds.by_source}): counted, not in the trace", file=sys.stderr)
+    save_trace(out / f"{rig}.npz", res, extra={"status": np.array(status), "complete_span": np.array(m)})
+    res.metrics, wins = marked_times(scen, col, rig, res, m, _rig_metrics(loaded, col, rig, res, m, status))
+    res.wall_s = wall
+    last = max(0, min(m, n))
+    entry = build_run_entry(rig, res.law, res.h1[last], res.h2[last], res.metrics, wall_s=wall,
+                            real_time_factor=m * scen.ts_s / wall if wall > 0 else None,
+                            status=status, unexpected_commands=cmds.unexpected, disturbance_times=_times_of(wins))
+    entry["metrics"]["disturbances"] = marks.annotate(entry["metrics"].get("disturbances") or [], wins)
+    return entry, captured
+
+
+def write_run_summary(loaded: Loaded, out: Path, entries: list[dict], status: str,
+                      sections: Mapping[str, Any]) -> Path:
+    """``out/summary.json`` of a ``twotank run``: the scenario of the first rig, its ``runs``
+    (one entry per rig), the run's ``status``, ``source``, ``deploy``, ``mode``, and every key of
+    ``sections`` as a top-level section (``captured``, ``recording``, ``events``, ``trace_dropped``,
+    and whatever else a caller records about the run)."""
+    first = loaded.scenarios[loaded.deploy.rigs[0].name]
+    return write_summary(out, first.name, entries, status=status, duration_s=first.duration_s, ts_s=first.ts_s,
+                         substeps=first.substeps, source="twotank run", deploy=str(loaded.path),
+                         mode=loaded.deploy.mode, **sections)
+
+
+def warn_if_incomplete(out: Path, files: dict[str, bool]) -> None:
+    """Say loudly which recording files have no footer, and the line that rebuilds them."""
+    if all(files.values()):
+        return
+    bad = ", ".join(f for f, ok in files.items() if not ok)
+    stem = next(iter(files)).rsplit(".", 1)[0]
+    print(f"\ntwotank run: *** THE RECORDING IS INCOMPLETE: {bad} has no footer (its recorder was "
+          f"killed or failed). Rebuild it up to its last flush with:\n    twotank export {out} "
+          f"--rrd {out / (stem + '.recovered.rrd')} --mcap {out / (stem + '.recovered.mcap')}\n",
+          file=sys.stderr)
+
+
+def say_end(loaded: Loaded, out: Path, status: str, wall: float) -> None:
+    """The closing line on stderr: what was run, how fast, and what was written."""
+    rigs = [r.name for r in loaded.deploy.rigs]
+    wrote = f"{out / 'summary.json'}, {', '.join(f'{r}.npz' for r in rigs)}, events.jsonl"
+    if status != "completed":
+        print(f"twotank run: {status}; wrote what was captured: {wrote}", file=sys.stderr)
+        return
+    total = max(loaded.scenarios[r].n_samples * loaded.scenarios[r].ts_s for r in rigs)
+    on_rig = [r for r in rigs if loaded.find_kind(r, "rig") is not None]
+    what = ("simulated" if not on_rig else
+            f"run on the rig{'s' if len(on_rig) > 1 else ''} ({', '.join(on_rig)})" if len(on_rig) == len(rigs)
+            else f"run (on the rig: {', '.join(on_rig)}; simulated: {', '.join(r for r in rigs if r not in on_rig)})")
+    print(f"twotank run: {total:g} s {what} in {wall:.2f} s ({total / wall if wall > 0 else 0:.1f}x real "
+          f"time); wrote {wrote}", file=sys.stderr)
+
+
+def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: float, since: float,
+                  manifest: dict | None = None, sections: Mapping[str, Any] | None = None) -> None:
+    """Every ``<rig>.npz`` and ``summary.json`` from what was collected, whatever the end
+    (``status``); ``since``: the run's start (time.time()), to find its recording files;
+    ``manifest``: the run's, with the firmware the boards reported (``serial.connected`` events);
+    ``sections``: more top-level sections of summary.json."""
+    entries, captured = [], {}
+    for rig in (r.name for r in loaded.deploy.rigs):
+        entry, captured[rig] = rig_outputs(loaded, col, out, rig, status, wall)
+        entries.append(entry)
+    files = recording_files(out, since)
+    warn_if_incomplete(out, files)
+    write_run_summary(loaded, out, entries, status, {
+        "captured": captured, "recording": {"files": files, "complete": all(files.values())},
+        "events": event_counts(col.events), "trace_dropped": col.dropped,
+        **({"manifest": with_firmware(manifest, firmware_of(rig_events(col, "serial.connected")))}
+           if manifest is not None else {}),
+        **(sections or {})})
+    say_end(loaded, out, status, wall)

@@ -1,0 +1,183 @@
+"""Exports of the MCAP archive for other tools: CSV traces and a Foxglove-readable MCAP.
+
+- :func:`to_csv`: one CSV per rig and stream, ``DIR/<rig>.<stream>.csv``, one row per message in
+  arrival order: ``t_s``, ``seq``, ``receive_ns`` (the recorder's clock, ns since the epoch), then
+  the message's fields with their unit in the name (``h1_cm``, ``u_v``, ``q_in_cm3_s``, ...); dict
+  fields flattened (``internal.S``), lists and event data as JSON text. Undecodable records are
+  counted, not written.
+- :func:`to_foxglove`: an MCAP whose channels are **JSON**-encoded (message encoding ``json``) with
+  a self-contained JSON schema each (schema encoding ``jsonschema``, no ``$ref``), which Foxglove
+  decodes and plots as is (the archive's msgpack it cannot). Topics ``/twotank/<rig>/<stream>``;
+  ``log_time`` = the receive time, ``publish_time`` = the sample time ``t``. Events are also on
+  ``/twotank/<rig>/log`` as ``foxglove.Log`` (Foxglove's Log panel), liveliness on
+  ``/twotank/<rig>/alive/<agent>`` as ``{"alive": bool}``.
+
+Both read the archive record by record (a file cut short by a kill -9 exports up to its last flush).
+Pure I/O module: no Zenoh, no Rerun.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import msgspec
+from mcap.writer import CompressionType, Writer
+
+from twotank_msgs import STREAM_TYPES, BadMessage, Decoder, Stream, keys
+
+from agents.shells.recorder import archive
+
+#: The unit suffix of a message field in a CSV header (messages name fields by quantity; the
+#: docstrings of twotank_msgs give the units).
+FIELD_UNITS = {
+    "h1": "cm", "h2": "cm", "u_applied": "v", "u_cmd_last": "v", "u": "v", "r": "cm", "r_dot": "cm_s",
+    "r_ddot": "cm_s2", "q_in": "cm3_s",
+}
+
+#: foxglove.Log levels by event severity.
+LOG_LEVEL = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+FOXGLOVE_LOG_SCHEMA = {
+    "title": "foxglove.Log", "description": "A log message (Foxglove's Log panel)", "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
+                                                        "nsec": {"type": "integer", "minimum": 0}}},
+        "level": {"type": "integer", "description": "1 debug, 2 info, 3 warning, 4 error, 5 fatal"},
+        "message": {"type": "string"}, "name": {"type": "string"}, "file": {"type": "string"},
+        "line": {"type": "integer", "minimum": 0},
+    },
+}
+
+
+def _header(name: str) -> str:
+    unit = FIELD_UNITS.get(name)
+    return f"{name}_{unit}" if unit and not name.endswith(f"_{unit}") else name
+
+
+def _row(msg) -> dict:
+    """A message as a flat dict of CSV cells (field name with unit → value)."""
+    out: dict = {}
+    for k, v in msgspec.structs.asdict(msg).items():
+        if k in ("t", "seq"):
+            continue
+        if isinstance(v, dict) and k == "internals":
+            out.update({f"internal.{n}": x for n, x in v.items()})
+        elif isinstance(v, (dict, list, tuple)):
+            out[k] = json.dumps(msgspec.to_builtins(v), sort_keys=True)
+        else:
+            out[_header(k)] = v
+    return out
+
+
+def _records(mcap_path: str | Path, status: dict, bad: list[int]):
+    """The archive's records as (record, rig, stream, agent, message): a liveliness record with
+    stream and message None, a message record decoded. An undecodable message is left out and
+    counted in ``bad[0]``; ``status`` gets the archive's ``complete``."""
+    dec = Decoder(None)
+    for rec in archive.iter_records(mcap_path, status):
+        if rec.is_liveliness:
+            rig, _, agent = keys.parse(rec.key)
+            yield rec, rig, None, agent, None
+            continue
+        try:
+            msg = dec.decode(rec.data)
+        except BadMessage:
+            bad[0] += 1
+            continue
+        rig, stream, agent = keys.parse(rec.key)
+        yield rec, rig, stream, agent, msg
+
+
+def to_csv(mcap_path: str | Path, out_dir: str | Path) -> dict:
+    """Write ``out_dir/<rig>.<stream>.csv`` from the archive; returns {files, rows, bad, complete}."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tables: dict[tuple[str, str], tuple[list[str], list[dict]]] = {}
+    status: dict = {}
+    bad = [0]
+    for rec, rig, stream, agent, msg in _records(mcap_path, status, bad):
+        if stream is None:
+            cols, rows = tables.setdefault((rig, "alive"), (["agent", "alive"], []))
+            rows.append({"t_s": rec.sample_ns / 1e9, "seq": rec.seq, "receive_ns": rec.receive_ns,
+                         "agent": agent, "alive": rec.alive})
+            continue
+        cells = _row(msg)
+        cols, rows = tables.setdefault((rig, stream), ([], []))
+        cols += [c for c in cells if c not in cols]
+        cells.update(t_s=msg.t, seq=msg.seq, receive_ns=rec.receive_ns)
+        rows.append(cells)
+    files = []
+    for (rig, stream), (cols, rows) in sorted(tables.items()):
+        p = out / f"{rig}.{stream}.csv"
+        with open(p, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=["t_s", "seq", "receive_ns", *cols], restval="")
+            w.writeheader()
+            w.writerows(rows)
+        files.append(p)
+    return {"files": files, "rows": sum(len(r) for _, r in tables.values()), "bad": bad[0],
+            "complete": status.get("complete", False)}
+
+
+def inline_schema(typ) -> dict:
+    """The JSON schema of a twotank_msgs type with every ``$ref`` resolved in place (Foxglove's
+    schema reader wants one self-contained object)."""
+    doc = msgspec.json.schema(typ)
+    defs = doc.get("$defs", {})
+
+    def resolve(node):
+        if isinstance(node, dict):
+            ref = node.get("$ref")
+            if isinstance(ref, str) and ref.startswith("#/$defs/"):
+                return resolve(defs[ref.rsplit("/", 1)[-1]])
+            return {k: resolve(v) for k, v in node.items() if k != "$defs"}
+        if isinstance(node, list):
+            return [resolve(x) for x in node]
+        return node
+
+    return resolve(doc)
+
+
+def to_foxglove(mcap_path: str | Path, out_path: str | Path, *, compression: str = "zstd") -> dict:
+    """Write the Foxglove MCAP ``out_path`` from the archive; returns {messages, bad, complete}."""
+    comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+    status: dict = {}
+    n, bad = 0, [0]
+    with open(out_path, "wb") as f:
+        w = Writer(f, compression=comp)
+        w.start(profile="", library="twotank-lab export --foxglove")
+        schemas: dict[str, int] = {}
+        channels: dict[str, int] = {}
+
+        def channel(topic: str, schema_name: str, schema: dict, md: dict) -> int:
+            cid = channels.get(topic)
+            if cid is None:
+                sid = schemas.get(schema_name)
+                if sid is None:
+                    sid = schemas[schema_name] = w.register_schema(schema_name, "jsonschema",
+                                                                   json.dumps(schema, sort_keys=True).encode())
+                cid = channels[topic] = w.register_channel(topic, "json", sid, md)
+            return cid
+
+        for rec, rig, stream, agent, msg in _records(mcap_path, status, bad):
+            if stream is None:
+                cid = channel(f"/{rec.key}", "twotank.Liveliness", archive.LIVELINESS_SCHEMA,
+                              {"rig": rig, "agent": agent or ""})
+                w.add_message(cid, rec.receive_ns, rec.data, rec.sample_ns, rec.seq & 0xFFFFFFFF)
+                n += 1
+                continue
+            typ = STREAM_TYPES[Stream(stream)]
+            cid = channel(f"/{rec.key}", f"twotank_msgs.{typ.__name__}", inline_schema(typ),
+                          {"rig": rig, "stream": stream})
+            w.add_message(cid, rec.receive_ns, msgspec.json.encode(msg), rec.sample_ns, rec.seq & 0xFFFFFFFF)
+            n += 1
+            if stream == "events":
+                lid = channel(f"/twotank/{rig}/log", "foxglove.Log", FOXGLOVE_LOG_SCHEMA, {"rig": rig})
+                sec, nsec = divmod(rec.receive_ns, 1_000_000_000)  # on Foxglove's timeline (log time)
+                text = f"{msg.kind}: {msg.message}" + (f" {json.dumps(msg.data, sort_keys=True)}" if msg.data else "")
+                log = {"timestamp": {"sec": sec, "nsec": nsec}, "level": LOG_LEVEL.get(msg.severity, 2),
+                       "message": text, "name": msg.source, "file": "", "line": 0}
+                w.add_message(lid, rec.receive_ns, json.dumps(log).encode(), rec.sample_ns, rec.seq & 0xFFFFFFFF)
+                n += 1
+        w.finish()
+    return {"messages": n, "bad": bad[0], "complete": status.get("complete", False)}

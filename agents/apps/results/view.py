@@ -1,0 +1,81 @@
+"""``twotank view SOURCE [--web HOST:PORT] [--grpc-port PORT]``: open a recording in the Rerun viewer,
+or serve it to browsers.
+
+SOURCE is a ``.rrd`` file or a run directory (every ``.rrd`` in it: a recorder restarted mid-run
+leaves ``<run>.1.rrd`` beside ``<run>.rrd``, one recording). Without ``--web`` the native viewer
+opens it (its own local server bound to 127.0.0.1). With ``--web HOST:PORT`` the Rerun web viewer
+is served on HTTP at HOST:PORT and the recording on gRPC at HOST:(PORT+1) (``--grpc-port``), both
+bound to HOST only (``rerun --serve-web --bind HOST``; ``rr.serve_web_viewer`` would bind every
+interface); it prints the address to open and serves until Ctrl-C. A colleague on another machine
+opens ``http://HOST:PORT/?url=...`` in a browser, with nothing installed; over SSH, forward both
+ports (deploy/zenoh/SECURITY.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from agents.apps.cli import describe
+from agents.shells.recorder.webviewer import WebViewer, check_bindable, host_port, page_url, rerun_binary
+
+
+def recordings(source: Path) -> list[Path]:
+    """The .rrd files of SOURCE (a file, or a run directory's *.rrd in name order); ValueError if none."""
+    if source.is_dir():
+        found = sorted(source.glob("*.rrd"))
+        if not found:
+            raise ValueError(f"{source}: no .rrd in this directory (is it the --out DIR of a run with a recorder?)")
+        return found
+    if not source.is_file():
+        raise ValueError(f"{source}: no such file or directory")
+    if source.suffix != ".rrd":
+        raise ValueError(f"{source}: not a Rerun recording (.rrd); for an MCAP archive: "
+                         f"twotank export {source} --rrd OUT.rrd")
+    return [source]
+
+
+def cli(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="twotank view", description=describe(__doc__))
+    ap.add_argument("source", type=Path, metavar="SOURCE", help="a .rrd, or a run directory (its .rrd files)")
+    ap.add_argument("--web", metavar="HOST:PORT", help="serve the web viewer on HTTP at HOST:PORT (and the "
+                    "recording on gRPC at HOST:PORT+1), bound to HOST only; Ctrl-C stops")
+    ap.add_argument("--grpc-port", type=int, default=None, metavar="PORT", help="the gRPC port (default PORT+1)")
+    args = ap.parse_args(argv)
+    try:
+        files = recordings(args.source)
+        if args.web is None:
+            # The native viewer; its own local server on 127.0.0.1 (Rerun's default is every interface).
+            return subprocess.call([str(rerun_binary()), *map(str, files), "--bind", "127.0.0.1", "--port", "auto"])
+        host, web_port = host_port(args.web, "--web")
+        grpc_port = args.grpc_port if args.grpc_port is not None else web_port + 1
+        if not 0 < grpc_port < 65536 or grpc_port == web_port:
+            raise ValueError(f"--grpc-port {grpc_port}: must be in 1..65535 and differ from the web port {web_port}")
+        check_bindable(host, web_port, "twotank view --web")
+        check_bindable(host, grpc_port, "twotank view (gRPC)")
+    except (ValueError, OSError) as e:
+        print(f"twotank view: {e}", file=sys.stderr)
+        return 2
+    stop = []
+    old = {s: signal.signal(s, lambda *_: stop.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
+    web = WebViewer(host, web_port, [str(f) for f in files], grpc_port=grpc_port)
+    try:
+        web.wait_up()
+        print(f"twotank view: serving {', '.join(f.name for f in files)}\n"
+              f"  open  {page_url(host, web_port, host, grpc_port)}\n"
+              f"  (web viewer on {host}:{web_port}, recording on gRPC {host}:{grpc_port}; Ctrl-C stops)",
+              flush=True)
+        while not stop and web.proc.poll() is None:
+            time.sleep(0.2)
+        return 0 if stop else 1
+    except RuntimeError as e:
+        print(f"twotank view: {e}", file=sys.stderr)
+        return 1
+    finally:
+        web.stop()
+        for s, h in old.items():
+            signal.signal(s, h)

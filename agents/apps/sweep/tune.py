@@ -1,0 +1,342 @@
+"""``twotank tune LAW --scenario S [--uncertainty SPEC] [--budget N] [--out gains.toml]``: gains
+that minimise a robust objective over a sample of plants, with CMA-ES (``cma``, the ``sweep``
+extra), every generation evaluated as one batch of the sweep kernel (population × plants).
+
+Objective (lower is better), the mean over the sample of plants of
+
+    J_i = IAE_i + w_tv·TV(u)_i + w_os·max(0, overshoot_max_i − os_free) + w_ovf·(interlock_s_i + time_above_29_i)
+
+IAE in cm·s (tracking error, eq. 47's |h1 − r| integrated), TV(u) in V (the chattering figure),
+overshoot_max the largest eq. 48 overshoot over the plateaus (%), interlock_s / time_above_29
+in s; the weights and os_free are options (defaults: w_tv = 0.05 cm·s/V, w_os = 20 cm·s per %,
+os_free = 2 %, w_ovf = 1000 cm·s per s).
+
+Search space: bc k1, k2; ibc k1, k2, ki; ntsmc L, μ, β, φ (+ ε for ntsmc-smooth); any other
+law every float gain whose default is > 0 (pump limits, level floor and an unused observer's
+gains aside); ``--fix FIELD`` keeps one at its value. Searched on a log scale within ``[default/10,
+default·10]`` (``--range``). For ``ibc`` the integral gain is searched as a fraction f of the
+Routh–Hurwitz bound at the highest set point of the scenario, ki = f·(α + k1)(α + k2) with
+α = c2/(2√r_max) of the controller's model, 0.01 ≤ f ≤ 0.9: every candidate is inside the
+linearised loop's stability region (agents/kernels/laws/backstepping.py).
+
+Plants: ``--plants`` draws for tuning and ``--holdout`` others (a different seed) on which the
+defaults and the tuned gains are compared at the end; the draws come from the uncertainty spec's
+``vary`` tables (a sweep spec, random distributions only) or, by default, the pump constant and
+both outlet areas uniform within ±15 % of the model. The result is a gains file
+(``law = "…"`` + the law's fields) that a scenario (``[controllers.ibc] file = "…"``), a deploy
+file (``gains = { file = "…" }``) or a sweep spec (``{name = "…", law = "…", file = "…"}``) takes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import math
+import multiprocessing as mp
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from agents.kernels.laws import get as law_of
+from agents.core.config import ConfigError
+from agents.kernels.plant.model import coefficients
+from agents.loop.scenario import load_scenario
+from agents.apps.sweep import spec as S
+from agents.loop.batch import run_block
+
+#: Gains that are limits or guards, never tuned.
+NOT_TUNED = {"u_min_v", "u_max_v", "h_floor_cm", "int_band_cm"}
+
+#: The searched gains of the paper's laws (others: every float gain > 0 but NOT_TUNED, and the
+#: observer's ``obs_*`` only when the law uses its observer).
+TUNED = {"bc": ("k1_per_s", "k2_per_s"), "ibc": ("k1_per_s", "k2_per_s", "ki_per_s2"),
+         "ntsmc": ("L", "mu", "beta", "phi_boundary"), "ntsmc-smooth": ("L", "mu", "beta", "phi_boundary", "eps_e2")}
+
+
+@dataclass(frozen=True)
+class Weights:
+    """The objective's weights (see the module docstring)."""
+
+    tv: float = 0.05
+    overshoot: float = 20.0
+    overshoot_free_pct: float = 2.0
+    overflow: float = 1000.0
+
+
+def objective(res: dict[str, np.ndarray], w: Weights) -> np.ndarray:
+    """J per variant (cm·s) from a block's columns."""
+    os_cols = [v for k, v in res.items() if k.startswith("p") and k.endswith(".overshoot_pct")]
+    os_max = np.fmax.reduce(np.stack(os_cols), axis=0) if os_cols else np.zeros_like(res["iae_cm_s"])
+    os_max = np.nan_to_num(os_max, nan=0.0)
+    j = (res["iae_cm_s"] + w.tv * res["tv_u_v"] + w.overshoot * np.maximum(0.0, os_max - w.overshoot_free_pct)
+         + w.overflow * (res["interlock_s"] + res["time_above_29_s"]))
+    return np.where(np.isfinite(j), j, 1e12)
+
+
+@dataclass
+class Space:
+    """The search space of a law: names, log-bounds, and the ibc ki-fraction rule."""
+
+    law: str
+    base: Any            # the gains struct the search starts from
+    names: list[str]     # searched fields (for ibc, "ki_per_s2" stands for the fraction f)
+    lo: np.ndarray       # bounds of the searched coordinates (log10 of the value; f for ibc's ki)
+    hi: np.ndarray
+    x0: np.ndarray
+    ki_alpha: float | None = None  # ibc: α at the highest set point of the scenario
+
+    def gains(self, x: np.ndarray) -> dict[str, float]:
+        """The gain values of one point x of the search space."""
+        out = {}
+        for n, v in zip(self.names, x):
+            if self.ki_alpha is not None and n == "ki_per_s2":
+                continue
+            out[n] = float(10.0 ** v)
+        if self.ki_alpha is not None:
+            f = float(x[self.names.index("ki_per_s2")])
+            k1 = out.get("k1_per_s", self.base.k1_per_s)
+            k2 = out.get("k2_per_s", self.base.k2_per_s)
+            out["ki_per_s2"] = f * (self.ki_alpha + k1) * (self.ki_alpha + k2)
+        return out
+
+
+def space(law: str, base, scenario, *, fix=(), span: float = 10.0) -> Space:
+    """The search space of ``law`` around the gains ``base`` (see the module docstring)."""
+    observer = getattr(base, "h2_from", "sensor") != "sensor"
+    names = [f for f in type(base).__struct_fields__
+             if f not in NOT_TUNED and f not in fix and type(getattr(base, f)) is float and getattr(base, f) > 0.0
+             and (f in TUNED[law] if law in TUNED else (observer or not f.startswith("obs_")))]
+    alpha = None
+    if law == "ibc" and "ki_per_s2" not in fix:
+        if "ki_per_s2" not in names:
+            names.append("ki_per_s2")
+        r_max = max(p[1] for p in scenario.reference.points)
+        alpha = coefficients(scenario.model_params()).c2 / (2.0 * math.sqrt(r_max))
+    if not names:
+        raise ConfigError(f"tune: law {law!r} has no gain to tune (fields: {', '.join(type(base).__struct_fields__)})")
+    lo, hi, x0 = [], [], []
+    for n in names:
+        if alpha is not None and n == "ki_per_s2":
+            bound = (alpha + base.k1_per_s) * (alpha + base.k2_per_s)
+            f0 = min(max(base.ki_per_s2 / bound, 0.01), 0.9)
+            lo.append(0.01), hi.append(0.9), x0.append(f0)
+        else:
+            v = math.log10(getattr(base, n))
+            lo.append(v - math.log10(span)), hi.append(v + math.log10(span)), x0.append(v)
+    return Space(law, base, names, np.array(lo), np.array(hi), np.array(x0), alpha)
+
+
+def plant_sample(spec: S.SweepSpec | None, scenario, n: int, seed: int) -> dict[str, dict[str, np.ndarray]]:
+    """``n`` plants as sweep-kernel columns: the uncertainty spec's random vary keys (plant,
+    model, sensors, initial, disturbances, delay), or Kp, s1, s2 uniform ±15 % by default."""
+    if spec is None:
+        spec = S.SweepSpec(scenario="-", laws=["bc"], vary={
+            f"plant.{f}": S.Uniform(0.85, 1.15) for f in ("Kp_scale", "s1_scale", "s2_scale")})
+    axes = [k for k, d in spec.vary.items() if type(d) in (S.Grid, S.ListOf)]
+    if axes:
+        raise ConfigError(f"tune --uncertainty: grid / list variables are design axes, not uncertainty: {', '.join(axes)}")
+    des = S.design(msgspec.structs.replace(spec, variants=n, seed=seed))
+    cols: dict[str, dict] = {}
+    for k, v in des.values.items():
+        key = S.classify(k, scenario)
+        if key.group in ("scenario", "gains"):
+            raise ConfigError(f"tune --uncertainty: {k!r} cannot vary in a tuning sample (plant, model, sensors, "
+                              "initial, disturbance amplitudes and delay_samples can)")
+        if key.group == "delay":
+            cols.setdefault("delay", {})["samples"] = v.astype(np.int64)
+        else:
+            cols.setdefault(key.group, {})[key.field] = v
+    return cols
+
+
+def evaluate(scenario, base, gains_list: list[dict[str, float]], plants, n: int, w: Weights, seed: int,
+             *, pool=None) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:
+    """Mean J of each candidate (one batch: candidates × plants, split over ``pool``), and each
+    candidate's per-plant columns."""
+    m = len(gains_list)
+    cols: dict[str, dict] = {g: {f: np.tile(v, m) for f, v in d.items()} for g, d in plants.items()}
+    names = sorted({k for g in gains_list for k in g})
+    cols["gains"] = {f: np.repeat([g.get(f, getattr(base, f)) for g in gains_list], n) for f in names}
+    ids = np.tile(np.arange(n), m)
+    b = m * n
+    if pool is None:
+        res = run_block(scenario, base, cols, b, variant_ids=ids, seed=seed)
+    else:
+        k = pool._max_workers
+        cuts = np.linspace(0, b, k + 1).astype(int)
+        parts = [pool.submit(run_block, scenario, base, _slice(cols, lo, hi), int(hi - lo), variant_ids=ids[lo:hi],
+                             seed=seed) for lo, hi in zip(cuts[:-1], cuts[1:]) if hi > lo]
+        outs = [p.result() for p in parts]
+        res = {c: np.concatenate([o[c] for o in outs]) for c in outs[0]}
+    j = objective(res, w).reshape(m, n)
+    per = [{c: v.reshape(m, n)[i] for c, v in res.items() if np.ndim(v) == 1 and v.shape[0] == b} for i in range(m)]
+    return j.mean(axis=1), per
+
+
+def _slice(cols, lo, hi):
+    return {g: {f: v[lo:hi] for f, v in d.items()} for g, d in cols.items()}
+
+
+def tune(law: str, scenario, *, uncertainty: S.SweepSpec | None = None, budget: int = 120, plants: int = 24,
+         holdout: int = 200, seed: int = 0, weights: Weights = Weights(), fix=(), span: float = 10.0,
+         popsize: int | None = None, workers: int = 1, log=print) -> dict[str, Any]:
+    """Tune ``law`` on ``scenario`` (see the module docstring); returns the tuned gains struct,
+    the search history and the held-out comparison."""
+    import cma  # lazy: cma is the optional extra [sweep], and ~1.3 s of import: only a tuning run pays
+
+    spec = law_of(law)
+    base = scenario.gains(law)
+    sp = space(law, base, scenario, fix=fix, span=span)
+    train = plant_sample(uncertainty, scenario, plants, seed * 2 + 1)
+    test = plant_sample(uncertainty, scenario, holdout, seed * 2 + 2)
+    width = sp.hi - sp.lo
+    z0 = (sp.x0 - sp.lo) / width  # CMA searches [0, 1]^d
+    opts = {"bounds": [[0.0] * len(z0), [1.0] * len(z0)], "seed": seed + 1, "maxfevals": budget, "verbose": -9}
+    if popsize:
+        opts["popsize"] = popsize
+    es = cma.CMAEvolutionStrategy(list(z0), 0.2, opts)
+    pool = None
+    if workers > 1:
+        pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+    best = (math.inf, None)
+    hist = []
+    t0 = time.perf_counter()
+    try:
+        j0, _ = evaluate(scenario, base, [sp.gains(sp.x0)], train, plants, weights, seed, pool=pool)
+        log(f"tune {law}: {len(sp.names)} gains ({', '.join(sp.names)}), {plants} plants, budget {budget} "
+            f"evaluations; start J = {j0[0]:.1f}")
+        gen = 0
+        while not es.stop():
+            zs = es.ask()
+            cands = [sp.gains(sp.lo + np.clip(z, 0, 1) * width) for z in zs]
+            js, _ = evaluate(scenario, base, cands, train, plants, weights, seed, pool=pool)
+            es.tell(zs, js.tolist())
+            gen += 1
+            i = int(np.argmin(js))
+            if js[i] < best[0]:
+                best = (float(js[i]), cands[i])
+            hist.append({"generation": gen, "evaluations": es.countevals, "best_J": best[0], "gen_best_J": float(js[i])})
+            el = time.perf_counter() - t0
+            eta = el / es.countevals * max(budget - es.countevals, 0)
+            log(f"  generation {gen}: {es.countevals}/{budget} evaluations, best J {best[0]:.1f}, "
+                f"{el:.0f} s, ETA {eta:.0f} s")
+        if best[1] is None or best[0] >= j0[0]:
+            best = (float(j0[0]), sp.gains(sp.x0))
+        tuned = msgspec.structs.replace(base, **best[1])
+        spec.prepare(tuned, coefficients(scenario.model_params()), scenario.ts_s)  # the law's own checks
+        jd, pd = evaluate(scenario, base, [{}], test, holdout, weights, seed + 7919, pool=pool)
+        jt, pt = evaluate(scenario, base, [best[1]], test, holdout, weights, seed + 7919, pool=pool)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return {"law": law, "base": base, "tuned": tuned, "names": sp.names, "train_J": best[0], "start_J": float(j0[0]),
+            "history": hist, "holdout": {"default": (float(jd[0]), pd[0]), "tuned": (float(jt[0]), pt[0])},
+            "weights": weights, "plants": plants, "n_holdout": holdout, "wall_s": time.perf_counter() - t0,
+            "ki_alpha": sp.ki_alpha}
+
+
+def compare_table(r: dict[str, Any]) -> str:
+    """Defaults vs tuned on the held-out plants: J and its parts (mean, p95), failures."""
+    rows = [("J (objective)", None), ("iae_cm_s", "mean"), ("tv_u_v", "mean"), ("steady_error_max_pct", "p95"),
+            ("overshoot_max_pct", "p95"), ("interlock_s", "mean"), ("sat_s", "mean")]
+    d, t = r["holdout"]["default"], r["holdout"]["tuned"]
+    lines = [f"held-out plants ({r['n_holdout']}, not used for tuning): defaults vs tuned {r['law']}",
+             f"  {'':<26}{'default':>14}{'tuned':>14}"]
+    for name, stat in rows:
+        if name.startswith("J"):
+            a, b = d[0], t[0]
+            label = name
+        else:
+            a, b = _stat(d[1], name, stat), _stat(t[1], name, stat)
+            label = f"{name} ({stat})"
+        lines.append(f"  {label:<26}{a:>14.4g}{b:>14.4g}")
+    lines.append("  gains:")
+    for n in r["names"]:
+        lines.append(f"    {n:<22}{getattr(r['base'], n):>14.5g}{getattr(r['tuned'], n):>14.5g}")
+    return "\n".join(lines)
+
+
+def _stat(cols: dict[str, np.ndarray], name: str, stat: str) -> float:
+    if name in cols:
+        x = cols[name]
+    else:  # the derived worst-over-plateaus columns
+        fld = {"steady_error_max_pct": ".steady_error_pct", "overshoot_max_pct": ".overshoot_pct"}[name]
+        x = np.fmax.reduce(np.stack([v for k, v in cols.items() if k.startswith("p") and k.endswith(fld)]), axis=0)
+    x = x[~np.isnan(x)]
+    if not x.size:
+        return math.nan
+    return float(np.mean(x)) if stat == "mean" else float(np.percentile(x, 95, method="inverted_cdf"))
+
+
+def write_gains(path: str | Path, r: dict[str, Any], command: str) -> Path:
+    """The gains file: a comment header (command, objective, held-out figures), ``law = "…"`` and
+    every field of the tuned gains struct (TOML)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    d, t = r["holdout"]["default"][0], r["holdout"]["tuned"][0]
+    w = r["weights"]
+    lines = [f"# Gains of {r['law']} tuned by: {command}",
+             f"# objective: mean over {r['plants']} plants of IAE + {w.tv}*TV(u) + {w.overshoot}*max(0, overshoot_max - "
+             f"{w.overshoot_free_pct} %) + {w.overflow}*(interlock_s + time_above_29_s)",
+             f"# held-out ({r['n_holdout']} other plants): J {d:.1f} with the defaults, {t:.1f} tuned",
+             "# Use: a scenario's [controllers.<law>] file = \"...\", a deploy file's gains = { file = \"...\" },",
+             "# or a sweep spec's laws entry {name = \"...\", law = \"...\", file = \"...\"} (paths relative to that file).",
+             f'law = "{r["law"]}"']
+    for f in type(r["tuned"]).__struct_fields__:
+        v = getattr(r["tuned"], f)
+        lines.append(f"{f} = {v!r}" if not isinstance(v, str) else f'{f} = "{v}"')
+    p.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return p
+
+
+def cli(argv: list[str]) -> int:
+    """``twotank tune``: see ``twotank tune --help``."""
+    ap = argparse.ArgumentParser(prog="twotank tune", formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 description="Tune a law's gains for a robust objective over a sample of plants "
+                                             "(CMA-ES over the batch kernel).", epilog=__doc__.split("\n\n", 1)[1])
+    ap.add_argument("law", metavar="LAW")
+    ap.add_argument("--scenario", required=True, metavar="S", help="a scenario name or path")
+    ap.add_argument("--uncertainty", metavar="SPEC", help="a sweep spec whose random vary tables give the plants")
+    ap.add_argument("--budget", type=int, default=120, metavar="N", help="objective evaluations (candidates)")
+    ap.add_argument("--plants", type=int, default=24, help="plants the objective averages over")
+    ap.add_argument("--holdout", type=int, default=200, help="other plants for the final comparison")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", metavar="gains.toml", help="write the tuned gains there")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                    help="scenario override (as twotank simulate --set)")
+    ap.add_argument("--fix", action="append", default=[], metavar="FIELD", help="keep this gain at its value")
+    ap.add_argument("--range", type=float, default=10.0, dest="span", help="search within default/R .. default*R")
+    ap.add_argument("--popsize", type=int)
+    ap.add_argument("--workers", type=int, default=1)
+    for f, d in (("tv", Weights.tv), ("overshoot", Weights.overshoot), ("overshoot-free", Weights.overshoot_free_pct),
+                 ("overflow", Weights.overflow)):
+        ap.add_argument(f"--w-{f}", type=float, default=d, dest=f"w_{f.replace('-', '_')}")
+    a = ap.parse_args(argv)
+    try:
+        law_of(a.law)
+        if a.budget < 1 or a.plants < 1 or a.holdout < 1:
+            raise ConfigError("--budget, --plants and --holdout must be >= 1")
+        sc = load_scenario(a.scenario, a.overrides)
+        unc = S.load_spec(a.uncertainty) if a.uncertainty else None
+        try:
+            import cma  # probe: is the optional extra [sweep] installed?  # noqa: F401
+        except ImportError:
+            raise ConfigError("tune needs cma: pip install 'twotank-lab[sweep]'") from None
+        w = Weights(a.w_tv, a.w_overshoot, a.w_overshoot_free, a.w_overflow)
+        r = tune(a.law, sc, uncertainty=unc, budget=a.budget, plants=a.plants, holdout=a.holdout, seed=a.seed,
+                 weights=w, fix=a.fix, span=a.span, popsize=a.popsize, workers=a.workers)
+    except (ConfigError, ValueError) as e:
+        print(f"twotank tune: error: {e}", file=sys.stderr)
+        return 2
+    print()
+    print(compare_table(r))
+    print(f"\n{r['wall_s']:.1f} s")
+    if a.out:
+        p = write_gains(a.out, r, "twotank tune " + " ".join(argv))
+        print(f"wrote {p}")
+    return 0

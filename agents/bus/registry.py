@@ -1,0 +1,97 @@
+"""The agent registry: the one list of agent kinds, and what each agent module declares about itself.
+
+Each agent module exports one descriptor, ``AGENT = AgentKind(...)``: its kind, its deploy-table
+Struct, its body, and the few facts the rest of the lab needs about it (is it its rig's clock, is it
+on a step's critical path, does it write files, does the run wait for its final figures). The
+command line (``twotank agent KIND``), the deploy loader (which Struct decodes a table), the
+session (CPU placement) and the launcher (clock, ``--out``, the end of a run) read only that.
+
+Adding an agent kind = one new module with its ``AGENT`` + one line in :data:`KINDS`.
+
+:data:`KINDS` names modules; :func:`lookup` imports one on first use (importlib). That is the
+runtime's only way to an agent module: the runtime imports no agent package, and a process imports
+only the kinds its deploy file names. Measured (shared 2-core machine, 3 runs): the runtime imports
+in 0.12-1.1 s, the four simulation kinds add 0.3-2.4 s, the recorder's module (Rerun) 1.2-6.8 s,
+about 4x the runtime: a rig bridge on a deploy without a recorder never pays for it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from agents.core.config import ConfigError
+
+#: agent kind -> the module whose ``AGENT`` describes it (kind names contain no "-": systemd
+#: splits KIND-NAME-RIG on it).
+KINDS: dict[str, str] = {
+    "plant": "agents.shells.plant",
+    "controller": "agents.shells.controller",
+    "scheduler": "agents.shells.scheduler",
+    "metrics": "agents.shells.metrics",
+    "recorder": "agents.shells.recorder.agent",
+    "rig": "agents.hardware.rig",
+    "emulator": "agents.hardware.emulator",
+    "boardsim": "agents.hardware.boardsim",
+    "echo": "agents.shells.echo",
+}
+
+
+@dataclass(frozen=True)
+class AgentKind:
+    """What an agent module declares about itself (its module's ``AGENT``).
+
+    kind: the name in deploy files and on the command line (``twotank agent KIND``).
+    config: the msgspec Struct of its deploy table (``forbid_unknown_fields``; a ``kind`` field).
+    body: ``body(agent)``, run by :func:`agents.bus.agent.run_agent` with the session open.
+    clock: the plant side of its rig (sim plant, rig bridge): publishes ``levels``, a run ends at
+      its last sample, and the launcher makes it wait for the launcher's token before sample 0.
+    critical: on a step's critical path (sample -> command -> next sample): its threads share the
+      critical core (:func:`agents.bus.session.place_threads`); otherwise it is a listener.
+    placed: False leaves its threads where the OS puts them (no CPU placement at all).
+    wait_for_launcher: starts only once the launcher's token is up (the launcher passes
+      ``--wait-for launcher``; the clock kinds always do): the scheduler's first window.
+    outputs: writes files of the run: the launcher passes ``--out DIR`` (the run's directory).
+    stops_last: the launcher stops it after every other agent (the recorder: it records their last
+      messages and their tokens going away).
+    final_metrics: publishes final Metrics at the end of the run: the launcher waits for them.
+    options: adds this kind's own command-line options to the agent parser (read in
+      ``agent.args``), e.g. the recorder's ``--out`` and ``--run``.
+    """
+
+    kind: str
+    config: type
+    body: Callable[[Any], Any]
+    clock: bool = False
+    critical: bool = False
+    placed: bool = True
+    wait_for_launcher: bool = False
+    outputs: bool = False
+    stops_last: bool = False
+    final_metrics: bool = False
+    options: Callable[[argparse.ArgumentParser], None] | None = None
+
+    @property
+    def role(self) -> str | None:
+        """The CPU placement role: "critical", "listener" or None (not placed)."""
+        if not self.placed:
+            return None
+        return "critical" if self.critical else "listener"
+
+
+def lookup(kind: str, where: str = "") -> AgentKind:
+    """The descriptor of ``kind`` (its module imported on first use); ConfigError naming ``where``
+    and the known kinds for an unknown kind, or naming the kind when its module is missing."""
+    pre = f"{where}: " if where else ""
+    target = KINDS.get(kind)
+    if target is None:
+        raise ConfigError(f"{pre}unknown agent kind {kind!r}; known: {', '.join(KINDS)}")
+    try:
+        spec = importlib.import_module(target).AGENT
+    except (ModuleNotFoundError, AttributeError) as e:
+        raise ConfigError(f"{pre}agent kind {kind!r} is not available in this build ({e})") from None
+    if spec.kind != kind:
+        raise ConfigError(f"{pre}{target}.AGENT declares kind {spec.kind!r}, registered as {kind!r}")
+    return spec

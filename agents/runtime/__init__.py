@@ -1,1 +1,0 @@
-"""What every agent shares: typed config loading, the Zenoh session, liveliness, params, shutdown."""

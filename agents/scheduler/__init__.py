@@ -1,1 +1,0 @@
-"""The scheduler: the scenario's reference trajectory and disturbance events over time."""

@@ -1,0 +1,143 @@
+"""The controller agent: on ``levels`` k (and ``reference`` k) publishes ``pump`` k and its internals.
+
+The law is any of :data:`agents.kernels.laws.LAWS`, named in the deploy file
+(``[rigs.agents.controller] law = "ntsmc"``, optional ``gains`` table over the scenario's
+``[controllers.<law>]`` table and the law's defaults). It is prepared with the controller's MODEL
+of the plant (``scenario.model_params()``), which may differ from the true plant.
+
+Sample-driven, in both time modes: levels k is answered as soon as reference k is known. The
+scheduler publishes references a window ahead, so the answer is immediate (only sample 0 waits
+for its reference). ``pump`` k goes out first (it is on the plant's critical path, sent
+``express``), the ``controller`` internals after it.
+
+Bumpless restart: a controller whose first sample is not 0 (restarted mid-run) initialises a law
+with state (``LawSpec.bumpless``: ibc, pid) so that its first output is the plant's last valid
+command (``Levels.u_cmd_last``), not the output of a zeroed integrator.
+
+If reference k does not come within half of ``lockstep.timeout_s`` (realtime: half a sample period — the
+scheduler publishes the first window when the agents are up and republishes its window when this
+agent's token appears, so only a start-up race waits, briefly) the last known reference is held
+and an event says so. Parameters (``twotank/<rig>/params/<agent>``): the law's
+gains, validated by the law's own ``prepare``; a change applies from the next sample on and is
+published as a ``param.set`` event stamped with that sample.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import msgspec
+
+from agents.kernels.laws import get as get_law, spec_of
+from agents.kernels.plant.model import coefficients
+from agents.bus.agent import Agent
+from agents.bus.registry import AgentKind
+from twotank_msgs.codec import encode
+from twotank_msgs.keys import Stream
+from twotank_msgs.messages import Controller, Levels, Pump, Reference
+
+
+class ControllerAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The controller: ``law`` by name (agents.kernels.laws.LAWS), ``gains`` overriding its defaults
+    (the law's gains fields, checked by the law)."""
+
+    kind: Literal["controller"] = "controller"
+    law: str = "ntsmc"
+    gains: dict[str, Any] = {}
+    host: str = ""
+
+    def law_gains(self, scenario):
+        """(LawSpec, gains Struct): the scenario's gains of ``law`` (its ``[controllers.<law>]``
+        table, else the law's defaults) with this table's ``gains`` applied; ValueError naming a
+        bad law, field or value."""
+        spec = get_law(self.law)
+        base = msgspec.to_builtins(scenario.gains(self.law))
+        try:
+            gains = msgspec.convert({**base, **self.gains, "law": spec.name}, spec.gains)
+        except msgspec.ValidationError as e:
+            raise ValueError(f"gains: {e}") from None
+        return spec_of(gains), gains  # h2_from = "observer": the law with the observer
+
+    def check_deploy(self, scenario) -> None:
+        """Fail at load time on a bad law or gains (the law's own prepare checks included)."""
+        spec, gains = self.law_gains(scenario)
+        spec.prepare(gains, coefficients(scenario.model_params()), scenario.ts_s)
+
+
+class LawShell:
+    """The law on the bus: its prepared parameters, its state, its publishers."""
+
+    def __init__(self, agent: Agent):
+        cfg, scen = agent.config, agent.scenario
+        self.agent = agent
+        self.spec, gains = cfg.law_gains(scen)
+        self.model, self.ts = coefficients(scen.model_params()), float(scen.ts_s)
+        self.P = self.spec.prepare(gains, self.model, self.ts)
+        agent.serve_params(gains, validate=lambda g: self.spec.prepare(g, self.model, self.ts), on_set=self.on_gains)
+        self.gains = gains
+        self.state = None
+        self.last_ref = None
+        self._step, self._name, self._law = self.spec.step, agent.name, self.spec.name
+        self._pump = self._ctrl = None
+
+    def on_gains(self, gains) -> None:
+        """On a parameter set (the law's gains, validated by its prepare): the law prepared anew."""
+        self.P = self.spec.prepare(gains, self.model, self.ts)
+
+    def declare_publishers(self) -> None:
+        self._pump = self.agent.publisher(Stream.PUMP, express=True)  # on the plant's critical path
+        self._ctrl = self.agent.publisher(Stream.CONTROLLER)
+
+    def answer(self, lv: Levels, ref: Reference) -> None:
+        """Levels k with reference k: a parameter set queued applies from here, the law steps,
+        ``pump`` k goes out (first), then the ``controller`` internals."""
+        k = lv.seq
+        self.agent.take_params(k, lv.t)  # a set queued applies from this sample on (on_gains)
+        if self.state is None:
+            self.start(lv, ref)
+        u, self.state, internals = self._step(lv, ref, self.state, self.P)
+        u = float(u)
+        self._pump.put(encode(Pump(t=lv.t, seq=k, u=u, source=self._name)))
+        self._ctrl.put(encode(Controller(t=lv.t, seq=k, law=self._law, u=u,
+                                         internals={key: float(v) for key, v in internals.items()})))
+        self.last_ref = ref
+
+    def start(self, lv: Levels, ref: Reference) -> None:
+        """The law's state at the first sample answered; started mid-run (k > 0), a law with
+        ``bumpless`` takes over where the pump was (``Levels.u_cmd_last``)."""
+        spec, k = self.spec, lv.seq
+        self.state = spec.init(self.P, lv)
+        if k > 0 and spec.bumpless is not None:
+            self.state = spec.bumpless(self.P, lv, ref, lv.u_cmd_last)
+            self.agent.event("controller.bumpless", f"started at sample {k}: state set so that u = "
+                             f"{lv.u_cmd_last:.3f} V (the plant's last valid command)", seq=k, t=lv.t,
+                             data={"u_target_v": lv.u_cmd_last})
+
+    def no_reference(self, lv: Levels, _found: tuple) -> tuple | None:
+        """Reference k did not come in time: hold the last one (or skip sample k if none yet)."""
+        k = lv.seq
+        if self.last_ref is None:
+            self.agent.event("controller.no_reference", f"no reference for sample {k}: sample skipped",
+                             severity="warning", seq=k, t=lv.t)
+            return None
+        self.agent.event("controller.no_reference", f"no reference for sample {k}: holding r = {self.last_ref.r} cm",
+                         severity="warning", seq=k, t=lv.t)
+        return (self.last_ref,)
+
+
+def body(agent: Agent) -> None:
+    law = LawShell(agent)
+    # s: wait for reference k. Lockstep: half the plant's timeout, since the plant counts its own
+    # from before levels k reached us; waiting the whole of it, the held-reference answer would
+    # always come after the plant had given up on sample k and be discarded.
+    wait_s = 0.5 * (agent.deploy.lockstep.timeout_s if agent.deploy.mode == "lockstep" else law.ts)
+    agent.on_pair(Stream.LEVELS, Stream.REFERENCE, law.answer, wait_s=wait_s, on_missing=law.no_reference)
+    law.declare_publishers()
+    agent.ready()
+    agent.log.info("law %s, gains %s", law.spec.name, law.gains)
+    agent.serve()
+    if agent.bad_messages:
+        agent.log.warning("%d undecodable messages", agent.bad_messages)
+
+
+AGENT = AgentKind("controller", ControllerAgentConfig, body, critical=True)
