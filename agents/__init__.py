@@ -1,1 +1,2 @@
-"""twotank-lab agents: one sub-package per agent, the shared runtime and the ``twotank`` CLI."""
+"""twotank-lab: the lab in its layers, from the ground up — core, kernels, loop, bus, shells,
+hardware, apps (docs/layout.md says what each module holds)."""
