@@ -38,7 +38,7 @@ where the CPU of a full-lab step goes (per process, on both cores).
 
 Targets (issue 11): start-up ≤ 1.5 s, teardown ≤ 1 s; full lab ≥ 150× via the router and ≥ 250×
 with peer links; a step ≤ 1.5× "the bare plant ↔ controller round trip measured with the same
-process placement", read here (and in the README) as a step of the bare loop (rung 2: plant ↔
+process placement", read here (and in docs/performance.md) as a step of the bare loop (rung 2: plant ↔
 controller, the same placement); the step's ratio to the floor (rung 1, a bare ping-pong with
 neither plant nor controller) is printed beside it. The machine may be shared: read the ratios, which
 come from the same run, before the absolute figures. Where PYTHONDONTWRITEBYTECODE is set (this

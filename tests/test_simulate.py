@@ -286,7 +286,7 @@ def test_exact_model_bc_has_no_static_error():
 
 def test_model_mismatch_integral_action_removes_the_static_error():
     """experiment-external (plant pump -10 %, outlet +10 % vs the model): BC keeps a static error,
-    IBC's integrator removes most of it. The figures are printed (pytest -s) for the README."""
+    IBC's integrator removes most of it. The figures are printed (pytest -s) for docs/results.md."""
     sc = load_scenario("experiment-external")
     ms = {law: S.simulate(sc, sc.gains(law)).metrics for law in ("ntsmc", "bc", "ibc")}
     for law, m in ms.items():
