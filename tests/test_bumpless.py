@@ -11,7 +11,7 @@ from types import SimpleNamespace as NS
 
 import pytest
 
-from agents.kernels.laws import LAWS, get
+from agents.kernels.laws import get
 from agents.kernels.laws.backstepping import IBCGains
 from agents.kernels.laws.pid import PIDGains
 from agents.kernels.plant.model import coefficients
@@ -55,7 +55,6 @@ def test_bumpless_target_beyond_the_pump_is_clamped_to_its_limit(gains):
 
 
 def test_laws_without_state_or_integrator_need_no_bumpless_init():
-    assert {n for n, s in LAWS.items() if s.bumpless is not None} == {"ibc", "pid", "stsmc", "lqi"}
     for gains in (IBCGains(ki_per_s2=0.0), PIDGains(ki_v_per_cm_s=0.0)):
         spec = get(gains.law_name())
         P = spec.prepare(gains, MODEL, 0.1)

@@ -1,6 +1,7 @@
 """docs/agents.md's example agent works as written: the doc's module is the shipped
-agents/shells/echo.py, it is registered by its one line, and `twotank run` runs it against a real
-sim plant on 127.0.0.1 (real processes, a real router)."""
+agents/shells/echo.py, it is registered by its one entry point (the line the doc shows is
+pyproject.toml's, and the installed metadata has it), and `twotank run` runs it against a real sim
+plant on 127.0.0.1 (real processes, a real router)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,12 @@ import json
 import re
 import subprocess
 import sys
+import tomllib
 
 import numpy as np
 
-from agents.bus.registry import KINDS, lookup
+from agents.bus.registry import kinds, lookup
+from agents.core import plugins
 from agents.loop.simulate import load_trace
 
 from conftest import ROOT
@@ -30,8 +33,11 @@ def doc_module() -> str:
 
 def test_doc_example_is_the_shipped_echo_module():
     assert doc_module() == (ROOT / "agents" / "shells" / "echo.py").read_text(encoding="utf-8")
-    assert KINDS["echo"] == "agents.shells.echo"
-    assert f'"echo": "{KINDS["echo"]}",' in DOC.read_text(encoding="utf-8")  # the one line, as the doc shows it
+    declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]["twotank.agents"]
+    assert declared["echo"] == "agents.shells.echo" and "echo" in kinds()
+    assert plugins.entry_points(plugins.AGENTS_GROUP)["echo"].value == declared["echo"]  # installed as declared
+    text = DOC.read_text(encoding="utf-8")
+    assert f'[project.entry-points."twotank.agents"]\necho = "{declared["echo"]}"\n' in text  # the line, as the doc shows it
     spec = lookup("echo")
     assert spec.kind == "echo" and spec.config.__name__ == "EchoConfig" and not spec.clock
 

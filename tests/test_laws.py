@@ -6,15 +6,18 @@ written out in the test so it depends on nothing but the two kernels."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import tomllib
+from pathlib import Path
 from typing import NamedTuple
 
 import msgspec
 import numpy as np
 import pytest
 
-from agents.kernels.laws import LAWS, LawConfig, get, spec_of
+from agents.core import plugins
+from agents.kernels.laws import LAWS, LawConfig, get, names, spec_of
 from agents.kernels.laws.backstepping import BCGains, IBCGains, char_poly, ki_bound
 from agents.kernels.laws.constant import ConstantGains
 from agents.kernels.laws.ntsmc import NTSMCGains, NTSMCSmoothGains, approach_rate_cap, f_g
@@ -22,6 +25,7 @@ from agents.kernels.laws.pid import PIDGains
 from agents.kernels.plant import model as pm
 from agents.core.config import ConfigError, decode
 
+ROOT = Path(__file__).resolve().parents[1]
 TS = 0.1
 PAPER_FIT = pm.preset("paper-fit")
 K = pm.coefficients(PAPER_FIT)
@@ -92,18 +96,85 @@ def switches(u):
 # --- registry and config -------------------------------------------------------------------------
 
 
-def test_registry_names_tags_and_internals():
-    assert set(LAWS) == {"ntsmc", "ntsmc-smooth", "bc", "ibc", "pid", "constant", "bc-std", "stsmc", "lqi",
-                         "staircase"}
-    for name, spec in LAWS.items():
-        g = spec.gains()
-        assert type(g).__struct_config__.tag == name and spec_of(g) is spec
-        P = spec.prepare(g, K, TS)
-        u, state, internals = spec.step(Lv(*rest(10.0)), Rf(10.0), spec.init(P, Lv(*rest(10.0))), P)
-        assert tuple(internals) == spec.internals
-        assert isinstance(u, float) and all(isinstance(v, float) for v in internals.values())
-    with pytest.raises(ValueError, match="unknown control law 'smc'.*ntsmc, ntsmc-smooth, bc, ibc, pid, constant, bc-std, stsmc, lqi, staircase"):
+def test_the_projects_laws_come_from_its_entry_points_as_installed():
+    """The project's laws are registered as another package's would be: each entry point its
+    pyproject.toml declares is found in the installed metadata, naming the same object (a stale
+    install, missing one, fails here: pip install -e . again)."""
+    declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]["twotank.laws"]
+    found = plugins.entry_points(plugins.LAWS_GROUP)
+    assert {n: found[n].value for n in declared if n in found} == declared
+    assert set(names()) == set(found) and set(LAWS) == set(found)
+
+
+@pytest.mark.parametrize("law", names())
+def test_every_registered_law_keeps_the_contract(law):
+    """Whatever is registered: its gains are tagged with its name and decode through LawConfig,
+    spec_of finds it from its gains, a step on floats gives floats and exactly its internals."""
+    spec = get(law)
+    assert spec.name == law and get(law) is spec
+    g = spec.gains()
+    assert type(g).__struct_config__.tag == law and spec_of(g) is spec
+    assert msgspec.convert(msgspec.to_builtins(g), LawConfig) == g
+    P = spec.prepare(g, K, TS)
+    u, state, internals = spec.step(Lv(*rest(10.0)), Rf(10.0), spec.init(P, Lv(*rest(10.0))), P)
+    assert tuple(internals) == spec.internals
+    assert isinstance(u, float) and all(isinstance(v, float) for v in internals.values())
+    assert isinstance(state, tuple) and (spec.bumpless is None or callable(spec.bumpless))
+
+
+def test_an_unknown_law_is_named_with_every_registered_one():
+    with pytest.raises(ValueError, match="unknown control law 'smc'; known: ") as e:
         get("smc")
+    assert all(n in str(e.value) for n in names())
+    with pytest.raises(ValueError, match=r"law = \{ file = \"my_pi.py\" \}.*-c my_pi.py"):
+        get("my_pi.py")  # a file given where a name is: the error says how to name a file
+
+
+#: The grid every law is stepped over: levels from empty to the brim, references and their slopes.
+GRID_H = (0.0, 0.05, 2.0, 4.0, 10.0, 16.0, 29.0, 30.0)
+GRID_R = ((4.0, 0.0), (10.0, 0.12), (16.0, -0.12), (28.0, 0.0))
+
+
+@pytest.mark.parametrize("law", names())
+def test_every_law_over_a_grid_is_finite_inside_its_range_and_arrays_equal_floats(law):
+    """Every registered law, over a grid of levels (empty tanks and the brim included) and
+    references, for 21 steps from its initial state (the levels held): u finite and inside
+    [u_min_v, u_max_v], internals finite, and the whole grid as one numpy batch gives what each
+    point gives on floats, step by step."""
+    spec = get(law)
+    g = spec.gains()
+    P = spec.prepare(g, K, TS)
+    pts = [(h1, h2, r, rd) for h1, h2 in itertools.product(GRID_H, GRID_H) for r, rd in GRID_R]
+    H1, H2, R, RD = (np.array(c) for c in zip(*pts))
+    S = spec.init(P, Lv(H1, H2))
+    singles = [spec.init(P, Lv(h1, h2)) for h1, h2, _, _ in pts]
+    for k in range(21):
+        t = k * TS
+        U, S, I = spec.step(Lv(H1, H2, t), Rf(R, RD, 0.0 * RD), S, P)
+        assert U.shape == H1.shape and np.all(np.isfinite(U)), law
+        assert np.all((U >= g.u_min_v) & (U <= g.u_max_v)), law
+        assert all(np.all(np.isfinite(v)) for v in I.values()), law
+        outs = [spec.step(Lv(h1, h2, t), Rf(r, rd, 0.0), s, P) for (h1, h2, r, rd), s in zip(pts, singles)]
+        singles = [o[1] for o in outs]
+        assert np.allclose(U, [o[0] for o in outs], rtol=1e-12, atol=1e-12), (law, k)
+        for name in spec.internals:
+            assert np.allclose(np.broadcast_to(I[name], H1.shape), [o[2][name] for o in outs], rtol=1e-12,
+                               atol=1e-12), (law, k, name)
+
+
+@pytest.mark.parametrize("law", [n for n in names() if get(n).bumpless is not None])
+def test_every_law_that_declares_bumpless_starts_at_the_target(law):
+    """Bumpless where declared: over random levels, references and unsaturated targets, the state
+    ``bumpless`` gives makes the first step output the target (within 1e-9 V)."""
+    spec = get(law)
+    P = spec.prepare(spec.gains(), K, TS)
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        smp = Lv(float(rng.uniform(0.5, 28.0)), float(rng.uniform(0.5, 28.0)))
+        ref = Rf(float(rng.uniform(1.0, 20.0)), float(rng.uniform(-0.1, 0.1)))
+        u_t = float(rng.uniform(0.01, 11.99))
+        u, _, _ = spec.step(smp, ref, spec.bumpless(P, smp, ref, u_t), P)
+        assert abs(u - u_t) <= 1e-9, (law, smp, ref, u_t, u)
 
 
 def test_lawconfig_decodes_a_toml_table_and_rejects_misspelled_fields():
@@ -117,9 +188,6 @@ def test_lawconfig_decodes_a_toml_table_and_rejects_misspelled_fields():
         decode({"law": "bogus"}, LawConfig, "deploy.toml")
     with pytest.raises(ConfigError, match="deploy.toml.*p must be a positive odd integer, got 4"):
         decode({"law": "ntsmc", "p": 4}, LawConfig, "deploy.toml")
-    for spec in LAWS.values():  # every default round-trips through its builtins form
-        g = spec.gains()
-        assert msgspec.convert(msgspec.to_builtins(g), LawConfig) == g
 
 
 @pytest.mark.parametrize("make, match", [
@@ -202,7 +270,7 @@ def test_each_law_holds_a_constant_reference(law, gains, duration_s, tol_cm):
     assert np.max(h1) < 12.0  # no wild overshoot
 
 
-@pytest.mark.parametrize("law", sorted(LAWS))
+@pytest.mark.parametrize("law", names())
 def test_empty_tanks_give_no_nan_and_the_pump_restarts(law):
     spec = get(law)
     P = spec.prepare(spec.gains(), K, TS)
@@ -218,7 +286,7 @@ def test_empty_tanks_give_no_nan_and_the_pump_restarts(law):
     assert h1[-1] > 5.0
 
 
-@pytest.mark.parametrize("law", sorted(LAWS))
+@pytest.mark.parametrize("law", names())
 def test_arrays_give_elementwise_the_scalar_result(law):
     """A batch of 6 variants (different starts, references, model mismatch on the plant side) run
     as numpy arrays equals the 6 scalar runs, sample by sample, in u, state and internals."""

@@ -6,7 +6,7 @@ below the bus; no agent shell importing another's): :func:`test_lint_imports_kee
 runs ``lint-imports`` (as ``.ci/run`` does), and a module's layer is the folder it sits in. Besides:
 an import sits at the top of its module unless a comment on its line or the line above says why
 (a measured start-up reason); only the registries and the CLI import modules by name
-(importlib); functions in agents/ stay short enough to hold in one's head. Each failure names the
+(importlib, entry points); functions in agents/ stay short enough to hold in one's head. Each failure names the
 file and the line.
 """
 
@@ -26,8 +26,13 @@ ROOT = Path(__file__).resolve().parents[1]
 CONTRACTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
 LAYERS = next(c for c in CONTRACTS if c["type"] == "layers")["layers"]
 
-#: The only modules that import others by name (importlib.import_module).
-DYNAMIC_IMPORTERS = {"agents.bus.registry", "agents.apps.cli"}
+#: The only modules that import others by name: the entry points' reader (agents.core.plugins),
+#: the two registries that go through it (agents.kernels.laws, which imports law files too, and
+#: agents.bus.registry) and the CLI (its verbs).
+DYNAMIC_IMPORTERS = {"agents.core.plugins", "agents.kernels.laws", "agents.bus.registry", "agents.apps.cli"}
+#: What importing by name looks like: importlib's functions, and reading the entry points.
+BY_NAME = {"import_module", "__import__", "spec_from_file_location", "spec_from_loader", "module_from_spec",
+           "entry_points"}
 #: Longest function (def .. last line) in agents/ and twotank_msgs/, lines.
 MAX_FUNCTION_LINES = 80
 #: TEMPORARY: files another helper is rewriting right now, exempt from the function-length and the
@@ -127,17 +132,22 @@ def test_the_contracts_catch_a_bad_import(tmp_path, where, src, expect):
     assert p.returncode == 1 and expect in p.stdout, p.stdout + p.stderr
 
 
-def test_only_the_registry_and_the_cli_import_by_name():
-    bad = []
-    for mod, path in MODULES:
-        if mod in DYNAMIC_IMPORTERS:
-            continue
-        tree = ast.parse(path.read_text(encoding="utf-8"))
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Attribute) and node.attr == "import_module" or \
-                    isinstance(node, ast.Name) and node.id == "__import__":
-                bad.append(f"{path.relative_to(ROOT)}:{node.lineno}: imports a module by name")
+def by_name(path: Path) -> list[int]:
+    """The lines of ``path`` that import a module by name (:data:`BY_NAME`)."""
+    lines = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Attribute) and node.attr in BY_NAME or isinstance(node, ast.Name) and node.id in BY_NAME \
+                or isinstance(node, ast.ImportFrom) and any(a.name in BY_NAME for a in node.names):
+            lines.append(node.lineno)
+    return sorted(set(lines))
+
+
+def test_only_the_registries_and_the_cli_import_by_name():
+    bad = [f"{path.relative_to(ROOT)}:{line}: imports a module by name" for mod, path in MODULES
+           if mod not in DYNAMIC_IMPORTERS for line in by_name(path)]
     assert not bad, "\n".join(bad)
+    stale = [m for m in DYNAMIC_IMPORTERS if not any(mod == m and by_name(path) for mod, path in MODULES)]
+    assert not stale, f"these modules import nothing by name now: remove them from DYNAMIC_IMPORTERS: {stale}"
 
 
 # ---------------------------------------------------------------------------------------------

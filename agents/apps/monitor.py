@@ -264,15 +264,12 @@ def drain(tap: Tap, dash: Dashboard, budget: int = 100000) -> None:
 
 def cli(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="twotank monitor", description="Read-only terminal dashboard of a running lab.")
-    p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
-                   help="the lab router, e.g. tls/10.0.0.2:7447 (repeatable)")
-    p.add_argument("--rig", default="*", help="rig to watch (default: every rig)")
     add_session_args(p, "monitor")
+    p.add_argument("--rig", default="*", help="rig to watch (default: every rig)")
     p.add_argument("--rate-hz", type=float, default=4.0, help="redraws per second (default 4)")
     p.add_argument("--plain", action="store_true", help="plain text frames, no ANSI (pipes, logs)")
     p.add_argument("--once", action="store_true", help="collect for --wait-s, print one plain frame, exit")
     p.add_argument("--wait-s", type=float, default=2.0, help="(--once) how long to collect first (default 2 s)")
-    p.add_argument("--connect-timeout-s", type=float, default=10.0, help="give up reaching the router after this")
     args = p.parse_args(argv)
     if args.rig != "*":
         try:

@@ -247,7 +247,6 @@ def scenario_of(args):
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="twotank operator", description="The console of the person at the rig: "
                                 "coming disturbances with a countdown and what to do, marks of when they really happened.")
-    p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT", help="the lab router (repeatable)")
     p.add_argument("--rig", required=True, help="the rig at which you stand")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--config", metavar="DEPLOY.toml", help="the run's deploy file (its rig's scenario)")
@@ -258,7 +257,6 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--script", default="", metavar="MARK@T,...", help="make these marks at these experiment times")
     p.add_argument("--plain", action="store_true", help="plain text frames (no ANSI)")
     p.add_argument("--rate-hz", type=float, default=4.0, help="redraws per second (default 4)")
-    p.add_argument("--connect-timeout-s", type=float, default=10.0)
     add_session_args(p, "operator")
     return p
 

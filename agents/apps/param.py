@@ -77,14 +77,13 @@ def cli(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="twotank param", description="Read or change an agent's parameters at run time.")
     p.add_argument("action", choices=("get", "set"))
     p.add_argument("changes", nargs="*", metavar="KEY=VALUE", help="(set) the parameters to change")
-    p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
-                   help="the router (or peer) to reach the lab through, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--rig", required=True)
     p.add_argument("--agent", required=True)
     p.add_argument("--user", default="", help="router user name, with the password from $TWOTANK_PASSWORD or "
                    "a prompt (better: --credentials FILE; a password is never taken on the command line, "
                    "where `ps` shows it)")
-    add_session_args(p, "operator")
+    add_session_args(p, "operator", timeout_s=None,
+                     connect_help="the router (or peer) to reach the lab through, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--timeout-s", type=float, default=5.0)
     args = p.parse_intermixed_args(argv)  # KEY=VALUE may come after the options, as users type it
     try:

@@ -50,6 +50,7 @@ from agents.bus.events import EventLimiter
 from agents.bus.feed import Feed, FeedPublisher
 from agents.bus.registry import AgentKind, lookup
 from agents.bus.session import open_session
+from agents.bus.toolsession import add_connect
 from twotank_msgs import keys
 from twotank_msgs.codec import BadMessage, BatchDecoder, Decoder, encode
 from twotank_msgs.keys import SAMPLED, Stream
@@ -607,8 +608,8 @@ def agent_parser(kind: str, options: Callable[[argparse.ArgumentParser], None] |
     p.add_argument("--config", required=True, metavar="DEPLOY.toml", help="the deploy file")
     p.add_argument("--name", default=None, help=f"agent name in the deploy file (default: the only {kind} agent)")
     p.add_argument("--rig", default=None, help="rig name (default: the rig that has an agent of that name)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; overrides zenoh.connect)")
+    add_connect(p, required=False, help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; overrides "
+                                        "zenoh.connect)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on (peer mode; repeatable)")
     p.add_argument("--mode", choices=("client", "peer"), default=None, help="override zenoh.mode")

@@ -1,6 +1,6 @@
 """``twotank agent KIND --config DEPLOY.toml --name NAME [...]``: run one agent of a deploy file.
 
-KIND is a kind of the registry (:data:`agents.bus.registry.KINDS`); the rest of the command
+KIND is a registered agent kind (:func:`agents.bus.registry.kinds`); the rest of the command
 line goes to :func:`agents.bus.agent.run_agent` with that kind's descriptor (options:
 :func:`agents.bus.agent.agent_parser` and the kind's own).
 """
@@ -11,13 +11,13 @@ import sys
 
 from agents.core.config import ConfigError
 from agents.bus.agent import run_agent
-from agents.bus.registry import KINDS, lookup
+from agents.bus.registry import kinds, lookup
 
 
 def cli(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(f"usage: twotank agent KIND --config DEPLOY.toml [--name NAME] [--rig RIG] [--connect ENDPOINT]...\n"
-              f"kinds: {', '.join(KINDS)}   (twotank agent KIND --help for the options)")
+              f"kinds: {', '.join(kinds())}   (twotank agent KIND --help for the options)")
         return 0 if argv else 2
     kind, rest = argv[0], argv[1:]
     try:

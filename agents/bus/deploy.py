@@ -18,7 +18,17 @@ the plant side, and one ``[[rigs]]`` entry per rig with its agents::
 Every table is decoded by :mod:`agents.core.config` into Structs with
 ``forbid_unknown_fields``, so a misspelled field fails before anything starts, naming the file and
 the field. Each agent table is decoded with the config Struct its ``kind``'s module declares
-(:mod:`agents.bus.registry`: a new agent kind is one module and one line there).
+(:mod:`agents.bus.registry`: a new agent kind is one module and its entry point).
+
+Parsed once: every file the deploy file leads to (the scenarios, gains files, model files, law
+files, rig files) is read once, by this loader, and kept with its SHA-256 (:class:`Loaded`'s
+``deploy_file``, ``scenario_files``, and each :class:`AgentEntry`'s ``files``): the manifest
+reports them from there. An agent table with a ``law`` (the controller's: a registered name, or
+``law = { file = "my_pi.py" }`` relative to this file, stored absolute) has its law loaded here and
+its ``gains`` (optionally ``gains = { file = "gains/ibc.toml" }``) applied over the scenario's
+``[controllers.<law>]`` table, typed once into the law's gains struct (``scenario.gains(law)``).
+An agent config may name files of its own (``referenced_files(deploy_path)``: the rig bridge's
+rig file).
 
 ``--set KEY=VALUE`` overrides (launcher and agents get the same list): a KEY whose first part is
 a field of :class:`Deploy` changes the deploy file (``mode=realtime``,
@@ -28,16 +38,15 @@ a field of :class:`Deploy` changes the deploy file (``mode=realtime``,
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import msgspec
 from msgspec import Meta
 
-from agents.core.config import ConfigError, apply_overrides, decode, include_file, read_toml
+from agents.core.config import ConfigError, FileRef, apply_overrides, decode, include_file, read_toml_ref
 from agents.core.limits import SafetyLimits
-from agents.bus.registry import KINDS, AgentKind, lookup
+from agents.bus.registry import AgentKind, kinds, lookup
 from twotank_msgs.codec import MAX_BATCH_ITEMS
 from twotank_msgs.keys import check_name
 
@@ -203,6 +212,7 @@ class AgentEntry(msgspec.Struct, frozen=True):
     config: Any
     restart: str = "never"
     spec: AgentKind | None = None  #: the kind's descriptor (agents.bus.registry)
+    files: tuple[FileRef, ...] = ()  #: the files its table names (gains, law, rig file), as read
 
 
 class Loaded(msgspec.Struct, frozen=True):
@@ -213,6 +223,18 @@ class Loaded(msgspec.Struct, frozen=True):
     scenario_overrides: tuple[str, ...]
     scenarios: dict[str, Any]  # rig -> agents.loop.scenario.Scenario
     agents: tuple[AgentEntry, ...]
+    deploy_file: FileRef | None = None  #: the deploy file, as read
+    scenario_files: dict[str, tuple[FileRef, ...]] = {}  #: rig -> its scenario's files (scenario, gains, model, law)
+
+    def files(self) -> list[FileRef]:
+        """Every file of the run, once each (by path, the first role kept): the deploy file, each
+        rig's scenario files, each agent's files."""
+        out: dict[str, FileRef] = {}
+        for f in [self.deploy_file, *(f for fs in self.scenario_files.values() for f in fs),
+                  *(f for a in self.agents for f in a.files)]:
+            if f is not None:
+                out.setdefault(f.path, f)
+        return list(out.values())
 
     def agent(self, rig: str, name: str) -> AgentEntry:
         for a in self.agents:
@@ -261,62 +283,121 @@ def _resolve_scenario(name: str, base: Path) -> str:
     return name
 
 
+class _Table(msgspec.Struct):
+    """One agent table on its way through load_deploy: decoded, its law and gains found."""
+
+    entry: AgentEntry
+    where: str
+    law: Any = None                 # its LawSpec, if the table names a law
+    gains: dict[str, Any] = {}      # its gains fields (a gains file's first), raw: typed in the scenario
+
+
+def _agent_table(name: str, table: Any, where: str, rig: str, path: Path) -> _Table:
+    """An agent table decoded with its kind's Struct; its law (a file: made absolute against the
+    deploy file's folder) loaded and its gains file read in."""
+    # lazy: the scenario module and the laws import the plant kernel (numpy), which the tools
+    # that read a deploy file's Zenoh settings (param, monitor) do without
+    from agents.loop.scenario import law_file_ref
+    from agents.kernels.laws import LawFile, absolute as law_absolute, resolve as resolve_law
+
+    base = path.parent
+
+    if not isinstance(table, dict) or "kind" not in table:
+        raise ConfigError(f"{where}: needs a `kind` field (one of {', '.join(kinds())})")
+    spec = lookup(str(table["kind"]), where)
+    table = dict(table)
+    restart = table.pop("restart", "never")  # the launcher's, not the agent's: any kind has it
+    if restart not in RESTART_POLICIES:
+        raise ConfigError(f"{where}.restart: {restart!r} is not one of {', '.join(RESTART_POLICIES)}")
+    if isinstance(table.get("law"), dict) and isinstance(table["law"].get("file"), str):
+        table["law"] = {**table["law"], "file": law_absolute(decode(table["law"], LawFile, f"{where}.law"), base).file}
+    cfg = decode(table, spec.config, where)
+    files: list[FileRef] = [*getattr(cfg, "referenced_files", lambda _p: ())(str(path))]
+    law, gains = None, {}
+    if hasattr(cfg, "law"):
+        try:
+            law = resolve_law(cfg.law)
+        except ValueError as e:
+            raise ConfigError(f"{where}.law: {e}") from None
+        if isinstance(table.get("law"), dict):
+            files.append(law_file_ref(law, table["law"]["file"]))
+        gains, fref = include_file(dict(getattr(cfg, "gains", {}) or {}), base, f"{where}.gains", tag=("law", law.name))
+        files += [fref] if fref is not None else []
+        unknown = sorted(set(gains) - set(law.gains.__struct_fields__) - {"law"})
+        if unknown:  # named here, in the deploy file's table (the values are checked in the scenario's)
+            raise ConfigError(f"{where}.gains: law {law.name!r} has no gain {unknown[0]!r} "
+                              f"(fields: {', '.join(law.gains.__struct_fields__)})")
+    entry = AgentEntry(rig=rig, name=name, kind=spec.kind, config=cfg, restart=restart, spec=spec, files=tuple(files))
+    return _Table(entry, where, law, gains)
+
+
+def _rig_laws(tables: list[_Table], rig: str, path: Path) -> tuple[list[Any], dict[str, dict[str, Any]]]:
+    """The laws a rig's agent tables name and their gains (one set of gains per law on a rig)."""
+    laws, gains = [], {}
+    for t in tables:
+        if t.law is None:
+            continue
+        laws.append(t.law)
+        if t.law.name in gains and gains[t.law.name] != t.gains:
+            raise ConfigError(f"{path}: rig {rig!r}: two agents run law {t.law.name!r} with different gains: "
+                              f"give them one gains table")
+        gains[t.law.name] = t.gains
+    return laws, gains
+
+
 def load_deploy(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Loaded:
     """Read, override and check a whole deploy file: every agent table and every scenario.
 
     Raises ConfigError naming the file and the field on the first problem (nothing is started
     before this returns).
     """
-    from agents.loop.scenario import load_scenario  # the scenario module imports the plant kernel
+    from agents.loop.scenario import read_scenario  # lazy: the scenario module imports the plant kernel (numpy)
 
     path = Path(path)
     dep_over, scen_over = split_overrides(overrides)
-    doc = read_toml(path)
+    doc, dep_file = read_toml_ref(path, "deploy")
     apply_overrides(doc, dep_over)
     deploy = decode(doc, Deploy, str(path))
     agents: list[AgentEntry] = []
     scenarios: dict[str, Any] = {}
+    scen_files: dict[str, tuple[FileRef, ...]] = {}
     for i, rig in enumerate(deploy.rigs):
+        tables = [_agent_table(name, table, f"{path}: rigs[{i}].agents.{name}", rig.name, path)
+                  for name, table in rig.agents.items()]
+        laws, gains = _rig_laws(tables, rig.name, path)
         scen_name = _resolve_scenario(rig.scenario or deploy.scenario, path.parent)
-        rig_over = list(scen_over)
-        if rig.model:  # the rig's model file replaces the scenario's [model] (before the command line's --set)
-            rig_over.insert(0, f"model={{ file = {json.dumps(str((path.parent / rig.model).resolve()))} }}")
+        model = (path.parent / rig.model).resolve() if rig.model else None  # replaces the scenario's [model]
         try:
-            scenarios[rig.name] = load_scenario(scen_name, rig_over)
+            scenarios[rig.name], scen_files[rig.name] = read_scenario(scen_name, scen_over, laws=laws, gains=gains,
+                                                                      model_file=model)
         except ConfigError as e:
             raise ConfigError(f"{path}: rigs[{i}] ({rig.name}) scenario: {e}") from None
-        h_max_cm = scenarios[rig.name].plant_params().h_max_cm
-        if not deploy.safety.overflow_cm < h_max_cm:
-            raise ConfigError(f"{path}: safety.overflow_cm = {deploy.safety.overflow_cm} cm must be below "
-                              f"rig {rig.name!r}'s tank height h_max_cm = {h_max_cm} cm, or the overflow "
-                              f"interlock can never fire")
-        for name, table in rig.agents.items():
-            where = f"{path}: rigs[{i}].agents.{name}"
-            if not isinstance(table, dict) or "kind" not in table:
-                raise ConfigError(f"{where}: needs a `kind` field (one of {', '.join(KINDS)})")
-            spec = lookup(str(table["kind"]), where)
-            table = dict(table)
-            restart = table.pop("restart", "never")  # the launcher's, not the agent's: any kind has it
-            if isinstance(table.get("gains"), dict):  # gains = { file = "gains/ibc.toml" }, relative to this file
-                table["gains"] = include_file(table["gains"], path.parent, f"{where}.gains",
-                                              tag=("law", table.get("law", "ntsmc")))
-            if restart not in RESTART_POLICIES:
-                raise ConfigError(f"{where}.restart: {restart!r} is not one of {', '.join(RESTART_POLICIES)}")
-            cfg = decode(table, spec.config, where)
-            agents.append(AgentEntry(rig=rig.name, name=name, kind=spec.kind, config=cfg, restart=restart, spec=spec))
-            check = getattr(cfg, "check_deploy", None)
-            if check is not None:  # cross-checks that need the scenario (e.g. the law's gains)
-                try:
-                    check(scenarios[rig.name])
-                except (ValueError, TypeError) as e:
-                    raise ConfigError(f"{where}: {e}") from None
-        # wait_for names another agent of this rig (or the launcher's token); a typo would
-        # otherwise only show as a start-up timeout
-        known = set(rig.agents) | {"launcher"}
-        for e in agents:
-            for w in (getattr(e.config, "wait_for", None) or []) if e.rig == rig.name else []:
-                if w not in known:
-                    raise ConfigError(f"{path}: rigs[{i}].agents.{e.name}.wait_for: {w!r} is no agent of rig "
-                                      f"{rig.name!r} (known: {', '.join(sorted(known))})")
-    return Loaded(deploy=deploy, path=str(path), scenario_overrides=tuple(scen_over),
-                  scenarios=scenarios, agents=tuple(agents))
+        _check_rig(deploy, rig, scenarios[rig.name], tables, path, i)
+        agents += [t.entry for t in tables]
+    return Loaded(deploy=deploy, path=str(path), scenario_overrides=tuple(scen_over), scenarios=scenarios,
+                  agents=tuple(agents), deploy_file=dep_file, scenario_files=scen_files)
+
+
+def _check_rig(deploy: Deploy, rig: RigConfig, scenario, tables: list[_Table], path: Path, i: int) -> None:
+    """The checks that need a rig's scenario: the overflow interlock below the tanks' top, each
+    config's ``check_deploy`` (e.g. the law's own prepare on its gains), ``wait_for`` names."""
+    h_max_cm = scenario.plant_params().h_max_cm
+    if not deploy.safety.overflow_cm < h_max_cm:
+        raise ConfigError(f"{path}: safety.overflow_cm = {deploy.safety.overflow_cm} cm must be below "
+                          f"rig {rig.name!r}'s tank height h_max_cm = {h_max_cm} cm, or the overflow "
+                          f"interlock can never fire")
+    for t in tables:
+        check = getattr(t.entry.config, "check_deploy", None)
+        if check is not None:  # cross-checks that need the scenario (e.g. the law's gains)
+            try:
+                check(scenario)
+            except (ValueError, TypeError) as e:
+                raise ConfigError(f"{t.where}: {e}") from None
+    # wait_for names another agent of this rig (or the launcher's token); a typo would
+    # otherwise only show as a start-up timeout
+    known = set(rig.agents) | {"launcher"}
+    for t in tables:
+        for w in getattr(t.entry.config, "wait_for", None) or []:
+            if w not in known:
+                raise ConfigError(f"{path}: rigs[{i}].agents.{t.entry.name}.wait_for: {w!r} is no agent of rig "
+                                  f"{rig.name!r} (known: {', '.join(sorted(known))})")

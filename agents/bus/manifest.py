@@ -1,11 +1,12 @@
 """The run manifest: what was run, written into ``summary.json`` and into the recording.
 
 A rig run must say what it was: which code (project version, git commit), which files (the deploy
-file, the scenarios, gains, model and rig files: each with its SHA-256 and, up to
+file, the scenarios, gains, model, law and rig files: each with its SHA-256 and, up to
 :data:`MAX_EMBED_BYTES`, its text), which rigs with which plant side, firmware, calibration and
 model, the laws' gains, on which hosts, when, by whom and why (the operator's name and notes).
 :func:`build_manifest` computes it from a loaded deploy file (no Zenoh, no Rerun: plain data, JSON
-ready); ``twotank run`` writes it to ``DIR/manifest.json`` before any agent starts, hands it to the
+ready), from the files as the loader read them (:meth:`agents.bus.deploy.Loaded.files`: nothing is
+read again here); ``twotank run`` writes it to ``DIR/manifest.json`` before any agent starts, hands it to the
 recorders (``--manifest``: Rerun recording properties and an MCAP metadata record), and puts it in
 ``summary.json`` (section ``manifest``) at the end, with the firmware each board reported in its
 hello (the rig bridge's ``serial.connected`` event: :func:`firmware_of`). A recorder started on
@@ -20,7 +21,8 @@ bytes, content (null above the embed limit or when unreadable)}]; ``rigs`` [{nam
 scenario_file, plant_side (the clock agent's kind: "plant" = simulated, "rig" = the bridge),
 firmware ("none" for a simulated rig, null until the board's hello, else "MAJOR.MINOR.PATCH"),
 calibration (rig file path, sha256, per-sensor gains/offsets; null for a simulated rig),
-model_file / plant_file (path + sha256, or null for a preset), controllers [{agent, law, gains}]}];
+model_file / plant_file (path + sha256, or null for a preset), controllers [{agent, law, gains,
+law_file (path + sha256 of a law file, or null for a registered law)}]}];
 ``hosts`` {written_by, agents: {"rig/name": host}}.
 """
 
@@ -37,14 +39,11 @@ from typing import Any, Iterable
 
 import msgspec
 
-from agents.core.config import ConfigError, apply_overrides, read_toml
+from agents.core.config import MAX_EMBED_BYTES, FileRef
 from agents.core.paths import ROOT
-from agents.bus.deploy import _resolve_scenario, split_overrides
-from agents.loop.scenario import find
 from twotank_msgs import SCHEMA_VERSION
 
 MANIFEST_VERSION = 1
-MAX_EMBED_BYTES = 256 << 10  #: files up to this size are embedded whole (their text), bytes
 UNKNOWN = "unknown"
 
 
@@ -78,46 +77,33 @@ def git_state(root: str | Path = ROOT, timeout_s: float = 5.0) -> dict[str, Any]
 
 
 def file_entry(path: str | Path, role: str) -> dict[str, Any]:
-    """One file of the run: role, absolute path, SHA-256 (hex), size (bytes) and its text (None
-    above :data:`MAX_EMBED_BYTES`); a file that cannot be read has sha256 None and an ``error``."""
+    """One file of the run read now (a file no loader read): role, absolute path, SHA-256 (hex),
+    size (bytes) and its text (None above :data:`MAX_EMBED_BYTES`); a file that cannot be read has
+    sha256 None and an ``error``."""
     p = Path(path).resolve()
     try:
         data = p.read_bytes()
     except OSError as e:
         return {"role": role, "path": str(p), "sha256": None, "bytes": None, "content": None,
                 "error": e.strerror or str(e)}
-    return {"role": role, "path": str(p), "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
-            "content": data.decode("utf-8", errors="replace") if len(data) <= MAX_EMBED_BYTES else None}
+    return ref_entry(FileRef.of(p, role, data))
 
 
-def _ref(entry: dict[str, Any] | None) -> dict[str, Any] | None:
+def ref_entry(ref: FileRef, role: str | None = None) -> dict[str, Any]:
+    """The manifest's entry of a file as its loader read it (``role``: instead of the loader's)."""
+    return {"role": role or ref.role, "path": ref.path, "sha256": ref.sha256, "bytes": ref.bytes,
+            "content": ref.content}
+
+
+def _ref(entry: dict[str, Any] | FileRef | None) -> dict[str, Any] | None:
+    if isinstance(entry, FileRef):
+        return {"path": entry.path, "sha256": entry.sha256}
     return None if entry is None else {"path": entry["path"], "sha256": entry["sha256"]}
 
 
-def _scenario_path(loaded, rig) -> Path:
-    return find(_resolve_scenario(rig.scenario or loaded.deploy.scenario, Path(loaded.path).parent)).resolve()
-
-
-def _gains_files(loaded, overrides) -> list[tuple[Path, str]]:
-    """(path, role) of the gains files the deploy file's controller tables and the scenarios'
-    ``[controllers.<law>]`` tables name (``file = "..."``, relative to the file naming them)."""
-    dep_over, scen_over = split_overrides(list(overrides))
-    base = Path(loaded.path).parent
-    doc = apply_overrides(read_toml(loaded.path), dep_over)
-    out = []
-    for rig in doc.get("rigs", []):
-        for table in (rig.get("agents") or {}).values():
-            ref = table.get("gains", {}).get("file") if isinstance(table, dict) and isinstance(table.get("gains"), dict) else None
-            if isinstance(ref, str) and ref:
-                out.append((base / ref, "gains"))
-    for rig in loaded.deploy.rigs:
-        sp = _scenario_path(loaded, rig)
-        sdoc = apply_overrides(read_toml(sp), scen_over)
-        for table in (sdoc.get("controllers") or {}).values():
-            ref = table.get("file") if isinstance(table, dict) else None
-            if isinstance(ref, str) and ref:
-                out.append((Path(ref) if Path(ref).is_absolute() else sp.parent / ref, "gains"))
-    return out
+def _add(files: dict[str, dict], ref: FileRef, role: str | None = None) -> dict[str, Any]:
+    """The entry of ``ref`` in ``files`` (by path; the first role kept)."""
+    return files.setdefault(ref.path, ref_entry(ref, role))
 
 
 def _controllers(loaded, rig: str) -> list[dict[str, Any]]:
@@ -127,53 +113,47 @@ def _controllers(loaded, rig: str) -> list[dict[str, Any]]:
         law_gains = getattr(a.config, "law_gains", None)
         if a.kind != "controller" or law_gains is None:
             continue
-        _spec, gains = law_gains(scen)
-        out.append({"agent": a.name, "law": a.config.law, "gains": msgspec.to_builtins(gains)})
+        spec, gains = law_gains(scen)
+        law_file = next((f for f in a.files if f.role == "law file"), None)
+        out.append({"agent": a.name, "law": spec.name, "gains": msgspec.to_builtins(gains), "law_file": _ref(law_file)})
     return out
 
 
 def _calibration(loaded, rig: str, files: dict[str, dict]) -> dict[str, Any] | None:
-    """The rig file (and its ``[calibration]``) of the rig's clock agent when it is a bridge with
-    one; None for a simulated rig."""
+    """The rig file (and its calibration) of the rig's clock agent when it is a bridge with one,
+    as the deploy loader read it; None for a simulated rig."""
     clock = loaded.clock(rig)
-    ref = getattr(clock.config, "config", "") if clock is not None else ""
     if clock is None or clock.kind == "plant":
         return None
-    if not ref:
+    ref = next((f for f in clock.files if f.role == "rig file (calibration)"), None)
+    if ref is None:
         return {"path": None, "sha256": None, "note": "no rig file: the paper's calibration (built-in defaults)"}
-    p = str((Path(loaded.path).parent / ref).resolve())
-    entry = files.setdefault(p, file_entry(p, "rig file (calibration)"))
-    try:
-        cal = read_toml(p).get("calibration", {})
-    except ConfigError:
-        cal = {}
-    return {**_ref(entry), **({k: v for k, v in cal.items() if isinstance(v, dict)})}
+    _add(files, ref)
+    cal = ref.facts.get("calibration", {})
+    return {**_ref(ref), **({k: v for k, v in cal.items() if isinstance(v, dict)})}
 
 
-def _model_refs(scen, files: dict[str, dict]) -> dict[str, Any]:
+def _model_refs(scen, by_path: dict[str, FileRef], files: dict[str, dict]) -> dict[str, Any]:
     """model_file (what the laws assume) and plant_file (the simulated plant), path + sha256 or None."""
     out = {}
     model = scen.model if scen.model is not None else scen.plant
     for key, spec, role in (("model_file", model, "model"), ("plant_file", scen.plant, "plant model")):
         f = getattr(spec, "file", "")
-        if f:
-            p = str(Path(f).resolve())
-            out[key] = _ref(files.setdefault(p, file_entry(p, role)))
-        else:
-            out[key] = None
+        ref = by_path.get(str(Path(f).resolve())) if f else None
+        out[key] = _ref(_add(files, ref, role)) if ref is not None else None
     out["model_preset"] = None if getattr(model, "file", "") else (getattr(model, "preset", None) or "paper-fit")
     return out
 
 
 def _rig_entry(loaded, rig, files: dict[str, dict]) -> dict[str, Any]:
     scen = loaded.scenarios[rig.name]
-    sp = str(_scenario_path(loaded, rig))
-    files.setdefault(sp, file_entry(sp, "scenario"))
+    own = loaded.scenario_files.get(rig.name, ())
+    sref = next((f for f in own if f.role == "scenario"), None)
     clock = loaded.clock(rig.name)
     side = clock.kind if clock is not None else None
-    return {"name": rig.name, "scenario": scen.name, "scenario_file": _ref(files[sp]), "plant_side": side,
-            "firmware": "none" if side == "plant" else None,
-            "calibration": _calibration(loaded, rig.name, files), **_model_refs(scen, files),
+    return {"name": rig.name, "scenario": scen.name, "scenario_file": _ref(_add(files, sref)) if sref else None,
+            "plant_side": side, "firmware": "none" if side == "plant" else None,
+            "calibration": _calibration(loaded, rig.name, files), **_model_refs(scen, {f.path: f for f in own}, files),
             "controllers": _controllers(loaded, rig.name)}
 
 
@@ -196,11 +176,11 @@ def build_manifest(loaded, *, overrides: Iterable[str] = (), operator: str = "",
     started = float(started) if started is not None else _now()
     here = socket.gethostname()
     files: dict[str, dict] = {}
-    dep = file_entry(loaded.path, "deploy")
-    files[dep["path"]] = dep
+    dep = _add(files, loaded.deploy_file) if loaded.deploy_file is not None else file_entry(loaded.path, "deploy")
+    files.setdefault(dep["path"], dep)
     rigs = [_rig_entry(loaded, r, files) for r in loaded.deploy.rigs]
-    for p, role in _gains_files(loaded, overrides):
-        files.setdefault(str(p.resolve()), file_entry(p, role))
+    for ref in loaded.files():  # the gains and law files, and any other the loader read
+        _add(files, ref)
     return {"manifest_version": MANIFEST_VERSION,
             "project": {"name": "twotank-lab", "version": project_version(), "wire_schema": SCHEMA_VERSION,
                         **git_state()},
@@ -317,10 +297,12 @@ def format_lines(manifest: dict[str, Any]) -> list[str]:
         lines.append("  model " + (_path_hash(r["model_file"]) if r.get("model_file") else f"preset {r.get('model_preset')}"))
         for c in r.get("controllers", []):
             lines.append(f"  {c['agent']}: {c['law']} {json.dumps(c['gains'], sort_keys=True)}")
+            if c.get("law_file"):
+                lines.append(f"  {c['agent']}: law file {_path_hash(c['law_file'])}")
     for n in manifest.get("operator", {}).get("notes", []):
         lines.append(f"note: {n}")
     return lines
 
 
-__all__ = ["MANIFEST_VERSION", "build_manifest", "file_entry", "firmware_of", "flat", "format_lines", "fw_version",
+__all__ = ["MANIFEST_VERSION", "build_manifest", "file_entry", "ref_entry", "firmware_of", "flat", "format_lines", "fw_version",
            "git_state", "project_version", "read_manifest", "utc", "with_firmware", "write_manifest"]

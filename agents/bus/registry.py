@@ -1,4 +1,4 @@
-"""The agent registry: the one list of agent kinds, and what each agent module declares about itself.
+"""The agent registry: the agent kinds, and what each agent module declares about itself.
 
 Each agent module exports one descriptor, ``AGENT = AgentKind(...)``: its kind, its deploy-table
 Struct, its body, and the few facts the rest of the lab needs about it (is it its rig's clock, is it
@@ -6,9 +6,11 @@ on a step's critical path, does it write files, does the run wait for its final 
 command line (``twotank agent KIND``), the deploy loader (which Struct decodes a table), the
 session (CPU placement) and the launcher (clock, ``--out``, the end of a run) read only that.
 
-Adding an agent kind = one new module with its ``AGENT`` + one line in :data:`KINDS`.
+Adding an agent kind = one new module with its ``AGENT`` + one entry point in the group
+``twotank.agents`` (this project's ``pyproject.toml``, or another installed package's own:
+``[project.entry-points."twotank.agents"] echo = "agents.shells.echo"``), nothing else.
 
-:data:`KINDS` names modules; :func:`lookup` imports one on first use (importlib). That is the
+:func:`lookup` imports a kind's module on first use (:mod:`agents.core.plugins`). That is the
 runtime's only way to an agent module: the runtime imports no agent package, and a process imports
 only the kinds its deploy file names. Measured (shared 2-core machine, 3 runs): the runtime imports
 in 0.12-1.1 s, the four simulation kinds add 0.3-2.4 s, the recorder's module (Rerun) 1.2-6.8 s,
@@ -18,25 +20,17 @@ about 4x the runtime: a rig bridge on a deploy without a recorder never pays for
 from __future__ import annotations
 
 import argparse
-import importlib
+import types
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from agents.core import plugins
 from agents.core.config import ConfigError
 
-#: agent kind -> the module whose ``AGENT`` describes it (kind names contain no "-": systemd
-#: splits KIND-NAME-RIG on it).
-KINDS: dict[str, str] = {
-    "plant": "agents.shells.plant",
-    "controller": "agents.shells.controller",
-    "scheduler": "agents.shells.scheduler",
-    "metrics": "agents.shells.metrics",
-    "recorder": "agents.shells.recorder.agent",
-    "rig": "agents.hardware.rig",
-    "emulator": "agents.hardware.emulator",
-    "boardsim": "agents.hardware.boardsim",
-    "echo": "agents.shells.echo",
-}
+
+def kinds() -> list[str]:
+    """The registered agent kinds (entry points ``twotank.agents``; nothing imported)."""
+    return plugins.names(plugins.AGENTS_GROUP)
 
 
 @dataclass(frozen=True)
@@ -81,17 +75,28 @@ class AgentKind:
         return "critical" if self.critical else "listener"
 
 
+_LOOKED_UP: dict[str, AgentKind] = {}
+
+
 def lookup(kind: str, where: str = "") -> AgentKind:
     """The descriptor of ``kind`` (its module imported on first use); ConfigError naming ``where``
-    and the known kinds for an unknown kind, or naming the kind when its module is missing."""
+    and the registered kinds for an unknown kind, or naming the kind when its module does not
+    import or declares no (or another) kind."""
+    hit = _LOOKED_UP.get(kind)
+    if hit is not None:
+        return hit
     pre = f"{where}: " if where else ""
-    target = KINDS.get(kind)
-    if target is None:
-        raise ConfigError(f"{pre}unknown agent kind {kind!r}; known: {', '.join(KINDS)}")
     try:
-        spec = importlib.import_module(target).AGENT
-    except (ModuleNotFoundError, AttributeError) as e:
-        raise ConfigError(f"{pre}agent kind {kind!r} is not available in this build ({e})") from None
+        obj = plugins.load(plugins.AGENTS_GROUP, kind, "agent kind")
+    except ConfigError as e:
+        raise ConfigError(f"{pre}{e}") from None
+    target = plugins.entry_points(plugins.AGENTS_GROUP)[kind].value
+    spec = getattr(obj, "AGENT", None) if isinstance(obj, types.ModuleType) else obj
+    if not isinstance(spec, AgentKind):
+        raise ConfigError(f"{pre}agent kind {kind!r} ({target}) exports no AGENT = AgentKind(...)")
     if spec.kind != kind:
-        raise ConfigError(f"{pre}{target}.AGENT declares kind {spec.kind!r}, registered as {kind!r}")
+        raise ConfigError(f"{pre}{target} declares kind {spec.kind!r}, registered as {kind!r}")
+    if "-" in kind:
+        raise ConfigError(f"{pre}agent kind {kind!r} ({target}): a kind name has no '-' (systemd splits KIND-NAME-RIG on it)")
+    _LOOKED_UP[kind] = spec
     return spec

@@ -1,7 +1,9 @@
-"""The session of an operator tool (``twotank param``, ``twotank monitor``): one code path for their
-``--connect`` / ``--credentials`` / ``--ca`` / ``--cert`` / ``--key`` options, so a tool reaches the
-secure lab router exactly as an agent does (:func:`agents.bus.session.zenoh_config`: client mode,
-explicit endpoints, scouting off, usrpwd from a private credentials file, TLS / mutual TLS).
+"""The session of an operator tool (``twotank param``, ``monitor``, ``operator``, ``replay``): one
+code path for their ``--connect`` / ``--connect-timeout-s`` / ``--credentials`` / ``--ca`` /
+``--cert`` / ``--key`` options (declared once here, :func:`add_session_args`; an agent's
+``--connect`` too, :func:`add_connect`), so a tool reaches the secure lab router exactly as an
+agent does (:func:`agents.bus.session.zenoh_config`: client mode, explicit endpoints, scouting
+off, usrpwd from a private credentials file, TLS / mutual TLS).
 """
 
 from __future__ import annotations
@@ -67,8 +69,22 @@ def wait_reachable(endpoints: list[str], timeout_s: float) -> bool:
         time.sleep(0.2)
 
 
-def add_session_args(p: argparse.ArgumentParser, role: str) -> None:
-    """The security options of a tool whose lab role is ``role`` (its credentials file's name)."""
+def add_connect(p: argparse.ArgumentParser, *, required: bool = True, help: str = "") -> None:
+    """``--connect ENDPOINT`` (repeatable): where a tool or an agent reaches the lab."""
+    p.add_argument("--connect", action="append", required=required, default=None if required else [],
+                   metavar="ENDPOINT", help=help or "the lab router, e.g. tcp/127.0.0.1:7447 or tls/10.0.0.2:7447 "
+                                                   "(repeatable; HOST:PORT is taken as tcp/)")
+
+
+def add_session_args(p: argparse.ArgumentParser, role: str, *, required: bool = True, connect_help: str = "",
+                     timeout_s: float | None = 10.0) -> None:
+    """The session options of a tool whose lab role is ``role`` (its credentials file's name):
+    ``--connect`` (:func:`add_connect`), ``--connect-timeout-s`` (default ``timeout_s``; None: the
+    tool has its own timeout option) and the security options."""
+    add_connect(p, required=required, help=connect_help)
+    if timeout_s is not None:
+        p.add_argument("--connect-timeout-s", type=float, default=timeout_s,
+                       help=f"give up reaching the router after this (s, default {timeout_s:g})")
     p.add_argument("--credentials", metavar="FILE", help=f"credentials file (secrets/zenoh/{role}.toml)")
     p.add_argument("--ca", metavar="FILE", help="lab CA certificate for tls/ endpoints")
     p.add_argument("--cert", metavar="FILE", help="this host's certificate (mutual TLS)")

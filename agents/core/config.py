@@ -8,6 +8,7 @@ checks. Nothing here reads environment variables or globals.
 
 from __future__ import annotations
 
+import hashlib
 import re
 import tomllib
 from pathlib import Path
@@ -18,18 +19,42 @@ import msgspec.inspect as mi
 
 T = TypeVar("T")
 
+#: Files up to this size are kept whole (their text) in their FileRef, bytes (the manifest embeds them).
+MAX_EMBED_BYTES = 256 << 10
+
 
 class ConfigError(ValueError):
     """A configuration file (or override) that does not match its schema."""
 
 
-def _dotted(msg: str) -> str:
-    """msgspec's "... - at `$.a.b[0]`" as "... (at a.b[0])", and `x` field names kept."""
+class FileRef(msgspec.Struct, frozen=True):
+    """A file a configuration was read from, as the loader read it (parsed once; the manifest
+    reports it from here): ``role`` ("scenario", "gains", "model", "law file", ...), absolute
+    ``path``, ``sha256`` (hex) and ``bytes`` of what was read, its text (``content``; None above
+    :data:`MAX_EMBED_BYTES`) and ``facts`` the loader took from it (a rig file's calibration)."""
+
+    role: str
+    path: str
+    sha256: str
+    bytes: int
+    content: str | None = None
+    facts: dict[str, Any] = {}
+
+    @classmethod
+    def of(cls, path: str | Path, role: str, data: bytes, **facts: Any) -> "FileRef":
+        """The FileRef of ``data``, the bytes read from ``path``."""
+        text = data.decode("utf-8", errors="replace") if len(data) <= MAX_EMBED_BYTES else None
+        return cls(role, str(Path(path).resolve()), hashlib.sha256(data).hexdigest(), len(data), text, facts)
+
+
+def _dotted(msg: str, at: str = "") -> str:
+    """msgspec's "... - at `$.a.b[0]`" as "... (at a.b[0])", and `x` field names kept; ``at``: the
+    path of the decoded value in its file (prefixed)."""
     m = re.search(r" - at `\$\.?(.*)`$", msg)
-    if not m:
-        return msg
-    where = m.group(1)
-    return f"{msg[: m.start()]} (at `{where}`)" if where else msg[: m.start()]
+    where = m.group(1) if m else ""
+    where = f"{at}.{where}" if at and where else at or where
+    head = msg[: m.start()] if m else msg
+    return f"{head} (at `{where}`)" if where else head
 
 
 def _candidates(t, part: str) -> list:
@@ -66,9 +91,10 @@ def enum_choices(typ: type, where: str) -> list:
     return out
 
 
-def decode(doc: dict[str, Any], typ: type[T], source: str) -> T:
+def decode(doc: dict[str, Any], typ: type[T], source: str, at: str = "") -> T:
     """Decode a raw TOML document into ``typ``; raise ConfigError naming ``source`` and the field
-    (and, for a value outside a fixed set, the values it takes)."""
+    (and, for a value outside a fixed set, the values it takes). ``at``: where ``doc`` sits in its
+    file (``controllers.bc``), for the messages."""
     try:
         return msgspec.convert(doc, typ, strict=True)
     except msgspec.ValidationError as e:
@@ -80,22 +106,35 @@ def decode(doc: dict[str, Any], typ: type[T], source: str) -> T:
             except Exception:  # a type the walk does not know: the plain message
                 choices = []
             if choices:
-                raise ConfigError(f"{source}: {_dotted(msg)}; valid values: "
+                raise ConfigError(f"{source}: {_dotted(msg, at)}; valid values: "
                                   + ", ".join(repr(c) for c in choices)) from None
-        raise ConfigError(f"{source}: {_dotted(msg)}") from None
+        raise ConfigError(f"{source}: {_dotted(msg, at)}") from None
     except (ValueError, TypeError) as e:  # raised by a Struct's __post_init__ check
-        raise ConfigError(f"{source}: {e}") from None
+        raise ConfigError(f"{source}: {at + ': ' if at else ''}{e}") from None
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
     """The raw TOML document at ``path``; ConfigError if missing or not TOML."""
+    return read_toml_ref(path, "")[0]
+
+
+def read_toml_ref(path: str | Path, role: str) -> tuple[dict[str, Any], FileRef]:
+    """(the raw TOML document at ``path``, its FileRef in ``role``): the file read once;
+    ConfigError if missing, unreadable or not TOML."""
     p = Path(path)
     try:
-        return tomllib.loads(p.read_text(encoding="utf-8"))
+        data = p.read_bytes()
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such file") from None
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read it: {e.strerror or e}") from None
+    try:
+        doc = tomllib.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: not UTF-8 ({e})") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    return doc, FileRef.of(p, role, data)
 
 
 def parse_value(text: str) -> Any:
@@ -145,21 +184,23 @@ def apply_overrides(doc: dict[str, Any], overrides: list[str] | tuple[str, ...])
     return doc
 
 
-def include_file(table: dict[str, Any], base_dir: str | Path, where: str, *, tag: tuple[str, str] | None = None) -> dict[str, Any]:
-    """A table with ``file = "…"`` (CONVENTIONS.md: relative to the file that names it, here
-    ``base_dir``) replaced by that TOML file's fields, the table's own fields over them; a table
-    without ``file`` is returned as it is. ``tag = (field, value)``: the included file may carry
-    that field (e.g. ``law = "ibc"`` in a gains file) and must then have that value; it is dropped.
-    ConfigError naming ``where`` and the file on a missing file, bad TOML or a wrong tag."""
+def include_file(table: dict[str, Any], base_dir: str | Path, where: str, *, tag: tuple[str, str] | None = None,
+                 role: str = "gains") -> tuple[dict[str, Any], FileRef | None]:
+    """(the table, the included file's FileRef or None): a table with ``file = "…"``
+    (CONVENTIONS.md: relative to the file that names it, here ``base_dir``) gives that TOML file's
+    fields, the table's own fields over them; a table without ``file`` is returned as it is.
+    ``tag = (field, value)``: the included file may carry that field (e.g. ``law = "ibc"`` in a
+    gains file) and must then have that value; it is dropped. ConfigError naming ``where`` and the
+    file on a missing file, bad TOML or a wrong tag."""
     if not isinstance(table, dict) or "file" not in table:
-        return table
+        return table, None
     ref = table["file"]
     if not isinstance(ref, str) or not ref:
         raise ConfigError(f"{where}.file: expected a path (str), got {ref!r}")
     p = Path(ref)
     p = p if p.is_absolute() else Path(base_dir) / p
     try:
-        inc = read_toml(p)
+        inc, fref = read_toml_ref(p, role)
     except ConfigError as e:
         raise ConfigError(f"{where}.file: {e}") from None
     if tag is not None and tag[0] in inc:
@@ -167,7 +208,7 @@ def include_file(table: dict[str, Any], base_dir: str | Path, where: str, *, tag
         if got != tag[1]:
             raise ConfigError(f"{where}.file: {p} has {tag[0]} = {got!r}, expected {tag[1]!r}")
     own = {k: v for k, v in table.items() if k != "file"}
-    return {**inc, **own}
+    return {**inc, **own}, fref
 
 
 def load(path: str | Path, typ: type[T], overrides: list[str] | tuple[str, ...] = ()) -> T:

@@ -12,7 +12,7 @@ from typing import Annotated, Literal
 import msgspec
 from msgspec import Meta
 
-from agents.core.config import ConfigError, decode, read_toml
+from agents.core.config import ConfigError, FileRef, decode, read_toml_ref
 from agents.core.limits import PUMP_MAX_V
 from agents.kernels.plant.model import PlantParams
 from agents.hardware import protocol as proto
@@ -160,13 +160,27 @@ class RigConfig(msgspec.Struct, **_Cfg):
     wait_for: list[str] | None = None
     host: str = ""
 
+    def referenced_files(self, deploy_path: str) -> tuple[FileRef, ...]:
+        """The rig file this table names, as read and checked (its calibration in ``facts``: the
+        manifest's), for the deploy loader; () without one."""
+        path = rig_file_path(self.config, deploy_path)
+        if path is None:
+            return ()
+        rf, ref = _read_rig_file(path)
+        return (msgspec.structs.replace(ref, facts={"calibration": msgspec.to_builtins(rf.calibration)}),)
+
+
+def _read_rig_file(path: str) -> tuple[RigFile, FileRef]:
+    doc, ref = read_toml_ref(path, "rig file (calibration)")
+    return decode(doc, RigFile, path), ref
+
 
 def load_rig_file(cfg: RigConfig, deploy_path: str) -> RigFile:
     """The RigFile a bridge entry names (resolved relative to the deploy file), port override applied."""
     rf = RigFile()
     path = rig_file_path(cfg.config, deploy_path)
     if path is not None:
-        rf = decode(read_toml(path), RigFile, path)
+        rf = _read_rig_file(path)[0]
     if cfg.port:
         rf = msgspec.structs.replace(rf, port=cfg.port)
     return rf

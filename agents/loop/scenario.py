@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Iterable, Mapping
 
 import msgspec
 from msgspec import Meta
 
-from agents.kernels.laws import LAWS
-from agents.kernels.laws import get as law_of
-from agents.core.config import ConfigError, apply_overrides, decode, include_file, load, parse_value, read_toml
+from agents.kernels.laws import LawFile, LawSpec, absolute as law_absolute, file_source, get as law_of
+from agents.kernels.laws import names as law_names, resolve as resolve_law
+from agents.core.config import (ConfigError, FileRef, apply_overrides, decode, include_file, parse_value,
+                                read_toml_ref)
 from agents.core.paths import DEPLOY_DIR
 from agents.kernels.reference import DisturbanceEvent, Inflow, Outlet, ReferenceProfile
 from agents.kernels.plant.model import PlantParams, preset
@@ -57,11 +58,20 @@ def _model_file_fields():
 #: intervals, residuals) are informational. Unknown fields are an error naming the file and field.
 ModelFile = msgspec.defstruct("ModelFile", _model_file_fields(), module=__name__, **_Cfg)
 
-_model_cache: dict[tuple[str, int, int], PlantParams] = {}
+_model_cache: dict[tuple[str, int, int], tuple[PlantParams, FileRef]] = {}
 
 
 def load_model_file(path: str | Path) -> PlantParams:
     """The PlantParams of a model file (validated); ConfigError naming the file and the field."""
+    return _model_file(path)[0]
+
+
+def model_file_ref(path: str | Path, role: str = "model") -> FileRef:
+    """The FileRef of a model file, as :func:`load_model_file` read it (read once per version of it)."""
+    return msgspec.structs.replace(_model_file(path)[1], role=role)
+
+
+def _model_file(path: str | Path) -> tuple[PlantParams, FileRef]:
     p = Path(path)
     try:
         st = p.stat()
@@ -71,7 +81,8 @@ def load_model_file(path: str | Path) -> PlantParams:
     hit = _model_cache.get(key)
     if hit is not None:
         return hit
-    mf = load(p, ModelFile)
+    doc, ref = read_toml_ref(p, "model")
+    mf = decode(doc, ModelFile, str(p))
     try:
         base = preset(mf.preset or DEFAULT_PRESET)
     except ValueError as e:
@@ -81,8 +92,8 @@ def load_model_file(path: str | Path) -> PlantParams:
         params = msgspec.structs.replace(base, **changes)
     except ValueError as e:  # PlantParams' checks name the field
         raise ConfigError(f"{p}: {e}") from None
-    _model_cache[key] = params
-    return params
+    _model_cache[key] = (params, ref)
+    return params, ref
 
 
 def resolve_plant(spec) -> PlantParams:
@@ -119,20 +130,6 @@ class Sensors(msgspec.Struct, **_Cfg):
     seed: Annotated[int, Meta(ge=0, le=2**63 - 1)] = 0
 
 
-def _controllers_struct():
-    """``[controllers.<law>]`` tables: one optional gains table per law of the registry, decoded
-    into that law's gains struct (the ``law`` tag is implied by the table's name)."""
-    ident = {name: name.replace("-", "_") for name in LAWS}
-    fields = [(ident[name], spec.gains | None, None) for name, spec in LAWS.items()]
-    return msgspec.defstruct("Controllers", fields, rename={v: k for k, v in ident.items()},
-                             module=__name__, **_Cfg)
-
-
-#: Per-law gains of a scenario, e.g. ``[controllers.ntsmc] phi_boundary = 0.05``; a law without a
-#: table runs with its defaults (the paper's gains).
-Controllers = _controllers_struct()
-
-
 class Scenario(msgspec.Struct, **_Cfg):
     """One experiment. Times in s, levels in cm. ``model`` None: the controller's model is the
     plant's preset without the scenario's overrides (so plant overrides are model mismatch)."""
@@ -147,10 +144,14 @@ class Scenario(msgspec.Struct, **_Cfg):
     plant: PlantSpec = PlantSpec()  # type: ignore[valid-type]
     model: PlantSpec | None = None  # type: ignore[valid-type]
     disturbances: list[DisturbanceEvent] = []
-    controllers: Controllers = Controllers()  # type: ignore[valid-type]
+    #: per-law gains, ``[controllers.<law>]`` tables (e.g. ``[controllers.ntsmc] phi_boundary = 0.05``),
+    #: typed at load into each law's gains struct (:func:`load_scenario`); a law without a table runs
+    #: with its defaults (the paper's gains)
+    controllers: dict[str, Any] = {}
     sensors: Sensors = Sensors()
-    #: the laws ``twotank simulate`` runs when no --controller is given (empty: ntsmc, bc, ibc)
-    laws: list[str] = []
+    #: the laws ``twotank simulate`` runs when no --controller is given (empty: ntsmc, bc, ibc):
+    #: registered names or law files (``{ file = "my_pi.py" }``, relative to the scenario file)
+    laws: list[str | LawFile] = []
 
     def __post_init__(self):
         # fail at load time on a bad preset, model file or value, naming the section it is in
@@ -166,8 +167,9 @@ class Scenario(msgspec.Struct, **_Cfg):
                 resolve_plant(spec)
             except ValueError as e:
                 raise ValueError(f"{where}: {e}") from None
-        for law in self.laws:
-            law_of(law)  # ValueError naming the law and the known ones
+        for name, g in self.controllers.items():
+            if not isinstance(g, msgspec.Struct):  # decoded without load_scenario, which types them
+                raise ValueError(f"controllers.{name}: an untyped gains table (load scenarios with load_scenario)")
 
     @property
     def n_samples(self) -> int:
@@ -178,12 +180,18 @@ class Scenario(msgspec.Struct, **_Cfg):
         """The true plant."""
         return resolve_plant(self.plant)
 
-    def gains(self, law: str):
-        """The gains struct of control law ``law`` (a registry name): the scenario's
-        ``[controllers.<law>]`` table, else the law's defaults. ValueError on an unknown law."""
-        spec = law_of(law)
-        table = getattr(self.controllers, law.replace("-", "_"))
-        return table if table is not None else spec.gains()
+    def gains(self, law: str | LawSpec):
+        """The gains struct of control law ``law`` (a registered name, or a LawSpec: a law file's):
+        the scenario's ``[controllers.<law>]`` table (typed at load), else the law's defaults.
+        ValueError on an unknown law."""
+        spec = law if isinstance(law, LawSpec) else law_of(law)
+        g = self.controllers.get(spec.name)
+        if g is None:
+            return spec.gains()
+        if type(g) is not spec.gains:
+            raise ValueError(f"controllers.{spec.name}: typed for another law of that name ({type(g).__name__}, "
+                             f"not {spec.gains.__name__})")
+        return g
 
     def model_params(self) -> PlantParams:
         """The controller's model of the plant: ``[model]``, else the plant's base (its preset or
@@ -208,53 +216,134 @@ def find(name_or_path: str | Path) -> Path:
     raise ConfigError(f"no scenario {str(name_or_path)!r}: give a path or one of: {known}")
 
 
-#: The keys whose value is a model file path (``file = "..."``).
-FILE_KEYS = ("plant.file", "model.file")
-
-
 def absolute_file_overrides(overrides, cwd: str | Path | None = None) -> list[str]:
-    """``--set`` items with a model-file path (``plant.file=``, ``model.file=``) made absolute
-    against ``cwd`` (default: the working directory), so that processes started elsewhere (the
-    launcher's agents) read the file the user meant. Other items are kept as they are."""
+    """``--set`` items naming a file made absolute against ``cwd`` (default: the working
+    directory: a file named on the command line is relative to it), so that processes started
+    elsewhere (the launcher's agents) read the file the user meant: a key whose last part is
+    ``file`` (``plant.file=``, ``controllers.ibc.file=``, ``rigs.0.agents.controller.gains.file=``)
+    and an inline table with a ``file`` (``model={ file = "..." }``, ``rigs.0.agents.c.law={ file = "..." }``).
+    Other items are kept as they are."""
     base = Path(cwd) if cwd is not None else Path.cwd()
     out = []
     for item in overrides:
         key, sep, value = item.partition("=")
         k = key.strip()
-        if sep and (k in FILE_KEYS or (k.startswith("controllers.") and k.endswith(".file") and k.count(".") == 2)):
-            v = parse_value(value.strip())
-            if isinstance(v, str) and v and not Path(v).is_absolute():
-                item = f"{key.strip()}={json.dumps(str((base / v).resolve()))}"
+        v = parse_value(value.strip()) if sep else None
+        if k.split(".")[-1] == "file" and isinstance(v, str) and v and not Path(v).is_absolute():
+            item = f"{k}={json.dumps(str((base / v).resolve()))}"
+        elif isinstance(v, dict) and isinstance(v.get("file"), str) and v["file"] and not Path(v["file"]).is_absolute():
+            table = {**v, "file": str((base / v["file"]).resolve())}
+            item = f"{k}={{ " + ", ".join(f"{f} = {json.dumps(x)}" for f, x in table.items()) + " }"
         out.append(item)
     return out
 
 
-def load_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
-    """Load a scenario by path or name, with ``--set`` overrides.
+def _absolute_files(doc: dict[str, Any], base: Path) -> None:
+    """The paths a scenario document names (model files, gains files, law files) made absolute
+    against ``base``, the scenario file's folder (in place)."""
+    for section in ("plant", "model"):
+        table = doc.get(section)
+        if isinstance(table, dict) and isinstance(table.get("file"), str) and table["file"]:
+            table["file"] = str((base / table["file"]).resolve())
+    ctl = doc.get("controllers")
+    for table in ctl.values() if isinstance(ctl, dict) else ():
+        if isinstance(table, dict) and isinstance(table.get("file"), str) and table["file"]:
+            table["file"] = str((base / table["file"]).resolve())
+    if isinstance(doc.get("laws"), list):
+        doc["laws"] = [{**x, "file": law_absolute(LawFile(x["file"]), base).file}
+                       if isinstance(x, dict) and isinstance(x.get("file"), str) else x for x in doc["laws"]]
+
+
+def _named_laws(doc: dict[str, Any], path: Path, files: list[FileRef]) -> dict[str, LawSpec]:
+    """The law files of the scenario's ``laws`` list, loaded (name -> LawSpec); its names checked."""
+    out: dict[str, LawSpec] = {}
+    named = doc.get("laws")
+    for i, ref in enumerate(named if isinstance(named, list) else ()):
+        try:
+            if isinstance(ref, str):
+                if ref not in law_names():
+                    law_of(ref)  # ValueError naming it and the registered laws
+            elif isinstance(ref, dict):
+                spec = resolve_law(ref, path.parent)
+                out[spec.name] = spec
+                files.append(law_file_ref(spec, ref["file"]))
+        except ValueError as e:
+            raise ConfigError(f"{path}: laws[{i}]: {e}") from None
+    return out
+
+
+def law_file_ref(spec: LawSpec, file: str | Path) -> FileRef:
+    """The FileRef of the law file ``file`` (absolute) as it was run (role "law file")."""
+    return FileRef.of(file, "law file", file_source(str(Path(file).resolve())), law=spec.name)
+
+
+def _typed_gains(ctl: Any, known: dict[str, LawSpec], extra: Mapping[str, dict[str, Any]], path: Path,
+                 files: list[FileRef]) -> dict[str, Any]:
+    """``[controllers.<law>]`` tables typed into each law's gains struct: the scenario's table (a
+    gains file it names first, its own fields over it), then ``extra[law]`` over that (a deploy
+    file's gains for the law). A law is a registered one or one of ``known`` (law files)."""
+    if ctl is not None and not isinstance(ctl, dict):
+        raise ConfigError(f"{path}: controllers: expected a table of [controllers.<law>] tables")
+    out: dict[str, Any] = {}
+    for name in [*(ctl or {}), *(n for n in extra if n not in (ctl or {}))]:
+        where = f"{path}: controllers.{name}"
+        table = (ctl or {}).get(name, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{where}: expected a table of the law's gains, got {table!r}")
+        spec = known.get(name)
+        if spec is None and name not in law_names():
+            raise ConfigError(f"{where}: no law {name!r} (registered: {', '.join(law_names())}; a law file's "
+                              f"gains go under its name once the file is named: -c FILE, law = {{ file = \"...\" }})")
+        try:
+            spec = spec or law_of(name)
+        except ValueError as e:
+            raise ConfigError(f"{where}: {e}") from None
+        table, fref = include_file(table, path.parent, where, tag=("law", name))
+        files += [fref] if fref is not None else []
+        table = {**table, **extra.get(name, {})}
+        if table.get("law", name) != name:
+            raise ConfigError(f"{where}: law = {table['law']!r} in the gains of law {name!r}")
+        out[name] = decode({**table, "law": name}, spec.gains, str(path), at=f"controllers.{name}")
+    return out
+
+
+def read_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ...] = (), *,
+                  laws: Iterable[LawSpec] = (), gains: Mapping[str, dict[str, Any]] | None = None,
+                  model_file: str | Path | None = None) -> tuple[Scenario, tuple[FileRef, ...]]:
+    """(the Scenario, the files it was read from: the scenario, its gains, model and law files).
 
     ``plant.file`` / ``model.file`` in the scenario file are relative to the scenario file; in an
     override, relative to the working directory. Both are stored absolute. A
     ``[controllers.<law>]`` table may name a gains file the same way (``file = "gains/ibc.toml"``,
-    as ``twotank tune`` writes them): its fields are read in, the table's own fields over them."""
+    as ``twotank tune`` writes them): its fields are read in, the table's own fields over them;
+    each table is typed into its law's gains struct here. ``laws``: law files named elsewhere (a
+    deploy file's controller, ``-c FILE``, a sweep spec), whose tables are typed too; ``gains``:
+    law name -> fields over its table (a deploy file's controller gains); ``model_file``: a model
+    file replacing the scenario's ``[model]`` (a deploy file's ``[[rigs]] model``), before the
+    overrides."""
     path = find(name_or_path)
-    doc = read_toml(path)
-    for section in ("plant", "model"):
-        table = doc.get(section)
-        if isinstance(table, dict) and isinstance(table.get("file"), str) and table["file"]:
-            table["file"] = str((path.parent / table["file"]).resolve())
-    ctl = doc.get("controllers")
-    if isinstance(ctl, dict):
-        for table in ctl.values():
-            if isinstance(table, dict) and isinstance(table.get("file"), str) and table["file"]:
-                table["file"] = str((path.parent / table["file"]).resolve())
+    doc, ref = read_toml_ref(path, "scenario")
+    files = [ref]
+    _absolute_files(doc, path.parent)
+    if model_file is not None:
+        doc["model"] = {"file": str(Path(model_file).resolve())}
     apply_overrides(doc, absolute_file_overrides(overrides))
-    ctl = doc.get("controllers")
-    if isinstance(ctl, dict):
-        for law, table in list(ctl.items()):
-            ctl[law] = include_file(table, path.parent, f"{path}: controllers.{law}", tag=("law", law))
-    return decode(doc, Scenario, str(path))
+    known = {**{s.name: s for s in laws}, **_named_laws(doc, path, files)}
+    if "controllers" in doc or gains:
+        doc["controllers"] = _typed_gains(doc.get("controllers"), known, gains or {}, path, files)
+    scn = decode(doc, Scenario, str(path))
+    for spec, role in ((scn.model, "model"), (scn.plant, "plant model")):
+        if spec is not None and spec.file:
+            files.append(model_file_ref(spec.file, role))
+    return scn, tuple(files)
 
 
-__all__ = ["ConfigError", "Controllers", "DisturbanceEvent", "Inflow", "Initial", "ModelFile", "Outlet", "PlantSpec",
+def load_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ...] = (), **kw: Any) -> Scenario:
+    """Load a scenario by path or name, with ``--set`` overrides (:func:`read_scenario`, without
+    the files)."""
+    return read_scenario(name_or_path, overrides, **kw)[0]
+
+
+__all__ = ["ConfigError", "DisturbanceEvent", "Inflow", "Initial", "ModelFile", "Outlet", "PlantSpec",
            "ReferenceProfile", "Scenario", "Sensors", "absolute_file_overrides", "base_plant", "decode", "find",
-           "load_model_file", "load_scenario", "resolve_plant"]
+           "law_file_ref", "load_model_file", "load_scenario", "model_file_ref", "read_scenario", "resolve_plant"]

@@ -41,7 +41,7 @@ ntsmc and ntsmc-smooth use fractional powers, and numpy's vectorised ``power`` d
 through its switching (≈1e-4 cm on h1 after 300 s), so their batches match single runs closely,
 not bitwise. The single run is the reference: the distributed agents work on floats too.
 
-CLI: ``twotank simulate SCENARIO [--controller NAME]... [--set KEY=VALUE]... [--out DIR]``
+CLI: ``twotank simulate SCENARIO [-c NAME | -c path/to/law.py[:attr]]... [--set KEY=VALUE]... [--out DIR]``
 (see :func:`cli` and ``twotank simulate --help``). Outputs: ``DIR/summary.json``
 (:mod:`agents.core.summary`) and one trace per run, ``DIR/<rig>.npz`` (:func:`save_trace`).
 """
@@ -558,15 +558,21 @@ def _epilog() -> str:
     reg = registry
     scen = ", ".join(sorted(f.stem for f in SCENARIO_DIR.glob("*.toml"))) or "(none)"
     laws = []
-    for name, spec in reg.LAWS.items():
-        g = spec.gains()
+    for name in reg.names():
+        try:
+            spec = reg.get(name)
+            g = spec.gains()
+        except ValueError as e:  # a registered law of another package that does not import: said, not fatal
+            laws.append(f"  {name}: {e}")
+            continue
         fields = ", ".join(f"{f}={getattr(g, f)!r}" for f in spec.gains.__struct_fields__)
         laws.append(f"  {name}: {fields}")
     return "\n".join([
         f"scenarios (deploy/scenarios/, or give a path to a .toml): {scen}",
         "",
-        f"laws (--controller, repeatable; default: the scenario's `laws`, else {' '.join(DEFAULT_LAWS)}, the paper's comparison),",
-        "with their gains and defaults:",
+        f"laws (--controller, repeatable; default: the scenario's `laws`, else {' '.join(DEFAULT_LAWS)}, the paper's comparison):",
+        "a registered name, or a law in a file (-c path/to/my_pi.py, -c my_pi.py:MyPI: a value ending in .py or",
+        "holding / is a file; docs/laws.md), the registered ones with their gains and defaults:",
         *laws,
         "",
         _SET_HELP,
@@ -579,11 +585,12 @@ def _epilog() -> str:
     ])
 
 
-def route_overrides(items: Sequence[str], laws: Sequence[str]) -> list[str]:
+def route_overrides(items: Sequence[str], laws: Sequence[Any]) -> list[str]:
     """Scenario overrides from ``--set`` items: ``controller.FIELD=V`` becomes
-    ``controllers.<law>.FIELD=V`` for each selected law whose gains have FIELD (ConfigError naming
-    FIELD and the laws' fields if none has it); every other item is kept as it is."""
-    reg = registry
+    ``controllers.<law>.FIELD=V`` for each selected law (a registered name or a LawSpec) whose gains
+    have FIELD (ConfigError naming FIELD and the laws' fields if none has it); every other item is
+    kept as it is."""
+    specs = [law if isinstance(law, registry.LawSpec) else registry.get(law) for law in laws]
     out: list[str] = []
     for item in items:
         key, sep, value = item.partition("=")
@@ -594,25 +601,27 @@ def route_overrides(items: Sequence[str], laws: Sequence[str]) -> list[str]:
         fld = key[len("controller."):]
         if not sep or not fld or "." in fld:
             raise ConfigError(f"--set {item!r}: expected controller.FIELD=VALUE")
-        targets = [law for law in laws if fld in reg.get(law).gains.__struct_fields__]
+        targets = [s.name for s in specs if fld in s.gains.__struct_fields__]
         if not targets:
-            have = "; ".join(f"{law}: {', '.join(reg.get(law).gains.__struct_fields__)}" for law in laws)
+            have = "; ".join(f"{s.name}: {', '.join(s.gains.__struct_fields__)}" for s in specs)
             raise ConfigError(f"--set {item!r}: no selected law has a field {fld!r} (fields: {have})")
         out.extend(f"controllers.{law}.{fld}={value}" for law in targets)
     return out
 
 
-def run_comparison(scenario: Scenario, laws: Sequence[str], out_dir: str | Path | None,
+def run_comparison(scenario: Scenario, laws: Sequence[Any], out_dir: str | Path | None,
                    *, log=print) -> tuple[Path | None, dict[str, Any], list[RunResult]]:
-    """Simulate ``scenario`` under each law (its scenario gains), write DIR/summary.json and one
-    DIR/<rig>.npz per run (when ``out_dir`` is not None); return (dir, summary document, results)."""
+    """Simulate ``scenario`` under each law (a registered name or a LawSpec; its scenario gains),
+    write DIR/summary.json and one DIR/<rig>.npz per run (when ``out_dir`` is not None); return
+    (dir, summary document, results)."""
     results, entries = [], []
     for law in laws:
+        name = law.name if isinstance(law, registry.LawSpec) else law
         t0 = time.perf_counter()
         res = simulate(scenario, scenario.gains(law))
         wall = time.perf_counter() - t0
         results.append(res)
-        entries.append(build_run_entry(law, law, res.final_h1, res.final_h2, res.metrics,
+        entries.append(build_run_entry(name, name, res.final_h1, res.final_h2, res.metrics,
                                        wall_s=wall, loop_real_time_factor=res.real_time_factor))
     summary = {"scenario": scenario.name, "runs": entries}
     out = None
@@ -626,6 +635,26 @@ def run_comparison(scenario: Scenario, laws: Sequence[str], out_dir: str | Path 
     return out, summary, results
 
 
+def selected_laws(scenario: str | Path, given: Sequence[str] | None) -> list[Any]:
+    """The LawSpecs ``twotank simulate`` runs: the ``-c`` values (names, or law files relative to
+    the working directory), else the scenario file's ``laws`` (files relative to it), else the
+    paper's three. ConfigError naming a law given twice (by its name)."""
+    if given:
+        refs = [registry.parse_ref(c) for c in given]
+        base = None
+    else:  # the scenario's own laws (an open-loop experiment names its law), else the paper's three
+        path = find(scenario)
+        named = read_toml(path).get("laws")
+        refs = list(named) if isinstance(named, list) and named else list(DEFAULT_LAWS)
+        base = path.parent
+    specs = [registry.resolve(r, base) for r in refs]
+    names = [s.name for s in specs]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ConfigError(f"--controller {dup[0]!r} given more than once")
+    return specs
+
+
 def cli(argv: list[str]) -> int:
     """``twotank simulate``: see ``twotank simulate --help``."""
     ap = argparse.ArgumentParser(
@@ -635,27 +664,19 @@ def cli(argv: list[str]) -> int:
                     "comparison table and write summary.json plus one .npz trace per law.",
         epilog=_epilog())
     ap.add_argument("scenario", metavar="SCENARIO", help="a scenario name (deploy/scenarios/NAME.toml) or a path to a .toml")
-    ap.add_argument("--controller", "-c", action="append", metavar="NAME", dest="laws",
-                    help=f"a control law to run (repeatable; default: the scenario's `laws`, else {' '.join(DEFAULT_LAWS)})")
+    ap.add_argument("--controller", "-c", action="append", metavar="NAME|FILE.py[:attr]", dest="laws",
+                    help=f"a control law to run: a registered name or a law file (repeatable; default: the "
+                         f"scenario's `laws`, else {' '.join(DEFAULT_LAWS)})")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                     help="override a scenario or controller field by its dotted name (repeatable; see below)")
     ap.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario>-<timestamp>/)")
     args = ap.parse_args(argv)
 
     try:
-        if args.laws:
-            laws = list(args.laws)
-        else:  # the scenario's own laws (an open-loop experiment names its law), else the paper's three
-            named = read_toml(find(args.scenario)).get("laws")
-            laws = list(named) if isinstance(named, list) and named else list(DEFAULT_LAWS)
-        for law in laws:
-            registry.get(law)
-        dup = sorted({law for law in laws if laws.count(law) > 1})
-        if dup:
-            raise ConfigError(f"--controller {dup[0]!r} given more than once")
-        scenario = load_scenario(args.scenario, route_overrides(args.overrides, laws))
+        specs = selected_laws(args.scenario, args.laws)
+        scenario = load_scenario(args.scenario, route_overrides(args.overrides, specs), laws=specs)
         out = Path(args.out) if args.out else default_out_dir(scenario.name)
-        out, summary, results = run_comparison(scenario, laws, out)
+        out, summary, results = run_comparison(scenario, specs, out)
     except (ConfigError, ValueError) as e:
         print(f"twotank simulate: error: {e}", file=sys.stderr)
         return 2

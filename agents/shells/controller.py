@@ -1,9 +1,11 @@
 """The controller agent: on ``levels`` k (and ``reference`` k) publishes ``pump`` k and its internals.
 
-The law is any of :data:`agents.kernels.laws.LAWS`, named in the deploy file
-(``[rigs.agents.controller] law = "ntsmc"``, optional ``gains`` table over the scenario's
-``[controllers.<law>]`` table and the law's defaults). It is prepared with the controller's MODEL
-of the plant (``scenario.model_params()``), which may differ from the true plant.
+The law is a registered one or a user's file, named in the deploy file
+(``[rigs.agents.controller] law = "ntsmc"`` or ``law = { file = "my_pi.py" }``, relative to the
+deploy file: absolute once loaded, so this process runs the file the deploy names), its optional
+``gains`` table applied over the scenario's ``[controllers.<law>]`` table and the law's defaults,
+typed once when the deploy file is loaded (:mod:`agents.bus.deploy`). It is prepared with the
+controller's MODEL of the plant (``scenario.model_params()``), which may differ from the true plant.
 
 Sample-driven, in both time modes: levels k is answered as soon as reference k is known. The
 scheduler publishes references a window ahead, so the answer is immediate (only sample 0 waits
@@ -28,7 +30,7 @@ from typing import Any, Literal
 
 import msgspec
 
-from agents.kernels.laws import get as get_law, spec_of
+from agents.kernels.laws import LawFile, label, resolve as resolve_law, spec_of
 from agents.kernels.plant.model import coefficients
 from agents.bus.agent import Agent
 from agents.bus.registry import AgentKind
@@ -38,24 +40,24 @@ from twotank_msgs.messages import Controller, Levels, Pump, Reference
 
 
 class ControllerAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """The controller: ``law`` by name (agents.kernels.laws.LAWS), ``gains`` overriding its defaults
-    (the law's gains fields, checked by the law)."""
+    """The controller: ``law``, a registered name or ``{ file = "...", attr = "..." }``
+    (agents.kernels.laws); ``gains``: fields over the scenario's gains of that law (or
+    ``{ file = "gains.toml" }``), typed into the law's gains struct when the deploy file loads."""
 
     kind: Literal["controller"] = "controller"
-    law: str = "ntsmc"
+    law: str | LawFile = "ntsmc"
     gains: dict[str, Any] = {}
     host: str = ""
 
+    @property
+    def law_label(self) -> str:
+        """The law as the deploy names it: its name, or its file's path."""
+        return label(self.law)
+
     def law_gains(self, scenario):
-        """(LawSpec, gains Struct): the scenario's gains of ``law`` (its ``[controllers.<law>]``
-        table, else the law's defaults) with this table's ``gains`` applied; ValueError naming a
-        bad law, field or value."""
-        spec = get_law(self.law)
-        base = msgspec.to_builtins(scenario.gains(self.law))
-        try:
-            gains = msgspec.convert({**base, **self.gains, "law": spec.name}, spec.gains)
-        except msgspec.ValidationError as e:
-            raise ValueError(f"gains: {e}") from None
+        """(LawSpec, gains Struct) of this controller: its law and the rig's scenario's gains of it
+        (this table's ``gains`` already applied there, at load); ValueError naming a bad law."""
+        gains = scenario.gains(resolve_law(self.law))
         return spec_of(gains), gains  # h2_from = "observer": the law with the observer
 
     def check_deploy(self, scenario) -> None:

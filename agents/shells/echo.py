@@ -31,4 +31,4 @@ def body(agent: Agent) -> None:
     agent.serve()                           # each sample to its handler, until SIGINT/SIGTERM
 
 
-AGENT = AgentKind("echo", EchoConfig, body)   # + one line in agents/bus/registry.py KINDS
+AGENT = AgentKind("echo", EchoConfig, body)   # + its entry point: echo = "agents.shells.echo"

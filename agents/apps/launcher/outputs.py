@@ -180,7 +180,7 @@ def rig_outputs(loaded: Loaded, col: Collector, out: Path, rig: str, status: str
     ctrl = loaded.find_kind(rig, "controller")
     res, missing, cmds = build_trace(col, rig, n, ctrl.name if ctrl else None)
     res.scenario = scen.name
-    res.law = res.law or (getattr(ctrl.config, "law", "") if ctrl else "")
+    res.law = res.law or (getattr(ctrl.config, "law_label", "") if ctrl else "")
     m = captured_prefix(res, n)
     captured = {"samples": int(np.isfinite(res.h1).sum()), "complete_span": m, "t_s": m * scen.ts_s,
                 "commands_by_source": cmds.by_source, "unexpected_commands": cmds.unexpected}

@@ -118,12 +118,9 @@ def cli(argv: list[str]) -> int:
     pace = ap.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=1.0, help="times the original pace (default 1)")
     pace.add_argument("--lockstep", action="store_true", help="as fast as possible, in order")
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="router endpoint (repeatable; default tcp/127.0.0.1:7447)")
-    add_session_args(ap, "operator")
+    add_session_args(ap, "operator", required=False,
+                     connect_help="router endpoint (repeatable; default tcp/127.0.0.1:7447)")
     ap.add_argument("--wait-s", type=float, default=5.0, help="wait this long for subscribers (s, default 5)")
-    ap.add_argument("--connect-timeout-s", type=float, default=10.0,
-                    help="give up reaching the router after this (s, default 10)")
     ap.add_argument("--liveliness", action="store_true", help="also replay the agents' liveliness tokens")
     args = ap.parse_args(argv)
     if not args.mcap.is_file():

@@ -81,8 +81,9 @@ def plan(spec: S.SweepSpec, spec_path: str | Path, *, workers: int = 1, scenario
     spec_path = Path(spec_path)
     ref = S.scenario_ref(spec, spec_path)
     fixed = [*spec.set, *scenario_overrides]
-    base = load_scenario(ref, fixed)
-    keys = {k: S.classify(k, base) for k in spec.vary}
+    files = [lspec for _, lspec in S.spec_laws(spec, spec_path)]  # law files: their gains are typed too
+    base = load_scenario(ref, fixed, laws=files)
+    keys = {k: S.classify(k, base, files) for k in spec.vary}
     des = S.design(spec)
     laws = S.law_configs(spec, base, spec_path)
     has_sensors = "sensors" in getattr(type(base), "__struct_fields__", ())
@@ -96,7 +97,7 @@ def plan(spec: S.SweepSpec, spec_path: str | Path, *, workers: int = 1, scenario
             continue
         for v in (lo, hi):
             try:
-                sc = load_scenario(ref, [*fixed, f"{k}={_lit(v)}"])
+                sc = load_scenario(ref, [*fixed, f"{k}={_lit(v)}"], laws=files)
                 if key.group == "gains":
                     S.law_configs(spec, sc, spec_path)
             except ConfigError as e:
@@ -111,7 +112,7 @@ def plan(spec: S.SweepSpec, spec_path: str | Path, *, workers: int = 1, scenario
         uniq, inv = np.unique(combo, axis=0, return_inverse=True)
         inv = inv.reshape(-1)
         for gi, row in enumerate(uniq):
-            sc = load_scenario(ref, [*fixed, *(f"{k}={_lit(v)}" for k, v in zip(skeys, row))])
+            sc = load_scenario(ref, [*fixed, *(f"{k}={_lit(v)}" for k, v in zip(skeys, row))], laws=files)
             groups.append((sc, np.nonzero(inv == gi)[0]))
     else:
         groups.append((base, np.arange(des.n)))

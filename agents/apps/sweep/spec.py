@@ -4,9 +4,10 @@ uncertain and how, as typed structs; and the design they make (the values of eve
 A spec::
 
     scenario = "experiment-external"     # a name (deploy/scenarios) or a path, relative to the spec
-    laws = ["ntsmc", "bc", "ibc",        # registry names (agents.kernels.laws.LAWS), or tables:
+    laws = ["ntsmc", "bc", "ibc",        # registered names (agents.kernels.laws.names()), or tables:
             {name = "ibc-tuned", law = "ibc", file = "../gains/ibc-tuned.toml"},
-            {name = "ibc-fast", law = "ibc", gains = {ki_per_s2 = 0.003}}]
+            {name = "ibc-fast", law = "ibc", gains = {ki_per_s2 = 0.003}},
+            {law = { file = "my_pi.py" }}]    # a law file (relative to the spec; rows: its name)
     variants = 10000                     # random draws (per point of the grid/list design)
     seed = 1
     set = ["duration_s=1000"]            # fixed scenario overrides (--set syntax)
@@ -44,8 +45,7 @@ import msgspec
 import numpy as np
 from msgspec import Meta
 
-from agents.kernels.laws import LAWS
-from agents.kernels.laws import get as law_of
+from agents.kernels.laws import LawFile, LawSpec, get as law_of, label, names as law_names, resolve as resolve_law
 from agents.core.config import ConfigError, load, read_toml
 from agents.core.limits import SafetyLimits
 from agents.kernels.plant.model import PlantParams
@@ -137,14 +137,19 @@ def _finite(s, *names):
 
 
 class LawEntry(msgspec.Struct, **_Cfg):
-    """A law of the sweep: ``name`` labels its rows; ``law`` the registry name (default: name);
-    ``file`` a gains file (relative to the spec; ``law = "..."`` and gain fields, as
+    """A law of the sweep: ``name`` labels its rows (default: the law's name); ``law`` a
+    registered name (default: name) or a law file, ``{ file = "my_pi.py" }`` (relative to the
+    spec); ``file`` a gains file (relative to the spec; ``law = "..."`` and gain fields, as
     ``twotank tune`` writes); ``gains`` fields over the file's and the scenario's."""
 
-    name: str
-    law: str | None = None
+    name: str = ""
+    law: str | LawFile | None = None
     file: str | None = None
     gains: dict[str, Any] = {}
+
+    def __post_init__(self):
+        if not (self.name or self.law):
+            raise ValueError("laws: an entry needs a name or a law")
 
 
 #: The metric columns a sweep's table shows unless its spec says otherwise.
@@ -192,8 +197,9 @@ class Key(msgspec.Struct, frozen=True):
     field: Any
 
 
-def classify(key: str, scenario) -> Key:
-    """The Key of a dotted name on ``scenario`` (ConfigError naming the key when it cannot be)."""
+def classify(key: str, scenario, laws: Any = ()) -> Key:
+    """The Key of a dotted name on ``scenario`` (ConfigError naming the key when it cannot be);
+    ``laws``: law files (LawSpecs) whose gains may vary too, beside the registered laws."""
     parts = key.split(".")
     if key == DELAY_KEY:
         return Key(key, "delay", "samples")
@@ -203,9 +209,10 @@ def classify(key: str, scenario) -> Key:
                               f"(fields: {', '.join(PlantParams.__struct_fields__)})")
         return Key(key, parts[0], parts[1])
     if len(parts) == 3 and parts[0] == "controllers":
-        if parts[1] not in LAWS:
-            raise ConfigError(f"vary.{key}: no law {parts[1]!r} (known: {', '.join(LAWS)})")
-        fields = LAWS[parts[1]].gains.__struct_fields__
+        files = {s.name: s for s in laws}
+        if parts[1] not in files and parts[1] not in law_names():
+            raise ConfigError(f"vary.{key}: no law {parts[1]!r} (known: {', '.join([*law_names(), *files])})")
+        fields = (files.get(parts[1]) or law_of(parts[1])).gains.__struct_fields__
         if parts[2] not in fields:
             raise ConfigError(f"vary.{key}: law {parts[1]!r} has no gain {parts[2]!r} (fields: {', '.join(fields)})")
         return Key(key, "gains", (parts[1], parts[2]))
@@ -244,33 +251,44 @@ def scenario_ref(spec: SweepSpec, spec_path: str | Path) -> str | Path:
     return s
 
 
+def spec_laws(spec: SweepSpec, spec_path: str | Path) -> list[tuple[LawEntry, LawSpec]]:
+    """(entry, LawSpec) per law of the spec, in order: a registered law, or a law file (relative
+    to the spec's folder), loaded; ConfigError naming the entry."""
+    base_dir = Path(spec_path).resolve().parent
+    out = []
+    for i, entry in enumerate(spec.laws):
+        if isinstance(entry, str):
+            entry = LawEntry(name=entry)
+        ref = entry.law if entry.law is not None else entry.name
+        try:
+            lspec = resolve_law(ref, base_dir)
+        except ValueError as e:
+            raise ConfigError(f"{spec_path}: laws[{i}] ({entry.name or label(ref)}): {e}") from None
+        out.append((entry, lspec))
+    return out
+
+
 def law_configs(spec: SweepSpec, scenario, spec_path: str | Path) -> list[tuple[str, Any]]:
     """(label, gains struct) per law of the spec, in order: the scenario's gains of the law, then
     its gains file, then the entry's ``gains`` (ConfigError naming the law and field)."""
     base_dir = Path(spec_path).resolve().parent
     out, seen = [], set()
-    for i, entry in enumerate(spec.laws):
-        if isinstance(entry, str):
-            entry = LawEntry(name=entry)
-        name = entry.law or entry.name
-        where = f"laws[{i}] ({entry.name})"
-        try:
-            lspec = law_of(name)
-        except ValueError as e:
-            raise ConfigError(f"{spec_path}: {where}: {e}") from None
-        if entry.name in seen:
-            raise ConfigError(f"{spec_path}: {where}: the name {entry.name!r} is used twice")
-        seen.add(entry.name)
-        doc = msgspec.to_builtins(scenario.gains(name))
+    for i, (entry, lspec) in enumerate(spec_laws(spec, spec_path)):
+        name = entry.name or lspec.name
+        where = f"laws[{i}] ({name})"
+        if name in seen:
+            raise ConfigError(f"{spec_path}: {where}: the name {name!r} is used twice")
+        seen.add(name)
+        doc = msgspec.to_builtins(scenario.gains(lspec))
         if entry.file:
-            doc.update(read_gains_file(base_dir / entry.file, name))
+            doc.update(read_gains_file(base_dir / entry.file, lspec.name))
         doc.update(entry.gains)
         doc["law"] = lspec.name
         try:
             cfg = msgspec.convert(doc, lspec.gains, strict=True)
         except (msgspec.ValidationError, ValueError) as e:
             raise ConfigError(f"{spec_path}: {where}: {e}") from None
-        out.append((entry.name, cfg))
+        out.append((name, cfg))
     return out
 
 
@@ -338,4 +356,4 @@ def design(spec: SweepSpec) -> Design:
 
 
 __all__ = ["Design", "Dist", "Grid", "Key", "LawEntry", "ListOf", "LogUniform", "Normal", "SweepSpec",
-           "Uniform", "classify", "design", "law_configs", "load_spec", "read_gains_file", "scenario_ref"]
+           "Uniform", "classify", "design", "law_configs", "load_spec", "read_gains_file", "scenario_ref", "spec_laws"]

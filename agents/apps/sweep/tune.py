@@ -42,7 +42,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
-from agents.kernels.laws import get as law_of
+from agents.kernels.laws import LawSpec, parse_ref, resolve as resolve_law
 from agents.core.config import ConfigError
 from agents.kernels.plant.model import coefficients
 from agents.loop.scenario import load_scenario
@@ -182,15 +182,16 @@ def _slice(cols, lo, hi):
     return {g: {f: v[lo:hi] for f, v in d.items()} for g, d in cols.items()}
 
 
-def tune(law: str, scenario, *, uncertainty: S.SweepSpec | None = None, budget: int = 120, plants: int = 24,
-         holdout: int = 200, seed: int = 0, weights: Weights = Weights(), fix=(), span: float = 10.0,
+def tune(law: str | LawSpec, scenario, *, uncertainty: S.SweepSpec | None = None, budget: int = 120,
+         plants: int = 24, holdout: int = 200, seed: int = 0, weights: Weights = Weights(), fix=(), span: float = 10.0,
          popsize: int | None = None, workers: int = 1, log=print) -> dict[str, Any]:
-    """Tune ``law`` on ``scenario`` (see the module docstring); returns the tuned gains struct,
-    the search history and the held-out comparison."""
+    """Tune ``law`` (a registered name, or a LawSpec: a law file's) on ``scenario`` (see the module
+    docstring); returns the tuned gains struct, the search history and the held-out comparison."""
     import cma  # lazy: cma is the optional extra [sweep], and ~1.3 s of import: only a tuning run pays
 
-    spec = law_of(law)
-    base = scenario.gains(law)
+    spec = law if isinstance(law, LawSpec) else resolve_law(law)
+    law = spec.name
+    base = scenario.gains(spec)
     sp = space(law, base, scenario, fix=fix, span=span)
     train = plant_sample(uncertainty, scenario, plants, seed * 2 + 1)
     test = plant_sample(uncertainty, scenario, holdout, seed * 2 + 2)
@@ -299,7 +300,8 @@ def cli(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="twotank tune", formatter_class=argparse.RawDescriptionHelpFormatter,
                                  description="Tune a law's gains for a robust objective over a sample of plants "
                                              "(CMA-ES over the batch kernel).", epilog=__doc__.split("\n\n", 1)[1])
-    ap.add_argument("law", metavar="LAW")
+    ap.add_argument("law", metavar="LAW", help="a registered law's name, or a law file (path/to/my_pi.py[:attr], "
+                    "relative to the working directory)")
     ap.add_argument("--scenario", required=True, metavar="S", help="a scenario name or path")
     ap.add_argument("--uncertainty", metavar="SPEC", help="a sweep spec whose random vary tables give the plants")
     ap.add_argument("--budget", type=int, default=120, metavar="N", help="objective evaluations (candidates)")
@@ -318,17 +320,17 @@ def cli(argv: list[str]) -> int:
         ap.add_argument(f"--w-{f}", type=float, default=d, dest=f"w_{f.replace('-', '_')}")
     a = ap.parse_args(argv)
     try:
-        law_of(a.law)
+        spec = resolve_law(parse_ref(a.law))
         if a.budget < 1 or a.plants < 1 or a.holdout < 1:
             raise ConfigError("--budget, --plants and --holdout must be >= 1")
-        sc = load_scenario(a.scenario, a.overrides)
+        sc = load_scenario(a.scenario, a.overrides, laws=[spec])
         unc = S.load_spec(a.uncertainty) if a.uncertainty else None
         try:
             import cma  # probe: is the optional extra [sweep] installed?  # noqa: F401
         except ImportError:
             raise ConfigError("tune needs cma: pip install 'twotank-lab[sweep]'") from None
         w = Weights(a.w_tv, a.w_overshoot, a.w_overshoot_free, a.w_overflow)
-        r = tune(a.law, sc, uncertainty=unc, budget=a.budget, plants=a.plants, holdout=a.holdout, seed=a.seed,
+        r = tune(spec, sc, uncertainty=unc, budget=a.budget, plants=a.plants, holdout=a.holdout, seed=a.seed,
                  weights=w, fix=a.fix, span=a.span, popsize=a.popsize, workers=a.workers)
     except (ConfigError, ValueError) as e:
         print(f"twotank tune: error: {e}", file=sys.stderr)

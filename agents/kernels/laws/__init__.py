@@ -1,9 +1,13 @@
-"""The control laws: a registry of pure kernels, each u = law(sample, reference, state, params).
+"""The control laws: pure kernels, each u = law(sample, reference, state, params), and the resolver
+that finds one by the name or the file it is given.
 
-Every law is a :class:`LawSpec`:
+Every law is a :class:`LawSpec` (:mod:`agents.kernels.laws.base`):
 
-- ``gains``: its config, a frozen msgspec Struct tagged by ``law`` (``[controller] law = "bc"``),
-  every field defaulted to the paper's value, unknown fields rejected; checked on construction.
+- ``gains``: its config, a frozen msgspec Struct tagged by ``law`` (``tag = "<its name>",
+  tag_field = "law"``), every field defaulted (the built-in laws: to the paper's value) with its
+  unit in its name, unknown fields rejected, checked on construction (subclass
+  :class:`agents.kernels.laws.base.LawGains`: the pump clamp ``u_min_v``/``u_max_v`` and the level
+  floor ``h_floor_cm`` every law has).
 - ``prepare(gains, model, ts_s) -> P``: precomputed constants (a NamedTuple of floats) from the
   gains, the controller's model coefficients (``agents.kernels.plant.model.Coeffs``, possibly mismatched
   with the plant) and the sample period ts_s (s). Pure; ValueError naming a bad gain and its value.
@@ -21,68 +25,377 @@ Every law is a :class:`LawSpec`:
 Each step runs on plain floats (the single-run fast path, no numpy per call) or on numpy arrays
 of shape (n,) (a batch of variants), elementwise identical. The derivations are in each module's
 docstring and in docs/laws.md.
+
+Where laws come from. A law is registered through the entry-point group ``twotank.laws``
+(:mod:`agents.core.plugins`; this project's ten in its ``pyproject.toml``, another package's in
+its own): the entry point names a LawSpec object or a module that is a law (module-level
+``GAINS``, ``prepare``, ``init``, ``step``, ``INTERNALS``, optional ``bumpless``). Or a law is a
+user's file, named where a law is named (CONVENTIONS.md): ``law = { file = "my_pi.py" }``
+(optionally ``attr = "MyPI"``: that object of the file, a LawSpec or a law-like class), relative
+to the file that names it; ``-c path/to/my_pi.py[:MyPI]`` on the command line. A law's name is
+its gains' tag, the ``<law>`` of ``[controllers.<law>]`` and ``--set controllers.<law>.FIELD``.
+
+The resolver (what the loaders, the CLI and ``twotank law check`` call): :func:`names`,
+:func:`get` (a registered name), :func:`load_file` (a file), :func:`resolve` (either, as a config
+gives it), :func:`parse_ref` (the command line's ``-c`` value), :func:`absolute` (a reference
+with its file made absolute), :func:`spec_of` (the law of a gains struct, in any process),
+:func:`as_spec` (the contract's shape checked on any object), :func:`file_source` (the bytes a law
+file was run from: its SHA-256 goes into the manifest). A law file is imported as the module
+``agents.kernels.laws.file_<hex of its absolute path>``, so that a worker process unpickling its
+gains (a sweep's, a tune's) imports the same file by that name.
 """
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+import hashlib
+import importlib
+import importlib.util
+import sys
+import traceback
+from pathlib import Path
+from typing import Any, Union
 
-from agents.kernels.laws import backstepping, bcstd, constant, lqi, ntsmc, observer, pid, staircase, stsmc
+import msgspec
+
+from agents.core import plugins
+from agents.core.config import ConfigError
+from agents.kernels.laws import observer
+from agents.kernels.laws.base import LawSpec
 
 
-class LawSpec(NamedTuple):
-    name: str                    # "ntsmc", "ntsmc-smooth", "bc", "ibc", "pid", "constant", "staircase"
-    gains: type                  # the msgspec.Struct config of the law (tag = name, tag_field = "law")
-    prepare: Callable            # prepare(gains, model: Coeffs, ts_s: float) -> P
-    init: Callable               # init(P, sample) -> state
-    step: Callable               # step(sample, reference, state, P) -> (u, new_state, internals)
-    internals: tuple[str, ...]   # the keys of the internals dict
-    bumpless: Callable | None = None  # bumpless(P, sample, reference, u_target V) -> state (None: stateless)
+class LawFile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A law in a user's file: ``law = { file = "my_pi.py" }`` (relative to the file naming it);
+    ``attr``: the object of the file that is the law (default: the module itself, or its one
+    LawSpec)."""
+
+    file: str
+    attr: str = ""
 
 
-LAWS: dict[str, LawSpec] = {
-    "ntsmc": LawSpec("ntsmc", ntsmc.NTSMCGains, ntsmc.prepare, ntsmc.init, ntsmc.step, ntsmc.INTERNALS),
-    "ntsmc-smooth": LawSpec("ntsmc-smooth", ntsmc.NTSMCSmoothGains, ntsmc.prepare, ntsmc.init,
-                            ntsmc.step, ntsmc.INTERNALS),
-    "bc": LawSpec("bc", backstepping.BCGains, backstepping.prepare_bc, backstepping.init_bc,
-                  backstepping.step_bc, backstepping.BC_INTERNALS),
-    "ibc": LawSpec("ibc", backstepping.IBCGains, backstepping.prepare_ibc, backstepping.init_ibc,
-                   backstepping.step_ibc, backstepping.IBC_INTERNALS, backstepping.bumpless_ibc),
-    "pid": LawSpec("pid", pid.PIDGains, pid.prepare, pid.init, pid.step, pid.INTERNALS, pid.bumpless),
-    "constant": LawSpec("constant", constant.ConstantGains, constant.prepare, constant.init,
-                        constant.step, constant.INTERNALS),
-    "bc-std": LawSpec("bc-std", bcstd.BCStdGains, bcstd.prepare, bcstd.init, bcstd.step, bcstd.INTERNALS),
-    "stsmc": LawSpec("stsmc", stsmc.STSMCGains, stsmc.prepare, stsmc.init, stsmc.step, stsmc.INTERNALS,
-                     stsmc.bumpless),
-    "lqi": LawSpec("lqi", lqi.LQIGains, lqi.prepare, lqi.init, lqi.step, lqi.INTERNALS, lqi.bumpless),
-    "staircase": LawSpec("staircase", staircase.StaircaseGains, staircase.prepare, staircase.init,
-                         staircase.step, staircase.INTERNALS),
-}
+#: How a config names a law: a registered name, or a file.
+LawRef = Union[str, LawFile]
 
-#: The config of any law, tagged by its ``law`` field: decodes ``{"law": "bc", "k1_per_s": 0.032}``.
-LawConfig = (ntsmc.NTSMCGains | ntsmc.NTSMCSmoothGains | backstepping.BCGains
-             | backstepping.IBCGains | pid.PIDGains | constant.ConstantGains
-             | bcstd.BCStdGains | stsmc.STSMCGains | lqi.LQIGains | staircase.StaircaseGains)
+
+class LawFileError(ConfigError):
+    """A law file that cannot be used: one line naming the file and what is wrong."""
+
+
+_LOADED: dict[str, LawSpec] = {}                 # registered name -> its law
+_BY_GAINS: dict[type, LawSpec] = {}              # gains class -> its law (registered or a file's)
+_FILES: dict[tuple[str, str], LawSpec] = {}      # (absolute path, attr) -> the file's law
+_SOURCES: dict[str, bytes] = {}                  # absolute path -> the bytes the module ran from
+_OBSERVED: dict[type, LawSpec] = {}              # gains class -> the law with h2 from the observer
+_PREFIX = __name__ + ".file_"                    # a law file's module: _PREFIX + hex(absolute path)
+_NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-")
+
+
+# ---------------------------------------------------------------------------------------------
+# Registered laws (entry points).
+
+
+def names() -> list[str]:
+    """The registered laws' names (entry points ``twotank.laws``; nothing imported)."""
+    return plugins.names(plugins.LAWS_GROUP)
 
 
 def get(name: str) -> LawSpec:
-    """The law called ``name``; ValueError listing the known names."""
-    try:
-        return LAWS[name]
-    except KeyError:
-        raise ValueError(f"unknown control law {name!r}; known: {', '.join(LAWS)}") from None
-
-
-def spec_of(gains) -> LawSpec:
-    """The law a gains struct configures (by its tag): the registry's, or for a model-based law
-    with ``h2_from = "observer"`` the same law with h2 from the observer (agents/kernels/laws/observer.py)."""
-    spec = get(type(gains).__struct_config__.tag)
-    if getattr(gains, "h2_from", "sensor") == "observer":
-        spec = _OBSERVED.get(spec.name) or _OBSERVED.setdefault(spec.name, observer.observed(spec))
+    """The registered law called ``name`` (its module imported on first use); ValueError listing
+    the registered names (and how to name a file, when ``name`` looks like one)."""
+    spec = _LOADED.get(name)
+    if spec is not None:
+        return spec
+    if name not in plugins.entry_points(plugins.LAWS_GROUP):
+        hint = (f"; a law in a file is named law = {{ file = \"{name}\" }} (in a TOML file) or -c {name} "
+                f"(on the command line)" if name.endswith(".py") or "/" in name else "")
+        raise ValueError(f"unknown control law {name!r}; known: {', '.join(names())}{hint}")
+    obj = plugins.load(plugins.LAWS_GROUP, name, "control law")
+    spec = as_spec(obj, f"control law {name!r} ({plugins.entry_points(plugins.LAWS_GROUP)[name].value})")
+    if spec.name != name:
+        raise ConfigError(f"control law {name!r} is registered under a name that is not its gains' tag "
+                          f"{spec.name!r}: the entry point's name and the tag must be the same")
+    _LOADED[name] = spec
+    _BY_GAINS.setdefault(spec.gains, spec)
     return spec
 
 
-_OBSERVED: dict[str, LawSpec] = {}
+def registered() -> dict[str, LawSpec]:
+    """Every registered law, loaded (imports each one's module: for help texts and tests)."""
+    return {n: get(n) for n in names()}
 
 
-__all__ = ["LAWS", "LawConfig", "LawSpec", "get", "spec_of"]
+def law_config() -> Any:
+    """The tagged union of every registered law's gains: msgspec decodes ``{"law": "bc",
+    "k1_per_s": 0.032}`` into BCGains with it (``LawConfig``)."""
+    return Union[tuple(s.gains for s in registered().values())]
+
+
+def __getattr__(attr: str) -> Any:
+    """``LAWS`` (name -> LawSpec of every registered law) and ``LawConfig`` (the tagged union of
+    their gains), computed from the entry points when asked for."""
+    if attr == "LAWS":
+        return registered()
+    if attr == "LawConfig":
+        return law_config()
+    raise AttributeError(f"module {__name__!r} has no attribute {attr!r}")
+
+
+# ---------------------------------------------------------------------------------------------
+# The contract's shape.
+
+
+def _member(obj, *attrs: str):
+    for a in attrs:
+        v = getattr(obj, a, None)
+        if v is not None:
+            return v
+    return None
+
+
+def _law_like(obj) -> bool:
+    return isinstance(obj, LawSpec) or all(_member(obj, *a) is not None for a in
+                                           (("GAINS", "gains"), ("prepare",), ("init",), ("step",)))
+
+
+def as_spec(obj, where: str) -> LawSpec:
+    """The LawSpec of a law object — a LawSpec, or a module / class / namespace with ``GAINS``
+    (or ``gains``), ``prepare``, ``init``, ``step``, ``INTERNALS`` (or ``internals``) and
+    optionally ``bumpless`` — with the shape of the contract checked (not its behaviour:
+    ``twotank law check`` runs that). LawFileError naming ``where`` and what is missing or wrong."""
+    if isinstance(obj, LawSpec):
+        spec = obj
+    else:
+        parts = {"GAINS": _member(obj, "GAINS", "gains"), "prepare": _member(obj, "prepare"),
+                 "init": _member(obj, "init"), "step": _member(obj, "step"),
+                 "INTERNALS": _member(obj, "INTERNALS", "internals")}
+        missing = [k for k, v in parts.items() if v is None]
+        if missing:
+            raise LawFileError(f"{where}: not a law: no {', '.join(missing)} (a law has GAINS, prepare, init, "
+                               f"step, INTERNALS and optionally bumpless; see docs/laws.md)")
+        gains = parts["GAINS"]
+        name = getattr(getattr(gains, "__struct_config__", None), "tag", None)
+        spec = LawSpec(name if isinstance(name, str) else "", gains, parts["prepare"], parts["init"],
+                       parts["step"], parts["INTERNALS"], _member(obj, "bumpless"))
+    _check_shape(spec, where)
+    return spec if type(spec.internals) is tuple else spec._replace(internals=tuple(spec.internals))
+
+
+def _check_shape(spec: LawSpec, where: str) -> None:
+    g = spec.gains
+    if not (isinstance(g, type) and issubclass(g, msgspec.Struct)):
+        raise LawFileError(f"{where}: GAINS must be a msgspec.Struct class (subclass "
+                           f"agents.kernels.laws.base.LawGains), got {g!r}")
+    cfg = g.__struct_config__
+    if cfg.tag_field != "law" or not isinstance(cfg.tag, str):
+        raise LawFileError(f"{where}: {g.__name__} must be tagged with the law's name: "
+                           f"class {g.__name__}(LawGains, tag=\"my_law\", tag_field=\"law\")")
+    if not cfg.tag or not set(cfg.tag) <= _NAME_CHARS:
+        raise LawFileError(f"{where}: the law's name (its gains' tag) {cfg.tag!r} must be letters, digits, "
+                           f"'_' and '-' (it is a dotted --set key's part)")
+    if spec.name != cfg.tag:
+        raise LawFileError(f"{where}: LawSpec name {spec.name!r} is not its gains' tag {cfg.tag!r}")
+    lacking = [f for f in ("u_min_v", "u_max_v") if f not in g.__struct_fields__]
+    if lacking:
+        raise LawFileError(f"{where}: {g.__name__} has no {', '.join(lacking)} (the pump clamp every law "
+                           f"has: subclass agents.kernels.laws.base.LawGains)")
+    for n in ("prepare", "init", "step"):
+        if not callable(getattr(spec, n)):
+            raise LawFileError(f"{where}: {n} must be a function, got {getattr(spec, n)!r}")
+    if spec.bumpless is not None and not callable(spec.bumpless):
+        raise LawFileError(f"{where}: bumpless must be a function or None, got {spec.bumpless!r}")
+    if isinstance(spec.internals, str) or not all(isinstance(k, str) for k in spec.internals):
+        raise LawFileError(f"{where}: INTERNALS must be a tuple of names (str), got {spec.internals!r}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Law files.
+
+
+class _FileLoader:
+    """Runs a law file as a module, from the bytes it reads once (kept for the manifest's SHA-256;
+    no bytecode is written next to the user's file)."""
+
+    def __init__(self, path: str):
+        self.path = path
+
+    def create_module(self, spec):
+        return None
+
+    def exec_module(self, module) -> None:
+        data = Path(self.path).read_bytes()
+        _SOURCES[self.path] = data
+        module.__file__ = self.path
+        exec(compile(data, self.path, "exec", dont_inherit=True), module.__dict__)
+
+
+class _FileFinder:
+    """Finds ``agents.kernels.laws.file_<hex>``: the law file whose absolute path the hex spells
+    (installed when this package is imported, so any process, e.g. a spawned sweep worker, imports
+    a law file's module, and unpickles its gains, by that name)."""
+
+    @staticmethod
+    def find_spec(fullname: str, path=None, target=None):
+        if not fullname.startswith(_PREFIX):
+            return None
+        try:
+            file = bytes.fromhex(fullname[len(_PREFIX):]).decode("utf-8")
+        except ValueError:
+            return None
+        return importlib.util.spec_from_loader(fullname, _FileLoader(file), origin=file)
+
+
+if not any(isinstance(f, _FileFinder) for f in sys.meta_path):
+    sys.meta_path.append(_FileFinder())
+
+
+def module_name(path: str | Path) -> str:
+    """The module name a law file (absolute path) is imported as."""
+    return _PREFIX + str(path).encode("utf-8").hex()
+
+
+def _line_in(exc: BaseException, path: str) -> str:
+    """ " (line N)": the last line of the law file in the exception's traceback, if any."""
+    lines = [f.lineno for f in traceback.extract_tb(exc.__traceback__) if f.filename == path]
+    return f" (line {lines[-1]})" if lines else ""
+
+
+def _import(p: str):
+    """The module of law file ``p`` (imported once per process); LawFileError on any failure."""
+    name = module_name(p)
+    try:
+        return importlib.import_module(name)
+    except SyntaxError as e:
+        sys.modules.pop(name, None)
+        raise LawFileError(f"law file {p}: does not import: SyntaxError: {e.msg} (line {e.lineno})") from None
+    except (Exception, SystemExit) as e:  # the user's code: whatever it raises is one line, named
+        sys.modules.pop(name, None)
+        raise LawFileError(f"law file {p}: does not import: {type(e).__name__}: {e}{_line_in(e, p)}") from None
+
+
+def _pick(mod, attr: str, where: str):
+    """The object of a law file's module that is its law: ``attr``, else the module, else its one LawSpec."""
+    if attr:
+        if not hasattr(mod, attr):
+            have = ", ".join(k for k, v in vars(mod).items() if _law_like(v) and not k.startswith("_")) or "no law"
+            raise LawFileError(f"{where}: no {attr!r} in the file (it has: {have})")
+        return getattr(mod, attr)
+    if _law_like(mod):
+        return mod
+    specs = [k for k, v in vars(mod).items() if isinstance(v, LawSpec)]
+    if len(specs) == 1:
+        return getattr(mod, specs[0])
+    if specs:
+        raise LawFileError(f"{where}: several laws ({', '.join(specs)}): name one, {mod.__file__}:{specs[0]} "
+                           f"or attr = \"{specs[0]}\"")
+    return mod  # as_spec names what is missing
+
+
+def load_file(path: str | Path, attr: str = "", *, base_dir: str | Path | None = None) -> LawSpec:
+    """The law in the file ``path`` (relative to ``base_dir``, default the working directory),
+    ``attr`` the object in it (see :class:`LawFile`); imported once per process. LawFileError, one
+    line naming the file: no such file, it does not import (the exception and its line), it is no
+    law (what is missing), its name is a registered law's."""
+    p = Path(path).expanduser()
+    p = (p if p.is_absolute() else Path(base_dir if base_dir is not None else Path.cwd()) / p).resolve()
+    key = (str(p), attr)
+    hit = _FILES.get(key)
+    if hit is not None:
+        return hit
+    where = f"law file {p}" + (f":{attr}" if attr else "")
+    if not p.is_file():
+        raise LawFileError(f"{where}: no such file")
+    spec = as_spec(_pick(_import(str(p)), attr, where), where)
+    if spec.name in plugins.entry_points(plugins.LAWS_GROUP):
+        raise LawFileError(f"{where}: its law's name {spec.name!r} (its gains' tag) is a registered law's: "
+                           f"tag its gains with another name")
+    _FILES[key] = spec
+    _BY_GAINS[spec.gains] = spec
+    return spec
+
+
+def file_source(path: str | Path) -> bytes:
+    """The bytes law file ``path`` (absolute) was run from in this process (KeyError: not loaded)."""
+    return _SOURCES[str(path)]
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 (hex) of the bytes law file ``path`` (absolute) was run from."""
+    return hashlib.sha256(file_source(path)).hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------
+# References: what configs and the command line give.
+
+
+def parse_ref(text: str) -> LawRef:
+    """The command line's ``-c`` value as a reference: a value ending in ``.py`` or holding ``/``
+    is a file (``path/to/my_pi.py``; ``my_pi.py:MyPI`` names the object ``MyPI`` of it), anything
+    else a registered name."""
+    t = text.strip()
+    head, sep, attr = t.rpartition(":")
+    if sep and head.endswith(".py") and attr.isidentifier():
+        return LawFile(head, attr)
+    if t.endswith(".py") or "/" in t:
+        return LawFile(t)
+    return t
+
+
+def absolute(ref: LawRef, base_dir: str | Path | None = None) -> LawRef:
+    """``ref`` with its file (if it names one) absolute: relative to ``base_dir`` (the folder of the
+    file naming it; default the working directory)."""
+    if isinstance(ref, LawFile):
+        p = Path(ref.file).expanduser()
+        if not p.is_absolute():
+            p = Path(base_dir if base_dir is not None else Path.cwd()) / p
+        return LawFile(str(p.resolve()), ref.attr)
+    return ref
+
+
+def resolve(ref: LawRef | dict, base_dir: str | Path | None = None) -> LawSpec:
+    """The law a reference names: a registered name, a :class:`LawFile` (relative to ``base_dir``)
+    or its TOML table ``{file = "...", attr = "..."}``. ValueError (LawFileError) naming it."""
+    if isinstance(ref, dict):
+        try:
+            ref = msgspec.convert(ref, LawFile, strict=True)
+        except msgspec.ValidationError as e:
+            raise ConfigError(f"law = {ref!r}: {e} (a law file is law = {{ file = \"my_pi.py\" }})") from None
+    if isinstance(ref, LawFile):
+        return load_file(ref.file, ref.attr, base_dir=base_dir)
+    if isinstance(ref, str):
+        return get(ref)
+    raise ValueError(f"a law is a registered name or {{ file = \"...\" }}, got {ref!r}")
+
+
+def label(ref: LawRef) -> str:
+    """How a reference reads in a message: the name, or ``path[:attr]``."""
+    return ref.file + (f":{ref.attr}" if ref.attr else "") if isinstance(ref, LawFile) else ref
+
+
+def spec_of(gains) -> LawSpec:
+    """The law a gains struct configures: its class's law (a registered one by its tag, or the
+    file whose module defines the class, imported again in a fresh process); for a model-based law
+    with ``h2_from = "observer"`` the same law with h2 from the observer (agents/kernels/laws/observer.py)."""
+    cls = type(gains)
+    spec = _BY_GAINS.get(cls) or _spec_of_class(cls)
+    if getattr(gains, "h2_from", "sensor") == "observer":
+        spec = _OBSERVED.get(cls) or _OBSERVED.setdefault(cls, observer.observed(spec))
+    return spec
+
+
+def _spec_of_class(cls: type) -> LawSpec:
+    mod = sys.modules.get(cls.__module__)
+    if cls.__module__.startswith(_PREFIX) and mod is not None:  # a law file's class (a worker unpickled it)
+        if _member(mod, "GAINS", "gains") is cls:
+            return load_file(mod.__file__)
+        for k, v in vars(mod).items():
+            if not k.startswith("_") and _law_like(v) and _member(v, "GAINS", "gains") is cls:
+                return load_file(mod.__file__, k)
+    tag = getattr(getattr(cls, "__struct_config__", None), "tag", None)
+    spec = get(tag) if isinstance(tag, str) and tag in names() else None
+    if spec is None or spec.gains is not cls:
+        raise ValueError(f"{cls.__name__} configures no known law (a registered law's gains, or a law file's)")
+    return spec
+
+
+__all__ = ["LawFile", "LawFileError", "LawRef", "LawSpec", "absolute", "as_spec", "file_sha256", "file_source",
+           "get", "label", "law_config", "load_file", "module_name", "names", "parse_ref", "registered",
+           "resolve", "spec_of"]

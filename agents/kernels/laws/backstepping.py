@@ -58,7 +58,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from agents.kernels.laws.base import ModelGains, check_context, nonnegative, positive, require_h2_from
+from agents.kernels.laws.base import LawSpec, ModelGains, check_context, nonnegative, positive, require_h2_from
 from agents.core.numeric import clip, sqrt_floor, where
 
 
@@ -203,3 +203,8 @@ def step_ibc(sample, reference, state, P: BCP):
     hold = ((u_raw > P.u_max) & (e1 < 0.0)) | ((u_raw < P.u_min) & (e1 > 0.0)) | (abs(e1) >= P.band)
     xi_new = xi + where(hold, 0.0, P.ts * e1)
     return u, (xi_new,), {"e1": e1, "eta": eta, "v": v, "xi": xi, "u_raw": u_raw}
+
+
+#: The two laws of this module (entry points ``twotank.laws``: bc, ibc).
+BC = LawSpec("bc", BCGains, prepare_bc, init_bc, step_bc, BC_INTERNALS)
+IBC = LawSpec("ibc", IBCGains, prepare_ibc, init_ibc, step_ibc, IBC_INTERNALS, bumpless_ibc)

@@ -1,5 +1,5 @@
-"""What every control law shares: the gains base struct (pump limits, level floor) and the
-named-error checks used by the laws' ``prepare``.
+"""What every control law shares: its descriptor (:class:`LawSpec`), the gains base struct (pump
+limits, level floor) and the named-error checks used by the laws' ``prepare``.
 
 Pure: msgspec, math and the core's pump limits only.
 """
@@ -7,10 +7,24 @@ Pure: msgspec, math and the core's pump limits only.
 from __future__ import annotations
 
 import math
+from typing import Callable, NamedTuple
 
 import msgspec
 
 from agents.core.limits import PUMP_MAX_V, PUMP_MIN_V
+
+
+class LawSpec(NamedTuple):
+    """A control law (the contract: agents.kernels.laws' docstring). A law module exports one (or
+    is one: module-level GAINS, prepare, init, step, INTERNALS and, optionally, bumpless)."""
+
+    name: str                    # its registered name = its gains' tag ("bc", "ntsmc-smooth", "my_pi")
+    gains: type                  # the msgspec.Struct config of the law (tag = name, tag_field = "law")
+    prepare: Callable            # prepare(gains, model: Coeffs, ts_s: float) -> P
+    init: Callable               # init(P, sample) -> state
+    step: Callable               # step(sample, reference, state, P) -> (u, new_state, internals)
+    internals: tuple[str, ...]   # the keys of the internals dict
+    bumpless: Callable | None = None  # bumpless(P, sample, reference, u_target V) -> state (None: stateless)
 
 
 class LawGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

@@ -82,6 +82,7 @@ class BCStdP(NamedTuple):
 
 
 INTERNALS = ("e1", "z2", "alpha", "v", "u_raw")
+GAINS = BCStdGains  # the law's gains (agents.kernels.laws: this module is the law)
 
 
 def prepare(gains: BCStdGains, model, ts_s: float) -> BCStdP:

@@ -29,6 +29,7 @@ class ConstantP(NamedTuple):
 
 
 INTERNALS = ("e1",)
+GAINS = ConstantGains  # the law's gains (agents.kernels.laws: this module is the law)
 
 
 def prepare(gains: ConstantGains, model, ts_s: float) -> ConstantP:

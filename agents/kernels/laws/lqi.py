@@ -93,6 +93,7 @@ class LQIP(NamedTuple):
 
 
 INTERNALS = ("e1", "zeta", "u_ff", "k_scale", "u_raw")
+GAINS = LQIGains  # the law's gains (agents.kernels.laws: this module is the law)
 
 
 def care(A, B, Q, R):

@@ -52,7 +52,7 @@ from __future__ import annotations
 
 from typing import Literal, NamedTuple
 
-from agents.kernels.laws.base import ModelGains, check_context, nonnegative, positive, require_h2_from
+from agents.kernels.laws.base import LawSpec, ModelGains, check_context, nonnegative, positive, require_h2_from
 from agents.core.numeric import clip, sat, spow, sqrt_floor, where
 
 #: metres (or cm) per cm: the factor from the lab's cm to the law's length unit.
@@ -191,3 +191,8 @@ def step(sample, reference, state, P: NTSMCP):
     u_raw = -(f - reference.r_ddot + w * P.inv_lam) * (P.two_over_ac1 * r2)
     u = clip(u_raw, P.u_min, P.u_max)
     return u, state, {"S": S, "e1": e1, "e2": e2, "f": f, "g": 1.0 / (P.two_over_ac1 * r2), "u_raw": u_raw}
+
+
+#: The two laws of this module (entry points ``twotank.laws``: ntsmc, ntsmc-smooth).
+NTSMC = LawSpec("ntsmc", NTSMCGains, prepare, init, step, INTERNALS)
+NTSMC_SMOOTH = LawSpec("ntsmc-smooth", NTSMCSmoothGains, prepare, init, step, INTERNALS)

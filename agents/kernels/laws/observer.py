@@ -41,7 +41,7 @@ from collections import namedtuple
 
 import msgspec
 
-from agents.kernels.laws.base import require_h2_from
+from agents.kernels.laws.base import LawSpec, require_h2_from
 from agents.core.numeric import clip, sqrt_floor
 from agents.kernels.plant.model import Coeffs, step as model_step
 
@@ -84,8 +84,6 @@ def _obs_init(P, h1):
 
 def observed(spec):
     """The LawSpec of ``spec`` with h2 from the observer (same name; internals + OBS_INTERNALS)."""
-    from agents.kernels.laws import LawSpec  # the registry module imports this one
-
     inner_prepare, inner_init, inner_step, inner_bumpless = spec.prepare, spec.init, spec.step, spec.bumpless
     n_obs = 5
 

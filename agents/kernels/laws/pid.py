@@ -53,6 +53,7 @@ class PIDP(NamedTuple):
 
 
 INTERNALS = ("e1", "p", "i", "d", "u_ff", "u_raw")
+GAINS = PIDGains  # the law's gains (agents.kernels.laws: this module is the law)
 
 
 def prepare(gains: PIDGains, model, ts_s: float) -> PIDP:

@@ -74,6 +74,7 @@ class StaircaseP(NamedTuple):
 
 
 INTERNALS = ("e1", "step")
+GAINS = StaircaseGains  # the law's gains (agents.kernels.laws: this module is the law)
 
 
 def prbs_bits(seed: int) -> tuple[float, ...]:

@@ -94,6 +94,7 @@ class STSMCP(NamedTuple):
 
 
 INTERNALS = ("sigma", "e1", "e2", "nu", "xi", "w", "u_raw")
+GAINS = STSMCGains  # the law's gains (agents.kernels.laws: this module is the law)
 
 
 def prepare(gains: STSMCGains, model, ts_s: float) -> STSMCP:
