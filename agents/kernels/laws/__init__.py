@@ -152,6 +152,8 @@ def _member(obj, *attrs: str):
 
 
 def _law_like(obj) -> bool:
+    if obj is LawSpec:  # the descriptor's class itself (imported by a law file) is no law
+        return False
     return isinstance(obj, LawSpec) or all(_member(obj, *a) is not None for a in
                                            (("GAINS", "gains"), ("prepare",), ("init",), ("step",)))
 
