@@ -257,3 +257,17 @@ def test_the_checks_catch_a_long_function_and_a_late_import(tmp_path):
                                                  "the reason (a measured start-up cost, an optional extra)"],
                                                 [f"{fake}:8", "os.path imported inside a function with no comment "
                                                  "giving the reason (a measured start-up cost, an optional extra)"]], bad
+
+
+def test_the_session_options_are_declared_once():
+    """``--connect`` and the TLS / credentials options of every verb come from one place
+    (agents/bus/toolsession.py: add_connect, add_session_args): no parser declares them itself."""
+    opts = {"--connect", "--connect-timeout-s", "--credentials", "--ca", "--cert", "--key"}
+    bad = []
+    for mod, path in MODULES:
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "add_argument" \
+                    and node.args and isinstance(node.args[0], ast.Constant) and node.args[0].value in opts \
+                    and mod != "agents.bus.toolsession":
+                bad.append(f"{path.relative_to(ROOT)}:{node.lineno}: declares {node.args[0].value} (use agents.bus.toolsession)")
+    assert not bad, "\n".join(bad)

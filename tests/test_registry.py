@@ -315,6 +315,13 @@ def test_a_law_file_runs_in_simulate_as_it_does_in_process(law_dir, tmp_path, en
     tr = load_trace(out / "my_pi.npz")
     traces_equal(tr, ref)
     assert all(np.array_equal(tr[f"internal.{k}"], v) for k, v in ref.internals.items()) and ref.internals
+    # named by a scenario (relative to it), its gains in the scenario's [controllers.my_pi]
+    scen_file = law_dir / "mine.toml"
+    scen_file.write_text('laws = ["bc", { file = "my_pi.py" }]\n' + (ROOT / "deploy/scenarios/paper-nominal.toml").read_text()
+                         + "\n[controllers.my_pi]\nkp_v_per_cm = 4\n")
+    p = cli("simulate", str(scen_file), "--set", "duration_s=100", "--out", str(tmp_path / "scen"), env=env)
+    assert p.returncode == 0, p.stderr
+    traces_equal(load_trace(tmp_path / "scen" / "my_pi.npz"), tr)
     # relative to the working directory, and one LawSpec of a file by its attr
     p = cli("simulate", "paper-nominal", "-c", "two.py:FAST", "--set", "duration_s=10", "--out", str(tmp_path / "f"),
             env=env, cwd=law_dir)
