@@ -129,6 +129,11 @@ def law_config() -> Any:
     return Union[tuple(s.gains for s in registered().values())]
 
 
+#: Not stored: computed from the entry points when asked for (module ``__getattr__`` below).
+LAWS: dict[str, LawSpec]  # name -> LawSpec of every registered law, loaded
+LawConfig: Any            # the tagged union of their gains (law_config())
+
+
 def __getattr__(attr: str) -> Any:
     """``LAWS`` (name -> LawSpec of every registered law) and ``LawConfig`` (the tagged union of
     their gains), computed from the entry points when asked for."""
