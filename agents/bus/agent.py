@@ -48,6 +48,7 @@ from agents.core.pairing import LeadJoin
 from agents.bus.deploy import AgentEntry, Loaded, load_deploy
 from agents.bus.events import EventLimiter
 from agents.bus.feed import Feed, FeedPublisher
+from agents.bus.lifecycle import LAUNCHER, OUTAGE_S, Outbox, RunWatch
 from agents.bus.registry import AgentKind, lookup
 from agents.bus.session import open_session
 from agents.bus.toolsession import add_connect
@@ -59,6 +60,8 @@ from twotank_msgs.messages import Event
 #: Events of one kind an agent publishes at once, then a second (the rest are counted; see event()).
 EVENT_BURST = 10
 EVENT_RATE_PER_S = 1.0
+
+LAB_PERIOD_S = 0.2  #: the runtime's lab thread: held events, the resend after an outage, the run's end, s
 
 #: Inbox item tags the runtime itself produces.
 ALIVE = "alive"  # ("alive", agent_name, is_alive)
@@ -246,8 +249,19 @@ class Agent:
         self._events = self.publisher(Stream.EVENTS)
         self.events = EventLimiter(EVENT_BURST, EVENT_RATE_PER_S)  #: per-kind rate limit and counts
         self._ev_lock = threading.Lock()
-        self._ev_thread: threading.Thread | None = None
         self._closing = threading.Event()
+        self._client = mode == "client"  # a client has a router whose link can go (a peer: no one link)
+        self.outbox = Outbox()  #: events kept for a resend across a router outage (agents.bus.lifecycle)
+        #: the run's supervisor (the launcher's token) and the router link; ``held``: started by the
+        #: launcher (``--held-by``), this process exits when the run is over (else: the next run)
+        self.held = bool(getattr(args, "held_by", None))
+        self.run_watch = RunWatch(self.held, time.monotonic(),
+                                  outage_s=max(OUTAGE_S, 2 * (self.deploy.stall_s or 0.0)),
+                                  start_s=max(self.deploy.lockstep.start_timeout_s, 10.0))
+        self.ended: str | None = None  #: why the run is over for this agent, when the launcher went
+        self._follow_launcher(getattr(args, "held_by", None) or LAUNCHER)
+        self._lab_thread = threading.Thread(target=self._lab_loop, name="lab", daemon=True)
+        self._lab_thread.start()
         self.log.info("session open (%s mode, connect %s)", mode, args.connect or self.deploy.zenoh.connect)
 
     # -- properties ------------------------------------------------------------------------
@@ -545,10 +559,7 @@ class Agent:
                    message=message, data=data or {})
         with self._ev_lock:
             n = self.events.offer(kind, ev, time.monotonic())
-        if n is None:
-            if self._ev_thread is None and not self._closing.is_set():
-                self._ev_thread = threading.Thread(target=self._event_pump, name="events", daemon=True)
-                self._ev_thread.start()
+        if n is None:  # held: the lab thread publishes it once its kind has a token again
             return
         self._publish_event(ev, n)
 
@@ -558,10 +569,14 @@ class Agent:
         level = {"info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}[ev.severity]
         self.log.log(level, "event %s: %s%s", ev.kind, ev.message,
                      f" ({suppressed} more of its kind suppressed)" if suppressed else "")
+        payload = encode(ev)
         try:
-            self._events.put(encode(ev))
+            self._events.put(payload)
         except Exception as e:  # a closing session must not turn an event into a crash
             self.log.warning("could not publish event %s: %s", ev.kind, e)
+        linked = self.linked()
+        with self._ev_lock:
+            self.outbox.sent(payload, time.monotonic(), linked)
 
     def flush_events(self, force: bool = False) -> None:
         """Publish the held (suppressed) events whose kind has a token again (``force``: all)."""
@@ -570,10 +585,62 @@ class Agent:
         for _kind, ev, n in due:
             self._publish_event(ev, n)
 
-    def _event_pump(self) -> None:
-        while not self._closing.wait(0.2):
-            if self.events.held:
-                self.flush_events()
+    # -- the run's life (agents.bus.lifecycle) -------------------------------------------------
+    def linked(self) -> bool:
+        """Whether the session reaches a router now (a peer session: always, it has no one link)."""
+        if not self._client:
+            return True
+        try:
+            return bool(self.session.info.routers_zid())
+        except Exception:  # noqa: BLE001 (a closed session reaches no one)
+            return False
+
+    def _follow_launcher(self, name: str) -> None:
+        """The run's supervisor's token, straight into :attr:`run_watch` (not through the inbox: a
+        busy body must not delay the end of the run)."""
+        def on_token(sample: zenoh.Sample) -> None:
+            with self._ev_lock:
+                self.run_watch.token(sample.kind == zenoh.SampleKind.PUT, time.monotonic())
+
+        self._decls.append(self.session.liveliness().declare_subscriber(keys.alive(self.rig, name), on_token,
+                                                                        history=True))
+
+    def _lab_loop(self) -> None:
+        """Every LAB_PERIOD_S: the held events whose kind has a token again, the events kept through
+        a router outage once the link is back, and whether the run is over for this agent."""
+        while not self._closing.wait(LAB_PERIOD_S):
+            try:
+                if self.events.held:
+                    self.flush_events()
+                self._resend()
+                self._check_run()
+            except Exception as e:  # noqa: BLE001 (a closing session: the loop ends with it)
+                self.log.debug("lab loop: %s", e)
+
+    def _resend(self) -> None:
+        linked, now = self.linked(), time.monotonic()
+        with self._ev_lock:
+            self.outbox.link(linked, now)
+            self.run_watch.link(linked, now)
+            due, dropped = self.outbox.due(now), self.outbox.dropped
+        for payload in due:
+            self._events.put(payload)
+        if due:
+            self.log.warning("router link back: %d event(s) sent again%s", len(due),
+                             f" ({dropped} lost: more than {self.outbox.capacity} waited)" if dropped else "")
+
+    def _check_run(self) -> None:
+        if self.ended is not None or self.stopping:
+            return
+        with self._ev_lock:
+            why = self.run_watch.check(time.monotonic())
+        if why is None:
+            return
+        self.ended = why
+        then = "stopping" if self.held else "ending this run; ready for the next one"
+        self.event("launcher.lost", f"{why}: {then}", severity="warning",
+                   data={"held": self.held, "reason": why})
+        self.stop()
 
     # -- teardown --------------------------------------------------------------------------
     def close(self) -> None:
@@ -617,6 +684,10 @@ def agent_parser(kind: str, options: Callable[[argparse.ArgumentParser], None] |
                    help="override a deploy or scenario field (same as twotank run --set)")
     p.add_argument("--wait-for", action="append", default=[], metavar="AGENT",
                    help="(plant: before sample 0; scheduler: before its first window) also wait for this agent's liveliness token")
+    p.add_argument("--held-by", default=None, metavar="AGENT",
+                   help="the run's supervisor (what twotank run passes: launcher): exit once its liveliness "
+                        "token is gone for good (the rig set safe, the files closed). Without it, an agent "
+                        "ends its run when the launcher's token goes and serves the next run")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
     if options is not None:
         options(p)
@@ -641,11 +712,14 @@ def run_agent(spec: AgentKind | str, argv: list[str], body: Callable[[Agent], An
     """Parse ``argv``, load the deploy file, open the session, run the kind's body, clean up.
 
     ``spec``: the kind's descriptor (or its registered name, then ``body`` may replace its body).
+    An agent not started by the launcher (no ``--held-by``) serves successive runs: when a run's
+    launcher goes away (:mod:`agents.bus.lifecycle`), the body returns as on SIGTERM, everything is
+    closed, and a fresh agent (the deploy file read again, a new session) waits for the next run.
 
-    Returns the exit code: 0 after a normal end or SIGINT/SIGTERM, 2 on a configuration error
-    (deploy file, credentials file), 1 if the session cannot open or the body raised (an OSError
-    — a port in use, a file it cannot write — is logged as one line, anything else with its
-    traceback).
+    Returns the exit code: 0 after a normal end, SIGINT/SIGTERM or the launcher's loss, 2 on a
+    configuration error (deploy file, credentials file), 1 if the session cannot open or the body
+    raised (an OSError — a port in use, a file it cannot write — is logged as one line, anything
+    else with its traceback).
     """
     if isinstance(spec, str):
         try:
@@ -653,8 +727,36 @@ def run_agent(spec: AgentKind | str, argv: list[str], body: Callable[[Agent], An
         except ConfigError as e:
             print(f"twotank agent: {e}", file=sys.stderr)
             return 2
-    kind, body = spec.kind, body or spec.body
-    args = agent_parser(kind, spec.options).parse_args(argv)
+    body = body or spec.body
+    args = agent_parser(spec.kind, spec.options).parse_args(argv)
+    terminate = threading.Event()
+    current: list[Agent] = []
+
+    def on_signal(signum, _frame):
+        terminate.set()
+        for agent in current:
+            agent.log.info("%s: stopping", signal.Signals(signum).name)
+            agent.stop()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    while True:
+        agent = _open_agent(spec, args)
+        if isinstance(agent, int):
+            return agent
+        current[:] = [agent]
+        if terminate.is_set():
+            agent.stop()
+        rc = _run_body(agent, body)
+        if rc != 0 or terminate.is_set() or agent.held or agent.ended is None:
+            return rc
+        agent.log.info("the run is over (%s): ready for the next run", agent.ended)
+        gc.unfreeze()  # the next run's ready() freezes its own start-up objects
+
+
+def _open_agent(spec: AgentKind, args: argparse.Namespace) -> Agent | int:
+    """The agent of ``args`` with its session open, or the exit code of why not (2: configuration)."""
+    kind = spec.kind
     try:
         loaded = load_deploy(args.config, args.overrides)
         entry = resolve_entry(loaded, kind, args.name, args.rig)
@@ -662,7 +764,7 @@ def run_agent(spec: AgentKind | str, argv: list[str], body: Callable[[Agent], An
         print(f"twotank agent {kind}: {e}", file=sys.stderr)
         return 2
     try:  # the session opens here: a bad credentials file is a configuration error, not a crash
-        agent = Agent(kind, args, loaded, entry, role=spec.role)
+        return Agent(kind, args, loaded, entry, role=spec.role)
     except ConfigError as e:
         print(f"twotank agent {kind}: {e}", file=sys.stderr)
         return 2
@@ -670,12 +772,9 @@ def run_agent(spec: AgentKind | str, argv: list[str], body: Callable[[Agent], An
         print(f"twotank agent {kind}: cannot open the Zenoh session: {e}", file=sys.stderr)
         return 1
 
-    def on_signal(signum, _frame):
-        agent.log.info("%s: stopping", signal.Signals(signum).name)
-        agent.stop()
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+def _run_body(agent: Agent, body: Callable[[Agent], Any]) -> int:
+    """Run ``body(agent)``, then close the agent; the exit code (see :func:`run_agent`)."""
     rc = 0
     try:
         body(agent)

@@ -35,6 +35,7 @@ from agents.hardware import protocol as proto
 from agents.hardware.bridge import Bridge
 from agents.hardware.config import RigConfig, RigFile, load_rig_file
 from agents.hardware.link import Link
+from agents.bus.lifecycle import LAUNCHER
 from agents.bus.registry import AgentKind
 from twotank_msgs.keys import Stream
 
@@ -46,6 +47,8 @@ def _wait_for(agent, names: list[str], timeout_s: float) -> bool:
     held = []
     while missing and not agent.stopping and time.monotonic() < deadline:
         item = agent.inbox.get(timeout=0.1)
+        if not agent.held and LAUNCHER in missing:  # a lab's next run: its launcher, whenever it comes
+            deadline = time.monotonic() + timeout_s
         if item is None:
             continue
         if item[0] == "alive" and item[2]:

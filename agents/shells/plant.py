@@ -60,6 +60,7 @@ from agents.kernels.plant.presence import Presence
 from agents.kernels.plant.safety import Safety, rules_of
 from agents.core.pairing import SeqJoin
 from agents.bus.agent import Agent
+from agents.bus.lifecycle import LAUNCHER
 from agents.bus.registry import AgentKind
 from twotank_msgs.codec import BadMessage, encode
 from twotank_msgs.keys import Stream
@@ -70,7 +71,6 @@ from twotank_msgs.messages import Disturbance, Levels, Pump
 # every PUMP_POLL_S: arrival times, hence the watchdog's ages and the latency figures, are exact to
 # that. The router of a realtime run cuts a flood per client long before (tests/test_flood.py).
 PUMP_RING, PUMP_POLL_S = 100_000, 0.002
-LAUNCHER = "launcher"  #: the agent name the launcher's liveliness token uses on each rig
 
 
 class PlantAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -185,6 +185,8 @@ class PlantLoop:
         self.at(0, 0.0, realtime=False)
         while not a.stopping and not set(wait_for) <= self.alive:
             a.dispatch(a.inbox.get(max(0.01, min(0.5, deadline - time.monotonic()))))
+            if not a.held and LAUNCHER in wait_for and LAUNCHER not in self.alive:  # a lab's next run:
+                deadline = time.monotonic() + a.deploy.lockstep.start_timeout_s  # its launcher, whenever it comes
             if time.monotonic() > deadline:
                 missing = sorted(set(wait_for) - self.alive)
                 raise TimeoutError(f"agents {missing} of rig {a.rig} not up after "

@@ -13,7 +13,7 @@ unpacked into its messages as they went alone on the stream's key.
 from __future__ import annotations
 
 import threading
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import zenoh
 
@@ -64,13 +64,23 @@ class Collector:
         self.limit = {"trace": MAX_TRACE_BYTES, "events": MAX_EVENT_BYTES}
         self.dropped: dict[str, int] = {}  #: "<rig>/<stream>" -> samples not kept (bound reached, oversized)
         self.finished: set[Key] = set()  #: recorders whose ``recorder.finished`` event is in, (rig, name)
+        #: token changes in order, ``(key, up, linked)``: losses and returns (see on_alive)
+        self.changes: list[tuple[Key, bool, bool]] = []
+        self._lost: set[Key] = set()
+        self.linked = lambda: True  #: whether the session reaches its router (set by listen)
+        self._event_seen: set[int] = set()  #: hashes of the events kept: one sent again is kept once
+        self.event_copies = 0  #: events that came twice (sent again after an outage), kept once
         self._levels, self._metrics, self._events = Decoder("levels"), Decoder("metrics"), Decoder("events")
 
-    def listen(self, session: zenoh.Session, rigs: list[str], batched: bool = False) -> list[Any]:
+    def listen(self, session: zenoh.Session, rigs: list[str], batched: bool = False,
+               via_router: bool = True) -> list[Any]:
         """Subscribe to every rig's :data:`STREAMS` (``batched``: the per-sample ones on their batch
         keys) and to every liveliness token, then declare the launcher's token on each rig (the
-        plants wait for it: nothing is missed); the declarations."""
+        plants wait for it: nothing is missed); the declarations. ``via_router``: the session is a
+        client of a router (:attr:`linked` follows that link; peer links: always linked)."""
         decls: list[Any] = []
+        if via_router:
+            self.linked = lambda: bool(session.info.routers_zid())
         if batched:
             self._batches = {s.value: BatchDecoder(s) for s in STREAMS if s in SAMPLED}
         for rig in rigs:
@@ -88,38 +98,52 @@ class Collector:
         """Move what the channels hold into the raw lists (within the byte bounds); update the
         progress and the final metrics."""
         for rig, stream, sub in self.channels:
-            got = self._take(rig, stream, sub)
-            if not got:
-                continue
-            (self.events if stream == "events" else self.raw.setdefault((rig, stream), [])).extend(got)
-            if stream == "events":
-                self.event_rigs.extend([rig] * len(got))
-            try:
-                self._note(rig, stream, got)
-            except BadMessage:
-                pass
+            self.ingest(rig, stream, self._payloads(rig, stream, sub))
 
-    def _take(self, rig: str, stream: str, sub) -> list[bytes]:
-        """The payloads waiting in ``sub``'s channel that fit the bounds (the others counted as dropped)."""
-        pool = "events" if stream == "events" else "trace"
-        cap, limit = MAX_BYTES_OF[stream], self.limit[pool]
-        got, lost = [], 0
+    def ingest(self, rig: str, stream: str, payloads: Iterable[bytes]) -> None:
+        """Keep ``payloads`` of ``rig``'s ``stream`` (what fits the bounds; an event already kept, sent
+        again after a router outage, is kept once); update the progress and the final metrics. What
+        :meth:`drain` does with the channels, and a recovery with an archive's records."""
+        got = self._keep(rig, stream, payloads)
+        if not got:
+            return
+        (self.events if stream == "events" else self.raw.setdefault((rig, stream), [])).extend(got)
+        if stream == "events":
+            self.event_rigs.extend([rig] * len(got))
+        try:
+            self._note(rig, stream, got)
+        except BadMessage:
+            pass
+
+    def _payloads(self, rig: str, stream: str, sub) -> Iterator[bytes]:
+        """The payloads waiting in ``sub``'s channel (a batch unpacked; a bad batch counted as dropped)."""
         bdec = self._batches.get(stream)
         while (smp := sub.try_recv()) is not None:
             if bdec is None:
-                payloads = (smp.payload.to_bytes(),)
-            else:
-                try:
-                    payloads = [bytes(item) for item in bdec.decode(smp.payload.to_bytes())]
-                except BadMessage:
-                    lost += 1
+                yield smp.payload.to_bytes()
+                continue
+            try:
+                yield from [bytes(item) for item in bdec.decode(smp.payload.to_bytes())]
+            except BadMessage:
+                self.dropped[f"{rig}/{stream}"] = self.dropped.get(f"{rig}/{stream}", 0) + 1
+
+    def _keep(self, rig: str, stream: str, payloads: Iterable[bytes]) -> list[bytes]:
+        """The ``payloads`` that fit the bounds (the others counted as dropped)."""
+        pool = "events" if stream == "events" else "trace"
+        cap, limit = MAX_BYTES_OF[stream], self.limit[pool]
+        got, lost = [], 0
+        for b in payloads:
+            if len(b) > cap or self.bytes[pool] + len(b) > limit:
+                lost += 1
+                continue
+            if pool == "events":  # an agent sends its events again after a router outage
+                h = hash(b)
+                if h in self._event_seen:
+                    self.event_copies += 1
                     continue
-            for b in payloads:
-                if len(b) > cap or self.bytes[pool] + len(b) > limit:
-                    lost += 1
-                    continue
-                self.bytes[pool] += len(b)
-                got.append(b)
+                self._event_seen.add(h)
+            self.bytes[pool] += len(b)
+            got.append(b)
         if lost:
             self.dropped[f"{rig}/{stream}"] = self.dropped.get(f"{rig}/{stream}", 0) + lost
         return got
@@ -142,22 +166,37 @@ class Collector:
                         self.finished.add((rig, ev.source))
 
     def on_alive(self, sample) -> None:
-        """The liveliness subscriber's callback: a token up or gone (``twotank/<rig>/alive/<name>``)."""
+        """The liveliness subscriber's callback: a token up or gone (``twotank/<rig>/alive/<name>``);
+        each change is noted with whether the session reached its router then (a router that goes
+        takes every token with it: Zenoh has already dropped the link when the DELETEs come)."""
         try:
             rig, _, name = keys.parse(str(sample.key_expr))
         except ValueError:
             return
+        up = sample.kind == zenoh.SampleKind.PUT
+        linked = self.linked()
         with self.lock:
-            if sample.kind == zenoh.SampleKind.PUT:
+            if up:
+                if (rig, name) in self._lost:
+                    self._lost.discard((rig, name))
+                    self.changes.append(((rig, name), True, linked))
                 self.alive.add((rig, name))
             else:
                 self.alive.discard((rig, name))
+                self._lost.add((rig, name))
                 self.gone.append((rig, name))
+                self.changes.append(((rig, name), False, linked))
 
     def gone_since(self, n: int) -> tuple[list[Key], int]:
         """The tokens lost after the first ``n``, and how many are lost in all."""
         with self.lock:
             return self.gone[n:], len(self.gone)
+
+    def changes_since(self, n: int) -> tuple[list[tuple[Key, bool, bool]], int]:
+        """The token changes after the first ``n`` — ``(key, up, linked)``: a loss, or the return of
+        a token lost before — and how many there are in all."""
+        with self.lock:
+            return self.changes[n:], len(self.changes)
 
     def raw_of(self, rig: str, stream: str) -> list[bytes]:
         return self.raw.get((rig, stream), [])

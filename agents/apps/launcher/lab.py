@@ -14,6 +14,7 @@ from typing import Any, Callable
 
 from agents.core.config import ConfigError
 from agents.apps.launcher.collector import Collector
+from agents.apps.launcher.guard import Guard
 from agents.apps.launcher.supervisor import RunEnded, Supervisor
 from agents.apps.launcher.topology import Topology, local_agents, plan
 from agents.bus.deploy import Loaded
@@ -50,6 +51,7 @@ class Run:
         self.session = None
         self.decls: list[Any] = []
         self.t_run: float | None = None  # when every agent was up
+        self.guard: Guard | None = None
 
     def write_manifest(self) -> None:
         if self.manifest is None:
@@ -61,6 +63,7 @@ class Run:
         topo = plan(self.loaded)
         self.sup = Supervisor(self.loaded, topo, self.overrides, self.out, self.col, self.stop, self.host,
                               self.manifest_path)
+        self.guard = self.sup.guard = Guard(self.out, self.sup.env)  # before any process: it outlives a kill -9
         self.sup.spawn_router()
         self.write_manifest()  # while the router starts; before any agent (the recorders read it)
         local = local_agents(self.loaded, self.host)
@@ -75,7 +78,8 @@ class Run:
             self.sup.spawn(a)
         self.sup.wait_router()
         self.session = self.sup.session = open_trace_session(self.loaded, topo)
-        self.decls = self.col.listen(self.session, self.sup.rigs, batched=self.loaded.deploy.observer_batch() > 1)
+        self.decls = self.col.listen(self.session, self.sup.rigs, batched=self.loaded.deploy.observer_batch() > 1,
+                                     via_router=not topo.peer)
         for a in local:
             if a not in early:
                 self.sup.spawn(a)
@@ -142,7 +146,11 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
         print(f"twotank run: {e}", file=sys.stderr)
         status, rc = f"aborted: {e}", 2
     finally:
-        r.finish(status)
-        for s, h in old.items():
-            signal.signal(s, h)
+        try:
+            r.finish(status)
+        finally:
+            if r.guard is not None:
+                r.guard.done()
+            for s, h in old.items():
+                signal.signal(s, h)
     return rc

@@ -23,6 +23,7 @@ from typing import Any
 import zenoh
 
 from agents.apps.launcher.collector import FINAL_METRICS_WAIT_S, Collector
+from agents.apps.launcher.guard import Guard
 from agents.apps.launcher.procs import STOP_AGENT, STOP_RECORDER, STOP_ROUTER, Proc, stop_all, wait_listening
 from agents.apps.launcher.progress import Progress
 from agents.apps.launcher.topology import LAUNCHER, Key, Topology, agent_argv, child_env, host_of
@@ -72,8 +73,11 @@ class Supervisor:
         self.rigs = [r.name for r in loaded.deploy.rigs]
         self.n_of = {r: loaded.scenarios[r].n_samples for r in self.rigs}
         self.ts_of = {r: loaded.scenarios[r].ts_s for r in self.rigs}
-        self._n_gone = 0
+        self._n_changes = 0
+        self.lost_since: dict[Key, float] = {}  #: tokens lost, since when (monotonic)
+        self.router_away: float | None = None  #: since when the router is gone (an outage), or None
         self.router: Proc | None = None
+        self.guard: Guard | None = None  #: the last one out, if the launcher dies (:mod:`.guard`)
         # After a death, the plants get a few periods to act on it (pump 0, events) before the stop.
         self.grace_s = max(1.0, 5 * max(self.ts_of.values()))
 
@@ -90,6 +94,8 @@ class Supervisor:
             self.router = Proc("router", self.topo.router_argv, self.out / "logs" / "router.log", self.env,
                                stop_phase=STOP_ROUTER)
             self.procs.append(self.router)
+            if self.guard is not None:
+                self.guard.note(self.router.pid, "router")
 
     def wait_router(self) -> None:
         """Wait until the router started by :meth:`spawn_router` listens."""
@@ -115,6 +121,8 @@ class Supervisor:
                  log, self.env, stop_phase=STOP_RECORDER if a.spec.stops_last else STOP_AGENT)
         self.procs.append(p)
         self.agent_procs[key] = p
+        if self.guard is not None:
+            self.guard.note(p.pid, f"{a.rig}.{a.name}")
         return p
 
     def dead(self) -> Proc | None:
@@ -146,6 +154,7 @@ class Supervisor:
         end = EndWatch(self, Progress(max(self.n_of[r] * self.ts_of[r] for r in self.rigs)) if progress else None)
         while True:
             self._interrupted("\ntwotank run: interrupted")
+            self._check_router()
             self._check_tokens()
             now = time.monotonic()
             self._schedule_restarts(now)
@@ -156,19 +165,61 @@ class Supervisor:
                 return
             time.sleep(POLL_S)
 
-    def lost_at(self, rig: str, name: str) -> str:
-        """The status of a run ended by the loss of agent ``name`` of ``rig``, at the rig's progress."""
+    def lost_at(self, rig: str | None, name: str) -> str:
+        """The status of a run ended by the loss of agent ``name`` of ``rig`` (None: the router,
+        at the furthest rig's progress), at the rig's progress."""
         try:
             self.col.drain()  # the rig's progress as of now
         except Exception:  # noqa: BLE001 (a status must come out of any state of the session)
             pass
-        k = max(self.col.progress.get(rig, 0), 0)
-        who = name if len(self.rigs) == 1 else f"{rig}/{name}"
-        return f"aborted: {who} lost at t = {k * self.ts_of[rig]:.1f} s"
+        rigs = [rig] if rig is not None else self.rigs
+        t = max(max(self.col.progress.get(r, 0), 0) * self.ts_of[r] for r in rigs)
+        who = name if rig is None or len(self.rigs) == 1 else f"{rig}/{name}"
+        return f"aborted: {who} lost at t = {t:.1f} s"
+
+    def _check_router(self) -> None:
+        """The router this launcher started died: the run ends, naming it (its clients' tokens all
+        went with it: none of them is to blame)."""
+        r = self.router
+        if r is None or r.poll() is None:
+            return
+        say(f"\ntwotank run: the router died (exit code {r.poll()}); every agent lost its link with it; "
+            f"stopping everything. Log ({r.log_path}):\n{r.tail()}")
+        status = self.lost_at(None, "router")
+        time.sleep(self.grace_s)
+        raise RunEnded(1, status)
+
+    def _router_gone(self) -> bool:
+        """Whether the launcher's session has lost its router (then every token went with it):
+        this launcher's own router dead ends the run (:meth:`_check_router`); another router's
+        outage is waited for (the stall rule ends the run if it does not come back)."""
+        if self.col.linked():
+            return False
+        deadline = time.monotonic() + 1.0
+        while self.router is not None and self.router.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)  # its exit status lands a moment after its sockets close
+        self._check_router()
+        return not self.col.linked()
 
     def _check_tokens(self) -> None:
-        gone, self._n_gone = self.col.gone_since(self._n_gone)
-        for key in gone:
+        """Losses and returns of tokens: an agent of this host that went away ends the run (unless
+        it is restarted); one of another host is reported, its loss and its return; a router
+        outage is reported as such, once, with its end."""
+        changes, self._n_changes = self.col.changes_since(self._n_changes)
+        if self.router_away is not None and self.col.linked():
+            say(f"twotank run: the router is back after {time.monotonic() - self.router_away:.1f} s")
+            self.router_away = None
+        for key, up, linked in changes:
+            if up:
+                self._returned(key)
+                continue
+            self.lost_since[key] = time.monotonic()
+            if not linked and self._router_gone():
+                if self.router_away is None:
+                    self.router_away = time.monotonic()
+                    say(f"\ntwotank run: the router went away (every liveliness token with it); the run goes on "
+                        f"while it comes back (the plant side's safety acts meanwhile)")
+                continue
             p = self.agent_procs.get(key)
             if self.host is not None and key in self.entries and (p is None or p.poll() is None):
                 say(f"\ntwotank run: agent {key[0]}/{key[1]} (host {host_of(self.entries[key])!r}) went away "
@@ -183,6 +234,15 @@ class Supervisor:
                 status = self.lost_at(*key)
                 time.sleep(self.grace_s)
                 raise RunEnded(1, status)
+
+    def _returned(self, key: Key) -> None:
+        """A token lost before is back: said for an agent of another host (and after an outage)."""
+        since = self.lost_since.pop(key, None)
+        if key not in self.entries or (self.host is None and self.router_away is None):
+            return
+        where = f" (host {host_of(self.entries[key])!r})" if self.host is not None else ""
+        after = f" after {time.monotonic() - since:.1f} s" if since is not None else ""
+        say(f"twotank run: agent {key[0]}/{key[1]}{where} is back{after} (liveliness token up)")
 
     def _schedule_restarts(self, now: float) -> None:
         """restart = "on-failure": a failed agent is taken out and comes back after its backoff."""
@@ -231,7 +291,7 @@ class Supervisor:
         say(f"\ntwotank run: {d.label} died (exit code {d.poll()}); stopping everything. "
             f"Log ({d.log_path}):\n{d.tail()}")
         who = next((key for key, q in self.agent_procs.items() if q is d), None)
-        status = self.lost_at(*who) if who else f"aborted: {d.label} died"
+        status = self.lost_at(*who) if who else self.lost_at(None, d.label)
         time.sleep(self.grace_s)
         raise RunEnded(1, status)
 
@@ -278,5 +338,8 @@ class EndWatch:
             self.last_prog, self.last_change = prog, time.monotonic()
         elif time.monotonic() - self.last_change > self.stall_s:
             say(f"\ntwotank run: no progress for {self.stall_s:g} s (samples reached: {prog}); stopping")
+            if sup.router_away is not None:  # the router went and did not come back
+                raise RunEnded(1, f"aborted: router lost at t = {sim:.1f} s (no router for "
+                                  f"{time.monotonic() - sup.router_away:.0f} s)")
             raise RunEnded(1, f"aborted: stalled at t = {sim:.1f} s (no progress for {self.stall_s:g} s)")
         return False

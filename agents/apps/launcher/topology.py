@@ -121,7 +121,8 @@ def agent_argv(loaded: Loaded, entry: AgentEntry, topo: Topology, overrides: lis
     the run's ``--set`` overrides, ``--wait-for launcher`` for the plant side (the clock: it starts
     once the launcher's trace listens) and kinds that ask for it (the scheduler's first window), and
     ``--out`` (absolute) and the run's ``--manifest`` file for kinds that write files of the run
-    (the recorder: what was run goes into the recording)."""
+    (the recorder: what was run goes into the recording); ``--held-by launcher`` for every agent:
+    it exits once the launcher is gone (:mod:`agents.bus.lifecycle`)."""
     key = (entry.rig, entry.name)
     argv = [sys.executable, "-m", "agents.apps.cli", "agent", entry.kind, "--config", str(Path(loaded.path).resolve()),
             "--rig", entry.rig, "--name", entry.name]
@@ -135,6 +136,7 @@ def agent_argv(loaded: Loaded, entry: AgentEntry, topo: Topology, overrides: lis
         argv += ["--set", s]
     if entry.spec.clock or entry.spec.wait_for_launcher:
         argv += ["--wait-for", LAUNCHER]
+    argv += ["--held-by", LAUNCHER]  # the launcher gone (even by kill -9), the agent stops and exits
     if entry.spec.outputs:  # e.g. the recorder: its .rrd/.mcap go next to summary.json
         argv += ["--out", str(Path(out).resolve())]
         if manifest is not None:

@@ -1,6 +1,8 @@
-"""``twotank export SOURCE --rrd OUT | --mcap OUT | --csv DIR | --foxglove OUT``: rebuild a run's
-Rerun recording and archive, or export the archive's traces as CSV or as an MCAP that Foxglove opens
-(JSON channels with JSON schemas: :mod:`.traces`).
+"""``twotank export SOURCE --rrd OUT | --mcap OUT | --csv DIR | --foxglove OUT | --summary``: rebuild a
+run's Rerun recording and archive, export the archive's traces as CSV or as an MCAP that Foxglove
+opens (JSON channels with JSON schemas: :mod:`.traces`), or write the summary of a run whose launcher
+did not (``--summary``: a run directory's summary.json, traces and events.jsonl from its manifest and
+archive, :mod:`agents.apps.launcher.aftermath`; status ``aborted: launcher lost at t = …``).
 
 SOURCE is a run directory (its ``.mcap``, else its ``.rrd``), an ``.mcap`` archive or an ``.rrd``,
 complete or cut short by a killed recorder: ``--rrd`` writes a valid recording of everything up to
@@ -20,6 +22,7 @@ import sys
 from pathlib import Path
 
 from agents.apps.cli import describe
+from agents.apps.launcher.aftermath import recover_outputs
 
 from agents.shells.recorder import archive
 from agents.shells.recorder.recover import repair_rrd, rewrite_mcap
@@ -96,9 +99,18 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
                     help="chunk compression of the --foxglove MCAP (default zstd)")
     ap.add_argument("--recording-id", default=None, help="recording id (default: the archive's)")
+    ap.add_argument("--summary", action="store_true",
+                    help="(SOURCE a run directory whose launcher was lost) write its summary.json, <rig>.npz and "
+                         "events.jsonl from its manifest.json and archive")
+    ap.add_argument("--status", default=None, metavar="TEXT",
+                    help="(--summary) the run's status (default: 'aborted: launcher lost' if an agent saw it go); "
+                         "' at t = …' is added")
+    ap.add_argument("--force", action="store_true", help="(--summary) replace a summary.json already there")
     args = ap.parse_args(argv)
-    if not (args.rrd or args.mcap or args.csv or args.foxglove):
-        ap.error("nothing to write: give --rrd OUT, --mcap OUT, --csv DIR and/or --foxglove OUT")
+    if not (args.rrd or args.mcap or args.csv or args.foxglove or args.summary):
+        ap.error("nothing to write: give --rrd OUT, --mcap OUT, --csv DIR, --foxglove OUT and/or --summary")
+    if args.summary:
+        return _summary(args.source, args.status, args.force)
     try:
         mcap, rrd = source_files(args.source)
         if mcap is not None:
@@ -135,4 +147,22 @@ def cli(argv: list[str]) -> int:
     except ValueError as e:  # not an MCAP archive, an unreadable .rrd
         print(f"twotank export: {e}", file=sys.stderr)
         return 2
+    return 0
+
+
+def _summary(run_dir: Path, status: str | None, force: bool) -> int:
+    """``--summary``: the run directory's outputs from its manifest and archive (exit code)."""
+    if not run_dir.is_dir():
+        print(f"twotank export: --summary: {run_dir} is not a run directory", file=sys.stderr)
+        return 2
+    if (run_dir / "summary.json").exists() and not force:
+        print(f"twotank export: {run_dir / 'summary.json'} exists (its launcher wrote it): not replaced "
+              f"without --force", file=sys.stderr)
+        return 2
+    try:
+        path, status = recover_outputs(run_dir, status)
+    except ValueError as e:
+        print(f"twotank export: {e}", file=sys.stderr)
+        return 2
+    print(f"{path}: status {status!r} (from {', '.join(p.name for p in sorted(run_dir.glob('*.mcap'))) or 'no archive'})")
     return 0
