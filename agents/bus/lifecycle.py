@@ -143,3 +143,23 @@ class Outbox:
     def waiting(self) -> int:
         """How many events wait for the link."""
         return len(self._pending)
+
+
+class SeenOnce:
+    """Which payloads were already taken, among the last ``capacity`` (an event an agent sent again
+    after an outage is the same bytes as the first copy): :meth:`first` is True once per payload."""
+
+    def __init__(self, capacity: int = 100_000):
+        self.capacity = capacity
+        self._seen: dict[int, None] = {}  # insertion-ordered: the oldest go first
+        self.copies = 0  #: payloads seen again (and not taken)
+
+    def first(self, payload: bytes) -> bool:
+        h = hash(payload)
+        if h in self._seen:
+            self.copies += 1
+            return False
+        self._seen[h] = None
+        if len(self._seen) > self.capacity:
+            del self._seen[next(iter(self._seen))]
+        return True

@@ -13,11 +13,13 @@ unpacked into its messages as they went alone on the stream's key.
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any, Iterable, Iterator
 
 import zenoh
 
 from agents.apps.launcher.topology import LAUNCHER, Key
+from agents.bus.lifecycle import SeenOnce
 from twotank_msgs import keys
 from twotank_msgs.codec import MAX_BYTES_OF, BadMessage, BatchDecoder, Decoder
 from twotank_msgs.keys import SAMPLED, Stream
@@ -64,12 +66,11 @@ class Collector:
         self.limit = {"trace": MAX_TRACE_BYTES, "events": MAX_EVENT_BYTES}
         self.dropped: dict[str, int] = {}  #: "<rig>/<stream>" -> samples not kept (bound reached, oversized)
         self.finished: set[Key] = set()  #: recorders whose ``recorder.finished`` event is in, (rig, name)
-        #: token changes in order, ``(key, up, linked)``: losses and returns (see on_alive)
-        self.changes: list[tuple[Key, bool, bool]] = []
+        #: token changes in order, ``(key, up, when)``: losses and returns (see on_alive)
+        self.changes: list[tuple[Key, bool, float]] = []
         self._lost: set[Key] = set()
         self.linked = lambda: True  #: whether the session reaches its router (set by listen)
-        self._event_seen: set[int] = set()  #: hashes of the events kept: one sent again is kept once
-        self.event_copies = 0  #: events that came twice (sent again after an outage), kept once
+        self.events_seen = SeenOnce()  #: an event sent again after a router outage is kept once
         self._levels, self._metrics, self._events = Decoder("levels"), Decoder("metrics"), Decoder("events")
 
     def listen(self, session: zenoh.Session, rigs: list[str], batched: bool = False,
@@ -136,12 +137,8 @@ class Collector:
             if len(b) > cap or self.bytes[pool] + len(b) > limit:
                 lost += 1
                 continue
-            if pool == "events":  # an agent sends its events again after a router outage
-                h = hash(b)
-                if h in self._event_seen:
-                    self.event_copies += 1
-                    continue
-                self._event_seen.add(h)
+            if pool == "events" and not self.events_seen.first(b):  # sent again after a router outage
+                continue
             self.bytes[pool] += len(b)
             got.append(b)
         if lost:
@@ -166,35 +163,34 @@ class Collector:
                         self.finished.add((rig, ev.source))
 
     def on_alive(self, sample) -> None:
-        """The liveliness subscriber's callback: a token up or gone (``twotank/<rig>/alive/<name>``);
-        each change is noted with whether the session reached its router then (a router that goes
-        takes every token with it: Zenoh has already dropped the link when the DELETEs come)."""
+        """The liveliness subscriber's callback: a token up or gone (``twotank/<rig>/alive/<name>``),
+        each change noted with its time (a router that goes takes every token with it: whether the
+        link held is asked a moment later, once Zenoh has dropped it, :attr:`linked`)."""
         try:
             rig, _, name = keys.parse(str(sample.key_expr))
         except ValueError:
             return
         up = sample.kind == zenoh.SampleKind.PUT
-        linked = self.linked()
         with self.lock:
             if up:
                 if (rig, name) in self._lost:
                     self._lost.discard((rig, name))
-                    self.changes.append(((rig, name), True, linked))
+                    self.changes.append(((rig, name), True, time.monotonic()))
                 self.alive.add((rig, name))
             else:
                 self.alive.discard((rig, name))
                 self._lost.add((rig, name))
                 self.gone.append((rig, name))
-                self.changes.append(((rig, name), False, linked))
+                self.changes.append(((rig, name), False, time.monotonic()))
 
     def gone_since(self, n: int) -> tuple[list[Key], int]:
         """The tokens lost after the first ``n``, and how many are lost in all."""
         with self.lock:
             return self.gone[n:], len(self.gone)
 
-    def changes_since(self, n: int) -> tuple[list[tuple[Key, bool, bool]], int]:
-        """The token changes after the first ``n`` — ``(key, up, linked)``: a loss, or the return of
-        a token lost before — and how many there are in all."""
+    def changes_since(self, n: int) -> tuple[list[tuple[Key, bool, float]], int]:
+        """The token changes after the first ``n`` — ``(key, up, when)``: a loss, or the return of a
+        token lost before, at time.monotonic() ``when`` — and how many there are in all."""
         with self.lock:
             return self.changes[n:], len(self.changes)
 

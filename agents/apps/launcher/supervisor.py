@@ -35,6 +35,9 @@ from twotank_msgs.messages import Event
 
 MAX_RESTARTS = 3  #: restarts per agent with restart = "on-failure"
 RESTART_BACKOFF_S = 0.5  #: wait before the first restart, doubled at each next one
+#: A token's loss is judged this long after it (s): a router that dies takes every token with it, and
+#: the session may hand over the first of their DELETEs before it has dropped the router's link.
+LINK_SETTLE_S = 0.3
 POLL_S = 0.05  #: the watch loop's period (drain the trace, check tokens and processes), s
 #: A realtime run whose clock has not moved for this long (and this many sample periods) while its
 #: agents still hold their tokens is stalled (a frozen plant or rig bridge): the run is aborted,
@@ -193,6 +196,8 @@ class Supervisor:
         """Whether the launcher's session has lost its router (then every token went with it):
         this launcher's own router dead ends the run (:meth:`_check_router`); another router's
         outage is waited for (the stall rule ends the run if it does not come back)."""
+        if self.router_away is not None:
+            return True
         if self.col.linked():
             return False
         deadline = time.monotonic() + 1.0
@@ -209,16 +214,18 @@ class Supervisor:
         if self.router_away is not None and self.col.linked():
             say(f"twotank run: the router is back after {time.monotonic() - self.router_away:.1f} s")
             self.router_away = None
-        for key, up, linked in changes:
+        for key, up, when in changes:
             if up:
                 self._returned(key)
                 continue
-            self.lost_since[key] = time.monotonic()
-            if not linked and self._router_gone():
+            self.lost_since[key] = when
+            time.sleep(max(0.0, when + LINK_SETTLE_S - time.monotonic()))
+            if self._router_gone():
                 if self.router_away is None:
                     self.router_away = time.monotonic()
-                    say(f"\ntwotank run: the router went away (every liveliness token with it); the run goes on "
-                        f"while it comes back (the plant side's safety acts meanwhile)")
+                    say(f"\ntwotank run: the router ({', '.join(self.topo.own_connect)}) went away (every "
+                        f"liveliness token with it); the run goes on while it comes back (the plant side's "
+                        f"safety acts meanwhile)")
                 continue
             p = self.agent_procs.get(key)
             if self.host is not None and key in self.entries and (p is None or p.poll() is None):
@@ -238,7 +245,7 @@ class Supervisor:
     def _returned(self, key: Key) -> None:
         """A token lost before is back: said for an agent of another host (and after an outage)."""
         since = self.lost_since.pop(key, None)
-        if key not in self.entries or (self.host is None and self.router_away is None):
+        if key not in self.entries or self.host is None:  # here: the router's return is said once
             return
         where = f" (host {host_of(self.entries[key])!r})" if self.host is not None else ""
         after = f" after {time.monotonic() - since:.1f} s" if since is not None else ""

@@ -36,6 +36,7 @@ import zenoh
 from msgspec import Meta
 
 from agents.bus.agent import WAKE, Agent
+from agents.bus.lifecycle import SeenOnce
 from agents.bus.manifest import build_manifest, firmware_of, flat, read_manifest
 from agents.bus.registry import AgentKind
 from twotank_msgs import keys
@@ -201,6 +202,7 @@ class Recorder:
         self.budget = ByteBudget(cfg.inbox_bytes)
         self.stats = {"messages": 0, "liveliness": 0, "foreign": 0, "batches": 0, "bad_batches": 0}
         self._batch_dec: dict[str, BatchDecoder] = {}
+        self.events_seen = SeenOnce()  #: an event an agent sent again after a router outage: recorded once
         self.reported_drops = 0
         self.subs: list = []
         self.rrdw = self.arch = self.web = self.web_log = self.info = None
@@ -273,6 +275,8 @@ class Recorder:
         """A sample: mapped into the .rrd and archived at its experiment time (an undecodable one:
         archived as is, at its rig's latest time). Not the lab's layout, tokens, params: counted."""
         self.budget.give(len(payload))
+        if key.endswith("/events") and not self.events_seen.first(payload):  # sent again after an outage
+            return
         self._record(key, payload, recv_ns)
 
     def on_batch(self, key: str, payload: bytes, recv_ns: int) -> None:
