@@ -395,6 +395,41 @@ def test_each_role_serves_only_its_own_params_keys(lab):
     assert "metrics" not in replied["plant"] and ("metrics", "plant") not in seen
 
 
+def test_each_role_declares_only_its_own_agents_liveliness_tokens(lab):
+    """Every role declares a token for every agent name (and ``ctlfake``, ``launcher``): a reader sees
+    exactly those of the role that owns the name — a controller-role client's ``alive/ctlfake`` and
+    ``alive/plant`` are never seen, only the operator (``twotank run``) shows ``alive/launcher``."""
+    alive: set[str] = set()
+    lock = threading.Lock()
+    names = NAMES + ["ctlfake", "launcher"]
+    reader = open_as(lab, "monitor")
+    sessions = {r: open_as(lab, r) for r in OWN_PARAMS}
+    tokens = []
+    try:
+        def seen(s):
+            with lock:
+                (alive.add if s.kind == zenoh.SampleKind.PUT else alive.discard)(str(s.key_expr))
+
+        reader.liveliness().declare_subscriber(keys.alive_all(RIG), seen, history=True)
+        for role, sess in sessions.items():
+            tokens += [sess.liveliness().declare_token(keys.alive(RIG, n)) for n in names]
+        owners = {n: {r for r, own in OWN_PARAMS.items() if n in own} | ({"operator"} if n == "launcher" else set())
+                  for n in names}
+        want = {keys.alive(RIG, n) for n, roles in owners.items() if roles}
+        assert wait_for(lambda: want <= alive)
+        wait_for(lambda: False, timeout_s=0.5)
+        assert alive == want  # nothing else: no ctlfake, no one's token declared by another role
+        # which role's token it is: close each role's session and see which names go
+        for role in ("controller", "metrics", "operator"):
+            sessions.pop(role).close()
+            gone = {n for n, roles in owners.items() if roles == {role}}
+            assert wait_for(lambda: not ({keys.alive(RIG, n) for n in gone} & alive)), (role, alive)
+        assert keys.alive(RIG, "plant") in alive and keys.alive(RIG, "ctlfake") not in alive
+    finally:
+        for sess in [reader, *sessions.values()]:
+            sess.close()
+
+
 def test_router_configs_bound_sizes_as_the_codec_does():
     """Every committed router config, and the router `twotank run` starts without one, drop payloads
     above twotank_msgs.MAX_BYTES on twotank/** and read no transport message above 1 MiB."""
