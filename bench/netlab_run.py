@@ -3,16 +3,17 @@ network stack (:mod:`netlab`), run as a lab runs it, with faults between the hos
 
     sudo python bench/netlab_run.py [--duration-s 60] [--faults ctl,router,mon] [--only hosts,one-host,faults]
 
-What runs where (deploy/lab-example.toml; every process started the way a lab starts it, from
-its own host, with its own role's credentials and the lab CA; TLS certificates from
+What runs where: the commands of the README's "The lab across hosts" (docs/lab-network.md once the
+guide lives there), read from it (:func:`documented_lab`) and run as written, each on its host, with
+``LAB`` set to the router host's address and the run shortened by ``--set duration_s=…`` on each
+agent's line (deploy/lab-example.toml; per-role credentials and the lab CA; certificates from
 deploy/zenoh/make-certs.sh naming the router host's address)::
 
-    router  198.18.0.1  twotank router --config deploy/zenoh/router-lab.json5 --listen tls/198.18.0.1:7447
-                        twotank agent recorder   (live gRPC stream on 198.18.0.1:9876)
-                        twotank run --host lab-host  (the run's supervisor: summary.json, trace, events)
+    router  198.18.0.1  twotank secrets init; make-certs.sh; twotank router ...; twotank run --host lab-host
+                        (the run's supervisor, and the recorder: live gRPC stream on 198.18.0.1:9876)
     rig     198.18.0.2  twotank agent plant      (the sim plant stands in for the rig bridge)
     ctl     198.18.0.3  twotank agent controller / scheduler / metrics
-    mon     198.18.0.4  twotank monitor --once; rerun rerun+http://198.18.0.1:9876/proxy --save live.rrd
+    mon     198.18.0.4  twotank monitor ...; twotank view rerun+http://198.18.0.1:9876/proxy (--save live.rrd)
 
 Faults (each optional, at fixed experiment times so runs compare):
   ctl     the control PC's cable pulled for 2 s: the plant's watchdog holds the pump at 0 within
@@ -45,6 +46,11 @@ sys.path.insert(0, str(HERE))
 from netlab import NetLab, available  # noqa: E402  (bench/ is not a package)
 
 DEPLOY = REPO / "deploy" / "lab-example.toml"
+#: Where the lab across hosts is documented (the first that has the section), and the section's title.
+DOCS = (REPO / "docs" / "lab-network.md", REPO / "README.md")
+SECTION = "The lab across hosts"
+#: The doc's host comments ("# rig PC") -> netlab hosts.
+DOC_HOSTS = {"lab host": "router", "rig pc": "rig", "control pc": "ctl", "laptop": "mon"}
 ROUTER_CONFIG = REPO / "deploy" / "zenoh" / "router-lab.json5"
 RIG = "rig1"
 PORT = 7447
@@ -55,6 +61,65 @@ HOST_OF = {"lab-host": "router", "rig-pc": "rig", "control-pc": "ctl", "laptop":
 
 def twotank(*args: str) -> list[str]:
     return [sys.executable, "-m", "agents.apps.cli", *args]
+
+
+@dataclass
+class DocLab:
+    """The documented commands: the address line (``LAB=10.0.0.2``), the lab host's one-time setup,
+    each host's commands in order (netlab host -> lines), and the file they were read from."""
+
+    source: Path
+    variable: str
+    once: list[str]
+    hosts: dict[str, list[str]]
+
+    def script(self, line: str, address: str) -> list[str]:
+        """``line`` as the doc's reader runs it: in a shell, after its address line with ``address``."""
+        return ["bash", "-c", f"{self.variable}={address}\n{line}"]
+
+    def find(self, host: str, verb: str) -> list[str]:
+        """The lines of ``host`` whose command starts with ``verb`` (e.g. "twotank agent")."""
+        return [x for x in self.hosts.get(host, []) if x.startswith(verb)]
+
+
+def documented_lab(docs: tuple[Path, ...] = DOCS) -> DocLab:
+    """The first ``sh`` block after the heading SECTION of the first of ``docs`` that has one: its
+    ``NAME=value`` line, and its commands grouped by the comment lines naming a host (``# rig PC``;
+    ``# once, ...``: the setup). ValueError naming what is missing."""
+    for doc in docs:
+        if not doc.is_file():
+            continue
+        lines = doc.read_text().splitlines()
+        at = next((i for i, x in enumerate(lines) if x.lstrip("#").strip() == SECTION and x.startswith("#")), None)
+        if at is None:
+            continue
+        start = next(i for i in range(at, len(lines)) if lines[i].strip() == "```sh") + 1
+        block = lines[start:next(i for i in range(start, len(lines)) if lines[i].strip() == "```")]
+        return _parse_block(doc, block)
+    raise ValueError(f"no section {SECTION!r} with an sh block in {', '.join(map(str, docs))}")
+
+
+def _parse_block(doc: Path, block: list[str]) -> DocLab:
+    variable, once, hosts, group = "", [], {}, None
+    for line in (x.strip() for x in block):
+        if not line:
+            continue
+        if line.startswith("#"):
+            text = line.lstrip("# ").lower()
+            group = "once" if text.startswith("once") else \
+                next((h for key, h in DOC_HOSTS.items() if text.startswith(key) or f" {key}" in text.split(":")[0]), None)
+            if group is None:
+                raise ValueError(f"{doc}: {line!r} names no host of {sorted(DOC_HOSTS)}")
+        elif group is None and "=" in line.split()[0]:
+            variable = line.split("=", 1)[0]
+        elif group == "once":
+            once.append(line)
+        elif group is not None:
+            hosts.setdefault(group, []).append(line)
+    if not variable or not once or set(hosts) != set(DOC_HOSTS.values()):
+        raise ValueError(f"{doc}: the block needs an address line, a 'once' group and every host "
+                         f"({sorted(DOC_HOSTS.values())}); got {variable!r}, {len(once)} setup lines, {sorted(hosts)}")
+    return DocLab(doc, variable, once, hosts)
 
 
 @dataclass
@@ -69,78 +134,104 @@ class Proc:
 
 @dataclass
 class LabRun:
-    """One multi-host run of deploy/lab-example.toml on a :class:`NetLab` (hosts as in HOST_OF)."""
+    """One multi-host run of the documented lab (:func:`documented_lab`) on a :class:`NetLab`
+    (hosts as in HOST_OF), in ``work`` (the repository's ``deploy/`` linked there: the commands name
+    it from the repository root, and the secrets, certificates and runs land in ``work``)."""
 
     lab: NetLab
     work: Path
     duration_s: float = 30.0
     sets: list[str] = field(default_factory=list)
     procs: dict[str, Proc] = field(default_factory=dict)
+    doc: DocLab = field(default_factory=documented_lab)
+    supervised: bool = True
+    one_host: bool = False  #: every process on the router host (the comparison for the latency)
+    runs: int = 0  #: `twotank run` lines started so far
+
+    @property
+    def address(self) -> str:
+        return self.lab.addr["router"]
 
     @property
     def endpoint(self) -> str:
-        return f"tls/{self.lab.addr['router']}:{PORT}"
+        return f"tls/{self.address}:{PORT}"
+
+    @property
+    def out(self) -> Path:
+        """The directory of the latest run (``twotank run`` without --out: runs/lab-example-<time>/)."""
+        found = sorted((self.work / "runs").glob("lab-example-*"), key=lambda d: d.stat().st_mtime)
+        return found[-1] if found else self.work / "runs" / "none"
 
     def env(self) -> dict:
-        e = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+        e = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1",
+                 PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
         for k in ("XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME"):
             e.setdefault(k, str(self.work / "xdg" / k.lower()))
         return e
 
+    def shorten(self, line: str) -> str:
+        """The documented ``line``, its run shortened (``--set duration_s``) if it runs an agent or a run."""
+        extra = "".join(f" --set '{x}'" for x in [f"duration_s={self.duration_s:g}", *self.sets])
+        return line + extra if line.startswith(("twotank agent", "twotank run")) else line
+
     def prepare(self) -> None:
-        """Per-role credentials (twotank secrets init) and certificates naming the router's address."""
+        """The doc's one-time setup, on the lab host: per-role credentials and certificates."""
         self.work.mkdir(parents=True, exist_ok=True)
-        subprocess.run(twotank("secrets", "init", "--dir", str(self.work / "secrets" / "zenoh")),
-                       check=True, capture_output=True, cwd=self.work, env=self.env())
-        subprocess.run(["bash", str(REPO / "deploy" / "zenoh" / "make-certs.sh"), "-o",
-                        str(self.work / "secrets" / "zenoh" / "certs"),
-                        f"router=IP:{self.lab.addr['router']}"], check=True, capture_output=True, cwd=self.work)
+        if not (self.work / "deploy").exists():
+            (self.work / "deploy").symlink_to(REPO / "deploy")
+        for line in self.doc.once:
+            self.lab.run("router", self.doc.script(line, self.address), check=True, capture_output=True,
+                         cwd=self.work, env=self.env())
 
-    def overrides(self) -> list[str]:
-        s = [f'zenoh.connect=["{self.endpoint}"]', f"duration_s={self.duration_s:g}",
-             f'rigs.0.agents.recorder.grpc="{self.lab.addr["router"]}:{GRPC_PORT}"', *self.sets]
-        return [x for o in s for x in ("--set", o)]
-
-    def start(self, label: str, host: str, argv: list[str]) -> Proc:
+    def start(self, label: str, host: str, line: str) -> Proc:
         host = "router" if self.one_host else host
         log = self.work / "logs" / f"{label}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
         f = open(log, "ab")
-        p = self.lab.popen(host, argv, cwd=self.work, env=self.env(), stdout=f, stderr=subprocess.STDOUT)
+        # exec: the shell becomes the command, so that a signal to the process reaches it
+        p = self.lab.popen(host, self.doc.script("exec " + self.shorten(line), self.address),
+                           cwd=self.work, env=self.env(), stdout=f, stderr=subprocess.STDOUT)
         f.close()
         self.procs[label] = Proc(label, p, log)
         return self.procs[label]
 
     def start_router(self) -> Proc:
-        p = self.start("router", "router", twotank("router", "--config", str(ROUTER_CONFIG), "--listen", self.endpoint))
-        self.wait_for_text(p, "router listening", 30)
+        n = self.procs["router-log"].text().count("router listening") if "router-log" in self.procs else 0
+        p = self.start("router", "router", self.doc.find("router", "twotank router")[0])
+        self.procs["router-log"] = p
+        deadline = time.monotonic() + 30
+        while p.text().count("router listening") <= n:
+            if p.popen.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"router did not listen:\n{p.text()[-2000:]}")
+            time.sleep(0.05)
         return p
 
-    def start_agent(self, host: str, kind: str, name: str) -> Proc:
-        argv = twotank("agent", kind, "--config", str(DEPLOY), "--rig", RIG, "--name", name, *self.overrides())
-        if kind == "recorder":
-            argv += ["--out", str(self.work / "run")]
-        return self.start(name, host, argv)
+    def start_agents(self) -> None:
+        """Every documented agent of the rig PC and the control PC."""
+        for host in ("rig", "ctl"):
+            for line in self.doc.find(host, "twotank agent"):
+                self.start(line.split("--name ")[1].split()[0], host, line)
 
-    def start_supervisor(self, host: str = "router") -> Proc:
-        return self.start("supervisor", host, twotank("run", str(DEPLOY), "--host", "lab-host", "--out",
-                                                      str(self.work / "run"), "--no-progress", *self.overrides()))
-
-    supervised: bool = True
-    one_host: bool = False  #: every process on the router host (the comparison for the latency)
+    def start_supervisor(self) -> Proc:
+        """The documented ``twotank run`` of the lab host (again for each run: a fresh directory)."""
+        self.runs += 1
+        return self.start(f"supervisor.{self.runs}", "router", self.doc.find("router", "twotank run")[0])
 
     def start_all(self) -> Proc:
         """The router, then every host's agents, then the supervisor (order does not matter to the
         agents: clients wait for their router, the plant waits for the others' tokens); returns the
         process whose output says when the run has started and whose exit ends it."""
         self.start_router()
-        plant = self.start_agent("rig", "plant", "plant")
-        for name in ("controller", "scheduler", "metrics"):
-            self.start_agent("ctl", name, name)
+        self.start_agents()
         if not self.supervised:
-            self.start_agent("router", "recorder", "recorder")
-            return plant
+            line = self.doc.find("ctl", "twotank agent")[0].replace("controller", "recorder")
+            self.start("recorder", "router", line + f" --out {self.work / 'runs' / 'lab-example-unsupervised'}")
+            return self.procs["plant"]
         return self.start_supervisor()
+
+    def start_viewer(self) -> Proc:
+        """The laptop's documented ``twotank view`` of the live stream (it waits for the recorder)."""
+        return self.start("viewer", "mon", self.doc.find("mon", "twotank view")[0])
 
     @staticmethod
     def wait_for_text(p: Proc, text: str, timeout_s: float) -> None:
@@ -160,15 +251,22 @@ class LabRun:
         self.procs["router-old"] = p
 
     def monitor_once(self, wait_s: float = 2.0) -> subprocess.CompletedProcess:
-        sec = self.work / "secrets" / "zenoh"
-        return self.lab.run("mon", twotank("monitor", "--connect", self.endpoint, "--rig", RIG, "--once",
-                                           "--wait-s", f"{wait_s:g}", "--credentials", str(sec / "monitor.toml"),
-                                           "--ca", str(sec / "certs" / "ca.pem")),
-                            cwd=self.work, env=self.env(), capture_output=True, text=True, timeout=60)
+        """The laptop's documented dashboard, for ``wait_s`` then interrupted as a person would (Ctrl-C)."""
+        p = self.start("monitor", "mon", self.doc.find("mon", "twotank monitor")[0])
+        time.sleep(wait_s)
+        p.popen.send_signal(signal.SIGINT)
+        try:
+            p.popen.wait(20)
+        except subprocess.TimeoutExpired:
+            p.popen.kill()
+            p.popen.wait(5)
+        del self.procs["monitor"]
+        return subprocess.CompletedProcess(p.popen.args, p.popen.returncode, p.text(), "")
 
     def stop_all(self, sig: int = signal.SIGTERM, timeout_s: float = 20.0) -> dict[str, int | None]:
         """Stop every process (supervisor and agents first, the router last); their exit codes."""
-        order = [k for k in self.procs if k not in ("router", "router-old")] + [k for k in ("router",) if k in self.procs]
+        keep = [k for k in self.procs if k not in ("router", "router-old", "router-log")]
+        order = keep + [k for k in ("router",) if k in self.procs]
         for k in order:
             if self.procs[k].popen.poll() is None:
                 self.procs[k].popen.send_signal(sig)
@@ -280,59 +378,31 @@ def run_with_faults(run: LabRun, faults: list[str], live_view: bool = True,
     run.prepare()
     marks: dict[str, int] = {}
     fig: dict = {"faults": ",".join(faults) or "none"}
-    viewer = None
     try:
+        if live_view:  # before the run: it waits for the recorder's stream
+            run.start_viewer()
         sup = run.start_all()
         run.wait_for_text(sup, "agents up" if run.supervised else ": starting", 60)
         start_ns = time.time_ns()
-        if live_view:
-            viewer = run.lab.popen("mon", [str(Path(sys.executable).parent / "rerun"),
-                                          f"rerun+http://{run.lab.addr['router']}:{GRPC_PORT}/proxy",
-                                          "--save", str(run.work / "live.rrd")],
-                                   env=run.env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
         def at(t_s: float) -> None:
             time.sleep(max(0.0, start_ns / 1e9 + t_s - time.time()))
 
         for f in sorted(faults, key=fault_at_s.get):
             at(fault_at_s[f])
-            if f == "ctl":
-                marks["ctl_cut"] = time.time_ns()
-                run.lab.cut("ctl")
-                time.sleep(2.0)
-                marks["ctl_back"] = time.time_ns()
-                run.lab.restore("ctl")
-            elif f == "router":
-                marks["router_kill"] = time.time_ns()
-                run.kill_router()
-                time.sleep(1.0)
-                marks["router_back"] = time.time_ns()
-                run.start_router()
-            elif f == "mon":
-                marks["mon_flap"] = time.time_ns()
-                for _ in range(5):
-                    run.lab.cut("mon")
-                    time.sleep(0.3)
-                    run.lab.restore("mon")
-                    time.sleep(0.3)
-                marks["mon_flap_end"] = time.time_ns()
+            marks |= apply_fault(run, f)
         mon = run.monitor_once()
-        fig["monitor_after_faults"] = "ok" if mon.returncode == 0 and "plant" in mon.stdout else \
-            f"exit {mon.returncode}: {mon.stderr.strip()[-200:]}"
+        fig["monitor_after_faults"] = "ok" if mon.returncode in (0, 130) and "plant" in mon.stdout else \
+            f"exit {mon.returncode}: {mon.stdout.strip()[-200:]}"
         if run.supervised:
             sup.popen.wait(run.duration_s + 60)
             fig["supervisor_exit"] = sup.popen.returncode
         else:
             run.wait_for_text(sup, "run finished", run.duration_s + 60)
+        if live_view:
+            run.procs["viewer"].popen.wait(30)  # the stream ended with the recorder: saved
     finally:
         codes = run.stop_all()
-        if viewer is not None and viewer.poll() is None:
-            viewer.send_signal(signal.SIGINT)
-            try:
-                viewer.wait(20)
-            except subprocess.TimeoutExpired:
-                viewer.kill()
-                viewer.wait(5)
     bad = {k: v for k, v in codes.items() if v != 0}
     fig["exit_codes"] = "all 0" if not bad else ",".join(f"{k}={v}" for k, v in bad.items())
     fig |= analyse(run, marks, faults)
@@ -340,9 +410,35 @@ def run_with_faults(run: LabRun, faults: list[str], live_view: bool = True,
     return fig
 
 
+def apply_fault(run: LabRun, fault: str) -> dict[str, int]:
+    """Apply ``fault`` now (see the module docstring); the wall-clock marks (ns) of its start and end."""
+    marks: dict[str, int] = {}
+    if fault == "ctl":
+        marks["ctl_cut"] = time.time_ns()
+        run.lab.cut("ctl")
+        time.sleep(2.0)
+        marks["ctl_back"] = time.time_ns()
+        run.lab.restore("ctl")
+    elif fault == "router":
+        marks["router_kill"] = time.time_ns()
+        run.kill_router()
+        time.sleep(1.0)
+        marks["router_back"] = time.time_ns()
+        run.start_router()
+    elif fault == "mon":
+        marks["mon_flap"] = time.time_ns()
+        for _ in range(5):
+            run.lab.cut("mon")
+            time.sleep(0.3)
+            run.lab.restore("mon")
+            time.sleep(0.3)
+        marks["mon_flap_end"] = time.time_ns()
+    return marks
+
+
 def analyse(run: LabRun, marks: dict[str, int], faults: list[str]) -> dict:
     """The figures of a finished run from its summary, events and the recorder's archive."""
-    out = run.work / "run"
+    out = run.out
     fig: dict = {}
     fig["summary_status"] = load_summary(out).get("status", "completed") if (out / "summary.json").exists() else \
         ("n/a" if not run.supervised else "missing")

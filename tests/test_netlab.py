@@ -1,7 +1,10 @@
 """The lab across hosts, on hosts made of network namespaces (bench/netlab.py): router host, rig PC,
 control PC and a colleague's laptop, each its own network stack, joined by a bridge; the secure
 configuration (TLS certificates naming the router host's address, per-role credentials, ACL);
-faults between the hosts. Also the systemd units, checked with ``systemd-analyze verify``.
+faults between the hosts. Every process is started by the commands of the README's "The lab across
+hosts" (bench/netlab_run.documented_lab: docs/lab-network.md once the guide lives there), run as
+written on its host with LAB set to the router host's address, the runs shortened by
+``--set duration_s``. Also the systemd units, checked with ``systemd-analyze verify``.
 
 Namespaces need root and iproute2: where they are not available the tests say why and skip,
 except under CI=true, where that is a failure (.ci/run runs as root and installs iproute2).
@@ -116,10 +119,11 @@ def test_systemd_units_verify_and_the_template_splits_kind_name_rig(tmp_path):
     cmd = cmd.replace("%i", "controller-ctl1-rig1").replace("\\n", "\n")
     cmd = cmd.replace(f"{venv}/bin/twotank", f"{sys.executable} -c 'import sys; print(sys.argv[1:])'")
     out = subprocess.run(["/bin/sh", "-c", cmd], capture_output=True, text=True,
-                         env={"DEPLOY": "deploy/lab-example.toml", "PATH": os.environ["PATH"]})
+                         env={"DEPLOY": "deploy/lab-example.toml", "CONNECT": "tls/198.18.0.1:7447",
+                              "PATH": os.environ["PATH"]})
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == str(["agent", "controller", "--config", "deploy/lab-example.toml",
-                                      "--name", "ctl1", "--rig", "rig1"])
+                                      "--name", "ctl1", "--rig", "rig1", "--connect", "tls/198.18.0.1:7447"])
 
 
 #: The faults' experiment times (s) and the run's length for the test: bench/netlab_run.py's
@@ -146,7 +150,7 @@ def test_secure_realtime_lab_across_hosts_survives_faults_between_them(tmp_path,
         run = LabRun(lab, tmp_path / "lab", duration_s=DURATION_S)
         fig = run_with_faults(run, ["ctl", "router", "mon"], fault_at_s=FAULT_AT_S)
     print(fig)
-    out = run.work / "run"
+    out = run.out
     assert fig["exit_codes"] == "all 0", fig
     assert fig["summary_status"] == "completed", fig
     n = fig["samples"]
@@ -179,3 +183,54 @@ def test_secure_realtime_lab_across_hosts_survives_faults_between_them(tmp_path,
     v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
                        capture_output=True, text=True, env=env)
     assert v.returncode == 0, v.stderr
+
+
+@needs_netns
+def test_the_documented_lab_across_hosts_runs_as_written_back_to_back(tmp_path, env):
+    """The documented commands, host by host: the laptop's viewer first (it waits for the stream), the
+    router and the other hosts' agents once, then the lab host's `twotank run` twice, back to back —
+    the second run with the same agents, no one touching them. Both complete with their summary and a
+    verified recording; the laptop's dashboard shows the rig; the live stream was saved."""
+    from netlab_run import LabRun
+
+    with NetLab() as lab:
+        run = LabRun(lab, tmp_path / "lab", duration_s=6.0)
+        assert run.doc.source.name in ("lab-network.md", "README.md")
+        run.prepare()
+        try:
+            viewer = run.start_viewer()
+            run.start_router()
+            run.start_agents()
+            remote = {k: run.procs[k].popen.pid for k in ("plant", "controller", "scheduler", "metrics")}
+            first = run.start_supervisor()
+            assert first.popen.wait(90) == 0, first.text()
+            out1 = run.out
+            second = run.start_supervisor()
+            run.wait_for_text(second, "agents up", 60)
+            mon = run.monitor_once(2.0)
+            assert second.popen.wait(90) == 0, second.text()
+            out2 = run.out
+            assert viewer.popen.wait(30) == 0, viewer.text()
+            same = {k: run.procs[k].popen.pid for k in remote} == remote and \
+                all(run.procs[k].popen.poll() is None for k in remote)
+        finally:
+            codes = run.stop_all()
+    assert same, "the other hosts' agents did not serve both runs"
+    assert all(c == 0 for c in codes.values()), codes
+    assert out1 != out2
+    for out in (out1, out2):
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["status"] == "completed", (out, summary["status"])
+        assert summary["captured"]["rig1"]["samples"] == 61
+        rrd = next(out.glob("*.rrd"))
+        v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
+                           capture_output=True, text=True, env=env)
+        assert v.returncode == 0, v.stderr
+    assert mon.returncode in (0, 130) and "plant" in mon.stdout, mon.stdout[-500:]
+    rec_log = next((out1 / "logs").glob("rig1.recorder.log")).read_text()
+    assert f"{lab.addr['router']}:9876" in rec_log  # the live stream followed the router's address
+    from agents.shells.recorder.rrd import read_series
+
+    assert len(read_series(run.work / "live.rrd", "/rig1/levels/h1")["seq"]) > 0
+    plant_log = (run.work / "logs" / "plant.log").read_text()
+    assert plant_log.count("ready for the next run") >= 2

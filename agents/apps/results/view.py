@@ -1,5 +1,7 @@
 """``twotank view SOURCE [--web HOST:PORT] [--grpc-port PORT]``: open a recording in the Rerun viewer,
-or serve it to browsers.
+or serve it to browsers; ``twotank view rerun+http://HOST:PORT/proxy [--save FILE]``: a run's live
+stream (a recorder's ``grpc``), in the native viewer or, on a machine without a display, saved to
+FILE. It waits for the stream (started before the recorder, it does not give up), and ends with it.
 
 SOURCE is a ``.rrd`` file or a run directory (every ``.rrd`` in it: a recorder restarted mid-run
 leaves ``<run>.1.rrd`` beside ``<run>.rrd``, one recording). Without ``--web`` the native viewer
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -39,13 +42,54 @@ def recordings(source: Path) -> list[Path]:
     return [source]
 
 
+LIVE = "rerun+http://"
+STREAM_WAIT_SAY_S = 10.0  #: while waiting for a live stream, say so this often, s
+
+
+def live(url: str, save: str | None) -> int:
+    """Wait until the live stream ``url`` (``rerun+http://HOST:PORT/proxy``) accepts connections,
+    then show it in the native viewer or, with ``save``, stream it to that .rrd until it ends."""
+    hostport = url[len(LIVE):].split("/", 1)[0]
+    host, port = host_port(hostport, "the stream's address")
+    t0 = said = time.monotonic()
+    print(f"twotank view: waiting for the live stream at {host}:{port} (the run's recorder)", file=sys.stderr, flush=True)
+    while True:
+        try:
+            socket.create_connection((host, port), timeout=1.0).close()
+            break
+        except OSError:
+            if time.monotonic() - said >= STREAM_WAIT_SAY_S:
+                said = time.monotonic()
+                print(f"twotank view: still waiting for {host}:{port} ({said - t0:.0f} s)", file=sys.stderr, flush=True)
+            time.sleep(0.5)
+    # rerun serves a viewer port of its own as well: on 127.0.0.1, a free port (its default is 9876 on
+    # every interface)
+    own = ["--bind", "127.0.0.1", "--port", "0" if save else "auto"]
+    argv = [url, "--save", save, *own] if save else ["--connect", url, *own]
+    print(f"twotank view: {'saving' if save else 'showing'} {url}{f' to {save}' if save else ''}", file=sys.stderr, flush=True)
+    return subprocess.call([str(rerun_binary()), *argv])
+
+
 def cli(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="twotank view", description=describe(__doc__))
-    ap.add_argument("source", type=Path, metavar="SOURCE", help="a .rrd, or a run directory (its .rrd files)")
+    ap.add_argument("source", metavar="SOURCE",
+                    help="a .rrd, a run directory (its .rrd files), or a live stream rerun+http://HOST:PORT/proxy")
+    ap.add_argument("--save", metavar="FILE.rrd", help="(a live stream) save it to FILE.rrd instead of showing it: "
+                    "for a machine without a display")
     ap.add_argument("--web", metavar="HOST:PORT", help="serve the web viewer on HTTP at HOST:PORT (and the "
                     "recording on gRPC at HOST:PORT+1), bound to HOST only; Ctrl-C stops")
     ap.add_argument("--grpc-port", type=int, default=None, metavar="PORT", help="the gRPC port (default PORT+1)")
     args = ap.parse_args(argv)
+    if args.source.startswith(LIVE):
+        try:
+            return live(args.source, args.save)
+        except ValueError as e:
+            print(f"twotank view: {e}", file=sys.stderr)
+            return 2
+    if args.save:
+        print("twotank view: --save is for a live stream (rerun+http://HOST:PORT/proxy)", file=sys.stderr)
+        return 2
+    args.source = Path(args.source)
     try:
         files = recordings(args.source)
         if args.web is None:

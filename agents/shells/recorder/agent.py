@@ -25,6 +25,7 @@ recording with a gap where the recorder was down.
 from __future__ import annotations
 
 import argparse
+import socket
 import threading
 import time
 import uuid
@@ -53,7 +54,8 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     out_dir: directory of the files (``twotank run --out DIR`` / ``--out`` override it).
     run: file stem (default: the deploy file's stem).
     grpc: ``HOST:PORT`` to serve the live stream on (``0.0.0.0:9876``: every interface of the lab
-      host; empty: no live stream).
+      host; ``:9876``: the address this host reaches its router by — on the lab host, its lab
+      address, whatever it is; empty: no live stream).
     web: ``HOST:PORT`` to serve Rerun's web viewer on (HTTP), bound to HOST only, showing the live
       stream of ``grpc`` (which it needs): a colleague opens the printed address in a browser,
       nothing to install. Empty: no web viewer.
@@ -71,8 +73,8 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     kind: Literal["recorder"] = "recorder"
     out_dir: str = "runs"
     run: str = ""
-    grpc: Annotated[str, Meta(pattern=r"^$|^[^:\s]+:\d{1,5}$")] = ""
-    web: Annotated[str, Meta(pattern=r"^$|^[^:\s]+:\d{1,5}$")] = ""
+    grpc: Annotated[str, Meta(pattern=r"^$|^[^:\s]*:\d{1,5}$")] = ""
+    web: Annotated[str, Meta(pattern=r"^$|^[^:\s]*:\d{1,5}$")] = ""
     grpc_memory_limit: str = "1GiB"
     batch_rows: Annotated[int, Meta(ge=1, le=10_000_000)] = 4096
     batch_ms: Annotated[float, Meta(gt=0.0, le=60_000.0)] = 200.0
@@ -91,15 +93,31 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
             raise ValueError(f"recorder web = {self.web!r} and grpc = {self.grpc!r}: two servers, two ports")
 
 
-def grpc_bind(spec: str) -> tuple[str, int] | None:
-    """``"HOST:PORT"`` → (host, port); ``""`` → None. ValueError naming a bad port."""
+def grpc_bind(spec: str, toward: list[str] | None = None) -> tuple[str, int] | None:
+    """``"HOST:PORT"`` → (host, port); ``""`` → None; ``":PORT"`` → this host's address on the way
+    to the first endpoint of ``toward`` (the router the recorder connects to: on the lab host, its
+    lab address; 127.0.0.1 for a router on this host), so that the live stream follows the router's
+    address. ValueError naming a bad port."""
     if not spec:
         return None
     host, _, port = spec.rpartition(":")
     p = int(port)
     if not 0 < p < 65536:
         raise ValueError(f"recorder grpc {spec!r}: port {p} is not in 1..65535")
-    return host, p
+    return (host or address_toward(toward or []), p)
+
+
+def address_toward(endpoints: list[str]) -> str:
+    """The local address this host uses to reach the first of ``endpoints`` (``tls/HOST:PORT``):
+    where a server for the lab's other hosts binds. 127.0.0.1 without an endpoint."""
+    if not endpoints:
+        return "127.0.0.1"
+    host, _, port = endpoints[0].partition("/")[2].rpartition(":")
+    host = host.strip("[]")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_DGRAM) as s:  # connect() on UDP sends nothing: a route lookup
+        s.connect((host, int(port or 7447)))
+        return s.getsockname()[0]
 
 
 def output_paths(out_dir: Path, run: str) -> tuple[Path, Path]:
@@ -238,11 +256,15 @@ class Recorder:
         self.agent.on_item(_BATCH, self.on_batch)
         self.agent.on_item(_LIVE, self.on_liveliness)
 
+    def connects(self) -> list[str]:
+        """The router endpoints this recorder connects to (``grpc = ":PORT"`` binds toward them)."""
+        return list(self.agent.args.connect or self.agent.deploy.zenoh.connect)
+
     def open(self) -> None:
         """The .rrd writer (and its live stream) and the .mcap archive."""
         archive, _, RrdWriter = _writers()
         cfg, rigs, rid = self.cfg, self.rigs, self.rid
-        self.rrdw = RrdWriter(self.rrd_path, rigs=rigs, grpc_bind=grpc_bind(cfg.grpc), recording_id=rid,
+        self.rrdw = RrdWriter(self.rrd_path, rigs=rigs, grpc_bind=grpc_bind(cfg.grpc, self.connects()), recording_id=rid,
                               batch_rows=cfg.batch_rows, batch_ms=cfg.batch_ms,
                               grpc_memory_limit=cfg.grpc_memory_limit)
         self.arch = archive.ArchiveWriter(self.mcap_path, metadata={
@@ -263,7 +285,7 @@ class Recorder:
         # (python -X importtime; they all import this module for RecorderConfig), for an option
         from agents.shells.recorder.webviewer import WebViewer, browser_host, check_bindable, page_url
 
-        (whost, wport), (ghost, gport) = grpc_bind(self.cfg.web), grpc_bind(self.cfg.grpc)
+        (whost, wport), (ghost, gport) = grpc_bind(self.cfg.web, self.connects()), grpc_bind(self.cfg.grpc, self.connects())
         check_bindable(whost, wport, "recorder web")
         self.web_log = open(self.out_dir / f"{self.rrd_path.stem}.web.log", "wb")
         self.web = WebViewer(whost, wport, [f"rerun+http://{browser_host(ghost)}:{gport}/proxy"], log=self.web_log)

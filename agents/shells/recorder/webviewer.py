@@ -32,6 +32,9 @@ def check_bindable(host: str, port: int, what: str) -> None:
     fam = socket.AF_INET6 if ":" in host else socket.AF_INET
     try:
         with socket.socket(fam, socket.SOCK_STREAM) as s:
+            # as the servers themselves bind (tokio sets it): the connections of the previous run's
+            # server, still in TIME_WAIT, do not keep the next run's from listening on its port
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             s.bind((host, port))
     except OSError as e:
         raise OSError(f"{what}: cannot listen on {host}:{port}: {e.strerror or e}") from None
