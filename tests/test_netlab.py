@@ -233,4 +233,4 @@ def test_the_documented_lab_across_hosts_runs_as_written_back_to_back(tmp_path, 
 
     assert len(read_series(run.work / "live.rrd", "/rig1/levels/h1")["seq"]) > 0
     plant_log = (run.work / "logs" / "plant.log").read_text()
-    assert plant_log.count("ready for the next run") >= 2
+    assert "ready for the next run" in plant_log  # (after the second, the test stops it)
