@@ -3,8 +3,8 @@ network stack (:mod:`netlab`), run as a lab runs it, with faults between the hos
 
     sudo python bench/netlab_run.py [--duration-s 60] [--faults ctl,router,mon] [--only hosts,one-host,faults]
 
-What runs where: the commands of the README's "The lab across hosts" (docs/lab-network.md once the
-guide lives there), read from it (:func:`documented_lab`) and run as written, each on its host, with
+What runs where: the commands of docs/lab-network.md's "The lab across hosts", read from it
+(:func:`documented_lab`) and run as written, each on its host, with
 ``LAB`` set to the router host's address and the run shortened by ``--set duration_s=…`` on each
 agent's line (deploy/lab-example.toml; per-role credentials and the lab CA; certificates from
 deploy/zenoh/make-certs.sh naming the router host's address)::
@@ -46,8 +46,8 @@ sys.path.insert(0, str(HERE))
 from netlab import NetLab, available  # noqa: E402  (bench/ is not a package)
 
 DEPLOY = REPO / "deploy" / "lab-example.toml"
-#: Where the lab across hosts is documented (the first that has the section), and the section's title.
-DOCS = (REPO / "docs" / "lab-network.md", REPO / "README.md")
+#: Where the lab across hosts is documented (the first page that has the section), and its title.
+DOCS = (REPO / "docs" / "lab-network.md",)
 SECTION = "The lab across hosts"
 #: The doc's host comments ("# rig PC") -> netlab hosts.
 DOC_HOSTS = {"lab host": "router", "rig pc": "rig", "control pc": "ctl", "laptop": "mon"}

@@ -1,9 +1,9 @@
 """The lab across hosts, on hosts made of network namespaces (bench/netlab.py): router host, rig PC,
 control PC and a colleague's laptop, each its own network stack, joined by a bridge; the secure
 configuration (TLS certificates naming the router host's address, per-role credentials, ACL);
-faults between the hosts. Every process is started by the commands of the README's "The lab across
-hosts" (bench/netlab_run.documented_lab: docs/lab-network.md once the guide lives there), run as
-written on its host with LAB set to the router host's address, the runs shortened by
+faults between the hosts. Every process is started by the commands of docs/lab-network.md's "The lab
+across hosts" (read by bench/netlab_run.documented_lab), run as written on its host with LAB set to
+the router host's address, the runs shortened by
 ``--set duration_s``. Also the systemd units, checked with ``systemd-analyze verify``.
 
 Namespaces need root and iproute2: where they are not available the tests say why and skip,
@@ -195,7 +195,7 @@ def test_the_documented_lab_across_hosts_runs_as_written_back_to_back(tmp_path, 
 
     with NetLab() as lab:
         run = LabRun(lab, tmp_path / "lab", duration_s=6.0)
-        assert run.doc.source.name in ("lab-network.md", "README.md")
+        assert run.doc.source == REPO / "docs" / "lab-network.md"
         run.prepare()
         try:
             viewer = run.start_viewer()
