@@ -152,6 +152,51 @@ def test_kill_9_of_the_launcher_stops_its_lab_and_leaves_a_summary(tmp_path, env
     assert json.loads((lab.out / "summary.json").read_text())["status"] == summary["status"]
 
 
+def test_kill_9_of_the_launcher_of_a_rig_run_sets_the_rig_safe(tmp_path, env):
+    """deploy/rig-emulated.toml (the rig bridge on the emulated board): the launcher killed mid-run,
+    the bridge stops through its safe path (pump 0 V, outputs safe) and every process goes."""
+    out = tmp_path / "out"
+    run = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "run", "deploy/rig-emulated.toml", "--out", str(out),
+                            "--no-progress", "--set", "duration_s=60"], cwd=ROOT, env=env,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    children: list[int] = []
+    try:
+        rig_log = out / "logs" / "nominal.plant.log"
+        assert wait_for(lambda: rig_log.exists() and b"serial.connected" in rig_log.read_bytes(), 60), \
+            rig_log.read_text() if rig_log.exists() else "no rig log"
+        time.sleep(2.0)
+        children = [p for p in _procs_with("agents.apps.cli") if _parent(p) == run.pid]
+        os.kill(run.pid, signal.SIGKILL)
+        run.wait(10)
+        gone = wait_for(lambda: not [p for p in children if _alive(p)], timeout_s=30)
+        summary_in = wait_for(lambda: (out / "summary.json").exists(), timeout_s=30)
+    finally:  # never leave a lab behind, even when the test fails
+        for p in [c for c in children if _alive(c)] + _procs_with(str(out)):
+            os.kill(p, signal.SIGKILL)
+        if run.poll() is None:
+            run.kill()
+        run.stderr.close()
+    assert len(children) >= 6, children  # the router and the five agents
+    assert gone, [p for p in children if _alive(p)]
+    text = rig_log.read_text()
+    assert text.index("launcher lost: stopping") < text.index("pump 0 V and every output safe (launcher lost)")
+    assert json.loads((out / "summary.json").read_text())["status"].startswith("aborted: launcher lost")
+
+
+def _parent(pid: int) -> int:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return -1
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 # --- a router restarted mid-run -----------------------------------------------------------------
 
 

@@ -143,6 +143,7 @@ def body(agent) -> None:
                 bridge.stats()
     finally:
         bridge.safe()
+        agent.log.info("pump 0 V and every output safe%s", f" ({agent.ended})" if agent.ended else "")
         bridge.stats(final=True)
         link.close()
 
