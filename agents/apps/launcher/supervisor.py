@@ -79,6 +79,7 @@ class Supervisor:
         self._n_changes = 0
         self.lost_since: dict[Key, float] = {}  #: tokens lost, since when (monotonic)
         self.router_away: float | None = None  #: since when the router is gone (an outage), or None
+        self.with_router: set[Key] = set()  #: tokens that went with the router (an outage)
         self.router: Proc | None = None
         self.guard: Guard | None = None  #: the last one out, if the launcher dies (:mod:`.guard`)
         # After a death, the plants get a few periods to act on it (pump 0, events) before the stop.
@@ -218,15 +219,16 @@ class Supervisor:
             if up:
                 self._returned(key)
                 continue
-            self.lost_since[key] = when
             time.sleep(max(0.0, when + LINK_SETTLE_S - time.monotonic()))
             if self._router_gone():
+                self.with_router.add(key)  # its return is the router's: said once, above
                 if self.router_away is None:
                     self.router_away = time.monotonic()
                     say(f"\ntwotank run: the router ({', '.join(self.topo.own_connect)}) went away (every "
                         f"liveliness token with it); the run goes on while it comes back (the plant side's "
                         f"safety acts meanwhile)")
                 continue
+            self.lost_since[key] = when
             p = self.agent_procs.get(key)
             if self.host is not None and key in self.entries and (p is None or p.poll() is None):
                 say(f"\ntwotank run: agent {key[0]}/{key[1]} (host {host_of(self.entries[key])!r}) went away "
@@ -243,13 +245,17 @@ class Supervisor:
                 raise RunEnded(1, status)
 
     def _returned(self, key: Key) -> None:
-        """A token lost before is back: said for an agent of another host (and after an outage)."""
+        """A token lost before is back: said for an agent of another host (one that went with the
+        router comes back with it: the router's return is said once)."""
         since = self.lost_since.pop(key, None)
-        if key not in self.entries or self.host is None:  # here: the router's return is said once
+        if key in self.with_router:
+            self.with_router.discard(key)
             return
-        where = f" (host {host_of(self.entries[key])!r})" if self.host is not None else ""
+        if key not in self.entries or self.host is None:
+            return
         after = f" after {time.monotonic() - since:.1f} s" if since is not None else ""
-        say(f"twotank run: agent {key[0]}/{key[1]}{where} is back{after} (liveliness token up)")
+        say(f"twotank run: agent {key[0]}/{key[1]} (host {host_of(self.entries[key])!r}) is back{after} "
+            f"(liveliness token up)")
 
     def _schedule_restarts(self, now: float) -> None:
         """restart = "on-failure": a failed agent is taken out and comes back after its backoff."""
