@@ -29,8 +29,8 @@ def parser() -> argparse.ArgumentParser:
                     help="override a deploy field (mode=realtime, rigs.0.agents.controller.law=\"bc\") or, "
                          "for any other key, a scenario field (duration_s=20); repeatable")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="the router to use (repeatable; replaces zenoh.connect, for the launcher and every agent "
-                         "it starts), e.g. tls/10.0.0.2:7447 on a lab whose router runs on its own host")
+                    help="the router to use, one that runs on its own (repeatable; replaces zenoh.connect, for the "
+                         "launcher and every agent it starts; no router is started), e.g. tls/10.0.0.2:7447")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--host", metavar="HOST", default=None,
                     help="a lab across hosts: start only the agents whose `host` is HOST and supervise every "
@@ -48,8 +48,8 @@ def cli(argv: list[str]) -> int:
     args = parser().parse_args(argv)
     # model files given on the command line are relative to this directory; the agents run elsewhere
     args.overrides = absolute_file_overrides(args.overrides)
-    if args.connect:  # as an override: the agents it starts get it too (--set), and the manifest says it
-        args.overrides.append(f"zenoh.connect={json.dumps(args.connect)}")
+    if args.connect:  # as overrides: the agents it starts get them too (--set), and the manifest says them
+        args.overrides += [f"zenoh.connect={json.dumps(args.connect)}", "router.start=false"]
     try:
         not_a_scenario(args.deploy)
         loaded = load_deploy(args.deploy, args.overrides)
