@@ -58,32 +58,35 @@ def _procs_with(text: str) -> list[int]:
 
 def test_run_watch_tells_the_launchers_end_from_a_router_outage():
     w = RunWatch(held=True, now=0.0, confirm_s=0.3, rejoin_s=3.0, outage_s=30.0, start_s=60.0)
-    w.link(True, 0.0)
     assert w.check(59.0) is None and w.check(60.0) == "the launcher's token never came (60 s)"
     w.token(True, 1.0)
     w.token(False, 10.0)  # gone while the link holds: the launcher's session is gone
     assert w.check(10.2) is None and w.check(10.3) == "launcher lost"
+    nxt = RunWatch(held=False, now=0.0)
+    nxt.token(True, 1.0)
+    nxt.token(False, 10.0)
+    nxt.token(True, 10.1)  # the next run's launcher, at once: this run is over all the same
+    assert nxt.check(12.0) == "launcher lost"
     w = RunWatch(held=True, now=0.0)
-    w.link(True, 0.0)
     w.token(True, 1.0)
-    w.token(False, 10.0)  # the router went: every token with it
-    w.link(False, 10.1)
+    w.token(False, 10.0)  # the router went, every token with it (the DELETE may come first)
+    w.link(False, 10.01)
     assert w.check(20.0) is None
     w.link(True, 21.0)  # the router is back: the launcher's session reconnects by itself
     assert w.check(23.9) is None
     w.token(True, 22.0)
     assert w.check(40.0) is None
+    w.link(False, 49.9)
     w.token(False, 50.0)
-    w.link(False, 50.0)
-    assert w.check(79.9) is None and w.check(80.0).startswith("launcher lost (no router for 30 s)")
+    assert w.check(79.8) is None and w.check(80.0).startswith("launcher lost (no router for 30 s)")
     free = RunWatch(held=False, now=0.0)
-    free.link(True, 0.0)
     assert free.check(1000.0) is None  # an agent of another host waits for its first run
     free.token(True, 1.0)
-    free.token(False, 2.0)
     free.link(False, 2.0)
+    free.token(False, 2.0)
     assert free.check(1000.0) is None  # and for its router, as long as it takes
     free.link(True, 1000.0)
+    assert free.check(1002.9) is None
     assert free.check(1003.0) == "launcher lost (its token did not come back with the router)"
 
 

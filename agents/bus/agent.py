@@ -596,12 +596,20 @@ class Agent:
             return False
 
     def _follow_launcher(self, name: str) -> None:
-        """The run's supervisor's token, straight into :attr:`run_watch` (not through the inbox: a
-        busy body must not delay the end of the run)."""
+        """The run's supervisor's token and the router link's events, straight into :attr:`run_watch`,
+        stamped as Zenoh reports them (not through the inbox: a busy body must not delay the end of
+        the run, nor a late look misjudge it)."""
         def on_token(sample: zenoh.Sample) -> None:
             with self._ev_lock:
                 self.run_watch.token(sample.kind == zenoh.SampleKind.PUT, time.monotonic())
 
+        def on_transport(event) -> None:  # a client's one transport is its router's
+            with self._ev_lock:
+                self.run_watch.link(event.kind == zenoh.SampleKind.PUT, time.monotonic())
+
+        if self._client:
+            self._decls.append(self.session.info.declare_transport_events_listener(on_transport, history=False))
+            self.run_watch.link(self.linked(), time.monotonic())
         self._decls.append(self.session.liveliness().declare_subscriber(keys.alive(self.rig, name), on_token,
                                                                         history=True))
 
@@ -621,7 +629,6 @@ class Agent:
         linked, now = self.linked(), time.monotonic()
         with self._ev_lock:
             self.outbox.link(linked, now)
-            self.run_watch.link(linked, now)
             due, dropped = self.outbox.due(now), self.outbox.dropped
         for payload in due:
             self._events.put(payload)

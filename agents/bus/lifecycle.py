@@ -6,8 +6,8 @@ on. :class:`RunWatch` follows that token as one agent sees it, beside the sessio
 router (Zenoh ``session.info.routers_zid()``: when the router goes, every token it carried goes with
 it, and that is no sign of the launcher):
 
-- the token goes while the agent reaches its router: the launcher's session is gone (ended, or
-  killed) once it stays away ``confirm_s``;
+- the token goes while the agent reaches its router (no link loss within ``confirm_s`` of it): the
+  launcher's session is gone (ended, or killed);
 - the token went with the router: once the link is back, the launcher has ``rejoin_s`` to show its
   token again (its session reconnects by itself, as the agent's did);
 - no router for ``outage_s``: an agent the launcher started (``held``) takes the lab as gone; an agent
@@ -43,7 +43,13 @@ CAPACITY = 1000  #: events kept for a resend (beyond: the oldest dropped, counte
 
 class RunWatch:
     """The launcher's token and the router link, as one agent sees them; :meth:`check` says when the
-    run is over for this agent (``held``: it was started by the launcher, and exits then)."""
+    run is over for this agent (``held``: it was started by the launcher, and exits then).
+
+    Every change is stamped when Zenoh reports it (the token's liveliness callback, the session's
+    transport events), not when the agent's thread gets to look: a busy or starved thread judges
+    late, never wrongly. A token that went while the link held is this run's launcher gone, even if
+    a token is back by the time it is judged (the next run's launcher: ``twotank run`` again at once).
+    """
 
     def __init__(self, held: bool, now: float, *, confirm_s: float = CONFIRM_S, rejoin_s: float = REJOIN_S,
                  outage_s: float = OUTAGE_S, start_s: float = START_S):
@@ -51,24 +57,28 @@ class RunWatch:
         self.confirm_s, self.rejoin_s, self.outage_s, self.start_s = confirm_s, rejoin_s, outage_s, start_s
         self.seen = False  #: the token was up at least once
         self.up = False
-        self.gone_at: float | None = None  #: when the token went (None: up, or never seen)
-        self.linked: bool | None = None
+        self.gone_at: float | None = None  #: the first loss of the token not judged yet
+        self.linked = True
         self.linked_since = now  #: when the link came up (or the watch began)
         self.unlinked_since: float | None = None
+        self._downs: deque[float] = deque(maxlen=64)  #: when the link went down, the latest
 
     def token(self, up: bool, now: float) -> None:
         """The launcher's token appeared (``up``) or went away at ``now`` (s)."""
         if up:
-            self.seen, self.up, self.gone_at = True, True, None
+            self.seen, self.up = True, True
         elif self.up:
-            self.up, self.gone_at = False, now
+            self.up = False
+            if self.gone_at is None:
+                self.gone_at = now
 
     def link(self, linked: bool, now: float) -> None:
-        """The session reaches a router (``linked``) or not, as of ``now`` (s)."""
-        if linked and self.linked is not True:
+        """The session's link to its router came up (``linked``) or went down at ``now`` (s)."""
+        if linked and not self.linked:
             self.linked_since, self.unlinked_since = now, None
-        elif not linked and self.linked is not False:
+        elif not linked and self.linked:
             self.unlinked_since = now
+            self._downs.append(now)
         self.linked = linked
 
     def check(self, now: float) -> str | None:
@@ -77,14 +87,18 @@ class RunWatch:
             if self.held and now - self.created >= self.start_s:
                 return f"the launcher's token never came ({self.start_s:g} s)"
             return None
-        if self.gone_at is None:
+        g = self.gone_at
+        if g is None or now - g < self.confirm_s:
             return None
-        if self.linked is False:
+        if not any(g - self.confirm_s <= d <= g + self.confirm_s for d in self._downs):
+            return "launcher lost"  # the link held while the token went: the launcher's session is gone
+        if self.up:  # it went with the router, and came back with it
+            self.gone_at = None
+            return None
+        if not self.linked:
             if self.held and self.unlinked_since is not None and now - self.unlinked_since >= self.outage_s:
                 return f"launcher lost (no router for {now - self.unlinked_since:.0f} s)"
             return None
-        if self.linked_since <= self.gone_at:  # the link held while the token went: the launcher went
-            return "launcher lost" if now - self.gone_at >= self.confirm_s else None
         return "launcher lost (its token did not come back with the router)" \
             if now - self.linked_since >= self.rejoin_s else None
 
