@@ -12,6 +12,7 @@ from pathlib import Path
 
 from agents.core.config import ConfigError, read_toml
 from agents.apps.launcher.lab import run
+from agents.bus.toolsession import add_connect, normalize_endpoint
 from agents.bus.deploy import load_deploy
 from agents.loop.scenario import absolute_file_overrides
 from agents.core.summary import default_out_dir, format_table, read_summary
@@ -28,9 +29,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                     help="override a deploy field (mode=realtime, rigs.0.agents.controller.law=\"bc\") or, "
                          "for any other key, a scenario field (duration_s=20); repeatable")
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="the router to use, one that runs on its own (repeatable; replaces zenoh.connect, for the "
-                         "launcher and every agent it starts; no router is started), e.g. tls/10.0.0.2:7447")
+    add_connect(ap, required=False, help="the router to use, one that runs on its own (repeatable; replaces "
+                "zenoh.connect, for the launcher and every agent it starts; no router is started), e.g. "
+                "tls/10.0.0.2:7447")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--host", metavar="HOST", default=None,
                     help="a lab across hosts: start only the agents whose `host` is HOST and supervise every "
@@ -48,8 +49,13 @@ def cli(argv: list[str]) -> int:
     args = parser().parse_args(argv)
     # model files given on the command line are relative to this directory; the agents run elsewhere
     args.overrides = absolute_file_overrides(args.overrides)
-    if args.connect:  # as overrides: the agents it starts get them too (--set), and the manifest says them
-        args.overrides += [f"zenoh.connect={json.dumps(args.connect)}", "router.start=false"]
+    try:
+        connect = [normalize_endpoint(ep) for ep in args.connect]
+    except ConfigError as e:
+        print(f"twotank run: error: --connect: {e}", file=sys.stderr)
+        return 2
+    if connect:  # as overrides: the agents it starts get them too (--set), and the manifest says them
+        args.overrides += [f"zenoh.connect={json.dumps(connect)}", "router.start=false"]
     try:
         not_a_scenario(args.deploy)
         loaded = load_deploy(args.deploy, args.overrides)
