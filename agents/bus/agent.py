@@ -33,7 +33,9 @@ import argparse
 import gc
 import json
 import logging
+import math
 import queue
+import resource
 import signal
 import sys
 import threading
@@ -45,7 +47,7 @@ import zenoh
 
 from agents.core.config import ConfigError
 from agents.core.pairing import LeadJoin
-from agents.bus.deploy import AgentEntry, Loaded, load_deploy
+from agents.bus.deploy import AgentEntry, AgentLimits, Loaded, load_deploy
 from agents.bus.events import EventLimiter
 from agents.bus.feed import Feed, FeedPublisher
 from agents.bus.registry import AgentKind, lookup
@@ -623,6 +625,17 @@ def agent_parser(kind: str, options: Callable[[argparse.ArgumentParser], None] |
     return p
 
 
+def apply_limits(limits: AgentLimits) -> None:
+    """The agent table's ``limits`` on this process (``resource.setrlimit``), before its session
+    and its body: CPU time (soft at ``cpu_s``: SIGXCPU; hard 5 s later: SIGKILL) and address space."""
+    if limits.cpu_s is not None:
+        s = int(math.ceil(limits.cpu_s))
+        resource.setrlimit(resource.RLIMIT_CPU, (s, s + 5))
+    if limits.memory_mb is not None:
+        m = int(limits.memory_mb) << 20
+        resource.setrlimit(resource.RLIMIT_AS, (m, m))
+
+
 def resolve_entry(loaded: Loaded, kind: str, name: str | None, rig: str | None) -> AgentEntry:
     """The deploy entry this process runs; ConfigError naming what is ambiguous or missing."""
     cands = [a for a in loaded.agents if (rig is None or a.rig == rig) and (a.name == name if name else a.kind == kind)]
@@ -661,6 +674,7 @@ def run_agent(spec: AgentKind | str, argv: list[str], body: Callable[[Agent], An
     except ConfigError as e:
         print(f"twotank agent {kind}: {e}", file=sys.stderr)
         return 2
+    apply_limits(entry.limits)
     try:  # the session opens here: a bad credentials file is a configuration error, not a crash
         agent = Agent(kind, args, loaded, entry, role=spec.role)
     except ConfigError as e:

@@ -201,6 +201,16 @@ class Deploy(msgspec.Struct, **_Cfg):
 RESTART_POLICIES = ("never", "on-failure")
 
 
+class AgentLimits(msgspec.Struct, **_Cfg):
+    """``limits`` in any agent table: what the agent's process may use, set with
+    ``resource.setrlimit`` before its body runs (the lab service gives the controller of an
+    uploaded law these). cpu_s: CPU time, s (the kernel sends SIGXCPU there, SIGKILL 5 s later);
+    memory_mb: address space, MiB (an allocation beyond fails with MemoryError). None: no limit."""
+
+    cpu_s: Annotated[float, Meta(gt=0.0, le=1e7)] | None = None
+    memory_mb: Annotated[int, Meta(ge=64, le=1 << 20)] | None = None
+
+
 class AgentEntry(msgspec.Struct, frozen=True):
     """One agent of a loaded deploy file: rig, name, kind, its decoded config, and its restart
     policy (``restart`` in its table, for every kind: "never" — the default, a death ends the
@@ -213,6 +223,7 @@ class AgentEntry(msgspec.Struct, frozen=True):
     restart: str = "never"
     spec: AgentKind | None = None  #: the kind's descriptor (agents.bus.registry)
     files: tuple[FileRef, ...] = ()  #: the files its table names (gains, law, rig file), as read
+    limits: AgentLimits = AgentLimits()  #: the process's CPU and memory limits (``limits`` in its table)
 
 
 class Loaded(msgspec.Struct, frozen=True):
@@ -309,6 +320,7 @@ def _agent_table(name: str, table: Any, where: str, rig: str, path: Path) -> _Ta
     restart = table.pop("restart", "never")  # the launcher's, not the agent's: any kind has it
     if restart not in RESTART_POLICIES:
         raise ConfigError(f"{where}.restart: {restart!r} is not one of {', '.join(RESTART_POLICIES)}")
+    limits = decode(table.pop("limits", {}), AgentLimits, f"{where}.limits")  # the runtime's, any kind
     if isinstance(table.get("law"), dict) and isinstance(table["law"].get("file"), str):
         table["law"] = {**table["law"], "file": law_absolute(decode(table["law"], LawFile, f"{where}.law"), base).file}
     cfg = decode(table, spec.config, where)
@@ -327,7 +339,8 @@ def _agent_table(name: str, table: Any, where: str, rig: str, path: Path) -> _Ta
         if unknown:  # named here, in the deploy file's table (the values are checked in the scenario's)
             raise ConfigError(f"{where}.gains: law {law.name!r} has no gain {unknown[0]!r} "
                               f"(fields: {', '.join(law.gains.__struct_fields__)})")
-    entry = AgentEntry(rig=rig, name=name, kind=spec.kind, config=cfg, restart=restart, spec=spec, files=tuple(files))
+    entry = AgentEntry(rig=rig, name=name, kind=spec.kind, config=cfg, restart=restart, spec=spec, files=tuple(files),
+                       limits=limits)
     return _Table(entry, where, law, gains)
 
 
