@@ -297,6 +297,7 @@ class Emulation:
         self.pty.write(self.board.hello())
         self.nxt = now + self.board.period_ms / 1000.0
         self.late_ticks = 0
+        self.pump_off: tuple[float, str] | None = None  #: (wall time, by what) the pump last went to 0
 
     def cable(self) -> None:
         """Unplug (the pty closed, the link removed) or plug back (a new pty at the same link; the
@@ -339,6 +340,15 @@ class Emulation:
             got = self.board.tanks.set_level(tank, h)
             self.log(f"emulate-rig: control: tank {tank} set to {got:g} cm")
 
+    def _timed(self, by: str, fn, *args):
+        """``fn(*args)`` on the board, noting the wall time when it switched the pump off (a stop
+        can be timed against it: :meth:`close` says it)."""
+        was_on = self.board.pump_mv > 0
+        out = fn(*args)
+        if was_on and self.board.pump_mv == 0:
+            self.pump_off = (time.time(), by)
+        return out
+
     def step(self, wake_fd: int) -> None:
         """Wait (select) until host bytes, a control line, a wake-up on ``wake_fd`` or the next
         tick; serve them."""
@@ -351,17 +361,17 @@ class Emulation:
         now = time.monotonic()
         if pty is not None and pty.master in r:
             data = pty.read()
-            reply = board.receive(data, now) if data else b""
+            reply = self._timed("a host command", board.receive, data, now) if data else b""
             if reply:
                 pty.write(reply)
         if now < self.nxt:
-            board._watchdog(now)
+            self._timed("the board's watchdog", board._watchdog, now)
             return
         late = now - self.nxt >= board.period_ms / 1000.0
         if late:  # missed ticks are skipped (as the firmware does), not sent in a burst
             self.late_ticks += 1
             self.nxt = now
-        frame = board.tick(self.nxt, late)
+        frame = self._timed("the board's watchdog", board.tick, self.nxt, late)
         self.nxt += board.period_ms / 1000.0
         if pty is not None:
             pty.write(frame)
@@ -373,8 +383,10 @@ class Emulation:
         if self.control is not None:
             self.control.close()
         b = self.board
+        off = f"; pump {b.pump_mv} mV" + (f", last switched off by {self.pump_off[1]} at {self.pump_off[0]:.3f}"
+                                          if self.pump_off else "")
         self.log(f"emulate-rig: stopped after {b.seq} samples ({self.late_ticks} late, "
-                 f"{b.watchdog_trips} watchdog trips, {b.rx_bad} bad host frames)")
+                 f"{b.watchdog_trips} watchdog trips, {b.rx_bad} bad host frames){off}")
 
 
 def serve(cfg: EmulatorConfig, scenario: Scenario, link: str | None, log=print, should_stop=None,
