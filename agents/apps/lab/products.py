@@ -1,0 +1,83 @@
+"""What an ended experiment's page offers beyond the files ``twotank run`` wrote: the report with
+its figures (``twotank report RUN``) and the traces as CSV (``twotank export RUN --csv``, zipped),
+each made once, when first asked for, by the same commands a user runs, in a child process, one
+at a time (the service's CPU is the pages' and the rigs')."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from agents.apps.launcher.topology import ROOT, child_env
+
+TIMEOUT_S = 300.0
+REPORT, CSV = "report", "csv"
+
+
+def _made(run: Path, kind: str) -> bool:
+    return (run / "report.md").is_file() if kind == REPORT else (run / "csv.zip").is_file()
+
+
+class Products:
+    """The report and CSV of each run directory: ``state(run, kind)`` is "ready", "pending"
+    (being made: asked for now if it was not) or "failed: why"."""
+
+    def __init__(self):
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lab-products")
+        self.lock = threading.Lock()
+        self.pending: set[tuple[str, str]] = set()
+        self.failed: dict[tuple[str, str], str] = {}
+
+    def state(self, run: Path, kind: str, make: bool = True) -> str:
+        key = (str(run), kind)
+        if _made(run, kind):
+            return "ready"
+        with self.lock:
+            if key in self.failed:
+                return "failed: " + self.failed[key]
+            if key not in self.pending and make and (run / "summary.json").is_file():
+                self.pending.add(key)
+                self.pool.submit(self._make, run, kind)
+            return "pending" if key in self.pending else "absent"
+
+    def _make(self, run: Path, kind: str) -> None:
+        key = (str(run), kind)
+        try:
+            err = make_report(run) if kind == REPORT else make_csv(run)
+        except Exception as e:  # noqa: BLE001 (said on the page)
+            err = f"{type(e).__name__}: {e}"
+        with self.lock:
+            self.pending.discard(key)
+            if err:
+                self.failed[key] = err
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _twotank(*args: str) -> str:
+    """Run ``twotank ARGS`` (the installed code); "" or the error's last lines."""
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", *args], cwd=ROOT, env=child_env(),
+                       capture_output=True, text=True, timeout=TIMEOUT_S, stdin=subprocess.DEVNULL)
+    return "" if p.returncode == 0 else f"twotank {args[0]} exited {p.returncode}: {p.stderr.strip()[-400:]}"
+
+
+def make_report(run: Path) -> str:
+    return _twotank("report", str(run))
+
+
+def make_csv(run: Path) -> str:
+    """``twotank export RUN --csv RUN/csv``, zipped to RUN/csv.zip (written whole, then renamed)."""
+    err = _twotank("export", str(run), "--csv", str(run / "csv"))
+    if err:
+        return err
+    tmp = run / "csv.zip.part"
+    with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
+        for f in sorted((run / "csv").glob("*.csv")):
+            z.write(f, f"csv/{f.name}")
+    tmp.rename(run / "csv.zip")
+    return ""
