@@ -4,6 +4,7 @@ look at them). Used by the lab service's tests and bench/bench_lab_service.py.""
 
 from __future__ import annotations
 
+import html
 import http.client
 import json
 import os
@@ -21,12 +22,19 @@ CSRF = re.compile(r'name="csrf" value="([^"]*)"')
 
 
 class Reply:
-    def __init__(self, status: int, headers: dict, body: bytes):
+    def __init__(self, status: int, headers: dict, body: bytes, cookies: list[str] | None = None):
         self.status, self.headers, self.body = status, headers, body
+        self.set_cookies = cookies or []  #: every Set-Cookie header, as sent
 
     @property
     def text(self) -> str:
+        """The body as sent (HTML escapes and all)."""
         return self.body.decode(errors="replace")
+
+    @property
+    def msg(self) -> str:
+        """The body as a reader sees it (HTML entities unescaped)."""
+        return html.unescape(self.text)
 
     def json(self):
         return json.loads(self.body)
@@ -59,7 +67,8 @@ class Web:
                         self.cookies.pop(name, None)
                     else:
                         self.cookies[name] = value
-            return Reply(r.status, {k.lower(): v for k, v in r.getheaders()}, data)
+            return Reply(r.status, {k.lower(): v for k, v in r.getheaders()}, data,
+                         [v for k, v in r.getheaders() if k.lower() == "set-cookie"])
         finally:
             c.close()
 

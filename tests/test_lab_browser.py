@@ -162,9 +162,9 @@ def test_a_student_submits_bc_on_the_rig_watches_it_and_downloads_the_recording(
     ben.login("ben", "ben-password")
     for path in (f"/experiments/{eid}", f"/experiments/{eid}/status.json", f"/experiments/{eid}/files/{name}"):
         r = ben.get(path)
-        assert r.status == 404 and f"no experiment #{eid} of yours" in r.text, (path, r)
+        assert r.status == 404 and f"no experiment #{eid} of yours" in r.msg, (path, r)
     r = ben.post(f"/experiments/{eid}/cancel", {})
-    assert r.status == 404 and f"no experiment #{eid} of yours" in r.text
+    assert r.status == 404 and f"no experiment #{eid} of yours" in r.msg
     assert ida.status(eid)["state"] == "completed"
 
 

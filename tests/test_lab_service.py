@@ -122,7 +122,7 @@ def test_a_student_sees_and_cancels_only_their_own_and_an_instructor_reorders(la
     ids = [al.submit(scenario="step-10cm", target="sim", law="ibc", duration_s="15") for _ in range(4)]
     assert bo.get(f"/experiments/{ids[1]}").status == 404
     r = bo.post(f"/experiments/{ids[1]}/cancel", {})
-    assert r.status == 404 and f"no experiment #{ids[1]} of yours" in r.text
+    assert r.status == 404 and f"no experiment #{ids[1]} of yours" in r.msg
     assert bo.get(f"/experiments/{ids[1]}/status.json").status == 404
     assert all(f"/experiments/{i}\"" not in bo.get("/experiments").text for i in ids)  # no link to another's
     assert all(f"/experiments/{i}\"" in ivy.get("/experiments").text for i in ids)
@@ -155,11 +155,11 @@ def test_an_instructor_sets_a_quota_and_the_next_submission_is_refused(lab):
     assert ivy.post("/admin/quota", {"user": "bo", "experiments_per_day": str(n), "rig_minutes_per_week": ""}).status == 303
     r = bo.post("/experiments", {"scenario": "paper-nominal", "target": "sim", "law": "bc", "duration_s": "5"},
                 files={"law_file": ("", b"")})
-    assert r.status == 429 and f"your quota is {n} a day" in r.text
+    assert r.status == 429 and f"your quota is {n} a day" in r.msg
     assert ivy.post("/admin/quota", {"user": "bo", "experiments_per_day": "", "rig_minutes_per_week": "0.1"}).status == 303
     r = bo.post("/experiments", {"scenario": "paper-nominal", "target": "rig1", "law": "bc", "duration_s": "30"},
                 files={"law_file": ("", b"")})
-    assert r.status == 429 and "rig minutes this week" in r.text
+    assert r.status == 429 and "rig minutes this week" in r.msg
 
 
 def test_lab_submit_with_an_api_token_waits_for_the_end(lab, tmp_path):

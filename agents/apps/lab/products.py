@@ -5,6 +5,7 @@ at a time (the service's CPU is the pages' and the rigs')."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -12,6 +13,7 @@ import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from agents.apps.lab.runner import SIM_NICE, child_setup
 from agents.apps.launcher.topology import ROOT, child_env
 
 TIMEOUT_S = 300.0
@@ -31,6 +33,7 @@ class Products:
         self.lock = threading.Lock()
         self.pending: set[tuple[str, str]] = set()
         self.failed: dict[tuple[str, str], str] = {}
+        self.procs: set[subprocess.Popen] = set()  #: the commands running now (stopped at close)
 
     def state(self, run: Path, kind: str, make: bool = True) -> str:
         key = (str(run), kind)
@@ -47,7 +50,7 @@ class Products:
     def _make(self, run: Path, kind: str) -> None:
         key = (str(run), kind)
         try:
-            err = make_report(run) if kind == REPORT else make_csv(run)
+            err = make_report(run, self.procs) if kind == REPORT else make_csv(run, self.procs)
         except Exception as e:  # noqa: BLE001 (said on the page)
             err = f"{type(e).__name__}: {e}"
         with self.lock:
@@ -57,22 +60,35 @@ class Products:
 
     def close(self) -> None:
         self.pool.shutdown(wait=False, cancel_futures=True)
+        for p in list(self.procs):
+            p.terminate()
 
 
-def _twotank(*args: str) -> str:
-    """Run ``twotank ARGS`` (the installed code); "" or the error's last lines."""
-    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", *args], cwd=ROOT, env=child_env(),
-                       capture_output=True, text=True, timeout=TIMEOUT_S, stdin=subprocess.DEVNULL)
-    return "" if p.returncode == 0 else f"twotank {args[0]} exited {p.returncode}: {p.stderr.strip()[-400:]}"
+def _twotank(procs: set, *args: str) -> str:
+    """Run ``twotank ARGS`` (the installed code) at niceness +10, stopped if the service dies;
+    "" or the error's last lines."""
+    me = os.getpid()
+    p = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", *args], cwd=ROOT, env=child_env(),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+                         preexec_fn=lambda: child_setup(me, SIM_NICE))
+    procs.add(p)
+    try:
+        _, err = p.communicate(timeout=TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        _, err = p.communicate()
+    finally:
+        procs.discard(p)
+    return "" if p.returncode == 0 else f"twotank {args[0]} exited {p.returncode}: {err.strip()[-400:]}"
 
 
-def make_report(run: Path) -> str:
-    return _twotank("report", str(run))
+def make_report(run: Path, procs: set) -> str:
+    return _twotank(procs, "report", str(run))
 
 
-def make_csv(run: Path) -> str:
+def make_csv(run: Path, procs: set) -> str:
     """``twotank export RUN --csv RUN/csv``, zipped to RUN/csv.zip (written whole, then renamed)."""
-    err = _twotank("export", str(run), "--csv", str(run / "csv"))
+    err = _twotank(procs, "export", str(run), "--csv", str(run / "csv"))
     if err:
         return err
     tmp = run / "csv.zip.part"

@@ -46,7 +46,7 @@ _PR_SET_PDEATHSIG = 1
 _LIBC = ctypes.CDLL(None, use_errno=True)
 
 
-def _child_setup(parent: int, nice: int) -> None:
+def child_setup(parent: int, nice: int) -> None:
     """In the child, between fork and exec: SIGTERM when the service dies (and if it died already)."""
     _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
     if os.getppid() != parent:
@@ -213,7 +213,7 @@ class Runner:
         with open(d / "launcher.log", "wb") as log:
             p = subprocess.Popen(argv, cwd=ROOT, env=child_env(), stdin=subprocess.DEVNULL, stdout=log,
                                  stderr=subprocess.STDOUT, start_new_session=True,
-                                 preexec_fn=lambda: _child_setup(me, nice))
+                                 preexec_fn=lambda: child_setup(me, nice))
         with self.lock:
             self.procs[e["id"]] = p
         ok = self.store.transition(e["id"], "running", f"twotank run started (pid {p.pid})", expect=[expect],
