@@ -31,6 +31,7 @@ nav:
       - Firmware in the loop: firmware-in-the-loop.md
       - Identification: identification.md
       - The lab network: lab-network.md
+      - The lab service: lab-service.md
       - Control laws: laws.md
       - Sweeps and tuning: sweeps.md
   - Results, next to the paper's: results.md
