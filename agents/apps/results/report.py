@@ -150,9 +150,10 @@ def write_csv(path: Path, runs: list[dict], traces: dict) -> Path:
 FIG_FORMATS = ("png", "pdf", "svg")
 
 
-def figures(d: Path, summary: dict, traces: dict) -> list[Path]:
-    """Write the figures of a run directory (PNG, PDF, SVG each) and their data as CSV; returns the
-    PNG paths (the report links them). Raises ImportError without matplotlib."""
+def figures(d: Path, summary: dict, traces: dict, formats: tuple[str, ...] = FIG_FORMATS) -> list[Path]:
+    """Write the figures of a run directory (each in ``formats``: PNG, PDF, SVG by default) and
+    their data as CSV; returns the paths the report links (the PNGs, else the first format's).
+    Raises ImportError without matplotlib."""
     # lazy: matplotlib is the optional extra [report] (~0.1 s of import): the tables need none of it
     import matplotlib
 
@@ -162,7 +163,7 @@ def figures(d: Path, summary: dict, traces: dict) -> list[Path]:
     runs = [r for r in summary.get("runs", []) if r["rig"] in traces]
     if not runs:
         return []
-    fig = _Figures(plt, d, summary, runs, traces)
+    fig = _Figures(plt, d, summary, runs, traces, formats)
     write_csv(d / "fig_data.csv", runs, traces)
     _levels(fig)
     _pump(fig)
@@ -176,8 +177,9 @@ class _Figures:
     """What the figures of one run directory share: pyplot, the runs and their colours, the
     reference, the disturbances, the scenario's name, and the PNGs written so far."""
 
-    def __init__(self, plt, d: Path, summary: dict, runs: list[dict], traces: dict):
-        self.plt, self.d, self.runs, self.traces = plt, d, runs, traces
+    def __init__(self, plt, d: Path, summary: dict, runs: list[dict], traces: dict,
+                 formats: tuple[str, ...] = FIG_FORMATS):
+        self.plt, self.d, self.runs, self.traces, self.formats = plt, d, runs, traces, formats
         colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
         self.color = {r["rig"]: colors[i % len(colors)] for i, r in enumerate(runs)}
         self.dists = runs[0]["metrics"].get("disturbances", [])
@@ -186,10 +188,10 @@ class _Figures:
         self.paths: list[Path] = []
 
     def save(self, fig, stem: str) -> None:
-        for ext in FIG_FORMATS:
+        for ext in self.formats:
             fig.savefig(self.d / f"{stem}.{ext}", dpi=200, bbox_inches="tight")
         self.plt.close(fig)
-        self.paths.append(self.d / f"{stem}.png")
+        self.paths.append(self.d / f"{stem}.{'png' if 'png' in self.formats else self.formats[0]}")
 
     def shade(self, ax, with_label: bool) -> None:
         for i, dist in enumerate(self.dists):
@@ -283,8 +285,8 @@ def _disturbance(f: _Figures, i: int, dist: dict) -> None:
     f.save(fig, f"fig_disturbance_{i + 1}")
 
 
-def report_dir(d: Path, with_figures: bool = True) -> tuple[Path, list[str]]:
-    """Write ``d/report.md`` (and the figures); returns its path and the table lines."""
+def report_dir(d: Path, with_figures: bool = True, formats: tuple[str, ...] = FIG_FORMATS) -> tuple[Path, list[str]]:
+    """Write ``d/report.md`` (and the figures, in ``formats``); returns its path and the table lines."""
     sp = d / "summary.json"
     if not sp.is_file():
         raise FileNotFoundError(f"{d}: no summary.json (is it the --out DIR of twotank run / simulate?)")
@@ -302,13 +304,14 @@ def report_dir(d: Path, with_figures: bool = True) -> tuple[Path, list[str]]:
     note = ""
     if with_figures:
         try:
-            figs = figures(d, summary, load_traces(d, summary))
+            figs = figures(d, summary, load_traces(d, summary), formats)
         except ImportError:
             note = ("Figures need matplotlib, the `report` extra: `pip install 'twotank-lab[report]'` "
                     "(the tables above do not).")
     if figs:
         lines += ["", "## Figures", "",
-                  "Each as PNG, PDF and SVG; the data behind them in [fig_data.csv](fig_data.csv).", ""]
+                  f"Each as {', '.join(f.upper() for f in formats)}; the data behind them in "
+                  f"[fig_data.csv](fig_data.csv).", ""]
         lines += [f"![{p.stem}]({p.name})" for p in figs]
     if note:
         lines += ["", note]
@@ -340,7 +343,13 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="run directories (with summary.json)")
     ap.add_argument("--out", type=Path, default=None, help="also write one report with every DIR's tables")
     ap.add_argument("--no-figures", action="store_true", help="tables only")
+    ap.add_argument("--formats", default=",".join(FIG_FORMATS), metavar="LIST",
+                    help=f"the figures' formats, comma-separated (default {','.join(FIG_FORMATS)}; the lab "
+                         f"service's pages need svg only)")
     args = ap.parse_args(argv)
+    formats = tuple(f.strip() for f in args.formats.split(",") if f.strip())
+    if not formats or set(formats) - set(FIG_FORMATS):
+        ap.error(f"--formats {args.formats!r}: a comma-separated list of {', '.join(FIG_FORMATS)}")
     combined = ["# Comparison", ""]
     try:
         import matplotlib  # probe: is the optional extra [report] installed?  # noqa: F401
@@ -350,7 +359,7 @@ def cli(argv: list[str]) -> int:
                   file=sys.stderr)
     for d in args.dirs:
         try:
-            path, tab = report_dir(d, with_figures=not args.no_figures)
+            path, tab = report_dir(d, with_figures=not args.no_figures, formats=formats)
         except (FileNotFoundError, KeyError, ValueError) as e:
             print(f"twotank report: {e}", file=sys.stderr)
             return 2
