@@ -125,8 +125,8 @@ def test_a_student_submits_bc_on_the_rig_watches_it_and_downloads_the_recording(
     log_in(d, base, "ann", "ann-password")
     Select(d.find_element(By.ID, "target")).select_by_value("rig1")
     Select(d.find_element(By.ID, "law")).select_by_visible_text("bc")
-    d.find_element(By.ID, "duration_s").send_keys("10")
-    d.find_element(By.ID, "points").send_keys("0 5\n10 6")  # the pump on from the first sample
+    d.find_element(By.ID, "duration_s").send_keys("8")
+    d.find_element(By.ID, "points").send_keys("0 5\n8 6")  # the pump on from the first sample
     d.find_element(By.ID, "submit").click()
     assert wait_state(d, ("queued",), 10) == "queued"  # the rig is in maintenance: it waits
     assert "maintenance" in d.find_element(By.ID, "position").text

@@ -96,7 +96,7 @@ def experiment(lab: Lab, who: Who, e: dict) -> dict:
     """An experiment's page: what was asked, its state, and once it ran, its results."""
     spec = json.loads(e["spec"])
     d = exp_dir(lab.data_dir, e["id"])
-    status = lab.status(e)
+    status = lab.status(e, make=True)
     out = {"e": e, "spec": spec, "status": status, "when": when, "target": lab.targets.get(e["target"]),
            "owner": e["user_id"] == who.id, "csrf": who.session["csrf"] if who.session else "",
            "files": _files(d), "figures": [], "metrics": [], "plateau_head": [], "plateaus": [], "manifest": ""}

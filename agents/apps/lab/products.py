@@ -13,7 +13,7 @@ import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from agents.apps.lab.runner import SIM_NICE, child_setup
+from agents.apps.lab.runner import child_setup
 from agents.apps.launcher.topology import ROOT, child_env
 
 TIMEOUT_S = 300.0
@@ -65,12 +65,12 @@ class Products:
 
 
 def _twotank(procs: set, *args: str) -> str:
-    """Run ``twotank ARGS`` (the installed code) at niceness +10, stopped if the service dies;
-    "" or the error's last lines."""
+    """Run ``twotank ARGS`` (the installed code), stopped if the service dies; "" or the error's
+    last lines. Not niced, unlike the simulations: a user is waiting on the page for it."""
     me = os.getpid()
     p = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", *args], cwd=ROOT, env=child_env(),
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
-                         preexec_fn=lambda: child_setup(me, SIM_NICE))
+                         preexec_fn=lambda: child_setup(me, 0))
     procs.add(p)
     try:
         _, err = p.communicate(timeout=TIMEOUT_S)
@@ -83,7 +83,8 @@ def _twotank(procs: set, *args: str) -> str:
 
 
 def make_report(run: Path, procs: set) -> str:
-    return _twotank(procs, "report", str(run))
+    """``twotank report RUN``, its figures as SVG only (what the page shows)."""
+    return _twotank(procs, "report", str(run), "--formats", "svg")
 
 
 def make_csv(run: Path, procs: set) -> str:

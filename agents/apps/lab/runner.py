@@ -88,6 +88,8 @@ class Runner:
 
     def start(self) -> None:
         self.recover()
+        if any(r.is_rig for r in self.targets.values()):  # the gate's interpreter starts now, not at the first gate
+            self.pool().submit(warm_up)
         self.thread.start()
 
     def stop(self) -> None:
@@ -282,6 +284,11 @@ class Runner:
             self.store.transition(e["id"], "interrupted", f"the service stopped while it ran; {note}",
                                   expect=["running"])
         return ids
+
+
+def warm_up() -> bool:
+    """Nothing: the gate pool's worker has imported this module (and with it the gate) once done."""
+    return True
 
 
 def stop_orphan(e: dict) -> None:

@@ -61,11 +61,19 @@ class Lab:
         self.cfg, self.targets, self.data_dir = cfg, targets, Path(data_dir).resolve()
         self.store = Store(self.data_dir / "lab.sqlite3")
         self.hub = LiveHub()
-        self.runner = Runner(cfg, targets, self.store, self.data_dir, on_end=self.hub.close)
+        self.runner = Runner(cfg, targets, self.store, self.data_dir, on_end=self.ended)
         self.products = Products()
         self.limiter = auth.LoginLimiter(cfg.login.max_failures, cfg.login.window_s)
         self.addr_limiter = auth.LoginLimiter(ADDRESS_FACTOR * cfg.login.max_failures, cfg.login.window_s)
         (self.data_dir / "staging").mkdir(parents=True, exist_ok=True)
+
+    def ended(self, eid: int) -> None:
+        """An experiment's run ended: its live feed closes; a rig run's report is drawn now (someone
+        is usually watching it; a simulation's when its page is first opened)."""
+        self.hub.close(eid)
+        e = self.store.experiment(eid)
+        if e is not None and e["rig_queue"]:
+            self.products.state(exp_dir(self.data_dir, eid) / "run", "report")
 
     # -- who -------------------------------------------------------------------------------------
 
@@ -229,8 +237,9 @@ class Lab:
             wait /= self.cfg.sim_workers
         return len(ahead) + 1, wait
 
-    def status(self, e: dict) -> dict:
-        """The JSON a page polls: state, its history, queue place and estimate, products."""
+    def status(self, e: dict, make: bool = False) -> dict:
+        """The JSON a page polls: state, its history, queue place and estimate, the gate's verdict
+        and whether the report is made (``make``: ask for it now if it is not: the page's view)."""
         out = {"id": e["id"], "state": e["state"], "message": e["message"],
                "transitions": self.store.transitions(e["id"]), "abort_requested": e["abort_requested"]}
         if e["state"] == "queued":
@@ -240,7 +249,7 @@ class Lab:
             out["verdict"] = json.loads(e["verdict"])
         run = exp_dir(self.data_dir, e["id"]) / "run"
         if e["state"] in ("completed", "aborted", "failed", "interrupted") and (run / "summary.json").is_file():
-            out["report"] = self.products.state(run, "report")
+            out["report"] = self.products.state(run, "report", make=make)
         return out
 
     def close(self) -> None:
