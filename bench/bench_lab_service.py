@@ -7,13 +7,13 @@ simulation experiments go through the queue, then a kill -9 mid-run and the rest
 1. The service (a child process, as a lab starts it) on a fresh data directory, with the
    simulation target (deploy/paper-nominal.toml, lock-step, recorded) on ``sim_workers`` slots.
    Each user logs in (a real HTTP session: cookie, CSRF token, the login's scrypt).
-2. Floor: the pages' latency with the service idle (each user fetches their experiments page and a
-   status once per ``--poll-s``, for a few seconds).
-3. Load: the users submit ``--experiments`` experiments between them (by the form, as a browser
-   does) and keep polling (the experiments page, then each of their experiments' status) until every
-   experiment has ended. Printed: the pages' p50 / p99 latency (ms; the target: p99 ≤ 100 ms) and
-   their ratio to the floor, experiments per minute (first start → last end), how many ended in
-   each state (0 lost: every one completed, none missing).
+2. Load: the users submit ``--experiments`` experiments between them (by the form, as a browser
+   does) and poll as their experiment's open page does (its status once per ``--poll-s``, the
+   experiments page every ``--list-every`` polls) until every experiment has ended.
+3. Floor: the same users polling the same pages for ``--floor-s`` more, nothing running.
+   Printed: the pages' p50 / p99 latency under load (ms; the target: p99 ≤ 100 ms) and their
+   ratio to the floor, experiments per minute (first start → last end), how many ended in each
+   state (0 lost: every one completed, none missing).
 4. Crash: the service restarted with one simulation slot on the realtime deploy file
    (deploy/paper-realtime.toml, recorded by the service), ``--queued`` + 1 experiments submitted;
    once the first runs and records, kill -9 of the service; the store read as the dead service
@@ -51,15 +51,17 @@ PASSWORD = "bench-password"
 
 
 class User(threading.Thread):
-    """One student: logs in, submits their share, polls their pages until told to stop."""
+    """One student with their experiment's page open: as its script does, the page's status once
+    per ``poll_s`` (the experiment they watch: their oldest one not ended, then their last), and
+    their experiments page every ``list_every`` polls; they submit their share first, by the form."""
 
-    def __init__(self, name: str, port: int, poll_s: float, stop: threading.Event):
+    def __init__(self, name: str, port: int, poll_s: float, list_every: int, stop: threading.Event):
         super().__init__(daemon=True, name=name)
         self.web = Web("127.0.0.1", port)
-        self.poll_s, self.stop = poll_s, stop
+        self.poll_s, self.list_every, self.stop = poll_s, list_every, stop
         self.lat: list[float] = []
         self.ids: list[int] = []
-        self.final: dict[int, str] = {}
+        self.ended: set[int] = set()
         self.errors = 0
         self.todo = 0
         self.duration_s = 10.0
@@ -77,12 +79,16 @@ class User(threading.Thread):
         for _ in range(self.todo):
             self.ids.append(self.web.submit(scenario="paper-nominal", target="sim", law="bc",
                                             duration_s=str(self.duration_s)))
+        k = 0
         while not self.stop.is_set():
-            self.timed("/experiments")
-            for eid in [i for i in self.ids if i not in self.final] or self.ids[:1]:
-                r = self.timed(f"/experiments/{eid}/status.json")
+            if k % self.list_every == 0:
+                self.timed("/experiments")
+            watched = next((i for i in self.ids if i not in self.ended), self.ids[-1] if self.ids else None)
+            if watched is not None:
+                r = self.timed(f"/experiments/{watched}/status.json")
                 if r.status == 200 and r.json()["state"] in FINAL:
-                    self.final[eid] = r.json()["state"]
+                    self.ended.add(watched)
+            k += 1
             self.stop.wait(self.poll_s * random.uniform(0.8, 1.2))
 
 
@@ -101,20 +107,6 @@ def make_users(data: Path, n: int) -> list[str]:
     return names
 
 
-def idle_floor(names, port, poll_s, seconds):
-    """The pages' latency with the service idle: the users polling, nothing submitted."""
-    stop = threading.Event()
-    users = [User(n, port, poll_s, stop) for n in names]
-    for u in users:
-        assert u.web.login(u.name, PASSWORD).status == 303
-        u.start()
-    time.sleep(seconds)
-    stop.set()
-    for u in users:
-        u.join(30)
-    return [x for u in users for x in u.lat]
-
-
 def load_phase(args, tmp: Path) -> Path:
     data = tmp / "data"
     port = free_port()
@@ -123,32 +115,46 @@ def load_phase(args, tmp: Path) -> Path:
     names = make_users(data, args.users)
     svc = Service(cfg, port, tmp / "service.log").start()
     try:
-        floor = idle_floor(names, port, args.poll_s, args.floor_s)
         per_user = [args.experiments // args.users + (i < args.experiments % args.users) for i in range(args.users)]
         stop = threading.Event()
-        users = [User(n, port, args.poll_s, stop) for n in names]
+        users = [User(n, port, args.poll_s, args.list_every, stop) for n in names]
         for u, k in zip(users, per_user):
             assert u.web.login(u.name, PASSWORD).status == 303
             u.todo, u.duration_s = k, args.duration_s
         t0 = time.monotonic()
         for u in users:
             u.start()
-        while not all(len(u.final) == u.todo for u in users):
+        next_line = t0 + 60.0
+        while (done := ended(data)) < args.experiments:
             time.sleep(1.0)
-            done = sum(len(u.final) for u in users)
-            print(f"  {time.monotonic() - t0:6.0f} s: {done}/{args.experiments} ended", flush=True, end="\r")
+            if time.monotonic() >= next_line:
+                next_line += 60.0
+                print(f"  {time.monotonic() - t0:4.0f} s: {done}/{args.experiments} ended; "
+                      f"load {os.getloadavg()[0]:.1f}", flush=True)
+        marks = [len(u.lat) for u in users]
+        time.sleep(args.floor_s)  # the floor: the same users, the same pages, nothing running
         stop.set()
         for u in users:
             u.join(30)
-        print()
-        report(args, users, floor, data)
+        loaded = [x for u, m in zip(users, marks) for x in u.lat[:m]]
+        floor = [x for u, m in zip(users, marks) for x in u.lat[m:]]
+        report(args, users, loaded, floor, data)
     finally:
         svc.stop()
     return data
 
 
-def report(args, users, floor, data: Path) -> None:
-    lat = [x for u in users for x in u.lat]
+def ended(data: Path) -> int:
+    """Experiments in a final state, read from the store (read-only: the service writes it)."""
+    c = sqlite3.connect(f"file:{data / 'lab.sqlite3'}?mode=ro", uri=True, timeout=5)
+    try:
+        return c.execute(f"SELECT COUNT(*) FROM experiments WHERE state IN ({','.join('?' * len(FINAL))})",
+                         FINAL).fetchone()[0]
+    finally:
+        c.close()
+
+
+def report(args, users, lat, floor, data: Path) -> None:
     c = sqlite3.connect(data / "lab.sqlite3")
     rows = c.execute("SELECT state, COUNT(*) FROM experiments GROUP BY state").fetchall()
     first, last = c.execute("SELECT MIN(started), MAX(ended) FROM experiments").fetchone()
@@ -206,13 +212,15 @@ def main() -> int:
     ap.add_argument("--users", type=int, default=50)
     ap.add_argument("--experiments", type=int, default=200)
     ap.add_argument("--duration-s", type=float, default=10.0, help="each experiment's duration (lock-step), s")
-    ap.add_argument("--poll-s", type=float, default=1.0, help="each user's polling period, s")
-    ap.add_argument("--floor-s", type=float, default=5.0, help="the idle floor's length, s")
+    ap.add_argument("--poll-s", type=float, default=1.0, help="each user's polling period, s (the page's)")
+    ap.add_argument("--list-every", type=int, default=10, help="each user's experiments page every this many polls")
+    ap.add_argument("--floor-s", type=float, default=10.0, help="the idle floor's length, s")
     ap.add_argument("--sim-workers", type=int, default=2)
     ap.add_argument("--queued", type=int, default=20)
     ap.add_argument("--keep", type=Path, default=None, help="keep the data directories here")
     args = ap.parse_args()
-    print(f"load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; {args.users} users polling every {args.poll_s:g} s, "
+    print(f"load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; {args.users} users polling every {args.poll_s:g} s "
+          f"(their list every {args.list_every} polls), "
           f"{args.experiments} experiments of {args.duration_s:g} s (paper-nominal, lock-step, recorded)", flush=True)
     with tempfile.TemporaryDirectory(prefix="bench-lab-service-") as t:
         tmp = args.keep or Path(t)

@@ -13,6 +13,9 @@ import pytest
 from labnet import free_port
 from labweb import ROOT, Service, rig_without_board, twotank_lab, write_config
 
+#: One worker runs them all, in order, with one service (the later tests read what the earlier left).
+pytestmark = pytest.mark.xdist_group("lab-security")
+
 NOT_A_LAW = b"import os\nprint('hello')\n"
 LOOKS_LIKE_A_LAW = b'''"""A law: prepare, init, step (the contract of agents/kernels/laws)."""
 def prepare(gains, model, ts_s):

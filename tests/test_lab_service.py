@@ -23,6 +23,9 @@ from labweb import ROOT, Service, lab_env, rig_without_board, rrd_verify, twotan
 from agents.apps.lab.runner import recover_recordings
 from agents.apps.lab.store import SCHEMA_VERSION, Store, StoreError
 
+#: One worker runs them all, in order, with one service (the later tests read what the earlier left).
+pytestmark = pytest.mark.xdist_group("lab-service")
+
 NOMINAL = ROOT / "deploy" / "paper-nominal.toml"
 
 

@@ -149,7 +149,8 @@ def read_exp_file(path: str | Path) -> tuple[Spec, Path | None]:
     return decode(doc, Spec, str(path)), law_file
 
 
-def queue_estimate_s(e: dict) -> float:
-    """What an experiment will take, wall s (its rig's queue estimate): realtime as long as it
-    lasts plus ~10 s to start and stop; a lock-step simulation ~50× real time plus ~5 s."""
-    return e["duration_s"] + 10.0 if e["rig_queue"] else e["duration_s"] / 50.0 + 5.0
+def queue_estimate_s(e: dict, n: int = 1) -> float:
+    """What ``n`` experiments of ``e["duration_s"]`` scheduled seconds in all will take, wall s
+    (a queue's estimate): a rig run as long as it lasts plus ~10 s to start and stop each; a
+    lock-step simulation ~50× real time plus ~5 s each."""
+    return e["duration_s"] + 10.0 * n if e["rig_queue"] else e["duration_s"] / 50.0 + 5.0 * n

@@ -32,14 +32,14 @@ def experiments(lab: Lab, who: Who) -> dict:
     """The experiments page: the form's choices, the user's (an instructor: everyone's) experiments, the queues."""
     mine = [brief(e) for e in lab.store.experiments(None if who.instructor else who.id, limit=300)]
     queues = []
+    active = [brief(e) for e in lab.store.experiments(states=("gating", "running"), limit=1000)]
+    down = lab.store.maintenance()
     for name, res in lab.targets.items():
-        q = [brief(e) for e in lab.store.queue(name)]
-        running = [brief(e) for e in lab.store.experiments(states=("gating", "running"), limit=100) if e["target"] == name]
+        n, ids = lab.store.queued_of(name, who.id)
         queues.append({"name": name, "label": res.target.label or name, "kind": res.target.kind,
-                       "maintenance": lab.store.maintenance().get(name),
+                       "maintenance": down.get(name), "queued": n, "mine": ids,
                        "running": [r if who.instructor or r["user"] == who.name else {**r, "user": "another user"}
-                                   for r in running],
-                       "queued": len(q), "mine": [x["id"] for x in q if x["user"] == who.name]})
+                                   for r in active if r["target"] == name]})
     laws = {n: sorted(set(LAWS[n].gains.__struct_fields__) - {"law"}) for n in lab.cfg.laws if n in LAWS}
     return {"mine": mine, "queues": queues, "laws": laws, "scenarios": lab.cfg.scenarios, "when": when,
             "targets": lab.targets, "limits": lab.cfg.limits}

@@ -105,7 +105,7 @@ class Lab:
         if s["expires"] < time.time():
             self.store.drop_session(s["id_hash"])
             raise Refused(401, "your session expired: log in again")
-        return Who(self.store.user(s["user_id"]), s)
+        return Who(s, s)
 
     def token_user(self, token: str) -> Who:
         u = self.store.token_user(auth.digest(token))
@@ -220,22 +220,24 @@ class Lab:
 
     # -- what a page shows -------------------------------------------------------------------------------
 
-    def lane(self, target: str) -> str:
-        """The queue an experiment of ``target`` waits in: its rig's, or the simulations' one."""
+    def lane(self, target: str) -> list[str]:
+        """The targets whose experiments wait in one queue with ``target``'s: its rig alone, or
+        every simulation target (they share the simulation slots)."""
         res = self.targets.get(target)
-        return target if res is None or res.is_rig else "(simulation)"
+        if res is None or res.is_rig:
+            return [target]
+        return [n for n, r in self.targets.items() if not r.is_rig]
 
     def position(self, e: dict) -> tuple[int, float]:
         """(place in its queue, 1 = next; estimated wait, s) of a queued experiment."""
         lane = self.lane(e["target"])
-        ahead = [q for q in self.store.queue() if self.lane(q["target"]) == lane and q["queue_key"] < e["queue_key"]]
-        running = [r for r in self.store.experiments(states=ACTIVE, limit=1000) if self.lane(r["target"]) == lane]
+        n, seconds, rigs = self.store.ahead(lane, e["queue_key"])
         now = time.time()
-        wait = sum(max(0.0, queue_estimate_s(r) - (now - (r["started"] or now))) for r in running)
-        wait += sum(queue_estimate_s(q) for q in ahead)
-        if lane == "(simulation)":
+        wait = sum(max(0.0, queue_estimate_s(r) - (now - (r["started"] or now))) for r in self.store.active(lane))
+        wait += queue_estimate_s({"duration_s": seconds, "rig_queue": rigs > 0}, n)  # a lane: all rig runs or none
+        if len(lane) > 1 or not self.targets[lane[0]].is_rig:
             wait /= self.cfg.sim_workers
-        return len(ahead) + 1, wait
+        return n + 1, wait
 
     def status(self, e: dict, make: bool = False) -> dict:
         """The JSON a page polls: state, its history, queue place and estimate, the gate's verdict

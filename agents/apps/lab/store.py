@@ -161,10 +161,11 @@ class Store:
                   (id_hash, uid, csrf, now, now + ttl_s))
 
     def session(self, id_hash: str) -> dict | None:
-        """The session and its user (``csrf``, ``expires``, ``user_id``, ``name``, ``role``), expired or not."""
+        """The session (``id_hash``, ``csrf``, ``expires``, ``user_id``) and its user's row (every
+        column of ``users``), expired or not: one query per request."""
         return _row(self.db().execute(
-            "SELECT s.*, u.name, u.role FROM sessions s JOIN users u ON u.id = s.user_id WHERE s.id_hash = ?",
-            (id_hash,)).fetchone())
+            "SELECT s.id_hash, s.csrf, s.expires, s.user_id, u.* FROM sessions s JOIN users u ON u.id = s.user_id "
+            "WHERE s.id_hash = ?", (id_hash,)).fetchone())
 
     def drop_session(self, id_hash: str) -> None:
         self.db().execute("DELETE FROM sessions WHERE id_hash = ?", (id_hash,))
@@ -220,6 +221,28 @@ class Store:
         if target is not None:
             q, args = q + " AND e.target = ?", (target,)
         return [dict(r) for r in self.db().execute(q + " ORDER BY e.queue_key", args)]
+
+    def queued_of(self, target: str, uid: int) -> tuple[int, list[int]]:
+        """(experiments queued for ``target``, the ids of user ``uid``'s among them, in queue order)."""
+        rows = self.db().execute("SELECT id, user_id FROM experiments WHERE state = 'queued' AND target = ? "
+                                 "ORDER BY queue_key", (target,)).fetchall()
+        return len(rows), [r[0] for r in rows if r[1] == uid]
+
+    def ahead(self, targets: list[str], queue_key: float) -> tuple[int, float, int]:
+        """(queued experiments of ``targets`` before ``queue_key``, their scheduled seconds, how many
+        of them are rig runs): a queue place without reading the queue."""
+        marks = ",".join("?" * len(targets))
+        n, s, rigs = self.db().execute(
+            f"SELECT COUNT(*), COALESCE(SUM(duration_s), 0), COALESCE(SUM(rig_queue), 0) FROM experiments "
+            f"WHERE state = 'queued' AND target IN ({marks}) AND queue_key < ?", (*targets, queue_key)).fetchone()
+        return int(n), float(s), int(rigs)
+
+    def active(self, targets: list[str]) -> list[dict]:
+        """The gating or running experiments of ``targets``: duration, start, rig_queue."""
+        marks = ",".join("?" * len(targets))
+        return [dict(r) for r in self.db().execute(
+            f"SELECT duration_s, started, rig_queue FROM experiments WHERE state IN ('gating', 'running') "
+            f"AND target IN ({marks})", targets)]
 
     def transition(self, eid: int, state: str, note: str = "", *, expect: Iterable[str] | None = None,
                    **fields: Any) -> bool:

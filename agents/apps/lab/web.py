@@ -41,6 +41,8 @@ HEADERS = [(b"content-security-policy", b"default-src 'self'; img-src 'self' dat
                                         b"frame-ancestors 'none'; base-uri 'none'; form-action 'self'"),
            (b"x-content-type-options", b"nosniff"), (b"x-frame-options", b"DENY"),
            (b"referrer-policy", b"same-origin"), (b"cache-control", b"no-store")]
+#: The script and the style sheet: kept by the browser for an hour (every page names them).
+STATIC_HEADERS = HEADERS[:-1] + [(b"cache-control", b"public, max-age=3600")]
 
 
 def lab_of(request: Request) -> Lab:
@@ -157,7 +159,7 @@ async def submit_form(request: Request) -> Response:
         data = await up.read(lab.cfg.limits.upload_max_bytes + 1)
         law = (up.filename, data)
     fields = pages.fields_of_form(form)
-    eid = lab.submit(who, fields, law)
+    eid = await asyncio.to_thread(lab.submit, who, fields, law)  # the law check and the loader: off the loop
     return RedirectResponse(f"/experiments/{eid}", status_code=303)
 
 
@@ -304,7 +306,7 @@ async def api_experiments(request: Request) -> Response:
         raise Refused(400, "the body is a JSON object of the experiment's fields")
     law = body.pop("law_source", None)
     law_t = (str(body.get("law_file") or "law.py"), law.encode()) if isinstance(law, str) else None
-    eid = lab.submit(who, body, law_t)
+    eid = await asyncio.to_thread(lab.submit, who, body, law_t)
     return JSONResponse({"id": eid, "url": f"/experiments/{eid}"}, status_code=201)
 
 
@@ -323,9 +325,11 @@ class SecurityHeaders:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
 
+        headers = HEADERS if not scope["path"].startswith("/static/") else STATIC_HEADERS
+
         async def send_with(msg):
             if msg["type"] == "http.response.start":
-                msg["headers"] = list(msg.get("headers", [])) + HEADERS
+                msg["headers"] = list(msg.get("headers", [])) + headers
             await send(msg)
         return await self.app(scope, receive, send_with)
 
