@@ -32,6 +32,8 @@ import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 
+import msgspec
+
 from agents.apps.lab.config import LabConfig, Resolved
 from agents.apps.lab.experiment import LAW_FILE, Spec, run_overrides
 from agents.apps.lab.seams import gate_job
@@ -63,6 +65,11 @@ def proc_start_time(pid: int) -> int | None:
     except OSError:
         return None
     return int(stat.rsplit(")", 1)[1].split()[19])
+
+
+def spec_of(e: dict) -> Spec:
+    """The Spec an experiment's row keeps (JSON, checked when it was submitted)."""
+    return msgspec.convert(json.loads(e["spec"]), Spec)
 
 
 def exp_dir(data_dir: Path, eid: int) -> Path:
@@ -168,14 +175,14 @@ class Runner:
                 self._launch(e, res, expect="queued")
 
     def _overrides(self, e: dict, res: Resolved, port: int | None) -> list[str]:
-        spec = Spec(**json.loads(e["spec"]))
+        spec = spec_of(e)
         law = exp_dir(self.data_dir, e["id"]) / LAW_FILE if spec.law_file else None
         return run_overrides(spec, res, self.cfg, law, port)
 
     def _gate(self, e: dict, res: Resolved) -> None:
         if not self.store.transition(e["id"], "gating", "the safety gate runs", expect=["queued"]):
             return
-        spec = Spec(**json.loads(e["spec"]))
+        spec = spec_of(e)
         fut = self.pool().submit(gate_job, str(res.deploy_path), self._overrides(e, res, None), bool(spec.law_file))
         self.gates[e["id"]] = fut
 

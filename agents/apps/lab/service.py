@@ -188,8 +188,7 @@ class Lab:
             loaded = load_checked(spec, res, self.cfg, staged)
             duration = float(loaded.scenarios[res.rig].duration_s)
             self.quota_check(who, res, duration)
-            stored = {**msgspec.to_builtins(spec), "duration_s": spec.duration_s}
-            eid = self.store.add_experiment(who.id, spec.target, res.is_rig, stored, duration)
+            eid = self.store.add_experiment(who.id, spec.target, res.is_rig, msgspec.to_builtins(spec), duration)
             if staged is not None:
                 d = exp_dir(self.data_dir, eid)
                 d.mkdir(parents=True, exist_ok=True)
