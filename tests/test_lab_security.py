@@ -17,7 +17,9 @@ from labweb import ROOT, Service, rig_without_board, twotank_lab, write_config
 pytestmark = pytest.mark.xdist_group("lab-security")
 
 NOT_A_LAW = b"import os\nprint('hello')\n"
-LOOKS_LIKE_A_LAW = b'''"""A law: prepare, init, step (the contract of agents/kernels/laws)."""
+LOOKS_LIKE_A_LAW = b'''"""A law's shape: GAINS, prepare, init, step, INTERNALS (docs/laws.md), a fake one."""
+GAINS = None
+INTERNALS = ()
 def prepare(gains, model, ts_s):
     return ()
 def init(P, sample):

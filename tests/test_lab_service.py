@@ -20,13 +20,15 @@ import pytest
 from labnet import free_port
 from labweb import ROOT, Service, lab_env, rig_without_board, rrd_verify, twotank_lab, write_config
 
-from agents.apps.lab.runner import recover_recordings
+from agents.apps.lab.runner import RUN_MEMORY_MB, recover_recordings
 from agents.apps.lab.store import SCHEMA_VERSION, Store, StoreError
 
 #: One worker runs them all, in order, with one service (the later tests read what the earlier left).
 pytestmark = pytest.mark.xdist_group("lab-service")
 
 NOMINAL = ROOT / "deploy" / "paper-nominal.toml"
+#: A user's own law, in one file (the PI law of docs/laws.md and tests/test_registry.py).
+from test_registry import MY_PI  # noqa: E402
 
 
 def users(cfg: Path, *spec) -> None:
@@ -192,6 +194,30 @@ def test_a_cut_recording_is_rebuilt_from_its_archive_with_twotank_export(lab, tm
     v = rrd_verify(run / "paper-nominal.rrd")
     assert v.returncode == 0, v.stderr
     assert (run / "paper-nominal.cut.rrd").is_file()  # the cut one is kept beside it
+
+
+def test_an_uploaded_law_runs_only_in_its_experiments_processes_and_under_limits(lab, tmp_path):
+    """A user's law file (the contract of docs/laws.md) on the simulation target: checked, queued,
+    run by the controller; every process that imports it (the deploy loader runs a law file where
+    it loads the deploy file) is one of the experiment's, under its CPU and memory limits, and
+    never the service."""
+    seen = tmp_path / "imported-by.txt"
+    law = ('import os, resource, sys\n'
+           f'with open({str(seen)!r}, "a") as _f:\n'
+           '    _f.write(f"{os.getpid()} {resource.getrlimit(resource.RLIMIT_AS)[0]} '
+           '{resource.getrlimit(resource.RLIMIT_CPU)[0]} {\' \'.join(sys.argv[1:3])}\\n")\n') + MY_PI
+    al = web(lab, "al")
+    eid = al.submit(scenario="step-10cm", target="sim", law="", duration_s="10", files={"law_file": ("my_pi.py", law.encode())})
+    s = al.wait_state(eid, ("completed",), 50)
+    d = lab["data"] / "experiments" / f"{eid:06d}"
+    assert (d / "law.py").read_text() == law
+    summary = json.loads((d / "run" / "summary.json").read_text())
+    assert summary["runs"][0]["controller"] == "my_pi", s
+    rows = [ln.split(" ", 3) for ln in seen.read_text().splitlines()]
+    pids = {int(r[0]) for r in rows}
+    assert lab["svc"].proc.pid not in pids  # never imported by the service itself
+    assert any(r[3] == "agent controller" for r in rows), rows  # the controller ran it
+    assert all(int(r[1]) <= RUN_MEMORY_MB << 20 and int(r[2]) > 0 for r in rows), rows  # every importer limited
 
 
 def _db(path: Path, q: str) -> list:

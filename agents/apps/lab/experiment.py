@@ -27,7 +27,7 @@ from msgspec import Meta
 from agents.apps.lab.config import LabConfig, Resolved
 from agents.core.config import ConfigError, decode, read_toml
 from agents.bus.deploy import Loaded, load_deploy
-from agents.kernels.laws import LAWS
+from agents.kernels.laws import get as law_of
 
 #: The name an uploaded law is kept under in its experiment's directory (never the upload's name).
 LAW_FILE = "law.py"
@@ -78,7 +78,7 @@ def check_spec(spec: Spec, cfg: LabConfig, targets: dict[str, Resolved]) -> Reso
     if not spec.law_file:
         if spec.law not in cfg.laws:
             raise SpecError(f"law {spec.law!r}: not one of this lab's ({', '.join(cfg.laws)}), or upload a law file")
-        known = set(LAWS[spec.law].gains.__struct_fields__) - {"law"}
+        known = set(law_of(spec.law).gains.__struct_fields__) - {"law"}
         bad = sorted(set(spec.gains) - known)
         if bad:
             raise SpecError(f"gains: {', '.join(bad)} not a gain of {spec.law} (its gains: {', '.join(sorted(known))})")
@@ -93,16 +93,17 @@ def check_spec(spec: Spec, cfg: LabConfig, targets: dict[str, Resolved]) -> Reso
 
 
 def run_overrides(spec: Spec, res: Resolved, cfg: LabConfig, law_path: Path | None = None,
-                  router_port: int | None = None) -> list[str]:
-    """The ``--set`` list of the experiment's ``twotank run`` of its target's deploy file."""
+                  router_port: int | None = None, with_law: bool = True) -> list[str]:
+    """The ``--set`` list of the experiment's ``twotank run`` of its target's deploy file
+    (``with_law`` False: without the law and its gains, the deploy file's own law left)."""
     ctrl = f"rigs.0.agents.{res.controller}"
     out = list(res.target.set) + [f"scenario={json.dumps(spec.scenario)}"]
     if router_port is not None:  # the service watches the run through the router its launcher starts
         out.append(f"router.listen={json.dumps([f'tcp/127.0.0.1:{router_port}'])}")
-    if law_path is not None:
+    if with_law and law_path is not None:
         out.append(f"{ctrl}.law={{ file = {json.dumps(str(law_path))} }}")
         out.append(f"{ctrl}.limits={{ cpu_s = {cfg.limits.controller_cpu_s!r}, memory_mb = {cfg.limits.controller_memory_mb} }}")
-    else:
+    elif with_law:
         out.append(f"{ctrl}.law={json.dumps(spec.law)}")
         out += [f"{ctrl}.gains.{k}={float(v)!r}" for k, v in sorted(spec.gains.items())]
     if not res.has_recorder:  # every experiment is recorded: the downloads are its .rrd and .mcap
@@ -114,17 +115,15 @@ def run_overrides(spec: Spec, res: Resolved, cfg: LabConfig, law_path: Path | No
     return out
 
 
-def load_checked(spec: Spec, res: Resolved, cfg: LabConfig, law_path: Path | None = None) -> Loaded:
+def load_checked(spec: Spec, res: Resolved, cfg: LabConfig) -> Loaded:
     """The experiment loaded as its ``twotank run`` will load it (every field, the law's gains and
-    the scenario checked); SpecError with the loader's message otherwise."""
+    the scenario checked); SpecError with the loader's message otherwise. An uploaded law is left
+    out (the target's own law stands in): the loader runs a law file it is given, and an uploaded
+    one runs only in its experiment's processes, never in the service's (its check: seams.check_law)."""
     try:
-        loaded = load_deploy(res.deploy_path, run_overrides(spec, res, cfg, law_path))
+        loaded = load_deploy(res.deploy_path, run_overrides(spec, res, cfg, None, None, with_law=not spec.law_file))
     except ConfigError as e:
-        msg = str(e).replace(str(res.deploy_path), res.name)
-        if law_path is not None and "law" in msg:
-            raise SpecError(f"an uploaded law cannot run in this build (its controller does not take "
-                            f"law = {{ file = … }} yet): {msg}") from None
-        raise SpecError(msg) from None
+        raise SpecError(str(e).replace(str(res.deploy_path), res.name)) from None
     scen = loaded.scenarios[res.rig]
     _points(spec, cfg, scen.duration_s)
     if scen.duration_s > cfg.limits.max_duration_s:

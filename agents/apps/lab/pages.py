@@ -10,7 +10,7 @@ from pathlib import Path
 from agents.apps.lab.runner import exp_dir
 from agents.apps.lab.service import Lab, Refused, Who
 from agents.apps.results.report import PLATEAU_COLS, RUN_COLS, fmt
-from agents.kernels.laws import LAWS
+from agents.kernels.laws import get as law_of, names as law_names
 
 #: Figures of ``twotank report``, in the order the page shows them (then the disturbances').
 FIGURES = ("fig_levels.svg", "fig_pump.svg", "fig_error.svg")
@@ -40,7 +40,7 @@ def experiments(lab: Lab, who: Who) -> dict:
                        "maintenance": down.get(name), "queued": n, "mine": ids,
                        "running": [r if who.instructor or r["user"] == who.name else {**r, "user": "another user"}
                                    for r in active if r["target"] == name]})
-    laws = {n: sorted(set(LAWS[n].gains.__struct_fields__) - {"law"}) for n in lab.cfg.laws if n in LAWS}
+    laws = {n: sorted(set(law_of(n).gains.__struct_fields__) - {"law"}) for n in lab.cfg.laws if n in law_names()}
     return {"mine": mine, "queues": queues, "laws": laws, "scenarios": lab.cfg.scenarios, "when": when,
             "targets": lab.targets, "limits": lab.cfg.limits}
 

@@ -36,8 +36,9 @@ from agents.core.limits import PUMP_MAX_V
 from agents.bus.deploy import load_deploy
 from agents.loop.simulate import simulate
 
-#: What a law module must define (LawSpec's callables; agents/kernels/laws/__init__.py).
-LAW_NAMES = ("prepare", "init", "step")
+#: What a law file must define (agents.kernels.laws.as_spec: GAINS, prepare, init, step, INTERNALS;
+#: lower-case gains / internals on a class).
+LAW_NAMES = (("GAINS", "gains"), ("prepare",), ("init",), ("step",), ("INTERNALS", "internals"))
 CHECK_TIMEOUT_S = 60.0  #: wall time of one ``twotank law check`` at most, s
 CHECK_CPU_S, CHECK_MEMORY_MB = 60, 2048  #: its CPU time and address space limits
 SATURATED_SHARE_MAX = 0.5  #: share of the run the stand-in gate lets the pump sit at 0 V or at its top
@@ -110,14 +111,23 @@ def _static_check(source: bytes) -> LawReport:
         checks.append(("python", False, f"not Python: {e.msg} (line {e.lineno})"))
         return LawReport(False, checks, False, "static stand-in")
     checks.append(("python", True, "parses"))
-    defined = {n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
-    defined |= {m.name for n in tree.body if isinstance(n, ast.ClassDef) for m in n.body
-                if isinstance(m, (ast.FunctionDef, ast.AsyncFunctionDef))}
-    missing = [n for n in LAW_NAMES if n not in defined]
+    bodies = [tree.body] + [n.body for n in tree.body if isinstance(n, ast.ClassDef)]  # the module, its classes
+    defined = {n for body in bodies for n in _names(body)}
+    missing = [alts[0] for alts in LAW_NAMES if not set(alts) & defined]
     checks.append(("law contract", not missing,
-                   "defines prepare, init and step" if not missing else
-                   f"not a law: it defines no {', '.join(missing)} (a law has prepare, init and step; docs/laws.md)"))
+                   "defines GAINS, prepare, init, step and INTERNALS" if not missing else
+                   f"not a law: it defines no {', '.join(missing)} (a law has GAINS, prepare, init, step and "
+                   f"INTERNALS; docs/laws.md)"))
     return LawReport(not missing, checks, False, "static stand-in")
+
+
+def _names(body: list) -> set[str]:
+    """The names a module's (or a class's) statements define: functions, classes, assignments."""
+    out = {n.name for n in body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))}
+    for n in body:
+        targets = n.targets if isinstance(n, ast.Assign) else [n.target] if isinstance(n, ast.AnnAssign) else []
+        out |= {t.id for t in targets if isinstance(t, ast.Name)}
+    return out
 
 
 def check_law(path: str | Path) -> LawReport:
