@@ -97,8 +97,8 @@ SYSTEMD_VERIFY = shutil.which("systemd-analyze")
 
 @pytest.mark.skipif(SYSTEMD_VERIFY is None and os.environ.get("CI") != "true", reason="no systemd-analyze here")
 def test_systemd_units_verify_and_the_template_splits_kind_name_rig(tmp_path):
-    """The units as shipped, with the install paths pointed at this checkout (what the install
-    comment tells a lab to adapt), pass ``systemd-analyze verify``; the template's ExecStart runs
+    """The units as shipped (router, agent template, lab service), with the install paths pointed at
+    this checkout (what the install comments tell a lab to adapt), pass ``systemd-analyze verify``; the template's ExecStart runs
     ``twotank agent KIND --config DEPLOY --name NAME --rig RIG`` for instance KIND-NAME-RIG."""
     venv = Path(sys.executable).parent.parent
     units = {}
@@ -108,7 +108,7 @@ def test_systemd_units_verify_and_the_template_splits_kind_name_rig(tmp_path):
         dst = tmp_path / f"twotank-{src.name}"
         dst.write_text(text)
         units[src.name] = dst
-    assert set(units) == {"agent@.service", "router.service"}
+    assert set(units) == {"agent@.service", "lab.service", "router.service"}
     r = subprocess.run([SYSTEMD_VERIFY or "systemd-analyze", "verify", *map(str, units.values())],
                        capture_output=True, text=True)
     assert r.returncode == 0 and not r.stderr.strip(), r.stderr
