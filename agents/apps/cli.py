@@ -30,6 +30,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "sweep": ("agents.apps.sweep.app:cli", "Monte-Carlo / grid sweeps of laws over uncertain plants, on the batch kernel"),
     "tune": ("agents.apps.sweep.tune:cli", "tune a law's gains for a robust objective over a sample of plants"),
     "lab": ("agents.apps.lab.cli:cli", "the shared remote lab: accounts, queue, live view and results in the browser"),
+    "law": ("agents.apps.law:cli", "your own law: law new NAME writes a starting file, law check FILE runs the contract"),
 }
 
 #: Verbs whose process is one of the lab's (the launcher, an agent): one OpenBLAS thread unless the

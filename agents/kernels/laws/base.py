@@ -7,6 +7,8 @@ Pure: msgspec, math and the core's pump limits only.
 from __future__ import annotations
 
 import math
+import traceback
+from pathlib import Path
 from typing import Callable, NamedTuple
 
 import msgspec
@@ -25,6 +27,27 @@ class LawSpec(NamedTuple):
     step: Callable               # step(sample, reference, state, P) -> (u, new_state, internals)
     internals: tuple[str, ...]   # the keys of the internals dict
     bumpless: Callable | None = None  # bumpless(P, sample, reference, u_target V) -> state (None: stateless)
+
+
+def error_line(exc: BaseException) -> str:
+    """The last line of ``exc``'s traceback ("ZeroDivisionError: float division by zero") and where
+    it was raised, the innermost frame ("(my_pi.py, line 42, in step)"): what a law error event,
+    ``simulate``'s message and ``twotank law check`` say of a law that raised."""
+    last = traceback.format_exception_only(type(exc), exc)[-1].strip()
+    frames = traceback.extract_tb(exc.__traceback__)
+    if not frames:
+        return last
+    f = frames[-1]
+    return f"{last} ({Path(f.filename).name}, line {f.lineno}, in {f.name})"
+
+
+class LawError(RuntimeError):
+    """A law raised during a run (its ``step``, ``init`` or ``bumpless``): which law, at which
+    sample (``seq``, ``t_s`` s), and the traceback's last line with where it was raised."""
+
+    def __init__(self, law: str, seq: int, t_s: float, line: str):
+        super().__init__(f"law {law!r} raised at sample {seq} (t = {t_s:g} s): {line}")
+        self.law, self.seq, self.t_s, self.line = law, seq, t_s, line
 
 
 class LawGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
