@@ -64,6 +64,7 @@ import numpy as np
 import agents.kernels.laws as registry
 from agents.core.config import ConfigError, read_toml
 from agents.core.limits import PUMP_MAX_V, PUMP_MIN_V, SafetyLimits
+from agents.kernels.laws.base import LawError, first_state, guarded
 from agents.loop.step import step as closed_step
 from agents.kernels.metrics import MetricsBatch, MetricsKernel
 from agents.kernels.plant import model as plant_model
@@ -216,7 +217,8 @@ def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True, safety: Safet
     registry's LawConfig structs), on plain floats, in the documented step order, through the
     plant side's safety kernel with the limits ``safety`` (a deploy file's ``[safety]``; default
     its defaults): the step of :mod:`agents.loop.step`, which the lock-step plant agent runs too.
-    Metrics are those of the voltage applied (as the metrics agent computes them)."""
+    Metrics are those of the voltage applied (as the metrics agent computes them). A law that
+    raises: :class:`agents.kernels.laws.base.LawError` naming the law and the sample."""
     spec = law_spec(law_cfg)
     sch = schedule(scenario)
     n, ts, sub = scenario.n_samples, float(scenario.ts_s), int(scenario.substeps)
@@ -237,9 +239,10 @@ def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True, safety: Safet
     guard = Safety(rules_of(safety or SafetyLimits(), ts))
 
     # The loop: every name it uses is a local (no global or attribute lookups but the slots).
-    law_step, one_step = spec.step, closed_step
+    # A law that raises: LawError naming it and the sample (guarded).
+    law_step, one_step = guarded(spec.name, spec.step), closed_step
     t0 = time.perf_counter()
-    state = spec.init(P, smp)
+    state = first_state(spec, P, smp)
     for k in range(n):
         tk = T[k]
         smp.t = tk
@@ -613,16 +616,22 @@ def run_comparison(scenario: Scenario, laws: Sequence[Any], out_dir: str | Path 
                    *, log=print) -> tuple[Path | None, dict[str, Any], list[RunResult]]:
     """Simulate ``scenario`` under each law (a registered name or a LawSpec; its scenario gains),
     write DIR/summary.json and one DIR/<rig>.npz per run (when ``out_dir`` is not None); return
-    (dir, summary document, results)."""
+    (dir, summary document, results). A law that raises (:class:`LawError`): its run's entry has
+    ``status`` "law_error" and the ``error``, no trace, and the other laws still run."""
     results, entries = [], []
     for law in laws:
         name = law.name if isinstance(law, registry.LawSpec) else law
         t0 = time.perf_counter()
-        res = simulate(scenario, scenario.gains(law))
+        try:
+            res = simulate(scenario, scenario.gains(law))
+        except LawError as e:
+            entries.append(build_run_entry(name, name, e.h1_cm, e.h2_cm, {}, status="law_error", error=str(e),
+                                           wall_s=time.perf_counter() - t0))
+            continue
         wall = time.perf_counter() - t0
         results.append(res)
         entries.append(build_run_entry(name, name, res.final_h1, res.final_h2, res.metrics,
-                                       wall_s=wall, loop_real_time_factor=res.real_time_factor))
+                                       wall_s=wall, loop_real_time_factor=res.real_time_factor, status="completed"))
     summary = {"scenario": scenario.name, "runs": entries}
     out = None
     if out_dir is not None:
@@ -685,5 +694,8 @@ def cli(argv: list[str]) -> int:
     for res in results:
         print(f"{res.law}: {res.t[-1]:g} s simulated, loop {res.wall_s * 1e3:.1f} ms "
               f"({res.real_time_factor:,.0f}x real time)")
-    print(f"wrote {out / 'summary.json'} and {', '.join(f'{r.law}.npz' for r in results)} in {out}")
-    return 0
+    failed = [r for r in summary["runs"] if r.get("status") == "law_error"]
+    for r in failed:
+        print(f"twotank simulate: error: {r['error']}: status law_error, no trace", file=sys.stderr)
+    print(f"wrote {out / 'summary.json'}{''.join(f', {r.law}.npz' for r in results)} in {out}")
+    return 1 if failed else 0

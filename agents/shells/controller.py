@@ -12,6 +12,13 @@ scheduler publishes references a window ahead, so the answer is immediate (only 
 for its reference). ``pump`` k goes out first (it is on the plant's critical path, sent
 ``express``), the ``controller`` internals after it.
 
+A law that raises (its ``step``, ``init`` or ``bumpless``: a user's file as much as a built-in
+law) is caught at the sample it raised at: the event ``controller.law_error`` (severity error,
+the traceback's last line and where in the law, ``data``: law, seq, error) goes out, the full
+traceback to the agent's log, and from then on no pump command is sent (the law's state is
+undefined once it raised): the plant side's watchdog stops the pump within ``watchdog_periods``,
+and ``twotank run`` ends the run with status ``law_error`` and its recordings.
+
 Bumpless restart: a controller whose first sample is not 0 (restarted mid-run) initialises a law
 with state (``LawSpec.bumpless``: ibc, pid) so that its first output is the plant's last valid
 command (``Levels.u_cmd_last``), not the output of a zeroed integrator.
@@ -30,7 +37,10 @@ from typing import Any, Literal
 
 import msgspec
 
+import traceback
+
 from agents.kernels.laws import LawFile, label, resolve as resolve_law, spec_of
+from agents.kernels.laws.base import error_line
 from agents.kernels.plant.model import coefficients
 from agents.bus.agent import Agent
 from agents.bus.registry import AgentKind
@@ -79,6 +89,7 @@ class LawShell:
         self.gains = gains
         self.state = None
         self.last_ref = None
+        self.failed = False  # the law raised: no command is sent any more
         self._step, self._name, self._law = self.spec.step, agent.name, self.spec.name
         self._pump = self._ctrl = None
 
@@ -92,17 +103,34 @@ class LawShell:
 
     def answer(self, lv: Levels, ref: Reference) -> None:
         """Levels k with reference k: a parameter set queued applies from here, the law steps,
-        ``pump`` k goes out (first), then the ``controller`` internals."""
+        ``pump`` k goes out (first), then the ``controller`` internals. A law that raises: no
+        command, now or later (:meth:`law_error`)."""
         k = lv.seq
         self.agent.take_params(k, lv.t)  # a set queued applies from this sample on (on_gains)
-        if self.state is None:
-            self.start(lv, ref)
-        u, self.state, internals = self._step(lv, ref, self.state, self.P)
-        u = float(u)
+        if self.failed:
+            return
+        try:
+            if self.state is None:
+                self.start(lv, ref)
+            u, state, internals = self._step(lv, ref, self.state, self.P)
+            u = float(u)
+            internals = {key: float(v) for key, v in internals.items()}
+        except Exception as e:  # noqa: BLE001 (the law's code, a user's file: whatever it raises)
+            self.law_error(lv, e)
+            return
+        self.state = state
         self._pump.put(encode(Pump(t=lv.t, seq=k, u=u, source=self._name)))
-        self._ctrl.put(encode(Controller(t=lv.t, seq=k, law=self._law, u=u,
-                                         internals={key: float(v) for key, v in internals.items()})))
+        self._ctrl.put(encode(Controller(t=lv.t, seq=k, law=self._law, u=u, internals=internals)))
         self.last_ref = ref
+
+    def law_error(self, lv: Levels, e: Exception) -> None:
+        """The law raised at sample ``lv``: the event, the traceback in the log; no command from now on."""
+        self.failed = True
+        line = error_line(e)
+        self.agent.log.error("law %s raised at sample %d:\n%s", self._law, lv.seq, "".join(traceback.format_exception(e)))
+        self.agent.event("controller.law_error", f"law {self._law} raised at sample {lv.seq} (t = {lv.t:g} s): {line}; "
+                         f"no pump command from now on (the plant side's watchdog stops the pump)", severity="error",
+                         seq=lv.seq, t=lv.t, data={"law": self._law, "seq": lv.seq, "error": line})
 
     def start(self, lv: Levels, ref: Reference) -> None:
         """The law's state at the first sample answered; started mid-run (k > 0), a law with

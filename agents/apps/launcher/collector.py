@@ -71,6 +71,7 @@ class Collector:
         self._lost: set[Key] = set()
         self.linked = lambda: True  #: whether the session reaches its router (set by listen)
         self.events_seen = SeenOnce()  #: an event sent again after a router outage is kept once
+        self.law_errors: list[tuple[str, Any]] = []  #: (rig, Event) of each ``controller.law_error``, in order
         self._levels, self._metrics, self._events = Decoder("levels"), Decoder("metrics"), Decoder("events")
 
     def listen(self, session: zenoh.Session, rigs: list[str], batched: bool = False,
@@ -154,13 +155,15 @@ class Collector:
                     self.final_metrics[rig] = b
         elif stream == "events":
             for b in got:
-                if b"recorder.finished" in b:
+                if b"recorder.finished" in b or b"controller.law_error" in b:
                     try:
                         ev = self._events.decode(b)
                     except BadMessage:
                         continue
                     if ev.kind == "recorder.finished":
                         self.finished.add((rig, ev.source))
+                    elif ev.kind == "controller.law_error":
+                        self.law_errors.append((rig, ev))
 
     def on_alive(self, sample) -> None:
         """The liveliness subscriber's callback: a token up or gone (``twotank/<rig>/alive/<name>``),

@@ -253,7 +253,10 @@ def write_outputs(loaded: Loaded, col: Collector, out: Path, status: str, wall: 
         entries.append(entry)
     files = recording_files(out, since)
     warn_if_incomplete(out, files)
+    law_errors = [{"rig": rig, "agent": ev.source, "seq": ev.seq, "t_s": ev.t, "message": ev.message, **ev.data}
+                  for rig, ev in rig_events(col, "controller.law_error")]
     write_run_summary(loaded, out, entries, status, {
+        **({"law_errors": law_errors} if law_errors else {}),
         "captured": captured, "recording": {"files": files, "complete": all(files.values())},
         "events": event_counts(col.events), "trace_dropped": col.dropped,
         **({"manifest": with_firmware(manifest, firmware_of(rig_events(col, "serial.connected")))}

@@ -2,7 +2,9 @@
 watches the run to its end (every plant's last sample, every metrics agent's final figures), and
 ends it early, by raising :class:`RunEnded` with the exit code and the ``status`` summary.json
 gives, on Ctrl-C / SIGTERM ("interrupted"), an agent lost ("aborted: controller lost at t = 12.3 s"),
-an agent that never comes up, or a stall ("aborted: stalled at t = …").
+an agent that never comes up, a stall ("aborted: stalled at t = …"), or a controller's law that
+raised (the event ``controller.law_error``: "law_error", once the plant side has had
+``grace_s`` to stop the pump and say so).
 
 An agent whose deploy table says ``restart = "on-failure"`` is restarted after a death with a
 non-zero exit code (kill -9 included), up to MAX_RESTARTS times with a doubling backoff from
@@ -43,6 +45,8 @@ POLL_S = 0.05  #: the watch loop's period (drain the trace, check tokens and pro
 #: agents still hold their tokens is stalled (a frozen plant or rig bridge): the run is aborted,
 #: its outputs written (the deploy file's ``stall_s`` overrides it).
 STALL_REALTIME_S, STALL_REALTIME_SAMPLES = 10.0, 20
+#: The status of a run ended by a law that raised (the controller's ``controller.law_error``).
+LAW_ERROR = "law_error"
 
 
 class RunEnded(Exception):
@@ -165,6 +169,7 @@ class Supervisor:
             self._restart_due(now)
             self._check_dead()
             self.col.drain()
+            self._check_law_error()
             if end.done():
                 return
             time.sleep(POLL_S)
@@ -256,6 +261,16 @@ class Supervisor:
         after = f" after {time.monotonic() - since:.1f} s" if since is not None else ""
         say(f"twotank run: agent {key[0]}/{key[1]} (host {host_of(self.entries[key])!r}) is back{after} "
             f"(liveliness token up)")
+
+    def _check_law_error(self) -> None:
+        """A controller's law raised: its commands stopped, the plant side's watchdog stops the
+        pump; after ``grace_s`` (the stop and its events recorded) the run ends with ``law_error``."""
+        if not self.col.law_errors:
+            return
+        rig, ev = self.col.law_errors[0]
+        say(f"\ntwotank run: rig {rig}: {ev.source}: {ev.message}; stopping everything (status {LAW_ERROR})")
+        time.sleep(self.grace_s)
+        raise RunEnded(1, LAW_ERROR)
 
     def _schedule_restarts(self, now: float) -> None:
         """restart = "on-failure": a failed agent is taken out and comes back after its backoff."""

@@ -43,11 +43,31 @@ def error_line(exc: BaseException) -> str:
 
 class LawError(RuntimeError):
     """A law raised during a run (its ``step``, ``init`` or ``bumpless``): which law, at which
-    sample (``seq``, ``t_s`` s), and the traceback's last line with where it was raised."""
+    sample (``seq``, ``t_s`` s), the traceback's last line with where it was raised, and the
+    levels the law was given then (``h1_cm``, ``h2_cm``: floats, or a batch's arrays)."""
 
-    def __init__(self, law: str, seq: int, t_s: float, line: str):
+    def __init__(self, law: str, seq: int, t_s: float, line: str, h1_cm=math.nan, h2_cm=math.nan):
         super().__init__(f"law {law!r} raised at sample {seq} (t = {t_s:g} s): {line}")
-        self.law, self.seq, self.t_s, self.line = law, seq, t_s, line
+        self.law, self.seq, self.t_s, self.line, self.h1_cm, self.h2_cm = law, seq, t_s, line, h1_cm, h2_cm
+
+
+def guarded(name: str, step: Callable) -> Callable:
+    """``step`` (a law's) raising :class:`LawError` (naming law ``name``, the sample and the error's
+    last line) instead of whatever the law raised: how a run says which law failed, and where."""
+    def law_step(sample, reference, state, P):
+        try:
+            return step(sample, reference, state, P)
+        except Exception as e:  # noqa: BLE001 (the law's code: whatever it raises)
+            raise LawError(name, sample.seq, sample.t, error_line(e), sample.h1, sample.h2) from e
+    return law_step
+
+
+def first_state(spec: "LawSpec", P, sample):
+    """``spec.init(P, sample)``, raising :class:`LawError` (at ``sample``) if the law's init raises."""
+    try:
+        return spec.init(P, sample)
+    except Exception as e:  # noqa: BLE001 (the law's code)
+        raise LawError(spec.name, sample.seq, sample.t, error_line(e), sample.h1, sample.h2) from e
 
 
 class LawGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
