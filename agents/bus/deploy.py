@@ -45,7 +45,7 @@ import msgspec
 from msgspec import Meta
 
 from agents.core.config import ConfigError, FileRef, apply_overrides, decode, include_file, read_toml_ref
-from agents.core.limits import SafetyLimits
+from agents.core.limits import GateLimits, SafetyLimits
 from agents.bus.registry import AgentKind, kinds, lookup
 from twotank_msgs.codec import MAX_BATCH_ITEMS
 from twotank_msgs.keys import check_name
@@ -171,7 +171,9 @@ class Deploy(msgspec.Struct, **_Cfg):
     deploy file. ``mode``: lockstep (simulation only, deterministic) or realtime (wall clock).
     ``stall_s``: ``twotank run`` aborts a run whose clock has not moved for this long (s) while its
     agents still hold their tokens (a frozen plant or rig bridge); unset: 3 × lockstep.timeout_s +
-    10 s in lock-step, max(10 s, 20 Ts) in realtime."""
+    10 s in lock-step, max(10 s, 20 Ts) in realtime. ``gate``: the safety gate's plants and
+    criteria (:class:`agents.core.limits.GateLimits`), for a rig whose plant side is hardware or
+    the board simulator."""
 
     scenario: str
     rigs: list[RigConfig]
@@ -182,6 +184,7 @@ class Deploy(msgspec.Struct, **_Cfg):
     router: RouterConfig = RouterConfig()
     lockstep: LockstepConfig = LockstepConfig()
     safety: SafetyLimits = SafetyLimits()
+    gate: GateLimits = GateLimits()
 
     def __post_init__(self):
         if not self.rigs:

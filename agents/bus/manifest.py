@@ -23,7 +23,10 @@ firmware ("none" for a simulated rig, null until the board's hello, else "MAJOR.
 calibration (rig file path, sha256, per-sensor gains/offsets; null for a simulated rig),
 model_file / plant_file (path + sha256, or null for a preset), controllers [{agent, law, gains,
 law_file (path + sha256 of a law file, or null for a registered law)}]}];
-``hosts`` {written_by, agents: {"rig/name": host}}.
+``hosts`` {written_by, agents: {"rig/name": host}}; ``gate`` (the safety gate, or null) {mode ("on",
+or "off": ``--gate off``), state ("passed", "refused", "off", "not needed"), rigs (those gated),
+criteria (the deploy file's ``[gate]``), verdict (null when none ran, else {passed, reasons,
+figures, gate})}.
 """
 
 from __future__ import annotations
@@ -168,11 +171,12 @@ def _hosts(loaded, here: str, host: str | None) -> dict[str, Any]:
 
 def build_manifest(loaded, *, overrides: Iterable[str] = (), operator: str = "", notes: Iterable[str] = (),
                    started: float | None = None, command: list[str] | None = None,
-                   host: str | None = None) -> dict[str, Any]:
+                   host: str | None = None, gate: dict[str, Any] | None = None) -> dict[str, Any]:
     """The manifest of a run of ``loaded`` (an :class:`agents.bus.deploy.Loaded`) with the
     ``--set`` ``overrides``, by ``operator`` with ``notes``, started at ``started`` (Unix s;
     default now); ``host``: the ``twotank run --host`` of a lab across hosts (None: every agent
-    here). JSON-ready builtins (see the module docstring for every field)."""
+    here); ``gate``: the safety gate's entry (mode, state, criteria, verdict), None when no gate
+    was considered. JSON-ready builtins (see the module docstring for every field)."""
     started = float(started) if started is not None else _now()
     here = socket.gethostname()
     files: dict[str, dict] = {}
@@ -188,7 +192,7 @@ def build_manifest(loaded, *, overrides: Iterable[str] = (), operator: str = "",
             "operator": {"name": operator or UNKNOWN, "notes": [str(n) for n in notes]},
             "command": list(command) if command is not None else None,
             "overrides": list(overrides), "mode": loaded.deploy.mode, "deploy": _ref(dep),
-            "files": list(files.values()), "rigs": rigs, "hosts": _hosts(loaded, here, host)}
+            "files": list(files.values()), "rigs": rigs, "hosts": _hosts(loaded, here, host), "gate": gate}
 
 
 def _now() -> float:
@@ -299,6 +303,12 @@ def format_lines(manifest: dict[str, Any]) -> list[str]:
             lines.append(f"  {c['agent']}: {c['law']} {json.dumps(c['gains'], sort_keys=True)}")
             if c.get("law_file"):
                 lines.append(f"  {c['agent']}: law file {_path_hash(c['law_file'])}")
+    g = manifest.get("gate")
+    if isinstance(g, dict):
+        v = g.get("verdict") or {}
+        lines.append(f"safety gate {g.get('state')}" + (f": {v.get('gate')}" if v.get("gate") else "")
+                     + ("" if g.get("mode") != "off" else " (--gate off: not run)"))
+        lines += [f"  gate: {r}" for r in v.get("reasons", [])]
     for n in manifest.get("operator", {}).get("notes", []):
         lines.append(f"note: {n}")
     return lines

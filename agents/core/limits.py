@@ -43,3 +43,38 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         if not self.overflow_release_cm <= self.overflow_cm:
             raise ValueError(f"safety: overflow_release_cm ({self.overflow_release_cm}) must be <= "
                              f"overflow_cm ({self.overflow_cm})")
+
+
+class GateLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The safety gate's plants and criteria: the deploy file's ``[gate]`` (see
+    :mod:`agents.loop.gate`). Before a run whose plant side is hardware or the board simulator,
+    the law runs on ``plants`` plants sampled around the rig's model; the run is refused if any of
+    them trips the overflow interlock, or on any of them
+
+    dry_share_max: a tank's true level sits below 0.1 cm (dry) for more than this share of the run
+      (the 16 → 8 cm descent of the paper's profile empties tank 2 for up to ~4 % of it);
+    saturated_share_max: the pump command sits at a pump limit (0 or 12 V) for more than this share;
+    tv_max_v_per_s: the command's total variation TV(u) = Σ|u[k+1] − u[k]| exceeds this many V per
+      second of run (ntsmc-smooth on the rig's sensors: ≈ 15 V/s; the printed ntsmc, which slams
+      0 ↔ 12 V: ≈ 35 V/s).
+
+    Shares and rates are of max(the run's duration, ``min_run_s``): a short run's transient — a
+    law's first climb at 12 V, its first jumps — is not held against it as if it lasted.
+
+    spread: with no identified uncertainty (a model file's), the plants are the model with Kp, s1
+      and s2 each scaled by 1 + spread·N(0, 1), truncated at ±3 spread (0.05: a 95 % interval of ±10 %).
+    noise_std_cm, quantum_cm: the sensors the plants are read through; None: the model file's
+      ``[sensors]``, else a 10-bit ADC on the rig file's calibration (quantum = gain · 5 V / 1023,
+      noise half of it).
+    seed: the draws' seed (the same deploy and seed give the same plants and verdict).
+    """
+
+    plants: Annotated[int, Meta(ge=1, le=100_000)] = 1000
+    seed: Annotated[int, Meta(ge=0, le=2**63 - 1)] = 0
+    spread: Annotated[float, Meta(ge=0.0, le=0.3)] = 0.05
+    dry_share_max: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.1
+    saturated_share_max: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.75
+    tv_max_v_per_s: Annotated[float, Meta(gt=0.0, le=1e4)] = 25.0
+    min_run_s: Annotated[float, Meta(ge=0.0, le=1e6)] = 100.0
+    noise_std_cm: Annotated[float, Meta(ge=0.0, le=10.0)] | None = None
+    quantum_cm: Annotated[float, Meta(ge=0.0, le=10.0)] | None = None

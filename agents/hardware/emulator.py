@@ -66,6 +66,7 @@ class Board:
         self.rng = random.Random(cfg.seed)
         self.adc_max = (1 << cfg.adc_bits) - 1
         self.pump_max_mv = int(round(cfg.pump_max_v * 1000))
+        self.pump_cmds = 0  #: pump command frames received since power-on (the stop line says how many)
         self.boot(now)
 
     def boot(self, now: float) -> None:
@@ -128,6 +129,7 @@ class Board:
             typ = type(f)
             self.cmd_seq = f.seq
             if typ is proto.PumpCmd:
+                self.pump_cmds += 1
                 self.pump_mv = min(f.mv, self.pump_max_mv)
                 self.tripped = False
                 self.t_cmd = now
@@ -386,7 +388,7 @@ class Emulation:
         off = f"; pump {b.pump_mv} mV" + (f", last switched off by {self.pump_off[1]} at {self.pump_off[0]:.3f}"
                                           if self.pump_off else "")
         self.log(f"emulate-rig: stopped after {b.seq} samples ({self.late_ticks} late, "
-                 f"{b.watchdog_trips} watchdog trips, {b.rx_bad} bad host frames){off}")
+                 f"{b.watchdog_trips} watchdog trips, {b.rx_bad} bad host frames, {b.pump_cmds} pump commands){off}")
 
 
 def serve(cfg: EmulatorConfig, scenario: Scenario, link: str | None, log=print, should_stop=None,

@@ -41,6 +41,10 @@ def parser() -> argparse.ArgumentParser:
                     help="who runs it, in the run's manifest (default: $USER, else the login name)")
     ap.add_argument("--note", action="append", default=[], dest="notes", metavar="TEXT",
                     help="a note for the run's manifest (what, why, what was special); repeatable")
+    ap.add_argument("--gate", choices=("on", "off"), default="on",
+                    help="the safety gate before a rig or boardsim plant side (default on: the law runs on the "
+                         "batch engine over the rig's plants first, and a failed criterion refuses the run, "
+                         "exit code 3); off: the instructor's, written into the manifest")
     return ap
 
 
@@ -66,7 +70,7 @@ def cli(argv: list[str]) -> int:
         return 2
     out = Path(args.out) if args.out else default_out_dir(Path(args.deploy).stem)
     rc = run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host, operator=args.operator,
-             notes=args.notes, command=["twotank", "run", *argv])
+             notes=args.notes, command=["twotank", "run", *argv], gate=args.gate)
     if rc == 0 and not args.no_table and (out / "summary.json").is_file():
         print(format_table(read_summary(out / "summary.json")))
     return rc

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from agents.core.config import ConfigError
+from agents.apps.launcher import gate as safety_gate
 from agents.apps.launcher.collector import Collector
 from agents.apps.launcher.guard import Guard
 from agents.apps.launcher.supervisor import RunEnded, Supervisor
@@ -127,14 +128,28 @@ def _import_outputs() -> None:
 
 
 def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = True, host: str | None = None,
-        operator: str = "", notes: list[str] | tuple[str, ...] = (), command: list[str] | None = None) -> int:
+        operator: str = "", notes: list[str] | tuple[str, ...] = (), command: list[str] | None = None,
+        gate: str = "on") -> int:
     """Run the lab of ``loaded`` (its ``--set`` ``overrides`` passed to every agent), writing into
     ``out``; ``host``: start only that host's agents, supervise all; ``operator``, ``notes``,
-    ``command``: for the run's manifest. The exit code: 0 completed, 1 aborted (an agent lost or
-    not up, a stall, the router), 2 a configuration error, 130 interrupted."""
+    ``command``: for the run's manifest; ``gate``: "on" runs the safety gate first when a rig's
+    plant side is hardware or the board simulator (:mod:`.gate`), "off" does not (the manifest
+    says so). The exit code: 0 completed, 1 aborted (an agent lost or not up, a stall, the router,
+    a law that raised: status ``law_error``), 2 a configuration error, 3 refused by the safety gate
+    (nothing started), 130 interrupted."""
     started = time.time()
-    r = Run(loaded, overrides, out, host, lambda: build_manifest(
-        loaded, overrides=overrides, operator=operator, notes=notes, started=started, command=command, host=host))
+    verdict = None
+    if gate == "on" and safety_gate.gated_rigs(loaded):
+        verdict = safety_gate.gate(loaded)
+    safety_gate.say(verdict, gate, loaded)
+    gate_entry = safety_gate.manifest_entry(loaded, gate, verdict)
+    make = lambda: build_manifest(  # noqa: E731
+        loaded, overrides=overrides, operator=operator, notes=notes, started=started, command=command, host=host,
+        gate=gate_entry)
+    if verdict is not None and not verdict.passed:
+        refuse(loaded, Path(out).resolve(), make(), gate_entry)
+        return safety_gate.REFUSED_RC
+    r = Run(loaded, overrides, out, host, make)
     old = {s: signal.signal(s, lambda *_: r.stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     status, rc = "aborted: the launcher failed", 1  # what summary.json says, whatever the end
     try:
@@ -154,3 +169,18 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
             for s, h in old.items():
                 signal.signal(s, h)
     return rc
+
+
+def refuse(loaded: Loaded, out: Path, manifest: dict, gate_entry: dict) -> None:
+    """A run the safety gate refused: ``out/manifest.json`` and ``out/summary.json`` (status
+    "refused by the safety gate", no runs, the verdict in ``gate`` and in the manifest); nothing
+    was started, nothing else is written."""
+    from agents.apps.launcher.outputs import write_run_summary  # 0.2 s of imports off the start-up (go())
+    out.mkdir(parents=True, exist_ok=True)
+    write_manifest(out / "manifest.json", manifest)
+    write_run_summary(loaded, out, [], REFUSED, {"gate": gate_entry, "manifest": manifest})
+    print(f"twotank run: {REFUSED}; wrote {out / 'summary.json'} and manifest.json (the verdict)", file=sys.stderr)
+
+
+#: The status of a run the safety gate refused.
+REFUSED = "refused by the safety gate"

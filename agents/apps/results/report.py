@@ -101,6 +101,28 @@ def manifest_lines(summary: dict) -> list[str]:
     return lines + ["", "The files themselves are embedded in summary.json (manifest.files[].content)."]
 
 
+def gate_lines(summary: dict) -> list[str]:
+    """The safety gate's section (:mod:`agents.apps.launcher.gate`): its state, what it ran, one
+    line per failed criterion, its figures; [] when the run's manifest has no gate (a simulated
+    deploy, an older run)."""
+    man = summary.get("manifest")
+    g = man.get("gate") if isinstance(man, dict) else None
+    if not isinstance(g, dict) or g.get("state") == "not needed":
+        return []
+    v = g.get("verdict") or {}
+    lines = ["## Safety gate", "", f"**{g.get('state')}**" + (f": {v['gate']}" if v.get("gate") else "")]
+    if g.get("mode") == "off":
+        lines[-1] += " (`--gate off`: the law went to the hardware unchecked)"
+    lines += [""] + [f"- {r}" for r in v.get("reasons", [])] + ([""] if v.get("reasons") else [])
+    figs = v.get("figures") or {}
+    if figs:
+        lines += _table(["figure", "value"], [[k, x] for k, x in figs.items()])
+    crit = g.get("criteria") or {}
+    if crit:
+        lines += ["", "Criteria ([gate] of the deploy file): " + ", ".join(f"{k} = {x}" for k, x in crit.items())]
+    return lines
+
+
 def load_traces(d: Path, summary: dict) -> dict[str, dict[str, np.ndarray]]:
     """rig → its trace arrays (runs whose DIR/<rig>.npz is missing are left out)."""
     out = {}
@@ -293,10 +315,13 @@ def report_dir(d: Path, with_figures: bool = True, formats: tuple[str, ...] = FI
     summary = json.loads(sp.read_text())
     tab = tables(summary, level=2)
     lines = [f"# {summary.get('scenario', d.name)} — {d.name}", ""]
-    meta = {k: summary[k] for k in ("duration_s", "ts_s", "mode", "source", "deploy") if k in summary}
+    meta = {k: summary[k] for k in ("status", "duration_s", "ts_s", "mode", "source", "deploy") if k in summary}
     if meta:
         lines += [", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in meta.items()), ""]
-    lines += tab
+    lines += tab if summary.get("runs") else [f"No run: {summary.get('status', 'nothing was run')}."]
+    gl = gate_lines(summary)
+    if gl:
+        lines += [""] + gl
     man = manifest_lines(summary)
     if man:
         lines += [""] + man

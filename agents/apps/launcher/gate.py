@@ -1,0 +1,133 @@
+"""The safety gate before the hardware: ``twotank run`` (and the lab service) runs it before a run
+whose plant side is real hardware or the board simulator, and refuses to start the run if it fails.
+
+:func:`gate` takes a loaded deploy file and returns a :class:`agents.loop.gate.Verdict`. Each rig
+with an agent of kind ``rig`` or ``boardsim`` (:data:`GATED_KINDS`) is gated: its controller's
+law (a registered one or a user's file, with the rig's gains) runs on the batch engine over
+``[gate] plants`` plants (:mod:`agents.loop.gate`) under the rig's scenario (profile,
+disturbances, Ts, duration, with the run's ``--set`` overrides) and the deploy file's ``[safety]``:
+
+- the plants: the rig's model — the model file the deploy names (``[[rigs]] model``, or the
+  scenario's ``model.file``), else the scenario's plant — with the default spread ``[gate]
+  spread`` on Kp, s1 and s2 (the model file's identified uncertainty takes its place once model
+  files carry one);
+- the sensors: ``[gate] noise_std_cm`` / ``quantum_cm`` when given, else a 10-bit ADC on a 5 V
+  reference over the rig file's tank-1 calibration (quantum = gain·5 V/1023, the Mega's; noise
+  half a quantum), else the paper's calibration.
+
+:func:`manifest_entry` is what the run's manifest (and so summary.json and ``twotank report``)
+records: ``mode`` ("on" / "off": ``--gate off``, the instructor's), ``state`` ("passed",
+"refused", "off", "not needed": no hardware plant side), and the verdict.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import TYPE_CHECKING, Any
+
+import msgspec
+
+from agents.bus.deploy import Loaded
+from agents.hardware.calibration import ADC_MAX, VREF_V, Calibration
+
+if TYPE_CHECKING:
+    from agents.loop.gate import Plants, Verdict
+
+#: The agent kinds whose presence on a rig means hardware (or the board simulator) behind the pump.
+GATED_KINDS = ("rig", "boardsim")
+#: The exit code of a run the gate refused (nothing was started).
+REFUSED_RC = 3
+
+
+def gated_rigs(loaded: Loaded) -> list[str]:
+    """The rigs of ``loaded`` whose plant side is hardware or the board simulator."""
+    return [r.name for r in loaded.deploy.rigs if any(a.kind in GATED_KINDS for a in loaded.rig_agents(r.name))]
+
+
+def rig_sensors(loaded: Loaded, rig: str) -> tuple[float, float]:
+    """(noise std, quantum), cm, of ``rig``'s level sensors as the gate reads its plants (module docstring)."""
+    cfg = loaded.deploy.gate
+    cal = Calibration()
+    for a in loaded.rig_agents(rig):
+        ref = next((f for f in a.files if "calibration" in f.facts), None)
+        if ref is not None:
+            cal = msgspec.convert(ref.facts["calibration"], Calibration)
+            break
+    quantum = cal.h1.gain_cm_per_v * VREF_V / ADC_MAX if cfg.quantum_cm is None else cfg.quantum_cm
+    noise = 0.5 * quantum if cfg.noise_std_cm is None else cfg.noise_std_cm
+    return noise, quantum
+
+
+def rig_plants(loaded: Loaded, rig: str) -> Plants:
+    """The plants the gate runs ``rig``'s law on: the rig's model spread (module docstring), read
+    through the rig's sensors."""
+    # lazy: the batch engine (agents.loop.batch, agents.loop.simulate: 60-80 ms of imports, python
+    # -X importtime) is imported by a gated run only, not by every twotank run's start
+    from agents.loop.gate import spread_plants, with_sensors
+    from agents.loop.scenario import resolve_plant
+
+    cfg, scen = loaded.deploy.gate, loaded.scenarios[rig]
+    model_file = scen.model.file if scen.model is not None and scen.model.file else scen.plant.file
+    centre = resolve_plant(scen.model) if scen.model is not None and scen.model.file else scen.plant_params()
+    name = f"model file {model_file}" if model_file else f"scenario {scen.name}'s plant"
+    return with_sensors(spread_plants(centre, cfg.plants, cfg.spread, cfg.seed, name=name), *rig_sensors(loaded, rig))
+
+
+def gate(loaded: Loaded) -> Verdict:
+    """The safety gate of the run of ``loaded`` (every gated rig; a deploy without one passes,
+    ``gate`` saying so). Reasons and figures are prefixed with the rig when there are several."""
+    from agents.loop.gate import Verdict, run_gate  # lazy: as in rig_plants, for a gated run only
+
+    rigs = gated_rigs(loaded)
+    if not rigs:
+        return Verdict(True, [], {}, "no rig or boardsim plant side: nothing to gate")
+    reasons, figures, what = [], {}, []
+    for rig in rigs:
+        ctrl = loaded.find_kind(rig, "controller")
+        if ctrl is None:
+            what.append(f"rig {rig}: no controller (nothing commands the pump but the plant side)")
+            continue
+        spec, gains = ctrl.config.law_gains(loaded.scenarios[rig])
+        v = run_gate(loaded.scenarios[rig], gains, rig_plants(loaded, rig), loaded.deploy.gate, loaded.deploy.safety,
+                     label=f"rig {rig}, law {spec.name} ({ctrl.config.law_label})")
+        pre = f"rig {rig}: " if len(rigs) > 1 else ""
+        reasons += [pre + r for r in v.reasons]
+        figures.update({(f"{rig}." if len(rigs) > 1 else "") + k: x for k, x in v.figures.items()})
+        what.append(v.gate)
+    return Verdict(not reasons, reasons, figures, "; ".join(what))
+
+
+def manifest_entry(loaded: Loaded, mode: str, verdict: Verdict | None) -> dict[str, Any]:
+    """The manifest's ``gate``: mode ("on" / "off"), state, the [gate] criteria, the verdict."""
+    if mode == "off":
+        state = "off" if gated_rigs(loaded) else "not needed"
+    elif verdict is None or not gated_rigs(loaded):
+        state = "not needed"
+    else:
+        state = "passed" if verdict.passed else "refused"
+    return {"mode": mode, "state": state, "rigs": gated_rigs(loaded), "criteria": msgspec.to_builtins(loaded.deploy.gate),
+            "verdict": msgspec.to_builtins(verdict) if verdict is not None else None}
+
+
+def say(verdict: Verdict | None, mode: str, loaded: Loaded) -> None:
+    """The gate's lines on stderr: what ran and its verdict, a line per failed criterion."""
+    p = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    if mode == "off":
+        if gated_rigs(loaded):
+            p("twotank run: the safety gate is OFF (--gate off): the law goes to the hardware unchecked; "
+              "the manifest says so")
+        return
+    if verdict is None or not gated_rigs(loaded):
+        return
+    took = sum(v for k, v in verdict.figures.items() if k.endswith("wall_s"))
+    if verdict.passed:
+        p(f"twotank run: safety gate passed ({verdict.gate}; {took:.1f} s)")
+        return
+    p(f"twotank run: the safety gate REFUSES this run ({verdict.gate}; {took:.1f} s):")
+    for r in verdict.reasons:
+        p(f"  - {r}")
+    p("twotank run: nothing was started. Simulate the law (twotank simulate SCENARIO -c LAW), fix it, try again; "
+      "[gate] in the deploy file sets the criteria")
+
+
+__all__ = ["GATED_KINDS", "REFUSED_RC", "gate", "gated_rigs", "manifest_entry", "rig_plants", "rig_sensors", "say"]
