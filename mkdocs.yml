@@ -33,6 +33,7 @@ nav:
       - The lab network: lab-network.md
       - The lab service: lab-service.md
       - Control laws: laws.md
+      - Write your first law: first-law.md
       - Sweeps and tuning: sweeps.md
   - Results, next to the paper's: results.md
   - Performance: performance.md

@@ -183,6 +183,7 @@ def processes_naming(text: str) -> list[str]:
     return found
 
 
+@pytest.mark.realtime  # real runs on the emulated board, on the wall clock
 def test_run_refuses_and_starts_nothing_then_bc_passes_and_runs(tmp_path):
     board = Board(tmp_path)
     try:
@@ -228,6 +229,7 @@ def test_run_refuses_and_starts_nothing_then_bc_passes_and_runs(tmp_path):
     assert pump_commands(log) > 20, log  # the same count, now that a run went through the gate
 
 
+@pytest.mark.realtime
 def test_gate_off_runs_the_refused_law_and_the_manifest_says_so(tmp_path):
     out = tmp_path / "off"
     rig = tmp_path / "rig.toml"

@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from agents.apps.law import new
 from agents.shells.recorder.recover import mcap_complete, rrd_complete
@@ -91,6 +92,7 @@ def emulated_rig(tmp_path: Path) -> Path:
     return rig
 
 
+@pytest.mark.realtime  # the emulated rig, on the wall clock
 def test_a_law_raising_on_the_emulated_rig_stops_the_pump_and_ends_the_run_with_law_error(tmp_path):
     raiser(tmp_path)
     deploy = tmp_path / "my-rig.toml"

@@ -322,7 +322,7 @@ def _same(fl: Run, ar: Run, grid: Grid, n_state: int) -> Check:
                 if not _close(float(x), float(y[i])):
                     return Check("floats = arrays", False, f"state[{j}] = {_num(x)} on floats, {_num(y[i])} on "
                                                            f"arrays at {grid.where(i, k)}")
-    return Check("floats = arrays", True, f"u and the state ({n_state} numbers) agree at {STEPS} samples of each of "
+    return Check("floats = arrays", True, f"u and the state ({n_state} number{'s' if n_state != 1 else ''}) agree at {STEPS} samples of each of "
                                           f"{grid.b} grid points")
 
 
