@@ -26,7 +26,7 @@ from pathlib import Path
 import msgspec
 import pytest
 
-from agents.apps.launcher.gate import gate, gated_rigs, manifest_entry, rig_sensors
+from agents.apps.launcher.gate import gate, gated_rigs, manifest_entry, rig_plants, rig_sensors
 from agents.apps.law import new
 from agents.bus.deploy import load_deploy
 from agents.core.config import ConfigError
@@ -245,3 +245,15 @@ def test_gate_off_runs_the_refused_law_and_the_manifest_says_so(tmp_path):
     man = json.loads((out / "manifest.json").read_text())
     assert man["gate"]["mode"] == "off" and man["gate"]["state"] == "off" and man["gate"]["verdict"] is None
     assert "--gate" in man["command"] and "off" in man["command"]
+
+
+def test_the_plants_centre_on_the_model_file_the_deploy_names(tmp_path):
+    model = tmp_path / "identified.toml"
+    model.write_text('description = "an identified rig"\npreset = "paper-fit"\nKp_scale = 0.9\ns1_scale = 1.1\n')
+    loaded = load_deploy(DEPLOY, [f"rigs.0.model={model}", "gate.plants=50"])
+    plants = rig_plants(loaded, "nominal")
+    kp, s1 = plants.cols["plant"]["Kp_scale"], plants.cols["plant"]["s1_scale"]
+    assert kp[0] == 0.9 and s1[0] == 1.1 and 0.75 < kp.min() and kp.max() < 1.05
+    assert f"model file {model}" in plants.source
+    v = gate(loaded)
+    assert f"model file {model}" in v.gate
