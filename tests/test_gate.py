@@ -257,3 +257,10 @@ def test_the_plants_centre_on_the_model_file_the_deploy_names(tmp_path):
     assert f"model file {model}" in plants.source
     v = gate(loaded)
     assert f"model file {model}" in v.gate
+
+
+def test_the_verdict_does_not_depend_on_the_workers():
+    one = gate(load_deploy(DEPLOY, OVERFLOW + ["gate.plants=30"]))
+    two = gate(load_deploy(DEPLOY, OVERFLOW + ["gate.plants=30", "gate.workers=2"]))
+    assert one.reasons == two.reasons and one.reasons
+    assert {k: v for k, v in one.figures.items() if k != "wall_s"} == {k: v for k, v in two.figures.items() if k != "wall_s"}

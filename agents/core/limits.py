@@ -67,6 +67,8 @@ class GateLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
       ``[sensors]``, else a 10-bit ADC on the rig file's calibration (quantum = gain · 5 V / 1023,
       noise half of it).
     seed: the draws' seed (the same deploy and seed give the same plants and verdict).
+    workers: processes the plants are shared between (spawned for the gate and gone before its
+      verdict; 1: the launcher's own process). The verdict does not depend on it.
     """
 
     plants: Annotated[int, Meta(ge=1, le=100_000)] = 1000
@@ -76,5 +78,6 @@ class GateLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     saturated_share_max: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.75
     tv_max_v_per_s: Annotated[float, Meta(gt=0.0, le=1e4)] = 25.0
     min_run_s: Annotated[float, Meta(ge=0.0, le=1e6)] = 100.0
+    workers: Annotated[int, Meta(ge=1, le=64)] = 1
     noise_std_cm: Annotated[float, Meta(ge=0.0, le=10.0)] | None = None
     quantum_cm: Annotated[float, Meta(ge=0.0, le=10.0)] | None = None

@@ -27,6 +27,8 @@ same deploy gives the same plants and the same verdict anywhere.
 
 from __future__ import annotations
 
+import concurrent.futures as cf
+import multiprocessing as mp
 import time
 from typing import Mapping, NamedTuple
 
@@ -95,13 +97,34 @@ def run_gate(scenario, law_cfg, plants: Plants, cfg: GateLimits, limits: SafetyL
             f"{scenario.name} ({scenario.duration_s:g} s at Ts = {scenario.ts_s:g} s)")
     t0 = time.perf_counter()
     try:
-        out = run_block(scenario, law_cfg, plants.cols, plants.n, seed=cfg.seed, limits=limits)
+        out = simulate_plants(scenario, law_cfg, plants, cfg, limits)
     except Exception as e:  # noqa: BLE001 (the law's code runs here: whatever it raises refuses it)
         return Verdict(False, [f"the law raised in the gate's simulation (its step on arrays of {plants.n} plants): "
                                f"{error_line(e)}"], {"plants": float(plants.n)}, what)
     reasons, figures = judge(out, plants, scenario.duration_s, cfg, limits)
     figures["wall_s"] = time.perf_counter() - t0
     return Verdict(not reasons, reasons, figures, what)
+
+
+def _block(args) -> dict[str, np.ndarray]:
+    """Plants lo..hi of a gate (a worker's share): the batch engine's columns."""
+    scenario, law_cfg, cols, lo, hi, seed, limits = args
+    part = {g: {f: v[lo:hi] for f, v in c.items()} for g, c in cols.items()}
+    return run_block(scenario, law_cfg, part, hi - lo, variant_ids=np.arange(lo, hi), seed=seed, limits=limits)
+
+
+def simulate_plants(scenario, law_cfg, plants: Plants, cfg: GateLimits, limits: SafetyLimits) -> dict[str, np.ndarray]:
+    """The batch engine's columns (one value per plant) of the law on ``plants``: in this process,
+    or shared between ``cfg.workers`` spawned ones (each plant its own noise stream, keyed by its
+    index: the same columns either way)."""
+    w = max(1, min(cfg.workers, plants.n // 2))
+    bounds = np.linspace(0, plants.n, w + 1).astype(int)
+    jobs = [(scenario, law_cfg, plants.cols, int(lo), int(hi), cfg.seed, limits) for lo, hi in zip(bounds[:-1], bounds[1:])]
+    if w == 1:
+        return _block(jobs[0])
+    with cf.ProcessPoolExecutor(w, mp_context=mp.get_context("spawn")) as ex:
+        parts = list(ex.map(_block, jobs))
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def _first(cols: Mapping[str, np.ndarray], f: str) -> float:
@@ -156,4 +179,4 @@ def judge(out: Mapping[str, np.ndarray], plants: Plants, duration_s: float, cfg:
     return reasons, fig
 
 
-__all__ = ["SPREAD_FIELDS", "Plants", "Verdict", "judge", "run_gate", "spread_plants", "with_sensors"]
+__all__ = ["SPREAD_FIELDS", "Plants", "Verdict", "judge", "run_gate", "simulate_plants", "spread_plants", "with_sensors"]
