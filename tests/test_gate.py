@@ -264,3 +264,18 @@ def test_the_verdict_does_not_depend_on_the_workers():
     two = gate(load_deploy(DEPLOY, OVERFLOW + ["gate.plants=30", "gate.workers=2"]))
     assert one.reasons == two.reasons and one.reasons
     assert {k: v for k, v in one.figures.items() if k != "wall_s"} == {k: v for k, v in two.figures.items() if k != "wall_s"}
+
+
+def test_law_gate_runs_the_gate_alone_and_starts_nothing(tmp_path):
+    args = ["law", "gate", str(DEPLOY), "--set", "gate.plants=40", "--json"]
+    for s in OVERFLOW:
+        args[3:3] = ["--set", s]
+    p = twotank(*args, cwd=tmp_path)
+    assert p.returncode == 3, p.stdout + p.stderr
+    v = json.loads(p.stdout)
+    assert v["passed"] is False and v["reasons"][0].startswith("overflow: ") and v["figures"]["plants"] == 40
+    assert list(tmp_path.iterdir()) == []  # nothing written, nothing started
+    ok = twotank("law", "gate", str(ROOT / "deploy" / "paper-nominal.toml"), cwd=tmp_path)
+    assert ok.returncode == 0 and "nothing to gate" in ok.stdout, ok.stdout + ok.stderr
+    bad = twotank("law", "gate", str(DEPLOY), "--set", "gate.plantz=3", cwd=tmp_path)
+    assert bad.returncode == 2 and "plantz" in bad.stderr

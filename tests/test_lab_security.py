@@ -162,11 +162,11 @@ def test_a_law_file_that_is_not_a_law_is_refused_and_nothing_stored(lab):
     assert counts(lab)[0] == before[0] and counts(lab)[2] == before[2]
 
 
-def test_an_uploaded_law_goes_to_no_rig_target_until_the_contract_check_exists(lab):
+def test_an_uploaded_law_that_fails_the_contract_is_refused_naming_the_check(lab):
     sam = logged_in(lab, "sam")
     before = counts(lab)
     r = sam.post("/experiments", {**FORM, "target": "rig1", "law": ""}, files={"law_file": ("mine.py", LOOKS_LIKE_A_LAW)})
-    assert r.status == 400 and "goes to a rig target only once `twotank law check`" in r.msg
+    assert r.status == 400 and "the law check failed: imports: " in r.msg and "not a law: no GAINS" in r.msg, r.msg
     assert counts(lab)[0] == before[0] and counts(lab)[2] == before[2]
 
 

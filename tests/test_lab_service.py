@@ -147,10 +147,28 @@ def test_the_gate_refuses_on_a_rig_with_its_reasons_and_costs_no_rig_time(lab):
     s = al.wait_state(eid, ("refused",), 30)
     assert [t["state"] for t in s["transitions"]] == ["queued", "gating", "refused"]
     assert not s["verdict"]["passed"] and any("TV(u)" in r for r in s["verdict"]["reasons"])
-    assert s["verdict"]["figures"]["tv_u_per_s_v"] > 5
+    assert s["verdict"]["figures"]["tv_v_per_s_max"] > 25 and s["verdict"]["figures"]["plants"] == 1000
     assert not (lab["data"] / "experiments" / f"{eid:06d}" / "run").exists()  # nothing was started
     page = al.get(f"/experiments/{eid}").text
     assert "Safety gate: refused" in page and "TV(u)" in page
+
+
+def test_an_uploaded_law_is_gated_on_a_rig_in_its_own_limited_process_and_refused_with_its_reasons(lab):
+    """The user's PI with its error's sign flipped passes the contract (it is a law) and drains the
+    tanks: the gate, run in a limited child process (an upload is never imported by the service),
+    refuses it on the rig target with its reasons; nothing is started."""
+    wrong = MY_PI.replace("    e = reference.r - sample.h1\n", "    e = sample.h1 - reference.r\n", 1)
+    wrong = wrong.replace("P.kp * (reference.r - sample.h1)", "P.kp * (sample.h1 - reference.r)", 1)  # bumpless too
+    assert wrong.count("sample.h1 - reference.r") == 2
+    al = web(lab, "al")
+    eid = al.submit(scenario="paper-nominal", target="rig1", law="", duration_s="300",
+                    files={"law_file": ("wrong_sign.py", wrong.encode())})
+    s = al.wait_state(eid, ("refused",), 60)
+    assert [t["state"] for t in s["transitions"]] == ["queued", "gating", "refused"]
+    v = s["verdict"]
+    assert not v["passed"] and any(r.startswith("tank 2 runs dry") for r in v["reasons"]), v
+    assert "law my_pi" in v["gate"] and "1000 plants" in v["gate"]
+    assert not (lab["data"] / "experiments" / f"{eid:06d}" / "run").exists()
 
 
 def test_an_instructor_sets_a_quota_and_the_next_submission_is_refused(lab):

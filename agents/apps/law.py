@@ -1,5 +1,5 @@
-"""``twotank law new NAME`` and ``twotank law check FILE[:attr]``: a user's own control law, from a
-starting file to a checked one.
+"""``twotank law new NAME``, ``twotank law check FILE[:attr]`` and ``twotank law gate DEPLOY``: a
+user's own control law, from a starting file to a checked one and one the safety gate lets through.
 
 ``law new NAME [--dir DIR] [--force]`` writes ``DIR/NAME.py`` — a commented PI law on h1 with
 units, its gains Struct, bumpless restart, and a docstring saying what to fill in — and
@@ -7,7 +7,10 @@ units, its gains Struct, bumpless restart, and a docstring saying what to fill i
 paper's profile. ``law check FILE[:attr] [--ts-s TS] [--realtime-share X] [--json]`` runs the
 contract (:mod:`agents.kernels.laws.check`) and prints each check with PASS / FAIL and why; the
 exit code is 0 when every check passed, 1 when one failed (2: bad arguments). A registered name
-(``twotank law check bc``) is checked the same way.
+(``twotank law check bc``) is checked the same way. ``law gate DEPLOY.toml [--set KEY=VALUE]...
+[--json]`` runs the safety gate of a deploy file (:mod:`agents.apps.launcher.gate`: the law on the
+rig's plants) and starts nothing: exit 0 when it passes (or the deploy has no hardware plant side
+to gate), 3 when it refuses, 2 on a bad deploy file.
 """
 
 from __future__ import annotations
@@ -20,8 +23,12 @@ from pathlib import Path
 import msgspec
 
 from agents.apps.cli import describe
+from agents.apps.launcher import gate as safety_gate
+from agents.bus.deploy import load_deploy
+from agents.core.config import ConfigError
 from agents.kernels.laws import names as law_names
 from agents.kernels.laws.check import REALTIME_SHARE, check_law
+from agents.loop.scenario import absolute_file_overrides
 
 #: A law's name: its gains' tag, a file's stem, a --set key's part.
 NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,63}$")
@@ -210,6 +217,12 @@ def parser() -> argparse.ArgumentParser:
     pc.add_argument("--realtime-share", type=float, default=REALTIME_SHARE,
                     help=f"the share of Ts a step may take at most (p99; default {REALTIME_SHARE:g})")
     pc.add_argument("--json", action="store_true", help="print the report as JSON (law, source, ts_s, checks, passed)")
+    pg = sub.add_parser("gate", help="run the safety gate of a deploy file (the law on the rig's plants), start nothing; "
+                                     "exit 3 if it refuses")
+    pg.add_argument("deploy", metavar="DEPLOY.toml", help="a deploy file whose plant side is a rig or the board simulator")
+    pg.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
+                    help="override a deploy or scenario field, as twotank run --set does (repeatable)")
+    pg.add_argument("--json", action="store_true", help="print the verdict as JSON (passed, reasons, figures, gate)")
     return ap
 
 
@@ -223,6 +236,11 @@ def cli(argv: list[str]) -> int:
             return 2
         print(f"twotank law new: wrote {files[0]} and {files[1]}; next: twotank law check {files[0]}")
         return 0
+    return check(args) if args.cmd == "check" else gate(args)
+
+
+def check(args) -> int:
+    """``twotank law check``: the report on stdout (text or JSON); 0 every check passed, 1 not."""
     try:
         report = check_law(args.law, ts_s=args.ts_s, realtime_share=args.realtime_share)
     except ValueError as e:
@@ -235,3 +253,18 @@ def cli(argv: list[str]) -> int:
     else:
         print("\n".join(report.lines()))
     return 0 if report.passed else 1
+
+
+def gate(args) -> int:
+    """``twotank law gate``: the verdict on stdout (text or JSON); 0 passed, 3 refused, 2 a bad deploy."""
+    try:
+        loaded = load_deploy(args.deploy, absolute_file_overrides(args.overrides))
+    except ConfigError as e:
+        print(f"twotank law gate: error: {e}", file=sys.stderr)
+        return 2
+    verdict = safety_gate.gate(loaded)
+    if args.json:
+        print(msgspec.json.encode(verdict).decode())
+    else:
+        print("\n".join(safety_gate.lines(verdict)))
+    return 0 if verdict.passed else safety_gate.REFUSED_RC

@@ -109,8 +109,16 @@ def manifest_entry(loaded: Loaded, mode: str, verdict: Verdict | None) -> dict[s
             "verdict": msgspec.to_builtins(verdict) if verdict is not None else None}
 
 
+def lines(verdict: Verdict) -> list[str]:
+    """The verdict as text: what ran and how long it took, then one line per failed criterion."""
+    took = sum(v for k, v in verdict.figures.items() if k.endswith("wall_s"))
+    if verdict.passed:
+        return [f"safety gate passed ({verdict.gate}; {took:.1f} s)"]
+    return [f"the safety gate REFUSES this run ({verdict.gate}; {took:.1f} s):", *(f"  - {r}" for r in verdict.reasons)]
+
+
 def say(verdict: Verdict | None, mode: str, loaded: Loaded) -> None:
-    """The gate's lines on stderr: what ran and its verdict, a line per failed criterion."""
+    """The gate's lines on stderr (``twotank run``): what ran and its verdict, a line per failed criterion."""
     p = lambda m: print(m, file=sys.stderr)  # noqa: E731
     if mode == "off":
         if gated_rigs(loaded):
@@ -119,15 +127,14 @@ def say(verdict: Verdict | None, mode: str, loaded: Loaded) -> None:
         return
     if verdict is None or not gated_rigs(loaded):
         return
-    took = sum(v for k, v in verdict.figures.items() if k.endswith("wall_s"))
-    if verdict.passed:
-        p(f"twotank run: safety gate passed ({verdict.gate}; {took:.1f} s)")
-        return
-    p(f"twotank run: the safety gate REFUSES this run ({verdict.gate}; {took:.1f} s):")
-    for r in verdict.reasons:
-        p(f"  - {r}")
-    p("twotank run: nothing was started. Simulate the law (twotank simulate SCENARIO -c LAW), fix it, try again; "
-      "[gate] in the deploy file sets the criteria")
+    head, *rest = lines(verdict)
+    p(f"twotank run: {head}")
+    for r in rest:
+        p(r)
+    if not verdict.passed:
+        p("twotank run: nothing was started. Simulate the law (twotank simulate SCENARIO -c LAW), fix it, try again; "
+          "[gate] in the deploy file sets the criteria")
 
 
-__all__ = ["GATED_KINDS", "REFUSED_RC", "gate", "gated_rigs", "manifest_entry", "rig_plants", "rig_sensors", "say"]
+__all__ = ["GATED_KINDS", "REFUSED_RC", "gate", "gated_rigs", "lines", "manifest_entry", "rig_plants", "rig_sensors",
+           "say"]

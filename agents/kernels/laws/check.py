@@ -54,7 +54,7 @@ from typing import Any, Callable, NamedTuple
 import msgspec
 import numpy as np
 
-from agents.kernels.laws import LawFileError, LawSpec, label, parse_ref, resolve
+from agents.kernels.laws import LawFile, LawSpec, absolute, label, parse_ref, resolve
 from agents.kernels.laws.base import error_line
 from agents.kernels.plant.model import coefficients, preset
 
@@ -467,18 +467,42 @@ def _describe(spec: LawSpec) -> str:
             f"bumpless {'declared' if spec.bumpless is not None else 'not declared'}")
 
 
+def _source(path: Path) -> str:
+    """Why a law file cannot be a Python module at all ("" if it can): missing, not UTF-8 text, or
+    not Python (nothing of it is run to tell)."""
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        return f"law file {path}: {e.strerror or e}"
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        return f"law file {path}: not UTF-8 text ({e.reason} at byte {e.start})"
+    try:
+        compile(text, str(path), "exec", dont_inherit=True)
+    except SyntaxError as e:
+        return f"law file {path}: not Python: {e.msg} (line {e.lineno})"
+    except ValueError as e:  # a NUL byte in the source
+        return f"law file {path}: not Python: {e}"
+    return ""
+
+
 def check_law(path: str | Path, attr: str = "", *, ts_s: float = 0.1, realtime_share: float = REALTIME_SHARE,
               base_dir: str | Path | None = None) -> LawReport:
     """The contract run on the law of file ``path`` (``attr``: the object in it; a ``path:attr``
     or a registered name is taken too), relative to ``base_dir`` (default: the working
-    directory). A file that does not load is a report whose ``imports`` check failed, naming why."""
+    directory). A file that does not load is a report whose ``imports`` check failed, naming why:
+    not UTF-8, not Python, it raises on import, or it is no law."""
     text = str(path)
     ref = parse_ref(f"{text}:{attr}" if attr else text)
+    if isinstance(ref, LawFile):
+        file = Path(absolute(ref, base_dir).file)
+        why = _source(file) if file.is_file() else ""
+        if why:
+            return LawReport(text, "", float(ts_s), [Check("imports", False, why)])
     try:
         spec = resolve(ref, base_dir)
-    except LawFileError as e:
-        return LawReport(text, "", float(ts_s), [Check("imports", False, str(e))])
-    except ValueError as e:  # an unknown registered name
+    except ValueError as e:  # LawFileError (a file that does not load), or an unknown registered name
         return LawReport(text, "", float(ts_s), [Check("imports", False, str(e))])
     return check_spec(spec, ts_s=ts_s, realtime_share=realtime_share, source=label(ref))
 
