@@ -2,11 +2,12 @@
 
 The in-process loop (:func:`agents.loop.simulate.simulate`, with :class:`agents.kernels.plant.safety.Safety`),
 the batch loop (:func:`agents.loop.simulate.simulate_batch`, with its elementwise twin
-:class:`agents.kernels.plant.safety.SafetyBatch`) and the lock-step plant agent (whose command comes from
-the controller over the bus, so it runs :func:`plant_side` after ``safety.command``) all go through
-this code: a lock-step run over Zenoh equals the in-process loop bit for bit by construction, also
-with non-default ``[safety]`` limits (a command clamped to ``u_max_v``) and when the overflow
-interlock trips.
+:class:`agents.kernels.plant.safety.SafetyBatch`) and the lock-step plant side (whose command comes from
+the controller over the bus: after ``safety.command`` the shell, :mod:`agents.shells.plantside`, runs
+``safety.output`` on the readings and its simulated tanks, :class:`agents.shells.plant.SimTanks`,
+``model.step`` — the two calls of :func:`plant_side`) all run these steps in this order: a lock-step
+run over Zenoh equals the in-process loop bit for bit, also with non-default ``[safety]`` limits (a
+command clamped to ``u_max_v``) and when the overflow interlock trips.
 
 Sample k (``now`` = t_k = k·Ts, s; m1, m2 the readings of sample k, cm; h1, h2 the true levels, cm)::
 
