@@ -83,7 +83,7 @@ from twotank_msgs.messages import Disturbance, Levels, Pump
 # The paced clock (a board) blocks on its inbox instead: a command wakes it at once.
 PUMP_RING, PUMP_POLL_S = 100_000, 0.002
 NOMINAL = (0.0, 1.0)  #: (q_in cm³/s, outlet1_scale): no disturbance
-DIST_LIMIT = 100_000  #: disturbances kept ahead at most (a flood of future seqs cannot grow memory)
+JOIN_LIMIT = 100_000  #: pumps and disturbances kept per stream at most (a flood of future seqs cannot grow memory)
 
 #: One sample as a backend reads it: (h1 cm, h2 cm, u_applied V over the last period, overflow).
 Reading = tuple[float, float, float, bool]
@@ -171,7 +171,7 @@ class PlantSide:
         self.scheduler = sched.name if sched else None
         self.presence = Presence(e.name for e in agent.loaded.rig_agents(agent.rig) if e.name != agent.name)
         # pump and disturbance of each sample by seq, from the current sample on (the floor)
-        self.join = SeqJoin(("pump", "disturbance"), limit=DIST_LIMIT)
+        self.join = SeqJoin(("pump", "disturbance"), limit=JOIN_LIMIT)
         self.pumps: dict[int, float] = self.join.buffers["pump"]
         self.dists: dict[int, tuple[float, float]] = self.join.buffers["disturbance"]
         self.pump_rx: dict[int, float] = {}  # seq -> wall time of arrival (latency figures)
