@@ -24,6 +24,8 @@ import pytest
 import zenoh
 
 from agents.core.limits import SafetyLimits
+from agents.hardware.calibration import Calibration
+from agents.shells.plantside import params_type
 from labnet import Observer, client_config, free_port, wait_for
 from procs import stop
 from twotank_msgs import keys
@@ -241,3 +243,18 @@ def test_the_rig_safety_events_carry_the_counters_as_the_sim_plants_do(lab):
     assert all(lv.u_applied == 0.0 for lv, _ in obs["bench"].decoded(Stream.LEVELS) if lv.seq > k_lost + 1)
     ctl.tokens["bench"] = ctl.s.liveliness().declare_token(keys.alive("bench", "controller"))
     assert wait_for(lambda: obs["bench"].decoded(Stream.LEVELS)[-1][0].u_applied == U_V, 10)
+
+
+def test_a_backend_parameter_may_not_shadow_a_safety_limit():
+    """The shell serves the safety limits under their own names: a backend whose own parameters
+    reuse one is refused, naming it; without a clash the backend's fields come after the limits."""
+    class Shadow(msgspec.Struct, frozen=True):
+        u_max_v: float = 24.0
+
+    with pytest.raises(ValueError, match=r"\['u_max_v'\] clash with the safety limits"):
+        params_type(Shadow())
+    assert params_type(None) is SafetyLimits
+    both = params_type(Calibration())
+    assert both.__struct_fields__ == (*SafetyLimits.__struct_fields__, "h1", "h2")
+    with pytest.raises(msgspec.ValidationError, match="u_min_v"):  # the limits' own checks hold
+        msgspec.convert({"u_min_v": 6.0, "u_max_v": 5.0}, both)
