@@ -282,8 +282,8 @@ class PlantSide:
     # -- samples --------------------------------------------------------------------------------
     def publish(self, k: int, t: float, r: Reading) -> None:
         """Publish sample ``k`` at ``t`` (s): the backend's reading (the readings kept in m1, m2)."""
-        self.m1, self.m2 = r[0], r[1]
-        self.lv_pub.put(encode(Levels(t=t, seq=k, h1=r[0], h2=r[1], u_applied=r[2], overflow=r[3],
+        self.m1, self.m2, u, overflow = r
+        self.lv_pub.put(encode(Levels(t=t, seq=k, h1=self.m1, h2=self.m2, u_applied=u, overflow=overflow,
                                       u_cmd_last=self.safety.u_last)))
 
     def sample(self, k: int, r: Reading, now: float) -> None:
@@ -379,12 +379,12 @@ class PlantSide:
         a, backend = self.agent, self.backend
         get, dispatch, timeout = a.inbox.get, a.dispatch, a.deploy.lockstep.timeout_s
         ts, n, safety, read, apply, disturb = self.ts, self.n, self.safety, backend.read, backend.apply, backend.disturb
-        pumps, dists, done, alive = self.pumps, self.dists, self.join.done, self.alive
+        pumps, dists, done, alive, publish = self.pumps, self.dists, self.join.done, self.alive, self.publish
         ctrl, sched = self.controller, self.scheduler
         for k in range(n + 1):
             t = k * ts
             self.now, self.k, self.t = t, k, t
-            self.publish(k, t, read(k))
+            publish(k, t, read(k))
             if k == n or a.stopping:
                 break
             need_pump = ctrl is not None and (ctrl in alive)
