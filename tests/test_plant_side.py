@@ -191,31 +191,32 @@ def test_both_backends_serve_the_same_safety_parameters_and_apply_them(lab):
     assert {k: got["bench"][k] for k in safety} == got["sim"] == msgspec.to_builtins(SafetyLimits(watchdog_periods=3))
     assert got["bench"]["h1"] == {"gain_cm_per_v": 9.3458, "offset_cm": 0.0}
 
-    for r in RIGS:
-        bad = twotank_param(ep, r, "set", "overflow_release_cm=29.5")
-        assert bad.returncode == 1 and "overflow_release_cm" in bad.stdout + bad.stderr, bad
-        p = twotank_param(ep, r, "set", "u_max_v=5")
-        assert p.returncode == 0, p.stderr
-    for r in RIGS:
-        assert wait_for(lambda r=r: events(obs[r], "param.set") and obs[r].decoded(Stream.LEVELS)[-1][0].u_applied == 5.0, 10), \
-            [lv.u_applied for lv, _ in obs[r].decoded(Stream.LEVELS)[-5:]]
-        assert events(obs[r], "param.set")[-1].data == {"u_max_v": 5}
-    assert ctl.params("bench")["u_max_v"] == ctl.params("sim")["u_max_v"] == 5.0
+    try:
+        for r in RIGS:
+            bad = twotank_param(ep, r, "set", "overflow_release_cm=29.5")
+            assert bad.returncode == 1 and "overflow_release_cm" in bad.stdout + bad.stderr, bad
+            p = twotank_param(ep, r, "set", "u_max_v=5")
+            assert p.returncode == 0, p.stderr
+        for r in RIGS:
+            assert wait_for(lambda r=r: events(obs[r], "param.set") and
+                            obs[r].decoded(Stream.LEVELS)[-1][0].u_applied == 5.0, 10), \
+                [lv.u_applied for lv, _ in obs[r].decoded(Stream.LEVELS)[-5:]]
+            assert events(obs[r], "param.set")[-1].data == {"u_max_v": 5}
+        assert ctl.params("bench")["u_max_v"] == ctl.params("sim")["u_max_v"] == 5.0
 
-    # the rig's own parameter: its calibration (the sim plant has none)
-    unknown = twotank_param(ep, "sim", "set", "h1={gain_cm_per_v=18.6916}")
-    assert unknown.returncode == 1 and "unknown parameter 'h1'" in unknown.stdout + unknown.stderr
-    k0, h0 = last_h1(obs["bench"])
-    assert twotank_param(ep, "bench", "set", "h1={gain_cm_per_v=18.6916}").returncode == 0  # twice the gain
-    assert wait_for(lambda: last_h1(obs["bench"])[0] > k0 + 3, 10)
-    assert last_h1(obs["bench"])[1] == pytest.approx(2 * h0, rel=0.05)
-    for r, sets in (("bench", ["u_max_v=12", "h1={gain_cm_per_v=9.3458}"]), ("sim", ["u_max_v=12"])):
-        assert twotank_param(ep, r, "set", *sets).returncode == 0
-
-
-def last_h1(obs) -> tuple[int, float]:
-    lv = obs.decoded(Stream.LEVELS)[-1][0]
-    return lv.seq, lv.h1
+        # the rig's own parameter: its calibration (the sim plant has none), from the next sample on
+        unknown = twotank_param(ep, "sim", "set", "h1={gain_cm_per_v=18.6916}")
+        assert unknown.returncode == 1 and "unknown parameter 'h1'" in unknown.stdout + unknown.stderr
+        assert twotank_param(ep, "bench", "set", "h1={gain_cm_per_v=18.6916}").returncode == 0  # twice the gain
+        assert wait_for(lambda: [e for e in events(obs["bench"], "param.set") if "h1" in e.data], 10)
+        k = next(e.seq for e in events(obs["bench"], "param.set") if "h1" in e.data)  # the last sample before it
+        assert wait_for(lambda: obs["bench"].decoded(Stream.LEVELS)[-1][0].seq > k, 10)
+        h1 = {lv.seq: lv.h1 for lv, _ in obs["bench"].decoded(Stream.LEVELS)}
+        before, after = h1[max(s for s in h1 if s <= k)], h1[min(s for s in h1 if s > k)]
+        assert after == pytest.approx(2 * before, rel=0.05), (k, before, after)
+    finally:
+        for r, sets in (("bench", ["u_max_v=12", "h1={gain_cm_per_v=9.3458}"]), ("sim", ["u_max_v=12"])):
+            assert twotank_param(ep, r, "set", *sets).returncode == 0
 
 
 def test_the_rig_safety_events_carry_the_counters_as_the_sim_plants_do(lab):
