@@ -52,7 +52,7 @@ def test_echo_agent_runs_against_a_real_plant(tmp_path, env):
     # every 7th sample of the 61 (the last ones may still be in flight when the run stops)
     assert set(range(0, 50, 7)) <= set(echoed) <= set(range(0, 61, 7)), sorted(echoed)
     for seq, e in echoed.items():
-        assert e["source"] == "echo" and e["data"]["h1_cm"] == trace["h1"][seq]
-    assert np.isfinite(trace["h1"]).all()
+        assert e["source"] == "echo" and e["data"]["h1_cm"] == trace["h1_cm"][seq]
+    assert np.isfinite(trace["h1_cm"]).all()
     log = (out / "logs" / "e.echo.log").read_text()
     assert "up: twotank/e/alive/echo" in log

@@ -46,13 +46,23 @@ def test_csv_traces_one_file_per_rig_and_stream_with_units(tmp_path, env):
     assert {"t_s", "receive_ns", "h2_cm", "u_applied_v", "overflow"} <= set(rows[0])
     with open(out / "ntsmc.controller.csv") as f:
         ctrl = list(csv.DictReader(f))
-    assert {"law", "u_v", "internal.S", "internal.e1"} <= set(ctrl[0]) and ctrl[0]["law"] == "ntsmc"
+    assert {"law", "u_cmd_v", "internal.S", "internal.e1"} <= set(ctrl[0]) and ctrl[0]["law"] == "ntsmc"
+    with open(out / "ntsmc.pump.csv") as f:
+        assert "u_cmd_v" in next(csv.DictReader(f))  # a pump message's u is a command
     with open(out / "ntsmc.events.csv") as f:
         ev = list(csv.DictReader(f))
     assert ev[0]["kind"] == "disturbance.start" and json.loads(ev[0]["data"]) == {"q_in_cm3_s": 3.0}
+    # each rig's trace: the archive read back as the one result type, a row per sample
+    with open(out / "bc.trace.csv") as f:
+        tr = list(csv.DictReader(f))
+    by_seq = {m.seq: m for m in levels}
+    assert [int(r["seq"]) for r in tr] == list(range(max(by_seq) + 1))
+    assert all(float(r["h1_cm"]) == by_seq[int(r["seq"])].h1 for r in tr if int(r["seq"]) in by_seq)
+    assert {"t_s", "h2_cm", "r_cm", "u_cmd_v", "u_applied_v", "q_in_cm3_s", "outlet1_scale"} <= set(tr[0])
+    assert "h1_true_cm" not in tr[0] and tr[-1]["u_applied_v"] == ""  # no true level on the bus; no input after N
     assert sorted(p.name for p in out.iterdir()) == sorted(
-        f"{r}.{s}.csv" for r in rigs for s in ("levels", "reference", "disturbance", "pump", "controller",
-                                                 "events", "metrics", "alive"))
+        [f"{r}.{s}.csv" for r in rigs for s in ("levels", "reference", "disturbance", "pump", "controller",
+                                                  "events", "metrics", "alive", "trace")])
 
 
 def _node_reader():

@@ -198,7 +198,7 @@ def test_a_lockstep_run_puts_every_sample_on_its_key_and_the_same_bytes_in_batch
     flat = [b for x in got for b in x]
     assert flat[-len(alone):] == alone  # the same bytes, in the same order
     tr = np.load(lab.out / "nominal.npz")  # the launcher's trace, from the batches: every sample
-    assert len(tr["t"]) == 401 and np.array_equal(tr["h1"][seqs[0]:], [dec.decode(b).h1 for b in alone])
+    assert len(tr["t_s"]) == 401 and np.array_equal(tr["h1_cm"][seqs[0]:], [dec.decode(b).h1 for b in alone])
     summary = json.loads((lab.out / "summary.json").read_text())
     assert summary["status"] == "completed" and summary["recording"]["complete"] is True
     assert summary["captured"]["nominal"]["complete_span"] == 400

@@ -5,6 +5,7 @@ The staircase is shortened (9 steps of 60 s instead of 240 s: the same code path
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -82,9 +83,11 @@ def test_the_archive_of_a_distributed_run_gives_the_trace_of_its_run_directory(t
     (a,) = recording.read([tmp_path])
     (b,) = recording.read([tmp_path / "identify-staircase.mcap"])
     assert a.rig == b.rig == "ident" and a.ts_s == b.ts_s == 0.1
-    for name in ("t", "h1", "h2", "u"):
-        assert np.array_equal(getattr(a, name), getattr(b, name)), name
-    assert len(set(a.u.tolist())) == 9  # the nine steps
+    assert a.keys() == b.keys() and "u_applied_v" in a and "u_cmd_v" in a
+    for name in a.keys():
+        assert np.array_equal(a[name], b[name], equal_nan=True), name
+    assert np.array_equal(recording.fit_input(a), recording.fit_input(b))
+    assert len(set(a.u_applied_v.tolist())) == 9  # the nine steps
 
 
 def test_a_recording_that_never_excites_the_parameters_is_named_not_a_confident_answer(tmp_path):
@@ -100,7 +103,7 @@ def test_a_recording_that_never_excites_the_parameters_is_named_not_a_confident_
     from agents.core.summary import build_run_entry, write_summary
 
     save_trace(tmp_path / "constant.npz", res)
-    write_summary(tmp_path, scen.name, [build_run_entry("constant", "constant", res.final_h1, res.final_h2,
+    write_summary(tmp_path, scen.name, [build_run_entry("constant", "constant", res.final_h1_cm, res.final_h2_cm,
                                                         res.metrics)], ts_s=scen.ts_s)
     p = twotank("identify", str(tmp_path))
     assert p.returncode == 3, p.stdout + p.stderr
@@ -108,6 +111,33 @@ def test_a_recording_that_never_excites_the_parameters_is_named_not_a_confident_
     assert "pump constant (Kp)" in p.stderr
     assert not (tmp_path / "model.toml").exists()
     assert (tmp_path / "model-params.csv").is_file()  # the report says it too
+
+
+def test_identification_fits_the_voltage_applied_where_the_interlock_cut_the_pump(tmp_path):
+    """A staircase whose levels reach a low overflow interlock (9 cm, a deploy's [safety]): the
+    plant side cut the pump in 330 of its 5,400 samples. Identification fits the voltage the plant
+    applied (u_applied_v), so it still finds the rig within 1 %; the law's commands (u_cmd_v, what a
+    `twotank simulate` trace held as u before the one result type) would put Kp, s1, s2 50-80 % off."""
+    from agents.core.limits import SafetyLimits
+    from agents.core.summary import build_run_entry, write_summary
+    from agents.loop.simulate import save_trace
+
+    scen = load_scenario("identify-staircase", SHORT)
+    res = simulate(scen, scen.gains("staircase"), safety=SafetyLimits(overflow_cm=9.0, overflow_release_cm=8.5))
+    cut = res.u_cmd_v != res.u_applied_v
+    assert cut.sum() > 100 and (res.u_applied_v[cut] == 0.0).all()
+    save_trace(tmp_path / "staircase.npz", res)
+    write_summary(tmp_path, scen.name, [build_run_entry("staircase", "staircase", res.final_h1_cm, res.final_h2_cm,
+                                                        res.metrics)], ts_s=scen.ts_s)
+    model = tmp_path / "model.toml"
+    p = twotank("identify", str(tmp_path), "--out", str(model))
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "the pump was stopped" in p.stdout  # the report says the input had stops, and fits them as applied
+    got = kernel.physical_of(load_model_file(model))
+    for name in ("Kp", "s1", "s2"):
+        assert abs(getattr(got, name) / getattr(TRUTH, name) - 1.0) < 0.01, (name, getattr(got, name))
+    as_commanded = fit([dataclasses.replace(res, u_applied_v=res.u_cmd_v)], preset("paper-fit"))
+    assert abs(as_commanded.value("Kp") / TRUTH.Kp - 1.0) > 0.2  # what fitting the commands gave
 
 
 def test_dead_zone_never_reached_by_the_staircase_is_named(staircase_run):
@@ -122,7 +152,7 @@ def test_sensor_offsets_are_identified(tmp_path):
     """A rig whose tank-1 sensor reads 0.3 cm high: fitting the offsets finds it (and the plant)."""
     scen = load_scenario("identify-staircase", SHORT)
     res = simulate(scen, scen.gains("staircase"), metrics=False)
-    rec = recording.Recording("sim", "staircase", 0.1, res.t, res.h1 + 0.3, res.h2, res.u)
+    rec = dataclasses.replace(res, h1_cm=res.h1_cm + 0.3, source="sim", rig="staircase")
     out = fit([rec], preset("paper-fit"), ("Kp", "s1", "s2", "offset1", "offset2"))
     assert not out.not_identified
     assert abs(out.value("offset1") - 0.3) < 0.03 and abs(out.value("offset2")) < 0.03
@@ -154,8 +184,7 @@ def test_several_recordings_are_fitted_together():
     for seed, levels in ((1, "[4.0, 8.0, 11.0]"), (2, "[10.0, 6.0, 3.9]")):
         scen = load_scenario("identify-staircase", ["controllers.staircase.step_s=90", "duration_s=270",
                                                     f"sensors.seed={seed}", f"controllers.staircase.levels_v={levels}"])
-        res = simulate(scen, scen.gains("staircase"), metrics=False)
-        recs.append(recording.Recording(f"sim{seed}", "staircase", 0.1, res.t, res.h1, res.h2, res.u))
+        recs.append(dataclasses.replace(simulate(scen, scen.gains("staircase"), metrics=False), source=f"sim{seed}"))
     out = fit(recs, preset("paper-fit"))
     assert len(out.fits) == 2 and not out.not_identified
     for name in ("Kp", "s1", "s2"):

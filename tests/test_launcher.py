@@ -37,28 +37,36 @@ def two_runs(tmp_path_factory):
     return outs
 
 
+def same_fields(tr, ref, skip=()) -> list[str]:
+    """The fields of the run over the bus ``tr`` (every one but the true levels, which the bus
+    does not carry) compared with the in-process ``ref``: the names that differ."""
+    assert tr.h1_true_cm is None and tr.h2_true_cm is None
+    names = [k for k in ref.keys() if k not in ("h1_true_cm", "h2_true_cm", *skip)]
+    assert set(names) <= set(tr.keys()), set(names) - set(tr.keys())
+    return [k for k in names if not np.array_equal(tr[k], ref[k])]
+
+
 def test_lockstep_run_equals_simulate_bit_for_bit(two_runs):
+    """The one result type: the launcher's trace of a lock-step run has every field the
+    in-process run has (but the true levels), each with the same values, bit for bit."""
     scen = load_scenario("paper-nominal", [f"duration_s={DURATION}"])
     ref = simulate(scen, scen.gains("ntsmc"))
     tr = load_trace(two_runs[0] / "nominal.npz")
     n = scen.n_samples
-    for name in ("t", "h1", "h2", "r"):
-        assert tr[name].shape == (n + 1,)
-        assert np.array_equal(tr[name], getattr(ref, name)), name
-    assert np.array_equal(tr["u"], ref.u)
-    for name, arr in ref.internals.items():
-        assert np.array_equal(tr[f"internal.{name}"], arr), name
+    assert tr.h1_cm.shape == (n + 1,) and tr.u_applied_v.shape == (n,)
+    assert same_fields(tr, ref) == []
+    assert tr.status == "completed" and tr.complete_span == n and tr.rig == "nominal" and tr.ts_s == scen.ts_s
     summary = json.loads((two_runs[0] / "summary.json").read_text())
     run = summary["runs"][0]
     assert summary["scenario"] == "paper-nominal" and run["controller"] == "ntsmc"
     assert run["metrics"] == json.loads(json.dumps(metrics_dict(ref.metrics)))
-    assert run["final"] == {"h1_cm": ref.final_h1, "h2_cm": ref.final_h2}
+    assert run["final"] == {"h1_cm": ref.final_h1_cm, "h2_cm": ref.final_h2_cm}
 
 
 def test_second_lockstep_run_gives_the_same_bits(two_runs):
     a, b = (load_trace(d / "nominal.npz") for d in two_runs)
-    assert sorted(a) == sorted(b)
-    for k in a:
+    assert a.keys() == b.keys()
+    for k in a.keys():
         assert np.array_equal(a[k], b[k]), k
     ma, mb = (json.loads((d / "summary.json").read_text())["runs"][0]["metrics"] for d in two_runs)
     assert ma == mb
@@ -103,7 +111,7 @@ def test_comparison_three_rigs_each_equal_their_simulation(tmp_path):
     for run in summary["runs"]:
         ref = simulate(scen, scen.gains(run["controller"]))
         tr = load_trace(tmp_path / f"{run['rig']}.npz")
-        assert np.array_equal(tr["h1"], ref.h1) and np.array_equal(tr["u"], ref.u), run["rig"]
+        assert same_fields(tr, ref) == [], run["rig"]
         assert run["metrics"] == json.loads(json.dumps(metrics_dict(ref.metrics)))
 
 
@@ -118,7 +126,8 @@ def test_realtime_run_loses_no_sample_at_start(tmp_path):
     events = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
     assert not [e for e in events if e["kind"] == "controller.no_reference"]
     tr = load_trace(tmp_path / "nominal.npz")
-    assert tr["u"].shape == (30,) and np.isfinite(tr["u"]).all() and np.isfinite(tr["r"]).all()
+    assert tr.u_applied_v.shape == (30,) and np.isfinite(tr.u_applied_v).all() and np.isfinite(tr.r_cm).all()
+    assert np.isfinite(tr.u_cmd_v).all()
     # a realtime run's router cuts each client's pump puts at 1 kHz (tests/test_flood.py)
     assert "pump at most 1000 Hz per client" in (tmp_path / "logs" / "router.log").read_text()
 
@@ -180,17 +189,16 @@ def test_lockstep_equals_simulate_with_safety_limits(tmp_path, sets, limits, law
     scen = load_scenario("paper-nominal", [f"duration_s={DURATION}"] + [s for s in sets if s.startswith("controllers.")])
     ref = simulate(scen, scen.gains(law), safety=SafetyLimits(**limits))
     tr = load_trace(tmp_path / "nominal.npz")
-    for name in ("t", "h1", "h2", "r"):
-        assert np.array_equal(tr[name], getattr(ref, name)), name
-    # the launcher's trace: u as the plant applied it, u_cmd as the controller commanded it
-    assert np.array_equal(tr["u"], ref.u_applied) and np.array_equal(tr["u_cmd"], ref.u)
-    assert not np.array_equal(ref.u_applied, ref.u)  # the limits did act
+    # every field the same: u_applied_v as the plant applied it, u_cmd_v as the controller commanded it
+    assert same_fields(tr, ref) == []
+    cut = ref.u_cmd_v != ref.u_applied_v  # the limits did act: the two differ exactly there
+    assert cut.any() and np.array_equal(tr.u_cmd_v != tr.u_applied_v, cut)
     if "u_max_v" in limits:
-        assert ref.u.max() > 10.0 and ref.u_applied.max() == 10.0
+        assert (ref.u_cmd_v[cut] > 10.0).all() and (ref.u_applied_v[cut] == 10.0).all()
     else:
         events = [json.loads(x) for x in (tmp_path / "events.jsonl").read_text().splitlines()]
         trips = [e for e in events if e["kind"] == "interlock.overflow"]
-        assert len(trips) >= 1 and (ref.u_applied == 0.0).any() and (ref.u == 12.0).all()
+        assert len(trips) >= 1 and (ref.u_applied_v[cut] == 0.0).all() and (ref.u_cmd_v == 12.0).all()
     run = json.loads((tmp_path / "summary.json").read_text())["runs"][0]
     assert run["metrics"] == json.loads(json.dumps(metrics_dict(ref.metrics)))
-    assert run["final"] == {"h1_cm": ref.final_h1, "h2_cm": ref.final_h2}
+    assert run["final"] == {"h1_cm": ref.final_h1_cm, "h2_cm": ref.final_h2_cm}

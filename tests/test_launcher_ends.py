@@ -46,7 +46,7 @@ def test_agent_lost_in_lockstep_writes_summary_trace_and_says_the_recording_is_i
     tr = np.load(lab.out / "nominal.npz")
     assert str(tr["status"]) == summary["status"] and int(tr["complete_span"]) == cap["complete_span"]
     m = cap["complete_span"]
-    assert np.isfinite(tr["h1"][:m]).all() and np.isfinite(tr["u"][:m]).all()
+    assert np.isfinite(tr["h1_cm"][:m]).all() and np.isfinite(tr["u_applied_v"][:m]).all()
     assert summary["recording"]["complete"] is False and summary["recording"]["files"]
     assert "THE RECORDING IS INCOMPLETE" in err and f"twotank export {lab.out}" in err
     cmd = err.split("twotank export ", 1)[1].splitlines()[0].split()
@@ -86,9 +86,9 @@ def test_ctrl_c_and_a_stranger_on_pump_trace_is_what_the_plant_applied(tmp_path)
     tr = np.load(lab.out / "nominal.npz")
     applied = {lv.seq: lv.u_applied for lv in lab.levels}
     m = cap["complete_span"]
-    assert all(tr["u"][k] == applied[k + 1] for k in range(m) if k + 1 in applied)  # u_applied, not a command
-    assert tr["u"][:m].min() >= 0.0 and tr["u"][:m].max() <= 12.0
-    u_cmd = tr["u_cmd"][:m]
+    assert all(tr["u_applied_v"][k] == applied[k + 1] for k in range(m) if k + 1 in applied)  # u_applied, not a command
+    assert tr["u_applied_v"][:m].min() >= 0.0 and tr["u_applied_v"][:m].max() <= 12.0
+    u_cmd = tr["u_cmd_v"][:m]
     assert set(u_cmd[np.isfinite(u_cmd)]) == {6.0}  # the law's output only: the controller's constant 6 V
     assert "from other sources" in err
 
@@ -144,7 +144,7 @@ def test_a_frozen_plant_is_a_stall_with_summary_and_trace(tmp_path):
     tr = np.load(lab.out / "nominal.npz")
     assert str(tr["status"]) == summary["status"]
     m = cap["complete_span"]
-    assert np.isfinite(tr["h1"][:m]).all() and tr["u"][:m].min() >= 0.0 and tr["u"][:m].max() <= 12.0
+    assert np.isfinite(tr["h1_cm"][:m]).all() and tr["u_applied_v"][:m].min() >= 0.0 and tr["u_applied_v"][:m].max() <= 12.0
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)  # the frozen plant was stopped too
     # at once, not after the SIGTERM grace it could never act on

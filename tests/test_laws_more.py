@@ -359,9 +359,9 @@ def test_distributed_lockstep_run_of_the_new_laws_equals_simulate(tmp_path):
             g = OBS(g)
         ref = simulate(scen, g)
         tr = load_trace(tmp_path / f"{run['rig']}.npz")
-        assert np.array_equal(tr["h1"], ref.h1) and np.array_equal(tr["u"], ref.u), run["rig"]
-        for name, arr in ref.internals.items():
-            assert np.array_equal(tr[f"internal.{name}"], arr), (run["rig"], name)
+        for name in ref.keys():
+            if name not in ("h1_true_cm", "h2_true_cm"):  # the bus carries the readings only
+                assert np.array_equal(tr[name], ref[name]), (run["rig"], name)
     assert "internal.h2_hat" in load_trace(tmp_path / "ibc.npz")
 
 
@@ -374,17 +374,18 @@ def test_distributed_lockstep_run_of_the_new_laws_equals_simulate(tmp_path):
     (BCStdGains(), "lambda_per_s2", [5e-4, 1e-3, 2e-3]),
     (OBS(IBCGains()), "obs_q2_cm2_s", [1e-4, 2e-3, 1e-2]),
 ], ids=["stsmc", "lqi", "bc-std", "ibc-observer"])
-def test_simulate_batch_over_a_gain_equals_the_single_runs(gains, field, values):
-    """The sweeps' path: simulate_batch with one gain varying (the law re-prepared per variant and
+def test_batch_over_a_gain_equals_the_single_runs(gains, field, values):
+    """The sweeps' path: the batch engine with one gain varying (the law re-prepared per variant and
     stacked) gives each variant's single run, bit for bit."""
+    from agents.loop import batch
     from agents.loop import simulate as S
     from agents.loop.scenario import load_scenario
 
     scen = load_scenario("experiment-external", ["duration_s=200"])
-    res = S.simulate_batch(scen, gains, gains={field: values}, trace=True)
+    res = batch.run(scen, gains, gains={field: values}, trace=True, metrics=False)
     for i, v in enumerate(values):
         one = S.simulate(scen, msgspec.structs.replace(gains, **{field: v}), metrics=False)
-        assert np.array_equal(res.h1[:, i], one.h1) and np.array_equal(res.u[:, i], one.u), (field, v)
+        assert np.array_equal(res.h1_cm[:, i], one.h1_cm) and np.array_equal(res.u_cmd_v[:, i], one.u_cmd_v), (field, v)
 
 
 def test_simulate_help_lists_the_new_laws_and_their_gains():

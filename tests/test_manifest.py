@@ -140,9 +140,9 @@ def test_realtime_run_with_marks_off_the_schedule(tmp_path_factory):
     # not those of the scheduled one.
     scen = load_scenario("paper-nominal", sets[1:])
     with np.load(out / "nominal.npz") as z:
-        tr = {k: z[k] for k in ("t", "h1", "h2", "r", "u")}
+        tr = {k: z[k] for k in ("t_s", "h1_cm", "h2_cm", "r_cm", "u_applied_v")}
     n = scen.n_samples  # a sample lost on a loaded host is NaN here: skipped, by the launcher as here
-    args = (tr["t"][:n], tr["h1"][:n], tr["h2"][:n], tr["r"][:n], tr["u"][:n])
+    args = (tr["t_s"][:n], tr["h1_cm"][:n], tr["h2_cm"][:n], tr["r_cm"][:n], tr["u_applied_v"][:n])
     with open(out / "paper-nominal.mcap", "rb") as f:
         marks = [Decoder("operator").decode(m.data) for _s, ch, m in make_reader(f).iter_messages()
                  if ch.topic == "twotank/nominal/operator"]

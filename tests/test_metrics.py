@@ -8,7 +8,8 @@ import msgspec
 import numpy as np
 import pytest
 
-from agents.kernels.metrics import MetricsBatch, MetricsKernel
+from agents.kernels.batchmetrics import BatchMetrics
+from agents.kernels.metrics import MetricsKernel
 from agents.loop.scenario import Inflow, Outlet, load_scenario
 from agents.kernels.reference import Plateau, plateaus, reference, table
 from twotank_msgs import Decoder, Metrics, Stream, encode
@@ -289,21 +290,24 @@ def test_snapshot_is_a_valid_metrics_message():
 
 
 def test_batch_rows_equal_single_runs():
+    """The one batch form of the kernel (agents.kernels.batchmetrics.BatchMetrics): its Metrics
+    per variant are the scalar kernel's, byte for byte on the wire."""
     sc, t, h1, h2, r, u = _realistic_trace("experiment-external")
     rng = np.random.default_rng(11)
-    H1 = h1 + 0.05 * rng.standard_normal((4, len(t)))
-    U = np.clip(u + rng.standard_normal((4, len(t))), 0.0, 12.0)
-    batch = MetricsBatch.from_scenario(4, sc)
-    for a, b in ((0, 3000), (3000, 3001), (3001, len(t))):  # chunks; r and h2 shared by every variant
-        batch.update(t[a:b], H1[:, a:b], h2[a:b], r[a:b], U[:, a:b])
+    H1 = (h1 + 0.05 * rng.standard_normal((4, len(t)))).T  # (samples, variants)
+    U = np.clip(u + rng.standard_normal((4, len(t))), 0.0, 12.0).T
+    H2 = np.broadcast_to(h2[:, None], H1.shape)  # shared by every variant, as r
+    batch = BatchMetrics.from_scenario(4, sc)
+    for a, b in ((0, 3000), (3000, 3001), (3001, len(t))):  # chunks
+        batch.update(t[a:b], H1[a:b], H2[a:b], r[a:b], U[a:b])
     got = batch.snapshot(final=True)
     for i in range(4):
         single = MetricsKernel.from_scenario(sc)
-        single.update(t, H1[i], h2, r, U[i])
+        single.update(t, H1[:, i], h2, r, U[:, i])
         assert encode(got[i]) == encode(single.snapshot(final=True))
     assert got[0] != got[1]
     with pytest.raises(ValueError, match="shape"):
-        batch.update(t[:2] + 2000.0, H1[:3, :2], h2[:2], r[:2], U[:, :2])
+        batch.update(t[:2] + 2000.0, H1[:2, :3], H2[:2], r[:2], U[:2])
 
 
 # -- errors -----------------------------------------------------------------------------------------

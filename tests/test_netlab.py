@@ -174,7 +174,7 @@ def test_secure_realtime_lab_across_hosts_survives_faults_between_them(tmp_path,
     # Complete outputs: summary.json, the trace with every sample slot, a verified .rrd.
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runs"][0]["rig"] == "rig1"
-    assert len(np.load(out / "rig1.npz")["t"]) == n
+    assert len(np.load(out / "rig1.npz")["t_s"]) == n
     rrd = next(out.glob("*.rrd"))
     v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
                        capture_output=True, text=True, env=env)

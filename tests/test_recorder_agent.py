@@ -58,7 +58,7 @@ def test_run_with_recorder_records_every_sample(tmp_path, env):
     assert np.array_equal(s["seq"], np.arange(n)) and s["timelines"] == {"t", "seq", "wall_time"}
     assert np.array_equal(s["t_ns"], np.round(np.arange(n) * 0.1 * 1e9).astype(np.int64))
     trace = np.load(out / f"{RIG}.npz")
-    assert np.array_equal(s["value"], trace["h1"])  # the values of the run's own trace, bit for bit
+    assert np.array_equal(s["value"], trace["h1_cm"])  # the values of the run's own trace, bit for bit
 
     a = archive.read(mcap)
     assert a.complete

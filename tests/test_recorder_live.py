@@ -16,8 +16,8 @@ def test_a_remote_viewer_connected_mid_run_receives_every_sample(tmp_path_factor
     assert r.rc == 0, r.log
     got = read_series(r.live, "/nominal/levels/h1")
     trace = load_trace(r.out / "nominal.npz")
-    n = len(trace["h1"])  # 81 samples: 0..80
+    n = len(trace["h1_cm"])  # 81 samples: 0..80
     # Everything, including what was logged before the viewer connected (the server keeps it).
     assert list(got["seq"]) == list(range(n))
-    assert np.array_equal(got["value"], np.asarray(trace["h1"]))
+    assert np.array_equal(got["value"], np.asarray(trace["h1_cm"]))
     assert {"t", "seq", "wall_time"} <= got["timelines"]

@@ -44,10 +44,10 @@ def test_report_tables_and_figures(tmp_path):
     with open(d / "fig_data.csv") as f:
         rows = list(csv.reader(f))
     laws = [r["rig"] for r in summary["runs"]]
-    assert rows[0][:2] == ["t_s", "r_cm"] and all(f"h1_cm.{r}" in rows[0] and f"u_v.{r}" in rows[0] for r in laws)
+    assert rows[0][:2] == ["t_s", "r_cm"] and all(f"h1_cm.{r}" in rows[0] and f"u_applied_v.{r}" in rows[0] for r in laws)
     assert len(rows) == 1 + 5001 and float(rows[-1][0]) == 500.0
     h1 = rows[0].index(f"h1_cm.{laws[0]}")
-    assert abs(float(rows[100][h1]) - np.load(d / f"{laws[0]}.npz")["h1"][99]) < 1e-12  # the data as plotted
+    assert abs(float(rows[100][h1]) - np.load(d / f"{laws[0]}.npz")["h1_cm"][99]) < 1e-12  # the data as plotted
     all_md = (tmp_path / "all.md").read_text()
     assert "## " + str(d) in all_md and "\n### Whole run" in all_md
 

@@ -89,22 +89,22 @@ def test_same_controller_tracks_the_same_on_sim_and_emulated_rig(tmp_path):
     a = load_trace(tmp_path / "sim" / "nominal.npz")
     b = load_trace(tmp_path / "rig-run" / "nominal.npz")
     n = int(round(DURATION_S / 0.1)) + 1
-    assert len(a["t"]) == len(b["t"]) == n
-    assert np.array_equal(a["t"], b["t"])            # both clocks are t = seq * Ts from sample 0
-    assert np.isfinite(a["h1"]).all() and np.isfinite(b["h1"]).all(), "samples missing from a trace"
-    assert np.allclose(a["r"], b["r"])               # the same reference
+    assert len(a["t_s"]) == len(b["t_s"]) == n
+    assert np.array_equal(a["t_s"], b["t_s"])            # both clocks are t = seq * Ts from sample 0
+    assert np.isfinite(a["h1_cm"]).all() and np.isfinite(b["h1_cm"]).all(), "samples missing from a trace"
+    assert np.allclose(a["r_cm"], b["r_cm"])               # the same reference
     # The loop really tracked (not two idle traces that agree): h1 rose with the ramp and ends on it.
-    assert a["h1"][0] == 4.0 and abs(a["h1"][-1] - H1_END_CM) < 0.05
+    assert a["h1_cm"][0] == 4.0 and abs(a["h1_cm"][-1] - H1_END_CM) < 0.05
     # The same commands too, sample by sample: the closed loop hides a plant that differs in the
     # levels (a pump 0.4x as strong stays within 1 % of h1 on this ramp), not in the voltage it
     # needs to track (measured: at most 0.011 V apart, the board's 1 mV steps and the sensors).
-    du = np.abs(b["u"] - a["u"])
+    du = np.abs(b["u_applied_v"] - a["u_applied_v"])
     j = int(np.argmax(du))
     print(f"max |u_rig - u_sim| = {du.max():.4f} V (at t = {a['t'][j]:.1f} s; u {a['u'].min():.2f} .. {a['u'].max():.2f} V)")
     assert du.max() <= U_TOL_V, (f"the rig run's pump leaves the sim run's by {du.max():.3f} V at t = {a['t'][j]:.1f} s: "
                                  f"sim {a['u'][j]:.3f} V, rig {b['u'][j]:.3f} V")
-    dev = np.abs(b["h1"] - a["h1"])
-    rel = dev / a["h1"]
+    dev = np.abs(b["h1_cm"] - a["h1_cm"])
+    rel = dev / a["h1_cm"]
     k = int(np.argmax(rel))
     print(f"max |h1_rig - h1_sim| = {dev.max():.4f} cm; max relative {rel.max() * 100:.3f} % "
           f"(at t = {a['t'][k]:.1f} s: sim {a['h1'][k]:.4f} cm, rig {b['h1'][k]:.4f} cm)")

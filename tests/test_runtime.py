@@ -72,7 +72,7 @@ def test_agents_up_params_get_set_and_mid_run_change(tmp_path):
     finally:
         lab.close()
     assert rc == 0, err
-    u = load_trace(lab.out / "nominal.npz")["u"]
+    u = load_trace(lab.out / "nominal.npz")["u_applied_v"]
     sets = [e for e in lab.events if e.kind == "param.set"]
     assert len(sets) == 1 and sets[0].source == "controller" and sets[0].data == {"u_v": 2.5}
     k0 = sets[0].seq

@@ -21,7 +21,8 @@ from agents.kernels.plant.model import PlantParams, coefficients, preset
 from agents.core.config import ConfigError
 from agents.bus.deploy import load_deploy
 from agents.loop.scenario import Sensors, load_model_file, load_scenario
-from agents.loop.simulate import load_trace, simulate, simulate_batch
+from agents.loop import batch
+from agents.loop.simulate import load_trace, simulate
 
 ROOT = Path(__file__).resolve().parent.parent
 SHORT = ["duration_s=60", "controllers.staircase.step_s=10"]
@@ -59,14 +60,17 @@ def test_simulate_with_sensors_reads_noisy_levels_of_the_same_true_plant():
     clean = load_scenario("identify-staircase", SHORT + ["sensors.noise_std_cm=0"])
     noisy = load_scenario("identify-staircase", SHORT)
     a, b = simulate(clean, clean.gains("staircase")), simulate(noisy, noisy.gains("staircase"))
-    assert np.array_equal(a.u, b.u)  # open loop: the same input, so the same true levels
+    assert np.array_equal(a.u_cmd_v, b.u_cmd_v)  # open loop: the same input, so the same true levels
+    assert np.array_equal(a.h1_true_cm, b.h1_true_cm) and np.array_equal(a.h2_true_cm, b.h2_true_cm)
+    assert np.array_equal(a.h1_cm, a.h1_true_cm)  # without noise the readings are the true levels
     e = sensors.noise_table(noisy.sensors, noisy.n_samples + 1)
-    assert np.allclose(b.h1 - a.h1, e[:, 0], atol=1e-12) and np.allclose(b.h2 - a.h2, e[:, 1], atol=1e-12)
+    assert np.allclose(b.h1_cm - b.h1_true_cm, e[:, 0], atol=1e-12)
+    assert np.allclose(b.h2_cm - b.h2_true_cm, e[:, 1], atol=1e-12)
     again = simulate(noisy, noisy.gains("staircase"))
-    assert np.array_equal(again.h1, b.h1)  # seeded
+    assert np.array_equal(again.h1_cm, b.h1_cm)  # seeded
     q = load_scenario("identify-staircase", SHORT + ["sensors.quantum_cm=0.05"])
     c = simulate(q, q.gains("staircase"))
-    assert np.allclose(c.h1 / 0.05, np.round(c.h1 / 0.05), atol=1e-9, rtol=0)
+    assert np.allclose(c.h1_cm / 0.05, np.round(c.h1_cm / 0.05), atol=1e-9, rtol=0)
 
 
 def test_closed_loop_law_sees_the_readings_and_batch_equals_single_runs():
@@ -74,15 +78,17 @@ def test_closed_loop_law_sees_the_readings_and_batch_equals_single_runs():
                                                  "sensors.quantum_cm=0.01", "sensors.seed=3"])
     clean = load_scenario("experiment-external", ["duration_s=100"])
     ref = simulate(scen, scen.gains("bc"))
-    assert not np.array_equal(ref.u, simulate(clean, clean.gains("bc")).u)  # the law saw the noise
+    assert not np.array_equal(ref.u_cmd_v, simulate(clean, clean.gains("bc")).u_cmd_v)  # the law saw the noise
     kp = [0.9, 0.95]
-    batch = simulate_batch(scen, scen.gains("bc"), plant={"Kp_scale": kp}, trace=True)
+    res = batch.run(scen, scen.gains("bc"), plant={"Kp_scale": kp}, trace=True)  # the scenario's noise stream
     for i, v in enumerate(kp):
         one = load_scenario("experiment-external", ["duration_s=100", "sensors.noise_std_cm=0.05",
                                                     "sensors.quantum_cm=0.01", "sensors.seed=3",
                                                     f"plant.Kp_scale={v}"])
         r = simulate(one, one.gains("bc"))
-        assert np.array_equal(batch.h1[:, i], r.h1) and np.array_equal(batch.u[:, i], r.u)
+        for name in r.keys():  # the readings, the true levels, u_cmd_v, u_applied_v, ...: every field
+            assert np.array_equal(res.variant(i)[name], r[name]), name
+        assert res.metrics[i] == r.metrics
 
 
 def test_bad_sensors_table_is_a_named_error():
@@ -101,8 +107,9 @@ def test_distributed_lockstep_staircase_with_noise_equals_simulate_bit_for_bit(t
     scen = load_scenario("identify-staircase", SHORT)
     ref = simulate(scen, scen.gains("staircase"))
     tr = load_trace(tmp_path / "ident.npz")
-    for name in ("t", "h1", "h2", "r", "u"):
-        assert np.array_equal(tr[name], getattr(ref, name)), name
+    for name in ref.keys():
+        if name not in ("h1_true_cm", "h2_true_cm"):  # the bus carries the readings only
+            assert np.array_equal(tr[name], ref[name]), name
     assert (tmp_path / "identify-staircase.mcap").is_file()
     assert json.loads((tmp_path / "summary.json").read_text())["runs"][0]["controller"] == "staircase"
 

@@ -13,6 +13,9 @@ import msgspec
 import numpy as np
 import pytest
 
+from agents.core.result import Result
+from agents.kernels.batchmetrics import from_metrics
+from agents.loop import batch as B
 from agents.loop import simulate as S
 from agents.kernels.laws import LAWS
 from agents.kernels.plant import model as plant_model
@@ -65,13 +68,16 @@ def test_simulate_cli_writes_summary_and_trace(tmp_path):
 
     z = S.load_trace(out / "bc.npz")
     n = 1000  # 100 s at 0.1 s
-    assert z["t"].shape == z["h1"].shape == z["h2"].shape == z["r"].shape == (n + 1,)
-    assert z["u"].shape == (n,)
-    assert z["t"][-1] == pytest.approx(100.0) and z["t"][1] == pytest.approx(0.1)
-    assert {f"internal.{k}" for k in LAWS["bc"].internals} <= set(z)
-    assert run["final"]["h1_cm"] == z["h1"][-1]
-    assert ((z["u"] >= 0.0) & (z["u"] <= 12.0)).all() and (z["h1"] >= 0.0).all()
-    assert 9.0 < z["h1"][-1] < 11.0  # 50 s into the 10 cm plateau
+    for name in ("t_s", "seq", "h1_cm", "h2_cm", "h1_true_cm", "h2_true_cm", "r_cm", "r_dot_cm_s", "r_ddot_cm_s2"):
+        assert z[name].shape == (n + 1,), name
+    for name in ("u_cmd_v", "u_applied_v", "q_in_cm3_s", "outlet1_scale"):
+        assert z[name].shape == (n,), name
+    assert z.t_s[-1] == pytest.approx(100.0) and z.t_s[1] == pytest.approx(0.1) and z.ts_s == 0.1
+    assert {f"internal.{k}" for k in LAWS["bc"].internals} <= set(z.keys())
+    assert z.rig == "bc" and z.law == "bc" and z.scenario == "paper-nominal"
+    assert run["final"]["h1_cm"] == z.h1_cm[-1]
+    assert ((z.u_applied_v >= 0.0) & (z.u_applied_v <= 12.0)).all() and (z.h1_cm >= 0.0).all()
+    assert 9.0 < z.h1_cm[-1] < 11.0  # 50 s into the 10 cm plateau
 
 
 def test_simulate_cli_misspelled_field_fails_naming_it(tmp_path):
@@ -102,7 +108,7 @@ def test_same_scenario_twice_gives_identical_traces(tmp_path):
     for law in ("ntsmc", "ibc"):
         a, b = S.load_trace(tmp_path / "a" / f"{law}.npz"), S.load_trace(tmp_path / "b" / f"{law}.npz")
         assert a.keys() == b.keys()
-        for k in a:
+        for k in a.keys():
             assert np.array_equal(a[k], b[k]), (law, k)
     sa, sb = read_summary(tmp_path / "a"), read_summary(tmp_path / "b")
     for ra, rb in zip(sa["runs"], sb["runs"]):
@@ -143,10 +149,11 @@ def test_loop_follows_the_documented_step_order():
         t = k * sc.ts_s
         ref, dist = sched.reference(t, tab), sched.disturbance(t, sc.disturbances)
         u, state, _ = spec.step(S.LevelsSample(t, k, h1, h2), ref, state, P)
-        assert u == res.u[k]
+        assert u == res.u_cmd_v[k] and min(max(u, 0.0), 12.0) == res.u_applied_v[k]
+        assert (dist.q_in, dist.outlet1_scale) == (res.q_in_cm3_s[k], res.outlet1_scale[k])
         h1, h2 = plant_model.step(h1, h2, min(max(u, 0.0), 12.0), dist.q_in, dist.outlet1_scale,
                                   k_true, sc.ts_s, sc.substeps)
-        assert (h1, h2) == (res.h1[k + 1], res.h2[k + 1])
+        assert (h1, h2) == (res.h1_cm[k + 1], res.h2_cm[k + 1]) == (res.h1_true_cm[k + 1], res.h2_true_cm[k + 1])
 
 
 def test_plant_only_run_settles_at_the_true_plants_steady_state():
@@ -156,18 +163,18 @@ def test_plant_only_run_settles_at_the_true_plants_steady_state():
     _, u10 = plant_model.steady_state(10.0, k_model)
     sc = load_scenario("step-10cm", [f"controllers.constant.u_v={u10!r}"])
     exact = S.simulate(sc, sc.gains("constant"))
-    assert exact.final_h1 == pytest.approx(10.0, abs=0.02)
-    assert (exact.u == u10).all()
+    assert exact.final_h1_cm == pytest.approx(10.0, abs=0.02)
+    assert (exact.u_cmd_v == u10).all() and (exact.u_applied_v == u10).all()
     off = load_scenario("step-10cm", [f"controllers.constant.u_v={u10!r}", "plant.Kp_scale=0.9", "plant.s1_scale=1.1"])
     low = S.simulate(off, off.gains("constant"))
     k_true = plant_model.coefficients(off.plant_params())
     # at rest: c2·s1·√h1 = a·√h2 and c·√h2 = c1·u  →  √h1 = c1·u·a/(c·c2)
     h1_rest = (k_true.c1 * u10 * k_true.a / (k_true.c * k_true.c2)) ** 2
-    assert low.final_h1 == pytest.approx(h1_rest, abs=0.05) and h1_rest < 9.0
+    assert low.final_h1_cm == pytest.approx(h1_rest, abs=0.05) and h1_rest < 9.0
 
 
 # ---------------------------------------------------------------------------------------------
-# Batch = single runs.
+# Batch = single runs: the batch engine (agents.loop.batch) behind simulate, sweep and tune.
 
 
 @pytest.mark.parametrize("law", list(LAWS))
@@ -182,41 +189,40 @@ def test_batch_equals_single_runs(law):
     kp, h1s = [0.85, 0.9, 1.0], [4.0, 5.5, 6.0]
     gain = {"bc": "k1_per_s", "ibc": "ki_per_s2", "pid": "kp_v_per_cm", "constant": "u_v"}.get(law)
     gvals = [getattr(cfg, gain) * f for f in (1.0, 1.5, 0.5)] if gain else None
-    br = S.simulate_batch(sc, cfg, plant={"Kp_scale": kp}, h1_cm=h1s, trace=True,
-                          gains={gain: gvals} if gain else None, block=2)  # blocks of 2: 2 + 1 variants
+    br = B.run(sc, cfg, plant={"Kp_scale": kp}, h1_cm=h1s, trace=True,
+               gains={gain: gvals} if gain else None, block=2)  # blocks of 2: 2 + 1 variants
     exact = not law.startswith("ntsmc")
     for i in range(3):
         cfg_i = msgspec.structs.replace(cfg, **{gain: gvals[i]}) if gain else cfg
-        single = S.simulate(with_variant(sc, kp[i], h1s[i]), cfg_i, metrics=False)
-        one = br.run(i)
+        single = S.simulate(with_variant(sc, kp[i], h1s[i]), cfg_i)
+        one = br.variant(i)
+        assert one.keys() == single.keys()
         if exact:
-            assert np.array_equal(single.h1, one.h1) and np.array_equal(single.h2, one.h2)
-            assert np.array_equal(single.u, one.u)
-            for name, v in single.internals.items():
-                assert np.array_equal(v, one.internals[name]), name
-            assert br.final_h1[i] == single.final_h1
+            for name in single.keys():
+                assert np.array_equal(single[name], one[name]), name
+            assert br.final_h1_cm[i] == single.final_h1_cm and one.metrics == single.metrics
         else:
-            assert np.abs(single.h1 - one.h1).max() < 1e-2
-            assert set(single.internals) == set(one.internals)
+            assert np.abs(single.h1_cm - one.h1_cm).max() < 1e-2
 
 
 def test_batch_variant_is_the_single_runs_result_and_trace_file(tmp_path):
-    """One result type for a run (agents.core.trace.RunResult): variant i of a batch with trace and
-    metrics is the RunResult simulate gives for it — u, u_applied and metrics included — and both
-    write the same trace file."""
+    """One result type (agents.core.result.Result): variant i of a batch with trace and metrics
+    is the Result simulate gives for it — every field and the metrics — and both write the same
+    trace file."""
     sc = load_scenario("paper-nominal", ["duration_s=100"])
     cfg = sc.gains("bc")
-    br = S.simulate_batch(sc, cfg, plant={"Kp_scale": [0.9, 1.0]}, trace=True, metrics=True)
+    br = B.run(sc, cfg, plant={"Kp_scale": [0.9, 1.0]}, trace=True)
     single = S.simulate(with_variant(sc, 1.0, sc.initial.h1_cm), cfg)
-    one = br.run(1)
-    assert isinstance(one, S.RunResult) and one.u_applied is not None
-    assert np.array_equal(one.u, single.u) and np.array_equal(one.u_applied, single.u_applied)
+    one = br.variant(1)
+    assert isinstance(one, Result) and one.n_variants is None and br.n_variants == 2
     assert one.metrics == single.metrics
     a, b = S.save_trace(tmp_path / "a.npz", single), S.save_trace(tmp_path / "b.npz", one)
     ta, tb = S.load_trace(a), S.load_trace(b)
-    assert sorted(ta) == sorted(tb) and "u_applied" in ta
-    for k in ta:
+    assert ta.keys() == tb.keys() and "u_applied_v" in ta and "h1_true_cm" in ta
+    for k in ta.keys():
         assert np.array_equal(ta[k], tb[k]), k
+    with pytest.raises(ValueError, match="batch"):
+        S.save_trace(tmp_path / "c.npz", br)
 
 
 def test_batch_of_ntsmc_smooth_eps_variants_equals_single_runs():
@@ -226,47 +232,54 @@ def test_batch_of_ntsmc_smooth_eps_variants_equals_single_runs():
     sc = load_scenario("experiment-external", ["duration_s=200"])
     cfg = sc.gains("ntsmc-smooth")
     eps = [0.01, 0.02]
-    br = S.simulate_batch(sc, cfg, gains={"eps_e2": eps}, trace=True)
+    br = B.run(sc, cfg, gains={"eps_e2": eps}, trace=True)
     for i, e in enumerate(eps):
         single = S.simulate(sc, msgspec.structs.replace(cfg, eps_e2=e), metrics=False)
-        one = br.run(i)
-        assert np.abs(single.h1 - one.h1).max() < 1e-2
-        assert np.abs(single.u - one.u).max() < 0.05
+        one = br.variant(i)
+        assert np.abs(single.h1_cm - one.h1_cm).max() < 1e-2
+        assert np.abs(single.u_cmd_v - one.u_cmd_v).max() < 0.05
 
 
 @pytest.mark.parametrize("law", ["bc", "ibc"])
-def test_batch_metrics_equal_single_run_metrics(law, monkeypatch):
+def test_batch_metrics_equal_single_run_metrics(law):
     """Streamed in chunks of 7 samples (and blocks of 2 variants), the per-variant metrics are
-    the single runs' metrics, bit for bit."""
-    monkeypatch.setattr(S, "METRICS_CHUNK_VALUES", 7 * 2)
+    the single runs' metrics, bit for bit: the batch kernel (BatchMetrics) gives MetricsKernel's
+    Metrics per variant, and its flat columns are the same figures."""
     sc = load_scenario("experiment-external", ["duration_s=200"])  # a plateau and one pour
     kp, h1s = [0.85, 1.0, 1.1], [4.0, 5.0, 4.5]
-    br = S.simulate_batch(sc, sc.gains(law), plant={"Kp_scale": kp}, h1_cm=h1s, metrics=True, block=2)
+    cols = {"plant": {"Kp_scale": np.array(kp)}, "initial": {"h1_cm": np.array(h1s)}}
+    parts = [B.run_block(sc, sc.gains(law), {g: {f: v[lo:hi] for f, v in c.items()} for g, c in cols.items()}, hi - lo,
+                         messages=True, chunk_values=7 * (hi - lo)) for lo, hi in ((0, 2), (2, 3))]
+    br = B.concat(parts)
     assert len(br.metrics) == 3
     for i in range(3):
         single = S.simulate(with_variant(sc, kp[i], h1s[i]), sc.gains(law))
         assert br.metrics[i] == single.metrics
         assert br.metrics[i].disturbances[0].peak_dev_cm is not None
+        flat = from_metrics(single.metrics)
+        assert all(br.columns[k][i] == v or (np.isnan(br.columns[k][i]) and np.isnan(v)) for k, v in flat.items())
 
 
 def test_batch_in_worker_processes_equals_in_process():
     sc = load_scenario("paper-external", ["duration_s=100"])
     kp = np.linspace(0.8, 1.2, 6)
-    here = S.simulate_batch(sc, sc.gains("bc"), plant={"Kp_scale": kp})
-    spawned = S.simulate_batch(sc, sc.gains("bc"), plant={"Kp_scale": kp}, workers=2, metrics=True)
-    assert np.array_equal(here.final_h1, spawned.final_h1) and np.array_equal(here.final_h2, spawned.final_h2)
+    here = B.run(sc, sc.gains("bc"), plant={"Kp_scale": kp}, metrics=False)
+    spawned = B.run(sc, sc.gains("bc"), plant={"Kp_scale": kp}, workers=2)
+    assert np.array_equal(here.final_h1_cm, spawned.final_h1_cm) and np.array_equal(here.final_h2_cm, spawned.final_h2_cm)
     assert len(spawned.metrics) == 6 and here.metrics is None
-    assert here.final_h1[0] < here.final_h1[-1]  # a stronger pump, a higher level after 100 s of climb
+    assert here.final_h1_cm[0] < here.final_h1_cm[-1]  # a stronger pump, a higher level after 100 s of climb
 
 
 def test_batch_rejects_bad_variants():
     sc = load_scenario("paper-nominal", ["duration_s=1"])
     with pytest.raises(ValueError, match="Kp_scal"):
-        S.simulate_batch(sc, sc.gains("bc"), plant={"Kp_scal": [1.0, 1.1]})
+        B.run(sc, sc.gains("bc"), plant={"Kp_scal": [1.0, 1.1]})
     with pytest.raises(ValueError, match="differ in length"):
-        S.simulate_batch(sc, sc.gains("bc"), plant={"Kp_scale": [1.0, 1.1]}, h1_cm=[4.0, 4.0, 4.0])
+        B.run(sc, sc.gains("bc"), plant={"Kp_scale": [1.0, 1.1]}, h1_cm=[4.0, 4.0, 4.0])
     with pytest.raises(ValueError, match="k9"):
-        S.simulate_batch(sc, sc.gains("bc"), gains={"k9": [1.0]})
+        B.run(sc, sc.gains("bc"), gains={"k9": [1.0]})
+    with pytest.raises(ValueError, match="need a seed"):
+        B.run_block(sc, sc.gains("bc"), {"sensors": {"noise_std_cm": np.array([0.1])}}, 1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -331,7 +344,7 @@ def test_summary_round_trip_and_table(tmp_path):
     runs = []
     for law in ("bc", "ibc"):
         res = S.simulate(sc, sc.gains(law))
-        runs.append(build_run_entry(f"rig-{law}", law, res.final_h1, res.final_h2, res.metrics, note="x"))
+        runs.append(build_run_entry(f"rig-{law}", law, res.final_h1_cm, res.final_h2_cm, res.metrics, note="x"))
     path = write_summary(tmp_path, sc.name, runs, source="test")
     doc = read_summary(path)
     assert doc["scenario"] == "paper-external" and doc["source"] == "test"

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agents.loop import batch
 from agents.loop import simulate as SIM
 from agents.kernels.laws import get as get_law
 from agents.kernels.metrics import MetricsKernel
@@ -37,10 +38,10 @@ def same(a, b) -> bool:
 def test_batch_metrics_equal_the_scalar_kernel_bit_for_bit_in_any_chunking():
     sc = load_scenario("experiment-external", ["duration_s=700"])
     kp = [0.8, 1.0, 1.2]
-    res = SIM.simulate_batch(sc, sc.gains("ibc"), plant={"Kp_scale": kp}, trace=True)
+    res = batch.run(sc, sc.gains("ibc"), plant={"Kp_scale": kp}, trace=True, metrics=False)
     n = sc.n_samples
-    t, r = res.t[:n], res.r[:n]
-    H1, H2, U = res.h1[:n], res.h2[:n], res.u
+    t, r = res.t_s[:n], res.r_cm[:n]
+    H1, H2, U = res.h1_cm[:n], res.h2_cm[:n], res.u_applied_v
     for chunk in (n, 997, 64):
         bm = BatchMetrics.from_scenario(3, sc)
         for k0 in range(0, n, chunk):
@@ -54,6 +55,7 @@ def test_batch_metrics_equal_the_scalar_kernel_bit_for_bit_in_any_chunking():
             assert set(want) <= set(got)
             bad = [k for k, v in want.items() if not same(got[k][i], v)]
             assert not bad, (chunk, i, bad[:5], [(got[k][i], want[k]) for k in bad[:3]])
+            assert bm.snapshot()[i] == mk.snapshot()  # the same figures as Metrics messages
     assert len(plateaus(sc.reference, sc.duration_s)) == 3 and "d1.rejection_time_s" in got
 
 
@@ -61,14 +63,15 @@ def test_batch_metrics_equal_the_scalar_kernel_bit_for_bit_in_any_chunking():
 def test_sweep_block_equals_simulate_bit_for_bit(law):
     sc = load_scenario("experiment-external", ["duration_s=600"])
     kp = np.array([0.85, 1.1])
-    out = run_block(sc, sc.gains(law), {"plant": {"Kp_scale": kp}}, 2)
+    out = run_block(sc, sc.gains(law), {"plant": {"Kp_scale": kp}}, 2).columns
     for i, v in enumerate(kp):
         one = load_scenario("experiment-external", ["duration_s=600", f"plant.Kp_scale={float(v)!r}"])
         res = SIM.simulate(one, one.gains(law))
         want = from_metrics(res.metrics)
         bad = [k for k, x in want.items() if not same(out[k][i], x)]
         assert not bad, bad[:5]
-        assert out["final_h1_cm"][i] == res.final_h1 and out["final_h2_cm"][i] == res.final_h2
+        assert out["final_h1_cm"][i] == res.final_h1_cm and out["final_h2_cm"][i] == res.final_h2_cm
+        assert out["final_h1_true_cm"][i] == res.h1_true_cm[-1] and out["final_h2_true_cm"][i] == res.h2_true_cm[-1]
         assert out["interlock_trips"][i] == 0
 
 
@@ -88,23 +91,25 @@ def test_sweep_block_equals_simulate_with_safety_limits_and_an_overflow_trip(cas
         limits = SafetyLimits(overflow_cm=25.0, overflow_release_cm=24.0)
     sc = load_scenario(name, sets)
     key = "Kp_scale" if cols == "plant" else "u_v"
-    out = run_block(sc, sc.gains(law), {cols: {key: np.array(vals)}}, 2, limits=limits)
+    blk = run_block(sc, sc.gains(law), {cols: {key: np.array(vals)}}, 2, limits=limits, trace=True, messages=True)
+    out = blk.columns
     for i, v in enumerate(vals):
         over = f"plant.Kp_scale={v!r}" if cols == "plant" else f"controllers.constant.u_v={v!r}"
         one = load_scenario(name, [*sets, over])
         res = SIM.simulate(one, one.gains(law), safety=limits)
-        # the sweep's metrics see u as commanded (simulate's the voltage applied): the same kernel
-        # on simulate's readings and commands
-        n = one.n_samples
-        want = from_metrics(SIM.compute_metrics(one, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u))
-        bad = [k for k, x in want.items() if not same(out[k][i], x)]
+        # the sweep's metrics are simulate's (and the metrics agent's): on the readings and the
+        # voltage applied, so they agree where the plant side clamped or cut the command too
+        assert blk.metrics[i] == res.metrics
+        bad = [k for k, x in from_metrics(res.metrics).items() if not same(out[k][i], x)]
         assert not bad, (case, i, bad[:5])
-        assert not same(res.u, res.u_applied)
-        assert out["final_h1_cm"][i] == res.final_h1 and out["final_h2_cm"][i] == res.final_h2
+        assert not same(res.u_cmd_v, res.u_applied_v)
+        for f in res.keys():
+            assert same(blk.variant(i)[f], res[f]), f
+        assert out["final_h1_cm"][i] == res.final_h1_cm and out["final_h2_cm"][i] == res.final_h2_cm
         if case == "u_max_v":
-            assert res.u_applied.max() <= 7.5 and (res.u > 7.5).any()  # the limit is what bit
+            assert res.u_applied_v.max() <= 7.5 and (res.u_cmd_v > 7.5).any()  # the limit is what bit
         else:
-            assert out["interlock_trips"][i] >= 1 and (res.u_applied == 0.0).any() and (res.u > 0).all()
+            assert out["interlock_trips"][i] >= 1 and (res.u_applied_v == 0.0).any() and (res.u_cmd_v > 0).all()
 
 
 def _variant_cols(lo, hi, n=23):
@@ -118,13 +123,15 @@ def _variant_cols(lo, hi, n=23):
 @pytest.mark.parametrize("law", ["ntsmc", "ibc"])
 def test_a_variant_does_not_depend_on_its_block_or_chunk(law):
     sc = load_scenario("experiment-external", ["duration_s=200"])
-    whole = run_block(sc, sc.gains(law), _variant_cols(0, 23), 23, seed=3)
-    parts = [run_block(sc, sc.gains(law), _variant_cols(a, b), b - a, seed=3, variant_ids=np.arange(a, b),
-                       chunk_values=777) for a, b in ((0, 1), (1, 9), (9, 23))]
-    for k, v in whole.items():
-        assert same(v, np.concatenate([p[k] for p in parts])), k
+    whole = run_block(sc, sc.gains(law), _variant_cols(0, 23), 23, seed=3, trace=True)
+    parts = batch.concat([run_block(sc, sc.gains(law), _variant_cols(a, b), b - a, seed=3, variant_ids=np.arange(a, b),
+                                    chunk_values=777, trace=True) for a, b in ((0, 1), (1, 9), (9, 23))])
+    for k, v in whole.columns.items():
+        assert same(v, parts.columns[k]), k
+    for k in whole.keys():
+        assert same(whole[k], parts[k]), k
     other_seed = run_block(sc, sc.gains(law), _variant_cols(0, 23), 23, seed=4)
-    assert not same(whole["iae_cm_s"], other_seed["iae_cm_s"])
+    assert not same(whole.columns["iae_cm_s"], other_seed.columns["iae_cm_s"])
 
 
 def test_delay_noise_and_quantisation_are_what_the_law_sees():
@@ -136,40 +143,47 @@ def test_delay_noise_and_quantisation_are_what_the_law_sees():
             "delay": {"samples": np.array([7, 0, 0])}}
     out = run_block(sc, cfg, cols, 3, seed=1, trace=True)
     n = sc.n_samples
-    h1, h2, y1, y2, u = out["h1"], out["h2"], out["y1"], out["y2"], out["u"]
-    # variant 0: the law sees sample k-7 (sample 0 before that), exact levels
+    h1, h2, y1, y2, u = out.h1_true_cm, out.h2_true_cm, out.h1_cm, out.h2_cm, out.u_cmd_v
+    # variant 0: exact levels, the law sees sample k-7 (sample 0 before that)
     idx = np.maximum(np.arange(n) - 7, 0)
-    assert np.array_equal(y1[:, 0], h1[idx, 0]) and np.array_equal(y2[:, 0], h2[idx, 0])
+    assert np.array_equal(y1[:, 0], h1[:, 0]) and np.array_equal(y2[:, 0], h2[:, 0])
     # variant 1: Gaussian noise of 0.2 cm on both sensors, independent samples
-    e = np.concatenate([y1[:, 1] - h1[:n, 1], y2[:, 1] - h2[:n, 1]])
+    e = np.concatenate([y1[:, 1] - h1[:, 1], y2[:, 1] - h2[:, 1]])
     assert abs(e.std() - 0.2) < 0.01 and abs(e.mean()) < 0.01
     assert abs(np.corrcoef(e[:n - 1], e[1:n])[0, 1]) < 0.15  # white: ±0.03 is one standard error
     # variant 2: a 0.25 cm quantum
-    assert np.array_equal(y1[:, 2], np.round(h1[:n, 2] / 0.25) * 0.25)
-    # and u_k is the law's output on what it saw, at every sample
+    assert np.array_equal(y1[:, 2], np.round(h1[:, 2] / 0.25) * 0.25)
+    # and u_k is the law's output on what it saw (variant 0: the readings of sample k-7), at every sample
     st = ()
     ref = SIM.ReferenceSample()
     sch = SIM.schedule(sc)
     for k in (0, 5, 50, 400, n - 1):
         ref.r, ref.r_dot, ref.r_ddot = sch.r[k], sch.r_dot[k], sch.r_ddot[k]
-        smp = SIM.LevelsSample(sch.t[k], k, float(y1[k, 0]), float(y2[k, 0]))
+        smp = SIM.LevelsSample(sch.t[k], k, float(y1[idx[k], 0]), float(y2[idx[k], 0]))
         assert spec.step(smp, ref, st, P)[0] == u[k, 0]
-    assert out["iae_cm_s"][0] != out["iae_cm_s"][2]
+    assert out.columns["iae_cm_s"][0] != out.columns["iae_cm_s"][2]
 
 
 def test_overflow_interlock_is_the_safety_kernels():
     sc = load_scenario("step-10cm", ["duration_s=400", "plant.preset=table1"])  # 12 V fills past the brim
     cfg = sc.gains("constant")
-    out = run_block(sc, cfg, {"gains": {"u_v": np.array([12.0, 5.0])}}, 2, trace=True)
+    res = run_block(sc, cfg, {"gains": {"u_v": np.array([12.0, 5.0])}}, 2, trace=True)
+    out = {**res.columns, "h1": res.h1_true_cm, "h2": res.h2_true_cm}
     assert out["interlock_trips"][0] >= 1 and out["interlock_s"][0] > 0
     assert out["interlock_trips"][1] == 0 and out["interlock_s"][1] == 0
     assert out["h2"][:, 0].max() < 30.0
+    # the command and the voltage applied differ exactly where the interlock held the pump at 0
+    cut = res.u_cmd_v[:, 0] != res.u_applied_v[:, 0]
+    assert cut.any() and (res.u_applied_v[cut, 0] == 0.0).all() and (res.u_cmd_v[:, 0] == 12.0).all()
+    assert cut.sum() * sc.ts_s == pytest.approx(out["interlock_s"][0])
+    assert np.array_equal(res.u_cmd_v[:, 1], res.u_applied_v[:, 1])
     # the scalar Safety state machine on the same levels takes the same decisions
     s = Safety(SafetyRules())
     n = sc.n_samples
     for k in range(n):
         s.command(12.0, k * sc.ts_s)
         ua, _ = s.output(k * sc.ts_s, float(out["h1"][k, 0]), float(out["h2"][k, 0]))
+        assert ua == res.u_applied_v[k, 0], k
         nxt = plant_model.step(float(out["h1"][k, 0]), float(out["h2"][k, 0]), ua, 0.0, 1.0,
                                plant_model.coefficients(sc.plant_params()), sc.ts_s, sc.substeps)
         assert nxt == (out["h1"][k + 1, 0], out["h2"][k + 1, 0]), k
@@ -320,7 +334,7 @@ def test_twotank_sweep_writes_tables_and_is_the_same_on_one_or_two_workers(tmp_p
     one = run_block(sc, sc.gains("ibc"), {"plant": {"Kp_scale": t1["plant.Kp_scale"][i:i + 1],
                                                     "s1_scale": t1["plant.s1_scale"][i:i + 1]},
                                           "sensors": {"noise_std_cm": t1["sensors.noise_std_cm"][i:i + 1]}},
-                    1, seed=11, variant_ids=np.array([1]))
+                    1, seed=11, variant_ids=np.array([1])).columns
     assert one["iae_cm_s"][0] == t1["iae_cm_s"][i]
 
 

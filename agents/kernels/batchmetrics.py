@@ -14,9 +14,11 @@ fed variant i's samples (tests/test_sweep.py checks it):
   is one slice of the chunk for the whole batch.
 
 A figure the scalar kernel reports as None (not reached, no sample yet) is NaN here. The result
-is a dict of float64 arrays of shape (B,), keyed by the flat column names of :func:`columns`:
-run figures (``iae_cm_s`` …), ``p<i>.<field>`` per plateau i and ``d<j>.<field>`` per
-disturbance j (``PlateauMetrics`` / ``DisturbanceMetrics`` field names).
+(:meth:`BatchMetrics.result`) is a dict of float64 arrays of shape (B,), keyed by the flat column
+names of :func:`columns`: run figures (``iae_cm_s`` …), ``p<i>.<field>`` per plateau i and
+``d<j>.<field>`` per disturbance j (``PlateauMetrics`` / ``DisturbanceMetrics`` field names);
+:meth:`BatchMetrics.snapshot` gives the same figures as one ``twotank_msgs.Metrics`` per variant,
+equal to a ``MetricsKernel``'s snapshot of that variant (NaN back to None).
 
 Cost: about 40 array operations per chunk on (chunk, B) values, independent of B otherwise: a
 few µs per variant for a 10,000-sample run (the per-variant scalar kernel costs ≈ 1 ms).
@@ -28,8 +30,9 @@ import math
 
 import numpy as np
 
-from agents.kernels.metrics import DisturbanceWindows, PlateauWindows, windows
+from agents.kernels.metrics import DisturbanceWindows, PlateauWindows, event_kind, windows
 from agents.kernels.reference import plateaus
+from twotank_msgs.messages import DisturbanceMetrics, Metrics, PlateauMetrics
 
 RUN_FIELDS = ("iae_cm_s", "ise_cm2_s", "energy_v2_s", "u_max_v", "u_min_v", "u_mean_v", "tv_u_v",
               "time_above_29_s", "error_pct")
@@ -157,9 +160,10 @@ class _Plateau(PlateauWindows):
 
 
 class _Disturbance(DisturbanceWindows):
-    def __init__(self, t_start: float, t_win_end: float, r_ref, half: float, window_s: float,
-                 band_pct: float, floor_cm: float, b: int):
+    def __init__(self, kind: str, t_start: float, t_end: float, t_win_end: float, r_ref, half: float,
+                 window_s: float, band_pct: float, floor_cm: float, b: int):
         super().__init__(t_start, t_win_end, r_ref, half, window_s, band_pct, floor_cm)
+        self.kind, self.t_end = kind, t_end
         self.n_pre, self.s_pre = 0, np.zeros(b)
         self.e_pre = None
         self.band = None
@@ -223,8 +227,8 @@ class BatchMetrics:
         half = 0.5 * self.ts_s
         plats, dists = windows(plateaus, disturbances)
         self._plateaus = [_Plateau(p, t_resp_end, half, window_s, band_pct, b) for p, t_resp_end in plats]
-        self._dists = [_Disturbance(float(e.t_start_s), t_win_end, r_ref, half, window_s, band_pct, band_floor_cm, b)
-                       for e, t_win_end, r_ref in dists]
+        self._dists = [_Disturbance(event_kind(e), float(e.t_start_s), float(e.t_end_s), t_win_end, r_ref, half,
+                                    window_s, band_pct, band_floor_cm, b) for e, t_win_end, r_ref in dists]
         self.n = 0
         z = np.zeros(b)
         self._s_ae, self._s_e2, self._s_u, self._s_u2, self._s_tv = z.copy(), z.copy(), z.copy(), z.copy(), z.copy()
@@ -294,6 +298,38 @@ class BatchMetrics:
         for j, d in enumerate(self._dists):
             d.result(f"d{j}", out)
         return {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
+
+
+    def snapshot(self, t: float | None = None, seq: int | None = None, final: bool = False) -> list[Metrics]:
+        """The figures so far as one :class:`twotank_msgs.Metrics` per variant, each what
+        :meth:`agents.kernels.metrics.MetricsKernel.snapshot` gives for that variant's samples (NaN
+        → None). t, seq: the stamp (default: the latest sample's t and index n − 1)."""
+        cols = self.result()
+        t = float(t if t is not None else (self._last_t if self._last_t is not None else 0.0))
+        seq = int(seq if seq is not None else max(self.n - 1, 0))
+        rows = {c: [_none(x) for x in v.tolist()] for c, v in cols.items()}
+        out = []
+        for i in range(self.b):
+            plats = [PlateauMetrics(r_cm=p.r, t_start_s=p.t_start, t_end_s=p.t_end, t_ramp_s=p.t_ramp,
+                                    **{f: rows[f"p{j}.{f}"][i] for f in PLATEAU_FIELDS})
+                     for j, p in enumerate(self._plateaus)]
+            dists = [DisturbanceMetrics(kind=d.kind, t_start_s=d.t_start, t_end_s=d.t_end, band_cm=d.band,
+                                        **{f: rows[f"d{j}.{f}"][i] for f in DIST_FIELDS})
+                     for j, d in enumerate(self._dists)]
+            run = {f: rows[f][i] for f in RUN_FIELDS}
+            for f in _ALWAYS:  # figures the scalar kernel always has (sums, counts: 0 before any sample)
+                run[f] = float(cols[f][i])
+            out.append(Metrics(t=t, seq=seq, final=bool(final), plateaus=plats, disturbances=dists, n_samples=self.n,
+                               **run))
+        return out
+
+
+#: Run figures that are never None (a sum or a count).
+_ALWAYS = ("iae_cm_s", "ise_cm2_s", "energy_v2_s", "tv_u_v", "time_above_29_s")
+
+
+def _none(x: float):
+    return None if math.isnan(x) else x
 
 
 def columns(n_plateaus: int, n_disturbances: int) -> list[str]:

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.kernels.metrics import MetricsKernel, _kind
+from agents.kernels.metrics import MetricsKernel, event_kind
 
 START, END = "operator.start", "operator.end"
 RIG_START, RIG_END = "output.on", "output.off"  #: the rig bridge's confirmed output changes
@@ -69,12 +69,12 @@ def windows(disturbances, marks) -> list[Window]:
     for i, ev in enumerate(disturbances):
         s, e = float(ev.t_start_s), float(ev.t_end_s)
         if i not in starts:
-            out.append(Window(i, _kind(ev), s, e, SCHEDULED, s, e))
+            out.append(Window(i, event_kind(ev), s, e, SCHEDULED, s, e))
             continue
         t0, who = starts[i]
         after = [t for t in ends.get(i, []) if t > t0]
         t1 = after[0] if after else t0 + (e - s)
-        out.append(Window(i, _kind(ev), t0, t1, MARKED, s, e, end_marked=bool(after), marked_by=who))
+        out.append(Window(i, event_kind(ev), t0, t1, MARKED, s, e, end_marked=bool(after), marked_by=who))
     return out
 
 

@@ -1,7 +1,12 @@
 """Streaming metrics of a run (paper, eq. 47–48, Table 2): fed sample by sample or in chunks.
 
 Pure kernel: numpy and ``twotank_msgs`` only, no I/O. A long run needs no full history: the kernel
-keeps a fixed number of accumulators per plateau of the reference and per disturbance.
+keeps a fixed number of accumulators per plateau of the reference and per disturbance. B runs of one
+scenario at once (the batch engine, sweeps, tuning): :class:`agents.kernels.batchmetrics.BatchMetrics`,
+the same figures vectorised across the variants, bit for bit.
+
+Every producer feeds it the levels as the sensors read them (the result fields ``h1_cm``, ``h2_cm``)
+and the voltage the plant side applied (``u_applied_v``): what a rig's metrics agent can know.
 
 Feed :meth:`MetricsKernel.update` with ``(t, h1, h2, r, u)``: Python floats (one sample, what the
 metrics agent does per bus sample) or 1-D numpy arrays (a chunk, e.g. the whole run from the
@@ -327,7 +332,7 @@ class _Disturbance(DisturbanceWindows):
                                   pre_error_cm=self.e_pre, peak_error_cm=self.peak_err)
 
 
-def _kind(ev) -> str:
+def event_kind(ev) -> str:
     """"inflow" / "outlet" of a scenario disturbance event (its msgspec tag), else its class name."""
     kind = getattr(ev, "kind", None)
     if isinstance(kind, str):
@@ -362,7 +367,7 @@ class MetricsKernel:
         half = 0.5 * self.ts_s
         plats, dists = windows(plateaus, disturbances)
         self._plateaus = [_Plateau(p, t_resp_end, half, window_s, band_pct) for p, t_resp_end in plats]
-        self._dists = [_Disturbance(_kind(e), float(e.t_start_s), float(e.t_end_s), t_win_end, r_ref, half,
+        self._dists = [_Disturbance(event_kind(e), float(e.t_start_s), float(e.t_end_s), t_win_end, r_ref, half,
                                     window_s, band_pct, band_floor_cm) for e, t_win_end, r_ref in dists]
         self.n = 0
         self._s_ae = self._s_e2 = self._s_u = self._s_u2 = self._s_tv = 0.0
@@ -493,46 +498,4 @@ class MetricsKernel:
         )
 
 
-class MetricsBatch:
-    """Metrics of a batch of variants run on the same scenario: one :class:`MetricsKernel` per
-    variant, so variant i's figures are bit-for-bit those of a single run of it.
-
-    ``update(t, h1, h2, r, u)``: t a 1-D chunk of times (shared), the others arrays of shape
-    (n_variants, chunk) or (chunk,) (shared by every variant, e.g. r). ``snapshot`` returns one
-    Metrics per variant. Cost: one kernel update per variant and chunk (≈ 0.4 ms for a 10,000-sample
-    chunk), not vectorised across variants.
-    """
-
-    def __init__(self, n_variants: int, plateaus, disturbances=(), ts_s: float = 0.1, **kw):
-        if not (isinstance(n_variants, int) and n_variants >= 1):
-            raise ValueError(f"MetricsBatch: n_variants must be an int >= 1, got {n_variants!r}")
-        plateaus, disturbances = list(plateaus), list(disturbances)
-        self.kernels = [MetricsKernel(plateaus, disturbances, ts_s, **kw) for _ in range(n_variants)]
-
-    @classmethod
-    def from_scenario(cls, n_variants: int, scenario, **kw) -> "MetricsBatch":
-        """A batch for ``n_variants`` runs of an ``agents.loop.scenario.Scenario``."""
-        return cls(n_variants, plateaus(scenario.reference, scenario.duration_s), scenario.disturbances,
-                   scenario.ts_s, **kw)
-
-    def update(self, t, h1, h2, r, u) -> None:
-        """Feed a chunk to every variant (see the class docstring for the shapes)."""
-        t = np.asarray(t, dtype=np.float64)
-        n = len(self.kernels)
-        rows = []
-        for name, v in (("h1", h1), ("h2", h2), ("r", r), ("u", u)):
-            a = np.asarray(v, dtype=np.float64)
-            if a.ndim == 1:
-                a = np.broadcast_to(a, (n, a.shape[0]))
-            if a.ndim != 2 or a.shape[0] != n:
-                raise ValueError(f"MetricsBatch.update: {name} must have shape ({n}, chunk) or (chunk,), got {a.shape}")
-            rows.append(a)
-        for i, k in enumerate(self.kernels):
-            k.update(t, rows[0][i], rows[1][i], rows[2][i], rows[3][i])
-
-    def snapshot(self, t: float | None = None, seq: int | None = None, final: bool = False) -> list[Metrics]:
-        """One Metrics per variant."""
-        return [k.snapshot(t, seq, final) for k in self.kernels]
-
-
-__all__ = ["DisturbanceWindows", "MetricsBatch", "MetricsKernel", "PlateauWindows", "windows"]
+__all__ = ["DisturbanceWindows", "MetricsKernel", "PlateauWindows", "event_kind", "windows"]

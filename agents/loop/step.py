@@ -1,7 +1,7 @@
 """The closed-loop step, written once: law → the plant side's safety kernel → the plant model.
 
 The in-process loop (:func:`agents.loop.simulate.simulate`, with :class:`agents.kernels.plant.safety.Safety`),
-the batch loop (:func:`agents.loop.simulate.simulate_batch`, with its elementwise twin
+the batch engine (:mod:`agents.loop.batch`, with its elementwise twin
 :class:`agents.kernels.plant.safety.SafetyBatch`) and the lock-step plant agent (whose command comes from
 the controller over the bus, so it runs :func:`plant_side` after ``safety.command``) all go through
 this code: a lock-step run over Zenoh equals the in-process loop bit for bit by construction, also

@@ -117,10 +117,10 @@ def table(res) -> list[str]:
         t_h = f.k_holdout * rec.ts_s
         held = (f"held-out fit (t ≥ {t_h:g} s): h1 {f.rms_holdout_cm[0]:.4f} cm, h2 {f.rms_holdout_cm[1]:.4f} cm"
                 if f.rms_holdout_cm else "no held-out part (--holdout 0)")
-        out.append(f"  {rec.label()}: {rec.duration_s:g} s; fitted part h1 {f.rms_fit_cm[0]:.4f} cm, "
+        out.append(f"  {rec.label()}: {rec.n_samples * rec.ts_s:g} s; fitted part h1 {f.rms_fit_cm[0]:.4f} cm, "
                    f"h2 {f.rms_fit_cm[1]:.4f} cm; {held}")
     for f in res.fits:
-        u = f.recording.u
+        u = f.u
         stops = int(((u[1:] == 0.0) & (u[:-1] > 0.0)).sum())
         if stops:
             out.append(f"  warning: {f.recording.label()}: the pump was stopped {stops} time(s) during the run "

@@ -29,7 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents.kernels.identify import DEFAULT_FIT, PARAMS, Physical, physical_of, simulate
-from agents.apps.identify.recording import Recording
+from agents.apps.identify.recording import fit_input
+from agents.core.result import Result
 from agents.kernels.plant.model import PlantParams
 
 #: 95 % half-width above which an absolute parameter is not identified (its unit).
@@ -48,9 +49,10 @@ class FitError(ValueError):
 @dataclass
 class RecordingFit:
     """One recording through the identified model: readings y1, y2 (N+1), x0 (cm), the index of the
-    first held-out sample, residual RMS (cm) on the fitted part and on the held-out part (None if none)."""
+    first held-out sample, residual RMS (cm) on the fitted part and on the held-out part (None if none);
+    ``u``: the input the model was driven with (N,) V (:func:`agents.apps.identify.recording.fit_input`)."""
 
-    recording: Recording
+    recording: Result
     y1: np.ndarray
     y2: np.ndarray
     x0: tuple[float, float]
@@ -59,6 +61,7 @@ class RecordingFit:
     rms_holdout_cm: tuple[float, float] | None
     y1_prior: np.ndarray | None = None
     y2_prior: np.ndarray | None = None
+    u: np.ndarray | None = None
 
 
 @dataclass
@@ -92,7 +95,7 @@ def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
 
 
-def fit(recordings: list[Recording], prior: PlantParams, names=DEFAULT_FIT, *, holdout: float = 0.25,
+def fit(recordings: list[Result], prior: PlantParams, names=DEFAULT_FIT, *, holdout: float = 0.25,
         start: Physical | None = None, max_rel_ci: float = 0.05, substeps: int = 1) -> FitResult:
     """Fit ``names`` (of :data:`PARAMS`) to ``recordings`` starting from ``prior`` (the parameters
     not fitted stay at ``start``, default the prior's: no dead zone, no offsets)."""
@@ -104,10 +107,10 @@ def fit(recordings: list[Recording], prior: PlantParams, names=DEFAULT_FIT, *, h
     _check(recordings, names, holdout)
     p0 = physical_of(prior)
     base = start or p0
-    U = [r.u.tolist() for r in recordings]
-    M1 = [r.h1 for r in recordings]
-    M2 = [r.h2 for r in recordings]
-    kh = [max(2, int(math.floor((1.0 - holdout) * (r.n + 1)))) for r in recordings]
+    U = [fit_input(r).tolist() for r in recordings]  # the voltage the plant side applied
+    M1 = [r.h1_cm for r in recordings]  # the levels as read
+    M2 = [r.h2_cm for r in recordings]
+    kh = [max(2, int(math.floor((1.0 - holdout) * (r.n_samples + 1)))) for r in recordings]
     est = [np.isfinite(M1[i][:kh[i]]) & np.isfinite(M2[i][:kh[i]]) for i in range(len(recordings))]
     n_theta = len(names)
 
@@ -136,7 +139,7 @@ def fit(recordings: list[Recording], prior: PlantParams, names=DEFAULT_FIT, *, h
         lo.append(BOUNDS[nm][0])
         hi.append(BOUNDS[nm][1])
     for rec in recordings:  # x0: the first readings minus the offsets in force
-        x_init += [max(0.0, float(rec.h1[0]) - base.offset1), max(0.0, float(rec.h2[0]) - base.offset2)]
+        x_init += [max(0.0, float(rec.h1_cm[0]) - base.offset1), max(0.0, float(rec.h2_cm[0]) - base.offset2)]
         lo += [0.0, 0.0]
         hi += [prior.h_max_cm, prior.h_max_cm]
     x_init = np.clip(np.array(x_init), np.array(lo) + 1e-9, np.array(hi) - 1e-9)
@@ -211,10 +214,11 @@ def _recording_fit(rec, ph: Physical, base: Physical, prior: PlantParams, u: lis
     """One recording's simulation under the identified ``ph`` from its fitted x0 (cm) and under the
     start ``base``, with the residual RMS (cm) of the fitted part (samples < k) and of the held-out rest."""
     y1, y2 = (np.asarray(v) for v in simulate(ph, prior, u, rec.ts_s, x0, substeps))
-    q1, q2 = simulate(base, prior, u, rec.ts_s, (float(rec.h1[0]), float(rec.h2[0])), substeps)
+    q1, q2 = simulate(base, prior, u, rec.ts_s, (float(rec.h1_cm[0]), float(rec.h2_cm[0])), substeps)
     rf = (_rms(y1[:k] - m1[:k]), _rms(y2[:k] - m2[:k]))
-    rh = (_rms(y1[k:] - m1[k:]), _rms(y2[k:] - m2[k:])) if k < rec.n + 1 else None
-    return RecordingFit(rec, y1, y2, (float(x0[0]), float(x0[1])), k, rf, rh, np.asarray(q1), np.asarray(q2))
+    rh = (_rms(y1[k:] - m1[k:]), _rms(y2[k:] - m2[k:])) if k < rec.n_samples + 1 else None
+    return RecordingFit(rec, y1, y2, (float(x0[0]), float(x0[1])), k, rf, rh, np.asarray(q1), np.asarray(q2),
+                        np.asarray(u, dtype=np.float64))
 
 
 __all__ = ["ABS_CI_LIMIT", "FitError", "FitResult", "METHOD", "RecordingFit", "fit"]

@@ -29,13 +29,13 @@ def write(res, out_dir: str | Path, stem: str = "model") -> list[Path]:
     data, params = d / f"{stem}-fit.csv", d / f"{stem}-params.csv"
     with open(data, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
-        w.writerow(["recording", "t_s", "u_v", "h1_meas_cm", "h2_meas_cm", "h1_sim_cm", "h2_sim_cm",
+        w.writerow(["recording", "t_s", "u_applied_v", "h1_cm", "h2_cm", "h1_sim_cm", "h2_sim_cm",
                     "h1_prior_cm", "h2_prior_cm", "heldout"])
         for i, fr in enumerate(res.fits):
             r = fr.recording
-            u = np.append(r.u, np.nan)
-            for k in range(r.n + 1):
-                w.writerow([i, f"{r.t[k]:.6g}", f"{u[k]:.6g}", f"{r.h1[k]:.6g}", f"{r.h2[k]:.6g}",
+            u = np.append(fr.u, np.nan)
+            for k in range(r.n_samples + 1):
+                w.writerow([i, f"{r.t_s[k]:.6g}", f"{u[k]:.6g}", f"{r.h1_cm[k]:.6g}", f"{r.h2_cm[k]:.6g}",
                             f"{fr.y1[k]:.6g}", f"{fr.y2[k]:.6g}", f"{fr.y1_prior[k]:.6g}", f"{fr.y2_prior[k]:.6g}",
                             int(k >= fr.k_holdout)])
     with open(params, "w", newline="", encoding="utf-8") as f:
@@ -66,29 +66,30 @@ def _figure(res, path: Path) -> Path | None:
     for i, fr in enumerate(res.fits):
         r = fr.recording
         ax_l, ax_r, ax_u = axes[3 * i], axes[3 * i + 1], axes[3 * i + 2]
-        t_h = r.t[min(fr.k_holdout, r.n)]
+        t, n = r.t_s, r.n_samples
+        t_h = t[min(fr.k_holdout, n)]
         for ax in (ax_l, ax_r, ax_u):
-            if fr.k_holdout <= r.n:
-                ax.axvspan(t_h, r.t[-1], color="0.92", zorder=0)
+            if fr.k_holdout <= n:
+                ax.axvspan(t_h, t[-1], color="0.92", zorder=0)
             ax.grid(alpha=0.3)
-        ax_l.plot(r.t, r.h1, ".", ms=1, color="C0", alpha=0.4, label="h1 measured")
-        ax_l.plot(r.t, r.h2, ".", ms=1, color="C1", alpha=0.4, label="h2 measured")
-        ax_l.plot(r.t, fr.y1, color="C0", lw=1.2, label="h1 identified model")
-        ax_l.plot(r.t, fr.y2, color="C1", lw=1.2, label="h2 identified model")
-        ax_l.plot(r.t, fr.y1_prior, "--", color="C0", lw=0.8, label="h1 prior model")
-        ax_l.plot(r.t, fr.y2_prior, "--", color="C1", lw=0.8, label="h2 prior model")
+        ax_l.plot(t, r.h1_cm, ".", ms=1, color="C0", alpha=0.4, label="h1 measured")
+        ax_l.plot(t, r.h2_cm, ".", ms=1, color="C1", alpha=0.4, label="h2 measured")
+        ax_l.plot(t, fr.y1, color="C0", lw=1.2, label="h1 identified model")
+        ax_l.plot(t, fr.y2, color="C1", lw=1.2, label="h2 identified model")
+        ax_l.plot(t, fr.y1_prior, "--", color="C0", lw=0.8, label="h1 prior model")
+        ax_l.plot(t, fr.y2_prior, "--", color="C1", lw=0.8, label="h2 prior model")
         ax_l.set_ylabel("level (cm)")
         ax_l.set_title(f"{r.label()}: measured vs simulated (shaded: held out, not fitted)", fontsize=9)
         ax_l.legend(fontsize=7, ncol=3, loc="upper left")
-        ax_r.plot(r.t, r.h1 - fr.y1, lw=0.5, color="C0", label="h1 measured − identified")
-        ax_r.plot(r.t, r.h2 - fr.y2, lw=0.5, color="C1", label="h2 measured − identified")
+        ax_r.plot(t, r.h1_cm - fr.y1, lw=0.5, color="C0", label="h1 measured − identified")
+        ax_r.plot(t, r.h2_cm - fr.y2, lw=0.5, color="C1", label="h2 measured − identified")
         ax_r.set_ylabel("residual (cm)")
         held = (f"; held out h1 {fr.rms_holdout_cm[0]:.3f}, h2 {fr.rms_holdout_cm[1]:.3f} cm"
                 if fr.rms_holdout_cm else "")
         ax_r.set_title(f"residuals: RMS fitted h1 {fr.rms_fit_cm[0]:.3f}, h2 {fr.rms_fit_cm[1]:.3f} cm{held}", fontsize=9)
         ax_r.legend(fontsize=7, loc="upper left")
-        ax_u.step(r.t[:-1], r.u, where="post", lw=0.8, color="C2")
-        ax_u.set_ylabel("u (V)")
+        ax_u.step(t[:-1], fr.u, where="post", lw=0.8, color="C2")
+        ax_u.set_ylabel("u applied (V)")
         ax_u.set_xlabel("t (s)")
     ax = axes[-1]
     names = list(res.names)

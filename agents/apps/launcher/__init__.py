@@ -21,7 +21,7 @@
    ``recorder.finished``; the launcher checks the footers itself and says loudly if a file is
    incomplete, with the ``twotank export`` line that rebuilds it) — then the router. Writes
    ``DIR/summary.json`` (:mod:`agents.core.summary`, the file ``twotank simulate`` writes),
-   ``DIR/<rig>.npz`` (the trace, :mod:`agents.core.trace`) and ``DIR/events.jsonl`` (:mod:`.outputs`);
+   ``DIR/<rig>.npz`` (the trace, :mod:`agents.core.result`) and ``DIR/events.jsonl`` (:mod:`.outputs`);
    exits 0.
 
 The run's manifest (:mod:`agents.bus.manifest`: project version and git commit, the deploy,

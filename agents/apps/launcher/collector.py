@@ -27,9 +27,9 @@ MAX_EVENT_BYTES = 32 << 20  #: and of the events
 CHANNEL_DEPTH = 1_000_000  #: samples a stream's FIFO channel holds between two drains
 FINAL_METRICS_WAIT_S = 3.0  #: after the last sample, how long to wait for the metrics agents' final figures
 
-#: The streams of each rig the launcher collects.
-STREAMS = (Stream.LEVELS, Stream.REFERENCE, Stream.PUMP, Stream.CONTROLLER, Stream.METRICS, Stream.EVENTS,
-           Stream.OPERATOR)
+#: The streams of each rig the launcher collects (the disturbance: the trace's q_in_cm3_s, outlet1_scale).
+STREAMS = (Stream.LEVELS, Stream.REFERENCE, Stream.PUMP, Stream.DISTURBANCE, Stream.CONTROLLER, Stream.METRICS,
+           Stream.EVENTS, Stream.OPERATOR)
 
 
 def decode_all(raw: list[bytes], stream: str) -> list:

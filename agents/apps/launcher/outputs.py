@@ -1,10 +1,12 @@
 """What a ``twotank run`` leaves in its directory, whatever its end: ``summary.json`` (the file
 ``twotank simulate`` writes, :mod:`agents.core.summary`, with the run's own sections), one trace per rig
-``<rig>.npz`` (:mod:`agents.core.trace`) and ``events.jsonl``; and the lines on stderr that say so.
+``<rig>.npz`` (the result type of :mod:`agents.core.result`) and ``events.jsonl``; and the lines on
+stderr that say so.
 
-The trace's ``u`` is what the plant applied (``u_applied`` of the levels), its ``u_cmd`` the rig's
-controller's commands; commands from any other source are counted in the summary, never stored as
-the law's output. Metrics: the final ones of the rig's metrics agent when the run completed, else
+The trace's ``u_applied_v`` is what the plant applied (``u_applied`` of the levels), its
+``u_cmd_v`` the rig's controller's commands; commands from any other source are counted in the
+summary, never stored as the law's output. The true levels are not known over the bus
+(``h1_true_cm`` None). Metrics: the final ones of the rig's metrics agent when the run completed, else
 computed from the captured prefix of the trace (samples 0..m-1 with their levels and reference);
 computed from the trace with the operator-marked disturbance times when any was marked (each
 disturbance says which times it used: ``time_source``, :mod:`agents.kernels.marks`). The run's
@@ -28,7 +30,7 @@ from agents.bus.deploy import Loaded
 from agents.bus.manifest import firmware_of, with_firmware
 from agents.loop.simulate import compute_metrics
 from agents.core.summary import build_run_entry, write_summary
-from agents.core.trace import RunResult, save_trace
+from agents.core.result import Result, from_bus, save_trace
 from twotank_msgs.codec import BadMessage, Decoder
 from twotank_msgs.messages import Metrics
 
@@ -48,12 +50,14 @@ def _by_seq(col: Collector, rig: str, stream: str) -> dict[int, Any]:
     return {m.seq: m for m in decode_all(col.raw_of(rig, stream), stream)}
 
 
-def build_trace(col: Collector, rig: str, n: int, controller: str | None = None) -> tuple[RunResult, dict, Commands]:
-    """(trace, missing, commands) from the collected samples of ``rig``: t, h1, h2, r over
-    k = 0..N; u over k = 0..N-1, what the plant applied over [t_k, t_k+1) (``u_applied`` of levels
-    k+1); u_cmd the commands of ``controller`` (a pump message's ``source``; None: any), by seq;
-    the internals the controller reported. ``missing``: per stream, the seqs not captured."""
-    lv, rf, ct = (_by_seq(col, rig, s) for s in ("levels", "reference", "controller"))
+def build_trace(col: Collector, rig: str, n: int, controller: str | None = None) -> tuple[Result, dict, Commands]:
+    """(trace, missing, commands) from the collected samples of ``rig`` (NaN where a sample did not
+    come): t_s, seq, h1_cm, h2_cm (the levels as published), r_cm, r_dot_cm_s, r_ddot_cm_s2 over
+    k = 0..N; u_applied_v over k = 0..N-1, what the plant applied over [t_k, t_k+1) (``u_applied`` of
+    levels k+1); u_cmd_v the commands of ``controller`` (a pump message's ``source``; None: any), by
+    seq; the disturbance the scheduler gave sample k; the internals the controller reported.
+    ``missing``: per stream, the seqs not captured."""
+    lv, rf, ct, ds = (_by_seq(col, rig, s) for s in ("levels", "reference", "controller", "disturbance"))
     pumps = decode_all(col.raw_of(rig, "pump"), "pump")
     cmds = Commands(controller or "")
     for m in pumps:
@@ -62,25 +66,15 @@ def build_trace(col: Collector, rig: str, n: int, controller: str | None = None)
     pu = {m.seq: m for m in pumps if controller is None or m.source == controller}
     missing = {"levels": [k for k in range(n + 1) if k not in lv], "reference": [k for k in range(n + 1) if k not in rf],
                "pump": [k for k in range(n) if k not in pu]}
-    nan = float("nan")
-    law = next(iter(ct.values())).law if ct else ""
-    names = list((ct[0] if 0 in ct else next(iter(ct.values()))).internals) if ct else []
-    res = RunResult(
-        scenario="", law=law,
-        t=np.array([lv[k].t if k in lv else nan for k in range(n + 1)]),
-        h1=np.array([lv[k].h1 if k in lv else nan for k in range(n + 1)]),
-        h2=np.array([lv[k].h2 if k in lv else nan for k in range(n + 1)]),
-        r=np.array([rf[k].r if k in rf else nan for k in range(n + 1)]),
-        u=np.array([lv[k + 1].u_applied if k + 1 in lv else nan for k in range(n)]),
-        internals={nm: np.array([ct[k].internals.get(nm, nan) if k in ct else nan for k in range(n)]) for nm in names},
-        u_cmd=np.array([pu[k].u if k in pu else nan for k in range(n)]))
+    res = from_bus(n, lv, rf, {k: m.u for k, m in pu.items()}, ds, ct)
     return res, missing, cmds
 
 
-def captured_prefix(res: RunResult, n: int) -> int:
+def captured_prefix(res: Result, n: int) -> int:
     """How many samples k = 0.. have their levels k and k+1 and reference k in the trace: the span
     metrics can be computed over (n for a complete run)."""
-    ok = np.isfinite(res.h1[1:n + 1]) & np.isfinite(res.h1[:n]) & np.isfinite(res.r[:n]) & np.isfinite(res.u[:n])
+    ok = (np.isfinite(res.h1_cm[1:n + 1]) & np.isfinite(res.h1_cm[:n]) & np.isfinite(res.r_cm[:n])
+          & np.isfinite(res.u_applied_v[:n]))
     bad = np.flatnonzero(~ok)
     return int(bad[0]) if bad.size else n
 
@@ -118,7 +112,7 @@ def write_events(path: Path, raw: list[bytes]) -> None:
             f.write(msgspec.json.encode(ev) + b"\n")
 
 
-def _rig_metrics(loaded: Loaded, col: Collector, rig: str, res: RunResult, m: int, status: str):
+def _rig_metrics(loaded: Loaded, col: Collector, rig: str, res: Result, m: int, status: str):
     """The rig's final Metrics: its metrics agent's on a completed run (unless that agent joined
     mid-run), else computed from the first ``m`` samples of the trace."""
     scen = loaded.scenarios[rig]
@@ -135,7 +129,7 @@ def _rig_metrics(loaded: Loaded, col: Collector, rig: str, res: RunResult, m: in
               file=sys.stderr)
     if metrics is None:
         metrics = Metrics(t=m * scen.ts_s, seq=m) if m < 2 else \
-            compute_metrics(scen, res.t[:m], res.h1[:m], res.h2[:m], res.r[:m], res.u[:m])
+            compute_metrics(scen, res.t_s[:m], res.h1_cm[:m], res.h2_cm[:m], res.r_cm[:m], res.u_applied_v[:m])
     return metrics
 
 
@@ -152,7 +146,7 @@ def rig_events(col: Collector, kind: str) -> list[tuple[str, Any]]:
     return out
 
 
-def marked_times(scen, col: Collector, rig: str, res: RunResult, m: int, metrics):
+def marked_times(scen, col: Collector, rig: str, res: Result, m: int, metrics):
     """(metrics, windows): the disturbance windows of ``rig`` from its operator's marks and its
     bridge's output changes (:mod:`agents.kernels.marks`) and, when any disturbance was marked, the
     metrics computed again from the trace's samples 0..n-1 that came (m: its complete span, at
@@ -161,7 +155,8 @@ def marked_times(scen, col: Collector, rig: str, res: RunResult, m: int, metrics
     wins = marks.windows(scen.disturbances, decode_all(col.raw_of(rig, "operator"), "operator") + applied)
     n = scen.n_samples
     if marks.any_marked(wins) and m >= 2:  # every sample that came (a lost one is skipped, not the rest)
-        metrics = marks.metrics_with_windows(scen, wins, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u[:n])
+        metrics = marks.metrics_with_windows(scen, wins, res.t_s[:n], res.h1_cm[:n], res.h2_cm[:n], res.r_cm[:n],
+                                              res.u_applied_v[:n])
         used = ", ".join(f"#{w.index} {w.t_start_s:g}-{w.t_end_s:g} s (scheduled {w.scheduled_t_start_s:g})"
                          for w in wins if w.time_source == marks.MARKED)
         print(f"twotank run: rig {rig}: disturbance metrics from the operator's marks: {used}", file=sys.stderr)
@@ -179,10 +174,10 @@ def rig_outputs(loaded: Loaded, col: Collector, out: Path, rig: str, status: str
     n = scen.n_samples
     ctrl = loaded.find_kind(rig, "controller")
     res, missing, cmds = build_trace(col, rig, n, ctrl.name if ctrl else None)
-    res.scenario = scen.name
+    res.scenario, res.rig, res.ts_s = scen.name, rig, float(scen.ts_s)
     res.law = res.law or (getattr(ctrl.config, "law", "") if ctrl else "")
     m = captured_prefix(res, n)
-    captured = {"samples": int(np.isfinite(res.h1).sum()), "complete_span": m, "t_s": m * scen.ts_s,
+    captured = {"samples": int(np.isfinite(res.h1_cm).sum()), "complete_span": m, "t_s": m * scen.ts_s,
                 "commands_by_source": cmds.by_source, "unexpected_commands": cmds.unexpected}
     lost = {k: len(v) for k, v in missing.items() if v}
     if lost and status == "completed":
@@ -190,11 +185,12 @@ def rig_outputs(loaded: Loaded, col: Collector, out: Path, rig: str, status: str
     if cmds.unexpected:
         print(f"twotank run: rig {rig}: {cmds.unexpected} pump command(s) from other sources than "
               f"{cmds.source!r} ({cmds.by_source}): counted, not in the trace", file=sys.stderr)
-    save_trace(out / f"{rig}.npz", res, extra={"status": np.array(status), "complete_span": np.array(m)})
+    res.status, res.complete_span = status, m
+    save_trace(out / f"{rig}.npz", res)
     res.metrics, wins = marked_times(scen, col, rig, res, m, _rig_metrics(loaded, col, rig, res, m, status))
     res.wall_s = wall
     last = max(0, min(m, n))
-    entry = build_run_entry(rig, res.law, res.h1[last], res.h2[last], res.metrics, wall_s=wall,
+    entry = build_run_entry(rig, res.law, res.h1_cm[last], res.h2_cm[last], res.metrics, wall_s=wall,
                             real_time_factor=m * scen.ts_s / wall if wall > 0 else None,
                             status=status, unexpected_commands=cmds.unexpected, disturbance_times=_times_of(wins))
     entry["metrics"]["disturbances"] = marks.annotate(entry["metrics"].get("disturbances") or [], wins)

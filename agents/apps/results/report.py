@@ -2,11 +2,12 @@
 comparison tables and figures.
 
 Reads ``DIR/summary.json`` (:mod:`agents.core.summary`: the runs, their law and final metrics) and the
-traces ``DIR/<rig>.npz`` (:func:`agents.loop.simulate.save_trace`: t, h1, h2, r in s / cm, u in V).
+traces ``DIR/<rig>.npz`` (:class:`agents.core.result.Result`: t_s, h1_cm, r_cm, … and u_applied_v,
+the pump voltage the plant side applied, which the figures show).
 Writes ``DIR/report.md`` and, if matplotlib is installed (the ``report`` extra), the figures, each
 as PNG (200 dpi), PDF and SVG, with the laws overlaid on one axes per quantity as the paper does:
-``fig_levels`` (h1 of every law over the dashed reference r, like Figures 3–5), ``fig_pump`` (pump
-voltage u), ``fig_error`` (tracking error %, eq. 47, like Figure 16), and ``fig_disturbance_<i>``
+``fig_levels`` (h1 of every law over the dashed reference r, like Figures 3–5), ``fig_pump`` (the pump
+voltage applied, u_applied_v), ``fig_error`` (tracking error %, eq. 47, like Figure 16), and ``fig_disturbance_<i>``
 (h1 − r, u and error zoomed around disturbance i: a 0.03 cm response is invisible at full scale);
 disturbances shaded, legends outside the data, every law on the same scales. The figures' data is
 ``fig_data.csv`` (one row per sample). ``--out`` also writes one report with the tables of every
@@ -25,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.apps.cli import describe
+from agents.core.result import Result, load_trace
 from agents.core.numeric import fmt_figure
 from agents.bus.manifest import format_lines
 
@@ -101,15 +103,10 @@ def manifest_lines(summary: dict) -> list[str]:
     return lines + ["", "The files themselves are embedded in summary.json (manifest.files[].content)."]
 
 
-def load_traces(d: Path, summary: dict) -> dict[str, dict[str, np.ndarray]]:
-    """rig → its trace arrays (runs whose DIR/<rig>.npz is missing are left out)."""
-    out = {}
-    for r in summary.get("runs", []):
-        p = d / f"{r['rig']}.npz"
-        if p.is_file():
-            with np.load(p) as z:
-                out[r["rig"]] = {k: z[k] for k in z.files}
-    return out
+def load_traces(d: Path, summary: dict) -> dict[str, Result]:
+    """rig → its trace (runs whose DIR/<rig>.npz is missing are left out)."""
+    return {r["rig"]: load_trace(d / f"{r['rig']}.npz") for r in summary.get("runs", [])
+            if (d / f"{r['rig']}.npz").is_file()}
 
 
 def error_pct(h1: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -125,19 +122,21 @@ def label_of(run: dict) -> str:
 
 
 def write_csv(path: Path, runs: list[dict], traces: dict) -> Path:
-    """The figures' data, one row per sample k: t (s), r (cm), then per run h1, h2 (cm), u (V, held
-    over [t_k, t_k+1): empty on the last sample) and error % (eq. 47)."""
-    t = traces[runs[0]["rig"]]["t"]
-    cols = {"t_s": t, "r_cm": traces[runs[0]["rig"]]["r"]}
+    """The figures' data, one row per sample k: t_s, r_cm, then per run h1_cm, h2_cm (the levels
+    as read), u_applied_v (the voltage applied, held over [t_k, t_k+1): empty on the last sample)
+    and error_pct (eq. 47), each suffixed ``.<rig>``."""
+    first = traces[runs[0]["rig"]]
+    t = first.t_s
+    cols = {"t_s": t, "r_cm": first.r_cm}
     for r in runs:
         tr, n = traces[r["rig"]], len(t)
         rig = r["rig"]
-        cols[f"h1_cm.{rig}"] = tr["h1"][:n]
-        cols[f"h2_cm.{rig}"] = tr["h2"][:n]
+        cols[f"h1_cm.{rig}"] = tr.h1_cm[:n]
+        cols[f"h2_cm.{rig}"] = tr.h2_cm[:n]
         u = np.full(n, np.nan)
-        u[: min(n, len(tr["u"]))] = tr["u"][:n]
-        cols[f"u_v.{rig}"] = u
-        cols[f"error_pct.{rig}"] = error_pct(tr["h1"][:n], tr["r"][:n])
+        u[: min(n, len(tr.u_applied_v))] = tr.u_applied_v[:n]
+        cols[f"u_applied_v.{rig}"] = u
+        cols[f"error_pct.{rig}"] = error_pct(tr.h1_cm[:n], tr.r_cm[:n])
     names = list(cols)
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -207,8 +206,8 @@ class _Figures:
         self.save(fig, stem)
 
     def pump_line(self, ax, tr, run, lw=0.8):
-        u = tr["u"]
-        ax.step(tr["t"][: len(u)], u, where="post", lw=lw, color=self.color[run["rig"]], alpha=0.75,
+        u = tr.u_applied_v
+        ax.step(tr.t_s[: len(u)], u, where="post", lw=lw, color=self.color[run["rig"]], alpha=0.75,
                 label=label_of(run))
 
 
@@ -225,10 +224,10 @@ def _finish(ax, ylabel: str, legend: bool = True) -> None:
 
 def _levels(f: _Figures) -> None:
     def draw(ax):
-        ax.plot(f.ref["t"], f.ref["r"], "k--", lw=1.2, label="reference r", zorder=5)  # on top of the h1s
+        ax.plot(f.ref.t_s, f.ref.r_cm, "k--", lw=1.2, label="reference r", zorder=5)  # on top of the h1s
         for run in f.runs:
             tr = f.traces[run["rig"]]
-            ax.plot(tr["t"], tr["h1"], lw=1.4, color=f.color[run["rig"]], label=f"h1, {label_of(run)}")
+            ax.plot(tr.t_s, tr.h1_cm, lw=1.4, color=f.color[run["rig"]], label=f"h1, {label_of(run)}")
 
     f.overlay(3.6, draw, "level h1 of tank 1", "h1 (cm)", "fig_levels")
 
@@ -239,7 +238,7 @@ def _pump(f: _Figures) -> None:
             f.pump_line(ax, f.traces[run["rig"]], run)
         ax.set_ylim(-0.5, 12.5)
 
-    f.overlay(3.2, draw, "pump voltage u (0..12 V)", "u (V)", "fig_pump")
+    f.overlay(3.2, draw, "pump voltage applied u (0..12 V)", "u (V)", "fig_pump")
 
 
 def _error(f: _Figures) -> None:
@@ -247,8 +246,8 @@ def _error(f: _Figures) -> None:
         hi = 1.0
         for run in f.runs:
             tr = f.traces[run["rig"]]
-            e = error_pct(tr["h1"], tr["r"])
-            ax.plot(tr["t"], e, lw=1.0, color=f.color[run["rig"]], label=label_of(run))
+            e = error_pct(tr.h1_cm, tr.r_cm)
+            ax.plot(tr.t_s, e, lw=1.0, color=f.color[run["rig"]], label=label_of(run))
             if np.isfinite(e).any():
                 hi = max(hi, float(np.nanpercentile(e, 99)))
         ax.set_ylim(0, 1.1 * hi)
@@ -265,17 +264,17 @@ def _disturbance(f: _Figures, i: int, dist: dict) -> None:
         ax.axvspan(t0, t1, color="0.6", alpha=0.25, lw=0, label=f"{dist['kind']} ({t0:g}–{t1:g} s)")
     for run in f.runs:
         tr, c = f.traces[run["rig"]], f.color[run["rig"]]
-        m = (tr["t"] >= lo) & (tr["t"] <= hi_t)
-        axes[0].plot(tr["t"][m], (tr["h1"] - tr["r"])[m], lw=1.3, color=c, label=label_of(run))
-        mu = m[: len(tr["u"])]
-        axes[1].step(tr["t"][: len(tr["u"])][mu], tr["u"][mu], where="post", lw=0.9, color=c,
-                     alpha=0.8, label=label_of(run))
-        axes[2].plot(tr["t"][m], error_pct(tr["h1"], tr["r"])[m], lw=1.1, color=c, label=label_of(run))
+        t, u = tr.t_s, tr.u_applied_v
+        m = (t >= lo) & (t <= hi_t)
+        axes[0].plot(t[m], (tr.h1_cm - tr.r_cm)[m], lw=1.3, color=c, label=label_of(run))
+        mu = m[: len(u)]
+        axes[1].step(t[: len(u)][mu], u[mu], where="post", lw=0.9, color=c, alpha=0.8, label=label_of(run))
+        axes[2].plot(t[m], error_pct(tr.h1_cm, tr.r_cm)[m], lw=1.1, color=c, label=label_of(run))
     axes[0].axhline(0.0, color="k", lw=0.8, ls="--")
     axes[0].set_title(f"{f.scen}: disturbance {i + 1}, {dist['kind']} from {t0:g} to {t1:g} s (zoomed)",
                       fontsize=10, loc="left")
     _finish(axes[0], "h1 − r (cm)")
-    _finish(axes[1], "u (V)", legend=False)
+    _finish(axes[1], "u applied (V)", legend=False)
     _finish(axes[2], "error (%)", legend=False)
     axes[1].set_ylim(-0.5, 12.5)
     axes[2].set_xlabel("t (s)")

@@ -2,12 +2,18 @@
 
 - :func:`to_csv`: one CSV per rig and stream, ``DIR/<rig>.<stream>.csv``, one row per message in
   arrival order: ``t_s``, ``seq``, ``receive_ns`` (the recorder's clock, ns since the epoch), then
-  the message's fields with their unit in the name (``h1_cm``, ``u_v``, ``q_in_cm3_s``, ...); dict
-  fields flattened (``internal.S``), lists and event data as JSON text. Undecodable records are
-  counted, not written.
+  the message's fields named as the result type names them (:mod:`agents.core.result`: ``h1_cm``,
+  ``u_applied_v``, ``r_dot_cm_s``, ``q_in_cm3_s``; a pump or controller message's ``u`` is
+  ``u_cmd_v``, a command); dict fields flattened (``internal.S``), lists and event data as JSON
+  text. Undecodable records are counted, not written. And one CSV per rig of its trace,
+  ``DIR/<rig>.trace.csv``: the archive read back as a result
+  (:func:`agents.apps.results.readback.read_results`), one row per sample k, a column per field
+  (:meth:`agents.core.result.Result.table`).
 - :func:`to_foxglove`: an MCAP whose channels are **JSON**-encoded (message encoding ``json``) with
   a self-contained JSON schema each (schema encoding ``jsonschema``, no ``$ref``), which Foxglove
-  decodes and plots as is (the archive's msgpack it cannot). Topics ``/twotank/<rig>/<stream>``;
+  decodes and plots as is (the archive's msgpack it cannot). The messages keep the wire contract's
+  field names (``twotank_msgs``, whose schemas give each field's unit: ``levels.u_applied`` is the
+  voltage applied, ``pump.u`` a command), so the channels are the bus's own. Topics ``/twotank/<rig>/<stream>``;
   ``log_time`` = the receive time, ``publish_time`` = the sample time ``t``. Events are also on
   ``/twotank/<rig>/log`` as ``foxglove.Log`` (Foxglove's Log panel), liveliness on
   ``/twotank/<rig>/alive/<agent>`` as ``{"alive": bool}``.
@@ -27,6 +33,8 @@ from mcap.writer import CompressionType, Writer
 
 from twotank_msgs import STREAM_TYPES, BadMessage, Decoder, Stream, keys
 
+from agents.apps.results.readback import read_results
+from agents.core.result import Result
 from agents.shells.recorder import archive
 
 #: The unit suffix of a message field in a CSV header (messages name fields by quantity; the
@@ -50,13 +58,19 @@ FOXGLOVE_LOG_SCHEMA = {
 }
 
 
-def _header(name: str) -> str:
+#: CSV headers that say more than the field's unit: a pump or controller message's u is a command.
+RESULT_NAMES = {("pump", "u"): "u_cmd_v", ("controller", "u"): "u_cmd_v"}
+
+
+def _header(name: str, stream: str = "") -> str:
+    if (stream, name) in RESULT_NAMES:
+        return RESULT_NAMES[(stream, name)]
     unit = FIELD_UNITS.get(name)
     return f"{name}_{unit}" if unit and not name.endswith(f"_{unit}") else name
 
 
-def _row(msg) -> dict:
-    """A message as a flat dict of CSV cells (field name with unit → value)."""
+def _row(msg, stream: str) -> dict:
+    """A message of ``stream`` as a flat dict of CSV cells (field name with unit → value)."""
     out: dict = {}
     for k, v in msgspec.structs.asdict(msg).items():
         if k in ("t", "seq"):
@@ -66,7 +80,7 @@ def _row(msg) -> dict:
         elif isinstance(v, (dict, list, tuple)):
             out[k] = json.dumps(msgspec.to_builtins(v), sort_keys=True)
         else:
-            out[_header(k)] = v
+            out[_header(k, stream)] = v
     return out
 
 
@@ -102,7 +116,7 @@ def to_csv(mcap_path: str | Path, out_dir: str | Path) -> dict:
             rows.append({"t_s": rec.sample_ns / 1e9, "seq": rec.seq, "receive_ns": rec.receive_ns,
                          "agent": agent, "alive": rec.alive})
             continue
-        cells = _row(msg)
+        cells = _row(msg, stream)
         cols, rows = tables.setdefault((rig, stream), ([], []))
         cols += [c for c in cells if c not in cols]
         cells.update(t_s=msg.t, seq=msg.seq, receive_ns=rec.receive_ns)
@@ -115,8 +129,25 @@ def to_csv(mcap_path: str | Path, out_dir: str | Path) -> dict:
             w.writeheader()
             w.writerows(rows)
         files.append(p)
+    if any(stream == "levels" for _, stream in tables):
+        files += [_trace_csv(res, out / f"{res.rig}.trace.csv") for res in read_results(mcap_path)]
     return {"files": files, "rows": sum(len(r) for _, r in tables.values()), "bad": bad[0],
             "complete": status.get("complete", False)}
+
+
+def _trace_csv(res: Result, path: Path) -> Path:
+    """``path``: the result's table (:meth:`agents.core.result.Result.table`), floats as repr,
+    NaN (a sample the archive lacks, an input at sample N) empty."""
+    table = res.table()
+    names = list(table)
+    cols = [table[c].tolist() for c in names]
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(names)
+        for row in zip(*cols):
+            w.writerow(["" if isinstance(v, float) and v != v else repr(v) if isinstance(v, float) else v
+                        for v in row])
+    return path
 
 
 def inline_schema(typ) -> dict:

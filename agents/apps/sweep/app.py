@@ -36,6 +36,7 @@ from agents.core.config import ConfigError
 from agents.loop.scenario import load_scenario
 from agents.kernels.reference import plateaus
 from agents.apps.sweep import spec as S
+from agents.core.result import Result
 from agents.loop.batch import FAILURE_COLUMNS, run_block
 from agents.kernels.batchmetrics import columns
 
@@ -153,9 +154,9 @@ def block_payload(p: Plan, gi: int, li: int, idx: np.ndarray) -> tuple:
 
 
 def run_payload(payload: tuple) -> dict[str, np.ndarray]:
-    """Run one block (what a worker process or a Dask worker executes)."""
+    """Run one block (what a worker process or a Dask worker executes): its Result's columns."""
     sc, cfg, cols, b, ids, seed, limits = payload
-    return run_block(sc, cfg, cols, b, variant_ids=ids, seed=seed, limits=limits)
+    return run_block(sc, cfg, cols, b, variant_ids=ids, seed=seed, limits=limits).columns
 
 
 # ---------------------------------------------------------------------------------------------
@@ -385,9 +386,9 @@ def read_table(path: str | Path) -> dict[str, np.ndarray]:
                 else t[c].to_numpy()) for c in t.column_names}
 
 
-def worst_traces(p: Plan, table: dict[str, np.ndarray]) -> list[tuple[str, int, dict[str, np.ndarray]]]:
+def worst_traces(p: Plan, table: dict[str, np.ndarray]) -> list[tuple[str, int, Result]]:
     """Per law, its worst variant by rank_by (largest; NaN counts as worst) re-run with a trace:
-    (law label, variant, trace dict of run_block)."""
+    (law label, variant, its Result: a batch of one)."""
     out = []
     for li, (name, _) in enumerate(p.laws):
         sel = np.nonzero(table["law"] == name)[0]
@@ -454,15 +455,15 @@ def figures(p: Plan, table: dict[str, np.ndarray], summary: dict[str, Any], out:
     tr = worst_traces(p, table)
     fig, axs = plt.subplots(len(tr), 2, figsize=(12, 2.8 * len(tr)), squeeze=False)
     for (name, v, t), (a1, a2) in zip(tr, axs):
-        a1.plot(t["t"], t["r"], "k--", lw=0.8, label="r")
-        a1.plot(t["t"], t["h1"][:, 0], lw=1, label="h1")
-        a1.plot(t["t"], t["h2"][:, 0], lw=0.8, alpha=0.6, label="h2")
+        a1.plot(t.t_s, t.r_cm, "k--", lw=0.8, label="r")
+        a1.plot(t.t_s, t.h1_cm[:, 0], lw=1, label="h1 (read)")
+        a1.plot(t.t_s, t.h2_cm[:, 0], lw=0.8, alpha=0.6, label="h2 (read)")
         a1.set_ylabel("cm")
         vals = ", ".join(f"{k}={table[k][table['variant'] == v][0]:.4g}" for k in p.design.keys)
         a1.set_title(f"{name}: worst variant by {p.spec.rank_by} (variant {v})\n{vals}", fontsize=8, loc="left")
         a1.legend(fontsize=7)
-        a2.plot(t["t"][:-1], t["u"][:, 0], lw=0.6)
-        a2.set_ylabel("u (V)")
+        a2.plot(t.t_s[:-1], t.u_applied_v[:, 0], lw=0.6)
+        a2.set_ylabel("u applied (V)")
         for a in (a1, a2):
             a.grid(alpha=0.3)
             a.set_xlabel("t (s)")

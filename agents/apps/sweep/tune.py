@@ -47,7 +47,7 @@ from agents.core.config import ConfigError
 from agents.kernels.plant.model import coefficients
 from agents.loop.scenario import load_scenario
 from agents.apps.sweep import spec as S
-from agents.loop.batch import run_block
+from agents.loop.batch import concat, run_block
 
 #: Gains that are limits or guards, never tuned.
 NOT_TUNED = {"u_min_v", "u_max_v", "h_floor_cm", "int_band_cm"}
@@ -165,14 +165,13 @@ def evaluate(scenario, base, gains_list: list[dict[str, float]], plants, n: int,
     ids = np.tile(np.arange(n), m)
     b = m * n
     if pool is None:
-        res = run_block(scenario, base, cols, b, variant_ids=ids, seed=seed)
+        res = run_block(scenario, base, cols, b, variant_ids=ids, seed=seed).columns
     else:
         k = pool._max_workers
         cuts = np.linspace(0, b, k + 1).astype(int)
         parts = [pool.submit(run_block, scenario, base, _slice(cols, lo, hi), int(hi - lo), variant_ids=ids[lo:hi],
                              seed=seed) for lo, hi in zip(cuts[:-1], cuts[1:]) if hi > lo]
-        outs = [p.result() for p in parts]
-        res = {c: np.concatenate([o[c] for o in outs]) for c in outs[0]}
+        res = concat([p.result() for p in parts]).columns
     j = objective(res, w).reshape(m, n)
     per = [{c: v.reshape(m, n)[i] for c, v in res.items() if np.ndim(v) == 1 and v.shape[0] == b} for i in range(m)]
     return j.mean(axis=1), per
