@@ -153,10 +153,11 @@ def block_payload(p: Plan, gi: int, li: int, idx: np.ndarray) -> tuple:
     return (sc, cfg, cols, len(idx), p.design.draw[idx], p.spec.seed, p.spec.safety)
 
 
-def run_payload(payload: tuple) -> dict[str, np.ndarray]:
-    """Run one block (what a worker process or a Dask worker executes): its Result's columns."""
+def run_payload(payload: tuple) -> Result:
+    """Run one block (what a worker process or a Dask worker executes): its batch Result (the
+    figures of its variants in ``columns``, no trace)."""
     sc, cfg, cols, b, ids, seed, limits = payload
-    return run_block(sc, cfg, cols, b, variant_ids=ids, seed=seed, limits=limits).columns
+    return run_block(sc, cfg, cols, b, variant_ids=ids, seed=seed, limits=limits)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -185,7 +186,7 @@ class Progress:
 
 
 def execute(p: Plan, *, workers: int = 1, scheduler: str | None = None,
-            progress: Progress | None = None) -> list[dict[str, np.ndarray]]:
+            progress: Progress | None = None) -> list[Result]:
     """Every block's result, in the order of ``p.blocks``."""
     payloads = [block_payload(p, gi, li, idx) for gi, li, idx in p.blocks]
     out: list[Any] = [None] * len(payloads)
@@ -216,13 +217,13 @@ def execute(p: Plan, *, workers: int = 1, scheduler: str | None = None,
     return out
 
 
-def assemble(p: Plan, results: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+def assemble(p: Plan, results: list[Result]) -> dict[str, np.ndarray]:
     """One table: a row per (variant, law), sorted by variant then the spec's law order.
     Columns: variant, point, draw, law (its label), the varied keys, the metrics, the derived
     columns (DERIVED), the failure columns."""
     nl = len(p.laws)
     n = p.design.n * nl
-    first = results[0]
+    first = results[0].columns
     metric_cols = [c for c in first if c not in FAILURE_COLUMNS]
     cols: dict[str, np.ndarray] = {}
     var = np.empty(n, dtype=np.int64)
@@ -232,7 +233,7 @@ def assemble(p: Plan, results: list[dict[str, np.ndarray]]) -> dict[str, np.ndar
         rows = idx * nl + li
         var[rows], lawi[rows] = idx, li
         for c in data:
-            data[c][rows] = res[c]
+            data[c][rows] = res.columns[c]
     cols["variant"] = var
     cols["point"] = p.design.point[var]
     cols["draw"] = p.design.draw[var]
