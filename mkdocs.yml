@@ -33,6 +33,7 @@ nav:
       - The lab network: lab-network.md
       - Control laws: laws.md
       - Sweeps and tuning: sweeps.md
+      - The result of a run: result-type.md
   - Results, next to the paper's: results.md
   - Performance: performance.md
   - Where things are: layout.md
