@@ -185,12 +185,12 @@ def test_bc_on_the_firmware_rig_tracks_as_on_the_sim_plant(tmp_path, firmware_bi
     assert np.allclose(a["r_cm"], b["r_cm"])
     rel = np.where(both, np.abs(b["h1_cm"] - a["h1_cm"]) / a["r_cm"], 0.0)  # CONVENTIONS.md: max |h1 - h1_sim| / r
     k = int(np.argmax(rel))
-    print(f"max |h1_fil - h1_sim| / r = {rel.max() * 100:.3f} % at t = {a['t'][k]:.1f} s "
-          f"(sim {a['h1'][k]:.4f} cm, firmware {b['h1'][k]:.4f} cm)")
+    print(f"max |h1_fil - h1_sim| / r = {rel.max() * 100:.3f} % at t = {a['t_s'][k]:.1f} s "
+          f"(sim {a['h1_cm'][k]:.4f} cm, firmware {b['h1_cm'][k]:.4f} cm)")
     # the loop really worked: h1 rose towards the plateau (0.34 cm in 20 s unloaded; a realtime
     # run on a loaded host loses some pump time to its watchdog), the pump came off its 12 V limit
     assert a["h1_cm"][-1] > a["h1_cm"][0] + 0.15 and b["h1_cm"][-1] > b["h1_cm"][0] + 0.15
     assert a["u_applied_v"][0] == b["u_applied_v"][0] == 12.0 and a["u_applied_v"][-1] < 11.0 and b["u_applied_v"][-1] < 11.0
-    assert rel.max() <= 0.01, (f"h1 on the firmware rig leaves 1 % of the sim run's at t = {a['t'][k]:.1f} s: "
-                               f"sim {a['h1'][k]:.4f} cm, firmware {b['h1'][k]:.4f} cm")
+    assert rel.max() <= 0.01, (f"h1 on the firmware rig leaves 1 % of the sim run's at t = {a['t_s'][k]:.1f} s: "
+                               f"sim {a['h1_cm'][k]:.4f} cm, firmware {b['h1_cm'][k]:.4f} cm")
     assert not os.path.lexists(link)                     # the board simulator removed its link

@@ -100,13 +100,13 @@ def test_same_controller_tracks_the_same_on_sim_and_emulated_rig(tmp_path):
     # needs to track (measured: at most 0.011 V apart, the board's 1 mV steps and the sensors).
     du = np.abs(b["u_applied_v"] - a["u_applied_v"])
     j = int(np.argmax(du))
-    print(f"max |u_rig - u_sim| = {du.max():.4f} V (at t = {a['t'][j]:.1f} s; u {a['u'].min():.2f} .. {a['u'].max():.2f} V)")
-    assert du.max() <= U_TOL_V, (f"the rig run's pump leaves the sim run's by {du.max():.3f} V at t = {a['t'][j]:.1f} s: "
-                                 f"sim {a['u'][j]:.3f} V, rig {b['u'][j]:.3f} V")
+    print(f"max |u_rig - u_sim| = {du.max():.4f} V (at t = {a['t_s'][j]:.1f} s; u {a['u_applied_v'].min():.2f} .. {a['u_applied_v'].max():.2f} V)")
+    assert du.max() <= U_TOL_V, (f"the rig run's pump leaves the sim run's by {du.max():.3f} V at t = {a['t_s'][j]:.1f} s: "
+                                 f"sim {a['u_applied_v'][j]:.3f} V, rig {b['u_applied_v'][j]:.3f} V")
     dev = np.abs(b["h1_cm"] - a["h1_cm"])
     rel = dev / a["h1_cm"]
     k = int(np.argmax(rel))
     print(f"max |h1_rig - h1_sim| = {dev.max():.4f} cm; max relative {rel.max() * 100:.3f} % "
-          f"(at t = {a['t'][k]:.1f} s: sim {a['h1'][k]:.4f} cm, rig {b['h1'][k]:.4f} cm)")
-    assert rel.max() <= 0.01, (f"h1 of the rig run leaves 1 % of the sim run's at t = {a['t'][k]:.1f} s: "
-                               f"sim {a['h1'][k]:.4f} cm, rig {b['h1'][k]:.4f} cm")
+          f"(at t = {a['t_s'][k]:.1f} s: sim {a['h1_cm'][k]:.4f} cm, rig {b['h1_cm'][k]:.4f} cm)")
+    assert rel.max() <= 0.01, (f"h1 of the rig run leaves 1 % of the sim run's at t = {a['t_s'][k]:.1f} s: "
+                               f"sim {a['h1_cm'][k]:.4f} cm, rig {b['h1_cm'][k]:.4f} cm")
