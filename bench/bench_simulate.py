@@ -4,9 +4,12 @@
 
 1. One 1000 s run per law (Ts = 0.1 s, 10,000 samples, RK4 with the scenario's substeps) on
    plain floats: wall time of the loop and of the whole call (schedule, prepare, trace arrays,
-   metrics), and × real time. Target (issue 2): ≥ 20,000× real time.
+   metrics), and × real time. Target (issue 2): ≥ 20,000× real time. The floor, in the same run:
+   the bare float loop (law step + plant step, bench/floors.py); the loop's ratio to it is the
+   figure a change must not raise.
 2. Batches of 1,000 and 10,000 variants (plant pump factor 0.8..1.2) on numpy: wall time,
-   × real time per variant, peak RSS. Target: 10,000 variants in ≤ 10 s on 2 cores.
+   × real time per variant, peak RSS. Target: 10,000 variants in ≤ 10 s on 2 cores. The floor:
+   the bare numpy loop over the same 1,000 plants (bench/floors.py), and the batch's ratio to it.
 3. The same closed loop (law bc, controller ZOH) integrated sample by sample with
    scipy.integrate.solve_ivp, as a wall-time ratio to the RK4 loop, and every method's error on
    h1 against a near-exact solution (solve_ivp DOP853, rtol = atol = 1e-12, per sample).
@@ -28,6 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import floors  # noqa: E402  (bench/floors.py, beside this script)
+from agents.loop import batch  # noqa: E402
 from agents.loop import simulate as S  # noqa: E402
 from agents.kernels.laws import LAWS  # noqa: E402
 from agents.kernels.plant import model as plant_model  # noqa: E402
@@ -43,18 +48,20 @@ def bench_single(sc, repeat: int) -> None:
     sim_s = sc.n_samples * sc.ts_s
     print(f"\n1. one run: {sc.name}, {sim_s:g} s at Ts = {sc.ts_s} s ({sc.n_samples} samples), "
           f"RK4 x {sc.substeps}, plain floats; best / median of {repeat}")
-    print(f"   {'law':<13} {'loop ms':>14} {'x real time':>18} {'whole call ms':>14} {'x real time':>12}")
+    print(f"   {'law':<13} {'loop ms':>14} {'x real time':>18} {'whole call ms':>14} {'x real time':>12}"
+          f" {'floor ms':>9} {'loop / floor':>13}")
     for law in LAWS:
         cfg = sc.gains(law)
-        loops, calls = [], []
-        for _ in range(repeat):
+        loops, calls, bare = [], [], []
+        for _ in range(repeat):  # the floor interleaved with the runs: both under the same load
+            bare.append(floors.single(sc, law))
             t0 = time.perf_counter()
             res = S.simulate(sc, cfg)
             calls.append(time.perf_counter() - t0)
             loops.append(res.wall_s)
-        lb, lm, cb = min(loops), statistics.median(loops), min(calls)
+        lb, lm, cb, fb = min(loops), statistics.median(loops), min(calls), min(bare)
         print(f"   {law:<13} {lb * 1e3:6.1f} / {lm * 1e3:5.1f} {sim_s / lb:9,.0f} / {sim_s / lm:6,.0f} "
-              f"{cb * 1e3:14.1f} {sim_s / cb:12,.0f}")
+              f"{cb * 1e3:14.1f} {sim_s / cb:12,.0f} {fb * 1e3:9.1f} {lb / fb:13.2f}")
 
 
 def bench_batch(sc, sizes, laws, workers_list) -> None:
@@ -66,18 +73,31 @@ def bench_batch(sc, sizes, laws, workers_list) -> None:
         for b in sizes:
             for w in workers_list:
                 t0 = time.perf_counter()
-                res = S.simulate_batch(sc, sc.gains(law), plant={"Kp_scale": np.linspace(0.8, 1.2, b)}, workers=w)
+                res = batch.run(sc, sc.gains(law), plant={"Kp_scale": np.linspace(0.8, 1.2, b)}, workers=w,
+                                metrics=False)
                 wall = time.perf_counter() - t0
                 mem = rss_mb() if w == 1 else max(rss_mb(), rss_mb(resource.RUSAGE_CHILDREN))
                 print(f"   {law:<6} {b:>6} {w:>7} {wall:8.2f} {sim_s * b / wall:22,.0f} {mem:12.0f}"
-                      f"   (h1 final {res.final_h1.min():.3f}..{res.final_h1.max():.3f} cm)")
+                      f"   (h1 final {res.final_h1_cm.min():.3f}..{res.final_h1_cm.max():.3f} cm)")
     b = min(sizes)
     t0 = time.perf_counter()
-    res = S.simulate_batch(sc, sc.gains(laws[0]), plant={"Kp_scale": np.linspace(0.8, 1.2, b)}, metrics=True)
+    res = batch.run(sc, sc.gains(laws[0]), plant={"Kp_scale": np.linspace(0.8, 1.2, b)}, metrics=True)
     wall = time.perf_counter() - t0
     worst = max(p.steady_error_pct for m in res.metrics for p in m.plateaus)
     print(f"   {laws[0]:<6} {b:>6} {1:>7} {wall:8.2f} {sim_s * b / wall:22,.0f} {rss_mb():12.0f}"
           f"   with metrics=True (one Metrics per variant; worst steady error {worst:.2f} %)")
+    print(f"   floor: the bare numpy loop over the same {b} plants, and the batch (workers 1, no metrics) / floor,"
+          " best of 3, interleaved:")
+    for law in laws:
+        kp = {"Kp_scale": np.linspace(0.8, 1.2, b)}
+        walls, bare = [], []
+        for _ in range(3):
+            bare.append(floors.batch(sc, law, kp))
+            t0 = time.perf_counter()
+            batch.run(sc, sc.gains(law), plant=kp, metrics=False)
+            walls.append(time.perf_counter() - t0)
+        print(f"   {law:<6} {b:>6} floor {min(bare):6.2f} s, batch {min(walls):6.2f} s: batch / floor "
+              f"{min(walls) / min(bare):5.2f}")
 
 
 def closed_loop_ivp(sc, law: str, method: str, rtol: float, atol: float):
@@ -121,7 +141,7 @@ def bench_ivp(sc, law: str) -> None:
     for sub in (1, 4, 64):
         s2 = msgspec.structs.replace(sc, substeps=sub)
         best = min(S.simulate(s2, s2.gains(law), metrics=False).wall_s for _ in range(3))
-        h1 = S.simulate(s2, s2.gains(law), metrics=False).h1
+        h1 = S.simulate(s2, s2.gains(law), metrics=False).h1_cm
         rows.append((f"RK4 fixed, {sub} substep(s) per Ts (agents.loop.simulate)", best, np.abs(h1 - ref).max()))
     for method, rtol, atol in (("RK45", 1e-3, 1e-6), ("RK45", 1e-6, 1e-9), ("LSODA", 1e-6, 1e-9)):
         t0 = time.perf_counter()

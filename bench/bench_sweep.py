@@ -7,10 +7,11 @@
    sensor noise 0..0.1 cm), every metric, 30,000 (variant, law) runs — on ``--workers`` worker
    processes: wall time, runs/s, CPU seconds of the workers, their peak RSS. Target: ≤ 60 s on
    2 cores.
-2. The floor, in the same run: the path a sweep had before (``simulate_batch(metrics=True)``,
-   one scalar MetricsKernel per variant, ~190 runs/s on an idle machine) on 300 variants of the
-   same scenario in this process; and the new kernel on the same 300 variants in this process:
-   the speed-up is their ratio (both measured under the same load).
+2. The floor, in the same run: the bare numpy loop (law step + plant step, nothing else:
+   bench/floors.py) on 300 variants of the same scenario in this process, and the batch engine
+   with every metric on the same 300 variants, best of 3, interleaved: the engine's ratio to the
+   floor is the figure a change must not raise (both measured under the same load). The headline's
+   CPU per run is also given as a ratio to the floor's time per run.
 3. Memory bounded by the block: peak RSS of one process running 1 block of 512 and 1 of 2048
    variants (the table of results is the only thing that grows with N: ~0.6 kB a run).
 
@@ -34,7 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from agents.loop import simulate as SIM  # noqa: E402
+import floors  # noqa: E402  (bench/floors.py, beside this script)
 from agents.loop.scenario import load_scenario  # noqa: E402
 from agents.loop.batch import run_block  # noqa: E402
 
@@ -48,7 +49,7 @@ def children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def headline(variants: int, workers: int, block: int) -> None:
+def headline(variants: int, workers: int, block: int, floor_ms: float) -> None:
     spec = ROOT / "deploy" / "sweeps" / "paper-robustness.toml"
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ, XDG_CONFIG_HOME=f"{tmp}/c", XDG_DATA_HOME=f"{tmp}/d", XDG_CACHE_HOME=f"{tmp}/k")
@@ -70,23 +71,28 @@ def headline(variants: int, workers: int, block: int) -> None:
         print(f"   the sweep itself: {inner[0].strip()}")
     print(f"   CPU of the command and its workers: {cpu:.1f} s ({cpu / runs * 1e3:.2f} ms a run) -> "
           f"{cpu / workers:.1f} s on {workers} idle cores; peak RSS of a process {rss:.0f} MB")
+    print(f"   CPU a run / the floor's time a run (2.): {cpu / runs * 1e3 / floor_ms:.2f}")
     print(f"   target: <= 60 s on 2 cores")
 
 
-def floor(n: int) -> None:
+def floor(n: int) -> float:
+    """Section 2; returns the floor's ms a run."""
     sc = load_scenario("paper-external")
     rng = np.random.default_rng(0)
     kp, s1 = rng.uniform(0.85, 1.15, n), rng.uniform(0.85, 1.15, n)
-    t0 = time.perf_counter()
-    SIM.simulate_batch(sc, sc.gains("ibc"), plant={"Kp_scale": kp, "s1_scale": s1}, metrics=True)
-    old = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    run_block(sc, sc.gains("ibc"), {"plant": {"Kp_scale": kp, "s1_scale": s1}}, n)
-    new = time.perf_counter() - t0
-    print(f"\n2. floor, same scenario, {n} variants of ibc in one process:")
-    print(f"   simulate_batch(metrics=True) (scalar metrics per variant): {old:.2f} s, {n / old:,.0f} runs/s")
-    print(f"   sweep kernel (metrics vectorised across variants):        {new:.2f} s, {n / new:,.0f} runs/s")
-    print(f"   speed-up {old / new:.1f}x")
+    plant = {"Kp_scale": kp, "s1_scale": s1}
+    bare, eng = [], []
+    for _ in range(3):
+        bare.append(floors.batch(sc, "ibc", plant))
+        t0 = time.perf_counter()
+        run_block(sc, sc.gains("ibc"), {"plant": plant}, n)
+        eng.append(time.perf_counter() - t0)
+    f, e = min(bare), min(eng)
+    print(f"\n2. floor, same scenario, {n} variants of ibc in one process, best of 3:")
+    print(f"   the bare numpy loop (law + plant):     {f:.2f} s, {n / f:,.0f} runs/s")
+    print(f"   the batch engine with every metric:    {e:.2f} s, {n / e:,.0f} runs/s")
+    print(f"   engine / floor {e / f:.2f}")
+    return f / n * 1e3
 
 
 def memory() -> None:
@@ -108,8 +114,8 @@ def main() -> int:
     ap.add_argument("--floor-variants", type=int, default=300)
     a = ap.parse_args()
     print(f"bench_sweep: {os.cpu_count()} cores, {load()} (the machine may be shared: see the CPU figures)")
-    floor(a.floor_variants)
-    headline(a.variants, a.workers, a.block)
+    floor_ms = floor(a.floor_variants)
+    headline(a.variants, a.workers, a.block, floor_ms)
     memory()
     print(f"\n{load()}")
     return 0
