@@ -5,11 +5,13 @@
 1. One 1000 s run per law (Ts = 0.1 s, 10,000 samples, RK4 with the scenario's substeps) on
    plain floats: wall time of the loop and of the whole call (schedule, prepare, trace arrays,
    metrics), and × real time. Target (issue 2): ≥ 20,000× real time. The floor, in the same run:
-   the bare float loop (law step + plant step, bench/floors.py); the loop's ratio to it is the
-   figure a change must not raise.
+   the bare float loop (law step + plant step, bench/floors.py); the whole call's ratio to it, in
+   CPU seconds of this process (what a shared machine's load inflates least), is the figure a
+   change must not raise.
 2. Batches of 1,000 and 10,000 variants (plant pump factor 0.8..1.2) on numpy: wall time,
    × real time per variant, peak RSS. Target: 10,000 variants in ≤ 10 s on 2 cores. The floor:
-   the bare numpy loop over the same 1,000 plants (bench/floors.py), and the batch's ratio to it.
+   the bare numpy loop over the same 1,000 plants (bench/floors.py), and the batch's ratio to it
+   (CPU seconds).
 3. The same closed loop (law bc, controller ZOH) integrated sample by sample with
    scipy.integrate.solve_ivp, as a wall-time ratio to the RK4 loop, and every method's error on
    h1 against a near-exact solution (solve_ivp DOP853, rtol = atol = 1e-12, per sample).
@@ -49,19 +51,22 @@ def bench_single(sc, repeat: int) -> None:
     print(f"\n1. one run: {sc.name}, {sim_s:g} s at Ts = {sc.ts_s} s ({sc.n_samples} samples), "
           f"RK4 x {sc.substeps}, plain floats; best / median of {repeat}")
     print(f"   {'law':<13} {'loop ms':>14} {'x real time':>18} {'whole call ms':>14} {'x real time':>12}"
-          f" {'floor ms':>9} {'loop / floor':>13}")
+          f" {'CPU ms: call / floor':>21} {'ratio':>6}")
     for law in LAWS:
         cfg = sc.gains(law)
-        loops, calls, bare = [], [], []
+        loops, calls, cpus, bare = [], [], [], []
         for _ in range(repeat):  # the floor interleaved with the runs: both under the same load
-            bare.append(floors.single(sc, law))
-            t0 = time.perf_counter()
+            c0 = time.process_time()
+            floors.single(sc, law)
+            bare.append(time.process_time() - c0)
+            c0, t0 = time.process_time(), time.perf_counter()
             res = S.simulate(sc, cfg)
             calls.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
             loops.append(res.wall_s)
-        lb, lm, cb, fb = min(loops), statistics.median(loops), min(calls), min(bare)
+        lb, lm, cb, fb, ub = min(loops), statistics.median(loops), min(calls), min(bare), min(cpus)
         print(f"   {law:<13} {lb * 1e3:6.1f} / {lm * 1e3:5.1f} {sim_s / lb:9,.0f} / {sim_s / lm:6,.0f} "
-              f"{cb * 1e3:14.1f} {sim_s / cb:12,.0f} {fb * 1e3:9.1f} {lb / fb:13.2f}")
+              f"{cb * 1e3:14.1f} {sim_s / cb:12,.0f} {ub * 1e3:10.1f} / {fb * 1e3:8.1f} {ub / fb:6.2f}")
 
 
 def bench_batch(sc, sizes, laws, workers_list) -> None:
@@ -87,17 +92,19 @@ def bench_batch(sc, sizes, laws, workers_list) -> None:
     print(f"   {laws[0]:<6} {b:>6} {1:>7} {wall:8.2f} {sim_s * b / wall:22,.0f} {rss_mb():12.0f}"
           f"   with metrics=True (one Metrics per variant; worst steady error {worst:.2f} %)")
     print(f"   floor: the bare numpy loop over the same {b} plants, and the batch (workers 1, no metrics) / floor,"
-          " best of 3, interleaved:")
+          " CPU seconds, best of 3, interleaved:")
     for law in laws:
         kp = {"Kp_scale": np.linspace(0.8, 1.2, b)}
-        walls, bare = [], []
+        cpus, bare = [], []
         for _ in range(3):
-            bare.append(floors.batch(sc, law, kp))
-            t0 = time.perf_counter()
+            t0 = time.process_time()
+            floors.batch(sc, law, kp)
+            bare.append(time.process_time() - t0)
+            t0 = time.process_time()
             batch.run(sc, sc.gains(law), plant=kp, metrics=False)
-            walls.append(time.perf_counter() - t0)
-        print(f"   {law:<6} {b:>6} floor {min(bare):6.2f} s, batch {min(walls):6.2f} s: batch / floor "
-              f"{min(walls) / min(bare):5.2f}")
+            cpus.append(time.process_time() - t0)
+        print(f"   {law:<6} {b:>6} floor {min(bare):6.2f} s, batch {min(cpus):6.2f} s: batch / floor "
+              f"{min(cpus) / min(bare):5.2f}")
 
 
 def closed_loop_ivp(sc, law: str, method: str, rtol: float, atol: float):

@@ -9,9 +9,9 @@
    2 cores.
 2. The floor, in the same run: the bare numpy loop (law step + plant step, nothing else:
    bench/floors.py) on 300 variants of the same scenario in this process, and the batch engine
-   with every metric on the same 300 variants, best of 3, interleaved: the engine's ratio to the
-   floor is the figure a change must not raise (both measured under the same load). The headline's
-   CPU per run is also given as a ratio to the floor's time per run.
+   with every metric on the same 300 variants, CPU seconds, best of 3, interleaved: the engine's
+   ratio to the floor is the figure a change must not raise (both measured under the same load).
+   The headline's CPU per run is also given as a ratio to the floor's CPU per run.
 3. Memory bounded by the block: peak RSS of one process running 1 block of 512 and 1 of 2048
    variants (the table of results is the only thing that grows with N: ~0.6 kB a run).
 
@@ -71,7 +71,7 @@ def headline(variants: int, workers: int, block: int, floor_ms: float) -> None:
         print(f"   the sweep itself: {inner[0].strip()}")
     print(f"   CPU of the command and its workers: {cpu:.1f} s ({cpu / runs * 1e3:.2f} ms a run) -> "
           f"{cpu / workers:.1f} s on {workers} idle cores; peak RSS of a process {rss:.0f} MB")
-    print(f"   CPU a run / the floor's time a run (2.): {cpu / runs * 1e3 / floor_ms:.2f}")
+    print(f"   CPU a run / the floor's CPU a run (2., 300 variants in one block): {cpu / runs * 1e3 / floor_ms:.2f}")
     print(f"   target: <= 60 s on 2 cores")
 
 
@@ -81,16 +81,18 @@ def floor(n: int) -> float:
     rng = np.random.default_rng(0)
     kp, s1 = rng.uniform(0.85, 1.15, n), rng.uniform(0.85, 1.15, n)
     plant = {"Kp_scale": kp, "s1_scale": s1}
-    bare, eng = [], []
+    bare, eng = [], []  # CPU seconds of this process: what a shared machine's load does not inflate
     for _ in range(3):
-        bare.append(floors.batch(sc, "ibc", plant))
-        t0 = time.perf_counter()
+        c0 = time.process_time()
+        floors.batch(sc, "ibc", plant)
+        bare.append(time.process_time() - c0)
+        c0 = time.process_time()
         run_block(sc, sc.gains("ibc"), {"plant": plant}, n)
-        eng.append(time.perf_counter() - t0)
+        eng.append(time.process_time() - c0)
     f, e = min(bare), min(eng)
-    print(f"\n2. floor, same scenario, {n} variants of ibc in one process, best of 3:")
-    print(f"   the bare numpy loop (law + plant):     {f:.2f} s, {n / f:,.0f} runs/s")
-    print(f"   the batch engine with every metric:    {e:.2f} s, {n / e:,.0f} runs/s")
+    print(f"\n2. floor, same scenario, {n} variants of ibc in one process, CPU seconds, best of 3:")
+    print(f"   the bare numpy loop (law + plant):     {f:.2f} s, {n / f:,.0f} runs per CPU s")
+    print(f"   the batch engine with every metric:    {e:.2f} s, {n / e:,.0f} runs per CPU s")
     print(f"   engine / floor {e / f:.2f}")
     return f / n * 1e3
 
