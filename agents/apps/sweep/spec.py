@@ -178,7 +178,7 @@ class SweepSpec(msgspec.Struct, **_Cfg):
 # ---------------------------------------------------------------------------------------------
 # Keys: what each dotted name does in the batch.
 
-#: Sensor keys the sweep kernel applies (cm).
+#: Sensor keys the batch engine applies per variant (cm).
 SENSOR_KEYS = ("noise_std_cm", "quantum_cm")
 DELAY_KEY = "delay_samples"
 

@@ -1,6 +1,6 @@
 """``twotank tune LAW --scenario S [--uncertainty SPEC] [--budget N] [--out gains.toml]``: gains
 that minimise a robust objective over a sample of plants, with CMA-ES (``cma``, the ``sweep``
-extra), every generation evaluated as one batch of the sweep kernel (population × plants).
+extra), every generation evaluated as one batch of the batch engine (agents.loop.batch: population × plants).
 
 Objective (lower is better), the mean over the sample of plants of
 
