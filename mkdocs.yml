@@ -35,6 +35,7 @@ nav:
       - Control laws: laws.md
       - Write your first law: first-law.md
       - Sweeps and tuning: sweeps.md
+      - The result of a run: result-type.md
   - Results, next to the paper's: results.md
   - Performance: performance.md
   - Where things are: layout.md

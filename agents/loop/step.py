@@ -1,7 +1,7 @@
 """The closed-loop step, written once: law → the plant side's safety kernel → the plant model.
 
 The in-process loop (:func:`agents.loop.simulate.simulate`, with :class:`agents.kernels.plant.safety.Safety`),
-the batch loop (:func:`agents.loop.simulate.simulate_batch`, with its elementwise twin
+the batch engine (:mod:`agents.loop.batch`, with its elementwise twin
 :class:`agents.kernels.plant.safety.SafetyBatch`) and the lock-step plant side (whose command comes from
 the controller over the bus: after ``safety.command`` the shell, :mod:`agents.shells.plantside`, runs
 ``safety.output`` on the readings and its simulated tanks, :class:`agents.shells.plant.SimTanks`,

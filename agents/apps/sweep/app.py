@@ -36,6 +36,7 @@ from agents.core.config import ConfigError
 from agents.loop.scenario import load_scenario
 from agents.kernels.reference import plateaus
 from agents.apps.sweep import spec as S
+from agents.core.result import Result
 from agents.loop.batch import FAILURE_COLUMNS, run_block
 from agents.kernels.batchmetrics import columns
 
@@ -153,8 +154,9 @@ def block_payload(p: Plan, gi: int, li: int, idx: np.ndarray) -> tuple:
     return (sc, cfg, cols, len(idx), p.design.draw[idx], p.spec.seed, p.spec.safety)
 
 
-def run_payload(payload: tuple) -> dict[str, np.ndarray]:
-    """Run one block (what a worker process or a Dask worker executes)."""
+def run_payload(payload: tuple) -> Result:
+    """Run one block (what a worker process or a Dask worker executes): its batch Result (the
+    figures of its variants in ``columns``, no trace)."""
     sc, cfg, cols, b, ids, seed, limits = payload
     return run_block(sc, cfg, cols, b, variant_ids=ids, seed=seed, limits=limits)
 
@@ -185,7 +187,7 @@ class Progress:
 
 
 def execute(p: Plan, *, workers: int = 1, scheduler: str | None = None,
-            progress: Progress | None = None) -> list[dict[str, np.ndarray]]:
+            progress: Progress | None = None) -> list[Result]:
     """Every block's result, in the order of ``p.blocks``."""
     payloads = [block_payload(p, gi, li, idx) for gi, li, idx in p.blocks]
     out: list[Any] = [None] * len(payloads)
@@ -216,13 +218,13 @@ def execute(p: Plan, *, workers: int = 1, scheduler: str | None = None,
     return out
 
 
-def assemble(p: Plan, results: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+def assemble(p: Plan, results: list[Result]) -> dict[str, np.ndarray]:
     """One table: a row per (variant, law), sorted by variant then the spec's law order.
     Columns: variant, point, draw, law (its label), the varied keys, the metrics, the derived
     columns (DERIVED), the failure columns."""
     nl = len(p.laws)
     n = p.design.n * nl
-    first = results[0]
+    first = results[0].columns
     metric_cols = [c for c in first if c not in FAILURE_COLUMNS]
     cols: dict[str, np.ndarray] = {}
     var = np.empty(n, dtype=np.int64)
@@ -232,7 +234,7 @@ def assemble(p: Plan, results: list[dict[str, np.ndarray]]) -> dict[str, np.ndar
         rows = idx * nl + li
         var[rows], lawi[rows] = idx, li
         for c in data:
-            data[c][rows] = res[c]
+            data[c][rows] = res.columns[c]
     cols["variant"] = var
     cols["point"] = p.design.point[var]
     cols["draw"] = p.design.draw[var]
@@ -386,9 +388,9 @@ def read_table(path: str | Path) -> dict[str, np.ndarray]:
                 else t[c].to_numpy()) for c in t.column_names}
 
 
-def worst_traces(p: Plan, table: dict[str, np.ndarray]) -> list[tuple[str, int, dict[str, np.ndarray]]]:
+def worst_traces(p: Plan, table: dict[str, np.ndarray]) -> list[tuple[str, int, Result]]:
     """Per law, its worst variant by rank_by (largest; NaN counts as worst) re-run with a trace:
-    (law label, variant, trace dict of run_block)."""
+    (law label, variant, its Result: a batch of one)."""
     out = []
     for li, (name, _) in enumerate(p.laws):
         sel = np.nonzero(table["law"] == name)[0]
@@ -455,15 +457,15 @@ def figures(p: Plan, table: dict[str, np.ndarray], summary: dict[str, Any], out:
     tr = worst_traces(p, table)
     fig, axs = plt.subplots(len(tr), 2, figsize=(12, 2.8 * len(tr)), squeeze=False)
     for (name, v, t), (a1, a2) in zip(tr, axs):
-        a1.plot(t["t"], t["r"], "k--", lw=0.8, label="r")
-        a1.plot(t["t"], t["h1"][:, 0], lw=1, label="h1")
-        a1.plot(t["t"], t["h2"][:, 0], lw=0.8, alpha=0.6, label="h2")
+        a1.plot(t.t_s, t.r_cm, "k--", lw=0.8, label="r")
+        a1.plot(t.t_s, t.h1_cm[:, 0], lw=1, label="h1 (read)")
+        a1.plot(t.t_s, t.h2_cm[:, 0], lw=0.8, alpha=0.6, label="h2 (read)")
         a1.set_ylabel("cm")
         vals = ", ".join(f"{k}={table[k][table['variant'] == v][0]:.4g}" for k in p.design.keys)
         a1.set_title(f"{name}: worst variant by {p.spec.rank_by} (variant {v})\n{vals}", fontsize=8, loc="left")
         a1.legend(fontsize=7)
-        a2.plot(t["t"][:-1], t["u"][:, 0], lw=0.6)
-        a2.set_ylabel("u (V)")
+        a2.plot(t.t_s[:-1], t.u_applied_v[:, 0], lw=0.6)
+        a2.set_ylabel("u applied (V)")
         for a in (a1, a2):
             a.grid(alpha=0.3)
             a.set_xlabel("t (s)")
