@@ -238,7 +238,8 @@ class Agent:
         else:
             role = None
         self.session = open_session(self.deploy.zenoh, mode=mode, connect=args.connect or None,
-                                    listen=args.listen or None, kind=kind, name=self.name, role=role)
+                                    listen=args.listen or None, kind=kind, name=self.name, role=role,
+                                    zid=getattr(args, "zid", None))
         #: lock-step: the observers read the per-sample streams in batches (None: every sample alone)
         self.feed: Feed | None = None
         if self.deploy.observer_batch() > 1:
@@ -274,6 +275,10 @@ class Agent:
         batch key (:class:`~agents.bus.feed.FeedPublisher`)."""
         pub = self._pubs.get(stream)
         if pub is None:
+            spec = self.entry.spec
+            if spec is not None and stream.value not in spec.streams():
+                raise ValueError(f"agent kind {self.kind!r} publishes on {stream.value!r}, which its AgentKind does "
+                                 f"not declare (publishes=...): twotank run's router would drop every message")
             cc = zenoh.CongestionControl.BLOCK if self.deploy.mode == "lockstep" else zenoh.CongestionControl.DROP
             pub = self.session.declare_publisher(self.key(stream), congestion_control=cc, express=express)
             if self.feed is not None and stream in SAMPLED:
@@ -613,6 +618,9 @@ def agent_parser(kind: str, options: Callable[[argparse.ArgumentParser], None] |
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on (peer mode; repeatable)")
     p.add_argument("--mode", choices=("client", "peer"), default=None, help="override zenoh.mode")
+    p.add_argument("--zid", default=None, metavar="HEX",
+                   help="this agent's Zenoh id (twotank run gives each agent one: its router admits the "
+                        "agent's puts on its own keys by it, agents.bus.runacl)")
     p.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                    help="override a deploy or scenario field (same as twotank run --set)")
     p.add_argument("--wait-for", action="append", default=[], metavar="AGENT",

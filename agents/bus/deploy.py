@@ -110,12 +110,19 @@ class RouterConfig(msgspec.Struct, **_Cfg):
     pump_rate_limit_hz: each client's pump puts closer than 1/this (s) to its previous one are
       dropped at the router (a broken client's flood never reaches the plant). Unset: 1000 Hz in
       realtime, none in lock-step (:func:`agents.bus.session.run_rate_limits`); 0: none.
+    own_keys: only the run's own agents put on its keys (true, the default): they reach the router
+      through a private Unix socket, each with a Zenoh id of its own, and its access control
+      admits each agent's puts on its own rig's streams only (:mod:`agents.bus.runacl`); anyone
+      else on ``listen`` reads, queries params and puts operator marks. false: anyone who reaches
+      ``listen`` may put on any key (a controller of your own outside the deploy file). Applies to
+      the router the launcher starts without a ``config`` file, when it starts every agent.
     """
 
     start: bool = True
     listen: list[Endpoint] = msgspec.field(default_factory=lambda: ["tcp/127.0.0.1:0"])
     config: str = ""
     pump_rate_limit_hz: Annotated[float, Meta(ge=0.0, le=1e6)] | None = None
+    own_keys: bool = True
 
 
 class LockstepConfig(msgspec.Struct, **_Cfg):

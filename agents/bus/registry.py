@@ -53,6 +53,10 @@ class AgentKind:
     final_metrics: publishes final Metrics at the end of the run: the launcher waits for them.
     options: adds this kind's own command-line options to the agent parser (read in
       ``agent.args``), e.g. the recorder's ``--out`` and ``--run``.
+    publishes: the streams (names) it puts on, besides ``events`` (every agent) and ``levels``
+      (every clock kind): the router ``twotank run`` starts admits an agent's puts on these keys
+      of its rig only (:mod:`agents.bus.runacl`), and :meth:`agents.bus.agent.Agent.publisher`
+      refuses a stream its kind does not declare.
     """
 
     kind: str
@@ -66,6 +70,12 @@ class AgentKind:
     stops_last: bool = False
     final_metrics: bool = False
     options: Callable[[argparse.ArgumentParser], None] | None = None
+    publishes: tuple[str, ...] = ()
+
+    def streams(self) -> frozenset[str]:
+        """Every stream an agent of this kind may put on: ``events``, ``levels`` for a clock kind,
+        and its ``publishes``."""
+        return frozenset(("events",) + (("levels",) if self.clock else ()) + tuple(self.publishes))
 
     @property
     def role(self) -> str | None:

@@ -8,6 +8,7 @@ until SIGINT/SIGTERM, then closes and exits 0. Prints ``router listening on ...`
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -29,7 +30,18 @@ def cli(argv: list[str]) -> int:
                    help="drop each client's puts on STREAM (of every rig) above HZ a second, at the router "
                         "(repeatable; what twotank run sets for pump in realtime runs: a flood from one "
                         "broken client does not reach the plant)")
+    p.add_argument("--acl", default="", metavar="FILE.json",
+                   help="a Zenoh access_control object (JSON) for the router: what twotank run writes for "
+                        "its own router, so that only the run's agents put on the run's keys (agents.bus.runacl)")
     args = p.parse_args(argv)
+    acl = None
+    if args.acl:
+        try:
+            acl = json.loads(open(args.acl, encoding="utf-8").read())
+        except (OSError, ValueError) as e:
+            p.error(f"--acl {args.acl}: {e}")
+        if not isinstance(acl, dict):
+            p.error(f"--acl {args.acl}: not a JSON object")
     try:
         limits = {k: float(v) for k, _, v in (x.partition("=") for x in args.rate_limit)}
         rate_limits(limits)
@@ -41,11 +53,13 @@ def cli(argv: list[str]) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         session = open_session(ZenohConfig(cpu_placement=args.cpu_placement), mode="router", listen=listen, config_file=args.config,
-                               rate_limit_hz=limits)
+                               rate_limit_hz=limits, access_control=acl)
     except Exception as e:
         print(f"twotank router: cannot start: {e}", file=sys.stderr)
         return 1
     rates = "".join(f"; {k} at most {hz:g} Hz per client" for k, hz in limits.items())
+    if acl is not None:
+        rates += "; access control: each agent of the run puts on its own keys, everyone else reads"
     print(f"router listening on {', '.join(listen or ['(config file)'])} (zid {session.zid()}{rates})",
           file=sys.stderr, flush=True)
     while not stop.wait(0.5):

@@ -87,6 +87,8 @@ def zenoh_config(
     kind: str = "operator",
     name: str = "",
     rate_limit_hz: dict[str, float] | None = None,
+    zid: str | None = None,
+    access_control: dict | None = None,
 ) -> zenoh.Config:
     """A zenoh.Config: ``zc`` with the given overrides (None: keep the deploy file's value).
 
@@ -94,7 +96,9 @@ def zenoh_config(
     config to start from (router configs with authentication / access control); kind, name: the
     agent's, for the ``{kind}``/``{name}`` of ``zc.credentials``/``zc.tls_cert``/``zc.tls_key``
     (tools that are not agents are ``operator``); rate_limit_hz: a router's per-client rate limits
-    (:func:`rate_limits`). Raises ConfigError on an unreadable or non-private credentials file.
+    (:func:`rate_limits`); zid: this session's Zenoh id (hex; ``twotank run`` draws one per agent,
+    :mod:`agents.bus.runacl`); access_control: a router's ``access_control`` object
+    (:func:`agents.bus.runacl.acl`). Raises ConfigError on an unreadable or non-private credentials file.
     """
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     mode = mode or zc.mode
@@ -103,6 +107,10 @@ def zenoh_config(
         conf.insert_json5("transport/link/rx/max_message_size", json.dumps(RX_MAX_MESSAGE_BYTES))
     if mode == "router" and rate_limit_hz:
         conf.insert_json5("downsampling", json.dumps(rate_limits(rate_limit_hz)))
+    if mode == "router" and access_control is not None:
+        conf.insert_json5("access_control", json.dumps(access_control))
+    if zid:
+        conf.insert_json5("id", json.dumps(zid))
     conf.insert_json5("mode", json.dumps(mode))
     endpoints = list(connect if connect is not None else zc.connect)
     conf.insert_json5("connect/endpoints", json.dumps(endpoints))
@@ -170,11 +178,14 @@ def place_threads(role: str, endpoints: list[str] | tuple[str, ...] = ()) -> set
     "critical" -> one core (picked from the ports of ``endpoints``: a router's listen endpoints are its
     clients' connect endpoints, and a peer's listen + connect endpoints are every peer's), "listener"
     -> the other cores. Returns the CPU set, or None when nothing was done (one CPU, an unknown role,
-    or the OS refused)."""
+    or the OS refused). Where ``endpoints`` hold Unix sockets (the run's own link to the router
+    ``twotank run`` starts, :mod:`agents.bus.runacl`), they alone pick the core: the router also
+    listens on TCP for the others, its agents connect only to the socket."""
     cpus = _cpus()
     if len(cpus) < 2 or role not in ("critical", "listener"):
         return None
-    ports = sorted({ep.rsplit(":", 1)[-1] for ep in endpoints})
+    local = [ep for ep in endpoints if ep.startswith("unixsock-stream/")]
+    ports = sorted({ep.rsplit(":", 1)[-1] for ep in (local or endpoints)})
     crit = cpus[zlib.crc32(",".join(ports).encode()) % len(cpus)]
     mask = {crit} if role == "critical" else set(cpus) - {crit}
     done = False

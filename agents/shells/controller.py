@@ -142,4 +142,4 @@ def body(agent: Agent) -> None:
         agent.log.warning("%d undecodable messages", agent.bad_messages)
 
 
-AGENT = AgentKind("controller", ControllerAgentConfig, body, critical=True)
+AGENT = AgentKind("controller", ControllerAgentConfig, body, critical=True, publishes=("pump", "controller"))

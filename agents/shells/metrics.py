@@ -158,4 +158,4 @@ def body(agent: Agent) -> None:
     agent.serve()
 
 
-AGENT = AgentKind("metrics", MetricsAgentConfig, body, final_metrics=True)
+AGENT = AgentKind("metrics", MetricsAgentConfig, body, final_metrics=True, publishes=("metrics",))

@@ -141,4 +141,5 @@ def body(agent: Agent) -> None:
     agent.serve()
 
 
-AGENT = AgentKind("scheduler", SchedulerAgentConfig, body, wait_for_launcher=True)
+AGENT = AgentKind("scheduler", SchedulerAgentConfig, body, wait_for_launcher=True,
+                  publishes=("reference", "disturbance"))

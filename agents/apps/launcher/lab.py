@@ -4,6 +4,7 @@ start), supervise the run, stop everything and write the outputs — whatever th
 
 from __future__ import annotations
 
+import shutil
 import signal
 import sys
 import threading
@@ -28,7 +29,7 @@ def open_trace_session(loaded: Loaded, topo: Topology):
         place_threads("listener", topo.endpoints())
     return open_session(zc, mode="peer" if topo.peer else "client", connect=topo.own_connect,
                         listen=topo.own_listen if topo.peer else None,
-                        connect_timeout_ms=-1 if topo.peer else 15000)
+                        connect_timeout_ms=-1 if topo.peer else 15000, zid=topo.own_zid)
 
 
 class Run:
@@ -47,6 +48,7 @@ class Run:
         self.stop = threading.Event()
         self.col = Collector([r.name for r in loaded.deploy.rigs])
         self.sup: Supervisor | None = None
+        self.topo: Topology | None = None
         self.session = None
         self.decls: list[Any] = []
         self.t_run: float | None = None  # when every agent was up
@@ -58,7 +60,7 @@ class Run:
 
     def go(self, progress: bool) -> None:
         """Start everything and run to the end (raises RunEnded / ConfigError on another end)."""
-        topo = plan(self.loaded)
+        topo = self.topo = plan(self.loaded, self.host)
         self.sup = Supervisor(self.loaded, topo, self.overrides, self.out, self.col, self.stop, self.host,
                               self.manifest_path)
         self.sup.spawn_router()
@@ -116,6 +118,8 @@ class Run:
                 pass
         if self.session is not None:
             self.session.close()
+        if self.topo is not None and self.topo.private is not None:  # the router's socket and its ACL
+            shutil.rmtree(self.topo.private, ignore_errors=True)
 
 
 def _import_outputs() -> None:

@@ -8,10 +8,17 @@ and command lines, planned before anything starts (free ports are picked here, n
   every other agent and the launcher, which listens too before any agent starts (an agent's first
   connect reaches it at once: dialing agents still starting would wait on connect retries, and
   samples published meanwhile would be missing from the trace).
+
+Only the run's own agents put on its keys (``router.own_keys``, the default, when the launcher
+starts the router without a config file and every agent itself): the router also listens on a
+Unix socket in a private directory, the launcher and its agents connect there, each with a Zenoh
+id drawn for this run, and the router's access control admits each one's puts on its own keys
+only (:mod:`agents.bus.runacl`); ``router.listen`` stays the door for everyone else, who reads.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import sys
@@ -20,6 +27,7 @@ from pathlib import Path
 
 from agents.core.config import ConfigError
 from agents.core.paths import ROOT
+from agents.bus import runacl
 from agents.bus.deploy import AgentEntry, Loaded
 from agents.bus.session import run_rate_limits
 
@@ -62,7 +70,10 @@ def host_of(entry: AgentEntry) -> str:
 class Topology:
     """The endpoints of one run. connect_of / listen_of: per agent (rig, name), what it dials and
     where it listens; own_connect / own_listen: the launcher's; router_argv: the router to start
-    (None: peer links, or a router someone else runs)."""
+    (None: peer links, or a router someone else runs). With the run's own keys
+    (:mod:`agents.bus.runacl`): zid_of / own_zid the Zenoh ids of the agents and the launcher,
+    public the router's endpoints for everyone else, private the directory of its socket (removed
+    at the end of the run)."""
 
     peer: bool
     connect_of: dict[Key, list[str]]
@@ -70,16 +81,34 @@ class Topology:
     own_connect: list[str] = field(default_factory=list)
     own_listen: list[str] = field(default_factory=list)
     router_argv: list[str] | None = None
+    zid_of: dict[Key, str] = field(default_factory=dict)
+    own_zid: str | None = None
+    public: list[str] = field(default_factory=list)
+    private: Path | None = None
 
     def endpoints(self) -> list[str]:
         """Every endpoint the launcher's session touches or its agents listen on (CPU placement)."""
         return self.own_connect + self.own_listen + [ep for eps in self.listen_of.values() for ep in eps]
 
     def describe(self) -> str:
-        return "peer links" if self.peer else "via " + ", ".join(self.own_connect)
+        if self.peer:
+            return "peer links"
+        if self.private is not None:
+            return f"via {', '.join(self.public)}; the run's agents alone put on its keys"
+        return "via " + ", ".join(self.own_connect)
 
 
-def plan(loaded: Loaded) -> Topology:
+def own_keys(loaded: Loaded, host: str | None) -> bool:
+    """Whether the run's keys take puts from its own agents only (:mod:`agents.bus.runacl`): the
+    deploy says so (``router.own_keys``), the launcher starts the router without a config file of
+    its own (which says its own access control) and starts every agent (``--host``: agents of other
+    hosts reach the router over the network)."""
+    dep = loaded.deploy
+    return (dep.router.own_keys and dep.router.start and not dep.router.config and dep.zenoh.mode == "client"
+            and host is None)
+
+
+def plan(loaded: Loaded, host: str | None = None) -> Topology:
     """The run's :class:`Topology` from its deploy file (ConfigError when it names no way to a router)."""
     dep = loaded.deploy
     keys = [(a.rig, a.name) for a in loaded.agents]
@@ -89,6 +118,8 @@ def plan(loaded: Loaded) -> Topology:
         own_listen = [f"tcp/127.0.0.1:{free_port()}"]
         connect_of = {key: [ep for ep in everyone if ep not in listen_of[key]] + own_listen for key in keys}
         return Topology(True, connect_of, listen_of, own_listen=own_listen)
+    if own_keys(loaded, host):
+        return _own_keys_plan(loaded, keys)
     if dep.router.start:
         listen = [resolve_endpoint(ep) for ep in dep.router.listen]
         connect = [connectable(ep) for ep in listen]
@@ -100,15 +131,38 @@ def plan(loaded: Loaded) -> Topology:
     return Topology(False, {key: connect for key in keys}, own_connect=connect, router_argv=argv)
 
 
-def router_argv(loaded: Loaded, listen: list[str]) -> list[str]:
+def _own_keys_plan(loaded: Loaded, keys: list[Key]) -> Topology:
+    """The router on ``router.listen`` and on a Unix socket in a new private directory, with the
+    access control of :func:`agents.bus.runacl.acl` (written there), every agent and the launcher
+    on the socket with a Zenoh id of its own."""
+    listen = [resolve_endpoint(ep) for ep in loaded.deploy.router.listen]
+    private = runacl.private_dir()
+    sock = runacl.local_endpoint(private)
+    zid_of = {key: runacl.new_zid() for key in keys}
+    own = runacl.new_zid()
+    doc = runacl.acl([r.name for r in loaded.deploy.rigs],
+                     [(a.rig, a.name, zid_of[(a.rig, a.name)], a.spec.streams()) for a in loaded.agents], own)
+    acl_path = private / "acl.json"
+    runacl.write_private(acl_path, json.dumps(doc, indent=1))
+    return Topology(False, {key: [sock] for key in keys}, own_connect=[sock],
+                    router_argv=router_argv(loaded, listen + [sock], acl_path), zid_of=zid_of, own_zid=own,
+                    public=[connectable(ep) for ep in listen], private=private)
+
+
+def router_argv(loaded: Loaded, listen: list[str], acl: Path | None = None) -> list[str]:
     """The command line of ``twotank router`` listening on ``listen``, with the run's rate limits
-    (:func:`agents.bus.session.run_rate_limits`) and its config file, if the deploy file names
-    one, relative to the deploy file."""
+    (:func:`agents.bus.session.run_rate_limits`; with ``acl``, the file of its access control,
+    each client's operator marks too: :data:`agents.bus.runacl.OPERATOR_RATE_HZ`) and its config
+    file, if the deploy file names one, relative to the deploy file."""
     dep = loaded.deploy
     argv = [sys.executable, "-m", "agents.apps.cli", "router"] + [x for ep in listen for x in ("--listen", ep)]
     if dep.zenoh.cpu_placement and dep.mode == "lockstep":
         argv.append("--cpu-placement")
-    for name, hz in run_rate_limits(dep.mode, dep.router.pump_rate_limit_hz).items():
+    limits = run_rate_limits(dep.mode, dep.router.pump_rate_limit_hz)
+    if acl is not None:
+        argv += ["--acl", str(acl)]
+        limits["operator"] = runacl.OPERATOR_RATE_HZ
+    for name, hz in limits.items():
         argv += ["--rate-limit", f"{name}={hz:g}"]
     if dep.router.config:
         argv += ["--config", str((Path(loaded.path).parent / dep.router.config).resolve())]
@@ -131,6 +185,8 @@ def agent_argv(loaded: Loaded, entry: AgentEntry, topo: Topology, overrides: lis
         argv += ["--listen", ep]
     if topo.peer:
         argv += ["--mode", "peer"]
+    if key in topo.zid_of:
+        argv += ["--zid", topo.zid_of[key]]
     for s in overrides:
         argv += ["--set", s]
     if entry.spec.clock or entry.spec.wait_for_launcher:
