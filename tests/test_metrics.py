@@ -118,6 +118,26 @@ def test_constant_error():
     assert p.rise_time_s is None and p.overshoot_pct is None and p.settling_time_s is None
 
 
+def test_a_sample_with_r_0_in_a_plateau_tail_is_skipped_not_a_crash():
+    """Issue 31, 17: eq. 47 divides by r; one sample with r = 0 in a plateau's tail raised
+    ZeroDivisionError (sample by sample) or gave inf (a chunk). It is left out of the error, alike
+    fed one by one or in a chunk, and the other samples' figures are those without it."""
+    ts = 0.1
+    t = times(300.0, ts)
+    r = np.full_like(t, 10.0)
+    r0 = r.copy()
+    r0[2900] = 0.0  # in the last 20 s
+    h1, u = r + 0.5, np.full_like(t, 7.0)
+    chunk = run(MetricsKernel([Plateau(10.0, 10.0, 0.0, 0.0, 300.0)], [], ts), t, h1, r, r0, u)
+    one = MetricsKernel([Plateau(10.0, 10.0, 0.0, 0.0, 300.0)], [], ts)
+    for k in range(len(t)):
+        one.update(float(t[k]), float(h1[k]), float(r[k]), float(r0[k]), float(u[k]))
+    for m in (chunk, one.snapshot(final=True)):
+        (p,) = m.plateaus
+        assert p.steady_error_pct == pytest.approx(5.0) and math.isfinite(p.steady_error_pct)
+    assert msgspec.to_builtins(chunk) == msgspec.to_builtins(one.snapshot(final=True))
+
+
 def test_pump_figures_energy_tv_and_time_above_29():
     ts = 0.1
     n = 1000

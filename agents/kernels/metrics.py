@@ -37,7 +37,7 @@ the plateau's last ``window_s`` = 20 s, [max(t_start, t_end − 20), t_end).
                       the largest h1 over the response window and the tail. For a downward step
                       (Δ < 0) the undershoot below y_∞: (y_∞ − y_min)/y_∞ · 100. Never negative
                       (the tail is in the search). None if Δ = 0 or no tail sample yet.
-  steady_error_pct    eq. 47 averaged over the tail samples.
+  steady_error_pct    eq. 47 averaged over the tail samples (those with r > 0: eq. 47 is undefined at r = 0).
   ramp_end_error_pct  eq. 47 at the first sample of the hold (t ≥ t_start).
   u_steady_v          mean u over the tail.
   settling_time_s     (first sample time after the last sample with |e| > 2 % of r in the response
@@ -156,6 +156,7 @@ class _Plateau(PlateauWindows):
         self.settle_t = None
         self.resp_seen = False
         self.n_tail = 0
+        self.n_err = 0  # tail samples with r > 0 (eq. 47 is undefined at r = 0: such a sample is skipped)
         self.s_h1 = self.s_err = self.s_u = 0.0
         self.hold_seen = False
         self.ramp_end_err = None
@@ -181,8 +182,9 @@ class _Plateau(PlateauWindows):
         if in_tail:
             self.n_tail += 1
             self.s_h1 += h1
-            if self.r > 0.0:
+            if self.r > 0.0 and r > 0.0:
                 self.s_err += ae / r * 100.0
+                self.n_err += 1
             self.s_u += u
         if (in_resp or in_tail) and self.sgn != 0.0:
             if self.y_ext is None or self.sgn * (h1 - self.y_ext) > 0.0:
@@ -221,7 +223,10 @@ class _Plateau(PlateauWindows):
             self.n_tail += int(j1 - j0)
             self.s_h1 = _acc(self.s_h1, h1[j0:j1])
             if self.r > 0.0:
-                self.s_err = _acc(self.s_err, ae[j0:j1] / r[j0:j1] * 100.0)
+                rr = r[j0:j1]
+                pos = rr > 0.0  # eq. 47 is undefined at r = 0: skipped, as sample() does
+                self.s_err = _acc(self.s_err, ae[j0:j1][pos] / rr[pos] * 100.0)
+                self.n_err += int(np.count_nonzero(pos))
             self.s_u = _acc(self.s_u, u[j0:j1])
             self._extreme(h1[j0:j1])
         if not self.hold_seen:
@@ -248,7 +253,7 @@ class _Plateau(PlateauWindows):
         return PlateauMetrics(
             r_cm=self.r, t_start_s=self.t_start, t_end_s=self.t_end,
             rise_time_s=rise, overshoot_pct=over,
-            steady_error_pct=self.s_err / self.n_tail if self.n_tail and self.r > 0.0 else None,
+            steady_error_pct=self.s_err / self.n_err if self.n_err and self.r > 0.0 else None,
             ramp_end_error_pct=self.ramp_end_err,
             u_steady_v=self.s_u / self.n_tail if self.n_tail else None,
             settling_time_s=settle, t_ramp_s=self.t_ramp, y_final_cm=y_inf,

@@ -16,6 +16,10 @@ scheduler republishes its window when this agent's token appears) and says so: i
 A realtime sample can be lost on the way (a router restarted, a cable pulled between hosts): one
 still missing when a sample ``GAP_WAIT_S`` later has arrived, or when the run's last sample has, is
 skipped (a ``metrics.gap`` event per gap; ``n_samples`` of the figures counts the samples in them).
+
+Bad input is rejected and counted, never a crash: a message that does not decode, a levels that
+cannot be the plant's or a reference that is no sample of this run (``metrics.bad_message``), a
+sample the kernel cannot take (``metrics.bad_sample``, e.g. out of order).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from typing import Annotated, Literal
 import msgspec
 from msgspec import Meta
 
+from agents.core.limits import not_a_plant_sample
 from agents.core.pairing import SeqJoin
 from agents.kernels.metrics import MetricsKernel
 from agents.bus.agent import Agent
@@ -65,6 +70,7 @@ class MetricsFeed:
         self.newest = self.newest_ref = -1  # newest levels / reference seq kept (both must move past a gap)
         self.gap_from: int | None = None  # first sample of a gap being skipped
         self.pub = None
+        self.bad_samples = 0  #: samples the kernel could not take (skipped, each reported)
 
     # -- the handlers ---------------------------------------------------------------------------
     def on_levels(self, lv: Levels) -> None:
@@ -78,9 +84,15 @@ class MetricsFeed:
             self.advance()
 
     def check_levels(self, lv: Levels) -> str | None:
-        """Why ``lv`` is no sample of this rig's plant (its t does not match its seq), or None."""
-        if abs(lv.t - lv.seq * self.ts) > 0.5 * self.ts:
-            return f"t = {lv.t} s does not match seq {lv.seq} (Ts = {self.ts} s)"
+        """Why ``lv`` is no sample of this rig's plant (:func:`agents.core.limits.not_a_plant_sample`:
+        a seq past the run's end, a t that is not seq·Ts, a voltage outside the pump's range), or None."""
+        return not_a_plant_sample(lv.seq, lv.t, lv.u_applied, self.n, self.ts)
+
+    def check_reference(self, r: Reference) -> str | None:
+        """Why ``r`` is no reference of this run's samples (a seq past its end, a t that is not
+        seq·Ts), or None."""
+        if r.seq > self.n or abs(r.t - r.seq * self.ts) > 0.5 * self.ts:
+            return f"reference for seq {r.seq} at t = {r.t} s is no sample of this run (0..{self.n}, Ts = {self.ts} s)"
         return None
 
     def on_bad(self, e) -> None:
@@ -124,9 +136,10 @@ class MetricsFeed:
                 lv, nxt = levels[k], levels[k + 1]
                 try:
                     self.kern.update(lv.t, lv.h1, lv.h2, refs[k], nxt.u_applied)
-                except ValueError as e:  # a sample the kernel cannot take (out of order): skipped, reported
-                    self.agent.event("metrics.bad_sample", f"sample {k} skipped: {e}", severity="warning",
-                                     seq=k, t=lv.t)
+                except (ValueError, ArithmeticError) as e:  # a sample the kernel cannot take: skipped, counted
+                    self.bad_samples += 1
+                    self.agent.event("metrics.bad_sample", f"sample {k} skipped: {type(e).__name__}: {e}",
+                                     severity="warning", seq=k, t=lv.t, data={"bad_samples": self.bad_samples})
             elif (self.newest > k + gap_wait or n in levels) and \
                     (self.newest_ref > k + gap_wait or self.newest_ref >= n - 1):
                 self.gap_from = k if self.gap_from is None else self.gap_from
@@ -152,7 +165,7 @@ class MetricsFeed:
 def body(agent: Agent) -> None:
     feed = MetricsFeed(agent)
     agent.on(Stream.LEVELS, feed.on_levels, batched=True, check=feed.check_levels, on_bad=feed.on_bad)
-    agent.on(Stream.REFERENCE, feed.on_reference, batched=True, on_bad=feed.on_bad)
+    agent.on(Stream.REFERENCE, feed.on_reference, batched=True, check=feed.check_reference, on_bad=feed.on_bad)
     feed.pub = agent.publisher(Stream.METRICS)
     agent.ready()
     agent.serve()
