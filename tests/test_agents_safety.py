@@ -191,11 +191,16 @@ class Lab:
 
 
 REALTIME = ("mode=realtime", 'rigs.0.agents.controller.law="constant"', "rigs.0.agents.controller.gains.u_v=6.0")
+#: The router open to any client's puts (router.own_keys = false): the tests that put as a stranger
+#: through it check the agents' own defences, which hold where no router of the run's keeps
+#: strangers off its keys (a router someone else runs, across hosts); tests/test_fuzz_lab.py has
+#: the default router drop them.
+OPEN = "router.own_keys=false"
 
 
 def test_garbage_and_nan_on_pump_are_rejected_counted_and_survived(tmp_path):
     # four puts within a millisecond: the plant's own checks, with the router's rate limit off
-    lab = Lab(tmp_path, *REALTIME, "duration_s=3", "router.pump_rate_limit_hz=0")
+    lab = Lab(tmp_path, *REALTIME, "duration_s=3", "router.pump_rate_limit_hz=0", OPEN)
     try:
         lab.wait_seq(5)
         key = keys.stream("nominal", Stream.PUMP)

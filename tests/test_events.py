@@ -9,7 +9,7 @@ import time
 import pytest
 
 from agents.bus.events import EventLimiter
-from test_agents_safety import REALTIME, Lab
+from test_agents_safety import OPEN, REALTIME, Lab
 from twotank_msgs import keys
 from twotank_msgs.keys import Stream
 
@@ -51,7 +51,7 @@ def test_a_10000_message_flood_writes_a_few_events_and_counts_them_all(tmp_path)
     # the plant's own limiter: with the router's pump rate limit off (tests/test_flood.py has it on)
     # 3 s: the flood takes well under 1 s (0.2 s measured) after sample 5, the rest is the limiter's
     # refill and the run's end
-    lab = Lab(tmp_path, *REALTIME, f"duration_s={DURATION_S}", "router.pump_rate_limit_hz=0")
+    lab = Lab(tmp_path, *REALTIME, f"duration_s={DURATION_S}", "router.pump_rate_limit_hz=0", OPEN)
     try:
         lab.wait_seq(5)
         pub = lab.session.declare_publisher(keys.stream("nominal", Stream.PUMP))

@@ -29,7 +29,7 @@ from agents.bus.deploy import ZenohConfig, load_deploy
 from agents.bus.feed import Feed
 from agents.bus.session import open_session
 from procs import stop
-from test_agents_safety import ROOT, Lab
+from test_agents_safety import OPEN, ROOT, Lab
 from twotank_msgs import MAX_BYTES, BadMessage, BatchDecoder, Decoder, encode, encode_batch, keys
 from twotank_msgs.keys import SAMPLED, Stream
 from twotank_msgs.messages import Levels
@@ -235,7 +235,7 @@ def test_outputs_with_batches_are_those_without(tmp_path):
 
 
 def test_garbage_on_a_batch_key_is_reported_and_survived(tmp_path):
-    lab = Lab(tmp_path, "duration_s=400")
+    lab = Lab(tmp_path, "duration_s=400", OPEN)
     try:
         lab.wait_seq(50)
         key = keys.batch("nominal", Stream.LEVELS)

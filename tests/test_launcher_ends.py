@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from agents.shells.recorder.recover import mcap_complete, rrd_complete
-from test_agents_safety import REALTIME, ROOT, Lab, _pid_of
+from test_agents_safety import OPEN, REALTIME, ROOT, Lab, _pid_of
 from twotank_msgs import encode, keys
 from twotank_msgs.keys import Stream
 from twotank_msgs.messages import Pump
@@ -58,7 +58,7 @@ def test_agent_lost_in_lockstep_writes_summary_trace_and_says_the_recording_is_i
 
 @pytest.mark.realtime
 def test_ctrl_c_and_a_stranger_on_pump_trace_is_what_the_plant_applied(tmp_path):
-    lab = Lab(tmp_path, *REALTIME, "duration_s=60")
+    lab = Lab(tmp_path, *REALTIME, "duration_s=60", OPEN)
     sent = 0
     try:
         lab.wait_seq(10)

@@ -460,17 +460,19 @@ class Agent:
 
     def on_pair(self, lead: Stream, others: Stream | tuple[Stream, ...], handler: Callable[..., Any], *,
                 wait_s: float, on_missing: Callable[[Any, tuple], tuple | None] | None = None,
-                batched: bool = False) -> LeadJoin:
+                batched: bool = False, check: Callable[[Any], str | None] | None = None) -> LeadJoin:
         """On each sample k of ``lead`` with sample k of each of ``others``: ``handler(lead_k,
         *others_k)``, in the lead's order ("on levels k with reference k"). The others may come
         first (kept by seq); a lead waits at most ``wait_s`` (s) for them, then goes to
         ``on_missing(lead_k, found)`` (found: the others' samples, None where missing), which
-        returns the samples to use instead or None (skip it). Subscribes with :meth:`on`;
+        returns the samples to use instead or None (skip it). ``check(lead)``: why a lead sample
+        is bad (it is then counted and reported as an undecodable one, and never waited for), or
+        None. Subscribes with :meth:`on`;
         :meth:`serve` answers the leads and wakes up when a wait is over. Returns the
         :class:`~agents.core.pairing.LeadJoin`."""
         others = (others,) if isinstance(others, Stream) else tuple(others)
         join = LeadJoin([s.value for s in others], handler, wait_s, on_missing)
-        self.on(lead, join.lead, batched=batched)
+        self.on(lead, join.lead, batched=batched, check=check)
         for s in others:
             self.on(s, join.adder(s.value), batched=batched)
         self._joins.append(join)

@@ -43,3 +43,16 @@ class SafetyLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         if not self.overflow_release_cm <= self.overflow_cm:
             raise ValueError(f"safety: overflow_release_cm ({self.overflow_release_cm}) must be <= "
                              f"overflow_cm ({self.overflow_cm})")
+
+
+def not_a_plant_sample(seq: int, t: float, u_applied: float, n: int, ts_s: float) -> str | None:
+    """Why a levels message (sample ``seq`` at ``t`` s, ``u_applied`` V) cannot be a sample of the
+    plant side of a run of ``n`` samples at Ts = ``ts_s`` s, or None: the plant side stamps sample
+    k at t = k·Ts for k = 0..n, and applies only voltages in the pump's range."""
+    if seq > n:
+        return f"seq {seq} is past the run's last sample {n}"
+    if abs(t - seq * ts_s) > 0.5 * ts_s:
+        return f"t = {t} s does not match seq {seq} (Ts = {ts_s} s)"
+    if not PUMP_MIN_V <= u_applied <= PUMP_MAX_V:
+        return f"u_applied = {u_applied} V is outside the pump's {PUMP_MIN_V:g}..{PUMP_MAX_V:g} V"
+    return None

@@ -130,9 +130,16 @@ class Sensors(msgspec.Struct, **_Cfg):
     seed: Annotated[int, Meta(ge=0, le=2**63 - 1)] = 0
 
 
+#: Samples one run may hold at most (duration_s / ts_s): what every part of the lab keeps per sample
+#: (the trace, the recording, the metrics, the in-process loop's arrays) stays within memory. 10^7
+#: is 11.6 days at Ts = 0.1 s, 27.8 h at Ts = 0.01 s.
+MAX_SAMPLES = 10_000_000
+
+
 class Scenario(msgspec.Struct, **_Cfg):
     """One experiment. Times in s, levels in cm. ``model`` None: the controller's model is the
-    plant's preset without the scenario's overrides (so plant overrides are model mismatch)."""
+    plant's preset without the scenario's overrides (so plant overrides are model mismatch).
+    At most MAX_SAMPLES samples (duration_s / ts_s)."""
 
     name: str
     reference: ReferenceProfile
@@ -154,6 +161,9 @@ class Scenario(msgspec.Struct, **_Cfg):
     laws: list[str | LawFile] = []
 
     def __post_init__(self):
+        if self.n_samples > MAX_SAMPLES:
+            raise ValueError(f"duration_s = {self.duration_s:g} s at ts_s = {self.ts_s:g} s is {self.n_samples:,} samples, "
+                             f"more than the {MAX_SAMPLES:,} a run may hold: shorten the run or lengthen ts_s")
         # fail at load time on a bad preset, model file or value, naming the section it is in
         for where, spec in (("plant", self.plant), ("model", self.model)):
             if spec is None:
@@ -344,6 +354,6 @@ def load_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ..
     return read_scenario(name_or_path, overrides, **kw)[0]
 
 
-__all__ = ["ConfigError", "DisturbanceEvent", "Inflow", "Initial", "ModelFile", "Outlet", "PlantSpec",
+__all__ = ["MAX_SAMPLES", "ConfigError", "DisturbanceEvent", "Inflow", "Initial", "ModelFile", "Outlet", "PlantSpec",
            "ReferenceProfile", "Scenario", "Sensors", "absolute_file_overrides", "base_plant", "decode", "find",
            "law_file_ref", "load_model_file", "load_scenario", "model_file_ref", "read_scenario", "resolve_plant"]

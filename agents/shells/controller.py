@@ -33,6 +33,7 @@ import msgspec
 from agents.kernels.laws import LawFile, label, resolve as resolve_law, spec_of
 from agents.kernels.plant.model import coefficients
 from agents.bus.agent import Agent
+from agents.core.limits import not_a_plant_sample
 from agents.bus.registry import AgentKind
 from twotank_msgs.codec import encode
 from twotank_msgs.keys import Stream
@@ -133,7 +134,11 @@ def body(agent: Agent) -> None:
     # from before levels k reached us; waiting the whole of it, the held-reference answer would
     # always come after the plant had given up on sample k and be discarded.
     wait_s = 0.5 * (agent.deploy.lockstep.timeout_s if agent.deploy.mode == "lockstep" else law.ts)
-    agent.on_pair(Stream.LEVELS, Stream.REFERENCE, law.answer, wait_s=wait_s, on_missing=law.no_reference)
+    n, ts = agent.scenario.n_samples, law.ts
+    # a levels that cannot be the plant's is never answered nor waited for (a stranger's flood of them
+    # held the answers to the plant's own samples back until its watchdog tripped)
+    agent.on_pair(Stream.LEVELS, Stream.REFERENCE, law.answer, wait_s=wait_s, on_missing=law.no_reference,
+                  check=lambda lv: not_a_plant_sample(lv.seq, lv.t, lv.u_applied, n, ts))
     law.declare_publishers()
     agent.ready()
     agent.log.info("law %s, gains %s", law.spec.name, law.gains)

@@ -24,6 +24,7 @@ from typing import Literal
 import msgspec
 
 from agents.bus.agent import Agent
+from agents.core.limits import not_a_plant_sample
 from agents.bus.registry import AgentKind
 from agents.loop.scenario import Inflow
 from agents.kernels import reference as kernel
@@ -79,15 +80,20 @@ class Schedule:
         self.tab, self.events = kernel.table(scen.reference), scen.disturbances
         self.edges = disturbance_edges(scen)
         self.up: set[str] = set()
-        self.next_seq = 0  # first sample not yet published
-        self.seen = -1  # newest levels seq seen
+        self.sent = bytearray(self.n + 1)  # sent[j]: sample j's reference and disturbance went out
+        self.started = False  # the first window went out
+        self.seen = -1  # the latest levels seq seen
         self.ref_pub = agent.publisher(Stream.REFERENCE)
         self.dist_pub = agent.publisher(Stream.DISTURBANCE)
 
-    def publish(self, j0: int, j1: int) -> None:
-        """Reference and disturbance of samples j0..j1."""
-        ts, tab, events = self.ts, self.tab, self.events
-        for j in range(j0, j1 + 1):
+    def publish(self, j0: int, j1: int, again: bool = False) -> None:
+        """Reference and disturbance of the samples j0..j1 (within 0..N) not sent yet (``again``:
+        all of them)."""
+        ts, tab, events, sent = self.ts, self.tab, self.events, self.sent
+        for j in range(max(j0, 0), min(j1, self.n) + 1):
+            if sent[j] and not again:
+                continue
+            sent[j] = 1
             t = j * ts
             r = kernel.reference(t, tab)
             d = kernel.disturbance(t, events)
@@ -101,24 +107,29 @@ class Schedule:
             self.up.discard(name)
             return
         self.up.add(name)
-        if self.next_seq > 0:
-            self.agent.log.info("%s is up: republishing samples %d..%d", name, max(self.seen, 0), self.next_seq - 1)
-            self.publish(max(self.seen, 0), self.next_seq - 1)
+        if self.started:
+            lo = max(self.seen, 0)
+            hi = min(self.n, lo + self.window)
+            self.agent.log.info("%s is up: republishing samples %d..%d", name, lo, hi)
+            self.publish(lo, hi, again=True)
         elif self.first <= self.up:
-            self.next_seq = min(self.n, self.window) + 1
-            self.publish(0, self.next_seq - 1)
+            self.started = True
+            self.publish(0, min(self.n, self.window))
+
+    def check_levels(self, lv: Levels) -> str | None:
+        """Why ``lv`` cannot be a sample of this rig's plant side (:func:`agents.core.limits.not_a_plant_sample`), or None."""
+        return not_a_plant_sample(lv.seq, lv.t, lv.u_applied, self.n, self.ts)
 
     def on_levels(self, lv: Levels) -> None:
-        """Levels k: keep samples up to k + W published (refilled by half windows), and the
-        events of the disturbance edges reached."""
-        k, n = lv.seq, self.n
-        if k <= self.seen:
+        """Levels k: keep samples k..k + W published (refilled by half windows), and the events of
+        the disturbance edges reached. Each levels refills what its own window lacks: one far ahead
+        of the plant (none of its samples) never stops the refills of the plant's."""
+        k, n, w = lv.seq, self.n, self.window
+        if k == self.seen:
             return
         self.seen = k
-        if self.next_seq <= min(n, k + self.window // 2):
-            until = min(n, k + self.window)
-            self.publish(max(self.next_seq, k), until)
-            self.next_seq = until + 1
+        if self.sent.find(0, k, min(n, k + w // 2) + 1) != -1:  # a sample of the next half window is not out
+            self.publish(k, min(n, k + w))
         while self.edges and self.edges[0][0] <= k:
             seq, kind, msg, data = self.edges.pop(0)
             self.agent.event(kind, msg, seq=seq, t=seq * self.ts, data=data)
@@ -127,7 +138,7 @@ class Schedule:
 def body(agent: Agent) -> None:
     first = first_window_waits_for(agent) | set(agent.args.wait_for)  # --wait-for: the launcher's trace
     sched = Schedule(agent, first)
-    agent.on(Stream.LEVELS, sched.on_levels, batched=True)
+    agent.on(Stream.LEVELS, sched.on_levels, batched=True, check=sched.check_levels)
     for name in {e.name for e in agent.loaded.rig_agents(agent.rig)} | first:
         if name != agent.name:
             agent.watch(name)

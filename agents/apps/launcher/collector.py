@@ -8,6 +8,12 @@ MAX_EVENT_BYTES for the events; beyond, and for a payload larger than its stream
 samples are dropped and counted per ``<rig>/<stream>``. In a lock-step run whose observers read
 batches (:mod:`agents.bus.feed`), the per-sample streams come from their batch keys, each batch
 unpacked into its messages as they went alone on the stream's key.
+
+A rig's progress is the highest seq of a levels message of its plant side: every message that
+came is looked at (a bad one among them hides none of the others), and one that cannot be the
+plant's (:func:`agents.core.limits.not_a_plant_sample`: a seq past the run's last sample, a t that
+is not seq·Ts, a voltage outside the pump's range) is counted in ``implausible``, not taken. (The
+router of ``twotank run`` lets no one but the plant side put levels: :mod:`agents.bus.runacl`.)
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from typing import Any
 import zenoh
 
 from agents.apps.launcher.topology import LAUNCHER, Key
+from agents.core.limits import not_a_plant_sample
 from twotank_msgs import keys
 from twotank_msgs.codec import MAX_BYTES_OF, BadMessage, BatchDecoder, Decoder
 from twotank_msgs.keys import SAMPLED, Stream
@@ -49,7 +56,10 @@ class Collector:
     highest levels seq per rig (-1: none yet); ``final_metrics``: each rig's final Metrics payload;
     ``event_rigs``: the rig of each of ``events``."""
 
-    def __init__(self, rigs: list[str]):
+    def __init__(self, rigs: list[str], clocks: dict[str, tuple[int, float]] | None = None):
+        #: rig -> (N, Ts s): the plant's samples are seq 0..N at t = seq·Ts (progress takes no other)
+        self.clocks = dict(clocks or {})
+        self.implausible: dict[str, int] = {}  #: rig -> levels messages that were none of its plant's
         self.raw: dict[tuple[str, str], list[bytes]] = {}
         self.events: list[bytes] = []
         self.event_rigs: list[str] = []  #: the rig (key) of each of ``events``
@@ -94,10 +104,7 @@ class Collector:
             (self.events if stream == "events" else self.raw.setdefault((rig, stream), [])).extend(got)
             if stream == "events":
                 self.event_rigs.extend([rig] * len(got))
-            try:
-                self._note(rig, stream, got)
-            except BadMessage:
-                pass
+            self._note(rig, stream, got)
 
     def _take(self, rig: str, stream: str, sub) -> list[bytes]:
         """The payloads waiting in ``sub``'s channel that fit the bounds (the others counted as dropped)."""
@@ -126,11 +133,14 @@ class Collector:
 
     def _note(self, rig: str, stream: str, got: list[bytes]) -> None:
         if stream == "levels":
-            self.progress[rig] = max(self.progress[rig], max(self._levels.decode(b).seq for b in got[-3:]))
+            self._progress(rig, got)
         elif stream == "metrics":
             for b in got:
-                if self._metrics.decode(b).final:
-                    self.final_metrics[rig] = b
+                try:
+                    if self._metrics.decode(b).final:
+                        self.final_metrics[rig] = b
+                except BadMessage:
+                    continue
         elif stream == "events":
             for b in got:
                 if b"recorder.finished" in b:
@@ -140,6 +150,24 @@ class Collector:
                         continue
                     if ev.kind == "recorder.finished":
                         self.finished.add((rig, ev.source))
+
+    def _progress(self, rig: str, got: list[bytes]) -> None:
+        """The rig's progress: the highest seq among ``got`` that decodes and is one of its plant's."""
+        best, bad = self.progress[rig], 0
+        n, ts = self.clocks.get(rig, (None, None))
+        for b in got:
+            try:
+                lv = self._levels.decode(b)
+            except BadMessage:
+                bad += 1
+                continue
+            if n is not None and not_a_plant_sample(lv.seq, lv.t, lv.u_applied, n, ts) is not None:
+                bad += 1
+                continue
+            best = max(best, lv.seq)
+        self.progress[rig] = best
+        if bad:
+            self.implausible[rig] = self.implausible.get(rig, 0) + bad
 
     def on_alive(self, sample) -> None:
         """The liveliness subscriber's callback: a token up or gone (``twotank/<rig>/alive/<name>``)."""

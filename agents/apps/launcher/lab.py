@@ -46,7 +46,8 @@ class Run:
         self.manifest: dict | None = None
         self.manifest_path = self.out / "manifest.json"
         self.stop = threading.Event()
-        self.col = Collector([r.name for r in loaded.deploy.rigs])
+        self.col = Collector([r.name for r in loaded.deploy.rigs],
+                             {r: (sc.n_samples, sc.ts_s) for r, sc in loaded.scenarios.items()})
         self.sup: Supervisor | None = None
         self.topo: Topology | None = None
         self.session = None

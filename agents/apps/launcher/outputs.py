@@ -9,6 +9,14 @@ computed from the captured prefix of the trace (samples 0..m-1 with their levels
 computed from the trace with the operator-marked disturbance times when any was marked (each
 disturbance says which times it used: ``time_source``, :mod:`agents.kernels.marks`). The run's
 manifest (:mod:`agents.bus.manifest`) goes into summary.json with the firmware the boards reported.
+
+The trace holds samples 0..K, K the last one captured (N once the run reached its end): its memory
+is that of what came, never that of the scenario's length. Its final h1, h2 are sample K's. A
+levels message that cannot be a sample of the plant side (a t that is not seq·Ts, a voltage outside
+the pump's range: :func:`agents.core.limits.not_a_plant_sample`) is left out and counted
+(``not_the_plant``).
+Whatever the trace holds, a summary with a status is written: a metrics computation that fails is
+one line on stderr and ``metrics_error`` in the rig's ``captured`` section.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from agents.apps.launcher.collector import FINAL_METRICS_WAIT_S, Collector, deco
 from agents.kernels import marks
 from agents.shells.recorder.recover import mcap_complete, rrd_complete
 from agents.bus.deploy import Loaded
+from agents.core.limits import not_a_plant_sample
 from agents.bus.manifest import firmware_of, with_firmware
 from agents.loop.simulate import compute_metrics
 from agents.core.summary import build_run_entry, write_summary
@@ -43,46 +52,85 @@ class Commands:
     unexpected: int = 0
 
 
-def _by_seq(col: Collector, rig: str, stream: str) -> dict[int, Any]:
-    """The decoded messages of ``rig``'s ``stream`` by seq (the last copy of a seq wins)."""
-    return {m.seq: m for m in decode_all(col.raw_of(rig, stream), stream)}
+def _by_seq(col: Collector, rig: str, stream: str, n: int) -> dict[int, Any]:
+    """The decoded messages of ``rig``'s ``stream`` by seq, seqs 0..n only (the last copy of a seq
+    wins: a scheduler republishes its window to an agent that comes back)."""
+    return {m.seq: m for m in decode_all(col.raw_of(rig, stream), stream) if m.seq <= n}
 
 
-def build_trace(col: Collector, rig: str, n: int, controller: str | None = None) -> tuple[RunResult, dict, Commands]:
+def _column(by_seq: dict[int, Any], length: int, value) -> np.ndarray:
+    """``value(msg)`` of each message of ``by_seq`` at its seq, NaN where none, over 0..length-1."""
+    out = np.full(length, np.nan)
+    got = [(k, value(m)) for k, m in by_seq.items() if k < length]
+    if got:
+        idx, vals = zip(*got)
+        out[list(idx)] = vals
+    return out
+
+
+def plant_samples(col: Collector, rig: str, n: int, ts: float) -> tuple[dict[int, Any], int]:
+    """(levels by seq, how many were not the plant's): a levels message that cannot be a sample of
+    the rig's plant side (:func:`agents.core.limits.not_a_plant_sample`) is left out."""
+    lv, bad = {}, 0
+    for m in decode_all(col.raw_of(rig, "levels"), "levels"):
+        if not_a_plant_sample(m.seq, m.t, m.u_applied, n, ts) is None:
+            lv[m.seq] = m
+        else:
+            bad += 1
+    return lv, bad
+
+
+def build_trace(col: Collector, rig: str, n: int, controller: str | None = None,
+                ts: float | None = None) -> tuple[RunResult, dict, Commands]:
     """(trace, missing, commands) from the collected samples of ``rig``: t, h1, h2, r over
-    k = 0..N; u over k = 0..N-1, what the plant applied over [t_k, t_k+1) (``u_applied`` of levels
+    k = 0..K; u over k = 0..K-1, what the plant applied over [t_k, t_k+1) (``u_applied`` of levels
     k+1); u_cmd the commands of ``controller`` (a pump message's ``source``; None: any), by seq;
-    the internals the controller reported. ``missing``: per stream, the seqs not captured."""
-    lv, rf, ct = (_by_seq(col, rig, s) for s in ("levels", "reference", "controller"))
-    pumps = decode_all(col.raw_of(rig, "pump"), "pump")
+    the internals the controller reported. K is the last levels seq captured (N for a run that
+    reached its end): the arrays are as long as what came, not as the scenario. ``ts`` (s): levels
+    that cannot be the plant's are left out (:func:`plant_samples`, counted in
+    ``missing["not_the_plant"]``). ``missing``: per
+    stream, how many seqs up to K were not captured."""
+    if ts is not None:
+        lv, foreign = plant_samples(col, rig, n, ts)
+    else:
+        lv, foreign = _by_seq(col, rig, "levels", n), 0
+    rf, ct = (_by_seq(col, rig, s, n) for s in ("reference", "controller"))
+    pumps = [m for m in decode_all(col.raw_of(rig, "pump"), "pump") if m.seq <= n]
     cmds = Commands(controller or "")
     for m in pumps:
         cmds.by_source[m.source] = cmds.by_source.get(m.source, 0) + 1
     cmds.unexpected = sum(c for s, c in cmds.by_source.items() if controller is not None and s != controller)
     pu = {m.seq: m for m in pumps if controller is None or m.source == controller}
-    missing = {"levels": [k for k in range(n + 1) if k not in lv], "reference": [k for k in range(n + 1) if k not in rf],
-               "pump": [k for k in range(n) if k not in pu]}
-    nan = float("nan")
+    last = max(lv) if lv else 0
+    missing = {"levels": last + 1 - len(lv), "reference": last + 1 - sum(k <= last for k in rf),
+               "pump": last - sum(k < last for k in pu), "not_the_plant": foreign}
     law = next(iter(ct.values())).law if ct else ""
     names = list((ct[0] if 0 in ct else next(iter(ct.values()))).internals) if ct else []
+    nan = float("nan")
     res = RunResult(
         scenario="", law=law,
-        t=np.array([lv[k].t if k in lv else nan for k in range(n + 1)]),
-        h1=np.array([lv[k].h1 if k in lv else nan for k in range(n + 1)]),
-        h2=np.array([lv[k].h2 if k in lv else nan for k in range(n + 1)]),
-        r=np.array([rf[k].r if k in rf else nan for k in range(n + 1)]),
-        u=np.array([lv[k + 1].u_applied if k + 1 in lv else nan for k in range(n)]),
-        internals={nm: np.array([ct[k].internals.get(nm, nan) if k in ct else nan for k in range(n)]) for nm in names},
-        u_cmd=np.array([pu[k].u if k in pu else nan for k in range(n)]))
+        t=_column(lv, last + 1, lambda m: m.t), h1=_column(lv, last + 1, lambda m: m.h1),
+        h2=_column(lv, last + 1, lambda m: m.h2), r=_column(rf, last + 1, lambda m: m.r),
+        u=_column({k - 1: m for k, m in lv.items() if k > 0}, last, lambda m: m.u_applied),
+        internals={nm: _column(ct, last, lambda m, _nm=nm: m.internals.get(_nm, nan)) for nm in names},
+        u_cmd=_column(pu, last, lambda m: m.u))
     return res, missing, cmds
 
 
-def captured_prefix(res: RunResult, n: int) -> int:
+def captured_prefix(res: RunResult, n: int | None = None) -> int:
     """How many samples k = 0.. have their levels k and k+1 and reference k in the trace: the span
-    metrics can be computed over (n for a complete run)."""
-    ok = np.isfinite(res.h1[1:n + 1]) & np.isfinite(res.h1[:n]) & np.isfinite(res.r[:n]) & np.isfinite(res.u[:n])
+    metrics can be computed over (N for a complete run; ``n``: at most this many)."""
+    kk = len(res.u) if n is None else min(n, len(res.u))
+    ok = np.isfinite(res.h1[1:kk + 1]) & np.isfinite(res.h1[:kk]) & np.isfinite(res.r[:kk]) & np.isfinite(res.u[:kk])
     bad = np.flatnonzero(~ok)
-    return int(bad[0]) if bad.size else n
+    return int(bad[0]) if bad.size else kk
+
+
+def last_sample(res: RunResult) -> int:
+    """The index of the trace's last sample with its levels (the run's end, or its last before an
+    interruption; 0 if none): where its final h1, h2 are read, whatever gaps came before."""
+    got = np.flatnonzero(np.isfinite(res.h1) & np.isfinite(res.h2))
+    return int(got[-1]) if got.size else 0
 
 
 def event_counts(raw: list[bytes]) -> dict[str, dict[str, int]]:
@@ -159,9 +207,9 @@ def marked_times(scen, col: Collector, rig: str, res: RunResult, m: int, metrics
     least 2 for any figure) with them; else ``metrics`` as they were."""
     applied = [ev for kind in (marks.RIG_START, marks.RIG_END) for r, ev in rig_events(col, kind) if r == rig]
     wins = marks.windows(scen.disturbances, decode_all(col.raw_of(rig, "operator"), "operator") + applied)
-    n = scen.n_samples
+    kk = len(res.u)  # samples 0..kk-1 (the run's N, or fewer if it ended before)
     if marks.any_marked(wins) and m >= 2:  # every sample that came (a lost one is skipped, not the rest)
-        metrics = marks.metrics_with_windows(scen, wins, res.t[:n], res.h1[:n], res.h2[:n], res.r[:n], res.u[:n])
+        metrics = marks.metrics_with_windows(scen, wins, res.t[:kk], res.h1[:kk], res.h2[:kk], res.r[:kk], res.u[:kk])
         used = ", ".join(f"#{w.index} {w.t_start_s:g}-{w.t_end_s:g} s (scheduled {w.scheduled_t_start_s:g})"
                          for w in wins if w.time_source == marks.MARKED)
         print(f"twotank run: rig {rig}: disturbance metrics from the operator's marks: {used}", file=sys.stderr)
@@ -173,27 +221,46 @@ def _times_of(wins) -> str:
     return "none" if not wins else "marked" if marked == len(wins) else "scheduled" if not marked else "partly marked"
 
 
+def rig_metrics(loaded: Loaded, col: Collector, rig: str, res: RunResult, m: int, status: str):
+    """(metrics, windows, error) of a rig (:func:`_rig_metrics`, then :func:`marked_times`); a
+    failure is one line on stderr and an ``error`` string, never the end of the summary: the
+    figures are then those of no sample."""
+    scen = loaded.scenarios[rig]
+    try:
+        return (*marked_times(scen, col, rig, res, m, _rig_metrics(loaded, col, rig, res, m, status)), None)
+    except (ValueError, ArithmeticError, BadMessage) as e:
+        print(f"twotank run: rig {rig}: the metrics could not be computed from the trace: {e}", file=sys.stderr)
+        return Metrics(t=0.0, seq=0), [], f"{type(e).__name__}: {e}"
+
+
 def rig_outputs(loaded: Loaded, col: Collector, out: Path, rig: str, status: str, wall: float) -> tuple[dict, dict]:
-    """Write ``out/<rig>.npz``; return (the rig's ``runs`` entry, its ``captured`` section)."""
+    """Write ``out/<rig>.npz``; return (the rig's ``runs`` entry, its ``captured`` section). The
+    final h1, h2 are those of the last sample captured, whatever gaps came before it."""
     scen = loaded.scenarios[rig]
     n = scen.n_samples
     ctrl = loaded.find_kind(rig, "controller")
-    res, missing, cmds = build_trace(col, rig, n, ctrl.name if ctrl else None)
+    res, missing, cmds = build_trace(col, rig, n, ctrl.name if ctrl else None, ts=scen.ts_s)
     res.scenario = scen.name
     res.law = res.law or (getattr(ctrl.config, "law_label", "") if ctrl else "")
     m = captured_prefix(res, n)
     captured = {"samples": int(np.isfinite(res.h1).sum()), "complete_span": m, "t_s": m * scen.ts_s,
-                "commands_by_source": cmds.by_source, "unexpected_commands": cmds.unexpected}
-    lost = {k: len(v) for k, v in missing.items() if v}
+                "commands_by_source": cmds.by_source, "unexpected_commands": cmds.unexpected,
+                "not_the_plant": missing.pop("not_the_plant")}
+    lost = {k: v for k, v in missing.items() if v}
     if lost and status == "completed":
         print(f"twotank run: rig {rig}: samples missing from the trace: {lost}", file=sys.stderr)
+    if captured["not_the_plant"]:
+        print(f"twotank run: rig {rig}: {captured['not_the_plant']} levels message(s) that cannot be the "
+              f"plant's (t not seq x Ts, u outside the pump's range): counted, not in the trace", file=sys.stderr)
     if cmds.unexpected:
         print(f"twotank run: rig {rig}: {cmds.unexpected} pump command(s) from other sources than "
               f"{cmds.source!r} ({cmds.by_source}): counted, not in the trace", file=sys.stderr)
     save_trace(out / f"{rig}.npz", res, extra={"status": np.array(status), "complete_span": np.array(m)})
-    res.metrics, wins = marked_times(scen, col, rig, res, m, _rig_metrics(loaded, col, rig, res, m, status))
+    res.metrics, wins, error = rig_metrics(loaded, col, rig, res, m, status)
+    if error:
+        captured["metrics_error"] = error
     res.wall_s = wall
-    last = max(0, min(m, n))
+    last = last_sample(res)
     entry = build_run_entry(rig, res.law, res.h1[last], res.h2[last], res.metrics, wall_s=wall,
                             real_time_factor=m * scen.ts_s / wall if wall > 0 else None,
                             status=status, unexpected_commands=cmds.unexpected, disturbance_times=_times_of(wins))
