@@ -16,6 +16,12 @@ Subscriber callbacks only stamp the receive time and hand the bytes to a bounded
 not happen: the figures are in bench/bench_recorder.py); the count is logged, published as a warning
 event when it grows, and written into the archive's ``twotank.recorder`` metadata at the end.
 
+It records what belongs to the run and nothing else (:mod:`.intake`): the run's rigs, messages
+that decode as their key's stream, from the agent that owns the key, within the key's budget; the
+rest is dropped and counted by reason (``recorder.rejected`` events, the archive's metadata). A
+stranger's rig names never reach the layout (the blueprint is the run's rigs'), a flood never
+reaches the files: their size stays bounded by the run's length whatever arrives.
+
 A restarted recorder does not touch the files of the one it replaces: it writes the next free name,
 ``<run>.1.rrd`` / ``<run>.1.mcap`` (then ``.2``, ...), under the same Rerun recording id (derived from
 the output directory and run name), so opening all the .rrd files of a run in the viewer shows one
@@ -38,6 +44,7 @@ from msgspec import Meta
 from agents.bus.agent import WAKE, Agent
 from agents.bus.manifest import build_manifest, firmware_of, flat, read_manifest
 from agents.bus.registry import AgentKind
+from agents.shells.recorder.intake import Intake
 from twotank_msgs import keys
 from twotank_msgs.codec import BadMessage, BatchDecoder
 from twotank_msgs.keys import SAMPLED, Stream
@@ -199,7 +206,9 @@ class Recorder:
         self.rid = recording_id(self.out_dir, self.name)
         agent.inbox.capacity = cfg.inbox
         self.budget = ByteBudget(cfg.inbox_bytes)
-        self.stats = {"messages": 0, "liveliness": 0, "foreign": 0, "batches": 0, "bad_batches": 0}
+        self.stats = {"messages": 0, "liveliness": 0, "batches": 0, "bad_batches": 0}
+        self.intake = run_intake(agent)
+        self.reported_rejected = 0
         self._batch_dec: dict[str, BatchDecoder] = {}
         self.reported_drops = 0
         self.subs: list = []
@@ -270,8 +279,8 @@ class Recorder:
 
     # -- the handlers -------------------------------------------------------------------------------
     def on_data(self, key: str, payload: bytes, recv_ns: int) -> None:
-        """A sample: mapped into the .rrd and archived at its experiment time (an undecodable one:
-        archived as is, at its rig's latest time). Not the lab's layout, tokens, params: counted."""
+        """A sample: mapped into the .rrd and archived at its experiment time, if it is the run's
+        (:class:`~.intake.Intake`: well-formed, from its key's owner, within its budget); else counted."""
         self.budget.give(len(payload))
         self._record(key, payload, recv_ns)
 
@@ -281,7 +290,7 @@ class Recorder:
         self.budget.give(len(payload))
         skey = keys.unbatch(key)
         if skey is None:
-            self.stats["foreign"] += 1
+            self.intake.rejected["not_a_stream"] = self.intake.rejected.get("not_a_stream", 0) + 1
             return
         stream = skey.rsplit("/", 1)[1]
         dec = self._batch_dec.get(stream) or self._batch_dec.setdefault(stream, BatchDecoder(stream))
@@ -296,26 +305,20 @@ class Recorder:
             self._record(skey, bytes(item), recv_ns)
 
     def _record(self, key: str, payload: bytes, recv_ns: int) -> None:
-        try:
-            rig, kind, _ = keys.parse(key)
-        except ValueError:
-            self.stats["foreign"] += 1  # under twotank/ but not the lab's layout: not ours to record
+        msg = self.intake.admit(key, payload)  # the run's own, well-formed, within its key's budget: else counted
+        if msg is None:
             return
-        if kind in ("alive", "params"):
-            self.stats["foreign"] += 1
-            return
-        msg = self.rrdw.ingest(key, payload, recv_ns)
-        if kind == "events" and msg is not None:
+        rig, kind, _ = keys.parse(key)
+        self.rrdw.log_message(key, msg, recv_ns)
+        if kind == "events":
             self.info.on_event(rig, msg)  # a board's firmware, from the bridge's serial.connected
-        if msg is not None:
-            self.arch.write(key, payload, self._to_ns(msg.t), recv_ns, msg.seq)
-        else:
-            t, seq = self.rrdw.mapper.latest(rig)
-            self.arch.write(key, payload, self._to_ns(t), recv_ns, seq)
+        self.arch.write(key, payload, self._to_ns(msg.t), recv_ns, msg.seq)
         self.stats["messages"] += 1
 
     def on_liveliness(self, key: str, up: bool, recv_ns: int) -> None:
-        """A token came or went: logged and archived at its rig's latest time."""
+        """A token of the run's agents came or went: logged and archived at its rig's latest time."""
+        if not self.intake.admit_token(key):
+            return
         rig = keys.parse(key)[0]
         self.rrdw.log_liveliness(key, up, recv_ns)
         t, seq = self.rrdw.mapper.latest(rig)
@@ -349,6 +352,11 @@ class Recorder:
             self.reported_drops = dropped
             self.agent.event("recorder.dropped", f"inbox full: {dropped} samples dropped so far",
                              severity="warning", data={"dropped": dropped})
+        rejected = self.intake.n_rejected
+        if rejected > self.reported_rejected:
+            self.reported_rejected = rejected
+            self.agent.event("recorder.rejected", f"{rejected} messages not the run's (not recorded): "
+                             f"{self.intake.rejected}", severity="warning", data=dict(self.intake.rejected))
 
     def drain(self) -> None:
         """Stop: linger (in-flight samples, the others' tokens going), then write what is queued;
@@ -377,8 +385,9 @@ class Recorder:
         it came); the web viewer stopped."""
         stats, rrdw = self.stats, self.rrdw
         dropped = self.agent.inbox.dropped + self.budget.dropped
-        self.arch.add_metadata("twotank.recorder", dict(stats, dropped=dropped, undecodable=rrdw.n_bad,
-                                                        rows=rrdw.n_rows))
+        self.arch.add_metadata("twotank.recorder", dict(stats, dropped=dropped, rows=rrdw.n_rows,
+                                                        rejected=self.intake.n_rejected,
+                                                        **{f"rejected.{k}": v for k, v in self.intake.rejected.items()}))
         t_close = time.monotonic()
         self.arch.close()
         rrdw.close()
@@ -387,9 +396,9 @@ class Recorder:
         if self.web_log is not None:
             self.web_log.close()
         self.timing["close_s"] = close_s = time.monotonic() - t_close
-        self.agent.log.info("closed %s and %s: %d messages, %d liveliness changes, %d undecodable, %d dropped; "
+        self.agent.log.info("closed %s and %s: %d messages, %d liveliness changes, %d not the run's %s, %d dropped; "
                             "footers written in %.3f s", self.rrd_path.name, self.mcap_path.name, stats["messages"],
-                            stats["liveliness"], rrdw.n_bad, dropped, close_s)
+                            stats["liveliness"], self.intake.n_rejected, self.intake.rejected, dropped, close_s)
 
     def finish(self) -> None:
         """What the launcher waits for (then it checks the footers itself): the files are complete."""
@@ -404,6 +413,18 @@ class Recorder:
                          data={"rrd": str(rrd), "mcap": str(mcap), "rrd_complete": complete["rrd"],
                                "mcap_complete": complete["mcap"], "messages": self.stats["messages"],
                                "dropped": self.agent.inbox.dropped + self.budget.dropped, **self.timing})
+
+
+def run_intake(agent: Agent) -> Intake:
+    """The recorder's :class:`~.intake.Intake` for the run of ``agent``'s deploy file: every rig,
+    its N and Ts, its agents, its controller."""
+    loaded = agent.loaded
+    rigs = {}
+    for rig in (r.name for r in loaded.deploy.rigs):
+        scen, ctrl = loaded.scenarios[rig], loaded.find_kind(rig, "controller")
+        rigs[rig] = (scen.n_samples, float(scen.ts_s), {a.name for a in loaded.rig_agents(rig)},
+                     ctrl.name if ctrl is not None else None)
+    return Intake(rigs)
 
 
 def _writers():

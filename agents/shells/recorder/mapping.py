@@ -118,6 +118,10 @@ PUMP_ALPHA = 170
 COMPARE_FINAL = "/compare/final"
 #: At most this many unmatched levels/reference samples are kept per rig for the error-% join.
 JOIN_WINDOW = 1024
+#: A rig's controller internals the mapping gives a series (and the layout a plot) at most; the
+#: values of names beyond are dropped and counted (``Mapper.dropped_internals``): every new name
+#: re-sends the layout, so a stream of new names would re-send it without end.
+MAX_INTERNALS = 16
 
 
 def unit_of(stream: str, field: str) -> str:
@@ -224,6 +228,7 @@ class Mapper:
         self.internals: dict[str, list[str]] = {}
         #: rig → its final metrics (once the metrics agent published them)
         self.finals: dict[str, Metrics] = {}
+        self.dropped_internals = 0  #: internals' values of names beyond MAX_INTERNALS (not mapped)
         self._layout_changed = False
         for rig in rigs:
             self._rig(rig)
@@ -349,6 +354,9 @@ class Mapper:
             known = self.internals[rig]
             for name, v in msg.internals.items():
                 if name not in known:
+                    if len(known) >= MAX_INTERNALS:  # a law has a handful: more is no law's (counted)
+                        self.dropped_internals += 1
+                        continue
                     known.append(name)
                     self._layout_changed = True
                 self._scalar(out, rig, stream, name, t, seq, v)

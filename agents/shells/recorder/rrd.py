@@ -5,7 +5,8 @@ every ``batch_rows`` rows or ``batch_ms`` ms, whichever comes first: per-row ``r
 of Python per call, a column costs that once per batch. Timelines: ``t`` (duration, experiment time),
 ``seq`` (sequence, plant sample index), ``wall_time`` (timestamp, receive time). Series styling is
 logged once per entity as static ``SeriesLines``; the blueprint of :func:`.mapping.blueprint` is the
-recording's default and is re-sent when a rig appears that it did not know.
+recording's default and is re-sent when a rig or a controller internal appears that it did not
+know, at the next flush (a burst of them is one send).
 
 Not thread-safe: one writer thread (the recorder's worker) owns it.
 """
@@ -138,6 +139,7 @@ class RrdWriter:
         self._bufs: dict[str, _Buf] = {}
         self._pending = 0
         self._last_flush = time.monotonic()
+        self._layout_dirty = False  # the layout changed (a new rig, a new internal): re-sent at the next flush
         self.n_rows = 0
         self._closed = False
         self._decoder = Decoder(None)
@@ -176,9 +178,9 @@ class RrdWriter:
         styles = self.mapper.take_new_styles()
         if styles:
             self._log_styles(styles)
-        if self.mapper.take_layout_change():
+        if self.mapper.take_layout_change():  # re-sent at the next flush: a burst of changes is one send
             self.mapper.take_new_rigs()
-            self._update_blueprint()
+            self._layout_dirty = True
         bufs = self._bufs
         for row in rows:
             if row.kind == "doc":  # a document: static, shown whatever the cursor
@@ -200,7 +202,7 @@ class RrdWriter:
 
     def tick(self) -> None:
         """Flush if the time threshold has passed (call when idle, so a quiet bus still shows up live)."""
-        if self._pending and time.monotonic() - self._last_flush >= self.batch_s:
+        if (self._pending or self._layout_dirty) and time.monotonic() - self._last_flush >= self.batch_s:
             self.flush()
 
     def send_properties(self, name: str, values: dict[str, str]) -> None:
@@ -241,7 +243,11 @@ class RrdWriter:
         self._log_docs([r for r in self.mapper.placeholders() if r.entity not in self._docs_logged])
 
     def flush(self) -> None:
-        """Send every buffered row, one ``send_columns`` chunk per entity."""
+        """Send every buffered row, one ``send_columns`` chunk per entity (and the blueprint first,
+        if the layout changed since the last flush)."""
+        if self._layout_dirty:
+            self._layout_dirty = False
+            self._update_blueprint()
         for ent, b in self._bufs.items():
             if not b.values:
                 continue
