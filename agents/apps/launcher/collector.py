@@ -12,8 +12,9 @@ unpacked into its messages as they went alone on the stream's key.
 A rig's progress is the highest seq of a levels message of its plant side: every message that
 came is looked at (a bad one among them hides none of the others), and one that cannot be the
 plant's (:func:`agents.core.limits.not_a_plant_sample`: a seq past the run's last sample, a t that
-is not seq·Ts, a voltage outside the pump's range) is counted in ``implausible``, not taken. (The
-router of ``twotank run`` lets no one but the plant side put levels: :mod:`agents.bus.runacl`.)
+is not seq·Ts, a voltage outside the pump's range) is not taken (the trace counts it: its
+``not_the_plant``). The router of ``twotank run`` lets no one but the plant side put levels
+(:mod:`agents.bus.runacl`).
 """
 
 from __future__ import annotations
@@ -59,7 +60,6 @@ class Collector:
     def __init__(self, rigs: list[str], clocks: dict[str, tuple[int, float]] | None = None):
         #: rig -> (N, Ts s): the plant's samples are seq 0..N at t = seq·Ts (progress takes no other)
         self.clocks = dict(clocks or {})
-        self.implausible: dict[str, int] = {}  #: rig -> levels messages that were none of its plant's
         self.raw: dict[tuple[str, str], list[bytes]] = {}
         self.events: list[bytes] = []
         self.event_rigs: list[str] = []  #: the rig (key) of each of ``events``
@@ -153,21 +153,16 @@ class Collector:
 
     def _progress(self, rig: str, got: list[bytes]) -> None:
         """The rig's progress: the highest seq among ``got`` that decodes and is one of its plant's."""
-        best, bad = self.progress[rig], 0
+        best = self.progress[rig]
         n, ts = self.clocks.get(rig, (None, None))
         for b in got:
             try:
                 lv = self._levels.decode(b)
             except BadMessage:
-                bad += 1
                 continue
-            if n is not None and not_a_plant_sample(lv.seq, lv.t, lv.u_applied, n, ts) is not None:
-                bad += 1
-                continue
-            best = max(best, lv.seq)
+            if n is None or not_a_plant_sample(lv.seq, lv.t, lv.u_applied, n, ts) is None:
+                best = max(best, lv.seq)
         self.progress[rig] = best
-        if bad:
-            self.implausible[rig] = self.implausible.get(rig, 0) + bad
 
     def on_alive(self, sample) -> None:
         """The liveliness subscriber's callback: a token up or gone (``twotank/<rig>/alive/<name>``)."""

@@ -88,8 +88,7 @@ def build_trace(col: Collector, rig: str, n: int, controller: str | None = None,
     the internals the controller reported. K is the last levels seq captured (N for a run that
     reached its end): the arrays are as long as what came, not as the scenario. ``ts`` (s): levels
     that cannot be the plant's are left out (:func:`plant_samples`, counted in
-    ``missing["not_the_plant"]``). ``missing``: per
-    stream, how many seqs up to K were not captured."""
+    ``missing["not_the_plant"]``). ``missing``: per stream, how many seqs up to K were not captured."""
     if ts is not None:
         lv, foreign = plant_samples(col, rig, n, ts)
     else:
