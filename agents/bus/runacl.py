@@ -17,7 +17,7 @@ The router's access control (:func:`acl`, default deny) then admits, at its ingr
 - from anyone: subscribing to ``twotank/**`` and to the liveliness tokens (reading everything, as
   before), queries on ``twotank/<rig>/params/*`` (``twotank param``), and puts on
   ``twotank/<rig>/operator`` of the run's rigs (the console's marks; each client at most
-  OPERATOR_RATE_HZ of them);
+  OPERATOR_RATE_HZ of them, each at most :data:`agents.bus.session.OPERATOR_PUT_MAX_BYTES`);
 - from each agent, on the socket and with its own id: puts on the streams its kind declares
   (:meth:`agents.bus.registry.AgentKind.streams`: levels for the plant side, pump and controller
   for the controller, ...) of its own rig and their batch keys, its own liveliness token

@@ -38,6 +38,13 @@ from twotank_msgs.keys import Stream
 SIZE_FILTER = [{"id": "message-size", "flows": ["ingress", "egress"], "messages": ["put", "delete", "query", "reply"],
                 "key_exprs": ["twotank/**"], "size_limit": MAX_BYTES}]
 RX_MAX_MESSAGE_BYTES = 1 << 20
+#: With the run's own keys (agents.bus.runacl), the one stream anyone may put on, operator marks
+#: (the console's are ~300 bytes), is cut at OPERATOR_PUT_MAX_BYTES at the router. Measured (bench
+#: diagnostics, zenoh 1.10): 50 messages of 4 KB or more make each session they reach allocate ~20 MB
+#: (the router ~35 MB) that it keeps; of 2 KB, nothing. A stranger's large marks reach no one.
+OPERATOR_PUT_MAX_BYTES = 2048
+OPEN_SIZE_FILTER = [{"id": "operator-size", "flows": ["ingress"], "messages": ["put"],
+                     "key_exprs": [keys.stream_all(Stream.OPERATOR)], "size_limit": OPERATOR_PUT_MAX_BYTES}]
 
 
 def rate_limits(per_client_hz: dict[str, float]) -> list[dict]:
@@ -109,6 +116,8 @@ def zenoh_config(
         conf.insert_json5("downsampling", json.dumps(rate_limits(rate_limit_hz)))
     if mode == "router" and access_control is not None:
         conf.insert_json5("access_control", json.dumps(access_control))
+        if not config_file:  # what anyone may put (operator marks): no larger than their decoder takes
+            conf.insert_json5("low_pass_filter", json.dumps(SIZE_FILTER + OPEN_SIZE_FILTER))
     if zid:
         conf.insert_json5("id", json.dumps(zid))
     conf.insert_json5("mode", json.dumps(mode))
