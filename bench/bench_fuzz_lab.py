@@ -41,7 +41,7 @@ from agents.core.numeric import percentiles  # noqa: E402
 from agents.shells.recorder.recover import mcap_complete  # noqa: E402
 from labnet import REPO, free_port, rss_kb  # noqa: E402
 from stranger import Stranger  # noqa: E402
-from twotank_msgs import Decoder, keys  # noqa: E402
+from twotank_msgs import BadMessage, Decoder, keys  # noqa: E402
 from twotank_msgs.keys import Stream  # noqa: E402
 
 RIG = "nominal"
@@ -60,12 +60,18 @@ class Watch:
         dl, dp = Decoder(Stream.LEVELS), Decoder(Stream.PUMP)
 
         def on_levels(s):
-            lv = dl.decode(s.payload.to_bytes())
+            try:
+                lv = dl.decode(s.payload.to_bytes())
+            except BadMessage:  # a stranger's, on a router that lets it through (--open)
+                return
             self.lv_at.setdefault(lv.seq, time.monotonic())
-            self.levels[lv.seq] = lv
+            self.levels.setdefault(lv.seq, lv)
 
         def on_pump(s):
-            self.pu_at.setdefault(dp.decode(s.payload.to_bytes()).seq, time.monotonic())
+            try:
+                self.pu_at.setdefault(dp.decode(s.payload.to_bytes()).seq, time.monotonic())
+            except BadMessage:
+                pass
 
         self.subs = [self.session.declare_subscriber(keys.stream(RIG, Stream.LEVELS), on_levels),
                      self.session.declare_subscriber(keys.stream(RIG, Stream.PUMP), on_pump)]
