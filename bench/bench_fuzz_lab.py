@@ -50,9 +50,9 @@ RERUN = Path(sys.executable).parent / "rerun"
 
 
 class Watch:
-    """The observer: arrival time (monotonic, s) of each levels k and pump k, and the levels."""
+    """The observer: arrival time (monotonic, s) of each levels k and pump k (k = 0..n), and the levels."""
 
-    def __init__(self, endpoint: str):
+    def __init__(self, endpoint: str, n: int):
         self.session = open_session(ZenohConfig(), connect=[endpoint], connect_timeout_ms=60000)
         self.lv_at: dict[int, float] = {}
         self.pu_at: dict[int, float] = {}
@@ -63,6 +63,8 @@ class Watch:
             try:
                 lv = dl.decode(s.payload.to_bytes())
             except BadMessage:  # a stranger's, on a router that lets it through (--open)
+                return
+            if lv.seq > n:  # a stranger's too: no sample of this run
                 return
             self.lv_at.setdefault(lv.seq, time.monotonic())
             self.levels.setdefault(lv.seq, lv)
@@ -111,10 +113,10 @@ def lab_pids(launcher: int) -> dict[str, int]:
 
 
 def attack(stranger: Stranger, phase: str, watch: Watch, seconds: float, n_total: int) -> None:
-    """What the stranger does during ``phase`` for ``seconds``."""
+    """What the stranger does during ``phase`` for ``seconds`` (until its ``stop`` is set: the run ended)."""
     t_end = time.monotonic() + seconds
     if phase == "fuzz":
-        while time.monotonic() < t_end:
+        while time.monotonic() < t_end and not stranger.stop.is_set():
             k = max(watch.last(), 0)
             stranger.spoof(k + 1, (k + 1) * 0.1, h1=29.0)  # plausible: the next sample
             stranger.spoof(n_total, n_total * 0.1)  # the run's last sample
@@ -125,12 +127,12 @@ def attack(stranger: Stranger, phase: str, watch: Watch, seconds: float, n_total
         th = threading.Thread(target=stranger.flood, args=(keys.stream(RIG, Stream.LEVELS), big, seconds), daemon=True)
         th.start()
         i = 0
-        while time.monotonic() < t_end:
+        while time.monotonic() < t_end and not stranger.stop.is_set():
             stranger.new_rigs(200, seed=i)
             i += 1
         th.join()
     else:
-        time.sleep(max(0.0, t_end - time.monotonic()))
+        stranger.stop.wait(max(0.0, t_end - time.monotonic()))
 
 
 def recorder_counts(mcap: Path) -> dict:
@@ -148,34 +150,40 @@ def run(phase_s: float, open_router: bool, tmp: Path) -> int:
     out = tmp / "run"
     sets = ["mode=realtime", f"duration_s={n / 10:g}", 'rigs.0.agents.controller.law="constant"',
             "rigs.0.agents.controller.gains.u_v=6.0", f'router.listen=["{ep}"]'] + (["router.own_keys=false"] if open_router else [])
-    proc = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-nominal.toml", "--out", str(out),
-                             "--no-progress", "--no-table", *[x for s in sets for x in ("--set", s)]],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    watch = Watch(ep)
+    log = tmp / "twotank-run.log"
+    with open(log, "wb") as f:  # a file, not a pipe: a launcher with much to say never blocks on it
+        proc = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-nominal.toml", "--out",
+                                 str(out), "--no-progress", "--no-table", *[x for s in sets for x in ("--set", s)]],
+                                cwd=REPO, stdout=subprocess.DEVNULL, stderr=f)
+    watch = Watch(ep, n)
     stranger = None
     rows = []
     try:
         while watch.last() < 10:
             if proc.poll() is not None:
-                print(proc.communicate()[1])
+                print(log.read_text())
                 return 1
             time.sleep(0.05)
         stranger = Stranger(ep, RIG)
+        threading.Thread(target=lambda: (proc.wait(), stranger.stop.set()), daemon=True).start()  # the run's end ends the attack
         for phase in PHASES:
+            if stranger.stop.is_set():
+                rows.append((f"(run ended at {watch.last()})", 0, {}, {}))
+                break
             k0, sent0 = watch.last(), sum(stranger.sent.values())
             attack(stranger, phase, watch, phase_s, n)
             pids = lab_pids(proc.pid)
             rows.append((phase, sum(stranger.sent.values()) - sent0, watch.latency_ms(k0 + 1, watch.last()),
                          {name: rss_kb(pid) / 1024 for name, pid in pids.items()}))
-        _, err = proc.communicate(timeout=phase_s + 600)
+        proc.wait(timeout=phase_s + 600)
     finally:
         if stranger is not None:
             stranger.close()
         watch.close()
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
-            proc.communicate(timeout=120)
-    report(rows, out, n, watch, err, proc.returncode, open_router)
+            proc.wait(timeout=120)
+    report(rows, out, n, watch, log.read_text(), proc.returncode, open_router)
     return 0
 
 
