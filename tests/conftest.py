@@ -28,7 +28,7 @@ REALTIME = {
     "test_identify_rig.py", "test_manifest.py", "test_metrics_gaps.py",
     "test_monitor.py", "test_netlab.py", "test_operator.py",
     "test_recorder_kill.py", "test_recorder_live.py", "test_restart.py", "test_rig_bridge.py", "test_rig_emulator.py", "test_rig_firmware.py",
-    "test_rig_firmware_loop.py", "test_rig_vs_sim.py", "test_view_web.py",
+    "test_rig_firmware_loop.py", "test_rig_vs_sim.py", "test_spoofing.py", "test_view_web.py",
 }
 
 
