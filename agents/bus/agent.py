@@ -243,7 +243,8 @@ class Agent:
         else:
             role = None
         self.session = open_session(self.deploy.zenoh, mode=mode, connect=args.connect or None,
-                                    listen=args.listen or None, kind=kind, name=self.name, role=role)
+                                    listen=args.listen or None, kind=kind, name=self.name, role=role,
+                                    zid=getattr(args, "zid", None))
         #: lock-step: the observers read the per-sample streams in batches (None: every sample alone)
         self.feed: Feed | None = None
         if self.deploy.observer_batch() > 1:
@@ -290,6 +291,10 @@ class Agent:
         batch key (:class:`~agents.bus.feed.FeedPublisher`)."""
         pub = self._pubs.get(stream)
         if pub is None:
+            spec = self.entry.spec
+            if spec is not None and stream.value not in spec.streams():
+                raise ValueError(f"agent kind {self.kind!r} publishes on {stream.value!r}, which its AgentKind does "
+                                 f"not declare (publishes=...): twotank run's router would drop every message")
             cc = zenoh.CongestionControl.BLOCK if self.deploy.mode == "lockstep" else zenoh.CongestionControl.DROP
             pub = self.session.declare_publisher(self.key(stream), congestion_control=cc, express=express)
             if self.feed is not None and stream in SAMPLED:
@@ -471,17 +476,19 @@ class Agent:
 
     def on_pair(self, lead: Stream, others: Stream | tuple[Stream, ...], handler: Callable[..., Any], *,
                 wait_s: float, on_missing: Callable[[Any, tuple], tuple | None] | None = None,
-                batched: bool = False) -> LeadJoin:
+                batched: bool = False, check: Callable[[Any], str | None] | None = None) -> LeadJoin:
         """On each sample k of ``lead`` with sample k of each of ``others``: ``handler(lead_k,
         *others_k)``, in the lead's order ("on levels k with reference k"). The others may come
         first (kept by seq); a lead waits at most ``wait_s`` (s) for them, then goes to
         ``on_missing(lead_k, found)`` (found: the others' samples, None where missing), which
-        returns the samples to use instead or None (skip it). Subscribes with :meth:`on`;
+        returns the samples to use instead or None (skip it). ``check(lead)``: why a lead sample
+        is bad (it is then counted and reported as an undecodable one, and never waited for), or
+        None. Subscribes with :meth:`on`;
         :meth:`serve` answers the leads and wakes up when a wait is over. Returns the
         :class:`~agents.core.pairing.LeadJoin`."""
         others = (others,) if isinstance(others, Stream) else tuple(others)
         join = LeadJoin([s.value for s in others], handler, wait_s, on_missing)
-        self.on(lead, join.lead, batched=batched)
+        self.on(lead, join.lead, batched=batched, check=check)
         for s in others:
             self.on(s, join.adder(s.value), batched=batched)
         self._joins.append(join)
@@ -689,6 +696,9 @@ def agent_parser(kind: str, options: Callable[[argparse.ArgumentParser], None] |
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on (peer mode; repeatable)")
     p.add_argument("--mode", choices=("client", "peer"), default=None, help="override zenoh.mode")
+    p.add_argument("--zid", default=None, metavar="HEX",
+                   help="this agent's Zenoh id (twotank run gives each agent one: its router admits the "
+                        "agent's puts on its own keys by it, agents.bus.runacl)")
     p.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                    help="override a deploy or scenario field (same as twotank run --set)")
     p.add_argument("--wait-for", action="append", default=[], metavar="AGENT",
