@@ -112,7 +112,7 @@ def test_a_law_raising_on_the_emulated_rig_stops_the_pump_and_ends_the_run_with_
     assert re.search(r"RuntimeError: boom: the law gave up \(raiser\.py, line \d+, in step\)", err["error"]), err
     # no command from sample k on; the pump applied 0 V within 3 periods and from then on
     tr = np.load(out / "nominal.npz")
-    u_cmd, u = tr["u_cmd"], tr["u"]  # u[j]: what the pump got over [t_j, t_j+1), from levels j+1
+    u_cmd, u = tr["u_cmd_v"], tr["u_applied_v"]  # u[j]: what the pump got over [t_j, t_j+1), from levels j+1
     assert np.isfinite(u_cmd[:k]).all() and u_cmd[:k].max() > 1.0 and np.isnan(u_cmd[k:]).all()
     held = u[k:]
     held = held[np.isfinite(held)]

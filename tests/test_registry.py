@@ -326,7 +326,7 @@ def test_a_law_file_runs_in_simulate_as_it_does_in_process(law_dir, tmp_path, en
     p = cli("simulate", "paper-nominal", "-c", "two.py:FAST", "--set", "duration_s=10", "--out", str(tmp_path / "f"),
             env=env, cwd=law_dir)
     assert p.returncode == 0, p.stderr
-    assert load_trace(tmp_path / "f" / "fast.npz")["u"][0] == 8.0
+    assert load_trace(tmp_path / "f" / "fast.npz").u_applied_v[0] == 8.0
 
 
 def test_a_law_file_runs_distributed_bit_for_bit_and_the_manifest_names_it(law_dir, tmp_path, env):

@@ -110,7 +110,7 @@ def _block(args) -> dict[str, np.ndarray]:
     """Plants lo..hi of a gate (a worker's share): the batch engine's columns."""
     scenario, law_cfg, cols, lo, hi, seed, limits = args
     part = {g: {f: v[lo:hi] for f, v in c.items()} for g, c in cols.items()}
-    return run_block(scenario, law_cfg, part, hi - lo, variant_ids=np.arange(lo, hi), seed=seed, limits=limits)
+    return run_block(scenario, law_cfg, part, hi - lo, variant_ids=np.arange(lo, hi), seed=seed, limits=limits).columns
 
 
 def simulate_plants(scenario, law_cfg, plants: Plants, cfg: GateLimits, limits: SafetyLimits) -> dict[str, np.ndarray]:
