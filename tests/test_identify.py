@@ -6,8 +6,10 @@ The staircase is shortened (9 steps of 60 s instead of 240 s: the same code path
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import msgspec
@@ -161,3 +163,19 @@ def test_several_recordings_are_fitted_together():
     for name in ("Kp", "s1", "s2"):
         assert abs(out.value(name) / getattr(TRUTH, name) - 1.0) < 0.01, name
     assert all(f.rms_holdout_cm[0] < 0.07 for f in out.fits)  # the noise (0.05 cm), nothing left
+
+
+def test_without_scipy_the_hint_names_an_extra_that_installs_it(staircase_run):
+    """`twotank identify` without scipy says which extra to install: that extra exists in
+    pyproject.toml and holds scipy (the hint used to name an extra that did not exist)."""
+    code = ("import sys; sys.modules['scipy'] = None\n"   # scipy is not installed, as far as this process sees
+            "from agents.apps.cli import main\n"
+            f"sys.exit(main(['identify', {str(staircase_run)!r}]))")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    hint = re.search(r'pip install -e "\.\[(\w+)\]"', p.stderr)
+    assert hint, p.stderr
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert hint.group(1) in extras, (hint.group(1), sorted(extras))
+    assert any(re.match(r"scipy\b", req) for req in extras[hint.group(1)]), extras[hint.group(1)]
