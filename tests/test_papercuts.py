@@ -139,6 +139,48 @@ def test_run_refuses_a_non_empty_out(env, tmp_path):
     assert sorted(x.name for x in out.iterdir()) == ["summary.json"]  # nothing started, nothing written
 
 
+@pytest.fixture(scope="module")
+def outputs_bed(tmp_path_factory):
+    """What the output-path cases below need: a file, a run directory of `twotank simulate` (not
+    empty), and an archive to export."""
+    from agents.shells.recorder import archive
+
+    d = tmp_path_factory.mktemp("outputs")
+    (d / "afile").write_text("not a directory")
+    p = twotank("simulate", "paper-nominal", "--set", "duration_s=2", "--controller", "bc", "--out", str(d / "run"))
+    assert p.returncode == 0, p.stderr
+    w = archive.ArchiveWriter(d / "a.mcap")
+    w.write(keys.stream("a", Stream.LEVELS), encode(Levels(t=0.0, seq=0, h1=5.0, h2=2.0)), 0, 0, 0)
+    w.close()
+    return d
+
+
+@pytest.mark.parametrize("args, says", [
+    ("simulate paper-nominal --set duration_s=2 --out {d}/afile", "--out {d}/afile: exists and is not a directory"),
+    ("simulate paper-nominal --set duration_s=2 --out {d}/run", "--out {d}/run is not empty (it holds bc.npz, summary.json)"),
+    ("simulate paper-nominal --set duration_s=2 --out {d}/afile/sub", "--out {d}/afile/sub: {d}/afile: is not a directory"),
+    ("simulate paper-nominal --set duration_s=2 --out /proc/twotank-run", "--out /proc/twotank-run: cannot write in /proc"),
+    ("export {d}/a.mcap --csv {d}/afile", "--csv {d}/afile: exists and is not a directory"),
+    ("export {d}/a.mcap --foxglove {d}/run", "--foxglove {d}/run: is a directory, not a file"),
+    ("export {d}/a.mcap --rrd /nonexistent-dir/x.rrd", "--rrd /nonexistent-dir/x.rrd: /nonexistent-dir: no such directory"),
+    ("export {d}/a.mcap --mcap {d}/afile/x.mcap", "--mcap {d}/afile/x.mcap: {d}/afile: is not a directory"),
+    ("export {d}/a.mcap --csv /proc/twotank-csv", "--csv /proc/twotank-csv: cannot write in /proc"),
+    ("report {d}/run --out {d}/run", "--out {d}/run: is a directory, not a file"),
+    ("report {d}/run --out /proc/report.md", "--out /proc/report.md: cannot write in /proc"),
+])
+def test_a_bad_output_path_is_one_line_before_anything_is_written(outputs_bed, args, says):
+    """Every verb that writes checks where before it starts (agents.core.paths): one line naming
+    the option and the path, exit 2, and nothing written (no traceback after the work is done)."""
+    d = outputs_bed
+    before = sorted(str(p.relative_to(d)) for p in d.rglob("*"))
+    p = twotank(*args.format(d=d).split())
+    assert p.returncode == 2, p.stderr
+    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert says.format(d=d) in p.stderr, p.stderr
+    assert sorted(str(p.relative_to(d)) for p in d.rglob("*")) == before
+    assert not Path("/nonexistent-dir").exists()
+
+
 @pytest.mark.realtime  # its rig run: the emulated rig on the wall clock (and its pty link)
 def test_run_prints_the_comparison_table_and_a_rig_run_is_not_simulated(env, tmp_path):
     # Run from another directory with a relative --out, as a user does: the recording goes there too

@@ -64,6 +64,7 @@ import numpy as np
 import agents.kernels.laws as registry
 from agents.core.config import ConfigError, read_toml
 from agents.core.limits import PUMP_MAX_V, PUMP_MIN_V, SafetyLimits
+from agents.core.paths import output_dir
 from agents.loop.step import step as closed_step
 from agents.kernels.metrics import MetricsBatch, MetricsKernel
 from agents.kernels.plant import model as plant_model
@@ -675,7 +676,7 @@ def cli(argv: list[str]) -> int:
     try:
         specs = selected_laws(args.scenario, args.laws)
         scenario = load_scenario(args.scenario, route_overrides(args.overrides, specs), laws=specs)
-        out = Path(args.out) if args.out else default_out_dir(scenario.name)
+        out = output_dir(args.out or default_out_dir(scenario.name), empty=True)  # as `twotank run`: before the work
         out, summary, results = run_comparison(scenario, specs, out)
     except (ConfigError, ValueError) as e:
         print(f"twotank simulate: error: {e}", file=sys.stderr)

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from agents.core.config import ConfigError, read_toml
+from agents.core.paths import output_dir
 from agents.apps.launcher.lab import run
 from agents.bus.deploy import load_deploy
 from agents.loop.scenario import absolute_file_overrides
@@ -47,12 +48,10 @@ def cli(argv: list[str]) -> int:
     try:
         not_a_scenario(args.deploy)
         loaded = load_deploy(args.deploy, args.overrides)
-        if args.out:
-            check_out_dir(Path(args.out))
+        out = output_dir(args.out or default_out_dir(Path(args.deploy).stem), empty=True)
     except ConfigError as e:
         print(f"twotank run: error: {e}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else default_out_dir(Path(args.deploy).stem)
     rc = run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host, operator=args.operator,
              notes=args.notes, command=["twotank", "run", *argv])
     if rc == 0 and not args.no_table and (out / "summary.json").is_file():
@@ -77,13 +76,3 @@ def not_a_scenario(path: str) -> None:
                           f"`twotank simulate {path}`, or distributed with a deploy file that names it "
                           f"(scenario = \"{Path(path).stem}\"; e.g. deploy/paper-nominal.toml)")
 
-
-def check_out_dir(out: Path) -> None:
-    """ConfigError when ``--out`` already holds files: a second run would mix its files with the
-    first's (recordings get .1 names, the summary is overwritten). An empty directory is fine."""
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()):
-        held = sorted(p.name for p in out.iterdir())[:4]
-        raise ConfigError(f"--out {out} is not empty (it holds {', '.join(held)}{', ...' if len(held) == 4 else ''}): "
-                          f"give a new directory, or leave --out out for a fresh runs/<deploy>-<time>/")

@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from agents.apps.cli import describe
+from agents.core.paths import output_dir, output_file
 
 from agents.shells.recorder import archive
 from agents.shells.recorder.recover import repair_rrd, rewrite_mcap
@@ -106,9 +107,13 @@ def cli(argv: list[str]) -> int:
         elif args.mcap or args.csv or args.foxglove:
             raise ValueError(f"{rrd}: an .rrd does not keep the raw bus: --mcap, --csv and --foxglove need the "
                              f"run's .mcap archive")
-        for out in (args.rrd, args.mcap, args.foxglove):
+        for option, out in (("--rrd", args.rrd), ("--mcap", args.mcap), ("--foxglove", args.foxglove)):
             if out is not None and out.resolve() in {p.resolve() for p in (mcap, rrd) if p is not None}:
                 raise ValueError(f"{out}: is the source itself; write elsewhere")
+            if out is not None:
+                output_file(out, option)
+        if args.csv is not None:
+            output_dir(args.csv, "--csv")
     except ValueError as e:
         print(f"twotank export: {e}", file=sys.stderr)
         return 2
@@ -132,7 +137,7 @@ def cli(argv: list[str]) -> int:
         if args.foxglove:
             r = to_foxglove(mcap, args.foxglove, compression=args.compression)
             print(f"{args.foxglove}: {r['messages']} JSON messages for Foxglove, {r['bad']} undecodable")
-    except ValueError as e:  # not an MCAP archive, an unreadable .rrd
+    except (ValueError, OSError) as e:  # not an MCAP archive, an unreadable .rrd; the disk full
         print(f"twotank export: {e}", file=sys.stderr)
         return 2
     return 0

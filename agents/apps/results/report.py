@@ -25,7 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from agents.apps.cli import describe
+from agents.core.config import ConfigError
 from agents.core.numeric import fmt_figure
+from agents.core.paths import output_dir, output_file
 from agents.bus.manifest import format_lines
 
 RUN_COLS = (("iae_cm_s", "IAE (cm·s)"), ("ise_cm2_s", "ISE (cm²·s)"), ("u_max_v", "Umax (V)"),
@@ -341,6 +343,15 @@ def cli(argv: list[str]) -> int:
     ap.add_argument("--out", type=Path, default=None, help="also write one report with every DIR's tables")
     ap.add_argument("--no-figures", action="store_true", help="tables only")
     args = ap.parse_args(argv)
+    try:  # every place this writes, before it writes any: DIR/report.md (and figures), --out
+        for d in args.dirs:
+            if d.is_dir():
+                output_dir(d, "run directory")
+        if args.out is not None:
+            output_file(args.out, "--out")
+    except ConfigError as e:
+        print(f"twotank report: {e}", file=sys.stderr)
+        return 2
     combined = ["# Comparison", ""]
     try:
         import matplotlib  # probe: is the optional extra [report] installed?  # noqa: F401
@@ -351,7 +362,7 @@ def cli(argv: list[str]) -> int:
     for d in args.dirs:
         try:
             path, tab = report_dir(d, with_figures=not args.no_figures)
-        except (FileNotFoundError, KeyError, ValueError) as e:
+        except (OSError, KeyError, ValueError) as e:  # no summary.json, not a run's; the disk full
             print(f"twotank report: {e}", file=sys.stderr)
             return 2
         print(f"twotank report: wrote {path}")
