@@ -3,15 +3,20 @@
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 from agents.kernels.plant.model import coefficients, preset, steady_state
-from agents.core.config import ConfigError, apply_overrides, parse_value
+from agents.core.config import (MAX_DEPTH, MAX_DISTURBANCES, MAX_FILE_BYTES, MAX_ITEMS, MAX_PROFILE_POINTS,
+                                ConfigError, apply_overrides, parse_value)
 from agents.loop.scenario import SCENARIO_DIR, Inflow, Outlet, ReferenceProfile, find, load_scenario
 from agents.kernels.reference import Plateau, disturbance, plateaus, reference, table
 
+ROOT = Path(__file__).resolve().parents[1]
 NOMINAL = (SCENARIO_DIR / "paper-nominal.toml").read_text(encoding="utf-8")
 FILES = sorted(SCENARIO_DIR.glob("*.toml"))
 
@@ -122,6 +127,67 @@ def test_not_toml_missing_file_and_unknown_name(tmp_path):
         load_scenario(tmp_path / "absent.toml")
     with pytest.raises(ConfigError, match="no scenario 'paper-nominl'.*paper-nominal"):
         find("paper-nominl")
+
+
+# -- what a config file may hold (agents.core.config's bounds) ------------------------------------
+
+def _twotank(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "agents.apps.cli", *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=60, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+
+
+def _one_line_rc2(p, *parts):
+    assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
+    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr[-2000:]
+    for part in parts:
+        assert part in p.stderr, p.stderr
+
+
+def test_a_config_nested_10000_deep_is_one_line_naming_the_file_and_nothing_starts(tmp_path):
+    deep = tmp_path / "deep.toml"
+    deep.write_text(NOMINAL + "\nx = " + "[" * 10_000 + "]" * 10_000 + "\n")
+    p = _twotank("simulate", str(deep), cwd=tmp_path)
+    _one_line_rc2(p, f"{deep}: nested more than {MAX_DEPTH} levels deep")
+    dep = tmp_path / "deep-deploy.toml"  # a deploy file nested deep in an inline table, for twotank run
+    dep.write_text((ROOT / "deploy" / "paper-nominal.toml").read_text() + "\n[rigs.agents.plant.x]\ny = "
+                   + "{a = " * 10_000 + "1" + "}" * 10_000 + "\n")
+    p = _twotank("run", str(dep), "--out", str(tmp_path / "run"), cwd=tmp_path)
+    _one_line_rc2(p, f"{dep}: nested more than {MAX_DEPTH} levels deep")
+    assert not (tmp_path / "run").exists()  # nothing started
+    # within what the parser can hold, but beyond the bound: the same error, with where it is
+    with pytest.raises(ConfigError, match=rf"nested more than {MAX_DEPTH} levels deep \(at `a\.a\.a"):
+        load_scenario(write(tmp_path, NOMINAL + "\n[" + ".".join(["a"] * (MAX_DEPTH + 1)) + "]\nb = 1\n"))
+    with pytest.raises(ConfigError, match=f"--set value.*nested more than {MAX_DEPTH} levels"):
+        load_scenario("paper-nominal", ["x=" + "[" * 5000 + "]" * 5000])
+
+
+def test_a_config_file_over_the_size_bound_is_refused_before_it_is_parsed(tmp_path):
+    """The issue's 38 MB scenario of 2.3 million profile points took 95 s and 775 MB before a 1 s
+    run; a file over MAX_FILE_BYTES is refused unread (this one: 2.3 million points, 25 MB)."""
+    big = tmp_path / "big.toml"
+    pts = "[0.5, 5.0], " * 2_300_000
+    big.write_text(NOMINAL.replace("points = [", "points = [" + pts, 1))
+    p = _twotank("simulate", str(big), "--set", "duration_s=1", cwd=tmp_path)
+    _one_line_rc2(p, f"{big}: {big.stat().st_size:,} bytes: a config file holds at most {MAX_FILE_BYTES:,} bytes")
+
+
+def test_profile_points_list_lengths_and_disturbances_are_bounded(tmp_path):
+    pts = ", ".join(f"[{0.1 * i:.1f}, 5.0]" for i in range(MAX_PROFILE_POINTS + 1))
+    doc = f'name = "many-points"\nduration_s = 1\n[reference]\npoints = [{pts}]\n'
+    assert len(doc) < MAX_FILE_BYTES  # the points bound, not the size bound
+    path = write(tmp_path, doc)
+    with pytest.raises(ConfigError, match=f"{path}: reference.points: {MAX_PROFILE_POINTS + 1:,} points: a profile "
+                                          f"holds at most {MAX_PROFILE_POINTS:,}"):
+        load_scenario(path)
+    path = write(tmp_path, "x = [" + "1," * (MAX_ITEMS + 1) + "]\n" + NOMINAL)
+    with pytest.raises(ConfigError, match=rf"{path}: {MAX_ITEMS + 1:,} entries in one array \(at `x`\): a config "
+                                          rf"holds at most {MAX_ITEMS:,}"):
+        load_scenario(path)
+    event = '[[disturbances]]\nkind = "inflow"\nt_start_s = 1.0\nt_end_s = 2.0\nq_cm3_s = 1.0\n'
+    path = write(tmp_path, NOMINAL + "\n" + event * (MAX_DISTURBANCES + 1))
+    with pytest.raises(ConfigError, match=rf"{path}: .*length <= {MAX_DISTURBANCES} \(at `disturbances`\)"):
+        load_scenario(path)
+    load_scenario(write(tmp_path, NOMINAL + "\n" + event * 3))  # within the bounds: loads
 
 
 # -- --set overrides --------------------------------------------------------------------------------

@@ -27,6 +27,44 @@ class ConfigError(ValueError):
     """A configuration file (or override) that does not match its schema."""
 
 
+# What a configuration file may hold. A config is written by a person (the largest shipped file is
+# ~4 kB; a reference profile with a point every 0.1 s of a 1000 s run is ~150 kB): these bounds
+# are far above that and far below what costs a user time (tomllib parses ~1 MB/s, once in every
+# agent process) or a traceback (tomllib and msgspec recurse once per level).
+#: Bytes of one config file (1 MiB).
+MAX_FILE_BYTES = 1 << 20
+#: Levels of tables and arrays nested in one document (the deploy files use 5).
+MAX_DEPTH = 32
+#: Items of any one array or keys of any one table.
+MAX_ITEMS = 100_000
+#: Points of a scenario's reference profile (a point every 0.1 s of a 1000 s run).
+MAX_PROFILE_POINTS = 10_000
+#: Disturbance events of a scenario.
+MAX_DISTURBANCES = 1_000
+
+
+def check_shape(doc: Any, source: str) -> None:
+    """ConfigError naming ``source``, the place (dotted) and the bound when the decoded document
+    ``doc`` nests tables and arrays more than :data:`MAX_DEPTH` deep or holds an array or table of
+    more than :data:`MAX_ITEMS` entries. Iterative: a deep document cannot overflow the stack here."""
+    stack: list[tuple[Any, str, int]] = [(doc, "", 0)]
+    while stack:
+        node, where, depth = stack.pop()
+        if not isinstance(node, (dict, list)):
+            continue
+        at = f" (at `{where if len(where) <= 60 else where[:60] + '...'}`)" if where else ""
+        if depth >= MAX_DEPTH:
+            raise ConfigError(f"{source}: nested more than {MAX_DEPTH} levels deep{at}: a config holds at most "
+                              f"{MAX_DEPTH} levels of tables and arrays")
+        if len(node) > MAX_ITEMS:
+            raise ConfigError(f"{source}: {len(node):,} entries in one {'table' if isinstance(node, dict) else 'array'}"
+                              f"{at}: a config holds at most {MAX_ITEMS:,} in any one")
+        items = node.items() if isinstance(node, dict) else enumerate(node)
+        for k, v in items:
+            if isinstance(v, (dict, list)):
+                stack.append((v, f"{where}[{k}]" if isinstance(k, int) else (f"{where}.{k}" if where else str(k)), depth + 1))
+
+
 class FileRef(msgspec.Struct, frozen=True):
     """A file a configuration was read from, as the loader read it (parsed once; the manifest
     reports it from here): ``role`` ("scenario", "gains", "model", "law file", ...), absolute
@@ -95,6 +133,7 @@ def decode(doc: dict[str, Any], typ: type[T], source: str, at: str = "") -> T:
     """Decode a raw TOML document into ``typ``; raise ConfigError naming ``source`` and the field
     (and, for a value outside a fixed set, the values it takes). ``at``: where ``doc`` sits in its
     file (``controllers.bc``), for the messages."""
+    check_shape(doc, source)  # the file's own bounds were checked when read; overrides may add to it
     try:
         return msgspec.convert(doc, typ, strict=True)
     except msgspec.ValidationError as e:
@@ -120,20 +159,30 @@ def read_toml(path: str | Path) -> dict[str, Any]:
 
 def read_toml_ref(path: str | Path, role: str) -> tuple[dict[str, Any], FileRef]:
     """(the raw TOML document at ``path``, its FileRef in ``role``): the file read once;
-    ConfigError if missing, unreadable or not TOML."""
+    ConfigError naming the file if it is missing, unreadable, not TOML, larger than
+    :data:`MAX_FILE_BYTES` or shaped beyond :func:`check_shape`'s bounds."""
     p = Path(path)
     try:
-        data = p.read_bytes()
+        with p.open("rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)  # a bounded read: a FIFO or a device has no size to check first
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such file") from None
     except OSError as e:
         raise ConfigError(f"{p}: cannot read it: {e.strerror or e}") from None
+    if len(data) > MAX_FILE_BYTES:
+        size = p.stat().st_size if p.is_file() else None
+        raise ConfigError(f"{p}: {f'{size:,} bytes' if size else 'too large'}: a config file holds at most "
+                          f"{MAX_FILE_BYTES:,} bytes (1 MiB)")
     try:
         doc = tomllib.loads(data.decode("utf-8"))
     except UnicodeDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: not UTF-8 ({e})") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    except RecursionError:  # tomllib recurses once per level: a few hundred levels exhaust the stack
+        raise ConfigError(f"{p}: nested more than {MAX_DEPTH} levels deep: a config holds at most "
+                          f"{MAX_DEPTH} levels of tables and arrays") from None
+    check_shape(doc, str(p))
     return doc, FileRef.of(p, role, data)
 
 
@@ -144,6 +193,8 @@ def parse_value(text: str) -> Any:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
+    except RecursionError:  # as read_toml: the value nests too deep for the parser
+        raise ConfigError(f"--set value {text[:20]}...: nested more than {MAX_DEPTH} levels deep") from None
 
 
 def _child(node: Any, part: str, path: str, item: str, create: bool) -> Any:

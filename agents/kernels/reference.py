@@ -13,6 +13,8 @@ from typing import Annotated, NamedTuple
 import msgspec
 from msgspec import Meta
 
+from agents.core.config import MAX_PROFILE_POINTS
+
 _Cfg = dict(frozen=True, forbid_unknown_fields=True)
 
 
@@ -28,6 +30,9 @@ class ReferenceProfile(msgspec.Struct, **_Cfg):
     def __post_init__(self):
         if len(self.points) < 1:
             raise ValueError("reference.points needs at least one [t_s, r_cm] point")
+        if len(self.points) > MAX_PROFILE_POINTS:
+            raise ValueError(f"reference.points: {len(self.points):,} points: a profile holds at most "
+                             f"{MAX_PROFILE_POINTS:,} (a point every 0.1 s of a 1000 s run)")
         ts = [p[0] for p in self.points]
         if any(not math.isfinite(t) for t in ts) or any(b <= a for a, b in zip(ts, ts[1:])):
             raise ValueError(f"reference.points times must be finite and strictly increasing, got {ts}")

@@ -17,8 +17,8 @@ from msgspec import Meta
 
 from agents.kernels.laws import LawFile, LawSpec, absolute as law_absolute, file_source, get as law_of
 from agents.kernels.laws import names as law_names, resolve as resolve_law
-from agents.core.config import (ConfigError, FileRef, apply_overrides, decode, include_file, parse_value,
-                                read_toml_ref)
+from agents.core.config import (MAX_DISTURBANCES, ConfigError, FileRef, apply_overrides, decode, include_file,
+                                parse_value, read_toml_ref)
 from agents.core.paths import DEPLOY_DIR
 from agents.kernels.reference import DisturbanceEvent, Inflow, Outlet, ReferenceProfile
 from agents.kernels.plant.model import PlantParams, preset
@@ -143,7 +143,7 @@ class Scenario(msgspec.Struct, **_Cfg):
     initial: Initial = Initial()
     plant: PlantSpec = PlantSpec()  # type: ignore[valid-type]
     model: PlantSpec | None = None  # type: ignore[valid-type]
-    disturbances: list[DisturbanceEvent] = []
+    disturbances: Annotated[list[DisturbanceEvent], Meta(max_length=MAX_DISTURBANCES)] = []
     #: per-law gains, ``[controllers.<law>]`` tables (e.g. ``[controllers.ntsmc] phi_boundary = 0.05``),
     #: typed at load into each law's gains struct (:func:`load_scenario`); a law without a table runs
     #: with its defaults (the paper's gains)
