@@ -16,6 +16,8 @@ from pathlib import Path
 import pytest
 
 from agents.apps import monitor
+from agents.bus.deploy import load_deploy
+from agents.kernels.reference import reference, table
 from agents.bus import secrets
 from labnet import REPO, ROUTER_LAB, make_certs, wait_for
 from twotank_msgs import keys
@@ -81,6 +83,14 @@ def test_monitor_once_shows_agents_levels_and_pump(live_run):
     assert p and 0.0 <= float(p.group(1)) <= 12.0, out
     assert re.search(r"^\s+levels\s+(\d+)\s+(\d+)", out, re.M)  # a count and a seq
     assert "lost 0" in out and "\x1b[" not in out  # --once is plain text
+    # Joined after the scheduler's first window: r is shown at the levels' time all the same (the
+    # controller's message carries it), not "r -" for the 10-20 s until the next refill.
+    t_lv = float(re.search(r"^\s+levels\s+\d+\s+\d+\s+([\d.]+)", out, re.M).group(1))
+    rm = re.search(r"r\s+([\d.]+) cm \(t ([\d.]+) s\)", out)
+    assert rm, out
+    scen = load_deploy(REPO / "deploy" / "lab-secure.toml", ["duration_s=40"]).scenarios["bench1"]
+    assert abs(float(rm.group(2)) - t_lv) <= 0.25, out
+    assert float(rm.group(1)) == pytest.approx(reference(float(rm.group(2)), table(scen.reference)).r, abs=0.006)
 
 
 def test_monitor_with_wrong_credentials_is_refused(live_run, tmp_path):

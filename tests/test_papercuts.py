@@ -15,7 +15,7 @@ from agents.core.config import ConfigError
 from agents.apps.param import clamp_warnings, read_password
 from agents.bus.toolsession import normalize_endpoint, wait_reachable
 from agents.apps.launcher import free_port
-from twotank_msgs import Levels, Reference, encode, keys
+from twotank_msgs import Controller, Levels, Reference, encode, keys
 from twotank_msgs.keys import Stream
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,6 +113,22 @@ def test_monitor_shows_the_reference_at_the_levels_sample_not_the_look_ahead():
     assert "r   7.60 cm (t 30.0 s)" in text  # r(30 s) = 4 + 0.12·30, not r(39.9 s) = 8.79
     assert "error 7.89 % (eq. 47)" in text  # |7 − 7.6| / 7.6
     assert "metrics  none yet" in text
+
+
+def test_a_monitor_that_joins_mid_run_shows_r_at_the_levels_time():
+    """Joined after the scheduler published the window in force, the monitor holds only references
+    10-20 s ahead (the next refill); the controller's message of each sample carries its reference."""
+    d = monitor.Dashboard("tcp/x", "r1")
+    now = time.time()
+    for k in range(400, 500):  # the refill it saw: samples 400..499; the plant is at 300
+        d.ingest(("data", keys.stream("r1", Stream.REFERENCE), encode(Reference(t=k * 0.1, seq=k, r=9.0)), now))
+    for k in range(290, 301):
+        d.ingest(("data", keys.stream("r1", Stream.LEVELS), encode(Levels(t=k * 0.1, seq=k, h1=7.0, h2=3.0)), now))
+        d.ingest(("data", keys.stream("r1", Stream.CONTROLLER),
+                  encode(Controller(t=k * 0.1, seq=k, law="bc", u=5.0, r=4.0 + 0.12 * k * 0.1)), now))
+    text = "\n".join(d.frame(now))
+    assert "r   7.60 cm (t 30.0 s)" in text, text  # r(30 s), not "r -" nor r(40 s) = 9
+    assert "error 7.89 % (eq. 47)" in text
 
 
 @pytest.mark.parametrize("verb", ["report", "export", "replay", "run", "view"])

@@ -83,11 +83,18 @@ class Disturbance(Message):
 
 
 class Controller(Message):
-    """The controller's internals at sample ``seq``: its law, command ``u`` (V) and named signals."""
+    """The controller's internals at sample ``seq``: its law, command ``u`` (V) and named signals.
+
+    r: the reference the command answers, cm (reference ``seq``): the one per-sample message that
+      carries r at the plant's time. The scheduler publishes ``reference`` a window ahead, so a
+      subscriber that joins mid-run (a monitor) holds only future references for up to that window.
+    """
 
     law: str
     u: Volts
     internals: dict[str, float] = {}
+    # Added after schema v1 (optional, default None: not sent by older controllers).
+    r: Annotated[float, Meta(ge=0.0, le=100.0)] | None = None
 
 
 class PlateauMetrics(msgspec.Struct, kw_only=True, frozen=True):

@@ -109,7 +109,8 @@ class RigState:
     warnings: int = 0
     errors: int = 0
     safety: int = 0
-    #: references by seq: the scheduler publishes a window ahead, the dashboard shows r at the levels' seq
+    #: references by seq (and the controller's messages, which carry reference k at sample k): the
+    #: scheduler publishes a window ahead, the dashboard shows r at the levels' seq
     refs: collections.OrderedDict = field(default_factory=collections.OrderedDict)
 
     def reference_at(self, seq: int):
@@ -164,8 +165,11 @@ class Dashboard:
                 elif msg.seq <= r.last_seq and msg.seq != 0:  # 0: a new run starts
                     r.stale += 1
             r.last_seq = msg.seq
-        elif st is Stream.REFERENCE:
-            r.refs[msg.seq] = msg
+        elif st is Stream.REFERENCE or (st is Stream.CONTROLLER and msg.r is not None):
+            # The controller's message of sample k carries reference k: r at the plant's time for
+            # a monitor that joined after the scheduler published the window in force.
+            if st is Stream.REFERENCE or msg.seq not in r.refs:
+                r.refs[msg.seq] = msg
             while len(r.refs) > REF_WINDOW:
                 r.refs.popitem(last=False)
         elif st in (Stream.EVENTS, Stream.OPERATOR):  # the operator's marks are events of the rig too

@@ -100,7 +100,7 @@ class LawShell:
         u, self.state, internals = self._step(lv, ref, self.state, self.P)
         u = float(u)
         self._pump.put(encode(Pump(t=lv.t, seq=k, u=u, source=self._name)))
-        self._ctrl.put(encode(Controller(t=lv.t, seq=k, law=self._law, u=u,
+        self._ctrl.put(encode(Controller(t=lv.t, seq=k, law=self._law, u=u, r=ref.r,
                                          internals={key: float(v) for key, v in internals.items()})))
         self.last_ref = ref
 
