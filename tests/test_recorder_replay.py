@@ -3,11 +3,14 @@ the recorded final metrics exactly (the metrics kernel fed as the metrics agent 
 
 from __future__ import annotations
 
+import os
+import re
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import pytest
 import zenoh
 
 from twotank_msgs import Decoder, encode, keys
@@ -32,13 +35,20 @@ def recompute(levels: dict, refs: dict, n: int, scen):
     return kern.snapshot(final=True)
 
 
-def test_replay_recomputes_the_recorded_metrics_exactly(tmp_path, env):
-    out = tmp_path / "run"
+@pytest.fixture(scope="module")
+def archived_run(tmp_path_factory):
+    """A 60 s lock-step run of deploy/paper-nominal.toml: its directory (archive, metrics)."""
+    out = tmp_path_factory.mktemp("replay") / "run"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
     p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-nominal.toml", "--out", str(out),
                         "--set", "duration_s=60", "--no-progress"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stderr
-    mcap = out / "paper-nominal.mcap"
+    return out
+
+
+def test_replay_recomputes_the_recorded_metrics_exactly(archived_run, env):
+    mcap = archived_run / "paper-nominal.mcap"
     recorded = [r.data for r in archive.read(mcap).records if r.key == keys.stream(RIG, "metrics")][-1]
     assert Decoder("metrics").decode(recorded).final
     scen = load_scenario("paper-nominal", ["duration_s=60"])
@@ -53,7 +63,7 @@ def test_replay_recomputes_the_recorded_metrics_exactly(tmp_path, env):
         session = open_session(ZenohConfig(), mode="client", connect=[ep], connect_timeout_ms=20000)
         subs = {s: session.declare_subscriber(keys.stream(RIG, s), zenoh.handlers.FifoChannel(100_000))
                 for s in ("levels", "reference")}
-        for pace in (["--lockstep"], ["--speed", "4"]):
+        for pace in (["--lockstep"], ["--speed", "30"]):  # 30x experiment time: 2 s
             r = subprocess.run([sys.executable, "-m", "agents.apps.cli", "replay", str(mcap), "--connect", ep, *pace],
                                cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
             assert r.returncode == 0, r.stderr
@@ -71,3 +81,46 @@ def test_replay_recomputes_the_recorded_metrics_exactly(tmp_path, env):
         if session is not None:
             session.close()
         stop([router])
+
+
+@pytest.mark.parametrize("router", ["--listen", "twotank router"])
+def test_a_monitor_started_after_the_replay_sees_the_run_from_its_start(archived_run, env, router):
+    """`twotank replay --wait-s` waits for a subscriber of the levels (it used to test the
+    MatchingStatus object, always true, and publish into the void), on its own router
+    (``--listen``: the run's router is gone) or a running one (``--connect``); ``--speed`` is
+    relative to experiment time: 60 s at 20x take 3 s (the lock-step run took well under 1 s)."""
+    mcap = archived_run / "paper-nominal.mcap"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cli = [sys.executable, "-m", "agents.apps.cli"]
+    procs = []
+    try:
+        if router == "--listen":
+            where = ["--listen", ep]
+        else:
+            procs.append(subprocess.Popen([*cli, "router", "--listen", ep], cwd=ROOT, env=env,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
+            assert "router listening" in procs[-1].stderr.readline()
+            where = ["--connect", ep]
+        rp = subprocess.Popen([*cli, "replay", str(mcap), *where, "--wait-s", "30", "--speed", "20"], cwd=ROOT, env=env,
+                              stderr=subprocess.PIPE, text=True)
+        procs.insert(0, rp)
+        if router == "--listen":
+            assert "router listening on" in rp.stderr.readline()
+        time.sleep(1.5)  # the replay has begun: it waits for a subscriber
+        assert rp.poll() is None
+        t0 = time.monotonic()
+        mon = subprocess.run([*cli, "monitor", "--connect", ep, "--rig", RIG, "--once", "--wait-s", "6"], cwd=ROOT,
+                             env=env, capture_output=True, text=True, timeout=60)
+        assert mon.returncode == 0, mon.stderr
+        rc, err = rp.wait(30), rp.stderr.read()
+        assert rc == 0, err
+        assert "no subscriber" not in err, err
+        # every levels sample, from seq 0: the monitor saw the whole run, none lost
+        n = load_scenario("paper-nominal", ["duration_s=60"]).n_samples
+        assert re.search(rf"^\s+levels\s+{n + 1}\s+{n}\s", mon.stdout, re.M), mon.stdout
+        assert "lost 0" in mon.stdout, mon.stdout
+        wall = float(re.search(r"samples on \d+ keys in ([\d.]+) s", err).group(1))
+        assert wall >= 0.95 * 60 / 20, err  # paced on experiment time, not on the lock-step run's 0.5 s
+        assert time.monotonic() - t0 >= wall
+    finally:
+        stop(procs)

@@ -1,10 +1,12 @@
-"""``twotank replay FILE.mcap [--speed X | --lockstep] [--connect ENDPOINT]...``: republish an archive.
+"""``twotank replay FILE.mcap [--speed X | --lockstep] [--connect EP]... | [--listen EP]...``: republish an archive.
 
 Every data record goes back on its own key with its archived bytes, in the archive's (arrival)
 order — to re-render a run in a viewer, recompute metrics, or feed an agent:
 
-- ``--speed X`` (default 1): paced on the archived *receive* times, X times faster (the original
-  timing: a lock-step run replays at its lock-step pace, a realtime run at Ts per sample);
+- ``--speed X`` (default 1): X times *experiment* time, paced on the plant's clock (each ``levels``
+  sample goes out at its time ``t`` / X; everything else in its archived order between them): a
+  1000 s run at ``--speed 10`` takes 100 s, whether it was run in lock-step (16 s of wall time) or
+  on the wall clock. An archive without ``levels`` is paced on its receive times instead;
 - ``--lockstep``: as fast as possible, in order (publishers use BLOCK congestion control, so a
   slow subscriber slows the replay down instead of losing samples).
 
@@ -12,9 +14,13 @@ The per-sample streams (``levels``, ``pump``, ...) also go, 32 at a time, to the
 lock-step run's agents send them (:mod:`agents.bus.feed`): an agent of a lock-step deploy file
 (a metrics agent recomputing the figures) reads those, a realtime one and a script the stream keys.
 Before the first sample it waits (``--wait-s``, default 5 s) until a subscriber matches every
-``levels`` key of the archive (alone or batched), so nothing is published into the void. ``--liveliness`` also
-replays the agents' tokens (off by default: on a live lab they would impersonate real agents).
-Client mode, connecting to ``--connect`` (default tcp/127.0.0.1:7447), scouting off.
+``levels`` key of the archive (alone or batched), so a monitor or viewer started after the replay
+sees the run from its start. ``--liveliness`` also replays the agents' tokens (off by default: on a
+live lab they would impersonate real agents).
+
+Where it publishes: ``--connect EP`` (default tcp/127.0.0.1:7447) joins a running router as a client
+(the lab's, or ``twotank router``); ``--listen EP`` makes the replay its own router on EP (a finished
+run's router is gone with it): monitors and viewers connect there. Scouting is off either way.
 """
 
 from __future__ import annotations
@@ -23,15 +29,17 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import zenoh
 
 from agents.apps.cli import describe
 from agents.shells.recorder import archive
 from agents.core.config import ConfigError
-from agents.bus.deploy import LockstepConfig
+from agents.bus.deploy import LockstepConfig, ZenohConfig
 from agents.bus.feed import Feed
-from agents.bus.toolsession import add_session_args, open_tool_session, tool_zenoh
+from agents.bus.session import open_session
+from agents.bus.toolsession import add_session_args, normalize_endpoint, open_tool_session, tool_zenoh
 from twotank_msgs import keys
 from twotank_msgs.keys import SAMPLED, Stream
 
@@ -46,6 +54,24 @@ def _sampled(key: str) -> tuple[str, Stream] | None:
         return None
     st = Stream(kind)
     return (rig, st) if st in SAMPLED else None
+
+
+def experiment_clock(records) -> Callable[[archive.Record], int | None]:
+    """When a record is due, in ns on the replay's timeline, or None for "right after the one
+    before it": a ``levels`` record at its sample time (the plant's clock: the run's experiment
+    time, the same in a lock-step and a realtime run); the others in their archived order. An
+    archive without ``levels`` (none of the plant's samples) is paced on its receive times."""
+    levels: dict[str, bool] = {}  # key -> whether it is a levels key (parsed once per key)
+
+    def is_levels(r) -> bool:
+        hit = levels.get(r.key)
+        if hit is None:
+            hit = levels[r.key] = not r.is_liveliness and (_sampled(r.key) or (None, None))[1] is Stream.LEVELS
+        return hit
+
+    if any(is_levels(r) for r in records):
+        return lambda r: r.sample_ns if is_levels(r) else None
+    return lambda r: r.receive_ns
 
 
 def replay(path: str | Path, session: zenoh.Session, *, speed: float | None = 1.0, wait_s: float = 5.0,
@@ -72,8 +98,8 @@ def replay(path: str | Path, session: zenoh.Session, *, speed: float | None = 1.
     if not clocks:
         clocks = [(p,) for p in pubs.values()]
 
-    def matched() -> bool:
-        return all(any(p.matching_status for p in c) for c in clocks)
+    def matched() -> bool:  # matching_status is an object (always true): its .matching says
+        return all(any(p.matching_status.matching for p in c) for c in clocks)
 
     t0 = time.monotonic()
     while not matched() and time.monotonic() - t0 < wait_s:
@@ -83,13 +109,14 @@ def replay(path: str | Path, session: zenoh.Session, *, speed: float | None = 1.
         log(f"twotank replay: no subscriber on some levels key after {wait_s:g} s: publishing anyway")
     tokens: dict[str, object] = {}
     n = n_live = 0
+    clock = experiment_clock(recs.records)
     start_wall, first_ns = time.monotonic(), None
     try:
         for r in recs.records:
-            if speed is not None:
-                first_ns = r.receive_ns if first_ns is None else first_ns
-                due = start_wall + max(0, r.receive_ns - first_ns) / 1e9 / speed
-                lag = due - time.monotonic()
+            at_ns = clock(r) if speed is not None else None
+            if at_ns is not None:
+                first_ns = at_ns if first_ns is None else first_ns
+                lag = start_wall + max(0, at_ns - first_ns) / 1e9 / speed - time.monotonic()
                 if lag > 0:
                     time.sleep(lag)
             if r.is_liveliness:
@@ -112,15 +139,35 @@ def replay(path: str | Path, session: zenoh.Session, *, speed: float | None = 1.
             "waited_s": waited, "wall_s": time.monotonic() - start_wall}
 
 
+def open_replay_session(args: argparse.Namespace) -> zenoh.Session:
+    """The replay's session: its own router on ``--listen`` (scouting off, nothing else of the
+    lab's configuration), else a client of ``--connect`` (default tcp/127.0.0.1:7447) as a tool
+    (credentials, TLS). ConfigError naming a bad endpoint."""
+    if args.listen:
+        listen = [normalize_endpoint(ep) for ep in args.listen]
+        session = open_session(ZenohConfig(), mode="router", listen=listen)
+        print(f"twotank replay: router listening on {', '.join(listen)}: connect monitors and viewers there "
+              f"(twotank monitor --connect {listen[0]})", file=sys.stderr, flush=True)
+        return session
+    args.connect = args.connect or ["tcp/127.0.0.1:7447"]
+    return open_tool_session(tool_zenoh(args, connect_timeout_s=args.connect_timeout_s), "operator")
+
+
 def cli(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="twotank replay", description=describe(__doc__))
     ap.add_argument("mcap", type=Path, help="the archive (DIR/<run>.mcap)")
     pace = ap.add_mutually_exclusive_group()
-    pace.add_argument("--speed", type=float, default=1.0, help="times the original pace (default 1)")
+    pace.add_argument("--speed", type=float, default=1.0,
+                      help="times experiment time (default 1: the run's own time; a 1000 s run at 10 takes 100 s)")
     pace.add_argument("--lockstep", action="store_true", help="as fast as possible, in order")
     add_session_args(ap, "operator", required=False,
-                     connect_help="router endpoint (repeatable; default tcp/127.0.0.1:7447)")
-    ap.add_argument("--wait-s", type=float, default=5.0, help="wait this long for subscribers (s, default 5)")
+                     connect_help="a running router's endpoint (repeatable; default tcp/127.0.0.1:7447)")
+    ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                    help="be the router instead: listen on ENDPOINT (HOST:PORT or tcp/HOST:PORT, repeatable) for "
+                         "monitors and viewers to connect to (a finished run's router is gone)")
+    ap.add_argument("--wait-s", type=float, default=5.0,
+                    help="wait this long for a subscriber of every rig's levels before the first sample "
+                         "(s, default 5): start the monitor or viewer meanwhile")
     ap.add_argument("--liveliness", action="store_true", help="also replay the agents' liveliness tokens")
     args = ap.parse_args(argv)
     if not args.mcap.is_file():
@@ -134,19 +181,25 @@ def cli(argv: list[str]) -> int:
     if not args.lockstep and not args.speed > 0:
         print(f"twotank replay: --speed must be > 0, got {args.speed}", file=sys.stderr)
         return 2
-    args.connect = args.connect or ["tcp/127.0.0.1:7447"]
+    if args.listen and args.connect:
+        print("twotank replay: --listen (be the router) or --connect (join one), not both", file=sys.stderr)
+        return 2
     try:
-        session = open_tool_session(tool_zenoh(args, connect_timeout_s=args.connect_timeout_s), "operator")
+        session = open_replay_session(args)
     except ConfigError as e:
         print(f"twotank replay: {e}", file=sys.stderr)
         return 2
-    except Exception as e:  # zenoh refusing the router (unreachable, credentials, TLS)
-        print(f"twotank replay: cannot open the Zenoh session: {e}", file=sys.stderr)
+    except Exception as e:  # zenoh refusing the router (unreachable, credentials, TLS), a port in use
+        print(f"twotank replay: cannot open the Zenoh session: {str(e).splitlines()[0] if str(e) else e!r}",
+              file=sys.stderr)
         return 1
     try:
         r = replay(args.mcap, session, speed=None if args.lockstep else args.speed, wait_s=args.wait_s,
                    liveliness=args.liveliness, log=lambda m: print(m, file=sys.stderr))
         time.sleep(0.2)  # let the last samples leave before the session closes
+    except KeyboardInterrupt:
+        print("twotank replay: interrupted", file=sys.stderr)
+        return 130
     finally:
         session.close()
     cut = "" if r["complete"] else " (archive cut short: replayed up to its last flush)"
