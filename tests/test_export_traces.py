@@ -16,6 +16,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
+from mcap.reader import make_reader
 
 from agents.shells.recorder import archive
 from test_recorder import record, synthetic_bus
@@ -86,10 +87,46 @@ def test_foxglove_mcap_reads_in_the_typescript_reader_as_json_with_schemas(tmp_p
         assert set(t["first"]["value"]) <= set(t["schema"]["properties"]), t["topic"]
     lv = topics["/twotank/bc/levels"]
     first = next(m for k, m in bus if k == "twotank/bc/levels")
-    assert lv["first"]["value"] == json.loads(msgspec.json.encode(first))
-    assert lv["schemaName"] == "twotank_msgs.Levels" and int(lv["first"]["publishTime"]) == round(first.t * 1e9)
+    last = [m for k, m in bus if k == "twotank/bc/levels"][-1]
+    received = {r.seq: r.receive_ns for r in archive.read(mcap).records if r.key == "twotank/bc/levels"}
+    sec, nsec = divmod(received[first.seq], 10**9)
+    assert lv["first"]["value"] == {**json.loads(msgspec.json.encode(first)), "receive_time": {"sec": sec, "nsec": nsec}}
+    # Foxglove's timeline is the experiment's: log time = t, publish time = when it was received
+    assert lv["schemaName"] == "twotank_msgs.Levels" and int(lv["first"]["logTime"]) == round(first.t * 1e9)
+    assert int(lv["first"]["publishTime"]) == received[first.seq]
+    assert int(lv["last"]["logTime"]) == round(last.t * 1e9) and lv["last"]["value"]["seq"] == last.seq
     ctl = topics["/twotank/ntsmc/controller"]["first"]["value"]
     assert set(ctl["internals"]) == {"S", "e1"}
     log = topics["/twotank/ntsmc/log"]  # events in Foxglove's Log panel
     assert log["schemaName"] == "foxglove.Log" and log["count"] == 1
     assert "disturbance.start: water poured" in log["first"]["value"]["message"] and log["first"]["value"]["level"] == 2
+    assert log["first"]["value"]["timestamp"] == {"sec": 20, "nsec": 0} and int(log["first"]["logTime"]) == 20 * 10**9
+
+
+def test_foxglove_timeline_of_a_lock_step_run_is_its_experiment_time(tmp_path, env):
+    """A 100 s lock-step run takes about a second: its Foxglove MCAP spans 100 s of log time
+    (experiment time), with the receive time kept as publish time and as the field receive_time.
+    Read back with the Python mcap reader."""
+    run = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-nominal.toml", "--out", str(run),
+                        "--set", "duration_s=100", "--no-progress", "--no-table"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    out = tmp_path / "fox.mcap"
+    export(run, "--foxglove", out, env=env)
+    seen: dict[str, list] = {}
+    with open(out, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            seen.setdefault(channel.topic, []).append(message)
+    levels = seen["/twotank/nominal/levels"]
+    assert len(levels) == 1001
+    for m in levels:
+        value = json.loads(m.data)
+        received = value["receive_time"]["sec"] * 10**9 + value["receive_time"]["nsec"]
+        assert m.log_time == round(value["t"] * 1e9) and m.publish_time == received
+    span = levels[-1].log_time - levels[0].log_time
+    wall = levels[-1].publish_time - levels[0].publish_time
+    assert span == 100 * 10**9 and wall < span / 5, (span, wall)  # the run's 100 s, not its wall time
+    for topic, msgs in seen.items():  # every stream on the same timeline: within the run's 100 s
+        if "/alive/" not in topic:
+            assert all(m.log_time <= 100 * 10**9 for m in msgs), topic

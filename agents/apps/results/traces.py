@@ -8,9 +8,12 @@
 - :func:`to_foxglove`: an MCAP whose channels are **JSON**-encoded (message encoding ``json``) with
   a self-contained JSON schema each (schema encoding ``jsonschema``, no ``$ref``), which Foxglove
   decodes and plots as is (the archive's msgpack it cannot). Topics ``/twotank/<rig>/<stream>``;
-  ``log_time`` = the receive time, ``publish_time`` = the sample time ``t``. Events are also on
-  ``/twotank/<rig>/log`` as ``foxglove.Log`` (Foxglove's Log panel), liveliness on
-  ``/twotank/<rig>/alive/<agent>`` as ``{"alive": bool}``.
+  ``log_time`` (Foxglove's timeline) = the experiment time ``t`` (ns from the run's start: a
+  1000 s lock-step run spans 1000 s, however fast it ran), ``publish_time`` = the receive time
+  (the recorder's clock, ns since the epoch), also in each message as the field ``receive_time``
+  (``{sec, nsec}``, Foxglove's time type).
+  Events are also on ``/twotank/<rig>/log`` as ``foxglove.Log`` (Foxglove's Log panel, stamped
+  with the experiment time), liveliness on ``/twotank/<rig>/alive/<agent>`` as ``{"alive": bool}``.
 
 Both read the archive record by record (a file cut short by a kill -9 exports up to its last flush).
 Pure I/O module: no Zenoh, no Rerun.
@@ -119,6 +122,21 @@ def to_csv(mcap_path: str | Path, out_dir: str | Path) -> dict:
             "complete": status.get("complete", False)}
 
 
+#: The field each Foxglove message gets beside the message's own: when the recorder received it,
+#: as Foxglove's time type (sec, nsec since the Unix epoch: ns since the epoch exceed the 2^53 a
+#: JavaScript number holds exactly), the MCAP publish_time.
+RECEIVE_FIELD = "receive_time"
+RECEIVE_SCHEMA = {"type": "object", "description": "receive time: the recorder's clock since the Unix epoch "
+                                                   "(the MCAP publish_time)",
+                  "properties": {"sec": {"type": "integer", "minimum": 0},
+                                 "nsec": {"type": "integer", "minimum": 0}}}
+
+
+def with_receive_time(schema: dict) -> dict:
+    """An object's JSON schema with the :data:`RECEIVE_FIELD` property added."""
+    return {**schema, "properties": {**schema.get("properties", {}), RECEIVE_FIELD: RECEIVE_SCHEMA}}
+
+
 def inline_schema(typ) -> dict:
     """The JSON schema of a twotank_msgs type with every ``$ref`` resolved in place (Foxglove's
     schema reader wants one self-contained object)."""
@@ -159,25 +177,30 @@ def to_foxglove(mcap_path: str | Path, out_path: str | Path, *, compression: str
                 cid = channels[topic] = w.register_channel(topic, "json", sid, md)
             return cid
 
+        def put(cid: int, rec: archive.Record, value: dict) -> None:
+            # log time = experiment time (Foxglove's timeline), publish time = the recorder's clock
+            sec, nsec = divmod(rec.receive_ns, 1_000_000_000)
+            w.add_message(cid, rec.sample_ns, json.dumps({**value, RECEIVE_FIELD: {"sec": sec, "nsec": nsec}}).encode(),
+                          rec.receive_ns, rec.seq & 0xFFFFFFFF)
+
         for rec, rig, stream, agent, msg in _records(mcap_path, status, bad):
             if stream is None:
-                cid = channel(f"/{rec.key}", "twotank.Liveliness", archive.LIVELINESS_SCHEMA,
+                cid = channel(f"/{rec.key}", "twotank.Liveliness", with_receive_time(archive.LIVELINESS_SCHEMA),
                               {"rig": rig, "agent": agent or ""})
-                w.add_message(cid, rec.receive_ns, rec.data, rec.sample_ns, rec.seq & 0xFFFFFFFF)
+                put(cid, rec, {"alive": rec.alive})
                 n += 1
                 continue
             typ = STREAM_TYPES[Stream(stream)]
-            cid = channel(f"/{rec.key}", f"twotank_msgs.{typ.__name__}", inline_schema(typ),
+            cid = channel(f"/{rec.key}", f"twotank_msgs.{typ.__name__}", with_receive_time(inline_schema(typ)),
                           {"rig": rig, "stream": stream})
-            w.add_message(cid, rec.receive_ns, msgspec.json.encode(msg), rec.sample_ns, rec.seq & 0xFFFFFFFF)
+            put(cid, rec, msgspec.to_builtins(msg))
             n += 1
             if stream == "events":
-                lid = channel(f"/twotank/{rig}/log", "foxglove.Log", FOXGLOVE_LOG_SCHEMA, {"rig": rig})
-                sec, nsec = divmod(rec.receive_ns, 1_000_000_000)  # on Foxglove's timeline (log time)
+                lid = channel(f"/twotank/{rig}/log", "foxglove.Log", with_receive_time(FOXGLOVE_LOG_SCHEMA), {"rig": rig})
+                sec, nsec = divmod(rec.sample_ns, 1_000_000_000)  # experiment time, as the log time
                 text = f"{msg.kind}: {msg.message}" + (f" {json.dumps(msg.data, sort_keys=True)}" if msg.data else "")
-                log = {"timestamp": {"sec": sec, "nsec": nsec}, "level": LOG_LEVEL.get(msg.severity, 2),
-                       "message": text, "name": msg.source, "file": "", "line": 0}
-                w.add_message(lid, rec.receive_ns, json.dumps(log).encode(), rec.sample_ns, rec.seq & 0xFFFFFFFF)
+                put(lid, rec, {"timestamp": {"sec": sec, "nsec": nsec}, "level": LOG_LEVEL.get(msg.severity, 2),
+                               "message": text, "name": msg.source, "file": "", "line": 0})
                 n += 1
         w.finish()
     return {"messages": n, "bad": bad[0], "complete": status.get("complete", False)}
