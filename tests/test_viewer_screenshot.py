@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import math
 import os
+import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -82,3 +84,61 @@ def test_the_viewer_opens_a_finished_recording_on_the_whole_run(tmp_path):
     assert cols.size and cols.max() - cols.min() > 0.45 * w, (cols.min(), cols.max())
     rows_at = [np.flatnonzero(top[:, c]).mean() for c in cols]
     assert np.mean(rows_at[:10]) - np.mean(rows_at[-10:]) > 20, "no ramp at the left: not the whole run"
+
+
+def _children(pid: int) -> list[int]:
+    """The pids of ``pid``'s child processes (/proc/PID/task/*/children)."""
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            out += [int(x) for x in (task / "children").read_text().split()]
+        except FileNotFoundError:  # the thread ended meanwhile
+            pass
+    return out
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` is a live process (a zombie waiting for PID 1 to reap it is not)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+def test_stopping_twotank_view_stops_the_viewer_it_opened(tmp_path, sig):
+    """`twotank view RUN.rrd` under Xvfb: once its window is up, SIGTERM (forwarded: the viewer is
+    stopped and reaped) or SIGKILL (the viewer dies with its parent, PR_SET_PDEATHSIG) of `twotank
+    view` leaves no viewer running (it was left running, reparented to PID 1)."""
+    _need_tools()
+    rrd = tmp_path / "two.rrd"
+    _recording(rrd, n=300)
+    with vs.Xvfb() as display:
+        env = dict(vs._env(display, tmp_path / "home"), PYTHONPATH=str(ROOT))
+        log = open(tmp_path / "view.log", "w")
+        view = subprocess.Popen([sys.executable, "-m", "agents.apps.cli", "view", str(rrd)], cwd=ROOT, env=env,
+                                stdout=log, stderr=subprocess.STDOUT)
+        viewers: list[int] = []
+        try:
+            deadline = time.monotonic() + 45
+            while not subprocess.run(["xdotool", "search", "--name", "Rerun"], env=env, capture_output=True,
+                                     text=True).stdout.strip():
+                assert view.poll() is None and time.monotonic() < deadline, (tmp_path / "view.log").read_text()
+                time.sleep(0.2)
+            viewers = _children(view.pid)
+            assert viewers, "no viewer process under twotank view"
+            view.send_signal(sig)
+            view.wait(15)
+            deadline = time.monotonic() + 10
+            while any(map(_running, viewers)) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert not [p for p in viewers if _running(p)], f"the viewer outlived twotank view ({sig.name})"
+        finally:
+            if view.poll() is None:
+                view.kill()
+                view.wait()
+            for p in viewers:  # what this test started, by pid, if the assertion above failed
+                if _running(p):
+                    os.kill(p, signal.SIGKILL)
+            log.close()

@@ -14,14 +14,14 @@ ports (deploy/zenoh/SECURITY.md).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 from agents.apps.cli import describe
-from agents.shells.recorder.webviewer import WebViewer, check_bindable, host_port, page_url, rerun_binary
+from agents.shells.recorder.webviewer import WebViewer, check_bindable, host_port, page_url, rerun_binary, spawn, stop
 
 
 def recordings(source: Path) -> list[Path]:
@@ -39,6 +39,33 @@ def recordings(source: Path) -> list[Path]:
     return [source]
 
 
+@contextlib.contextmanager
+def signalled():
+    """A list that gets each SIGINT, SIGTERM or SIGHUP this process receives meanwhile (instead of
+    dying at once: the viewer child is stopped first); the old handlers are back afterwards."""
+    got: list[int] = []
+    old = {s: signal.signal(s, lambda n, _f: got.append(n)) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    try:
+        yield got
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def native(files: list[Path]) -> int:
+    """The native viewer on ``files`` (its own local server on 127.0.0.1: Rerun's default is every
+    interface) until it is closed, or this process gets SIGINT, SIGTERM or SIGHUP: then the viewer
+    is stopped too (it used to be left running, reparented to PID 1). Its exit code; 0 when stopped."""
+    with signalled() as stopped:
+        viewer = spawn([str(rerun_binary()), *map(str, files), "--bind", "127.0.0.1", "--port", "auto"])
+        try:
+            while not stopped and viewer.poll() is None:
+                time.sleep(0.1)
+            return 0 if stopped else viewer.returncode
+        finally:
+            stop(viewer)
+
+
 def cli(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="twotank view", description=describe(__doc__))
     ap.add_argument("source", type=Path, metavar="SOURCE", help="a .rrd, or a run directory (its .rrd files)")
@@ -49,8 +76,7 @@ def cli(argv: list[str]) -> int:
     try:
         files = recordings(args.source)
         if args.web is None:
-            # The native viewer; its own local server on 127.0.0.1 (Rerun's default is every interface).
-            return subprocess.call([str(rerun_binary()), *map(str, files), "--bind", "127.0.0.1", "--port", "auto"])
+            return native(files)
         host, web_port = host_port(args.web, "--web")
         grpc_port = args.grpc_port if args.grpc_port is not None else web_port + 1
         if not 0 < grpc_port < 65536 or grpc_port == web_port:
@@ -60,22 +86,19 @@ def cli(argv: list[str]) -> int:
     except (ValueError, OSError) as e:
         print(f"twotank view: {e}", file=sys.stderr)
         return 2
-    stop = []
-    old = {s: signal.signal(s, lambda *_: stop.append(1)) for s in (signal.SIGINT, signal.SIGTERM)}
-    web = WebViewer(host, web_port, [str(f) for f in files], grpc_port=grpc_port)
-    try:
-        web.wait_up()
-        print(f"twotank view: serving {', '.join(f.name for f in files)}\n"
-              f"  open  {page_url(host, web_port, host, grpc_port)}\n"
-              f"  (web viewer on {host}:{web_port}, recording on gRPC {host}:{grpc_port}; Ctrl-C stops)",
-              flush=True)
-        while not stop and web.proc.poll() is None:
-            time.sleep(0.2)
-        return 0 if stop else 1
-    except RuntimeError as e:
-        print(f"twotank view: {e}", file=sys.stderr)
-        return 1
-    finally:
-        web.stop()
-        for s, h in old.items():
-            signal.signal(s, h)
+    with signalled() as stopped:
+        web = WebViewer(host, web_port, [str(f) for f in files], grpc_port=grpc_port)
+        try:
+            web.wait_up()
+            print(f"twotank view: serving {', '.join(f.name for f in files)}\n"
+                  f"  open  {page_url(host, web_port, host, grpc_port)}\n"
+                  f"  (web viewer on {host}:{web_port}, recording on gRPC {host}:{grpc_port}; Ctrl-C stops)",
+                  flush=True)
+            while not stopped and web.proc.poll() is None:
+                time.sleep(0.2)
+            return 0 if stopped else 1
+        except RuntimeError as e:
+            print(f"twotank view: {e}", file=sys.stderr)
+            return 1
+        finally:
+            web.stop()

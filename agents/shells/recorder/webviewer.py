@@ -1,9 +1,13 @@
-"""The Rerun web viewer as a child process bound to one address (``rerun --serve-web --bind HOST``;
-``rr.serve_web_viewer`` would bind every interface): what the recorder's ``web`` option and
-``twotank view --web`` both run."""
+"""The Rerun viewer's processes: the web viewer as a child process bound to one address (``rerun
+--serve-web --bind HOST``; ``rr.serve_web_viewer`` would bind every interface), what the recorder's
+``web`` option and ``twotank view --web`` both run, and the native viewer of ``twotank view``. Every
+``rerun`` child is started by :func:`spawn` (it dies with the process that started it, whatever
+kills that one) and stopped by :func:`stop` (by pid)."""
 
 from __future__ import annotations
 
+import ctypes
+import os
 import signal
 import socket
 import subprocess
@@ -17,6 +21,40 @@ import rerun_cli
 def rerun_binary() -> Path:
     """The ``rerun`` executable of the installed rerun-sdk (the viewer and its servers)."""
     return Path(rerun_cli.__file__).parent / "rerun"
+
+
+#: prctl(2) option: the signal the calling process gets when its parent dies (Linux).
+PR_SET_PDEATHSIG = 1
+#: libc's prctl, looked up in the parent: between fork and exec the child only calls it (no dlopen
+#: there, which a thread of the parent's, e.g. Zenoh's, could hold the loader's lock of at fork).
+_prctl = ctypes.CDLL(None, use_errno=True).prctl
+
+
+def _die_with(parent: int) -> None:
+    """In the child, before exec: SIGTERM when ``parent`` dies (a kill -9 of it too: no handler of
+    the parent's can forward that one); already gone: exit at once."""
+    _prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def spawn(argv: list[str], **popen) -> subprocess.Popen:
+    """``argv`` (a ``rerun`` command) as a child process that dies with this one (Linux
+    PR_SET_PDEATHSIG): a viewer or server is never left running, reparented to PID 1, when its
+    parent is killed. ``popen``: Popen's other arguments."""
+    parent = os.getpid()
+    return subprocess.Popen(argv, preexec_fn=lambda: _die_with(parent), **popen)
+
+
+def stop(proc: subprocess.Popen, timeout_s: float = 5.0) -> int:
+    """Stop ``proc`` by pid (SIGTERM, then SIGKILL after ``timeout_s``); its exit code."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return proc.wait()
 
 
 def host_port(spec: str, what: str) -> tuple[str, int]:
@@ -80,8 +118,8 @@ class WebViewer:
             argv += ["--port", str(grpc_port)]
         argv += sources
         self.argv = argv
-        self.proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log or subprocess.DEVNULL,
-                                     stderr=subprocess.STDOUT if log else subprocess.DEVNULL)
+        self.proc = spawn(argv, stdin=subprocess.DEVNULL, stdout=log or subprocess.DEVNULL,
+                          stderr=subprocess.STDOUT if log else subprocess.DEVNULL)
 
     def wait_up(self, timeout_s: float = 30.0) -> None:
         wait_listening(self.host, self.web_port, self.proc, timeout_s)
@@ -89,10 +127,4 @@ class WebViewer:
             wait_listening(self.host, self.grpc_port, self.proc, timeout_s)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop(self.proc)
