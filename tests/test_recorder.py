@@ -162,6 +162,10 @@ def test_blueprint_single_rig_and_overlaid_rigs():
     cmp_h1 = next(v for v in cmp_views if "h1" in v.name)
     assert {"/ntsmc/levels/h1", "/bc/levels/h1", "/ibc/levels/h1"} <= set(cmp_h1.contents)
     assert any(v.kind == "doc" and v.contents == (mapping.COMPARE_FINAL,) for v in cmp_views)
+    # one pump plot per rig, on one scale: a chattering law's band does not cover the others
+    pumps = [v for v in cmp_views if "pump" in v.name]
+    assert sorted(v.contents for v in pumps) == sorted(((f"/{r}/pump/u",) for r in ("ntsmc", "bc", "ibc")))
+    assert len({v.y_range for v in pumps}) == 1
 
 
 def test_blueprint_live_follows_a_window_finished_shows_the_whole_run():

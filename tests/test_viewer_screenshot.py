@@ -58,6 +58,15 @@ def _near(img: np.ndarray, rgb, tol: int = 40) -> np.ndarray:
     return (np.abs(img[..., :3].astype(int) - np.asarray(rgb[:3])).sum(axis=-1) < tol)
 
 
+def _tinted(img: np.ndarray, rgb, bg: int = 13, min_weight: float = 0.4, tol: float = 25.0) -> np.ndarray:
+    """Pixels of colour ``rgb`` drawn over the plots' background ``bg`` with some opacity (a
+    see-through or anti-aliased line): pixel − bg ≈ a·(rgb − bg), a ≥ ``min_weight``."""
+    v = img[..., :3].astype(float) - bg
+    d = np.asarray(rgb[:3], float) - bg
+    a = v @ d / (d @ d)
+    return (a >= min_weight) & (np.linalg.norm(v - a[..., None] * d, axis=-1) < tol)
+
+
 def test_the_viewer_opens_a_finished_recording_on_the_whole_run(tmp_path):
     _need_tools()
     from PIL import Image
@@ -142,3 +151,37 @@ def test_stopping_twotank_view_stops_the_viewer_it_opened(tmp_path, sig):
                 if _running(p):
                     os.kill(p, signal.SIGKILL)
             log.close()
+
+
+def test_the_compare_tab_shows_every_rigs_pump_beside_a_chattering_one(tmp_path):
+    """Three rigs as the demo has them: NTSMC chattering 0 <-> 12 V the whole run, BC and IBC
+    holding 7 V and 4 V. On the compare tab (where the viewer opens), each rig's pump command is
+    on screen in its own colour: overlaid in one plot, NTSMC's min..max band covered the others'
+    lines (agents.shells.recorder.mapping.compare_layout: one pump plot per rig)."""
+    _need_tools()
+    from PIL import Image
+
+    rigs = ("bc", "ibc", "ntsmc")
+    rrd = tmp_path / "three.rrd"
+    w = RrdWriter(rrd, rigs=list(rigs))
+    wall = time.time_ns()
+    for k in range(3000):
+        t = k * 0.1
+        for rig, u in zip(rigs, (7.0, 4.0, 12.0 if k % 2 else 0.0)):
+            w.ingest(keys.stream(rig, Stream.LEVELS), encode(Levels(t=t, seq=k, h1=8.0, h2=3.0)), wall)
+            w.ingest(keys.stream(rig, Stream.PUMP), encode(Pump(t=t, seq=k, u=u)), wall)
+        wall += 1000
+    w.close()
+    colour = {rig: mapping.RIG_COLORS[i] for i, rig in enumerate(rigs)}
+
+    def pump_row(p) -> np.ndarray:  # the row of pump plots: below the levels, above the events
+        img = np.asarray(Image.open(p).convert("RGB"))
+        return img[int(0.5 * img.shape[0]): int(0.78 * img.shape[0])]
+
+    def drawn(p) -> bool:
+        return all(_tinted(pump_row(p), colour[r]).sum() > 300 for r in rigs)
+
+    png = vs.screenshot(rrd, tmp_path / "compare.png", settle_s=6.0, until=drawn, until_s=30.0)
+    row = pump_row(png)
+    seen = {r: int(_tinted(row, colour[r]).sum()) for r in rigs}
+    assert all(n > 300 for n in seen.values()), f"pump pixels of each rig's colour on the compare tab: {seen}"

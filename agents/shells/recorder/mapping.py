@@ -513,22 +513,24 @@ def _internal_unit(name: str) -> str:
 
 def compare_layout(rigs: list[str] | tuple[str, ...],
                    extents: dict[str, tuple[float, float]] | None = None) -> Container:
-    """The rigs overlaid: h1 of every rig with the reference and their final metrics side by side,
-    pump voltages (min..max bands), error %, every event log."""
+    """The rigs overlaid: h1 of every rig with the reference and their final metrics side by side;
+    the pump voltage of each rig in a plot of its own, side by side on one scale (overlaid, a
+    chattering law's 0..12 V min..max band hid the other rigs' commands under it), then error %;
+    every event log."""
     first = rigs[0]
     h1 = tuple(entity(r, "levels", "h1") for r in rigs) + (entity(first, "reference", "r"),)
     pu = tuple(entity(r, "pump", "u") for r in rigs)
     er = tuple(entity(r, "tracking", "error_pct") for r in rigs)
+    pu_range = _range(extents, pu, 0.0, PUMP_RANGE_V) or PUMP_RANGE_V  # one scale: the rigs compare
+    pumps = tuple(View("timeseries", f"compare: {r} pump u (V)", (p,), pu_range, legend=None) for r, p in zip(rigs, pu))
     return Container("vertical", "compare", (
         Container("horizontal", "", (
             View("timeseries", "compare: h1 of every rig and reference r (cm)", h1,
                  _range(extents, h1, 0.0, LEVELS_RANGE_CM if extents is None else None), share=2.0),
             View("doc", "compare: final metrics", (COMPARE_FINAL,), legend=None),
         ), share=1.4),
-        Container("horizontal", "", (
-            View("timeseries", "compare: pump voltage u (V; zoomed out: min..max band)", pu,
-                 _range(extents, pu, 0.0, PUMP_RANGE_V) or PUMP_RANGE_V),
-            View("timeseries", "compare: tracking error (%, eq. 47)", er, _range(extents, er, 0.0)),
+        Container("horizontal", "", pumps + (
+            View("timeseries", "compare: tracking error (%, eq. 47)", er, _range(extents, er, 0.0), share=1.5),
         )),
         View("textlog", "compare: events", tuple(entity(r, "events") for r in rigs), legend=None, share=0.6),
     ))
