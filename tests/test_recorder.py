@@ -21,7 +21,7 @@ from twotank_msgs import (Controller, Disturbance, Event, Levels, Metrics, Plate
                           Stream, encode, keys)
 from agents.shells.recorder import archive, mapping
 from agents.apps.results.export import export
-from agents.shells.recorder.rrd import RrdWriter, read_series
+from agents.shells.recorder.rrd import RrdWriter, compact, read_series, to_blueprint
 
 ROOT = Path(__file__).resolve().parents[1]
 RERUN = Path(sys.executable).parent / "rerun"
@@ -63,10 +63,10 @@ def synthetic_bus(rigs=("r1",), n=600):
     return out
 
 
-def record(tmp_path, bus, rigs, name="run"):
+def record(tmp_path, bus, rigs, name="run", compact=True):
     """Write bus (with liveliness at both ends) to name.rrd + name.mcap, as the recorder's worker does."""
     rrd_path, mcap_path = tmp_path / f"{name}.rrd", tmp_path / f"{name}.mcap"
-    w = RrdWriter(rrd_path, rigs=list(rigs), batch_rows=500)
+    w = RrdWriter(rrd_path, rigs=list(rigs), batch_rows=500, compact=compact)
     a = archive.ArchiveWriter(mcap_path, metadata={"run": name, "rigs": ",".join(rigs),
                                                    "recording_id": w.rec.get_recording_id()})
     wall = time.time_ns()
@@ -319,6 +319,45 @@ def test_export_rebuilds_an_equivalent_rrd(tmp_path):
         a, b = read_series(rrd_path, ent), read_series(out, ent)
         assert np.array_equal(a["seq"], b["seq"]) and np.array_equal(a["value"], b["value"])
         assert np.array_equal(a["wall_ns"], b["wall_ns"])  # wall_time = the archived receive time
+
+
+def test_a_closed_recording_is_compacted_same_rows_in_far_fewer_chunks(tmp_path):
+    """Written live, a recording holds one small chunk per entity per flush, which a
+    software-rendered web viewer takes minutes to open (bench/bench_webviewer.py); closed, the
+    writer merges them (rerun rrd optimize): the same rows, a chunk or so per entity."""
+    from rerun.chunk import RrdReader
+
+    rigs = ("ntsmc", "bc", "ibc")
+    bus = synthetic_bus(rigs, 2000)
+    live, _ = record(tmp_path, bus, rigs, name="live", compact=False)
+    done, _ = record(tmp_path, bus, rigs, name="done")
+    chunks = {p: list(RrdReader(p).stream().to_chunks()) for p in (live, done)}
+    entities = len({c.entity_path for c in chunks[live]})
+    assert len(chunks[done]) <= 2 * entities < len(chunks[live]), (len(chunks[done]), entities, len(chunks[live]))
+    assert verify(done).returncode == 0
+    def rows(p):  # each record() call stamps its own receive times
+        return collections.Counter({(e, st, tuple(c for c in cells if c[0] != "wall_time")): n
+                                    for (e, st, cells), n in rrd_rows(p).items()})
+
+    temporal = [{k: n for k, n in rows(p).items() if not k[1]} for p in (done, live)]
+    assert temporal[0] == temporal[1] and sum(temporal[0].values()) > 50_000
+    # static data: the last value of each entity is what a viewer shows; compacted, only it is kept
+    # (the final metrics over the "run in progress" placeholder)
+    static = [{k for k in rows(p) if k[1]} for p in (done, live)]
+    assert static[0] <= static[1] and {k[0] for k in static[0]} == {k[0] for k in static[1]}
+    assert all("in progress" not in repr(k) for k in static[0] if "final" in k[0])
+    assert done.stat().st_size < live.stat().st_size
+    # one layout, the final one (the live file holds each one the run went through)
+    assert len(RrdReader(done).blueprints()) == 1 < len(RrdReader(live).blueprints())
+    assert RrdReader(done).recordings() == [RrdReader(done).recordings()[0]] and not list(tmp_path.glob("*.compacting"))
+
+
+def test_a_compaction_that_fails_leaves_the_recording_as_it_was(tmp_path):
+    bad = tmp_path / "not.rrd"
+    bad.write_bytes(b"not a recording")
+    with pytest.raises(RuntimeError, match="Not an RRD file"):
+        compact(bad, to_blueprint(mapping.blueprint(["a"])), application_id="twotank-lab", recording_id="x")
+    assert bad.read_bytes() == b"not a recording" and not list(tmp_path.glob("*.compacting"))
 
 
 def test_export_of_a_cut_archive_and_undecodable_bytes(tmp_path):

@@ -43,7 +43,8 @@ def rigs_of(path: str | Path) -> tuple[list[str], dict[str, str], bool]:
 
 
 def export(mcap_path: str | Path, rrd_path: str | Path, *, recording_id: str | None = None) -> dict:
-    """Write ``rrd_path`` from the archive ``mcap_path``; returns counts (records, rows, bad, complete)."""
+    """Write ``rrd_path`` from the archive ``mcap_path`` (compacted when closed, as the recorder's);
+    returns counts (records, rows, bad, complete), the rigs and the writer's ``compaction``."""
     rigs, md, complete = rigs_of(mcap_path)
     w = RrdWriter(rrd_path, rigs=rigs, recording_id=recording_id or md.get("recording_id") or None)
     n = 0
@@ -56,7 +57,8 @@ def export(mcap_path: str | Path, rrd_path: str | Path, *, recording_id: str | N
                 w.ingest(rec.key, rec.data, rec.receive_ns)
     finally:
         w.close()
-    return {"records": n, "rows": w.n_rows, "bad": w.n_bad, "complete": complete, "rigs": rigs}
+    return {"records": n, "rows": w.n_rows, "bad": w.n_bad, "complete": complete, "rigs": rigs,
+            "compaction": w.compaction}
 
 
 def source_files(source: Path) -> tuple[Path | None, Path | None]:

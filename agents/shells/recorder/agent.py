@@ -65,6 +65,8 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     linger_s: after SIGTERM/SIGINT, keep recording up to this long (s) before closing, and stop
       earlier once nothing has come for LINGER_QUIET_S: samples in flight and the other agents'
       tokens going away (stopped together with the recorder) still get in.
+    compact: once the run ends, merge the .rrd's chunks (``rrd.compact``: a finished recording then
+      opens in a web viewer in seconds, not minutes; ~2 s for a 3-rig 1000 s run).
     """
 
     kind: Literal["recorder"] = "recorder"
@@ -79,6 +81,7 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     inbox: Annotated[int, Meta(ge=1000, le=100_000_000)] = 1_000_000
     inbox_bytes: Annotated[int, Meta(ge=1 << 20, le=1 << 36)] = 256 << 20
     linger_s: Annotated[float, Meta(ge=0.0, le=60.0)] = 0.5
+    compact: bool = True
     host: str = ""
 
     def __post_init__(self):
@@ -242,7 +245,7 @@ class Recorder:
         cfg, rigs, rid = self.cfg, self.rigs, self.rid
         self.rrdw = RrdWriter(self.rrd_path, rigs=rigs, grpc_bind=grpc_bind(cfg.grpc), recording_id=rid,
                               batch_rows=cfg.batch_rows, batch_ms=cfg.batch_ms,
-                              grpc_memory_limit=cfg.grpc_memory_limit)
+                              grpc_memory_limit=cfg.grpc_memory_limit, compact=cfg.compact)
         self.arch = archive.ArchiveWriter(self.mcap_path, metadata={
             "run": self.name, "rigs": ",".join(rigs), "recording_id": rid, "deploy": self.agent.loaded.path,
             "mode": self.agent.deploy.mode, "started_ns": str(time.time_ns())})
@@ -390,6 +393,15 @@ class Recorder:
         self.agent.log.info("closed %s and %s: %d messages, %d liveliness changes, %d undecodable, %d dropped; "
                             "footers written in %.3f s", self.rrd_path.name, self.mcap_path.name, stats["messages"],
                             stats["liveliness"], rrdw.n_bad, dropped, close_s)
+        done = rrdw.compaction or {}
+        if "error" in done:
+            self.agent.event("recorder.compact_failed", f"{self.rrd_path.name} left as written: {done['error']}",
+                             severity="warning")
+        elif done:
+            self.timing["compact_s"] = done["s"]
+            self.agent.log.info("compacted %s: %s -> %s chunks, %.1f -> %.1f MB in %.2f s", self.rrd_path.name,
+                                done["chunks_written"], done["chunks"], done["bytes_before"] / 1e6,
+                                done["bytes_after"] / 1e6, done["s"])
 
     def finish(self) -> None:
         """What the launcher waits for (then it checks the footers itself): the files are complete."""

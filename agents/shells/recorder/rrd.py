@@ -13,6 +13,7 @@ Not thread-safe: one writer thread (the recorder's worker) owns it.
 from __future__ import annotations
 
 import math
+import os
 import time
 import uuid
 from pathlib import Path
@@ -81,6 +82,39 @@ def to_blueprint(layout: Layout) -> rrb.Blueprint:
                          rrb.SelectionPanel(state="collapsed"))
 
 
+#: The largest recording compacted when it is closed, bytes: compaction holds the whole recording in
+#: memory (a larger one stays as written: valid, only slower to open in a web viewer).
+COMPACT_MAX_BYTES = 1 << 30
+
+
+def compact(path: str | Path, blueprint: rrb.Blueprint, *, application_id: str, recording_id: str) -> dict:
+    """Rewrite the finished recording ``path`` with its chunks merged (Rerun's object-store
+    optimisation: chunks up to 2 MiB) and ``blueprint`` as its one blueprint, in place: written
+    beside it, then renamed over it (never left half-written). Written live, a recording holds one
+    small chunk per entity per flush (~10,000 for a 3-rig 1000 s lock-step run, far more in
+    realtime) and every layout the run went through; ``rerun rrd optimize`` would merge the chunks
+    but keep every blueprint, in an order that loses which is the final one. Returns
+    {"chunks" (after), "bytes_before", "bytes_after", "s"}. Raises what Rerun raises on a file it
+    cannot read (the file untouched)."""
+    from rerun.chunk import OptimizationProfile, RrdReader  # lazy: only a closing writer compacts (~7 ms)
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".compacting")
+    t0, before = time.monotonic(), path.stat().st_size
+    try:
+        store = RrdReader(path).stream().collect(optimize=OptimizationProfile.OBJECT_STORE)
+        rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)  # its own are in the store
+        rec.set_sinks(rr.FileSink(str(tmp)), default_blueprint=blueprint)
+        rec.send_chunks(store)
+        rec.flush()
+        rec.disconnect()
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return {"chunks": sum(1 for _ in store.stream().to_chunks()), "bytes_before": before,
+            "bytes_after": path.stat().st_size, "s": time.monotonic() - t0}
+
+
 class _Buf:
     __slots__ = ("kind", "t_ns", "seq", "wall_ns", "values", "levels")
 
@@ -100,13 +134,15 @@ class RrdWriter:
 
     ``rigs``: the rigs known up front (the blueprint's layout). ``batch_rows``, ``batch_ms``: flush
     thresholds (rows buffered over all entities, ms since the last flush). ``grpc_memory_limit``: how
-    much the gRPC server keeps for late viewers (Rerun's syntax: "1GiB", "25%").
+    much the gRPC server keeps for late viewers (Rerun's syntax: "1GiB", "25%"). ``compact``: on
+    :meth:`close`, merge the file's chunks and keep only the final layout (:func:`compact`; what it
+    did: ``self.compaction``).
     """
 
     def __init__(self, path: str | Path | None, *, rigs: list[str] | tuple[str, ...] = (),
                  grpc_bind: tuple[str, int] | None = None, application_id: str = APPLICATION_ID,
                  recording_id: str | None = None, batch_rows: int = 2048, batch_ms: float = 200.0,
-                 grpc_memory_limit: str = "1GiB", mapper: mapping.Mapper | None = None):
+                 grpc_memory_limit: str = "1GiB", mapper: mapping.Mapper | None = None, compact: bool = True):
         if path is None and grpc_bind is None:
             raise ValueError("RrdWriter needs a file path or a gRPC bind address (got neither)")
         if batch_rows < 1:
@@ -114,8 +150,12 @@ class RrdWriter:
         if batch_ms <= 0:
             raise ValueError(f"batch_ms must be > 0 ms, got {batch_ms!r}")
         self.path = Path(path) if path is not None else None
+        self.compact = compact
+        #: what closing did to the file: :func:`compact`'s figures, or {"error": why} (None: not compacted)
+        self.compaction: dict | None = None
         self.mapper = mapper if mapper is not None else mapping.Mapper(rigs)
         self.batch_rows, self.batch_s = int(batch_rows), batch_ms / 1e3
+        self.application_id = application_id
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id or uuid.uuid4().hex)
         sinks: list = []
         if self.path is not None:
@@ -139,6 +179,7 @@ class RrdWriter:
         self._pending = 0
         self._last_flush = time.monotonic()
         self.n_rows = 0
+        self.n_chunks = 0  #: data chunks sent (one per entity per flush), before any compaction
         self._closed = False
         self._decoder = Decoder(None)
         self.n_bad = 0
@@ -270,12 +311,15 @@ class RrdWriter:
             else:
                 raise ValueError(f"row kind {b.kind!r} of {ent} is not scalar, text, state or doc")
             self.rec.send_columns(ent, indexes=idx, columns=cols)
+            self.n_chunks += 1
             b.t_ns, b.seq, b.wall_ns, b.values, b.levels = [], [], [], [], []
         self._pending = 0
         self._last_flush = time.monotonic()
 
     def close(self) -> None:
-        """Flush, then finalise the sinks (the file gets its footer; the gRPC server stops)."""
+        """Flush, then finalise the sinks (the file gets its footer; the gRPC server stops), then
+        compact the file (``compact``; a failure leaves the file as written, valid, and says why
+        in ``self.compaction``)."""
         if self._closed:
             return
         self._closed = True
@@ -284,6 +328,21 @@ class RrdWriter:
             self.rec.send_blueprint(to_blueprint(self.layout(final=True)), make_active=True, make_default=True)
         self.rec.flush()
         self.rec.disconnect()
+        if self.compact and self.path is not None and self.span is not None and self.path.is_file():
+            self.compaction = self._compact()
+
+    def _compact(self) -> dict:
+        """:func:`compact` of the closed file with the final layout; {"error": why} if it failed or
+        the file is larger than COMPACT_MAX_BYTES (the file then stays as written)."""
+        size = self.path.stat().st_size
+        if size > COMPACT_MAX_BYTES:
+            return {"error": f"{size / 1e6:.0f} MB is more than the {COMPACT_MAX_BYTES / 1e6:.0f} MB compacted in memory"}
+        try:
+            done = compact(self.path, to_blueprint(self.layout(final=True)), application_id=self.application_id,
+                           recording_id=self.rec.get_recording_id())
+            return {"chunks_written": self.n_chunks, **done}
+        except Exception as e:  # whatever Rerun raises: the recording as written is valid, the run goes on
+            return {"error": f"{type(e).__name__}: {e}"}
 
 
 def read_series(path: str | Path, entity: str) -> dict[str, np.ndarray]:
