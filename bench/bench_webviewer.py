@@ -1,12 +1,16 @@
 """Where the time goes when a finished 3-rig run opens in the web viewer of a software-rendered
 browser, and what the recorder's compaction of a finished recording changes.
 
-    flock /work/suite.lock python bench/bench_webviewer.py [RUN_DIR | RUN.rrd] [--budget-s 240] [--xvfb]
+    flock /work/suite.lock python bench/bench_webviewer.py [RUN_DIR] [--budget-s 240] [--xvfb]
 
 Without a recording it runs ``deploy/paper-demo.toml`` (3 rigs, 1000 s, lock-step: what ``twotank
 demo`` runs) with the recorder's compaction off, so the file is the one written live. Then, for the
-recording as written and compacted (:func:`agents.shells.recorder.rrd.compact`, ``rerun rrd
-optimize``: what the recorder does when a run ends), it prints:
+recording as written and compacted (:func:`agents.shells.recorder.rrd.compact`: what the recorder
+does when a run ends; here ``twotank export --rrd``'s rebuild from the run's archive, which closes
+through the same writer).
+
+A third recording, the same three rigs for 10 s, gives the viewers' fixed cost (the app, its
+first frames), whatever a recording holds. For each it prints:
 
 - the recording: file size, chunks (count, static, rows and bytes per chunk: median / p90 / max),
   entities, blueprint stores; the time the compaction took;
@@ -311,6 +315,17 @@ def written_live(tmp: Path) -> Path:
     return out
 
 
+def small_run(tmp: Path) -> Path:
+    """The same three rigs for 10 s (what the recorder writes: compacted): the viewers' fixed cost,
+    whatever the recording holds."""
+    out = tmp / "small"
+    env = dict(os.environ, XDG_CONFIG_HOME=f"{tmp}/c", XDG_DATA_HOME=f"{tmp}/d", XDG_CACHE_HOME=f"{tmp}/k")
+    subprocess.run([sys.executable, "-m", "agents.apps.cli", "run", "deploy/paper-demo.toml", "--out", str(out),
+                    "--no-progress", "--no-table", "--set", "duration_s=10"],
+                   cwd=ROOT, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return sorted(out.glob("*.rrd"))[0]
+
+
 def compacted(run: Path, out: Path) -> Path:
     """The run's recording rebuilt from its archive and closed as the recorder closes it (compacted,
     the final layout its one blueprint): ``twotank export RUN --rrd OUT``'s code path."""
@@ -349,7 +364,10 @@ def main(argv: list[str] | None = None) -> int:
         run = args.source or written_live(tmp)
         written = sorted(run.glob("*.rrd"))[0]
         done = compacted(run, tmp / "compacted.rrd")
-        for name, path in (("as written", written), ("compacted", done)):
+        variants = [("as written", written), ("compacted", done)]
+        if not args.only:
+            variants.append(("10 s run", small_run(tmp)))
+        for name, path in variants:
             if args.only and args.only != name.replace(" ", "-"):
                 continue
             print(f"\n== {name}: {path}")
