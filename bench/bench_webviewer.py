@@ -19,8 +19,9 @@ first frames), whatever a recording holds. For each it prints:
 - the web viewer (``twotank view --web``) in Debian's ``chromium`` (headless, WebGL on SwiftShader;
   ``--xvfb``: a window in Xvfb), driven by Debian's ``chromedriver`` over WebDriver (plain HTTP):
   time to the page, to the layout, to the first data, to the whole run on screen, or the share of
-  the run on screen when ``--budget-s`` runs out; and the time a screenshot takes (a frame of the
-  software renderer, whatever it draws).
+  the run on screen when ``--budget-s`` runs out; the time a screenshot takes (a frame of the
+  software renderer, whatever it draws); and, once the whole run was on screen, the same page
+  opened again (the viewer's code in the browser's caches: what a second look costs).
 
 Timings are of a shared 2-core machine: run it under the lock, read them as ratios to the native
 floor measured in the same run. Every process it starts (the run, Xvfb, viewers, chromedriver,
@@ -236,11 +237,18 @@ def web(path: Path, budget_s: float, xvfb: bool, keep: Path | None = None) -> di
                                           stderr=subprocess.DEVNULL))
             wait_port(drv)
             wd = WebDriver(drv)
+            # WebGL on SwiftShader: what a machine without a GPU gets (ANGLE on Vulkan/lavapipe, the
+            # native viewer's software renderer, gives this chromium no WebGL 2, headless or in Xvfb)
             args = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                     f"--window-size={WINDOW[0]},{WINDOW[1]}", f"--user-data-dir={tmp}/profile"]
             wd.start(args if xvfb else ["--headless=new", *args])
             try:
-                return _watch(wd, url, budget_s, keep)
+                out = _watch(wd, url, budget_s, keep)
+                if "not in the budget" not in out["whole run"]:  # again, the app in the browser's caches
+                    wd.open("about:blank")
+                    again = _watch(wd, url, budget_s, None)
+                    out.update({f"again, warm: {k}": v for k, v in again.items() if k in ("layout", "whole run")})
+                return out
             finally:
                 wd.quit()
         finally:
@@ -350,7 +358,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip-native", action="store_true", help="no native floor")
     ap.add_argument("--keep", type=Path, metavar="DIR", help="write each viewer's last screenshot there")
     ap.add_argument("--shots", type=Path, metavar="DIR", help="write every screenshot there (and a line for each)")
-    ap.add_argument("--only", choices=("as-written", "compacted"), help="measure one of the two")
+    ap.add_argument("--only", default="as-written,compacted,10-s-run", metavar="NAMES",
+                    help="the recordings to measure, of as-written, compacted, 10-s-run (default: all three)")
     args = ap.parse_args(argv)
     if args.shots:
         args.shots.mkdir(parents=True, exist_ok=True)
@@ -364,11 +373,12 @@ def main(argv: list[str] | None = None) -> int:
         run = args.source or written_live(tmp)
         written = sorted(run.glob("*.rrd"))[0]
         done = compacted(run, tmp / "compacted.rrd")
+        only = set(args.only.split(","))
         variants = [("as written", written), ("compacted", done)]
-        if not args.only:
+        if "10-s-run" in only:
             variants.append(("10 s run", small_run(tmp)))
         for name, path in variants:
-            if args.only and args.only != name.replace(" ", "-"):
+            if name.replace(" ", "-") not in only:
                 continue
             print(f"\n== {name}: {path}")
             for k, v in stats(path).items():
@@ -377,8 +387,9 @@ def main(argv: list[str] | None = None) -> int:
             if not args.skip_native:
                 for k, v in native(path, args.budget_s, keep("native")).items():
                     print(f"  native viewer, {k:<15} {v}", flush=True)
+            where = "Xvfb" if args.xvfb else "headless"
             for k, v in web(path, args.budget_s, args.xvfb, keep("web")).items():
-                print(f"  web viewer ({'Xvfb' if args.xvfb else 'headless'}), {k:<19} {v}", flush=True)
+                print(f"  web viewer ({where}), {k:<26} {v}", flush=True)
     return 0
 
 
