@@ -15,7 +15,7 @@ from agents.core.config import ConfigError
 from agents.apps.param import clamp_warnings, read_password
 from agents.bus.toolsession import normalize_endpoint, wait_reachable
 from agents.apps.launcher import free_port
-from twotank_msgs import Levels, Reference, encode, keys
+from twotank_msgs import Controller, Levels, Reference, encode, keys
 from twotank_msgs.keys import Stream
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,6 +115,22 @@ def test_monitor_shows_the_reference_at_the_levels_sample_not_the_look_ahead():
     assert "metrics  none yet" in text
 
 
+def test_a_monitor_that_joins_mid_run_shows_r_at_the_levels_time():
+    """Joined after the scheduler published the window in force, the monitor holds only references
+    10-20 s ahead (the next refill); the controller's message of each sample carries its reference."""
+    d = monitor.Dashboard("tcp/x", "r1")
+    now = time.time()
+    for k in range(400, 500):  # the refill it saw: samples 400..499; the plant is at 300
+        d.ingest(("data", keys.stream("r1", Stream.REFERENCE), encode(Reference(t=k * 0.1, seq=k, r=9.0)), now))
+    for k in range(290, 301):
+        d.ingest(("data", keys.stream("r1", Stream.LEVELS), encode(Levels(t=k * 0.1, seq=k, h1=7.0, h2=3.0)), now))
+        d.ingest(("data", keys.stream("r1", Stream.CONTROLLER),
+                  encode(Controller(t=k * 0.1, seq=k, law="bc", u=5.0, r=4.0 + 0.12 * k * 0.1)), now))
+    text = "\n".join(d.frame(now))
+    assert "r   7.60 cm (t 30.0 s)" in text, text  # r(30 s), not "r -" nor r(40 s) = 9
+    assert "error 7.89 % (eq. 47)" in text
+
+
 @pytest.mark.parametrize("verb", ["report", "export", "replay", "run", "view"])
 def test_help_is_whole_sentences(env, verb):
     p = twotank(verb, "--help", env=env)
@@ -137,6 +153,48 @@ def test_run_refuses_a_non_empty_out(env, tmp_path):
     p = twotank("run", "deploy/paper-nominal.toml", "--out", str(out), env=env)
     assert p.returncode == 2 and "is not empty (it holds summary.json)" in p.stderr
     assert sorted(x.name for x in out.iterdir()) == ["summary.json"]  # nothing started, nothing written
+
+
+@pytest.fixture(scope="module")
+def outputs_bed(tmp_path_factory):
+    """What the output-path cases below need: a file, a run directory of `twotank simulate` (not
+    empty), and an archive to export."""
+    from agents.shells.recorder import archive
+
+    d = tmp_path_factory.mktemp("outputs")
+    (d / "afile").write_text("not a directory")
+    p = twotank("simulate", "paper-nominal", "--set", "duration_s=2", "--controller", "bc", "--out", str(d / "run"))
+    assert p.returncode == 0, p.stderr
+    w = archive.ArchiveWriter(d / "a.mcap")
+    w.write(keys.stream("a", Stream.LEVELS), encode(Levels(t=0.0, seq=0, h1=5.0, h2=2.0)), 0, 0, 0)
+    w.close()
+    return d
+
+
+@pytest.mark.parametrize("args, says", [
+    ("simulate paper-nominal --set duration_s=2 --out {d}/afile", "--out {d}/afile: exists and is not a directory"),
+    ("simulate paper-nominal --set duration_s=2 --out {d}/run", "--out {d}/run is not empty (it holds bc.npz, summary.json)"),
+    ("simulate paper-nominal --set duration_s=2 --out {d}/afile/sub", "--out {d}/afile/sub: {d}/afile: is not a directory"),
+    ("simulate paper-nominal --set duration_s=2 --out /proc/twotank-run", "--out /proc/twotank-run: cannot write in /proc"),
+    ("export {d}/a.mcap --csv {d}/afile", "--csv {d}/afile: exists and is not a directory"),
+    ("export {d}/a.mcap --foxglove {d}/run", "--foxglove {d}/run: is a directory, not a file"),
+    ("export {d}/a.mcap --rrd /nonexistent-dir/x.rrd", "--rrd /nonexistent-dir/x.rrd: /nonexistent-dir: no such directory"),
+    ("export {d}/a.mcap --mcap {d}/afile/x.mcap", "--mcap {d}/afile/x.mcap: {d}/afile: is not a directory"),
+    ("export {d}/a.mcap --csv /proc/twotank-csv", "--csv /proc/twotank-csv: cannot write in /proc"),
+    ("report {d}/run --out {d}/run", "--out {d}/run: is a directory, not a file"),
+    ("report {d}/run --out /proc/report.md", "--out /proc/report.md: cannot write in /proc"),
+])
+def test_a_bad_output_path_is_one_line_before_anything_is_written(outputs_bed, args, says):
+    """Every verb that writes checks where before it starts (agents.core.paths): one line naming
+    the option and the path, exit 2, and nothing written (no traceback after the work is done)."""
+    d = outputs_bed
+    before = sorted(str(p.relative_to(d)) for p in d.rglob("*"))
+    p = twotank(*args.format(d=d).split())
+    assert p.returncode == 2, p.stderr
+    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert says.format(d=d) in p.stderr, p.stderr
+    assert sorted(str(p.relative_to(d)) for p in d.rglob("*")) == before
+    assert not Path("/nonexistent-dir").exists()
 
 
 @pytest.mark.realtime  # its rig run: the emulated rig on the wall clock (and its pty link)

@@ -121,7 +121,7 @@ class LawShell:
             return
         self.state = state
         self._pump.put(encode(Pump(t=lv.t, seq=k, u=u, source=self._name)))
-        self._ctrl.put(encode(Controller(t=lv.t, seq=k, law=self._law, u=u, internals=internals)))
+        self._ctrl.put(encode(Controller(t=lv.t, seq=k, law=self._law, u=u, r=ref.r, internals=internals)))
         self.last_ref = ref
 
     def law_error(self, lv: Levels, e: Exception) -> None:

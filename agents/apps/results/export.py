@@ -23,6 +23,7 @@ from pathlib import Path
 
 from agents.apps.cli import describe
 from agents.apps.launcher.aftermath import recover_outputs
+from agents.core.paths import output_dir, output_file
 
 from agents.shells.recorder import archive
 from agents.shells.recorder.recover import repair_rrd, rewrite_mcap
@@ -45,7 +46,8 @@ def rigs_of(path: str | Path) -> tuple[list[str], dict[str, str], bool]:
 
 
 def export(mcap_path: str | Path, rrd_path: str | Path, *, recording_id: str | None = None) -> dict:
-    """Write ``rrd_path`` from the archive ``mcap_path``; returns counts (records, rows, bad, complete)."""
+    """Write ``rrd_path`` from the archive ``mcap_path`` (compacted when closed, as the recorder's);
+    returns counts (records, rows, bad, complete), the rigs and the writer's ``compaction``."""
     rigs, md, complete = rigs_of(mcap_path)
     w = RrdWriter(rrd_path, rigs=rigs, recording_id=recording_id or md.get("recording_id") or None)
     n = 0
@@ -58,7 +60,8 @@ def export(mcap_path: str | Path, rrd_path: str | Path, *, recording_id: str | N
                 w.ingest(rec.key, rec.data, rec.receive_ns)
     finally:
         w.close()
-    return {"records": n, "rows": w.n_rows, "bad": w.n_bad, "complete": complete, "rigs": rigs}
+    return {"records": n, "rows": w.n_rows, "bad": w.n_bad, "complete": complete, "rigs": rigs,
+            "compaction": w.compaction}
 
 
 def source_files(source: Path) -> tuple[Path | None, Path | None]:
@@ -118,9 +121,13 @@ def cli(argv: list[str]) -> int:
         elif args.mcap or args.csv or args.foxglove:
             raise ValueError(f"{rrd}: an .rrd does not keep the raw bus: --mcap, --csv and --foxglove need the "
                              f"run's .mcap archive")
-        for out in (args.rrd, args.mcap, args.foxglove):
+        for option, out in (("--rrd", args.rrd), ("--mcap", args.mcap), ("--foxglove", args.foxglove)):
             if out is not None and out.resolve() in {p.resolve() for p in (mcap, rrd) if p is not None}:
                 raise ValueError(f"{out}: is the source itself; write elsewhere")
+            if out is not None:
+                output_file(out, option)
+        if args.csv is not None:
+            output_dir(args.csv, "--csv")
     except ValueError as e:
         print(f"twotank export: {e}", file=sys.stderr)
         return 2
@@ -144,7 +151,7 @@ def cli(argv: list[str]) -> int:
         if args.foxglove:
             r = to_foxglove(mcap, args.foxglove, compression=args.compression)
             print(f"{args.foxglove}: {r['messages']} JSON messages for Foxglove, {r['bad']} undecodable")
-    except ValueError as e:  # not an MCAP archive, an unreadable .rrd
+    except (ValueError, OSError) as e:  # not an MCAP archive, an unreadable .rrd; the disk full
         print(f"twotank export: {e}", file=sys.stderr)
         return 2
     return 0
