@@ -34,7 +34,9 @@ class Tanks:
     The experiment clock starts at ``start(now)`` (the first valid pump command). Until then the
     tanks are held at the scenario's initial levels: the host's startup time must not drain them
     (the sim plant starts at those levels at sample 0 however long its peers take to come up).
-    Below ``dead_zone_v`` the pump moves no water.
+    Below ``dead_zone_v`` (or the plant's own ``pump_dead_zone_v``, the larger) the pump moves
+    no water: the plant kernel's dead zone (:func:`agents.kernels.plant.model.pump_voltage`), so
+    the emulated rig and a simulated plant with the same dead zone agree.
 
     Disturbances: those of the scenario that an output in ``driven`` applies (the rig file's
     outputs, on a board that drives them) come only from the board's outputs — valve closed: no
@@ -49,10 +51,12 @@ class Tanks:
         self.events = manual(scenario.disturbances, driven)  #: the scenario's disturbances played by hand
         self.inflow2_cm3_s = pour_rate_cm3_s(scenario.disturbances) if inflow2_cm3_s is None else inflow2_cm3_s
         self.h_max_cm = plant.h_max_cm
+        if dead_zone_v > plant.pump_dead_zone_v:
+            plant = msgspec.structs.replace(plant, pump_dead_zone_v=dead_zone_v)
         self.k = coefficients(plant)
         self.h_step_s = scenario.ts_s / scenario.substeps  # the integration step the sim plant uses
         self.h1, self.h2 = scenario.initial.h1_cm, scenario.initial.h2_cm
-        self.dead_zone_v = dead_zone_v
+        self.dead_zone_v = plant.pump_dead_zone_v
         self.t_plant = now
         self.t_exp0: float | None = None  #: the caller's time of the experiment's start
 
@@ -84,12 +88,11 @@ class Tanks:
         if self.t_exp0 is None:
             self.t_plant = now
             return
-        u = 0.0 if u_v < self.dead_zone_v else u_v
         q, outlet = disturbance(self.t_plant - self.t_exp0, self.events)
         if outputs & OUTLET1_VALVE:
             outlet = 0.0
         if outputs & INFLOW2:
             q += self.inflow2_cm3_s
         n = max(1, math.ceil(dt / self.h_step_s - 1e-9))
-        self.h1, self.h2 = step(self.h1, self.h2, u, q, outlet, self.k, dt, n)
+        self.h1, self.h2 = step(self.h1, self.h2, u_v, q, outlet, self.k, dt, n)
         self.t_plant = now

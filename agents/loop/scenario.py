@@ -109,14 +109,21 @@ class Initial(msgspec.Struct, **_Cfg):
 
 class Sensors(msgspec.Struct, **_Cfg):
     """The level sensors of a simulated plant (:mod:`agents.kernels.plant.sensors`): what ``levels``
-    carries is the true level plus seeded Gaussian noise of ``noise_std_cm`` (cm, standard
-    deviation), rounded to ``quantum_cm`` (cm; 0: no quantisation), the same for both tanks.
-    ``seed`` seeds the noise (the same seed gives the same readings, in process or distributed).
-    The defaults (0, 0) are ideal sensors: the readings are the true levels."""
+    carries is gain·(true level) + offset plus seeded Gaussian noise of ``noise_std_cm`` (cm,
+    standard deviation), rounded to ``quantum_cm`` (cm; 0: no quantisation), the noise and quantum
+    the same for both tanks. ``gain1`` / ``gain2`` (reading per cm of level) and ``offset1_cm`` /
+    ``offset2_cm`` (cm) are each sensor's calibration error (what ``twotank calibrate`` would find;
+    the identification can fit the offsets). ``seed`` seeds the noise (the same seed gives the same
+    readings, in process or distributed). The defaults are ideal sensors: the readings are the true
+    levels, bit for bit."""
 
     noise_std_cm: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.0
     quantum_cm: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.0
     seed: Annotated[int, Meta(ge=0, le=2**63 - 1)] = 0
+    offset1_cm: Annotated[float, Meta(ge=-10.0, le=10.0)] = 0.0
+    offset2_cm: Annotated[float, Meta(ge=-10.0, le=10.0)] = 0.0
+    gain1: Annotated[float, Meta(gt=0.5, lt=2.0)] = 1.0
+    gain2: Annotated[float, Meta(gt=0.5, lt=2.0)] = 1.0
 
 
 def _controllers_struct():

@@ -1,10 +1,11 @@
 """The coupled two-tank model (paper, section 2, eq. 6), integrated between samples.
 
     dh1/dt = -(s1/S1)·√(2g·h1) + (s2/S1)·√(2g·h2)
-    dh2/dt = -(s2/S2)·√(2g·h2) + (Kp·u + q_d)/S2
+    dh2/dt = -(s2/S2)·√(2g·h2) + (Kp·u_p + q_d)/S2,   u_p = 0 if u < u_dz else u
 
 Levels in cm, time in s, pump voltage u in V, inflow q_d in cm³/s. S_i = π·D_i²/4 are the tank
-cross-sections, s_i = π·d_i²/4 the outlet orifices. A level never goes below 0 (an empty tank
+cross-sections, s_i = π·d_i²/4 the outlet orifices, u_dz = ``pump_dead_zone_v`` the pump's dead
+zone (below it the pump moves no water; 0 by default: u_p = u, bit for bit). A level never goes below 0 (an empty tank
 does not drain) and never above the brim ``h_max_cm`` (the tank spills; reported as overflow).
 
 Pure kernel: numpy only, no I/O. Every function takes plain floats (fast single-run path) or numpy
@@ -28,7 +29,8 @@ class PlantParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     ``orifice_area_scale`` multiplies both outlet areas (1 for Table 1, 3.443 for the
     ``paper-fit`` preset). ``s1_scale``, ``s2_scale`` and ``Kp_scale`` are further factors on the
     tank-1 outlet area, tank-2 outlet area and pump constant: how a scenario makes the real plant
-    differ from the controller's model.
+    differ from the controller's model. ``pump_dead_zone_v``: below this voltage the pump moves no
+    water (V; a real pump's motor does not turn below a threshold; 0: none).
     """
 
     D1_cm: float = 15.0 * math.sqrt(2.0)
@@ -42,6 +44,7 @@ class PlantParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     s2_scale: float = 1.0
     Kp_scale: float = 1.0
     h_max_cm: float = 30.0
+    pump_dead_zone_v: float = 0.0
 
     def __post_init__(self):
         for name in ("D1_cm", "D2_cm", "d1_cm", "d2_cm", "Kp_cm3_s_V", "g_cm_s2",
@@ -53,6 +56,9 @@ class PlantParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"plant parameter {name} must be a finite number >= 0, got {v!r}")
+        v = self.pump_dead_zone_v
+        if not (math.isfinite(v) and 0.0 <= v <= 12.0):
+            raise ValueError(f"plant parameter pump_dead_zone_v must be a finite voltage in 0..12 V, got {v!r}")
 
 
 #: Named parameter sets. ``table1`` is Table 1 as printed. ``paper-fit`` scales both orifice areas
@@ -81,6 +87,7 @@ class Coeffs(NamedTuple):
     c1 = Kp/S2          [cm/(s·V)] pump gain: dh2 ∋ +c1·u
     inv_S2 = 1/S2       [1/cm²]    inflow q_d (cm³/s) → dh2 (cm/s)
     h_max               [cm]       brim of both tanks
+    u_dz                [V]        pump dead zone: below it the pump moves no water (0: none)
     """
 
     c2: float
@@ -89,6 +96,7 @@ class Coeffs(NamedTuple):
     c1: float
     inv_S2: float
     h_max: float
+    u_dz: float = 0.0
 
 
 def coefficients(p: PlantParams) -> Coeffs:
@@ -105,6 +113,7 @@ def coefficients(p: PlantParams) -> Coeffs:
         c1=p.Kp_cm3_s_V * p.Kp_scale / S2,
         inv_S2=1.0 / S2,
         h_max=p.h_max_cm,
+        u_dz=p.pump_dead_zone_v,
     )
 
 
@@ -115,6 +124,7 @@ def derivatives(t, x, u, k: Coeffs):
     """
     h1, h2 = x
     u_v, q_d, outlet1 = u
+    u_v = pump_voltage(u_v, k.u_dz)
     r1 = sqrt_floor(h1)
     r2 = sqrt_floor(h2)
     return (-k.c2 * outlet1 * r1 + k.a * r2, -k.c * r2 + k.c1 * u_v + k.inv_S2 * q_d)
@@ -124,6 +134,23 @@ def derivatives(t, x, u, k: Coeffs):
 #: single RK4 step across a tank running dry loses accuracy (1.1e-6 cm measured at Ts = 0.1 s).
 REFINE_BELOW_CM = 1.0
 REFINE_FACTOR = 16
+
+
+def pump_voltage(u_v, u_dz):
+    """The voltage that moves water (V): 0 where ``u_v`` is below the dead zone ``u_dz`` (V), else
+    ``u_v`` itself (floats or arrays; with no dead zone, ``u_v`` unchanged, the same object)."""
+    if type(u_dz) not in _SCALARS:
+        if np.ndim(u_dz) == 0:
+            u_dz = float(u_dz)
+        elif not np.any(u_dz > 0.0):
+            return u_v
+        else:
+            return np.where(np.asarray(u_v) < u_dz, 0.0, u_v)
+    if u_dz <= 0.0:
+        return u_v
+    if type(u_v) in _SCALARS:
+        return 0.0 if u_v < u_dz else u_v
+    return np.where(np.asarray(u_v) < u_dz, 0.0, u_v)
 
 
 def _rk4(h1, h2, u_v, q_d, outlet1, k: Coeffs, dt: float, substeps: int):
@@ -157,10 +184,12 @@ def step(h1, h2, u_v, q_d, outlet1, k: Coeffs, dt: float, substeps: int = 1):
 
     Fixed-step RK4 with ``substeps`` steps (×REFINE_FACTOR where a tank is below
     REFINE_BELOW_CM, elementwise for arrays); after each, levels are kept within [0, h_max].
-    u_v: pump voltage (V) as applied (the caller clamps it); q_d: inflow into tank 2 (cm³/s);
+    u_v: pump voltage (V) as applied (the caller clamps it; below ``k.u_dz`` the pump moves no
+    water, :func:`pump_voltage`); q_d: inflow into tank 2 (cm³/s);
     outlet1: factor on tank 1's outlet (1 nominal, 0 closed). Any argument may be a per-variant
     array (k's fields too); an element's result does not depend on the other elements.
     """
+    u_v = pump_voltage(u_v, k.u_dz)
     if type(h1) in _SCALARS and type(h2) in _SCALARS:
         if h1 < REFINE_BELOW_CM or h2 < REFINE_BELOW_CM:
             substeps *= REFINE_FACTOR

@@ -1,10 +1,13 @@
-"""Level sensors in simulation: seeded Gaussian noise and quantisation on what the plant side reports.
+"""Level sensors in simulation: a calibration error, seeded Gaussian noise and quantisation on what
+the plant side reports.
 
-    m_k = q · round((h_k + σ·z_k) / q)      (q > 0; without quantisation m_k = h_k + σ·z_k)
+    m_k = q · round((g·h_k + o + σ·z_k) / q)      (q > 0; without quantisation m_k = g·h_k + o + σ·z_k)
 
-h_k is the true level of a tank at sample k (cm), σ = ``noise_std_cm`` (cm), q = ``quantum_cm``
-(cm, the resolution of the reading: a 10-bit ADC over ~47 cm of tank 1 is ≈ 0.046 cm) and z_k a
-standard normal draw. The draws come from one seeded numpy ``Generator(PCG64(seed))`` as
+h_k is the true level of a tank at sample k (cm), g its sensor's gain (``gain1`` / ``gain2``, 1:
+calibrated), o its offset (``offset1_cm`` / ``offset2_cm``, cm; 0: calibrated), σ =
+``noise_std_cm`` (cm), q = ``quantum_cm`` (cm, the resolution of the reading: a 10-bit ADC over
+~47 cm of tank 1 is ≈ 0.046 cm, :data:`ADC10_QUANTUM_CM`) and z_k a standard normal draw. With
+g = 1 and o = 0 the reading is h_k + σ·z_k, bit for bit (the gain and offset are not applied). The draws come from one seeded numpy ``Generator(PCG64(seed))`` as
 ``standard_normal((n, 2))``, row k = (z_k for tank 1, z_k for tank 2), in sample order from k = 0:
 drawn all at once (:func:`noise_table`, the in-process simulation) or block after block
 (:class:`NoiseStream`, the distributed sim plant) the rows are the same numbers, so a distributed
@@ -17,15 +20,34 @@ and what the trace records. Pure kernel: numpy only.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 #: Rows drawn at a time by :class:`NoiseStream`.
 BLOCK = 4096
 
+#: One step of a 10-bit ADC on a 5 V reference over tank 1's calibration (9.3458 cm/V, the
+#: paper's sensor): 5 V / 1023 · 9.3458 cm/V ≈ 0.0457 cm; its quantisation noise is q/√12 ≈ 0.013 cm.
+ADC10_QUANTUM_CM = 5.0 / 1023.0 * 9.3458
+
+
+def calibrated(spec) -> bool:
+    """True when the sensors of a ``[sensors]`` table read the level itself (gain 1, offset 0)."""
+    return (getattr(spec, "gain1", 1.0) == 1.0 and getattr(spec, "gain2", 1.0) == 1.0
+            and getattr(spec, "offset1_cm", 0.0) == 0.0 and getattr(spec, "offset2_cm", 0.0) == 0.0)
+
 
 def active(spec) -> bool:
-    """True when a ``[sensors]`` table changes the readings (noise or quantisation)."""
-    return spec is not None and (spec.noise_std_cm > 0.0 or spec.quantum_cm > 0.0)
+    """True when a ``[sensors]`` table changes the readings (noise, quantisation, a gain or an offset)."""
+    return spec is not None and (spec.noise_std_cm > 0.0 or spec.quantum_cm > 0.0 or not calibrated(spec))
+
+
+def calibration(spec) -> tuple[tuple[float, float], tuple[float, float]]:
+    """((gain1, offset1_cm), (gain2, offset2_cm)) of a ``[sensors]`` table: what :func:`measure`
+    takes per tank."""
+    return ((float(getattr(spec, "gain1", 1.0)), float(getattr(spec, "offset1_cm", 0.0))),
+            (float(getattr(spec, "gain2", 1.0)), float(getattr(spec, "offset2_cm", 0.0))))
 
 
 def noise_table(spec, n: int) -> np.ndarray:
@@ -55,11 +77,43 @@ class NoiseStream:
         return self.block[k - self.k0]
 
 
-def measure(h, e, q: float):
-    """The reading of a level ``h`` (cm, float or array) with noise ``e`` (cm) and quantum ``q`` (cm, 0: none).
+class Readout(NamedTuple):
+    """What turns true levels into readings besides the noise (:func:`readout` of a ``[sensors]``
+    table): quantum q (cm, 0: none), per tank gain g and offset o (cm)."""
+
+    q: float = 0.0
+    g1: float = 1.0
+    o1: float = 0.0
+    g2: float = 1.0
+    o2: float = 0.0
+
+
+def readout(spec) -> Readout:
+    """The :class:`Readout` of a ``[sensors]`` table (ideal sensors for None)."""
+    if spec is None:
+        return Readout()
+    (g1, o1), (g2, o2) = calibration(spec)
+    return Readout(float(spec.quantum_cm), g1, o1, g2, o2)
+
+
+def read(ro: Readout, h1, h2, e1, e2):
+    """The readings (m1, m2) in cm of the true levels ``h1``, ``h2`` (cm) with noise ``e1``, ``e2``
+    (cm): :func:`measure` of each tank with its gain and offset. Every producer of readings (the
+    float run, the batch engine, the sim plant) calls this, so they agree bit for bit."""
+    return measure(h1, e1, ro.q, ro.g1, ro.o1), measure(h2, e2, ro.q, ro.g2, ro.o2)
+
+
+def measure(h, e, q: float, gain=1.0, offset=0.0):
+    """The reading of a level ``h`` (cm, float or array) with noise ``e`` (cm), quantum ``q`` (cm,
+    0: none), sensor ``gain`` (reading per cm of level) and ``offset`` (cm): q·round((gain·h +
+    offset + e)/q); gain 1 and offset 0 are not applied (h + e, bit for bit).
 
     Floats and arrays give the same bits (Python's round and numpy's round both round half to even,
     and an integer times q is the same product either way)."""
+    if gain != 1.0:
+        h = gain * h
+    if offset != 0.0:
+        h = h + offset
     m = h + e
     if q > 0.0:
         if isinstance(m, np.ndarray):
@@ -68,4 +122,4 @@ def measure(h, e, q: float):
     return m
 
 
-__all__ = ["BLOCK", "NoiseStream", "active", "measure", "noise_table"]
+__all__ = ["ADC10_QUANTUM_CM", "BLOCK", "NoiseStream", "Readout", "active", "calibrated", "calibration", "measure", "noise_table", "read", "readout"]
