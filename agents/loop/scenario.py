@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import msgspec
+import numpy as np
 from msgspec import Meta
 
 from agents.kernels.laws import LAWS
@@ -42,9 +43,67 @@ def _spec_fields():
 PlantSpec = msgspec.defstruct("PlantSpec", _spec_fields(), module=__name__, **_Cfg)
 
 
+class Sensors(msgspec.Struct, **_Cfg):
+    """The level sensors of a simulated plant (:mod:`agents.kernels.plant.sensors`): what ``levels``
+    carries is gain·(true level) + offset plus seeded Gaussian noise of ``noise_std_cm`` (cm,
+    standard deviation), rounded to ``quantum_cm`` (cm; 0: no quantisation), the noise and quantum
+    the same for both tanks. ``gain1`` / ``gain2`` (reading per cm of level) and ``offset1_cm`` /
+    ``offset2_cm`` (cm) are each sensor's calibration error (what ``twotank calibrate`` would find;
+    the identification can fit the offsets). ``seed`` seeds the noise (the same seed gives the same
+    readings, in process or distributed). The defaults are ideal sensors: the readings are the true
+    levels, bit for bit."""
+
+    noise_std_cm: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.0
+    quantum_cm: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.0
+    seed: Annotated[int, Meta(ge=0, le=2**63 - 1)] = 0
+    offset1_cm: Annotated[float, Meta(ge=-10.0, le=10.0)] = 0.0
+    offset2_cm: Annotated[float, Meta(ge=-10.0, le=10.0)] = 0.0
+    gain1: Annotated[float, Meta(gt=0.5, lt=2.0)] = 1.0
+    gain2: Annotated[float, Meta(gt=0.5, lt=2.0)] = 1.0
+
+
+#: The quantities a model file's ``[uncertainty]`` may name (what ``twotank identify`` fits), with
+#: their units in the names: pump constant cm³/(s·V), outlet areas cm², pump dead zone V, sensor
+#: offsets cm.
+UNCERTAIN = ("Kp_cm3_s_V", "s1_cm2", "s2_cm2", "pump_dead_zone_v", "offset1_cm", "offset2_cm")
+
+
+class Uncertainty(msgspec.Struct, **_Cfg):
+    """What a model file's plant is not sure of: the fitted ``quantities`` (names of
+    :data:`UNCERTAIN`), their estimates ``mean`` (each in its unit) and ``covariance`` (the
+    products of their units; symmetric, positive semi-definite), as ``twotank identify`` writes
+    them. The plants a tuning run, a sweep, a prediction or the safety gate sample are drawn from
+    N(mean, covariance) (:func:`agents.loop.plants.plants_from_model`). ``ci95``: the 95 %
+    half-widths (1.96·σ), informational."""
+
+    quantities: list[str]
+    mean: list[float]
+    covariance: list[list[float]]
+    ci95: list[float] = []
+
+    def __post_init__(self):
+        n = len(self.quantities)
+        bad = [q for q in self.quantities if q not in UNCERTAIN]
+        if bad:
+            raise ValueError(f"uncertainty.quantities: unknown {', '.join(map(repr, bad))}; known: {', '.join(UNCERTAIN)}")
+        if len(set(self.quantities)) != n or n == 0:
+            raise ValueError(f"uncertainty.quantities: each quantity once, at least one (got {self.quantities})")
+        if len(self.mean) != n or len(self.covariance) != n or any(len(r) != n for r in self.covariance):
+            raise ValueError(f"uncertainty: mean must have {n} values and covariance be {n}×{n} (one per quantity)")
+        c = np.array(self.covariance, dtype=float)
+        if not (np.all(np.isfinite(c)) and np.all(np.isfinite(self.mean))):
+            raise ValueError("uncertainty: mean and covariance must be finite numbers")
+        if not np.allclose(c, c.T, rtol=1e-6, atol=1e-300):
+            raise ValueError("uncertainty.covariance must be symmetric")
+        w = np.linalg.eigvalsh(c) if n else np.zeros(0)
+        if w.size and w.min() < -1e-9 * max(w.max(), 1e-300):
+            raise ValueError(f"uncertainty.covariance must be positive semi-definite (an eigenvalue is {w.min():.3g})")
+
+
 def _model_file_fields():
     fields = [("preset", str | None, None), ("description", str, ""),
-              ("identification", dict[str, Any], {})]
+              ("identification", dict[str, Any], {}), ("uncertainty", Uncertainty | None, None),
+              ("sensors", Sensors | None, None)]
     for name in PlantParams.__struct_fields__:
         fields.append((name, float | None, None))
     return fields
@@ -54,7 +113,13 @@ def _model_file_fields():
 #: ``model.file``, ``--set model.file=...``, ``[[rigs]] model = ...`` in a deploy file). Its base
 #: is ``preset`` (default paper-fit) and every PlantParams field it gives replaces the preset's;
 #: ``description`` and the ``[identification]`` table (what ``twotank identify`` found: recordings,
-#: intervals, residuals) are informational. Unknown fields are an error naming the file and field.
+#: intervals, residuals) are informational. What the plant is not sure of is ``[uncertainty]``
+#: (:class:`Uncertainty`: the fitted quantities' mean and covariance) and ``[sensors]`` (the
+#: scenario's :class:`Sensors` fields: the noise std and quantum the fit saw, the sensor offsets it
+#: fitted): the one uncertainty format, read by ``twotank tune --uncertainty``, ``twotank sweep``,
+#: ``twotank predict`` and the safety gate (:func:`agents.loop.plants.plants_from_model`); a plant
+#: that uses the file (``plant.file``, ``model.file``) takes only its PlantParams fields. Unknown
+#: fields are an error naming the file and field.
 ModelFile = msgspec.defstruct("ModelFile", _model_file_fields(), module=__name__, **_Cfg)
 
 _model_cache: dict[tuple[str, int, int], PlantParams] = {}
@@ -85,6 +150,13 @@ def load_model_file(path: str | Path) -> PlantParams:
     return params
 
 
+def read_model_file(path: str | Path):
+    """The whole :data:`ModelFile` of ``path`` (its plant fields, ``[uncertainty]``, ``[sensors]``,
+    ``[identification]``), validated; ConfigError naming the file and the field."""
+    load_model_file(path)  # the plant's own checks, with their messages
+    return load(Path(path), ModelFile)
+
+
 def resolve_plant(spec) -> PlantParams:
     """The PlantParams of a PlantSpec: its base (the preset, or the model file) with the given
     fields replaced (validated)."""
@@ -105,25 +177,6 @@ class Initial(msgspec.Struct, **_Cfg):
     h2_cm: Annotated[float, Meta(ge=0.0, le=30.0)] = 4.0
 
 
-
-
-class Sensors(msgspec.Struct, **_Cfg):
-    """The level sensors of a simulated plant (:mod:`agents.kernels.plant.sensors`): what ``levels``
-    carries is gain·(true level) + offset plus seeded Gaussian noise of ``noise_std_cm`` (cm,
-    standard deviation), rounded to ``quantum_cm`` (cm; 0: no quantisation), the noise and quantum
-    the same for both tanks. ``gain1`` / ``gain2`` (reading per cm of level) and ``offset1_cm`` /
-    ``offset2_cm`` (cm) are each sensor's calibration error (what ``twotank calibrate`` would find;
-    the identification can fit the offsets). ``seed`` seeds the noise (the same seed gives the same
-    readings, in process or distributed). The defaults are ideal sensors: the readings are the true
-    levels, bit for bit."""
-
-    noise_std_cm: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.0
-    quantum_cm: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.0
-    seed: Annotated[int, Meta(ge=0, le=2**63 - 1)] = 0
-    offset1_cm: Annotated[float, Meta(ge=-10.0, le=10.0)] = 0.0
-    offset2_cm: Annotated[float, Meta(ge=-10.0, le=10.0)] = 0.0
-    gain1: Annotated[float, Meta(gt=0.5, lt=2.0)] = 1.0
-    gain2: Annotated[float, Meta(gt=0.5, lt=2.0)] = 1.0
 
 
 def _controllers_struct():
@@ -264,4 +317,4 @@ def load_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ..
 
 __all__ = ["ConfigError", "Controllers", "DisturbanceEvent", "Inflow", "Initial", "ModelFile", "Outlet", "PlantSpec",
            "ReferenceProfile", "Scenario", "Sensors", "absolute_file_overrides", "base_plant", "decode", "find",
-           "load_model_file", "load_scenario", "resolve_plant"]
+           "UNCERTAIN", "Uncertainty", "load_model_file", "load_scenario", "read_model_file", "resolve_plant"]
