@@ -9,16 +9,16 @@ ntsmc's fractional powers differ by an ulp between numpy and libm, see :mod:`age
 
 What a variant may differ in (``cols``, each optional, arrays of B values): ``plant`` / ``model``
 (PlantParams fields of the true plant / of the controller's model), ``gains`` (fields of the law's
-gains), ``initial`` (``h1_cm``, ``h2_cm``), ``sensors`` (``noise_std_cm``, ``quantum_cm``),
-``delay`` (``samples``: the controller sees the readings d samples late) and ``disturbances``
-((event index, ``q_cm3_s`` | ``scale``): amplitudes).
+gains), ``initial`` (``h1_cm``, ``h2_cm``), ``sensors`` (``noise_std_cm``, ``quantum_cm``,
+``offset1_cm``, ``offset2_cm``, ``gain1``, ``gain2``), ``delay`` (``samples``: the controller
+sees the readings d samples late) and ``disturbances`` ((event index, ``q_cm3_s`` | ``scale``): amplitudes).
 
 Step order (simulate's; what only a batch varies marked +; the law → safety → plant lines are
 :func:`agents.loop.step.step`, with :class:`agents.kernels.plant.safety.SafetyBatch` under the
 plant side's ``[safety]`` limits)::
 
     for k in 0 .. N-1:
-        y_k   = h_k + σ·n_k, then q·round(y_k/q) if q > 0     (the readings: h1_cm, h2_cm)
+        y_k   = g·h_k + o + σ·n_k, then q·round(y_k/q) if q > 0   (the readings: h1_cm, h2_cm)
         y'_k  = y_{max(k-d, 0)}                               + the controller sees d samples late
         u_k   = law.step((t_k, y'_k), ref_k, state, P)        (u_cmd_v)
         u_app = 0 if u_k is not finite or the interlock is on, else clip(u_k, u_min, u_max)   (u_applied_v)
@@ -93,12 +93,17 @@ class _Sensors:
             self.noisy = self.active = sensor_kernel.active(sens)
             if self.active:  # rows 0..N of the scenario's table (a long run: N+1 rows of 2 floats)
                 E = sensor_kernel.noise_table(sens, scenario.n_samples + 1)
-                self.table = (E[:, 0].tolist(), E[:, 1].tolist(), float(sens.quantum_cm))
+                self.table = (E[:, 0].tolist(), E[:, 1].tolist(), sensor_kernel.readout(sens))
             return
-        per = lambda f: np.broadcast_to(np.asarray(cs.get(f, getattr(sens, f, 0.0)), dtype=np.float64), (b,))  # noqa: E731
+        default = {"gain1": 1.0, "gain2": 1.0}
+        per = lambda f: np.broadcast_to(np.asarray(cs.get(f, getattr(sens, f, default.get(f, 0.0))),  # noqa: E731
+                                                   dtype=np.float64), (b,))
         self.sigma, self.quant = per("noise_std_cm"), per("quantum_cm")
+        self.cal = tuple(per(f) for f in ("gain1", "offset1_cm", "gain2", "offset2_cm"))
+        self.calibrated = bool((self.cal[0] == 1.0).all() and (self.cal[1] == 0.0).all()
+                               and (self.cal[2] == 1.0).all() and (self.cal[3] == 0.0).all())
         self.noisy, self.quantised = bool((self.sigma > 0).any()), bool((self.quant > 0).any())
-        self.active = self.noisy or self.quantised
+        self.active = self.noisy or self.quantised or not self.calibrated
         ids = np.arange(b) if variant_ids is None else variant_ids
         self.rngs = [noise_rng(seed, v) for v in ids] if self.noisy else None
         self.qsafe = np.where(self.quant > 0, self.quant, 1.0)
@@ -114,9 +119,12 @@ class _Sensors:
     def read(self, k: int, j: int, h1, h2):
         """The readings (cm) of sample ``k`` (sample ``j`` of the chunk) from the true levels (cm)."""
         if self.table is not None:
-            E1, E2, q = self.table
-            return sensor_kernel.measure(h1, E1[k], q), sensor_kernel.measure(h2, E2[k], q)
+            E1, E2, ro = self.table
+            return sensor_kernel.read(ro, h1, h2, E1[k], E2[k])
         y1, y2 = h1, h2
+        if not self.calibrated:  # gain·h + offset (as sensors.measure, elementwise)
+            g1, o1, g2, o2 = self.cal
+            y1, y2 = g1 * y1 + o1, g2 * y2 + o2
         if self.noisy:
             y1 = y1 + self.NZ[0, j]
             y2 = y2 + self.NZ[1, j]

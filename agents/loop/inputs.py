@@ -114,14 +114,15 @@ def law_spec(law_cfg):
 
 
 def readings(scenario, n: int):
-    """(noisy, E1, E2, quantum_cm, measure): whether ``[sensors]`` adds noise, and then the seeded
-    noise of h1 and h2 for samples 0..n (cm, lists) and the measuring function
-    (agents.kernels.plant.sensors); the same rows for the float run and for every variant of a
-    batch that reads the scenario's sensors (common random numbers)."""
+    """(noisy, E1, E2, readout, read): whether ``[sensors]`` changes the readings, and then the
+    seeded noise of h1 and h2 for samples 0..n (cm, lists), the sensors' quantum, gains and offsets
+    (:class:`agents.kernels.plant.sensors.Readout`) and the reading function
+    (``read(readout, h1, h2, e1, e2)``, agents.kernels.plant.sensors); the same rows for the float
+    run and for every variant of a batch that reads the scenario's sensors (common random numbers)."""
     if not sensors.active(scenario.sensors):
-        return False, None, None, 0.0, None
+        return False, None, None, None, None
     E = sensors.noise_table(scenario.sensors, n + 1)
-    return True, E[:, 0].tolist(), E[:, 1].tolist(), float(scenario.sensors.quantum_cm), sensors.measure
+    return True, E[:, 0].tolist(), E[:, 1].tolist(), sensors.readout(scenario.sensors), sensors.read
 
 
 __all__ = ["LevelsSample", "ReferenceSample", "Schedule", "disturbance_arrays", "law_spec", "readings",

@@ -116,9 +116,9 @@ def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True, safety: Safet
 
     h1, h2 = float(scenario.initial.h1_cm), float(scenario.initial.h2_cm)
     # the readings (what the plant side publishes, the law sees and the trace keeps): the true
-    # levels, or with [sensors] the true levels + seeded noise, quantised (agents.kernels.plant.sensors)
-    noisy, E1, E2, qc, measure = readings(scenario, n)
-    m1, m2 = (measure(h1, E1[0], qc), measure(h2, E2[0], qc)) if noisy else (h1, h2)
+    # levels, or with [sensors] gain·level + offset + seeded noise, quantised (agents.kernels.plant.sensors)
+    noisy, E1, E2, ro, read = readings(scenario, n)
+    m1, m2 = read(ro, h1, h2, E1[0], E2[0]) if noisy else (h1, h2)
     smp, ref = LevelsSample(0.0, 0, m1, m2), ReferenceSample()
     T, R, RD, RDD, Q, O = sch.lists()
     H1, H2 = [m1] * (n + 1), [m2] * (n + 1)
@@ -146,7 +146,7 @@ def simulate(scenario: Scenario, law_cfg, *, metrics: bool = True, safety: Safet
         U[k], state, I[k], h1, h2, UA[k] = one_step(law_step, P, state, smp, ref, guard, h1, h2, Q[k], O[k],
                                                     k_true, ts, sub)
         if noisy:
-            m1, m2 = measure(h1, E1[k + 1], qc), measure(h2, E2[k + 1], qc)
+            m1, m2 = read(ro, h1, h2, E1[k + 1], E2[k + 1])
             HT1[k + 1] = h1
             HT2[k + 1] = h2
         else:

@@ -94,7 +94,7 @@ class PlantLoop:
         # the readings published (and seen by the safety kernel, as on a rig): the true levels, or
         # with the scenario's [sensors] + seeded noise, quantised, row k at sample k (as simulate does)
         self.noise = sensors.NoiseStream(scen.sensors) if sensors.active(scen.sensors) else None
-        self.quantum = float(scen.sensors.quantum_cm)
+        self.readout = sensors.readout(scen.sensors)  # quantum, gains, offsets
         self.m1, self.m2 = self.h1, self.h2
         self.safety = Safety(rules_of(agent.deploy.safety, self.ts))
         ctrl = agent.loaded.find_kind(agent.rig, "controller")
@@ -170,8 +170,7 @@ class PlantLoop:
         """Publish sample ``seq``: the readings of the true levels (set self.m1, self.m2)."""
         if self.noise is not None:
             e1, e2 = self.noise.row(seq)
-            self.m1 = sensors.measure(self.h1, e1, self.quantum)
-            self.m2 = sensors.measure(self.h2, e2, self.quantum)
+            self.m1, self.m2 = sensors.read(self.readout, self.h1, self.h2, e1, e2)
         else:
             self.m1, self.m2 = self.h1, self.h2
         self.lv_pub.put(encode(Levels(t=t, seq=seq, h1=self.m1, h2=self.m2, u_applied=u_applied,

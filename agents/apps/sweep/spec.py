@@ -18,9 +18,9 @@ A spec::
 
 Keys a sweep varies per variant inside one numpy batch: ``plant.<PlantParams field>``,
 ``model.<field>``, ``controllers.<law>.<gain>``, ``initial.h1_cm`` / ``h2_cm``,
-``sensors.noise_std_cm`` / ``sensors.quantum_cm`` (cm), ``disturbances.<i>.q_cm3_s`` /
-``.scale``, and ``delay_samples`` (the controller sees the levels that many samples late;
-values rounded to integers). Any other scenario key (``ts_s``, ``duration_s``,
+``sensors.noise_std_cm`` / ``quantum_cm`` / ``offset1_cm`` / ``offset2_cm`` (cm) / ``gain1`` /
+``gain2``, ``disturbances.<i>.q_cm3_s`` / ``.scale``, and ``delay_samples`` (the controller sees
+the levels that many samples late; values rounded to integers). Any other scenario key (``ts_s``, ``duration_s``,
 ``disturbances.<i>.t_start_s`` …) is applied as a scenario override, and the variants that share
 its value run as one batch (a continuous distribution on such a key makes one batch per variant:
 give it a list or a grid).
@@ -178,8 +178,8 @@ class SweepSpec(msgspec.Struct, **_Cfg):
 # ---------------------------------------------------------------------------------------------
 # Keys: what each dotted name does in the batch.
 
-#: Sensor keys the batch engine applies per variant (cm).
-SENSOR_KEYS = ("noise_std_cm", "quantum_cm")
+#: Sensor keys the batch engine applies per variant (cm; the gains per cm of level).
+SENSOR_KEYS = ("noise_std_cm", "quantum_cm", "offset1_cm", "offset2_cm", "gain1", "gain2")
 DELAY_KEY = "delay_samples"
 
 
