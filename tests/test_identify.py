@@ -132,7 +132,7 @@ def test_identification_fits_the_voltage_applied_where_the_interlock_cut_the_pum
     model = tmp_path / "model.toml"
     p = twotank("identify", str(tmp_path), "--out", str(model))
     assert p.returncode == 0, p.stdout + p.stderr
-    assert "the pump was stopped" in p.stdout  # the report says the input had stops, and fits them as applied
+    assert "the plant side cut the pump" in p.stdout  # the report names the spans it left out
     got = kernel.physical_of(load_model_file(model))
     for name in ("Kp", "s1", "s2"):
         assert abs(getattr(got, name) / getattr(TRUTH, name) - 1.0) < 0.01, (name, getattr(got, name))

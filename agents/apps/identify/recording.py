@@ -51,6 +51,26 @@ def fit_input(rec: Result) -> np.ndarray:
     return u
 
 
+def cut_spans(rec: Result, u: np.ndarray | None = None) -> list[tuple[int, int]]:
+    """The spans [k0, k1) of input samples in which the plant side cut the pump (its overflow
+    interlock, its watchdog, a rejected command): 0 V applied while the command in force — the
+    last one the controller sent, held — asked for more. ``u``: the applied voltage to use
+    (default :func:`fit_input`). Empty when the recording has no commands (``u_cmd_v`` None)."""
+    if rec.u_cmd_v is None:
+        return []
+    ua = fit_input(rec) if u is None else np.asarray(u, dtype=np.float64)
+    cmd = np.array(rec.u_cmd_v, dtype=np.float64)
+    last = 0.0
+    for k in range(len(cmd)):  # a missing command: the one in force is the last one sent
+        if math.isfinite(cmd[k]):
+            last = cmd[k]
+        else:
+            cmd[k] = last
+    cut = (ua <= 0.0) & (cmd > 0.0)
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], cut.astype(np.int8), [0]))))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
+
+
 def _check(rec: Result) -> Result:
     n = rec.n_samples
     if n < 10:
@@ -122,4 +142,4 @@ def read(paths, rig: str | None = None) -> list[Result]:
     return out
 
 
-__all__ = ["RecordingError", "fit_input", "read", "read_mcap", "read_run_dir"]
+__all__ = ["cut_spans", "RecordingError", "fit_input", "read", "read_mcap", "read_run_dir"]
