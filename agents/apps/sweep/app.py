@@ -33,6 +33,7 @@ import msgspec
 import numpy as np
 
 from agents.core.config import ConfigError
+from agents.loop.plants import PlantSample, plants_from_model
 from agents.loop.scenario import load_scenario
 from agents.kernels.reference import plateaus
 from agents.apps.sweep import spec as S
@@ -64,6 +65,8 @@ class Plan:
     keys: dict[str, S.Key]
     blocks: list[tuple[int, int, np.ndarray]]  # (group index, law index, variant indices)
     duration_s: float
+    #: the spec's model file's plants, one per random draw (None: no ``uncertainty``)
+    plants: PlantSample | None = None
 
     @property
     def n_runs(self) -> int:
@@ -81,7 +84,12 @@ def plan(spec: S.SweepSpec, spec_path: str | Path, *, workers: int = 1, scenario
     file and field of anything wrong: a key, a law, a sampled value out of its range)."""
     spec_path = Path(spec_path)
     ref = S.scenario_ref(spec, spec_path)
-    fixed = [*spec.set, *scenario_overrides]
+    model = S.uncertainty_path(spec, spec_path)
+    fixed = [*([f"model.file={json.dumps(str(model))}"] if model else []), *spec.set, *scenario_overrides]
+    try:
+        plants = plants_from_model(model, spec.variants, spec.seed) if model else None
+    except (ConfigError, ValueError) as e:
+        raise ConfigError(f"{spec_path}: uncertainty: {e}") from None
     base = load_scenario(ref, fixed)
     keys = {k: S.classify(k, base) for k in spec.vary}
     des = S.design(spec)
@@ -122,7 +130,7 @@ def plan(spec: S.SweepSpec, spec_path: str | Path, *, workers: int = 1, scenario
         for lo in range(0, len(idx), per):
             for li in range(len(laws)):
                 blocks.append((gi, li, idx[lo:lo + per]))
-    return Plan(spec, spec_path, des, laws, groups, keys, blocks, float(base.duration_s))
+    return Plan(spec, spec_path, des, laws, groups, keys, blocks, float(base.duration_s), plants)
 
 
 def _check_metric(name: str, scenario, spec_path) -> None:
@@ -138,6 +146,9 @@ def block_payload(p: Plan, gi: int, li: int, idx: np.ndarray) -> tuple:
     label, cfg = p.laws[li]
     law = type(cfg).__struct_config__.tag
     cols: dict[str, dict] = {}
+    if p.plants is not None:  # draw d's plant and sensors from the model file; vary keys on top
+        d = p.design.draw[idx]
+        cols = {g: {f: v[d] for f, v in group.items()} for g, group in p.plants.cols.items()}
     for k, key in p.keys.items():
         v = p.design.values[k][idx]
         if key.group == "scenario":
@@ -240,6 +251,9 @@ def assemble(p: Plan, results: list[Result]) -> dict[str, np.ndarray]:
     cols["law"] = np.array([p.laws[i][0] for i in lawi], dtype=object)
     for k in p.design.keys:
         cols[k] = p.design.values[k][var]
+    if p.plants is not None:  # the drawn quantities of the model file's uncertainty
+        for q, v in p.plants.quantities.items():
+            cols[f"uncertainty.{q}"] = v[p.design.draw[var]]
     cols.update({c: data[c] for c in metric_cols})
     for name, (kind, fld, nan_inf) in DERIVED.items():
         parts = [data[c] for c in metric_cols if c.startswith(kind) and c.endswith("." + fld)]

@@ -10,6 +10,7 @@ A spec::
     variants = 10000                     # random draws (per point of the grid/list design)
     seed = 1
     set = ["duration_s=1000"]            # fixed scenario overrides (--set syntax)
+    uncertainty = "../rig/model.toml"    # optional: every draw's plant from a model file's uncertainty
 
     [vary."plant.Kp_scale"]              # any --set key (CONVENTIONS.md): the same dotted names
     dist = "uniform"                     # uniform | normal | log-uniform | grid | list
@@ -169,6 +170,10 @@ class SweepSpec(msgspec.Struct, **_Cfg):
     rank_stat: Literal["median", "mean", "p95", "worst"] = "p95"
     report: list[str] = msgspec.field(default_factory=lambda: list(DEFAULT_REPORT))
     safety: SafetyLimits = SafetyLimits()
+    #: a model file (relative to the spec) whose plant ± its [uncertainty], read through its
+    #: [sensors], is every draw's plant (:func:`agents.loop.plants.plants_from_model`); it is the
+    #: controller's model too (``model.file``) unless ``set`` says otherwise; ``vary`` keys apply on top
+    uncertainty: str = ""
 
     def __post_init__(self):
         if not self.laws:
@@ -242,6 +247,14 @@ def scenario_ref(spec: SweepSpec, spec_path: str | Path) -> str | Path:
         p = Path(s)
         return p if p.is_absolute() else Path(spec_path).resolve().parent / p
     return s
+
+
+def uncertainty_path(spec: SweepSpec, spec_path: str | Path) -> Path | None:
+    """The spec's model file (``uncertainty``), absolute (relative to the spec's folder), or None."""
+    if not spec.uncertainty:
+        return None
+    p = Path(spec.uncertainty)
+    return p if p.is_absolute() else Path(spec_path).resolve().parent / p
 
 
 def law_configs(spec: SweepSpec, scenario, spec_path: str | Path) -> list[tuple[str, Any]]:

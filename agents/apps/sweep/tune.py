@@ -1,12 +1,14 @@
-"""``twotank tune LAW --scenario S [--uncertainty SPEC] [--budget N] [--out gains.toml]``: gains
-that minimise a robust objective over a sample of plants, with CMA-ES (``cma``, the ``sweep``
-extra), every generation evaluated as one batch of the batch engine (agents.loop.batch: population × plants).
+"""``twotank tune LAW [--scenario S] [--uncertainty SPEC|MODEL.toml] [--budget N] [--out gains.toml]``:
+gains that minimise a robust objective over a sample of plants, with CMA-ES (``cma``, the
+``sweep`` extra; a grid for one gain), every generation evaluated as one batch of the batch engine
+(agents.loop.batch: population × plants). The scenario defaults to ``paper-external``.
 
 Objective (lower is better), the mean over the sample of plants of
 
     J_i = IAE_i + w_tv·TV(u)_i + w_os·max(0, overshoot_max_i − os_free) + w_ovf·(interlock_s_i + time_above_29_i)
 
-IAE in cm·s (tracking error, eq. 47's |h1 − r| integrated), TV(u) in V (the chattering figure),
+IAE in cm·s (tracking error, eq. 47's |h1 − r| integrated), TV(u) in V (the chattering figure,
+of the voltage applied, measured with the plants' sensor noise: what the pump gets on a rig),
 overshoot_max the largest eq. 48 overshoot over the plateaus (%), interlock_s / time_above_29
 in s; the weights and os_free are options (defaults: w_tv = 0.05 cm·s/V, w_os = 20 cm·s per %,
 os_free = 2 %, w_ovf = 1000 cm·s per s).
@@ -20,9 +22,16 @@ Routh–Hurwitz bound at the highest set point of the scenario, ki = f·(α + k1
 linearised loop's stability region (agents/kernels/laws/backstepping.py).
 
 Plants: ``--plants`` draws for tuning and ``--holdout`` others (a different seed) on which the
-defaults and the tuned gains are compared at the end; the draws come from the uncertainty spec's
-``vary`` tables (a sweep spec, random distributions only) or, by default, the pump constant and
-both outlet areas uniform within ±15 % of the model. The result is a gains file
+defaults and the tuned gains are compared at the end (with the same sensors); the draws come from
+a model file (``--uncertainty MODEL.toml``, ``twotank identify``'s: its plant ± its
+``[uncertainty]``, read through its ``[sensors]``, :func:`agents.loop.plants.plants_from_model`;
+the model file is then the controller's model too), the uncertainty spec's ``vary`` tables (a
+sweep spec, random distributions only) or, by default, the pump constant and both outlet areas
+uniform within ±15 % of the model. They read through noisy sensors: the model file's, the
+spec's ``sensors.*`` keys, the scenario's ``[sensors]``, else a 10-bit ADC's (quantum 0.0457 cm,
+noise 0.023 cm: :data:`agents.loop.plants.ADC10_SENSORS`); ``--noise-std`` / ``--quantum``
+replace them. A searched gain that ends within 5 % of a search bound is named in a warning (the
+optimum may lie beyond it). The result is a gains file
 (``law = "…"`` + the law's fields) that a scenario (``[controllers.ibc] file = "…"``), a deploy
 file (``gains = { file = "…" }``) or a sweep spec (``{name = "…", law = "…", file = "…"}``) takes.
 """
@@ -31,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import json
 import math
 import multiprocessing as mp
 import sys
@@ -43,9 +53,11 @@ import msgspec
 import numpy as np
 
 from agents.kernels.laws import get as law_of
-from agents.core.config import ConfigError
+from agents.core.config import ConfigError, read_toml
+from agents.kernels.plant import sensors as sensor_kernel
 from agents.kernels.plant.model import coefficients
-from agents.loop.scenario import load_scenario
+from agents.loop.plants import ADC10_SENSORS, SENSOR_COLUMNS, plants_from_model
+from agents.loop.scenario import load_scenario, read_model_file
 from agents.apps.sweep import spec as S
 from agents.loop.batch import concat, run_block
 
@@ -131,12 +143,26 @@ def space(law: str, base, scenario, *, fix=(), span: float = 10.0) -> Space:
     return Space(law, base, names, np.array(lo), np.array(hi), np.array(x0), alpha)
 
 
-def plant_sample(spec: S.SweepSpec | None, scenario, n: int, seed: int) -> dict[str, dict[str, np.ndarray]]:
-    """``n`` plants as sweep-kernel columns: the uncertainty spec's random vary keys (plant,
-    model, sensors, initial, disturbances, delay), or Kp, s1, s2 uniform ±15 % by default."""
+#: The tuning plants without an uncertainty spec or model file: pump constant and both outlet areas
+#: uniform within ±15 % of the model.
+DEFAULT_VARY = {f"plant.{f}": S.Uniform(0.85, 1.15) for f in ("Kp_scale", "s1_scale", "s2_scale")}
+
+
+def sensors_of(scenario, noise_std_cm: float | None = None, quantum_cm: float | None = None):
+    """The sensors the tuning plants read through when the uncertainty gives none: the scenario's
+    ``[sensors]`` when it has noise or quantisation, else :data:`agents.loop.plants.ADC10_SENSORS`
+    (a 10-bit ADC); ``noise_std_cm`` / ``quantum_cm`` replace either (cm)."""
+    sens = scenario.sensors if sensor_kernel.active(scenario.sensors) else ADC10_SENSORS
+    over = {k: v for k, v in (("noise_std_cm", noise_std_cm), ("quantum_cm", quantum_cm)) if v is not None}
+    return msgspec.structs.replace(sens, **over) if over else sens
+
+
+def plant_sample(spec: S.SweepSpec | None, scenario, n: int, seed: int, sensors=None) -> dict[str, dict[str, np.ndarray]]:
+    """``n`` plants as batch-engine columns: the uncertainty spec's random vary keys (plant,
+    model, sensors, initial, disturbances, delay), or Kp, s1, s2 uniform ±15 % by default; read
+    through ``sensors`` (default :func:`sensors_of`) unless the spec varies the sensors itself."""
     if spec is None:
-        spec = S.SweepSpec(scenario="-", laws=["bc"], vary={
-            f"plant.{f}": S.Uniform(0.85, 1.15) for f in ("Kp_scale", "s1_scale", "s2_scale")})
+        spec = S.SweepSpec(scenario="-", laws=["bc"], vary=dict(DEFAULT_VARY))
     axes = [k for k, d in spec.vary.items() if type(d) in (S.Grid, S.ListOf)]
     if axes:
         raise ConfigError(f"tune --uncertainty: grid / list variables are design axes, not uncertainty: {', '.join(axes)}")
@@ -151,7 +177,23 @@ def plant_sample(spec: S.SweepSpec | None, scenario, n: int, seed: int) -> dict[
             cols.setdefault("delay", {})["samples"] = v.astype(np.int64)
         else:
             cols.setdefault(key.group, {})[key.field] = v
+    if "sensors" not in cols:
+        sens = sensors or sensors_of(scenario)
+        cols["sensors"] = {f: np.full(n, float(getattr(sens, f))) for f in SENSOR_COLUMNS}
     return cols
+
+
+def model_sample(model_file: str, n: int, seed: int, sensors=None) -> dict[str, dict[str, np.ndarray]]:
+    """``n`` plants of a model file (:func:`agents.loop.plants.plants_from_model`) as batch columns:
+    its plant ± its uncertainty, read through its sensors (or ``sensors``, when given)."""
+    return plants_from_model(model_file, n, seed, sensors=sensors).cols
+
+
+def is_model_file(path: str | Path) -> bool:
+    """True when ``path`` is a model file (plant fields, ``[uncertainty]``), False for a sweep spec
+    (it names a scenario and laws)."""
+    doc = read_toml(path)
+    return "laws" not in doc and "scenario" not in doc
 
 
 def evaluate(scenario, base, gains_list: list[dict[str, float]], plants, n: int, w: Weights, seed: int,
@@ -181,49 +223,60 @@ def _slice(cols, lo, hi):
     return {g: {f: v[lo:hi] for f, v in d.items()} for g, d in cols.items()}
 
 
-def tune(law: str, scenario, *, uncertainty: S.SweepSpec | None = None, budget: int = 120, plants: int = 24,
-         holdout: int = 200, seed: int = 0, weights: Weights = Weights(), fix=(), span: float = 10.0,
-         popsize: int | None = None, workers: int = 1, log=print) -> dict[str, Any]:
-    """Tune ``law`` on ``scenario`` (see the module docstring); returns the tuned gains struct,
-    the search history and the held-out comparison."""
-    import cma  # lazy: cma is the optional extra [sweep], and ~1.3 s of import: only a tuning run pays
+def bound_warnings(sp: Space, gains: dict[str, float], near: float = 0.95) -> list[str]:
+    """A line per searched gain that ended within ``near`` of a search bound (value/upper ≥ near or
+    lower/value ≥ near; for ibc's ki its fraction of the Routh–Hurwitz bound): the optimum may lie
+    beyond it — widen ``--range`` (or the law's defaults) and tune again."""
+    out = []
+    for j, n in enumerate(sp.names):
+        if sp.ki_alpha is not None and n == "ki_per_s2":
+            k1 = gains.get("k1_per_s", sp.base.k1_per_s)
+            k2 = gains.get("k2_per_s", sp.base.k2_per_s)
+            v, lo, hi, what = gains[n] / ((sp.ki_alpha + k1) * (sp.ki_alpha + k2)), sp.lo[j], sp.hi[j], "fraction of the stability bound"
+        else:
+            v, lo, hi, what = gains[n], 10.0 ** sp.lo[j], 10.0 ** sp.hi[j], "value"
+        if v / hi >= near:
+            out.append(f"{n} ended at {100 * v / hi:.0f} % of its upper search bound ({what} {v:.4g}, bound {hi:.4g}): "
+                       "the optimum may lie beyond it (widen --range, or --fix it)")
+        elif lo / v >= near:
+            out.append(f"{n} ended at {100 * lo / v:.0f} % of its lower search bound ({what} {v:.4g}, bound {lo:.4g}): "
+                       "the optimum may lie below it (widen --range, or --fix it)")
+    return out
 
+
+def samples(scenario, uncertainty, model_file, sensors, plants: int, holdout: int, seed: int):
+    """(the tuning plants, the held-out plants) as batch columns: from ``model_file`` (a model
+    file's plant ± its uncertainty), else ``uncertainty`` (a sweep spec) or the default ±15 %; read
+    through ``sensors`` (None: the model file's, the spec's or :func:`sensors_of`)."""
+    if model_file is not None:
+        return (model_sample(model_file, plants, seed * 2 + 1, sensors),
+                model_sample(model_file, holdout, seed * 2 + 2, sensors))
+    sens = sensors or sensors_of(scenario)
+    return (plant_sample(uncertainty, scenario, plants, seed * 2 + 1, sens),
+            plant_sample(uncertainty, scenario, holdout, seed * 2 + 2, sens))
+
+
+def tune(law: str, scenario, *, uncertainty: S.SweepSpec | None = None, model_file: str | None = None,
+         sensors=None, budget: int = 120, plants: int = 24, holdout: int = 200, seed: int = 0,
+         weights: Weights = Weights(), fix=(), span: float = 10.0, popsize: int | None = None, workers: int = 1,
+         log=print) -> dict[str, Any]:
+    """Tune ``law`` on ``scenario`` (see the module docstring); returns the tuned gains struct,
+    the search history, the gains that ended at a search bound and the held-out comparison."""
     spec = law_of(law)
     base = scenario.gains(law)
     sp = space(law, base, scenario, fix=fix, span=span)
-    train = plant_sample(uncertainty, scenario, plants, seed * 2 + 1)
-    test = plant_sample(uncertainty, scenario, holdout, seed * 2 + 2)
-    width = sp.hi - sp.lo
-    z0 = (sp.x0 - sp.lo) / width  # CMA searches [0, 1]^d
-    opts = {"bounds": [[0.0] * len(z0), [1.0] * len(z0)], "seed": seed + 1, "maxfevals": budget, "verbose": -9}
-    if popsize:
-        opts["popsize"] = popsize
-    es = cma.CMAEvolutionStrategy(list(z0), 0.2, opts)
+    train, test = samples(scenario, uncertainty, model_file, sensors, plants, holdout, seed)
     pool = None
     if workers > 1:
         pool = cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
-    best = (math.inf, None)
-    hist = []
     t0 = time.perf_counter()
     try:
         j0, _ = evaluate(scenario, base, [sp.gains(sp.x0)], train, plants, weights, seed, pool=pool)
-        log(f"tune {law}: {len(sp.names)} gains ({', '.join(sp.names)}), {plants} plants, budget {budget} "
+        noise = train["sensors"]
+        log(f"tune {law}: {len(sp.names)} gains ({', '.join(sp.names)}), {plants} plants, sensor noise "
+            f"{_span(noise.get('noise_std_cm'))} cm, quantum {_span(noise.get('quantum_cm'))} cm, budget {budget} "
             f"evaluations; start J = {j0[0]:.1f}")
-        gen = 0
-        while not es.stop():
-            zs = es.ask()
-            cands = [sp.gains(sp.lo + np.clip(z, 0, 1) * width) for z in zs]
-            js, _ = evaluate(scenario, base, cands, train, plants, weights, seed, pool=pool)
-            es.tell(zs, js.tolist())
-            gen += 1
-            i = int(np.argmin(js))
-            if js[i] < best[0]:
-                best = (float(js[i]), cands[i])
-            hist.append({"generation": gen, "evaluations": es.countevals, "best_J": best[0], "gen_best_J": float(js[i])})
-            el = time.perf_counter() - t0
-            eta = el / es.countevals * max(budget - es.countevals, 0)
-            log(f"  generation {gen}: {es.countevals}/{budget} evaluations, best J {best[0]:.1f}, "
-                f"{el:.0f} s, ETA {eta:.0f} s")
+        best, hist = _search(sp, scenario, base, train, plants, weights, seed, budget, popsize, pool, log, t0)
         if best[1] is None or best[0] >= j0[0]:
             best = (float(j0[0]), sp.gains(sp.x0))
         tuned = msgspec.structs.replace(base, **best[1])
@@ -233,18 +286,85 @@ def tune(law: str, scenario, *, uncertainty: S.SweepSpec | None = None, budget: 
     finally:
         if pool is not None:
             pool.shutdown()
+    warn = bound_warnings(sp, best[1])
+    for w in warn:
+        log(f"tune {law}: warning: {w}")
     return {"law": law, "base": base, "tuned": tuned, "names": sp.names, "train_J": best[0], "start_J": float(j0[0]),
             "history": hist, "holdout": {"default": (float(jd[0]), pd[0]), "tuned": (float(jt[0]), pt[0])},
             "weights": weights, "plants": plants, "n_holdout": holdout, "wall_s": time.perf_counter() - t0,
-            "ki_alpha": sp.ki_alpha}
+            "ki_alpha": sp.ki_alpha, "at_bounds": warn, "noise": _noise_of(test)}
+
+
+def _grid(sp: Space, scenario, base, train, plants, weights, seed, budget, popsize, pool, log):
+    """One searched gain: ``budget`` points evenly over its (log) range, ``popsize`` (default 8)
+    per batch: ((best J, its gains), the history)."""
+    zs = np.linspace(0.0, 1.0, max(budget, 2))
+    per = popsize or 8
+    best, hist = (math.inf, None), []
+    for gen, lo in enumerate(range(0, len(zs), per), 1):
+        cands = [sp.gains(sp.lo + z * (sp.hi - sp.lo)) for z in zs[lo:lo + per]]
+        js, _ = evaluate(scenario, base, cands, train, plants, weights, seed, pool=pool)
+        i = int(np.argmin(js))
+        if js[i] < best[0]:
+            best = (float(js[i]), cands[i])
+        hist.append({"generation": gen, "evaluations": min(lo + per, len(zs)), "best_J": best[0],
+                     "gen_best_J": float(js[i])})
+        log(f"  grid {gen}: {hist[-1]['evaluations']}/{len(zs)} points, best J {best[0]:.1f}")
+    return best, hist
+
+
+def _span(x) -> str:
+    """'a' or 'a–b' for the values of a column (cm)."""
+    if x is None or not len(x):
+        return "0"
+    lo, hi = float(np.min(x)), float(np.max(x))
+    return f"{lo:.3g}" if lo == hi else f"{lo:.3g}–{hi:.3g}"
+
+
+def _noise_of(cols) -> str:
+    """The sensors of a sample, for the comparison's header."""
+    s = cols.get("sensors", {})
+    return f"sensor noise {_span(s.get('noise_std_cm'))} cm, quantum {_span(s.get('quantum_cm'))} cm"
+
+
+def _search(sp: Space, scenario, base, train, plants, weights, seed, budget, popsize, pool, log, t0):
+    """CMA-ES over the search space's unit cube: ((best J, its gains), the history)."""
+    import cma  # lazy: cma is the optional extra [sweep], and ~1.3 s of import: only a tuning run pays
+
+    width = sp.hi - sp.lo
+    z0 = (sp.x0 - sp.lo) / width  # CMA searches [0, 1]^d
+    if len(z0) == 1:  # CMA-ES needs two dimensions at least: one gain is a grid over its range
+        return _grid(sp, scenario, base, train, plants, weights, seed, budget, popsize, pool, log)
+    opts = {"bounds": [[0.0] * len(z0), [1.0] * len(z0)], "seed": seed + 1, "maxfevals": budget, "verbose": -9}
+    if popsize:
+        opts["popsize"] = popsize
+    es = cma.CMAEvolutionStrategy(list(z0), 0.2, opts)
+    best, hist, gen = (math.inf, None), [], 0
+    while not es.stop():
+        zs = es.ask()
+        cands = [sp.gains(sp.lo + np.clip(z, 0, 1) * width) for z in zs]
+        js, _ = evaluate(scenario, base, cands, train, plants, weights, seed, pool=pool)
+        es.tell(zs, js.tolist())
+        gen += 1
+        i = int(np.argmin(js))
+        if js[i] < best[0]:
+            best = (float(js[i]), cands[i])
+        hist.append({"generation": gen, "evaluations": es.countevals, "best_J": best[0], "gen_best_J": float(js[i])})
+        el = time.perf_counter() - t0
+        eta = el / es.countevals * max(budget - es.countevals, 0)
+        log(f"  generation {gen}: {es.countevals}/{budget} evaluations, best J {best[0]:.1f}, "
+            f"{el:.0f} s, ETA {eta:.0f} s")
+    return best, hist
 
 
 def compare_table(r: dict[str, Any]) -> str:
     """Defaults vs tuned on the held-out plants: J and its parts (mean, p95), failures."""
-    rows = [("J (objective)", None), ("iae_cm_s", "mean"), ("tv_u_v", "mean"), ("steady_error_max_pct", "p95"),
-            ("overshoot_max_pct", "p95"), ("interlock_s", "mean"), ("sat_s", "mean")]
+    rows = [("J (objective)", None), ("iae_cm_s", "median"), ("iae_cm_s", "mean"), ("tv_u_v", "median"),
+            ("tv_u_v", "mean"), ("steady_error_max_pct", "p95"), ("overshoot_max_pct", "p95"), ("interlock_s", "mean"),
+            ("sat_s", "mean")]
     d, t = r["holdout"]["default"], r["holdout"]["tuned"]
-    lines = [f"held-out plants ({r['n_holdout']}, not used for tuning): defaults vs tuned {r['law']}",
+    lines = [f"held-out plants ({r['n_holdout']}, not used for tuning; {r.get('noise', 'no sensor noise')}): "
+             f"defaults vs tuned {r['law']}",
              f"  {'':<26}{'default':>14}{'tuned':>14}"]
     for name, stat in rows:
         if name.startswith("J"):
@@ -257,6 +377,7 @@ def compare_table(r: dict[str, Any]) -> str:
     lines.append("  gains:")
     for n in r["names"]:
         lines.append(f"    {n:<22}{getattr(r['base'], n):>14.5g}{getattr(r['tuned'], n):>14.5g}")
+    lines += [f"  warning: {w}" for w in r.get("at_bounds", [])]
     return "\n".join(lines)
 
 
@@ -269,20 +390,27 @@ def _stat(cols: dict[str, np.ndarray], name: str, stat: str) -> float:
     x = x[~np.isnan(x)]
     if not x.size:
         return math.nan
-    return float(np.mean(x)) if stat == "mean" else float(np.percentile(x, 95, method="inverted_cdf"))
+    if stat == "mean":
+        return float(np.mean(x))
+    return float(np.percentile(x, 50 if stat == "median" else 95, method="inverted_cdf"))
 
 
 def write_gains(path: str | Path, r: dict[str, Any], command: str) -> Path:
-    """The gains file: a comment header (command, objective, held-out figures), ``law = "…"`` and
-    every field of the tuned gains struct (TOML)."""
+    """The gains file: a comment header (command, objective, tuning plants and their noise,
+    held-out figures, gains at a search bound), ``law = "…"`` and every field of the tuned gains
+    struct (TOML)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    d, t = r["holdout"]["default"][0], r["holdout"]["tuned"][0]
+    (d, dc), (t, tc) = r["holdout"]["default"], r["holdout"]["tuned"]
     w = r["weights"]
+    med = lambda c, n: _stat(c, n, "median")  # noqa: E731
     lines = [f"# Gains of {r['law']} tuned by: {command}",
              f"# objective: mean over {r['plants']} plants of IAE + {w.tv}*TV(u) + {w.overshoot}*max(0, overshoot_max - "
-             f"{w.overshoot_free_pct} %) + {w.overflow}*(interlock_s + time_above_29_s)",
-             f"# held-out ({r['n_holdout']} other plants): J {d:.1f} with the defaults, {t:.1f} tuned",
+             f"{w.overshoot_free_pct} %) + {w.overflow}*(interlock_s + time_above_29_s), {r.get('noise', '')}",
+             f"# held-out ({r['n_holdout']} other plants, the same sensors): J {d:.1f} with the defaults, {t:.1f} tuned; "
+             f"median IAE {med(dc, 'iae_cm_s'):.1f} -> {med(tc, 'iae_cm_s'):.1f} cm·s, "
+             f"median TV(u) {med(dc, 'tv_u_v'):.0f} -> {med(tc, 'tv_u_v'):.0f} V",
+             *[f"# warning: {x}" for x in r.get("at_bounds", [])],
              "# Use: a scenario's [controllers.<law>] file = \"...\", a deploy file's gains = { file = \"...\" },",
              "# or a sweep spec's laws entry {name = \"...\", law = \"...\", file = \"...\"} (paths relative to that file).",
              f'law = "{r["law"]}"']
@@ -293,14 +421,26 @@ def write_gains(path: str | Path, r: dict[str, Any], command: str) -> Path:
     return p
 
 
-def cli(argv: list[str]) -> int:
-    """``twotank tune``: see ``twotank tune --help``."""
+#: The scenario ``twotank tune`` tunes on when none is given: the paper's profile with its inflows.
+DEFAULT_SCENARIO = "paper-external"
+
+
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="twotank tune", formatter_class=argparse.RawDescriptionHelpFormatter,
                                  description="Tune a law's gains for a robust objective over a sample of plants "
                                              "(CMA-ES over the batch kernel).", epilog=__doc__.split("\n\n", 1)[1])
     ap.add_argument("law", metavar="LAW")
-    ap.add_argument("--scenario", required=True, metavar="S", help="a scenario name or path")
-    ap.add_argument("--uncertainty", metavar="SPEC", help="a sweep spec whose random vary tables give the plants")
+    ap.add_argument("--scenario", default=DEFAULT_SCENARIO, metavar="S",
+                    help=f"a scenario name or path (default {DEFAULT_SCENARIO})")
+    ap.add_argument("--uncertainty", metavar="SPEC|MODEL.toml",
+                    help="the plants: a sweep spec whose random vary tables give them, or a model file "
+                         "(`twotank identify`'s: its plant ± its [uncertainty], through its [sensors]; it is "
+                         "the controller's model too)")
+    ap.add_argument("--noise-std", type=float, metavar="CM", dest="noise_std",
+                    help="the tuning plants' sensor noise, cm (default: the model file's, the scenario's, "
+                         "else a 10-bit ADC's: 0.023 cm)")
+    ap.add_argument("--quantum", type=float, metavar="CM",
+                    help="the tuning plants' sensor quantum, cm (default: as --noise-std; a 10-bit ADC: 0.0457 cm)")
     ap.add_argument("--budget", type=int, default=120, metavar="N", help="objective evaluations (candidates)")
     ap.add_argument("--plants", type=int, default=24, help="plants the objective averages over")
     ap.add_argument("--holdout", type=int, default=200, help="other plants for the final comparison")
@@ -315,20 +455,39 @@ def cli(argv: list[str]) -> int:
     for f, d in (("tv", Weights.tv), ("overshoot", Weights.overshoot), ("overshoot-free", Weights.overshoot_free_pct),
                  ("overflow", Weights.overflow)):
         ap.add_argument(f"--w-{f}", type=float, default=d, dest=f"w_{f.replace('-', '_')}")
-    a = ap.parse_args(argv)
+    return ap
+
+
+def cli(argv: list[str]) -> int:
+    """``twotank tune``: see ``twotank tune --help``."""
+    a = _parser().parse_args(argv)
     try:
         law_of(a.law)
         if a.budget < 1 or a.plants < 1 or a.holdout < 1:
             raise ConfigError("--budget, --plants and --holdout must be >= 1")
-        sc = load_scenario(a.scenario, a.overrides)
-        unc = S.load_spec(a.uncertainty) if a.uncertainty else None
+        for name, v in (("--noise-std", a.noise_std), ("--quantum", a.quantum)):
+            if v is not None and not (math.isfinite(v) and 0.0 <= v <= 10.0):
+                raise ConfigError(f"{name} must be a number of cm in 0..10, got {v!r}")
+        model, unc = None, None
+        if a.uncertainty and is_model_file(a.uncertainty):
+            model = str(Path(a.uncertainty).resolve())
+            read_model_file(model)  # a bad model file is named before anything runs
+        elif a.uncertainty:
+            unc = S.load_spec(a.uncertainty)
+        sc = load_scenario(a.scenario, ([f"model.file={json.dumps(model)}"] if model else []) + a.overrides)
         try:
             import cma  # probe: is the optional extra [sweep] installed?  # noqa: F401
         except ImportError:
             raise ConfigError("tune needs cma: pip install 'twotank-lab[sweep]'") from None
+        sens = None
+        if a.noise_std is not None or a.quantum is not None:
+            sens = sensors_of(sc, a.noise_std, a.quantum) if model is None else msgspec.structs.replace(
+                read_model_file(model).sensors or ADC10_SENSORS,
+                **{k: v for k, v in (("noise_std_cm", a.noise_std), ("quantum_cm", a.quantum)) if v is not None})
         w = Weights(a.w_tv, a.w_overshoot, a.w_overshoot_free, a.w_overflow)
-        r = tune(a.law, sc, uncertainty=unc, budget=a.budget, plants=a.plants, holdout=a.holdout, seed=a.seed,
-                 weights=w, fix=a.fix, span=a.span, popsize=a.popsize, workers=a.workers)
+        r = tune(a.law, sc, uncertainty=unc, model_file=model, sensors=sens, budget=a.budget, plants=a.plants,
+                 holdout=a.holdout, seed=a.seed, weights=w, fix=a.fix, span=a.span, popsize=a.popsize,
+                 workers=a.workers)
     except (ConfigError, ValueError) as e:
         print(f"twotank tune: error: {e}", file=sys.stderr)
         return 2
