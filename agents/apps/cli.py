@@ -29,6 +29,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "secrets": ("agents.bus.secrets:cli", "write per-role credentials for the lab router"),
     "sweep": ("agents.apps.sweep.app:cli", "Monte-Carlo / grid sweeps of laws over uncertain plants, on the batch kernel"),
     "tune": ("agents.apps.sweep.tune:cli", "tune a law's gains for a robust objective over a sample of plants"),
+    "predict": ("agents.apps.predict:cli", "the band (p5-p95) of each figure a rig run will measure, from its model's uncertainty"),
 }
 
 #: Verbs whose process is one of the lab's (the launcher, an agent): one OpenBLAS thread unless the

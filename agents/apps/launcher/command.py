@@ -36,6 +36,10 @@ def parser() -> argparse.ArgumentParser:
                     help="who runs it, in the run's manifest (default: $USER, else the login name)")
     ap.add_argument("--note", action="append", default=[], dest="notes", metavar="TEXT",
                     help="a note for the run's manifest (what, why, what was special); repeatable")
+    ap.add_argument("--predict", action="store_true",
+                    help="before the run, predict each figure's band from the rigs' model files (twotank predict) "
+                         "into DIR/prediction.json; twotank report DIR holds the measured figures against it")
+    ap.add_argument("--predict-variants", type=int, default=200, metavar="N", help="plants for --predict (default 200)")
     return ap
 
 
@@ -53,11 +57,30 @@ def cli(argv: list[str]) -> int:
         print(f"twotank run: error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else default_out_dir(Path(args.deploy).stem)
+    if args.predict and not predicted(args, out):
+        return 2
     rc = run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host, operator=args.operator,
              notes=args.notes, command=["twotank", "run", *argv])
     if rc == 0 and not args.no_table and (out / "summary.json").is_file():
         print(format_table(read_summary(out / "summary.json")))
     return rc
+
+
+def predicted(args, out: Path) -> bool:
+    """``--predict``: the prediction of every rig into ``out/prediction.json`` (printed); False
+    (the error printed) when it cannot be made."""
+    # lazy: agents.apps.predict (the batch engine) costs ~20 ms of import (python -X importtime) that
+    # a run without --predict does not need
+    from agents.apps import predict as P
+
+    try:
+        pred = P.predict(args.deploy, overrides=args.overrides, n=args.predict_variants)
+    except (ConfigError, ValueError) as e:
+        print(f"twotank run: error: --predict: {e}", file=sys.stderr)
+        return False
+    print("\n".join(P.table(pred)))
+    print(f"wrote {P.write(pred, out / 'prediction.json')}")
+    return True
 
 
 def default_operator() -> str:

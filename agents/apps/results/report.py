@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.apps.cli import describe
+from agents.apps.predict import compare
 from agents.core.result import Result, load_trace
 from agents.core.numeric import fmt_figure
 from agents.bus.manifest import format_lines
@@ -88,6 +89,45 @@ def _dist_cell(d: dict, key: str):
     if key == "scheduled_t_start_s":
         return d.get(key, d.get("t_start_s"))
     return d.get(key)
+
+
+#: A held figure's name in the measured-vs-predicted table.
+HELD_LABELS = {"tv_u_v": "TV(u) (V)", "iae_cm_s": "IAE (cm·s)", "steady_error_pct": "steady error (%)",
+               "overshoot_pct": "overshoot (%)", "rejection_time_s": "rejection (s)",
+               "peak_dev_cm": "peak deviation (cm)"}
+
+
+def _held_label(col: str, summary_run: dict | None = None) -> str:
+    """``p1.steady_error_pct`` → "plateau 2 (16 cm): steady error (%)"."""
+    head, _, field = col.rpartition(".")
+    name = HELD_LABELS.get(field, field)
+    if not head:
+        return name
+    i = int(head[1:])
+    if head[0] == "p":
+        r = (summary_run or {}).get("metrics", {}).get("plateaus", [{}] * (i + 1))[i].get("r_cm")
+        return f"plateau {i + 1}{f' ({r:g} cm)' if isinstance(r, (int, float)) else ''}: {name}"
+    return f"disturbance {i + 1}: {name}"
+
+
+def prediction_lines(prediction: dict, summary: dict, level: int = 2) -> list[str]:
+    """The measured figures next to their predicted bands (``twotank predict``'s, DIR/prediction.json),
+    those outside the band marked, as Markdown lines; [] when no run of the summary was predicted."""
+    rows = compare(prediction, summary)
+    if not rows:
+        return []
+    runs = {r["rig"]: r for r in summary.get("runs", [])}
+    first = next(iter(prediction["rigs"].values()))
+    out = [f"{'#' * level} Measured vs predicted", "",
+           f"The band is p5–p95 over {first['variants']} plants drawn from the rig's model file and its uncertainty "
+           f"(`{first['model']}`, sensor noise {first['sensors']['noise_std_cm']:.3g} cm), run by `twotank predict` "
+           "before the run; **outside** marks a measured figure outside its band.", ""]
+    body = [[r["rig"], _held_label(r["metric"], runs.get(r["rig"])), r["measured"], r["p5"], r["p50"], r["p95"],
+             "—" if r["inside"] is None else ("inside" if r["inside"] else "**outside**")] for r in rows]
+    out += _table(["rig", "figure", "measured", "p5", "p50", "p95", ""], body)
+    known = [r for r in rows if r["inside"] is not None]
+    out += ["", f"{sum(r['inside'] for r in known)} of {len(known)} measured figures inside their predicted band."]
+    return out
 
 
 def manifest_lines(summary: dict) -> list[str]:
@@ -294,6 +334,9 @@ def report_dir(d: Path, with_figures: bool = True) -> tuple[Path, list[str]]:
     if meta:
         lines += [", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in meta.items()), ""]
     lines += tab
+    pred = d / "prediction.json"
+    if pred.is_file():
+        lines += [""] + prediction_lines(json.loads(pred.read_text()), summary)
     man = manifest_lines(summary)
     if man:
         lines += [""] + man
@@ -330,6 +373,18 @@ def _print_manifest(d: Path) -> None:
                   f"({src}; scheduled {_s(_dist_cell(dist, 'scheduled_t_start_s'))} s)")
 
 
+def _print_prediction(d: Path) -> None:
+    """How many measured figures fell inside their predicted bands, and which did not, on stdout."""
+    if not (d / "prediction.json").is_file():
+        return
+    rows = compare(json.loads((d / "prediction.json").read_text()), json.loads((d / "summary.json").read_text()))
+    known = [r for r in rows if r["inside"] is not None]
+    print(f"  measured vs predicted (DIR/prediction.json): {sum(r['inside'] for r in known)} of {len(known)} inside")
+    for r in known:
+        if not r["inside"]:
+            print(f"    outside: {r['rig']} {r['metric']} = {r['measured']:.4g}, band {r['p5']:.4g} … {r['p95']:.4g}")
+
+
 def _s(x) -> str:
     return f"{x:g}" if isinstance(x, (int, float)) else "—"
 
@@ -355,6 +410,7 @@ def cli(argv: list[str]) -> int:
             return 2
         print(f"twotank report: wrote {path}")
         _print_manifest(d)
+        _print_prediction(d)
         combined += [f"## {d}", ""] + tables(json.loads((d / "summary.json").read_text()), level=3) + [""]
     if args.out is not None:
         args.out.write_text("\n".join(combined))
