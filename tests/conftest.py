@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: test_papercuts.py, test_placement.py), so that those runs yield and stay off the realtime chain.
 REALTIME = {
     "test_agents_safety.py", "test_bumpless.py", "test_events.py", "test_faults.py", "test_flood.py",
-    "test_identify_rig.py", "test_manifest.py", "test_metrics_gaps.py",
+    "test_identify_rig.py", "test_manifest.py", "test_metrics_gaps.py", "test_model_chain.py",
     "test_monitor.py", "test_netlab.py", "test_operator.py",
     "test_recorder_kill.py", "test_recorder_live.py", "test_restart.py", "test_rig_bridge.py", "test_rig_emulator.py", "test_rig_firmware.py",
     "test_rig_firmware_loop.py", "test_rig_vs_sim.py", "test_view_web.py",
