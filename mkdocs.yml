@@ -30,6 +30,7 @@ nav:
       - The rig: rig.md
       - Firmware in the loop: firmware-in-the-loop.md
       - Identification: identification.md
+      - Predict, then run: predict.md
       - The lab network: lab-network.md
       - Control laws: laws.md
       - Sweeps and tuning: sweeps.md
