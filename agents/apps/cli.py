@@ -31,6 +31,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "tune": ("agents.apps.sweep.tune:cli", "tune a law's gains for a robust objective over a sample of plants"),
     "lab": ("agents.apps.lab.cli:cli", "the shared remote lab: accounts, queue, live view and results in the browser"),
     "law": ("agents.apps.law:cli", "your own law: law new NAME writes a starting file, law check FILE runs the contract"),
+    "predict": ("agents.apps.predict:cli", "the band (p5-p95) of each figure a rig run will measure, from its model's uncertainty"),
 }
 
 #: Verbs whose process is one of the lab's (the launcher, an agent): one OpenBLAS thread unless the

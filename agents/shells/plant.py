@@ -44,7 +44,7 @@ class SimTanks(Backend):
         self.k_true = model.coefficients(scen.plant_params())
         self.h1, self.h2 = float(scen.initial.h1_cm), float(scen.initial.h2_cm)  # the true levels, cm
         self.noise = sensors.NoiseStream(scen.sensors) if sensors.active(scen.sensors) else None
-        self.quantum = float(scen.sensors.quantum_cm)
+        self.readout = sensors.readout(scen.sensors)  # quantum, gains, offsets
         self.u = 0.0  # the voltage held over the last period, V
         self.d = NOMINAL  # the disturbance in force (q_in cm³/s, outlet1_scale)
 
@@ -54,7 +54,7 @@ class SimTanks(Backend):
         h1, h2 = self.h1, self.h2
         if self.noise is not None:
             e1, e2 = self.noise.row(k)
-            m1, m2 = sensors.measure(h1, e1, self.quantum), sensors.measure(h2, e2, self.quantum)
+            m1, m2 = sensors.read(self.readout, h1, h2, e1, e2)
         else:
             m1, m2 = h1, h2
         return m1, m2, self.u, bool(model.overflowing(h1, h2, self.k_true))

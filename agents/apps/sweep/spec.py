@@ -11,6 +11,7 @@ A spec::
     variants = 10000                     # random draws (per point of the grid/list design)
     seed = 1
     set = ["duration_s=1000"]            # fixed scenario overrides (--set syntax)
+    uncertainty = "../rig/model.toml"    # optional: every draw's plant from a model file's uncertainty
 
     [vary."plant.Kp_scale"]              # any --set key (CONVENTIONS.md): the same dotted names
     dist = "uniform"                     # uniform | normal | log-uniform | grid | list
@@ -19,9 +20,9 @@ A spec::
 
 Keys a sweep varies per variant inside one numpy batch: ``plant.<PlantParams field>``,
 ``model.<field>``, ``controllers.<law>.<gain>``, ``initial.h1_cm`` / ``h2_cm``,
-``sensors.noise_std_cm`` / ``sensors.quantum_cm`` (cm), ``disturbances.<i>.q_cm3_s`` /
-``.scale``, and ``delay_samples`` (the controller sees the levels that many samples late;
-values rounded to integers). Any other scenario key (``ts_s``, ``duration_s``,
+``sensors.noise_std_cm`` / ``quantum_cm`` / ``offset1_cm`` / ``offset2_cm`` (cm) / ``gain1`` /
+``gain2``, ``disturbances.<i>.q_cm3_s`` / ``.scale``, and ``delay_samples`` (the controller sees
+the levels that many samples late; values rounded to integers). Any other scenario key (``ts_s``, ``duration_s``,
 ``disturbances.<i>.t_start_s`` …) is applied as a scenario override, and the variants that share
 its value run as one batch (a continuous distribution on such a key makes one batch per variant:
 give it a list or a grid).
@@ -174,6 +175,10 @@ class SweepSpec(msgspec.Struct, **_Cfg):
     rank_stat: Literal["median", "mean", "p95", "worst"] = "p95"
     report: list[str] = msgspec.field(default_factory=lambda: list(DEFAULT_REPORT))
     safety: SafetyLimits = SafetyLimits()
+    #: a model file (relative to the spec) whose plant ± its [uncertainty], read through its
+    #: [sensors], is every draw's plant (:func:`agents.loop.plants.plants_from_model`); it is the
+    #: controller's model too (``model.file``) unless ``set`` says otherwise; ``vary`` keys apply on top
+    uncertainty: str = ""
 
     def __post_init__(self):
         if not self.laws:
@@ -183,8 +188,8 @@ class SweepSpec(msgspec.Struct, **_Cfg):
 # ---------------------------------------------------------------------------------------------
 # Keys: what each dotted name does in the batch.
 
-#: Sensor keys the batch engine applies per variant (cm).
-SENSOR_KEYS = ("noise_std_cm", "quantum_cm")
+#: Sensor keys the batch engine applies per variant (cm; the gains per cm of level).
+SENSOR_KEYS = ("noise_std_cm", "quantum_cm", "offset1_cm", "offset2_cm", "gain1", "gain2")
 DELAY_KEY = "delay_samples"
 
 
@@ -266,6 +271,14 @@ def spec_laws(spec: SweepSpec, spec_path: str | Path) -> list[tuple[LawEntry, La
             raise ConfigError(f"{spec_path}: laws[{i}] ({entry.name or label(ref)}): {e}") from None
         out.append((entry, lspec))
     return out
+
+
+def uncertainty_path(spec: SweepSpec, spec_path: str | Path) -> Path | None:
+    """The spec's model file (``uncertainty``), absolute (relative to the spec's folder), or None."""
+    if not spec.uncertainty:
+        return None
+    p = Path(spec.uncertainty)
+    return p if p.is_absolute() else Path(spec_path).resolve().parent / p
 
 
 def law_configs(spec: SweepSpec, scenario, spec_path: str | Path) -> list[tuple[str, Any]]:
