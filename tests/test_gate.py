@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 import msgspec
+import numpy as np
 import pytest
 
 from agents.apps.launcher.gate import gate, gated_rigs, manifest_entry, rig_plants, rig_sensors
@@ -257,6 +258,40 @@ def test_the_plants_centre_on_the_model_file_the_deploy_names(tmp_path):
     assert f"model file {model}" in plants.source
     v = gate(loaded)
     assert f"model file {model}" in v.gate
+
+
+def test_the_plants_are_the_model_files_identified_uncertainty_when_it_has_one(tmp_path):
+    """A model file with [uncertainty] (twotank identify's): the gate's plants are its plant ± that
+    uncertainty (plants_from_model, the one sampler of tune, sweep and predict), read through its
+    [sensors]; a wide identified uncertainty on Kp refuses a law the default spread lets through."""
+    from agents.loop.plants import plants_from_model
+
+    def model(sd_kp: float) -> Path:
+        m = tmp_path / f"identified-{sd_kp:g}.toml"
+        m.write_text(f'preset = "paper-fit"\nKp_scale = 0.9\n[uncertainty]\nquantities = ["Kp_cm3_s_V", "s1_cm2"]\n'
+                     f'mean = [6.9183, 0.42952]\ncovariance = [[{sd_kp**2!r}, 0.0], [0.0, 4e-7]]\n'
+                     f'[sensors]\nnoise_std_cm = 0.02\nquantum_cm = 0.01\n')
+        return m
+
+    tight = model(0.02)
+    loaded = load_deploy(DEPLOY, [f"rigs.0.model={tight}", "gate.plants=40", "gate.seed=3"])
+    plants = rig_plants(loaded, "nominal")
+    want = plants_from_model(tight, 40, 3)
+    assert "identified uncertainty (Kp_cm3_s_V, s1_cm2)" in plants.source
+    for g in ("plant", "sensors"):
+        for f, v in want.cols[g].items():
+            assert np.array_equal(plants.cols[g][f], v), (g, f)
+    assert set(plants.cols["sensors"]["noise_std_cm"]) == {0.02} and set(plants.cols["sensors"]["quantum_cm"]) == {0.01}
+    assert gate(loaded).passed  # bc's default gains on a well-identified rig
+    # [gate] noise_std_cm still overrides the identified sensors
+    loud = rig_plants(load_deploy(DEPLOY, [f"rigs.0.model={tight}", "gate.plants=5", "gate.noise_std_cm=0.2"]), "nominal")
+    assert set(loud.cols["sensors"]["noise_std_cm"]) == {0.2}
+    # a constant 11 V holds the tight model's plants at ~16 cm; a wide uncertainty on Kp (sd 36 %) overflows some
+    law = ['rigs.0.agents.controller.law="constant"', "rigs.0.agents.controller.gains.u_v=11.0", "gate.plants=60"]
+    narrow = gate(load_deploy(DEPLOY, [f"rigs.0.model={tight}", *law]))
+    wide = gate(load_deploy(DEPLOY, [f"rigs.0.model={model(2.5)}", *law]))
+    assert not any(r.startswith("overflow") for r in narrow.reasons), narrow.reasons
+    assert any(r.startswith("overflow") for r in wide.reasons), wide.reasons
 
 
 def test_the_verdict_does_not_depend_on_the_workers():

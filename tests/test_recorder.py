@@ -87,22 +87,33 @@ def record(tmp_path, bus, rigs, name="run", compact=True):
     return rrd_path, mcap_path
 
 
-def rrd_rows(path) -> collections.Counter:
+def rrd_rows(path, shown: bool = False) -> collections.Counter:
     """Every row of every recording chunk as (entity, static, timelines+components), row ids left out,
-    and the recording's own properties (its start time is when the file was written) too."""
+    and the recording's own properties (its start time is when the file was written) too.
+    ``shown``: of each static entity only its last row (by row id) — what a viewer shows: a static
+    value logged again replaces the one before, and a compacted file may or may not keep those."""
     from rerun.chunk import RrdReader
 
     rows: collections.Counter = collections.Counter()
+    last: dict[str, tuple] = {}  # static entity -> (row id, row)
     for c in RrdReader(path).stream().to_chunks():
         if c.entity_path.startswith("/__properties"):
             continue
         rb = c.to_record_batch()
         d = {n: (col.cast("int64") if pa.types.is_temporal(col.type) else col).to_pylist()
              for n, col in zip(rb.schema.names, rb.columns)}
-        d.pop("rerun.controls.RowId", None)
+        ids = d.pop("rerun.controls.RowId", None)
         names = sorted(d)
         for i in range(c.num_rows):
-            rows[(c.entity_path, c.is_static, tuple((n, repr(d[n][i])) for n in names))] += 1
+            row = (c.entity_path, c.is_static, tuple((n, repr(d[n][i])) for n in names))
+            if shown and c.is_static:
+                rid = ids[i] if ids is not None else b""  # a TUID: big-endian, time first
+                if c.entity_path not in last or rid > last[c.entity_path][0]:
+                    last[c.entity_path] = (rid, row)
+            else:
+                rows[row] += 1
+    for _, row in last.values():
+        rows[row] += 1
     return rows
 
 
@@ -313,8 +324,10 @@ def test_export_rebuilds_an_equivalent_rrd(tmp_path):
     assert p.returncode == 0, p.stderr
     assert "0 undecodable" in p.stdout
     assert verify(out).returncode == 0
-    # Same content row for row (chunking differs: `rerun rrd compare` compares chunks, so not used).
-    assert rrd_rows(rrd_path) == rrd_rows(out)
+    # Same content row for row (chunking differs: `rerun rrd compare` compares chunks, so not used);
+    # of a static entity, the value a viewer shows (both files are compacted, which may keep or drop
+    # the static values a later one replaced)
+    assert rrd_rows(rrd_path, shown=True) == rrd_rows(out, shown=True)
     for ent in ("/ibc/levels/h1", "/bc/pump/u", "/ntsmc/controller/S", "/ibc/tracking/error_pct"):
         a, b = read_series(rrd_path, ent), read_series(out, ent)
         assert np.array_equal(a["seq"], b["seq"]) and np.array_equal(a["value"], b["value"])

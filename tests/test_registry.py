@@ -216,10 +216,11 @@ def scratch(tmp_path_factory):
     return dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), str(ROOT)]))
 
 
-def traces_equal(a: dict, b) -> None:
-    for name in ("t", "h1", "h2", "r", "u"):
-        got = b[name] if isinstance(b, dict) else getattr(b, name)
-        assert np.array_equal(a[name], got), name
+def traces_equal(a, b) -> None:
+    """Two results (agents.core.result.Result) hold the same samples: times, readings, reference,
+    the voltage applied and the law's commands."""
+    for name in ("t_s", "h1_cm", "h2_cm", "r_cm", "u_applied_v", "u_cmd_v"):
+        assert np.array_equal(a[name], b[name]), name
 
 
 # --- a scratch package: a law and an agent kind, nothing of the project edited ------------------

@@ -174,7 +174,7 @@ def test_it_holds_every_plateau_of_the_paper_profile_within_the_pump_range():
     spec = load_file(LAW)
     scenario = load_scenario("paper-nominal", laws=[spec])
     run = simulate(scenario, scenario.gains(spec))
-    assert np.all((run.u >= 0.0) & (run.u <= 12.0))
+    assert np.all((run.u_cmd_v >= 0.0) & (run.u_cmd_v <= 12.0))   # the law's commands, V
     for plateau in run.metrics.plateaus:            # the last 20 s of each plateau, % of r (eq. 47)
         assert plateau.steady_error_pct < 2.0, plateau
 '''

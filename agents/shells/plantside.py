@@ -268,7 +268,7 @@ class PlantSide:
         ev = self.presence.change(name, up)
         if ev is not None:
             self.event(ev.kind, ev.message, severity=ev.severity, data=ev.data)
-        if name == self.controller:
+        if name == self.controller and not self.ended:  # after run.end its going is the run's end, no trip
             self.publish_events(self.safety.controller_alive(up, self.now))
             self.decided()
 

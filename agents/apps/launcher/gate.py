@@ -8,10 +8,12 @@ law (a registered one or a user's file, with the rig's gains) runs on the batch 
 disturbances, Ts, duration, with the run's ``--set`` overrides) and the deploy file's ``[safety]``:
 
 - the plants: the rig's model — the model file the deploy names (``[[rigs]] model``, or the
-  scenario's ``model.file``), else the scenario's plant — with the default spread ``[gate]
-  spread`` on Kp, s1 and s2 (the model file's identified uncertainty takes its place once model
-  files carry one);
-- the sensors: ``[gate] noise_std_cm`` / ``quantum_cm`` when given, else a 10-bit ADC on a 5 V
+  scenario's ``model.file``), else the scenario's plant. A model file with an ``[uncertainty]``
+  (``twotank identify`` writes one) gives them as identified: its plant ± that uncertainty
+  (:func:`agents.loop.plants.plants_from_model`: N(mean, covariance) of the fitted quantities,
+  its sensor offsets included); otherwise the default spread ``[gate] spread`` on Kp, s1 and s2;
+- the sensors: ``[gate] noise_std_cm`` / ``quantum_cm`` when given, else the model file's
+  ``[sensors]`` (the noise and quantum the identification measured), else a 10-bit ADC on a 5 V
   reference over the rig file's tank-1 calibration (quantum = gain·5 V/1023, the Mega's; noise
   half a quantum), else the paper's calibration.
 
@@ -44,33 +46,47 @@ def gated_rigs(loaded: Loaded) -> list[str]:
     return [r.name for r in loaded.deploy.rigs if any(a.kind in GATED_KINDS for a in loaded.rig_agents(r.name))]
 
 
-def rig_sensors(loaded: Loaded, rig: str) -> tuple[float, float]:
-    """(noise std, quantum), cm, of ``rig``'s level sensors as the gate reads its plants (module docstring)."""
+def rig_sensors(loaded: Loaded, rig: str, identified=None) -> tuple[float, float]:
+    """(noise std, quantum), cm, of ``rig``'s level sensors as the gate reads its plants (module
+    docstring); ``identified``: the model file's ``[sensors]``, if it has one."""
     cfg = loaded.deploy.gate
-    cal = Calibration()
-    for a in loaded.rig_agents(rig):
-        ref = next((f for f in a.files if "calibration" in f.facts), None)
-        if ref is not None:
-            cal = msgspec.convert(ref.facts["calibration"], Calibration)
-            break
-    quantum = cal.h1.gain_cm_per_v * VREF_V / ADC_MAX if cfg.quantum_cm is None else cfg.quantum_cm
-    noise = 0.5 * quantum if cfg.noise_std_cm is None else cfg.noise_std_cm
-    return noise, quantum
+    if identified is not None:
+        noise, quantum = float(identified.noise_std_cm), float(identified.quantum_cm)
+    else:
+        cal = Calibration()
+        for a in loaded.rig_agents(rig):
+            ref = next((f for f in a.files if "calibration" in f.facts), None)
+            if ref is not None:
+                cal = msgspec.convert(ref.facts["calibration"], Calibration)
+                break
+        quantum = cal.h1.gain_cm_per_v * VREF_V / ADC_MAX
+        noise = 0.5 * quantum
+    return (noise if cfg.noise_std_cm is None else cfg.noise_std_cm,
+            quantum if cfg.quantum_cm is None else cfg.quantum_cm)
 
 
 def rig_plants(loaded: Loaded, rig: str) -> Plants:
-    """The plants the gate runs ``rig``'s law on: the rig's model spread (module docstring), read
-    through the rig's sensors."""
+    """The plants the gate runs ``rig``'s law on (module docstring): the model file's identified
+    uncertainty, else the rig's model spread; read through the rig's sensors."""
     # lazy: the batch engine (agents.loop.batch, agents.loop.simulate: 60-80 ms of imports, python
     # -X importtime) is imported by a gated run only, not by every twotank run's start
-    from agents.loop.gate import spread_plants, with_sensors
-    from agents.loop.scenario import resolve_plant
+    from agents.loop.gate import Plants, spread_plants, with_sensors
+    from agents.loop.plants import ADC10_SENSORS, plants_from_model
+    from agents.loop.scenario import read_model_file, resolve_plant
 
     cfg, scen = loaded.deploy.gate, loaded.scenarios[rig]
     model_file = scen.model.file if scen.model is not None and scen.model.file else scen.plant.file
+    mf = read_model_file(model_file) if model_file else None
+    if mf is not None and mf.uncertainty is not None:
+        noise, quantum = rig_sensors(loaded, rig, mf.sensors)
+        sens = msgspec.structs.replace(mf.sensors or ADC10_SENSORS, noise_std_cm=noise, quantum_cm=quantum)
+        ps = plants_from_model(model_file, cfg.plants, cfg.seed, sensors=sens)
+        return Plants(ps.n, ps.cols, f"model file {model_file} ± its identified uncertainty "
+                                     f"({', '.join(mf.uncertainty.quantities)})")
     centre = resolve_plant(scen.model) if scen.model is not None and scen.model.file else scen.plant_params()
     name = f"model file {model_file}" if model_file else f"scenario {scen.name}'s plant"
-    return with_sensors(spread_plants(centre, cfg.plants, cfg.spread, cfg.seed, name=name), *rig_sensors(loaded, rig))
+    noise, quantum = rig_sensors(loaded, rig, mf.sensors if mf is not None else None)
+    return with_sensors(spread_plants(centre, cfg.plants, cfg.spread, cfg.seed, name=name), noise, quantum)
 
 
 def gate(loaded: Loaded) -> Verdict:

@@ -309,8 +309,6 @@ class Recorder:
         """A sample: mapped into the .rrd and archived at its experiment time, if it is the run's
         (:class:`~.intake.Intake`: well-formed, from its key's owner, within its budget); else counted."""
         self.budget.give(len(payload))
-        if key.endswith("/events") and not self.events_seen.first(payload):  # sent again after an outage
-            return
         self._record(key, payload, recv_ns)
 
     def on_batch(self, key: str, payload: bytes, recv_ns: int) -> None:
@@ -338,6 +336,8 @@ class Recorder:
         if msg is None:
             return
         rig, kind, _ = keys.parse(key)
+        if kind == "events" and not self.events_seen.first(payload):  # sent again after an outage: once
+            return
         self.rrdw.log_message(key, msg, recv_ns)
         if kind == "events":
             self.info.on_event(rig, msg)  # a board's firmware, from the bridge's serial.connected
@@ -415,6 +415,7 @@ class Recorder:
         stats, rrdw = self.stats, self.rrdw
         dropped = self.agent.inbox.dropped + self.budget.dropped
         self.arch.add_metadata("twotank.recorder", dict(stats, dropped=dropped, rows=rrdw.n_rows,
+                                                        duplicate_events=self.events_seen.copies,
                                                         rejected=self.intake.n_rejected,
                                                         **{f"rejected.{k}": v for k, v in self.intake.rejected.items()}))
         t_close = time.monotonic()
