@@ -10,7 +10,8 @@
 - A law written in a temp directory runs in ``twotank simulate -c FILE``, ``twotank run`` (lock-step,
   bit for bit equal to the in-process run, its path and SHA-256 in the manifest), ``twotank sweep``
   (spawned workers import it again) and ``twotank tune``; a law file that does not import is one
-  line naming the file, and nothing starts.
+  line naming the file, and nothing starts (``twotank run`` reads it and refuses a file that is not
+  Python or whose source names no law; only its controller runs it: tests/test_law_where.py).
 """
 
 from __future__ import annotations
@@ -384,12 +385,19 @@ def test_a_law_file_in_tune_and_its_gains_file_back_in_simulate(law_dir, tmp_pat
     assert p.returncode == 0, p.stderr
 
 
-@pytest.mark.parametrize("text, error", [
-    ("import not_a_module_anywhere\n", "ModuleNotFoundError: No module named 'not_a_module_anywhere' (line 1)"),
-    ("GAINS = 1\n\n\nx = 1 / 0\n", "ZeroDivisionError: division by zero (line 4)"),
-    ("def step(:\n", "SyntaxError: invalid syntax (line 1)"),
+#: What the launcher says of the files below: it reads a law file, not runs it (only the
+#: controller agent does: tests/test_law_where.py), so a file that is not Python, or whose source
+#: names no law, is refused before anything starts.
+NAMES_NO_LAW = "its law's name cannot be read from it"
+
+
+@pytest.mark.parametrize("text, error, read", [
+    ("import not_a_module_anywhere\n", "ModuleNotFoundError: No module named 'not_a_module_anywhere' (line 1)",
+     NAMES_NO_LAW),
+    ("GAINS = 1\n\n\nx = 1 / 0\n", "ZeroDivisionError: division by zero (line 4)", NAMES_NO_LAW),
+    ("def step(:\n", "SyntaxError: invalid syntax (line 1)", "does not import: SyntaxError: invalid syntax (line 1)"),
 ])
-def test_a_law_file_that_does_not_import_is_one_line_naming_it_and_nothing_starts(text, error, tmp_path, env):
+def test_a_law_file_that_does_not_import_is_one_line_naming_it_and_nothing_starts(text, error, read, tmp_path, env):
     bad = tmp_path / "broken.py"
     bad.write_text(text)
     p = cli("simulate", "paper-nominal", "-c", str(bad), "--out", str(tmp_path / "s"), env=env)
@@ -400,7 +408,7 @@ def test_a_law_file_that_does_not_import_is_one_line_naming_it_and_nothing_start
                       '[rigs.agents.controller]\nkind = "controller"\nlaw = { file = "broken.py" }\n')
     p = cli("run", str(deploy), "--out", str(tmp_path / "run"), "--no-progress", env=env)
     assert p.returncode == 2 and p.stderr.count("\n") == 1, p.stderr
-    assert f"rigs[0].agents.controller.law: law file {bad}: does not import: {error}" in p.stderr
+    assert f"rigs[0].agents.controller.law: law file {bad}: {read}" in p.stderr, p.stderr
     assert not (tmp_path / "run").exists()  # nothing started: no router, no agent, no run directory
 
 
@@ -475,6 +483,6 @@ def test_a_process_reads_the_entry_points_once_and_imports_only_what_its_deploy_
     calls, mods, agent_kinds = json.loads(p.stdout)
     assert calls == 1
     laws = {m.rsplit(".", 1)[1] for m in mods if m.startswith("agents.kernels.laws.")}
-    assert laws == {"base", "observer", "ntsmc"}  # the registry's helpers and the one law named
+    assert laws == {"base", "observer", "source", "ntsmc"}  # the registry's helpers and the one law named
     assert not any(m.startswith(("agents.hardware.", "agents.shells.echo")) for m in mods), mods
     assert {"plant", "controller", "scheduler", "metrics", "recorder"} == set(agent_kinds)

@@ -794,6 +794,14 @@ def _open_agent(spec: AgentKind, args: argparse.Namespace) -> Agent | int:
         print(f"twotank agent {kind}: {e}", file=sys.stderr)
         return 2
     apply_limits(entry.limits)
+    check_law = getattr(entry.config, "check_law", None)
+    try:  # the law runs here (a law file: imported for the first time, under the limits), before the session
+        if check_law is not None:
+            check_law(loaded.scenarios[entry.rig])
+    except Exception as e:  # noqa: BLE001 (a law file's code, its prepare: whatever it raises is one line)
+        why = str(e) if isinstance(e, (ConfigError, ValueError)) else f"{type(e).__name__}: {e}"
+        print(f"twotank agent {kind}: {loaded.path}: rig {entry.rig}, agent {entry.name}: law: {why}", file=sys.stderr)
+        return 2
     try:  # the session opens here: a bad credentials file is a configuration error, not a crash
         return Agent(kind, args, loaded, entry, role=spec.role)
     except ConfigError as e:

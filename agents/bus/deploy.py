@@ -24,9 +24,14 @@ Parsed once: every file the deploy file leads to (the scenarios, gains files, mo
 files, rig files) is read once, by this loader, and kept with its SHA-256 (:class:`Loaded`'s
 ``deploy_file``, ``scenario_files``, and each :class:`AgentEntry`'s ``files``): the manifest
 reports them from there. An agent table with a ``law`` (the controller's: a registered name, or
-``law = { file = "my_pi.py" }`` relative to this file, stored absolute) has its law loaded here and
+``law = { file = "my_pi.py" }`` relative to this file, stored absolute) has its law found here and
 its ``gains`` (optionally ``gains = { file = "gains/ibc.toml" }``) applied over the scenario's
-``[controllers.<law>]`` table, typed once into the law's gains struct (``scenario.gains(law)``).
+``[controllers.<law>]`` table (``scenario.gains(law)``): a registered law's typed once into its
+gains struct; a law file is *read, not run* (:mod:`agents.kernels.laws.source`: its bytes and
+SHA-256, that it is Python, its law's name and gains' names from its source; its gains kept as
+given, :class:`agents.loop.scenario.PendingGains`), since every process of a run loads this file
+and a user's code runs only in the agent whose table names it (its config's ``check_law``, called
+by the agent runtime: the controller imports it, types its gains and prepares the law).
 An agent config may name files of its own (``referenced_files(deploy_path)``: the rig bridge's
 rig file).
 
@@ -257,6 +262,11 @@ class Loaded(msgspec.Struct, frozen=True):
                 out.setdefault(f.path, f)
         return list(out.values())
 
+    def law_files(self, rigs: list[str] | None = None) -> list[FileRef]:
+        """The law files the agents of ``rigs`` (default: every rig) name: a user's code, read here,
+        run only by the agent whose table names it."""
+        return [f for a in self.agents if rigs is None or a.rig in rigs for f in a.files if f.role == "law file"]
+
     def agent(self, rig: str, name: str) -> AgentEntry:
         for a in self.agents:
             if a.rig == rig and a.name == name:
@@ -309,17 +319,17 @@ class _Table(msgspec.Struct):
 
     entry: AgentEntry
     where: str
-    law: Any = None                 # its LawSpec, if the table names a law
+    law: Any = None                 # its LawSpec (a registered law) or LawSource (a law file, read), if it names a law
     gains: dict[str, Any] = {}      # its gains fields (a gains file's first), raw: typed in the scenario
 
 
 def _agent_table(name: str, table: Any, where: str, rig: str, path: Path) -> _Table:
     """An agent table decoded with its kind's Struct; its law (a file: made absolute against the
-    deploy file's folder) loaded and its gains file read in."""
+    deploy file's folder, read but not run) found and its gains file read in."""
     # lazy: the scenario module and the laws import the plant kernel (numpy), which the tools
     # that read a deploy file's Zenoh settings (param, monitor) do without
-    from agents.loop.scenario import law_file_ref
-    from agents.kernels.laws import LawFile, absolute as law_absolute, resolve as resolve_law
+    from agents.loop.scenario import check_gain_names, law_file_ref
+    from agents.kernels.laws import LawFile, absolute as law_absolute, read_ref
 
     base = path.parent
 
@@ -337,18 +347,16 @@ def _agent_table(name: str, table: Any, where: str, rig: str, path: Path) -> _Ta
     files: list[FileRef] = [*getattr(cfg, "referenced_files", lambda _p: ())(str(path))]
     law, gains = None, {}
     if hasattr(cfg, "law"):
-        try:
-            law = resolve_law(cfg.law)
+        try:  # a law file is read, not run: only the agent whose table this is runs it (resolve_law)
+            law = read_ref(cfg.law)
         except ValueError as e:
             raise ConfigError(f"{where}.law: {e}") from None
         if isinstance(table.get("law"), dict):
             files.append(law_file_ref(law, table["law"]["file"]))
         gains, fref = include_file(dict(getattr(cfg, "gains", {}) or {}), base, f"{where}.gains", tag=("law", law.name))
         files += [fref] if fref is not None else []
-        unknown = sorted(set(gains) - set(law.gains.__struct_fields__) - {"law"})
-        if unknown:  # named here, in the deploy file's table (the values are checked in the scenario's)
-            raise ConfigError(f"{where}.gains: law {law.name!r} has no gain {unknown[0]!r} "
-                              f"(fields: {', '.join(law.gains.__struct_fields__)})")
+        # named here, in the deploy file's table (the values are checked in the scenario's, or where the law runs)
+        check_gain_names(law, gains, f"{where}.gains")
     entry = AgentEntry(rig=rig, name=name, kind=spec.kind, config=cfg, restart=restart, spec=spec, files=tuple(files),
                        limits=limits)
     return _Table(entry, where, law, gains)
@@ -392,7 +400,7 @@ def load_deploy(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -
         model = (path.parent / rig.model).resolve() if rig.model else None  # replaces the scenario's [model]
         try:
             scenarios[rig.name], scen_files[rig.name] = read_scenario(scen_name, scen_over, laws=laws, gains=gains,
-                                                                      model_file=model)
+                                                                      model_file=model, run_law_files=False)
         except ConfigError as e:
             raise ConfigError(f"{path}: rigs[{i}] ({rig.name}) scenario: {e}") from None
         _check_rig(deploy, rig, scenarios[rig.name], tables, path, i)

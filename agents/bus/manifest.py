@@ -21,7 +21,9 @@ bytes, content (null above the embed limit or when unreadable)}]; ``rigs`` [{nam
 scenario_file, plant_side (the clock agent's kind: "plant" = simulated, "rig" = the bridge),
 firmware ("none" for a simulated rig, null until the board's hello, else "MAJOR.MINOR.PATCH"),
 calibration (rig file path, sha256, per-sensor gains/offsets; null for a simulated rig),
-model_file / plant_file (path + sha256, or null for a preset), controllers [{agent, law, gains,
+model_file / plant_file (path + sha256, or null for a preset), controllers [{agent, law, gains
+(every field of a registered law's; a law file's as given — the scenario's table, its gains file,
+the deploy's ``gains`` — since it runs only in its controller, its defaults are the file's),
 law_file (path + sha256 of a law file, or null for a registered law)}]}];
 ``hosts`` {written_by, agents: {"rig/name": host}}; ``gate`` (the safety gate, or null) {mode ("on",
 or "off": ``--gate off``), state ("passed", "refused", "off", "not needed"), rigs (those gated),
@@ -116,9 +118,14 @@ def _controllers(loaded, rig: str) -> list[dict[str, Any]]:
         law_gains = getattr(a.config, "law_gains", None)
         if a.kind != "controller" or law_gains is None:
             continue
-        spec, gains = law_gains(scen)
         law_file = next((f for f in a.files if f.role == "law file"), None)
-        out.append({"agent": a.name, "law": spec.name, "gains": msgspec.to_builtins(gains), "law_file": _ref(law_file)})
+        if law_file is not None:  # read, not run, here: its name as its source says it, the gains given
+            name = law_file.facts.get("law", "")
+            gains = {"law": name, **getattr(scen.controllers.get(name), "fields", {})}
+        else:
+            spec, typed = law_gains(scen)
+            name, gains = spec.name, msgspec.to_builtins(typed)
+        out.append({"agent": a.name, "law": name, "gains": gains, "law_file": _ref(law_file)})
     return out
 
 

@@ -16,8 +16,8 @@ import msgspec
 import numpy as np
 from msgspec import Meta
 
-from agents.kernels.laws import LawFile, LawSpec, absolute as law_absolute, file_source, get as law_of
-from agents.kernels.laws import names as law_names, resolve as resolve_law
+from agents.kernels.laws import LawFile, LawSource, LawSpec, absolute as law_absolute, file_source, get as law_of
+from agents.kernels.laws import names as law_names, read_ref, resolve as resolve_law
 from agents.core.config import (MAX_DISTURBANCES, ConfigError, FileRef, apply_overrides, decode, include_file, load,
                                 parse_value, read_toml_ref)
 from agents.core.paths import DEPLOY_DIR
@@ -190,6 +190,24 @@ class Initial(msgspec.Struct, **_Cfg):
 
 
 
+class PendingGains(msgspec.Struct, frozen=True):
+    """The gains of a law file that this process reads but does not run (a deploy file's, loaded by
+    every process of a run: only its controller runs the law): ``fields`` as given (the scenario's
+    ``[controllers.<law>]`` table, its gains file, the deploy file's ``gains`` over them; field
+    names checked where the file's source says its fields), typed into the law's gains struct by
+    :meth:`Scenario.gains` where the law is run; ``source``: the file they are named in (for the
+    error that names a bad one)."""
+
+    law: str
+    fields: dict[str, Any]
+    source: str
+
+    def typed(self, spec: LawSpec):
+        """The gains struct of law ``spec`` (run here) from these fields; ConfigError naming the
+        file and the field on a bad one."""
+        return decode({**self.fields, "law": spec.name}, spec.gains, self.source, at=f"controllers.{self.law}")
+
+
 #: Samples one run may hold at most (duration_s / ts_s): what every part of the lab keeps per sample
 #: (the trace, the recording, the metrics, the in-process loop's arrays) stays within memory. 10^7
 #: is 11.6 days at Ts = 0.1 s, 27.8 h at Ts = 0.01 s.
@@ -212,8 +230,9 @@ class Scenario(msgspec.Struct, **_Cfg):
     model: PlantSpec | None = None  # type: ignore[valid-type]
     disturbances: Annotated[list[DisturbanceEvent], Meta(max_length=MAX_DISTURBANCES)] = []
     #: per-law gains, ``[controllers.<law>]`` tables (e.g. ``[controllers.ntsmc] phi_boundary = 0.05``),
-    #: typed at load into each law's gains struct (:func:`load_scenario`); a law without a table runs
-    #: with its defaults (the paper's gains)
+    #: typed at load into each law's gains struct (:func:`load_scenario`) — a law file read but not
+    #: run here: :class:`PendingGains`, typed where it runs; a law without a table runs with its
+    #: defaults (the paper's gains)
     controllers: dict[str, Any] = {}
     sensors: Sensors = Sensors()
     #: the laws ``twotank simulate`` runs when no --controller is given (empty: ntsmc, bc, ibc):
@@ -252,12 +271,15 @@ class Scenario(msgspec.Struct, **_Cfg):
 
     def gains(self, law: str | LawSpec):
         """The gains struct of control law ``law`` (a registered name, or a LawSpec: a law file's):
-        the scenario's ``[controllers.<law>]`` table (typed at load), else the law's defaults.
-        ValueError on an unknown law."""
+        the scenario's ``[controllers.<law>]`` table (typed at load, or now: a law file's
+        :class:`PendingGains`), else the law's defaults. ValueError on an unknown law, ConfigError
+        naming a bad gain."""
         spec = law if isinstance(law, LawSpec) else law_of(law)
         g = self.controllers.get(spec.name)
         if g is None:
             return spec.gains()
+        if isinstance(g, PendingGains):
+            return g.typed(spec)
         if type(g) is not spec.gains:
             raise ValueError(f"controllers.{spec.name}: typed for another law of that name ({type(g).__name__}, "
                              f"not {spec.gains.__name__})")
@@ -324,9 +346,10 @@ def _absolute_files(doc: dict[str, Any], base: Path) -> None:
                        if isinstance(x, dict) and isinstance(x.get("file"), str) else x for x in doc["laws"]]
 
 
-def _named_laws(doc: dict[str, Any], path: Path, files: list[FileRef]) -> dict[str, LawSpec]:
-    """The law files of the scenario's ``laws`` list, loaded (name -> LawSpec); its names checked."""
-    out: dict[str, LawSpec] = {}
+def _named_laws(doc: dict[str, Any], path: Path, files: list[FileRef], run: bool) -> dict[str, LawSpec | LawSource]:
+    """The law files of the scenario's ``laws`` list (name -> LawSpec; ``run`` False: read, not
+    run, name -> LawSource), its names checked."""
+    out: dict[str, LawSpec | LawSource] = {}
     named = doc.get("laws")
     for i, ref in enumerate(named if isinstance(named, list) else ()):
         try:
@@ -334,24 +357,39 @@ def _named_laws(doc: dict[str, Any], path: Path, files: list[FileRef]) -> dict[s
                 if ref not in law_names():
                     law_of(ref)  # ValueError naming it and the registered laws
             elif isinstance(ref, dict):
-                spec = resolve_law(ref, path.parent)
-                out[spec.name] = spec
-                files.append(law_file_ref(spec, ref["file"]))
+                law = resolve_law(ref, path.parent) if run else read_ref(ref, path.parent)
+                out[law.name] = law
+                files.append(law_file_ref(law, ref["file"]))
         except ValueError as e:
             raise ConfigError(f"{path}: laws[{i}]: {e}") from None
     return out
 
 
-def law_file_ref(spec: LawSpec, file: str | Path) -> FileRef:
-    """The FileRef of the law file ``file`` (absolute) as it was run (role "law file")."""
-    return FileRef.of(file, "law file", file_source(str(Path(file).resolve())), law=spec.name)
+def law_file_ref(law: LawSpec | LawSource, file: str | Path) -> FileRef:
+    """The FileRef of the law file ``file`` (absolute) as this process read it (role "law file")."""
+    return FileRef.of(file, "law file", file_source(str(Path(file).resolve())), law=law.name)
 
 
-def _typed_gains(ctl: Any, known: dict[str, LawSpec], extra: Mapping[str, dict[str, Any]], path: Path,
+def gain_fields(law: LawSpec | LawSource) -> tuple[str, ...] | None:
+    """The names of a law's gains: its gains struct's fields, or what a law file's source says of
+    them (None: it does not say them all, so they are checked where the law runs)."""
+    return law.fields if isinstance(law, LawSource) else tuple(law.gains.__struct_fields__)
+
+
+def check_gain_names(law: LawSpec | LawSource, given, where: str) -> None:
+    """ConfigError at ``where`` naming a field of ``given`` that is no gain of ``law`` (where its fields are known)."""
+    fields = gain_fields(law)
+    unknown = sorted(set(given) - set(fields) - {"law"}) if fields is not None else []
+    if unknown:
+        raise ConfigError(f"{where}: law {law.name!r} has no gain {unknown[0]!r} (fields: {', '.join(fields)})")
+
+
+def _typed_gains(ctl: Any, known: dict[str, LawSpec | LawSource], extra: Mapping[str, dict[str, Any]], path: Path,
                  files: list[FileRef]) -> dict[str, Any]:
     """``[controllers.<law>]`` tables typed into each law's gains struct: the scenario's table (a
     gains file it names first, its own fields over it), then ``extra[law]`` over that (a deploy
-    file's gains for the law). A law is a registered one or one of ``known`` (law files)."""
+    file's gains for the law). A law is a registered one or one of ``known`` (law files; one read
+    but not run here gets :class:`PendingGains`)."""
     if ctl is not None and not isinstance(ctl, dict):
         raise ConfigError(f"{path}: controllers: expected a table of [controllers.<law>] tables")
     out: dict[str, Any] = {}
@@ -373,13 +411,17 @@ def _typed_gains(ctl: Any, known: dict[str, LawSpec], extra: Mapping[str, dict[s
         table = {**table, **extra.get(name, {})}
         if table.get("law", name) != name:
             raise ConfigError(f"{where}: law = {table['law']!r} in the gains of law {name!r}")
+        if isinstance(spec, LawSource):  # read, not run, here: typed where the law runs
+            check_gain_names(spec, table, where)
+            out[name] = PendingGains(name, {k: v for k, v in table.items() if k != "law"}, str(path))
+            continue
         out[name] = decode({**table, "law": name}, spec.gains, str(path), at=f"controllers.{name}")
     return out
 
 
 def read_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ...] = (), *,
-                  laws: Iterable[LawSpec] = (), gains: Mapping[str, dict[str, Any]] | None = None,
-                  model_file: str | Path | None = None) -> tuple[Scenario, tuple[FileRef, ...]]:
+                  laws: Iterable[LawSpec | LawSource] = (), gains: Mapping[str, dict[str, Any]] | None = None,
+                  model_file: str | Path | None = None, run_law_files: bool = True) -> tuple[Scenario, tuple[FileRef, ...]]:
     """(the Scenario, the files it was read from: the scenario, its gains, model and law files).
 
     ``plant.file`` / ``model.file`` in the scenario file are relative to the scenario file; in an
@@ -387,10 +429,12 @@ def read_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ..
     ``[controllers.<law>]`` table may name a gains file the same way (``file = "gains/ibc.toml"``,
     as ``twotank tune`` writes them): its fields are read in, the table's own fields over them;
     each table is typed into its law's gains struct here. ``laws``: law files named elsewhere (a
-    deploy file's controller, ``-c FILE``, a sweep spec), whose tables are typed too; ``gains``:
-    law name -> fields over its table (a deploy file's controller gains); ``model_file``: a model
-    file replacing the scenario's ``[model]`` (a deploy file's ``[[rigs]] model``), before the
-    overrides."""
+    deploy file's controller, ``-c FILE``, a sweep spec), whose tables are typed too (a law file
+    read but not run here, a LawSource: :class:`PendingGains`); ``gains``: law name -> fields over
+    its table (a deploy file's controller gains); ``model_file``: a model file replacing the
+    scenario's ``[model]`` (a deploy file's ``[[rigs]] model``), before the overrides;
+    ``run_law_files`` False: the law files of the scenario's ``laws`` list are read, not run (the
+    deploy loader: the scenario's laws are what ``twotank simulate`` runs, not the deploy)."""
     path = find(name_or_path)
     doc, ref = read_toml_ref(path, "scenario")
     files = [ref]
@@ -398,7 +442,8 @@ def read_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ..
     if model_file is not None:
         doc["model"] = {"file": str(Path(model_file).resolve())}
     apply_overrides(doc, absolute_file_overrides(overrides))
-    known = {**{s.name: s for s in laws}, **_named_laws(doc, path, files)}
+    given = {s.name: s for s in laws}
+    known = {**_named_laws(doc, path, files, run_law_files), **given}
     if "controllers" in doc or gains:
         doc["controllers"] = _typed_gains(doc.get("controllers"), known, gains or {}, path, files)
     scn = decode(doc, Scenario, str(path))
@@ -416,5 +461,5 @@ def load_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ..
 
 __all__ = ["MAX_SAMPLES", "ConfigError", "DisturbanceEvent", "Inflow", "Initial", "ModelFile", "Outlet", "PlantSpec",
            "ReferenceProfile", "Scenario", "Sensors", "absolute_file_overrides", "base_plant", "decode", "find",
-           "UNCERTAIN", "Uncertainty", "law_file_ref", "load_model_file", "load_scenario", "model_file_ref",
+           "UNCERTAIN", "Uncertainty", "PendingGains", "check_gain_names", "gain_fields", "law_file_ref", "load_model_file", "load_scenario", "model_file_ref",
            "read_model_file", "read_scenario", "resolve_plant"]

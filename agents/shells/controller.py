@@ -3,9 +3,14 @@
 The law is a registered one or a user's file, named in the deploy file
 (``[rigs.agents.controller] law = "ntsmc"`` or ``law = { file = "my_pi.py" }``, relative to the
 deploy file: absolute once loaded, so this process runs the file the deploy names), its optional
-``gains`` table applied over the scenario's ``[controllers.<law>]`` table and the law's defaults,
-typed once when the deploy file is loaded (:mod:`agents.bus.deploy`). It is prepared with the
-controller's MODEL of the plant (``scenario.model_params()``), which may differ from the true plant.
+``gains`` table applied over the scenario's ``[controllers.<law>]`` table and the law's defaults.
+A law file runs in this process only: every process of the run loads the deploy file, and its
+loader reads a law file without running it (its SHA-256, its name, its gains' names); this agent
+imports it — from the bytes its loader read — types its gains and prepares it
+(:meth:`ControllerAgentConfig.check_law`) after its CPU and memory ``limits`` are set and before
+its session opens, and exits 2 with one line naming the file, the field or the gain if that fails.
+It is prepared with the controller's MODEL of the plant (``scenario.model_params()``), which may
+differ from the true plant.
 
 Sample-driven, in both time modes: levels k is answered as soon as reference k is known. The
 scheduler publishes references a window ahead, so the answer is immediate (only sample 0 waits
@@ -67,12 +72,23 @@ class ControllerAgentConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=T
 
     def law_gains(self, scenario):
         """(LawSpec, gains Struct) of this controller: its law and the rig's scenario's gains of it
-        (this table's ``gains`` already applied there, at load); ValueError naming a bad law."""
+        (this table's ``gains`` already applied there, at load). Runs a law file (imports it, types
+        its gains): only where the law runs. ValueError (ConfigError) naming a bad law or gain."""
         gains = scenario.gains(resolve_law(self.law))
         return spec_of(gains), gains  # h2_from = "observer": the law with the observer
 
     def check_deploy(self, scenario) -> None:
-        """Fail at load time on a bad law or gains (the law's own prepare checks included)."""
+        """Fail at load time, in every process that loads the deploy file, on a bad registered law
+        or its gains (the law's own prepare checks included). A law file is read there, not run
+        (its name, its gains' names: agents.bus.deploy): it is checked by :meth:`check_law` where
+        it runs."""
+        if not isinstance(self.law, LawFile):
+            self.check_law(scenario)
+
+    def check_law(self, scenario) -> None:
+        """Where the law runs (this agent's process, before its session opens; the agent runtime
+        calls it): the law imported (a law file: for the first time), its gains typed and prepared.
+        ValueError (ConfigError) naming the file, the field or the gain."""
         spec, gains = self.law_gains(scenario)
         spec.prepare(gains, coefficients(scenario.model_params()), scenario.ts_s)
 

@@ -37,10 +37,13 @@ its gains' tag, the ``<law>`` of ``[controllers.<law>]`` and ``--set controllers
 
 The resolver (what the loaders, the CLI and ``twotank law check`` call): :func:`names`,
 :func:`get` (a registered name), :func:`load_file` (a file), :func:`resolve` (either, as a config
-gives it), :func:`parse_ref` (the command line's ``-c`` value), :func:`absolute` (a reference
-with its file made absolute), :func:`spec_of` (the law of a gains struct, in any process),
-:func:`as_spec` (the contract's shape checked on any object), :func:`file_source` (the bytes a law
-file was run from: its SHA-256 goes into the manifest). A law file is imported as the module
+gives it), :func:`read_file` / :func:`read_ref` (a file read, not run: a
+:class:`~agents.kernels.laws.source.LawSource`, what a deploy file's loader keeps in every process
+but the one that runs the law), :func:`parse_ref` (the command line's ``-c`` value),
+:func:`absolute` (a reference with its file made absolute), :func:`spec_of` (the law of a gains
+struct, in any process), :func:`as_spec` (the contract's shape checked on any object),
+:func:`file_source` (the bytes of a law file this process read, which its import runs: their
+SHA-256 goes into the manifest). A law file is imported as the module
 ``agents.kernels.laws.file_<hex of its absolute path>``, so that a worker process unpickling its
 gains (a sweep's, a tune's) imports the same file by that name.
 """
@@ -61,6 +64,7 @@ from agents.core import plugins
 from agents.core.config import ConfigError
 from agents.kernels.laws import observer
 from agents.kernels.laws.base import LawSpec
+from agents.kernels.laws.source import LawFileError, LawSource, read as read_source
 
 
 class LawFile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -76,14 +80,11 @@ class LawFile(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 LawRef = Union[str, LawFile]
 
 
-class LawFileError(ConfigError):
-    """A law file that cannot be used: one line naming the file and what is wrong."""
-
-
 _LOADED: dict[str, LawSpec] = {}                 # registered name -> its law
 _BY_GAINS: dict[type, LawSpec] = {}              # gains class -> its law (registered or a file's)
 _FILES: dict[tuple[str, str], LawSpec] = {}      # (absolute path, attr) -> the file's law
-_SOURCES: dict[str, bytes] = {}                  # absolute path -> the bytes the module ran from
+_NAMED: dict[tuple[str, str], str] = {}          # (absolute path, attr) -> its law's name, as its source says
+_SOURCES: dict[str, bytes] = {}                  # absolute path -> the bytes read (what its module runs)
 _OBSERVED: dict[type, LawSpec] = {}              # gains class -> the law with h2 from the observer
 _PREFIX = __name__ + ".file_"                    # a law file's module: _PREFIX + hex(absolute path)
 _NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-")
@@ -218,8 +219,9 @@ def _check_shape(spec: LawSpec, where: str) -> None:
 
 
 class _FileLoader:
-    """Runs a law file as a module, from the bytes it reads once (kept for the manifest's SHA-256;
-    no bytecode is written next to the user's file)."""
+    """Runs a law file as a module, from the bytes this process read of it (:func:`read_file`: the
+    bytes whose SHA-256 the manifest has; read now if not yet); no bytecode is written next to the
+    user's file."""
 
     def __init__(self, path: str):
         self.path = path
@@ -228,8 +230,9 @@ class _FileLoader:
         return None
 
     def exec_module(self, module) -> None:
-        data = Path(self.path).read_bytes()
-        _SOURCES[self.path] = data
+        data = _SOURCES.get(self.path)
+        if data is None:
+            data = _SOURCES[self.path] = Path(self.path).read_bytes()
         module.__file__ = self.path
         exec(compile(data, self.path, "exec", dont_inherit=True), module.__dict__)
 
@@ -296,36 +299,61 @@ def _pick(mod, attr: str, where: str):
     return mod  # as_spec names what is missing
 
 
+def _absolute_path(path: str | Path, base_dir: str | Path | None) -> Path:
+    p = Path(path).expanduser()
+    return (p if p.is_absolute() else Path(base_dir if base_dir is not None else Path.cwd()) / p).resolve()
+
+
+def read_file(path: str | Path, attr: str = "", *, base_dir: str | Path | None = None) -> LawSource:
+    """The law file ``path`` (relative to ``base_dir``, default the working directory) read, not
+    run (:mod:`agents.kernels.laws.source`): what a loader that names a law it does not run keeps
+    (its bytes, which this process's import of it runs, their SHA-256; its name and gains' fields as
+    its source says them). LawFileError, one line naming the file: no such file, not Python, no
+    name its source says, a registered law's name."""
+    src = read_source(_absolute_path(path, base_dir), attr).named()
+    if src.name in plugins.entry_points(plugins.LAWS_GROUP):
+        raise LawFileError(f"{src.where}: its law's name {src.name!r} (its gains' tag) is a registered law's: "
+                           f"tag its gains with another name")
+    _SOURCES[src.path] = src.data
+    _NAMED[(src.path, attr)] = src.name
+    return src
+
+
 def load_file(path: str | Path, attr: str = "", *, base_dir: str | Path | None = None) -> LawSpec:
     """The law in the file ``path`` (relative to ``base_dir``, default the working directory),
-    ``attr`` the object in it (see :class:`LawFile`); imported once per process. LawFileError, one
-    line naming the file: no such file, it does not import (the exception and its line), it is no
-    law (what is missing), its name is a registered law's."""
-    p = Path(path).expanduser()
-    p = (p if p.is_absolute() else Path(base_dir if base_dir is not None else Path.cwd()) / p).resolve()
+    ``attr`` the object in it (see :class:`LawFile`); imported once per process, from the bytes
+    this process read of it (:func:`read_file`). LawFileError, one line naming the file: no such
+    file, it does not import (the exception and its line), it is no law (what is missing), its name
+    is a registered law's, or not the one its source was read to say."""
+    p = _absolute_path(path, base_dir)
     key = (str(p), attr)
     hit = _FILES.get(key)
     if hit is not None:
         return hit
     where = f"law file {p}" + (f":{attr}" if attr else "")
-    if not p.is_file():
-        raise LawFileError(f"{where}: no such file")
+    if str(p) not in _SOURCES:  # not read yet: read (and parsed: a syntax error names its line) now
+        _SOURCES[str(p)] = read_source(p, attr).data
     spec = as_spec(_pick(_import(str(p)), attr, where), where)
     if spec.name in plugins.entry_points(plugins.LAWS_GROUP):
         raise LawFileError(f"{where}: its law's name {spec.name!r} (its gains' tag) is a registered law's: "
                            f"tag its gains with another name")
+    said = _NAMED.get(key)
+    if said is not None and said != spec.name:
+        raise LawFileError(f"{where}: its law is named {spec.name!r} when it runs, but {said!r} as its source "
+                           f"reads (the name its gains are found by): make the gains' tag that literal")
     _FILES[key] = spec
     _BY_GAINS[spec.gains] = spec
     return spec
 
 
 def file_source(path: str | Path) -> bytes:
-    """The bytes law file ``path`` (absolute) was run from in this process (KeyError: not loaded)."""
+    """The bytes this process read of law file ``path`` (absolute): what its module runs here
+    (KeyError: neither read nor loaded)."""
     return _SOURCES[str(path)]
 
 
 def file_sha256(path: str | Path) -> str:
-    """The SHA-256 (hex) of the bytes law file ``path`` (absolute) was run from."""
+    """The SHA-256 (hex) of the bytes this process read of law file ``path`` (absolute)."""
     return hashlib.sha256(file_source(path)).hexdigest()
 
 
@@ -361,15 +389,31 @@ def resolve(ref: LawRef | dict, base_dir: str | Path | None = None) -> LawSpec:
     """The law a reference names: a registered name, a :class:`LawFile` (relative to ``base_dir``)
     or its TOML table ``{file = "...", attr = "..."}``. ValueError (LawFileError) naming it."""
     if isinstance(ref, dict):
-        try:
-            ref = msgspec.convert(ref, LawFile, strict=True)
-        except msgspec.ValidationError as e:
-            raise ConfigError(f"law = {ref!r}: {e} (a law file is law = {{ file = \"my_pi.py\" }})") from None
+        ref = _law_file(ref)
     if isinstance(ref, LawFile):
         return load_file(ref.file, ref.attr, base_dir=base_dir)
     if isinstance(ref, str):
         return get(ref)
     raise ValueError(f"a law is a registered name or {{ file = \"...\" }}, got {ref!r}")
+
+
+def read_ref(ref: LawRef | dict, base_dir: str | Path | None = None) -> LawSpec | LawSource:
+    """What a loader that names a law without running it keeps (a deploy file's, in every process
+    of a run): a registered name's LawSpec (an installed law: imported, as :func:`get` does), a
+    law file read, not run (:func:`read_file`; :func:`resolve` runs it where the law runs).
+    ValueError (LawFileError) naming it."""
+    if isinstance(ref, dict):
+        ref = _law_file(ref)
+    if isinstance(ref, LawFile):
+        return read_file(ref.file, ref.attr, base_dir=base_dir)
+    return resolve(ref, base_dir)
+
+
+def _law_file(table: dict) -> LawFile:
+    try:
+        return msgspec.convert(table, LawFile, strict=True)
+    except msgspec.ValidationError as e:
+        raise ConfigError(f"law = {table!r}: {e} (a law file is law = {{ file = \"my_pi.py\" }})") from None
 
 
 def label(ref: LawRef) -> str:
@@ -403,6 +447,6 @@ def _spec_of_class(cls: type) -> LawSpec:
     return spec
 
 
-__all__ = ["LawFile", "LawFileError", "LawRef", "LawSpec", "absolute", "as_spec", "file_sha256", "file_source",
-           "get", "label", "law_config", "load_file", "module_name", "names", "parse_ref", "registered",
-           "resolve", "spec_of"]
+__all__ = ["LawFile", "LawFileError", "LawRef", "LawSource", "LawSpec", "absolute", "as_spec", "file_sha256", "file_source",
+           "get", "label", "law_config", "load_file", "module_name", "names", "parse_ref", "read_file", "read_ref",
+           "registered", "resolve", "spec_of"]
