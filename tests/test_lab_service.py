@@ -20,7 +20,7 @@ import pytest
 from labnet import free_port
 from labweb import ROOT, Service, lab_env, rig_without_board, rrd_verify, twotank_lab, write_config
 
-from agents.apps.lab.runner import RUN_MEMORY_MB, recover_recordings
+from agents.apps.lab.runner import recover_recordings
 from agents.apps.lab.store import SCHEMA_VERSION, Store, StoreError
 
 #: One worker runs them all, in order, with one service (the later tests read what the earlier left).
@@ -153,22 +153,26 @@ def test_the_gate_refuses_on_a_rig_with_its_reasons_and_costs_no_rig_time(lab):
     assert "Safety gate: refused" in page and "TV(u)" in page
 
 
-def test_an_uploaded_law_is_gated_on_a_rig_in_its_own_limited_process_and_refused_with_its_reasons(lab):
+def test_an_uploaded_law_is_gated_on_a_rig_in_its_own_limited_process_and_refused_with_its_reasons(lab, tmp_path):
     """The user's PI with its error's sign flipped passes the contract (it is a law) and drains the
     tanks: the gate, run in a limited child process (an upload is never imported by the service),
     refuses it on the rig target with its reasons; nothing is started."""
     wrong = MY_PI.replace("    e = reference.r - sample.h1\n", "    e = sample.h1 - reference.r\n", 1)
     wrong = wrong.replace("P.kp * (reference.r - sample.h1)", "P.kp * (sample.h1 - reference.r)", 1)  # bumpless too
     assert wrong.count("sample.h1 - reference.r") == 2
+    seen = tmp_path / "imported-by.txt"
     al = web(lab, "al")
     eid = al.submit(scenario="paper-nominal", target="rig1", law="", duration_s="300",
-                    files={"law_file": ("wrong_sign.py", wrong.encode())})
+                    files={"law_file": ("wrong_sign.py", marked(seen, wrong).encode())})
     s = al.wait_state(eid, ("refused",), 60)
     assert [t["state"] for t in s["transitions"]] == ["queued", "gating", "refused"]
     v = s["verdict"]
     assert not v["passed"] and any(r.startswith("tank 2 runs dry") for r in v["reasons"]), v
     assert "law my_pi" in v["gate"] and "1000 plants" in v["gate"]
     assert not (lab["data"] / "experiments" / f"{eid:06d}" / "run").exists()
+    rows = [ln.split(" ", 3) for ln in seen.read_text().splitlines()]
+    assert sorted(r[3] for r in rows) == ["law check", "law gate"], rows  # its two limited children only
+    assert lab["svc"].proc.pid not in {int(r[0]) for r in rows} and all(0 < int(r[1]) <= 2048 << 20 for r in rows)
 
 
 def test_an_instructor_sets_a_quota_and_the_next_submission_is_refused(lab):
@@ -214,16 +218,22 @@ def test_a_cut_recording_is_rebuilt_from_its_archive_with_twotank_export(lab, tm
     assert (run / "paper-nominal.cut.rrd").is_file()  # the cut one is kept beside it
 
 
-def test_an_uploaded_law_runs_only_in_its_experiments_processes_and_under_limits(lab, tmp_path):
+def marked(seen: Path, law: str = MY_PI) -> str:
+    """``law`` behind a top level that appends a line per process that imports it to ``seen``: its
+    pid, address-space and CPU limits, and the first two words of its twotank command line."""
+    return ('import os, resource, sys\n'
+            f'with open({str(seen)!r}, "a") as _f:\n'
+            '    _f.write(f"{os.getpid()} {resource.getrlimit(resource.RLIMIT_AS)[0]} '
+            '{resource.getrlimit(resource.RLIMIT_CPU)[0]} {\' \'.join(sys.argv[1:3])}\\n")\n') + law
+
+
+def test_an_uploaded_law_runs_only_in_its_experiments_controller_and_check_under_limits(lab, tmp_path):
     """A user's law file (the contract of docs/laws.md) on the simulation target: checked, queued,
-    run by the controller; every process that imports it (the deploy loader runs a law file where
-    it loads the deploy file) is one of the experiment's, under its CPU and memory limits, and
-    never the service."""
+    run by the controller. The processes that import it are its check's limited child and its
+    experiment's controller agent, each under its CPU and memory limits: never the service, the
+    launcher or another agent of the run (they load the deploy file and only read the law file)."""
     seen = tmp_path / "imported-by.txt"
-    law = ('import os, resource, sys\n'
-           f'with open({str(seen)!r}, "a") as _f:\n'
-           '    _f.write(f"{os.getpid()} {resource.getrlimit(resource.RLIMIT_AS)[0]} '
-           '{resource.getrlimit(resource.RLIMIT_CPU)[0]} {\' \'.join(sys.argv[1:3])}\\n")\n') + MY_PI
+    law = marked(seen)
     al = web(lab, "al")
     eid = al.submit(scenario="step-10cm", target="sim", law="", duration_s="10", files={"law_file": ("my_pi.py", law.encode())})
     s = al.wait_state(eid, ("completed",), 50)
@@ -234,8 +244,8 @@ def test_an_uploaded_law_runs_only_in_its_experiments_processes_and_under_limits
     rows = [ln.split(" ", 3) for ln in seen.read_text().splitlines()]
     pids = {int(r[0]) for r in rows}
     assert lab["svc"].proc.pid not in pids  # never imported by the service itself
-    assert any(r[3] == "agent controller" for r in rows), rows  # the controller ran it
-    assert all(int(r[1]) <= RUN_MEMORY_MB << 20 and int(r[2]) > 0 for r in rows), rows  # every importer limited
+    assert sorted(r[3] for r in rows) == ["agent controller", "law check"], rows  # no other process imported it
+    assert all(0 < int(r[1]) <= 2048 << 20 and int(r[2]) > 0 for r in rows), rows  # each under its limits
 
 
 def _db(path: Path, q: str) -> list:

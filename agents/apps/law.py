@@ -262,7 +262,11 @@ def gate(args) -> int:
     except ConfigError as e:
         print(f"twotank law gate: error: {e}", file=sys.stderr)
         return 2
-    verdict = safety_gate.gate(loaded)
+    try:  # the law runs here: a law file imported, its gains typed (one line naming what is wrong)
+        verdict = safety_gate.gate(loaded)
+    except (ConfigError, ValueError) as e:
+        print(f"twotank law gate: error: {e}", file=sys.stderr)
+        return 2
     if args.json:
         print(msgspec.json.encode(verdict).decode())
     else:

@@ -115,15 +115,18 @@ def run_overrides(spec: Spec, res: Resolved, cfg: LabConfig, law_path: Path | No
     return out
 
 
-def load_checked(spec: Spec, res: Resolved, cfg: LabConfig) -> Loaded:
+def load_checked(spec: Spec, res: Resolved, cfg: LabConfig, law_path: Path | None = None) -> Loaded:
     """The experiment loaded as its ``twotank run`` will load it (every field, the law's gains and
-    the scenario checked); SpecError with the loader's message otherwise. An uploaded law is left
-    out (the target's own law stands in): the loader runs a law file it is given, and an uploaded
-    one runs only in its experiment's processes, never in the service's (its check: seams.check_law)."""
+    the scenario checked); SpecError with the loader's message otherwise. An uploaded law
+    (``law_path``, its staged file) is read, not run: the deploy loader only reads a law file (its
+    name and gains' names from its source), and an uploaded one runs only in its experiment's
+    controller (and in its check and gate children: seams), never in the service."""
     try:
-        loaded = load_deploy(res.deploy_path, run_overrides(spec, res, cfg, None, None, with_law=not spec.law_file))
+        loaded = load_deploy(res.deploy_path, run_overrides(spec, res, cfg, law_path, None,
+                                                             with_law=law_path is not None or not spec.law_file))
     except ConfigError as e:
-        raise SpecError(str(e).replace(str(res.deploy_path), res.name)) from None
+        msg = str(e).replace(str(res.deploy_path), res.name)
+        raise SpecError(msg.replace(str(law_path), spec.law_file) if law_path is not None else msg) from None
     scen = loaded.scenarios[res.rig]
     _points(spec, cfg, scen.duration_s)
     if scen.duration_s > cfg.limits.max_duration_s:

@@ -24,7 +24,6 @@ import ctypes
 import json
 import multiprocessing
 import os
-import resource
 import signal
 import subprocess
 import sys
@@ -45,27 +44,20 @@ from agents.shells.recorder.recover import rrd_complete
 POLL_S = 0.1  #: the dispatcher's period (also woken at once by a submission), s
 STOP_WAIT_S = 60.0  #: how long a stopping launcher gets to close its run before SIGKILL, s
 SIM_NICE = 10  #: niceness of a simulation's launcher and agents
-#: Address space of each process of an uploaded law's run (launcher, router, every agent), MiB:
-#: the controller has its own, lower limit (``limits.controller_memory_mb``); the others need room
-#: for Rerun's and Zenoh's mappings.
-RUN_MEMORY_MB = 4096
 _PR_SET_PDEATHSIG = 1
 _LIBC = ctypes.CDLL(None, use_errno=True)
 
 
-def child_setup(parent: int, nice: int, cpu_s: float | None = None, memory_mb: int | None = None) -> None:
+def child_setup(parent: int, nice: int) -> None:
     """In the child, between fork and exec: SIGTERM when the service dies (and if it died already),
-    its niceness, and (a run of an uploaded law) CPU and address-space limits that every process
-    of the run inherits: the deploy loader runs a law file wherever it loads the deploy file."""
+    and its niceness. (An uploaded law runs in its controller agent only, under the ``limits`` its
+    deploy table gets, :func:`agents.apps.lab.experiment.run_overrides`: the other processes of
+    the run only read the file.)"""
     _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
     if os.getppid() != parent:
         os._exit(1)
     if nice:
         os.nice(nice)
-    if cpu_s is not None:
-        resource.setrlimit(resource.RLIMIT_CPU, (int(cpu_s), int(cpu_s) + 5))
-    if memory_mb is not None:
-        resource.setrlimit(resource.RLIMIT_AS, (memory_mb << 20, memory_mb << 20))
 
 
 def proc_start_time(pid: int) -> int | None:
@@ -193,8 +185,7 @@ class Runner:
     def _gate(self, e: dict, res: Resolved) -> None:
         if not self.store.transition(e["id"], "gating", "the safety gate runs", expect=["queued"]):
             return
-        spec = spec_of(e)
-        fut = self.pool().submit(gate_job, str(res.deploy_path), self._overrides(e, res, None), bool(spec.law_file))
+        fut = self.pool().submit(gate_job, str(res.deploy_path), self._overrides(e, res, None))
         self.gates[e["id"]] = fut
 
     def _gated(self) -> None:
@@ -230,12 +221,10 @@ class Runner:
         d.mkdir(parents=True, exist_ok=True)
         (d / "command.json").write_text(json.dumps(argv))
         nice, me = (0 if res.is_rig else SIM_NICE), os.getpid()
-        lim = self.cfg.limits
-        cpu, mem = (lim.controller_cpu_s, RUN_MEMORY_MB) if spec_of(e).law_file else (None, None)
         with open(d / "launcher.log", "wb") as log:
             p = subprocess.Popen(argv, cwd=ROOT, env=child_env(), stdin=subprocess.DEVNULL, stdout=log,
                                  stderr=subprocess.STDOUT, start_new_session=True,
-                                 preexec_fn=lambda: child_setup(me, nice, cpu, mem))
+                                 preexec_fn=lambda: child_setup(me, nice))
         with self.lock:
             self.procs[e["id"]] = p
         ok = self.store.transition(e["id"], "running", f"twotank run started (pid {p.pid})", expect=[expect],

@@ -185,7 +185,7 @@ class Lab:
         try:
             if law is not None:
                 staged = self._stage_law(law[1], res)
-            loaded = load_checked(spec, res, self.cfg)
+            loaded = load_checked(spec, res, self.cfg, staged)
             duration = float(loaded.scenarios[res.rig].duration_s)
             self.quota_check(who, res, duration)
             eid = self.store.add_experiment(who.id, spec.target, res.is_rig, msgspec.to_builtins(spec), duration)

@@ -13,10 +13,15 @@ from pathlib import Path
 from agents.core.config import ConfigError, read_toml
 from agents.core.paths import output_dir
 from agents.apps.launcher.lab import run
+from agents.apps.launcher.limited import run_limited, said
 from agents.bus.toolsession import add_connect, normalize_endpoint
 from agents.bus.deploy import load_deploy
 from agents.loop.scenario import absolute_file_overrides
 from agents.core.summary import default_out_dir, format_table, read_summary
+
+
+#: CPU time and wall time of ``--predict`` of a law file, in its limited child, at most (s)
+PREDICT_CPU_S, PREDICT_TIMEOUT_S = 300, 600.0
 
 
 def parser() -> argparse.ArgumentParser:
@@ -72,7 +77,7 @@ def cli(argv: list[str]) -> int:
     except ConfigError as e:
         print(f"twotank run: error: {e}", file=sys.stderr)
         return 2
-    if args.predict and not predicted(args, out):
+    if args.predict and not predicted(args, loaded, out):
         return 2
     rc = run(loaded, args.overrides, out, progress=not args.no_progress, host=args.host, operator=args.operator,
              notes=args.notes, command=["twotank", "run", *argv], gate=args.gate)
@@ -81,9 +86,12 @@ def cli(argv: list[str]) -> int:
     return rc
 
 
-def predicted(args, out: Path) -> bool:
+def predicted(args, loaded, out: Path) -> bool:
     """``--predict``: the prediction of every rig into ``out/prediction.json`` (printed); False
-    (the error printed) when it cannot be made."""
+    (the error printed) when it cannot be made. A law file (a user's code, run only by its
+    controller) is predicted in a limited child process (``twotank predict``), not in this one."""
+    if loaded.law_files():
+        return predicted_apart(args, Path(out).resolve() / "prediction.json")
     # lazy: agents.apps.predict (the batch engine) costs ~20 ms of import (python -X importtime) that
     # a run without --predict does not need
     from agents.apps import predict as P
@@ -95,6 +103,20 @@ def predicted(args, out: Path) -> bool:
         return False
     print("\n".join(P.table(pred)))
     print(f"wrote {P.write(pred, out / 'prediction.json')}")
+    return True
+
+
+def predicted_apart(args, path: Path) -> bool:
+    """``twotank predict DEPLOY --set ... --out PATH`` in a limited child (:mod:`.limited`), its
+    table printed; False (its error printed) when it made none."""
+    p = run_limited(["predict", str(Path(args.deploy).resolve()), *(a for o in args.overrides for a in ("--set", o)),
+                     "--variants", str(args.predict_variants), "--out", str(path)],
+                    timeout_s=PREDICT_TIMEOUT_S, cpu_s=PREDICT_CPU_S, what="twotank-predict")
+    if p is None or p.returncode != 0 or not path.is_file():
+        why = f"took more than {PREDICT_TIMEOUT_S:g} s" if p is None else said(p)
+        print(f"twotank run: error: --predict: {why.removeprefix('twotank predict: error: ')}", file=sys.stderr)
+        return False
+    print(p.stdout.rstrip())
     return True
 
 

@@ -1,7 +1,9 @@
 """The safety gate before the hardware: ``twotank run`` (and the lab service) runs it before a run
 whose plant side is real hardware or the board simulator, and refuses to start the run if it fails.
 
-:func:`gate` takes a loaded deploy file and returns a :class:`agents.loop.gate.Verdict`. Each rig
+:func:`gate` takes a loaded deploy file and returns a :class:`agents.loop.gate.Verdict`
+(:func:`checked`, what ``twotank run`` calls, runs it in a limited child process when a gated
+rig's law is a user's file: that code runs in its controller and in that child only). Each rig
 with an agent of kind ``rig`` or ``boardsim`` (:data:`GATED_KINDS`) is gated: its controller's
 law (a registered one or a user's file, with the rig's gains) runs on the batch engine over
 ``[gate] plants`` plants (:mod:`agents.loop.gate`) under the rig's scenario (profile,
@@ -25,10 +27,12 @@ records: ``mode`` ("on" / "off": ``--gate off``, the instructor's), ``state`` ("
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import msgspec
 
+from agents.apps.launcher.limited import run_limited, said as child_said
 from agents.bus.deploy import Loaded
 from agents.hardware.calibration import ADC_MAX, VREF_V, Calibration
 
@@ -39,6 +43,9 @@ if TYPE_CHECKING:
 GATED_KINDS = ("rig", "boardsim")
 #: The exit code of a run the gate refused (nothing was started).
 REFUSED_RC = 3
+#: CPU time and wall time of a gate in its limited child at most (1,000 plants of a 1000 s profile
+#: take a few CPU seconds; a law that keeps the tanks near empty makes the plant model refine its steps)
+CHILD_CPU_S, CHILD_TIMEOUT_S = 300, 600.0
 
 
 def gated_rigs(loaded: Loaded) -> list[str]:
@@ -113,6 +120,32 @@ def gate(loaded: Loaded) -> Verdict:
     return Verdict(not reasons, reasons, figures, "; ".join(what))
 
 
+def checked(loaded: Loaded, overrides: list[str] | tuple[str, ...]) -> Verdict:
+    """The safety gate of ``loaded`` as ``twotank run`` and the lab service run it: :func:`gate`
+    in this process when every gated rig's law is a registered one; when one is a law file (a
+    user's code, which only its controller agent and this gate run) in a limited child process
+    (:mod:`.limited`: ``twotank law gate DEPLOY --set ... --json``), never in this one.
+    ``overrides``: the ``--set`` items ``loaded`` was loaded with (files in them absolute)."""
+    if not loaded.law_files(gated_rigs(loaded)):
+        return gate(loaded)
+    return gate_child(loaded.path, overrides)
+
+
+def gate_child(deploy: str | Path, overrides: list[str] | tuple[str, ...]) -> Verdict:
+    """``twotank law gate DEPLOY --set ... --json`` in a limited child process: its verdict (a
+    refusal saying why when it gives none: a limit, a crash, the timeout)."""
+    from agents.loop.gate import Verdict  # lazy: as in rig_plants, for a gated run only
+
+    p = run_limited(["law", "gate", str(Path(deploy).resolve()), *(a for o in overrides for a in ("--set", o)),
+                     "--json"], timeout_s=CHILD_TIMEOUT_S, cpu_s=CHILD_CPU_S, what="twotank-gate")
+    if p is None:
+        return Verdict(False, [f"the gate took more than {CHILD_TIMEOUT_S:g} s"], {}, "the safety gate")
+    try:
+        return msgspec.json.decode(p.stdout.strip().splitlines()[-1], type=Verdict)
+    except (msgspec.DecodeError, msgspec.ValidationError, IndexError):
+        return Verdict(False, [f"the gate did not give a verdict: {child_said(p)}"], {}, "the safety gate")
+
+
 def manifest_entry(loaded: Loaded, mode: str, verdict: Verdict | None) -> dict[str, Any]:
     """The manifest's ``gate``: mode ("on" / "off"), state, the [gate] criteria, the verdict."""
     if mode == "off":
@@ -152,5 +185,5 @@ def say(verdict: Verdict | None, mode: str, loaded: Loaded) -> None:
           "[gate] in the deploy file sets the criteria")
 
 
-__all__ = ["GATED_KINDS", "REFUSED_RC", "gate", "gated_rigs", "lines", "manifest_entry", "rig_plants", "rig_sensors",
-           "say"]
+__all__ = ["GATED_KINDS", "REFUSED_RC", "checked", "gate", "gate_child", "gated_rigs", "lines",
+           "manifest_entry", "rig_plants", "rig_sensors", "say"]

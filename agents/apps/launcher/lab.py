@@ -145,7 +145,7 @@ def run(loaded: Loaded, overrides: list[str], out: Path, *, progress: bool = Tru
     started = time.time()
     verdict = None
     if gate == "on" and safety_gate.gated_rigs(loaded):
-        verdict = safety_gate.gate(loaded)
+        verdict = safety_gate.checked(loaded, overrides)  # a law file: in a limited child, not here
     safety_gate.say(verdict, gate, loaded)
     gate_entry = safety_gate.manifest_entry(loaded, gate, verdict)
     make = lambda: build_manifest(  # noqa: E731
