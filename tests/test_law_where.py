@@ -141,8 +141,8 @@ def test_what_the_source_says_is_checked_before_anything_starts_and_the_rest_in_
     law.write_text(law.read_text() + "\nraise RuntimeError('not today')\n")
     line = law.read_text().count("\n")
     p = run("run", "mine.toml", "--out", str(tmp_path / "c"), "--no-progress", "--set", "duration_s=5", cwd=tmp_path)
-    assert p.returncode == 1 and f"law file {law}: does not import: RuntimeError: not today (line {line})" in p.stderr, \
-        p.stderr[-3000:]
+    said = f"law file {law}: does not import: RuntimeError: not today (line {line})"
+    assert p.returncode == 1 and said in p.stderr, p.stderr[-3000:]
     rows = importers(marker)
     assert len(rows) == 1 and is_controller(rows[0]), rows
 

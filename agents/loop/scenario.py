@@ -421,7 +421,8 @@ def _typed_gains(ctl: Any, known: dict[str, LawSpec | LawSource], extra: Mapping
 
 def read_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ...] = (), *,
                   laws: Iterable[LawSpec | LawSource] = (), gains: Mapping[str, dict[str, Any]] | None = None,
-                  model_file: str | Path | None = None, run_law_files: bool = True) -> tuple[Scenario, tuple[FileRef, ...]]:
+                  model_file: str | Path | None = None,
+                  run_law_files: bool = True) -> tuple[Scenario, tuple[FileRef, ...]]:
     """(the Scenario, the files it was read from: the scenario, its gains, model and law files).
 
     ``plant.file`` / ``model.file`` in the scenario file are relative to the scenario file; in an
@@ -461,5 +462,5 @@ def load_scenario(name_or_path: str | Path, overrides: list[str] | tuple[str, ..
 
 __all__ = ["MAX_SAMPLES", "ConfigError", "DisturbanceEvent", "Inflow", "Initial", "ModelFile", "Outlet", "PlantSpec",
            "ReferenceProfile", "Scenario", "Sensors", "absolute_file_overrides", "base_plant", "decode", "find",
-           "UNCERTAIN", "Uncertainty", "PendingGains", "check_gain_names", "gain_fields", "law_file_ref", "load_model_file", "load_scenario", "model_file_ref",
-           "read_model_file", "read_scenario", "resolve_plant"]
+           "UNCERTAIN", "Uncertainty", "PendingGains", "check_gain_names", "gain_fields", "law_file_ref",
+           "load_model_file", "load_scenario", "model_file_ref", "read_model_file", "read_scenario", "resolve_plant"]

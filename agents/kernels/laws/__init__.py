@@ -447,6 +447,6 @@ def _spec_of_class(cls: type) -> LawSpec:
     return spec
 
 
-__all__ = ["LawFile", "LawFileError", "LawRef", "LawSource", "LawSpec", "absolute", "as_spec", "file_sha256", "file_source",
-           "get", "label", "law_config", "load_file", "module_name", "names", "parse_ref", "read_file", "read_ref",
-           "registered", "resolve", "spec_of"]
+__all__ = ["LawFile", "LawFileError", "LawRef", "LawSource", "LawSpec", "absolute", "as_spec", "file_sha256",
+           "file_source", "get", "label", "law_config", "load_file", "module_name", "names", "parse_ref", "read_file",
+           "read_ref", "registered", "resolve", "spec_of"]
