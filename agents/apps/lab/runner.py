@@ -118,8 +118,12 @@ class Runner:
         for eid in list(self.gates):
             self.store.transition(eid, "queued", "back in the queue: the service stopped while it was gated",
                                   expect=["gating"])
-        if self._pool is not None:
+        if self._pool is not None:  # a gate still running is cut short: its experiment is queued again
+            workers = list(getattr(self._pool, "_processes", {}).values())
             self._pool.shutdown(wait=False, cancel_futures=True)
+            for w in workers:
+                w.terminate()
+                w.join(5)
 
     def _wait_stopped(self, p: subprocess.Popen) -> None:
         try:
@@ -130,7 +134,9 @@ class Runner:
 
     def pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            # its worker dies with the service (child_setup: PR_SET_PDEATHSIG), a kill -9 of it too
+            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=child_setup, initargs=(os.getpid(), 0))
         return self._pool
 
     def _loop(self) -> None:
