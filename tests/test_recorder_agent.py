@@ -25,6 +25,7 @@ from agents.shells.recorder.rrd import read_series
 from agents.bus.deploy import ZenohConfig
 from agents.bus.session import open_session
 from agents.apps.launcher import free_port
+from labnet import wait_for
 from procs import stop
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -140,7 +141,14 @@ def test_kill9_recorder_loop_goes_on_archive_readable_restart_resumes(tmp_path, 
             time.sleep(0.01)
         first_mcap = out / "deploy.mcap"
         assert first_mcap.exists() and seen, "the run did not start"
-        time.sleep(0.6)  # at least one archive flush (flush_s = 0.5)
+        # at least one archive flush with levels in it (flush_s = 0.5; later on a loaded machine)
+        def flushed_levels() -> bool:
+            try:
+                return bool(seqs_by_key(archive.read(first_mcap).records).get(keys.stream(RIG, "levels")))
+            except (OSError, ValueError):  # the file being written: not readable yet
+                return False
+
+        assert wait_for(flushed_levels, timeout_s=30), "the recorder flushed no levels into its archive"
         procs["recorder"].send_signal(signal.SIGKILL)
         procs["recorder"].wait(10)
         killed_at = seen[-1]
