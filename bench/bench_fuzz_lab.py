@@ -203,9 +203,10 @@ def report(rows, out: Path, n: int, watch: Watch, err: str, rc: int, open_router
     if (out / f"{RIG}.npz").exists():
         tr = np.load(out / f"{RIG}.npz")
         same = len(tr["h1_cm"]) == n + 1 and all(k in watch.levels and tr["h1_cm"][k] == watch.levels[k].h1 for k in range(n + 1))
-        print(f"trace: {len(tr['h1'])} samples, every h1 the plant's as the observer got it: {same}; u = 6 V at "
-              f"{int(np.sum(tr['u'][2:] == 6.0))} of {len(tr['u']) - 2} samples; u range {np.nanmin(tr['u']):g}..{np.nanmax(tr['u']):g} V, "
-              f"h1 max {np.nanmax(tr['h1']):.2f} cm")
+        u = tr["u_applied_v"]  # what the pump got over [t_k, t_k+1): the law's 6 V unless a stranger reached it
+        print(f"trace: {len(tr['h1_cm'])} samples, every h1 the plant's as the observer got it: {same}; u applied = 6 V at "
+              f"{int(np.sum(u[2:] == 6.0))} of {len(u) - 2} samples; u range {np.nanmin(u):g}..{np.nanmax(u):g} V, "
+              f"h1 max {np.nanmax(tr['h1_cm']):.2f} cm")
     rrd, mcap = out / "paper-nominal.rrd", out / "paper-nominal.mcap"
     v = subprocess.run([str(RERUN), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=600) if rrd.exists() else None
     print(f"recorder: {recorder_counts(mcap)}")
