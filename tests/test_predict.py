@@ -122,3 +122,22 @@ def test_a_rig_without_a_model_file_or_without_uncertainty_is_named(tmp_path):
     p = twotank("run", str(deploy(tmp_path, model="plain.toml")), "--predict", "--out", str(tmp_path / "o"))
     assert p.returncode == 2 and "--predict" in p.stderr and "no [uncertainty]" in p.stderr
     assert math.isnan(P.band(np.array([np.nan, np.nan]))["p50"])
+
+
+def test_inflate_widens_the_bands_from_the_same_model(tmp_path):
+    """``twotank predict --inflate F`` draws the plants with the model's standard deviations × F:
+    the same model and seed give wider bands (a rig known to be off by more than its fit says);
+    F = 0 is the identified plant alone; a bad F is one line naming the option."""
+    dep = deploy(tmp_path)
+
+    def width(inflate: float) -> float:
+        b = P.predict(dep, n=40, seed=5, inflate=inflate)["rigs"]["r"]["bands"]["iae_cm_s"]
+        return b["p95"] - b["p5"]
+
+    w0, w1, w4 = width(0.0), width(1.0), width(4.0)
+    assert w0 < w1 < w4 and w4 > 2.0 * w1, (w0, w1, w4)
+    p = twotank("predict", str(dep), "--variants", "20", "--inflate", "4", "--out", str(tmp_path / "p.json"))
+    assert p.returncode == 0, p.stderr
+    assert json.loads((tmp_path / "p.json").read_text())["rigs"]["r"]["inflate"] == 4.0
+    bad = twotank("predict", str(dep), "--inflate", "-1")
+    assert bad.returncode == 2 and "--inflate must be a number in 0..100, got -1.0" in bad.stderr

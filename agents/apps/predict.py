@@ -53,9 +53,11 @@ def band(x: np.ndarray) -> dict[str, float]:
     return out
 
 
-def predict_rig(loaded, rig: str, n: int, seed: int) -> dict[str, Any]:
-    """The prediction of one rig of a loaded deploy file (the module docstring); ConfigError
-    naming the rig when it has no model file, no controller, or a model file without uncertainty."""
+def predict_rig(loaded, rig: str, n: int, seed: int, inflate: float = 1.0) -> dict[str, Any]:
+    """The prediction of one rig of a loaded deploy file (the module docstring), its plants drawn
+    with the model's standard deviations × ``inflate`` (1: as identified; more where the model is
+    known to be off by more than its fit says); ConfigError naming the rig when it has no model
+    file, no controller, or a model file without uncertainty."""
     scen = loaded.scenarios[rig]
     model = scen.model.file if scen.model is not None else ""
     if not model:
@@ -66,25 +68,29 @@ def predict_rig(loaded, rig: str, n: int, seed: int) -> dict[str, Any]:
         raise ConfigError(f"{loaded.path}: rig {rig!r} has no controller agent to predict")
     spec, gains = ctl.config.law_gains(scen)
     try:
-        sample = plants_from_model(model, n, seed)
+        sample = plants_from_model(model, n, seed, inflate=inflate)
     except (ConfigError, ValueError) as e:
         raise ConfigError(f"{loaded.path}: rig {rig!r}: {e}") from None
     t0 = time.perf_counter()
     res = run_block(scen, gains, sample.cols, n, seed=seed, limits=loaded.deploy.safety)
     return {"rig": rig, "scenario": scen.name, "law": spec.name, "model": str(model), "variants": n, "seed": seed,
+            "inflate": inflate,
             "sensors": {"noise_std_cm": sample.sensors.noise_std_cm, "quantum_cm": sample.sensors.quantum_cm},
             "wall_s": time.perf_counter() - t0,
             "bands": {c: band(v) for c, v in res.columns.items() if "." in c or c in RUN_FIELDS}}
 
 
-def predict(deploy: str | Path, *, overrides=(), rigs=None, n: int = 200, seed: int = 0) -> dict[str, Any]:
-    """The prediction of every rig of ``deploy`` (or of ``rigs``) that has a controller."""
+def predict(deploy: str | Path, *, overrides=(), rigs=None, n: int = 200, seed: int = 0,
+            inflate: float = 1.0) -> dict[str, Any]:
+    """The prediction of every rig of ``deploy`` (or of ``rigs``) that has a controller
+    (``inflate``: :func:`predict_rig`'s)."""
     loaded = load_deploy(deploy, list(overrides))
     names = list(rigs) if rigs else [r for r in loaded.scenarios if loaded.find_kind(r, "controller") is not None]
     unknown = [r for r in names if r not in loaded.scenarios]
     if unknown:
         raise ConfigError(f"{deploy}: no rig {unknown[0]!r} (it has: {', '.join(loaded.scenarios)})")
-    return {"format": FORMAT, "deploy": str(deploy), "rigs": {r: predict_rig(loaded, r, n, seed) for r in names}}
+    return {"format": FORMAT, "deploy": str(deploy),
+            "rigs": {r: predict_rig(loaded, r, n, seed, inflate) for r in names}}
 
 
 def measured(metrics: dict) -> dict[str, float]:
@@ -155,6 +161,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--rig", action="append", default=[], metavar="NAME", help="only this rig (repeatable)")
     ap.add_argument("--variants", type=int, default=200, metavar="N", help="plants drawn from the model (default 200)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--inflate", type=float, default=1.0, metavar="F",
+                    help="draw the plants with the model's standard deviations times F (default 1: as identified; "
+                         "more where the rig is known to be off by more than its fit says)")
     ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                     help="a deploy or scenario override, as twotank run --set")
     ap.add_argument("--out", metavar="FILE.json", help="write the prediction there (twotank report reads DIR/prediction.json)")
@@ -167,7 +176,10 @@ def cli(argv: list[str]) -> int:
     try:
         if a.variants < 2:
             raise ConfigError(f"--variants must be >= 2, got {a.variants}")
-        pred = predict(a.deploy, overrides=absolute_file_overrides(a.overrides), rigs=a.rig, n=a.variants, seed=a.seed)
+        if not (math.isfinite(a.inflate) and 0.0 <= a.inflate <= 100.0):
+            raise ConfigError(f"--inflate must be a number in 0..100, got {a.inflate!r}")
+        pred = predict(a.deploy, overrides=absolute_file_overrides(a.overrides), rigs=a.rig, n=a.variants, seed=a.seed,
+                       inflate=a.inflate)
     except (ConfigError, ValueError) as e:
         print(f"twotank predict: error: {e}", file=sys.stderr)
         return 2
