@@ -124,6 +124,8 @@ class Runner:
             for w in workers:
                 w.terminate()
                 w.join(5)
+            self._pool.shutdown(wait=True)  # its manager thread sees the workers gone: queues closed
+            self._pool = None  # (no semaphore left for the resource tracker to warn of at exit)
 
     def _wait_stopped(self, p: subprocess.Popen) -> None:
         try:
